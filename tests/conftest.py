@@ -1,0 +1,36 @@
+"""Shared test set-up: seeded RNGs, a clean Pyro param store, Pyro validation on."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pyro
+import pytest
+
+DATA = Path(__file__).parent / "data"
+
+
+@pytest.fixture(autouse=True)
+def _seed_and_clean() -> None:
+    pyro.set_rng_seed(0)  # seeds random, numpy and torch
+    pyro.clear_param_store()
+    pyro.enable_validation(True)
+
+
+@pytest.fixture(scope="session")
+def tire_path() -> Path:
+    return DATA / "MagicFormula61_Parameters.tir"
+
+
+@pytest.fixture(scope="session")
+def tire(tire_path: Path):
+    from rfe_pyro.tir import read_tir
+
+    return read_tir(tire_path)
+
+
+@pytest.fixture(scope="session")
+def golden():
+    import pandas as pd
+
+    return pd.read_csv(DATA / "mfeval_mf61_useMode111.csv")
