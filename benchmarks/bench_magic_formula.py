@@ -33,20 +33,17 @@ def main() -> None:
         chunks = [args.chunk] if args.chunk else [0, 65536]
         for chunk in chunks:
             step = chunk or n
-
-            def run() -> None:
-                for i in range(0, n, step):
-                    s = slice(i, i + step)
-                    magic_formula(tire, fz[s], kappa[s], alpha[s], LMUX=mu[s], LMUY=mu[s])
-
             with torch.no_grad():
-                run()  # warm-up
                 best = float("inf")
-                for _ in range(args.repeats):
+                for rep in range(args.repeats + 1):  # the first is a warm-up
                     t0 = time.perf_counter()
-                    run()
-                    best = min(best, time.perf_counter() - t0)
-            print(f"{str(dtype).split('.')[-1]:>8} {chunk or n:>8} {best:8.3f} {n / best / 1e6:8.2f}")
+                    for i in range(0, n, step):
+                        s = slice(i, i + step)
+                        magic_formula(tire, fz[s], kappa[s], alpha[s], LMUX=mu[s], LMUY=mu[s])
+                    if rep:
+                        best = min(best, time.perf_counter() - t0)
+            name = str(dtype).split(".")[-1]
+            print(f"{name:>8} {step:>8} {best:8.3f} {n / best / 1e6:8.2f}")
 
 
 if __name__ == "__main__":
