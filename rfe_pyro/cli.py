@@ -45,6 +45,49 @@ def _cmd_tire(args: argparse.Namespace) -> None:
         print(f"wrote {args.plot}")
 
 
+def _save(fig, path: Path) -> None:
+    from .validation import atomic_path
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format=path.suffix.lstrip(".") or "png")
+
+
+def _cmd_simulate(args: argparse.Namespace) -> None:
+    import time
+
+    from .dataset import SimConfig, simulate_dataset, summary_table, write_dataset
+    from .plots import plot_coverage, plot_maneuver_overview
+
+    try:
+        cfg = SimConfig(seed=args.seed, scale=args.scale, mu_mode=args.mu, rate=args.rate,
+                        tire_front=str(args.tire) if args.tire else None,
+                        tire_rear=str(args.tire_rear) if args.tire_rear else None)
+    except ValueError as exc:
+        raise CLIError(f"rfe simulate: {exc}") from None
+    t0 = time.perf_counter()
+    train, test, meta = simulate_dataset(cfg, progress=not args.quiet)
+    write_dataset(args.out, train, test, meta)
+    elapsed = time.perf_counter() - t0
+    if not args.no_figures:
+        import pandas as pd
+
+        _save(plot_coverage(train, test), args.out / "coverage.png")
+        _save(plot_maneuver_overview(pd.concat([train, test])), args.out / "maneuvers.png")
+    table = summary_table(train, test)
+    table["low_excitation"] = (100 * table["low_excitation"]).map("{:.1f} %".format)
+    print(table.to_string(index=False))
+    ends = pd_counts([r["end"] for r in meta["runs"]])
+    print(f"runs ended: {ends}")
+    print(f"wrote {args.out}/train.parquet ({len(train):,} rows), test.parquet "
+          f"({len(test):,} rows), meta.json in {elapsed:.1f} s")
+
+
+def pd_counts(items: list[str]) -> str:
+    from collections import Counter
+
+    return ", ".join(f"{k} {v}" for k, v in sorted(Counter(items).items()))
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .tir import default_tire_path
 
@@ -61,6 +104,23 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", type=Path, help="output CSV: the inputs plus Fx_N,Fy_N,Mz_Nm,mux,muy")
     t.add_argument("--plot", type=Path, help="write the tire-curve figure (PNG) here")
     t.set_defaults(func=_cmd_tire)
+
+    s = sub.add_parser("simulate", help="simulate the maneuver dataset (paper Table I)",
+                       description="Simulate the paper's handling maneuvers on roads of known "
+                       "friction with a two-track vehicle and Magic Formula tires; write "
+                       "train.parquet, test.parquet, meta.json and two figures.")
+    s.add_argument("--out", type=Path, required=True, help="output directory")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--tire", type=Path, help="front (and rear) .tir file; default shipped tire")
+    s.add_argument("--tire-rear", type=Path, help="rear .tir file if different")
+    s.add_argument("--scale", choices=("small", "paper"), default="paper",
+                   help="paper: 129 runs split as in the paper; small: 17 runs for tests/demo")
+    s.add_argument("--mu", choices=("discrete", "continuous"), default="discrete",
+                   help="road friction: the 10 levels 0.1..1.0, or uniform on [0.1, 1.0]")
+    s.add_argument("--rate", type=float, default=100.0, help="sample rate, Hz")
+    s.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=_cmd_simulate)
     return p
 
 

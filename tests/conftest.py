@@ -34,3 +34,14 @@ def golden():
     import pandas as pd
 
     return pd.read_csv(DATA / "mfeval_mf61_useMode111.csv")
+
+
+@pytest.fixture(scope="session")
+def small_dataset(tmp_path_factory) -> Path:
+    """`rfe simulate --scale small` once per test session (about 15 s)."""
+    from rfe_pyro.cli import main
+
+    out = tmp_path_factory.mktemp("data") / "small"
+    assert main(["simulate", "--out", str(out), "--scale", "small", "--seed", "1",
+                 "--quiet"]) == 0
+    return out

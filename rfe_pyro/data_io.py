@@ -1,0 +1,128 @@
+"""The tire-data schema and its loader: Parquet or CSV, ours or users', validated.
+
+One row is one tire at one instant. Required columns (SI units):
+
+========  ==========================================  ==========
+column    meaning                                      unit
+========  ==========================================  ==========
+kappa     longitudinal slip ratio (measured)           -
+alpha     slip angle, ISO-W (measured)                 rad
+Fz        normal load (measured)                       N
+Fx        longitudinal force, ISO-W (measured)         N
+Fy        lateral force, ISO-W (measured)              N
+========  ==========================================  ==========
+
+Optional: ``Mz`` (N m), ``mu`` (ground-truth road friction: the LMUX = LMUY scale of the Magic
+Formula, required for training labels and evaluation), ``run_id``, ``maneuver``, ``wheel``,
+``t`` (s), ``vx`` (m/s) and the simulator's noise-free twins ``<name>_true``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .validation import DataError, check_finite, check_positive, require_columns
+
+__all__ = ["REQUIRED", "OPTIONAL_NUMERIC", "load_table", "validate_table", "parse_column_map"]
+
+REQUIRED: tuple[str, ...] = ("kappa", "alpha", "Fz", "Fx", "Fy")
+OPTIONAL_NUMERIC: tuple[str, ...] = ("Mz", "mu", "t", "vx")
+
+
+def parse_column_map(spec: str | None) -> dict[str, str]:
+    """Parse ``"kappa=SR,alpha=SA"`` (schema name = file column) into a dict."""
+    if not spec:
+        return {}
+    out: dict[str, str] = {}
+    for item in spec.split(","):
+        if "=" not in item:
+            raise DataError(f"column mapping {item!r} must look like name=COLUMN")
+        k, v = (s.strip() for s in item.split("=", 1))
+        if not k or not v:
+            raise DataError(f"column mapping {item!r} must look like name=COLUMN")
+        out[k] = v
+    return out
+
+
+def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUIRED,
+                   alpha_unit: str = "rad") -> pd.DataFrame:
+    """Check a table in the schema and return it with float64 numeric columns.
+
+    Refuses: an empty table, missing columns, NaN or inf, Fz <= 0, mu <= 0, slip angles that
+    look like degrees (unless ``alpha_unit="deg"``, which converts them), slip ratios that
+    look like percent.
+    """
+    if alpha_unit not in ("rad", "deg"):
+        raise DataError(f"alpha unit must be 'rad' or 'deg', got {alpha_unit!r}")
+    if len(df) == 0:
+        raise DataError(f"{source}: the table is empty (no data rows)")
+    require_columns(df, require, source)
+    numeric = [c for c in (*REQUIRED, *OPTIONAL_NUMERIC) if c in df.columns]
+    check_finite(df, numeric, source)
+    positive = [c for c in ("Fz", "mu") if c in df.columns]
+    check_positive(df, positive, source)
+    df = df.copy()
+    for c in numeric:
+        df[c] = pd.to_numeric(df[c]).astype(np.float64)
+    if alpha_unit == "deg":
+        df["alpha"] = np.deg2rad(df["alpha"])
+        if "alpha_true" in df.columns:
+            df["alpha_true"] = np.deg2rad(df["alpha_true"])
+    if "alpha" in df.columns:
+        big = np.flatnonzero(df["alpha"].abs().to_numpy() > math.pi / 2)
+        if big.size:
+            raise DataError(
+                f"{source}, row {big[0] + 1}, column 'alpha': slip angle "
+                f"{df['alpha'].iloc[big[0]]!r} exceeds pi/2 rad; the column looks like "
+                "degrees. Convert it (alpha_rad = alpha_deg * pi / 180) or load with "
+                "alpha_unit='deg' "
+                "(CLI: --alpha-unit deg)."
+            )
+    if "kappa" in df.columns:
+        big = np.flatnonzero(df["kappa"].abs().to_numpy() > 5.0)
+        if big.size:
+            raise DataError(
+                f"{source}, row {big[0] + 1}, column 'kappa': slip ratio "
+                f"{df['kappa'].iloc[big[0]]!r} exceeds 5; the column looks like percent. "
+                "Divide it by 100."
+            )
+    return df
+
+
+def load_table(path: str | Path, columns: Mapping[str, str] | None = None,
+               require: Sequence[str] = REQUIRED, alpha_unit: str = "rad") -> pd.DataFrame:
+    """Read a Parquet or CSV file into the schema, renaming ``columns`` (schema -> file).
+
+    Raises :class:`~rfe_pyro.validation.DataError` naming the file, row and column.
+    """
+    path = Path(path)
+    source = str(path)
+    if not path.exists():
+        raise DataError(f"{source}: no such file")
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".parquet":
+            df = pd.read_parquet(path)
+        elif suffix in (".csv", ".txt"):
+            df = pd.read_csv(path)
+        else:
+            raise DataError(f"{source}: unknown format {suffix!r}; use .parquet or .csv")
+    except pd.errors.EmptyDataError:
+        raise DataError(f"{source}: the file is empty") from None
+    except (OSError, ValueError, pd.errors.ParserError) as exc:
+        if isinstance(exc, DataError):
+            raise
+        raise DataError(f"{source}: cannot read: {exc}") from None
+    if columns:
+        absent = {k: v for k, v in columns.items() if v not in df.columns}
+        if absent:
+            raise DataError(f"{source}: mapped column(s) not in the file: "
+                            + ", ".join(f"{k}={v}" for k, v in absent.items())
+                            + f"; the file has {', '.join(map(repr, df.columns))}")
+        df = df.rename(columns={v: k for k, v in columns.items()})
+    return validate_table(df, source, require=require, alpha_unit=alpha_unit)

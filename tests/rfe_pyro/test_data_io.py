@@ -1,0 +1,100 @@
+"""The data loader: schema, column mapping, and each bad-input error."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from rfe_pyro.data_io import REQUIRED, load_table, parse_column_map
+from rfe_pyro.validation import DataError
+
+
+def _table(n: int = 6) -> pd.DataFrame:
+    rng = np.random.default_rng(0)
+    return pd.DataFrame({"kappa": rng.normal(0, 0.01, n), "alpha": rng.normal(0, 0.02, n),
+                         "Fz": rng.uniform(2000, 6000, n), "Fx": rng.normal(0, 500, n),
+                         "Fy": rng.normal(0, 500, n), "mu": 0.5})
+
+
+def test_cli_simulate_writes_schema_and_figures(small_dataset: Path) -> None:
+    for name in ("train.parquet", "test.parquet", "meta.json", "coverage.png",
+                 "maneuvers.png"):
+        assert (small_dataset / name).stat().st_size > 0
+    train = load_table(small_dataset / "train.parquet")
+    for c in ("run_id", "maneuver", "wheel", "t", "mu", *REQUIRED, "Mz", "vx", "kappa_true",
+              "alpha_true", "Fz_true", "Fx_true", "Fy_true", "Mz_true"):
+        assert c in train.columns
+    meta = json.loads((small_dataset / "meta.json").read_text())
+    assert meta["scale"] == "small" and meta["seed"] == 1
+    # noise is there and of the documented size
+    assert 80 < (train.Fx - train.Fx_true).std() < 120
+
+
+def test_csv_with_other_names_and_degrees(tmp_path: Path) -> None:
+    df = _table().rename(columns={"kappa": "SR", "alpha": "SA"})
+    df["SA"] = np.rad2deg(df["SA"]) * 50  # make some angles look like degrees
+    src = tmp_path / "m.csv"
+    df.to_csv(src, index=False)
+    cols = parse_column_map("kappa=SR, alpha=SA")
+    with pytest.raises(DataError, match=r"m.csv, row \d+, column 'alpha'.*looks like degrees"):
+        load_table(src, columns=cols)
+    out = load_table(src, columns=cols, alpha_unit="deg")
+    np.testing.assert_allclose(out.alpha, np.deg2rad(df.SA))
+
+
+@pytest.mark.parametrize(("row", "col", "value", "pattern"), [
+    (3, "Fx", np.nan, r"row 4, column 'Fx'.*not a finite"),
+    (0, "Fy", np.inf, r"row 1, column 'Fy'.*not a finite"),
+    (2, "Fz", 0.0, r"row 3, column 'Fz'.*must be > 0"),
+    (5, "mu", -0.1, r"row 6, column 'mu'.*must be > 0"),
+    (1, "kappa", 12.0, r"row 2, column 'kappa'.*looks like percent"),
+])
+def test_bad_values_are_named(tmp_path: Path, row: int, col: str, value: float,
+                              pattern: str) -> None:
+    df = _table()
+    df.loc[row, col] = value
+    for suffix in (".csv", ".parquet"):
+        src = tmp_path / f"bad{suffix}"
+        df.to_parquet(src) if suffix == ".parquet" else df.to_csv(src, index=False)
+        with pytest.raises(DataError, match=re.escape(str(src)) + ".*" + pattern):
+            load_table(src)
+
+
+def test_missing_column_and_mapping(tmp_path: Path) -> None:
+    src = tmp_path / "m.csv"
+    _table().drop(columns="Fy").to_csv(src, index=False)
+    with pytest.raises(DataError, match="missing column.*'Fy'"):
+        load_table(src)
+    with pytest.raises(DataError, match="mapped column.*Fy=LatForce"):
+        load_table(src, columns={"Fy": "LatForce"})
+    with pytest.raises(DataError, match="must look like name=COLUMN"):
+        parse_column_map("kappa")
+
+
+def test_empty_and_unknown_files(tmp_path: Path) -> None:
+    empty = tmp_path / "e.csv"
+    empty.write_text("")
+    with pytest.raises(DataError, match="empty"):
+        load_table(empty)
+    header_only = tmp_path / "h.csv"
+    header_only.write_text("kappa,alpha,Fz,Fx,Fy\n")
+    with pytest.raises(DataError, match="empty"):
+        load_table(header_only)
+    with pytest.raises(DataError, match="unknown format"):
+        (tmp_path / "x.xlsx").write_text("x")
+        load_table(tmp_path / "x.xlsx")
+    with pytest.raises(DataError, match="no such file"):
+        load_table(tmp_path / "absent.csv")
+
+
+def test_good_table_passes_unchanged(tmp_path: Path) -> None:
+    src = tmp_path / "ok.csv"
+    df = _table()
+    df.to_csv(src, index=False)
+    out = load_table(src)
+    pd.testing.assert_frame_equal(out, df, check_dtype=False)
