@@ -2,5 +2,6 @@
 
 from .data import plot_coverage, plot_maneuver_overview
 from .tire import plot_tire_curves
+from .training import plot_loss
 
-__all__ = ["plot_coverage", "plot_maneuver_overview", "plot_tire_curves"]
+__all__ = ["plot_coverage", "plot_maneuver_overview", "plot_tire_curves", "plot_loss"]

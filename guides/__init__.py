@@ -1,0 +1,11 @@
+"""Pyro guides for the friction latent: amortized encoders and a per-row guide.
+
+>>> from guides import GuideSpec, build_guide
+"""
+
+from .amortized import AmortizedBoundedGuide, AmortizedNormalGuide
+from .per_row import PerRowGuide
+from .spec import GUIDES, GuideSpec, build_guide, guide_spec_from_dict
+
+__all__ = ["AmortizedNormalGuide", "AmortizedBoundedGuide", "PerRowGuide", "GuideSpec",
+           "build_guide", "guide_spec_from_dict", "GUIDES"]

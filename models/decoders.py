@@ -1,0 +1,113 @@
+"""Decoders: (mu, tire state) -> location and scale of the observed forces.
+
+A decoder is an ``nn.Module`` with ``forward(mu, inputs) -> (loc, scale)``: ``mu`` of shape
+(..., N) (leading dims for particles, posterior draws or a friction grid), ``inputs`` the
+physical states (N, 3) = [kappa, alpha, Fz]; ``loc`` and ``scale`` of shape
+(..., N, n_forces) in N (and N m for Mz). Any module with that signature plugs in.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from rfe_pyro.magic_formula import magic_formula
+from rfe_pyro.nets import MLP, Normalizer
+from rfe_pyro.tir import MF61_COEFFICIENTS, TireParams
+
+__all__ = ["MLPDecoder", "MagicFormulaDecoder", "HybridDecoder", "DECODERS"]
+
+_MU_LOC, _MU_SCALE = 0.55, 0.3  # friction feature scaling (the simulated range 0.1..1.0)
+_OUT = {"Fx": "Fx", "Fy": "Fy", "Mz": "Mz"}
+
+
+def _features(mu: Tensor, inputs: Tensor, norm: Normalizer) -> Tensor:
+    s = norm.states(inputs).expand(*mu.shape, 3)
+    return torch.cat([((mu - _MU_LOC) / _MU_SCALE).unsqueeze(-1), s], dim=-1)
+
+
+class MLPDecoder(nn.Module):
+    """The paper's tire model: an MLP (hidden 20, 100) giving a mean and a scale per force.
+
+    It predicts the utilized friction F / Fz (standardized), so forces scale with load; the
+    scale is ``Fz * std * softplus(.) + 1 N``.
+    """
+
+    def __init__(self, normalizer: Normalizer, hidden: Sequence[int] = (20, 100),
+                 activation: str = "tanh") -> None:
+        super().__init__()
+        self.normalizer = normalizer
+        self.net = MLP(4, hidden, 2 * normalizer.n_forces, activation)
+
+    def forward(self, mu: Tensor, inputs: Tensor) -> tuple[Tensor, Tensor]:
+        out = self.net(_features(mu, inputs, self.normalizer))
+        z_loc, z_scale = out.chunk(2, dim=-1)
+        norm = self.normalizer
+        loc = norm.forces_back(inputs, z_loc)
+        scale = inputs[..., 2:3] * norm.f_std * F.softplus(z_scale) + 1.0
+        return loc, scale
+
+
+class MagicFormulaDecoder(nn.Module):
+    """Magic Formula 6.1 with learnable coefficients (initialized from a .tir file).
+
+    The latent friction enters as LMUX = LMUY = mu (clamped to >= 0.02). The scale per force
+    is ``sqrt(s0^2 + (r |loc|)^2)`` with learnable s0 (N) and r (relative), which covers the
+    100 N force noise and the force spread caused by slip noise.
+    """
+
+    def __init__(self, tire: TireParams, observe: Sequence[str] = ("Fx", "Fy"),
+                 learn: Sequence[str] | None = None) -> None:
+        super().__init__()
+        self.tire = tire
+        self.observe = tuple(observe)
+        names = tuple(learn) if learn is not None else MF61_COEFFICIENTS
+        unknown = [n for n in names if n not in tire]
+        if unknown:
+            raise KeyError(f"cannot learn unknown Magic Formula coefficients {unknown}")
+        self.names = names
+        self.coef = nn.ParameterDict(
+            {n: nn.Parameter(torch.tensor(float(tire[n]))) for n in names})
+        k = len(self.observe)
+        self.log_s0 = nn.Parameter(torch.full((k,), float(torch.log(torch.tensor(150.0)))))
+        self.log_r = nn.Parameter(torch.full((k,), float(torch.log(torch.tensor(0.05)))))
+
+    def mean(self, mu: Tensor, inputs: Tensor) -> Tensor:
+        m = mu.clamp(min=0.02)
+        o = magic_formula(self.tire, inputs[..., 2], inputs[..., 0], inputs[..., 1],
+                          LMUX=m, LMUY=m, coefficients=dict(self.coef.items()),
+                          dtype=inputs.dtype)
+        return torch.stack([getattr(o, _OUT[f]) for f in self.observe], dim=-1)
+
+    def forward(self, mu: Tensor, inputs: Tensor) -> tuple[Tensor, Tensor]:
+        loc = self.mean(mu, inputs)
+        scale = torch.sqrt(torch.exp(2 * self.log_s0) + (torch.exp(self.log_r) * loc) ** 2)
+        return loc, scale
+
+
+class HybridDecoder(nn.Module):
+    """Magic Formula mean plus an MLP residual (in units of Fz) and an MLP scale."""
+
+    def __init__(self, tire: TireParams, normalizer: Normalizer,
+                 observe: Sequence[str] = ("Fx", "Fy"), hidden: Sequence[int] = (20, 100),
+                 activation: str = "tanh", learn: Sequence[str] | None = ()) -> None:
+        super().__init__()
+        self.physics = MagicFormulaDecoder(tire, observe, learn=learn)
+        self.normalizer = normalizer
+        self.net = MLP(4, hidden, 2 * len(tuple(observe)), activation)
+        nn.init.zeros_(self.net[-1].weight)  # start as the pure Magic Formula
+        nn.init.zeros_(self.net[-1].bias)
+
+    def forward(self, mu: Tensor, inputs: Tensor) -> tuple[Tensor, Tensor]:
+        out = self.net(_features(mu, inputs, self.normalizer))
+        res, z_scale = out.chunk(2, dim=-1)
+        fz = inputs[..., 2:3]
+        loc = self.physics.mean(mu, inputs) + fz * self.normalizer.f_std * res
+        scale = fz * self.normalizer.f_std * F.softplus(z_scale - 2.0) + 1.0
+        return loc, scale
+
+
+DECODERS = ("mlp", "mf", "hybrid")

@@ -1,0 +1,75 @@
+"""Tensors for inference: a table in the schema -> (inputs, obs, mu) tensors."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+import torch
+from torch import Tensor
+
+from .nets import STATE_COLUMNS
+
+__all__ = ["TireData"]
+
+
+@dataclass(frozen=True)
+class TireData:
+    """``inputs`` (N, 3) = [kappa, alpha, Fz]; ``obs`` (N, n_forces); ``mu`` (N,) ground
+    truth or NaN; ``run_id`` (N,) for grouping (-1 when unknown)."""
+
+    inputs: Tensor
+    obs: Tensor
+    mu: Tensor
+    run_id: Tensor
+    observe: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        n = self.inputs.shape[0]
+        if self.inputs.shape != (n, 3):
+            raise ValueError(f"inputs must be (N, 3), got {tuple(self.inputs.shape)}")
+        if self.obs.shape != (n, len(self.observe)):
+            raise ValueError(f"obs must be (N, {len(self.observe)}), got {tuple(self.obs.shape)}")
+        if self.mu.shape != (n,) or self.run_id.shape != (n,):
+            raise ValueError("mu and run_id must be (N,)")
+
+    def __len__(self) -> int:
+        return self.inputs.shape[0]
+
+    @classmethod
+    def from_frame(cls, df: pd.DataFrame, observe: Sequence[str] = ("Fx", "Fy"),
+                   dtype: torch.dtype = torch.float32) -> TireData:
+        """From a validated table (see :mod:`rfe_pyro.data_io`)."""
+        observe = tuple(observe)
+        missing = [c for c in (*STATE_COLUMNS, *observe) if c not in df.columns]
+        if missing:
+            raise ValueError(f"table lacks column(s) {missing} needed for observe={observe}")
+        def t(cols: Sequence[str]) -> Tensor:
+            return torch.tensor(df[list(cols)].to_numpy(np.float64), dtype=dtype)
+
+        mu = (torch.tensor(df["mu"].to_numpy(np.float64), dtype=dtype) if "mu" in df
+              else torch.full((len(df),), float("nan"), dtype=dtype))
+        run = (torch.tensor(df["run_id"].to_numpy(np.int64)) if "run_id" in df
+               else torch.full((len(df),), -1, dtype=torch.int64))
+        return cls(t(STATE_COLUMNS), t(observe), mu, run, observe)
+
+    def subset(self, idx: Tensor | np.ndarray) -> TireData:
+        idx = torch.as_tensor(idx)
+        return TireData(self.inputs[idx], self.obs[idx], self.mu[idx], self.run_id[idx],
+                        self.observe)
+
+    def split_runs(self, fraction: float, seed: int = 0) -> tuple[TireData, TireData]:
+        """Hold out whole runs (about ``fraction`` of them) for validation."""
+        if not 0 < fraction < 1:
+            raise ValueError("validation fraction must be in (0, 1)")
+        runs = torch.unique(self.run_id)
+        g = torch.Generator().manual_seed(seed)
+        n_val = max(1, round(fraction * len(runs)))
+        if len(runs) < 2:
+            raise ValueError("need at least two runs to hold one out for validation")
+        val_runs = runs[torch.randperm(len(runs), generator=g)[:n_val]]
+        is_val = torch.isin(self.run_id, val_runs)
+        return self.subset(torch.nonzero(~is_val).flatten()), self.subset(
+            torch.nonzero(is_val).flatten())

@@ -1,0 +1,69 @@
+"""Read-outs of a fitted model and guide: posterior of mu and predictive of the forces."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from .batch import TireData
+
+__all__ = ["Prediction", "predict", "force_predictive"]
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """Per row: posterior mean and sd of mu; predictive mean and sd of each observed force."""
+
+    mu_loc: np.ndarray
+    mu_scale: np.ndarray
+    force_loc: np.ndarray  # (N, n_forces)
+    force_scale: np.ndarray
+    observe: tuple[str, ...]
+
+    def to_frame(self):
+        import pandas as pd
+
+        cols = {"mu_loc": self.mu_loc, "mu_scale": self.mu_scale}
+        for j, f in enumerate(self.observe):
+            cols[f"{f}_loc"] = self.force_loc[:, j]
+            cols[f"{f}_scale"] = self.force_scale[:, j]
+        return pd.DataFrame(cols)
+
+
+def force_predictive(model: nn.Module, mu: Tensor, inputs: Tensor) -> tuple[Tensor, Tensor]:
+    """Mean and sd of p(F | state) mixing the model's likelihood over friction draws ``mu``
+    of shape (K, N) with equal weights (the likelihood is built by the model, once)."""
+    lik = model.likelihood_dist(mu, inputs)
+    m, v = lik.mean, lik.variance
+    mean = m.mean(0)
+    var = (v + m * m).mean(0) - mean * mean
+    return mean, var.clamp(min=0).sqrt()
+
+
+@torch.no_grad()
+def predict(model: nn.Module, guide: nn.Module, data: TireData, *, mu: Tensor | None = None,
+            nodes: int = 32, chunk: int = 32768) -> Prediction:
+    """Posterior of mu from the guide, and the forces' predictive.
+
+    The force predictive integrates the likelihood over q(mu | F) at ``nodes`` equal-mass
+    quantiles (deterministic, so a reloaded run predicts bit for bit); with ``mu`` given
+    (e.g. the ground truth) it is the tire model p(F | mu, state) itself.
+    """
+    p = (torch.arange(nodes, dtype=data.inputs.dtype) + 0.5) / nodes
+    out = {k: [] for k in ("mu_loc", "mu_scale", "f_loc", "f_scale")}
+    for i in range(0, len(data), chunk):
+        sl = slice(i, i + chunk)
+        x, y = data.inputs[sl], data.obs[sl]
+        q = guide.posterior(x, y, torch.arange(i, i + len(x)))
+        out["mu_loc"].append(q.mean)
+        out["mu_scale"].append(q.stddev)
+        draws = mu[sl][None] if mu is not None else q.icdf(p[:, None].expand(nodes, len(x)))
+        fm, fs = force_predictive(model, draws, x)
+        out["f_loc"].append(fm)
+        out["f_scale"].append(fs)
+    cat = {k: torch.cat(v).numpy() for k, v in out.items()}
+    return Prediction(cat["mu_loc"], cat["mu_scale"], cat["f_loc"], cat["f_scale"],
+                      data.observe)
