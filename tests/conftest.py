@@ -45,3 +45,14 @@ def small_dataset(tmp_path_factory) -> Path:
     assert main(["simulate", "--out", str(out), "--scale", "small", "--seed", "1",
                  "--quiet"]) == 0
     return out
+
+
+@pytest.fixture(scope="session")
+def small_run(small_dataset: Path, tmp_path_factory) -> Path:
+    """`rfe train` on the small dataset, once per session (about 20 s)."""
+    from rfe_pyro.cli import main
+
+    out = tmp_path_factory.mktemp("runs") / "small"
+    assert main(["train", str(small_dataset), "--out", str(out), "--steps", "2500",
+                 "--quiet"]) == 0
+    return out

@@ -1,0 +1,23 @@
+"""Small synthetic tire data for fast model tests: brush-model forces with noise."""
+
+from __future__ import annotations
+
+import torch
+
+from rfe_pyro.batch import TireData
+from rfe_pyro.brush import brush_forces
+
+
+def synthetic(n: int = 512, seed: int = 0, observe: tuple[str, ...] = ("Fx", "Fy"),
+              runs: int = 8) -> TireData:
+    g = torch.Generator().manual_seed(seed)
+    mu = 0.1 + 0.9 * torch.rand(n, generator=g)
+    # log-uniform slips: most rows at low excitation, as in driving data
+    kappa = torch.sign(torch.randn(n, generator=g)) * 10 ** (-4 + 3.3 * torch.rand(n, generator=g))
+    alpha = torch.sign(torch.randn(n, generator=g)) * 10 ** (-4 + 3.3 * torch.rand(n, generator=g))
+    fz = 2500 + 5000 * torch.rand(n, generator=g)
+    fx, fy = brush_forces(fz, kappa, alpha, mu)
+    forces = [fx, fy, 0.02 * fy][: len(observe)]
+    obs = torch.stack(forces, -1) + 100 * torch.randn(n, len(observe), generator=g)
+    run = torch.arange(n) % runs
+    return TireData(torch.stack([kappa, alpha, fz], -1), obs, mu, run, observe)

@@ -1,0 +1,149 @@
+"""Training on simulated data: what the posterior learns, runs saved and reloaded exactly."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from rfe_pyro.batch import TireData
+from rfe_pyro.cli import main
+from rfe_pyro.cli.compose import load_trained
+from rfe_pyro.data_io import load_table
+from rfe_pyro.predict import predict
+from rfe_pyro.runs import CheckpointError
+from rfe_pyro.train import TrainConfig
+
+
+def test_posterior_tracks_mu_where_excitation_is_high() -> None:
+    # many friction values and log-uniform slips (brush tire): the learning problem, clean
+    from guides import GuideSpec, build_guide
+    from models import ModelSpec, build_model
+    from rfe_pyro.nets import Normalizer
+    from rfe_pyro.train import fit
+    from tests.helpers import synthetic
+
+    data = synthetic(20000, runs=20)
+    norm = Normalizer(2).fit(data.inputs, data.obs)
+    model = build_model(ModelSpec(), norm)
+    guide = build_guide(GuideSpec(), norm, model.prior.support)
+    fit(model, guide, data, TrainConfig(steps=3000, batch_size=512, lr=3e-3, progress=False))
+    test = synthetic(5000, seed=9)
+    pred = predict(model, guide, test)
+    x = test.inputs.numpy()
+    e = np.hypot(x[:, 0] / 0.02, x[:, 1] / 0.05)
+    mu = test.mu.numpy()
+    hi, lo = e > 2.0, e < 0.2
+    assert hi.sum() > 500 and lo.sum() > 500
+    err = np.abs(pred.mu_loc - mu)
+    assert err[hi].mean() < 0.08 < err[lo].mean()
+    assert np.corrcoef(pred.mu_loc[hi], mu[hi])[0, 1] > 0.9
+    # and the uncertainty says so: wider where the data say little
+    assert pred.mu_scale[lo].mean() > 4 * pred.mu_scale[hi].mean()
+
+
+def test_training_history_and_files(small_run: Path) -> None:
+    for name in ("config.json", "model.pt", "guide.pt", "baseline.pt", "history.json",
+                 "loss.png", "manifest.json"):
+        assert (small_run / name).exists()
+    h = json.loads((small_run / "history.json").read_text())
+    assert h["val_loss"] and h["val_loss"][-1] < h["val_loss"][0]
+    assert h["baseline"]["val_mse"]
+    cfg = json.loads((small_run / "config.json").read_text())
+    assert cfg["model"]["decoder"] == "mlp" and cfg["train"]["labelled_fraction"] == 0.5
+
+
+def test_reload_predicts_bit_for_bit(small_run: Path, small_dataset: Path) -> None:
+    df = load_table(small_dataset / "test.parquet")
+    data = TireData.from_frame(df)
+    a = predict(*_mg(load_trained(small_run)), data)
+    b = predict(*_mg(load_trained(small_run)), data)
+    for field in ("mu_loc", "mu_scale", "force_loc", "force_scale"):
+        assert np.array_equal(getattr(a, field), getattr(b, field))
+
+
+def _mg(run):
+    return run.model, run.guide
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_tampered_checkpoint_is_refused(small_run: Path, tmp_path: Path) -> None:
+    run = _copy(small_run, tmp_path / "r")
+    raw = bytearray((run / "guide.pt").read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    (run / "guide.pt").write_bytes(bytes(raw))
+    with pytest.raises(CheckpointError, match="guide.pt: SHA-256 does not match"):
+        load_trained(run)
+
+
+def test_truncated_checkpoint_is_refused(small_run: Path, tmp_path: Path) -> None:
+    run = _copy(small_run, tmp_path / "r")
+    (run / "model.pt").write_bytes((run / "model.pt").read_bytes()[:100])
+    with pytest.raises(CheckpointError, match="model.pt: 100 bytes.*truncated"):
+        load_trained(run)
+
+
+def test_mismatched_checkpoint_is_refused(small_run: Path, tmp_path: Path) -> None:
+    run = _copy(small_run, tmp_path / "r")
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["model"]["hidden"] = [30, 100]
+    (run / "config.json").write_text(json.dumps(cfg))
+    # re-sign the manifest, as someone editing the config by hand might
+    manifest = json.loads((run / "manifest.json").read_text())
+    import hashlib
+
+    raw = (run / "config.json").read_bytes()
+    manifest["config.json"] = {"sha256": hashlib.sha256(raw).hexdigest(), "bytes": len(raw)}
+    (run / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(CheckpointError, match="model.pt: does not match the model"):
+        load_trained(run)
+
+
+def test_missing_manifest_and_not_a_run(tmp_path: Path) -> None:
+    with pytest.raises(CheckpointError, match="no such run directory"):
+        load_trained(tmp_path / "nope")
+    (tmp_path / "x").mkdir()
+    with pytest.raises(CheckpointError, match="manifest.json is missing"):
+        load_trained(tmp_path / "x")
+
+
+def test_weights_are_not_unpickled_blindly(small_run: Path, tmp_path: Path) -> None:
+    # a pickle with code in it, given a matching manifest, is still refused by weights_only
+    run = _copy(small_run, tmp_path / "r")
+
+    class Evil:
+        def __reduce__(self):
+            return (print, ("pwned",))
+
+    torch.save({"x": Evil()}, run / "model.pt")
+    manifest = json.loads((run / "manifest.json").read_text())
+    import hashlib
+
+    raw = (run / "model.pt").read_bytes()
+    manifest["model.pt"] = {"sha256": hashlib.sha256(raw).hexdigest(), "bytes": len(raw)}
+    (run / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(CheckpointError, match="cannot be read as weights"):
+        load_trained(run)
+
+
+def test_train_config_validation() -> None:
+    with pytest.raises(ValueError, match="elbo"):
+        TrainConfig(elbo="iwae")
+    with pytest.raises(ValueError, match="labelled_fraction"):
+        TrainConfig(labelled_fraction=1.5)
+
+
+def test_cli_train_errors(small_dataset: Path, tmp_path: Path, capsys) -> None:
+    assert main(["train", str(tmp_path), "--out", str(tmp_path / "r")]) == 2
+    assert "no train.parquet" in capsys.readouterr().err
+    assert main(["train", str(small_dataset), "--out", str(tmp_path / "r"),
+                 "--prior", "truncnormal", "--steps", "1"]) == 2
+    assert "use guide 'bounded'" in capsys.readouterr().err
