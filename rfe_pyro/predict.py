@@ -10,7 +10,7 @@ from torch import Tensor, nn
 
 from .batch import TireData
 
-__all__ = ["Prediction", "predict", "force_predictive"]
+__all__ = ["Prediction", "predict", "force_predictive", "force_pit", "posterior_at_truth"]
 
 
 @dataclass(frozen=True)
@@ -67,3 +67,42 @@ def predict(model: nn.Module, guide: nn.Module, data: TireData, *, mu: Tensor | 
     cat = {k: torch.cat(v).numpy() for k, v in out.items()}
     return Prediction(cat["mu_loc"], cat["mu_scale"], cat["f_loc"], cat["f_scale"],
                       data.observe)
+
+
+@torch.no_grad()
+def force_pit(model: nn.Module, mu: Tensor, data: TireData, chunk: int = 65536) -> np.ndarray:
+    """P(F_j <= F_j,obs | mu, state) per row and force (N, n_forces), under the model's
+    likelihood (its CDF; Student-t through scipy, which torch lacks)."""
+    out = []
+    for i in range(0, len(data), chunk):
+        sl = slice(i, i + chunk)
+        lik = model.likelihood_dist(mu[sl], data.inputs[sl])
+        base = getattr(lik, "base_dist", lik)
+        y = data.obs[sl]
+        try:
+            out.append(base.cdf(y).numpy())
+        except NotImplementedError:
+            if not isinstance(base, torch.distributions.StudentT):
+                raise
+            from scipy import special
+
+            t = ((y - base.loc) / base.scale).numpy()
+            out.append(special.stdtr(base.df.numpy(), t))
+    return np.concatenate(out).astype(np.float64)
+
+
+@torch.no_grad()
+def posterior_at_truth(guide: nn.Module, data: TireData, taus: np.ndarray,
+                       chunk: int = 65536) -> dict[str, np.ndarray]:
+    """-log q(mu_true), q's CDF at mu_true and q's quantiles at ``taus`` (N, T) per row."""
+    t = torch.as_tensor(taus, dtype=data.inputs.dtype)
+    nll, pit, qs = [], [], []
+    for i in range(0, len(data), chunk):
+        sl = slice(i, i + chunk)
+        q = guide.posterior(data.inputs[sl], data.obs[sl], torch.arange(i, i + len(data.inputs[sl])))
+        y = data.mu[sl]
+        nll.append(-q.log_prob(y))
+        pit.append(q.cdf(y))
+        qs.append(q.icdf(t[:, None].expand(len(t), len(y))).T)
+    return {"nll": torch.cat(nll).double().numpy(), "pit": torch.cat(pit).double().numpy(),
+            "quantiles": torch.cat(qs).double().numpy()}

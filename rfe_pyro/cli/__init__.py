@@ -130,6 +130,45 @@ def _cmd_train(args: argparse.Namespace) -> None:
     print(f"wrote {args.out}")
 
 
+def _cmd_evaluate(args: argparse.Namespace) -> None:
+    import json
+
+    from ..data_io import load_table, parse_column_map
+    from ..evaluate import EvalConfig
+    from ..report import methods_table, table_ii
+    from .compose import evaluate_run, load_trained
+
+    run = load_trained(args.run)
+    observe = tuple(run.config["model"]["observe"])
+    require = ("kappa", "alpha", "Fz", *observe, "mu")
+    columns = parse_column_map(args.columns)
+    if args.data is None:
+        src = run.config["data"].get("path")
+        if not src:
+            raise CLIError("rfe evaluate: the run does not record its data; give --data")
+        data_dir = Path(src).parent
+    else:
+        data_dir = args.data if args.data.is_dir() else None
+    meta = None
+    if data_dir is not None:
+        test = load_table(_data_file(data_dir, "test"), columns, require, args.alpha_unit)
+        train_f = data_dir / "train.parquet"
+        train = load_table(train_f, columns, require, args.alpha_unit) if train_f.exists() else None
+        if (data_dir / "meta.json").exists():
+            meta = json.loads((data_dir / "meta.json").read_text())
+    else:
+        test = load_table(args.data, columns, require, args.alpha_unit)
+        train = None
+    cfg = EvalConfig(max_rows=args.max_rows, oracle=not args.no_oracle, progress=not args.quiet)
+    ev, out = evaluate_run(args.run, test, train, meta, cfg)
+    print(table_ii(ev.metrics))
+    print()
+    print(methods_table(ev.metrics))
+    if meta is not None and "oracle" not in ev.metrics and not args.no_oracle:
+        print("(no oracle: the simulator's tire could not be matched by SHA-256)")
+    print(f"wrote {out}/report.md, metrics.json and figures")
+
+
 def pd_counts(items: list[str]) -> str:
     from collections import Counter
 
@@ -209,6 +248,22 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--no-baseline", action="store_true", help="skip the L2 baseline")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=_cmd_train)
+
+    ev = sub.add_parser("evaluate", help="score a trained run (Table II, references, figures)",
+                        description="Evaluate a run on test (and train) data: the paper's "
+                        "measures, the L2 baseline and, for simulated data, the exact oracle "
+                        "posteriors and discrete Bayes; writes RUN_DIR/eval/.",
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ev.add_argument("run", type=Path, help="run directory from rfe train")
+    ev.add_argument("--data", type=Path, help="data directory (test.parquet, train.parquet, "
+                    "meta.json) or one file to score as test; default: the run's training data "
+                    "directory")
+    ev.add_argument("--max-rows", type=int, default=30000, help="rows scored per split")
+    ev.add_argument("--no-oracle", action="store_true", help="skip the reference posteriors")
+    ev.add_argument("--columns", help="column mapping, e.g. kappa=SR,alpha=SA")
+    ev.add_argument("--alpha-unit", choices=("rad", "deg"), default="rad")
+    ev.add_argument("--quiet", action="store_true")
+    ev.set_defaults(func=_cmd_evaluate)
     return p
 
 

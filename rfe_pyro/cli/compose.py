@@ -21,7 +21,7 @@ from ..runs import LoadedRun, load_run, save_run
 from ..tir import TireParams, parse_tir
 from ..train import TrainConfig, fit
 
-__all__ = ["build_modules", "train_run", "load_trained"]
+__all__ = ["build_modules", "train_run", "load_trained", "evaluate_run"]
 
 
 def build_modules(config: dict, run_dir: Path | None = None, tire: TireParams | None = None):
@@ -75,3 +75,58 @@ def train_run(train: pd.DataFrame, out_dir: str | Path, model_spec: ModelSpec = 
 def load_trained(run_dir: str | Path) -> LoadedRun:
     """Reload a run written by :func:`train_run`, verified against its manifest."""
     return load_run(run_dir, build_modules)
+
+
+def evaluate_run(run_dir: str | Path, test: pd.DataFrame, train: pd.DataFrame | None = None,
+                 meta: dict | None = None, config=None, out_dir: str | Path | None = None):
+    """Score a saved run on ``test`` (and ``train``); with the simulator's ``meta`` (true
+    tire by SHA-256 from the shipped or run tire, noise model) also the references. Writes
+    metrics.json, report.md and the figures into ``out_dir`` (default RUN_DIR/eval)."""
+    import json
+
+    from ..evaluate import EvalConfig, evaluate
+    from ..plots.evaluation import (plot_calibration, plot_error_histogram, plot_force_bins,
+                                    plot_slip_bins, plot_tire_fit)
+    from ..report import render_report
+
+    run = load_trained(run_dir)
+    observe = tuple(run.config["model"]["observe"])
+    frames = {"test": test} if train is None else {"train": train, "test": test}
+    tire = noise = None
+    mu_mode = "discrete"
+    if meta is not None:
+        noise, mu_mode = meta["noise"], meta.get("mu_mode", "discrete")
+        tire = _true_tire(meta, Path(run_dir))
+    ev = evaluate(run.model, run.guide, run.baseline, frames, observe, tire, noise, mu_mode,
+                  config or EvalConfig())
+    out = Path(out_dir) if out_dir is not None else Path(run_dir) / "eval"
+    out.mkdir(parents=True, exist_ok=True)
+    t = ev.rows["test"]
+    curves = {"amortized VI": ev.metrics["test"]["mu"]["calibration_curve"]}
+    for key, name in (("oracle", "oracle (noisy inputs)"), ("grid", "discrete Bayes")):
+        if key in ev.metrics:
+            curves[name] = ev.metrics[key]["mu"]["calibration_curve"]
+    figs = {"fig4_slip_bins.png": plot_slip_bins(t),
+            "fig5_force_bins.png": plot_force_bins(t, observe),
+            "fig6_error_hist.png": plot_error_histogram(t),
+            "fig9_tire_fit.png": plot_tire_fit(run.model, t),
+            "calibration.png": plot_calibration(curves)}
+    for name, fig in figs.items():
+        fig.savefig(out / name, dpi=100)
+    (out / "metrics.json").write_text(json.dumps(ev.metrics, indent=2) + "\n")
+    (out / "report.md").write_text(render_report(ev.metrics, f"Evaluation of {run_dir}",
+                                                 list(figs)))
+    return ev, out
+
+
+def _true_tire(meta: dict, run_dir: Path):
+    """The simulator's tire, found by its SHA-256 among the shipped tire and the run's."""
+    from ..tir import default_tire_path, read_tir
+
+    want = meta["tire_front"]["sha256"]
+    if meta.get("tire_rear", {}).get("sha256", want) != want:
+        return None  # front and rear differ: the per-row oracle is not implemented for that
+    for cand in (default_tire_path(), run_dir / "tire.tir"):
+        if Path(cand).exists() and read_tir(cand).sha256 == want:
+            return read_tir(cand)
+    return None

@@ -1,0 +1,76 @@
+"""SVI steps per second at batch 1024 (paper sizes: hidden 20, 100), side by side for the
+ELBOs and decoders, and time to convergence on the paper-scale dataset.
+
+Run: .venv/bin/python benchmarks/bench_svi.py [--data runs/paper] [--no-convergence]
+(the paper-scale data are simulated into --data first when absent, not timed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import torch
+
+from guides import GuideSpec, build_guide
+from models import ModelSpec, build_model
+from rfe_pyro.batch import TireData
+from rfe_pyro.data_io import load_table
+from rfe_pyro.dataset import SimConfig, simulate_dataset, write_dataset
+from rfe_pyro.nets import Normalizer
+from rfe_pyro.tir import default_tire_path, read_tir
+from rfe_pyro.train import TrainConfig, fit, joint_parameters, label_rows, make_elbo
+
+
+def steps_per_second(data: TireData, decoder: str, elbo_name: str, n: int = 300) -> float:
+    norm = Normalizer(2).fit(data.inputs, data.obs)
+    model = build_model(ModelSpec(decoder=decoder), norm, read_tir(default_tire_path()))
+    guide = build_guide(GuideSpec(), norm, model.prior.support)
+    opt = torch.optim.Adam(joint_parameters(model, guide), lr=1e-3)
+    elbo = make_elbo(elbo_name)
+    labels = label_rows(data.mu, 0.5, 0)
+    g = torch.Generator().manual_seed(0)
+    times = []
+    for i in range(n + 20):
+        idx = torch.randint(len(data), (1024,), generator=g)
+        t0 = time.perf_counter()
+        loss = elbo.differentiable_loss(model, guide, data.inputs[idx], data.obs[idx],
+                                        mu_label=labels[idx], index=idx, num_data=len(data))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if i >= 20:  # warm-up excluded
+            times.append(time.perf_counter() - t0)
+    times.sort()
+    return 1.0 / times[len(times) // 2]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--data", type=Path, default=Path("runs/paper"))
+    ap.add_argument("--no-convergence", action="store_true")
+    args = ap.parse_args()
+    if not (args.data / "train.parquet").exists():
+        write_dataset(args.data, *simulate_dataset(SimConfig(scale="paper"), progress=False))
+    data = TireData.from_frame(load_table(args.data / "train.parquet"))
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, "
+          f"train rows {len(data):,}, batch 1024")
+    print(f"{'decoder':>8} {'elbo':>10} {'steps/s (median)':>17}")
+    for decoder in ("mlp", "hybrid", "mf"):
+        for elbo in ("meanfield", "trace"):
+            print(f"{decoder:>8} {elbo:>10} {steps_per_second(data, decoder, elbo):17.0f}")
+    if args.no_convergence:
+        return
+    norm = Normalizer(2).fit(data.inputs, data.obs)
+    model = build_model(ModelSpec(), norm)
+    guide = build_guide(GuideSpec(), norm, model.prior.support)
+    cfg = TrainConfig(progress=False)
+    res = fit(model, guide, data, cfg)
+    print(f"convergence (default TrainConfig, mlp, meanfield): {res.seconds:.0f} s, "
+          f"{res.steps[-1]} steps, best at {res.best_step}, early stop {res.stopped_early}, "
+          f"best validation -ELBO {min(res.val_loss):.3f} nats/row")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,177 @@
+"""Evaluation of a fitted estimator against the paper's measures and the references.
+
+``evaluate`` scores, on the same rows: the amortized posterior (MSLL, MAE, RMSE, CRPS,
+coverage and calibration of mu; coverage of each force under the tire model's predictive at
+the true friction), the deterministic baseline (MAE, RMSE), and, where the simulator's truth
+is known, the noisy-input oracle, the clean oracle and the paper's discrete Bayes (eq. 2).
+It receives the model, guide and baseline as arguments.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+import torch
+from torch import nn
+
+from . import metrics as M
+from .batch import TireData
+from .oracle import discrete_bayes, exact_posterior, oracle_prior_range
+from .predict import force_pit, posterior_at_truth, predict
+from .tir import TireParams
+
+__all__ = ["EvalConfig", "Evaluation", "evaluate", "TAUS"]
+
+TAUS = (np.arange(99) + 0.5) / 99
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """``max_rows`` caps the rows scored per split (a seeded random subset; the oracle costs
+    about 2.5 ms per row); ``oracle`` turns the reference posteriors off."""
+
+    max_rows: int = 30000
+    seed: int = 0
+    oracle: bool = True
+    grid_size: int = 201
+    nodes: tuple[int, int, int] = (5, 5, 3)
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.max_rows < 10:
+            raise ValueError("max_rows must be >= 10")
+        if self.grid_size < 21:
+            raise ValueError("grid_size must be >= 21")
+
+
+@dataclass
+class Evaluation:
+    """Metrics (nested dict, as in metrics.json) and the per-row tables behind them."""
+
+    metrics: dict
+    rows: dict[str, pd.DataFrame]  # per split: states, truth, estimates, scores
+
+
+def _mu_metrics(y: np.ndarray, est: np.ndarray, nll: np.ndarray | None, pit: np.ndarray | None,
+                quantiles: np.ndarray | None, train_mu: np.ndarray) -> dict:
+    out: dict = {"mae": M.mae(y, est), "rmse": M.rmse(y, est)}
+    if nll is not None:
+        out["msll"] = M.mean_nll(nll)
+        out["smsll"] = M.standardized_nll(nll, y, float(train_mu.mean()), float(train_mu.std()))
+    if pit is not None:
+        cal = M.run_calibration(pit)
+        out["coverage"] = {f"{round(lv * 100)}": c for lv, c in cal.coverage.items()}
+        out["calibration_max_error"] = cal.max_abs_error
+        out["calibration_curve"] = {"nominal": cal.nominal.tolist(),
+                                    "empirical": cal.empirical.tolist()}
+    if quantiles is not None:
+        out["crps"] = float(M.crps_quantiles(y, quantiles, TAUS).mean())
+    return out
+
+
+def _subset(df: pd.DataFrame, n: int, seed: int) -> pd.DataFrame:
+    if len(df) <= n:
+        return df.reset_index(drop=True)
+    return df.sample(n=n, random_state=seed).sort_index().reset_index(drop=True)
+
+
+def _score_split(model: nn.Module, guide: nn.Module, baseline: nn.Module | None,
+                 df: pd.DataFrame, observe: Sequence[str], train_mu: np.ndarray) -> tuple[dict,
+                                                                                    pd.DataFrame]:
+    data = TireData.from_frame(df, observe)
+    pred = predict(model, guide, data)
+    s = posterior_at_truth(guide, data, TAUS)
+    y = df["mu"].to_numpy(np.float64)
+    res = {"rows": len(df), "mu": _mu_metrics(y, pred.mu_loc, s["nll"], s["pit"],
+                                              s["quantiles"], train_mu)}
+    at_truth = predict(model, guide, data, mu=data.mu)
+    fp = force_pit(model, data.mu, data)
+    table = df.copy()
+    table["mu_loc"], table["mu_scale"] = pred.mu_loc, pred.mu_scale
+    table["mu_nll"], table["mu_pit"] = s["nll"], s["pit"]
+    for j, f in enumerate(observe):
+        truth = df[f"{f}_true"] if f"{f}_true" in df else df[f]
+        err = np.abs(at_truth.force_loc[:, j] - truth.to_numpy())
+        cal = M.run_calibration(np.clip(fp[:, j], 0, 1))
+        res[f] = {"coverage": {f"{round(lv * 100)}": c for lv, c in cal.coverage.items()},
+                  "mae": float(err.mean()), "mean_sd": float(at_truth.force_scale[:, j].mean())}
+        table[f"{f}_loc"], table[f"{f}_scale"] = at_truth.force_loc[:, j], at_truth.force_scale[:, j]
+    if baseline is not None:
+        with torch.no_grad():
+            det = baseline(data.inputs, data.obs).double().numpy()
+        table["mu_det"] = det
+        res["deterministic_mu"] = {"mae": M.mae(y, det), "rmse": M.rmse(y, det)}
+    return res, table
+
+
+def evaluate(model: nn.Module, guide: nn.Module, baseline: nn.Module | None,
+             frames: Mapping[str, pd.DataFrame], observe: Sequence[str] = ("Fx", "Fy"),
+             tire: TireParams | None = None, noise: Mapping | None = None,
+             mu_mode: str = "discrete", config: EvalConfig = EvalConfig()) -> Evaluation:
+    """Score ``frames`` (e.g. {"train": df, "test": df}); references on ``test`` when the
+    true ``tire`` and ``noise`` model are given (simulated data)."""
+    model.eval()
+    guide.eval()
+    train_mu = frames["train"]["mu"].to_numpy() if "train" in frames else frames["test"]["mu"]
+    out: dict = {}
+    rows: dict[str, pd.DataFrame] = {}
+    for split, df in frames.items():
+        sub = _subset(df, config.max_rows, config.seed)
+        res, table = _score_split(model, guide, baseline, sub, observe, np.asarray(train_mu))
+        det = res.pop("deterministic_mu", None)
+        out[split] = res
+        rows[split] = table
+        if split == "test" and det is not None:
+            out["deterministic"] = {"mu": det}
+    if config.oracle and tire is not None and noise is not None and "test" in rows:
+        out.update(_references(rows["test"], observe, tire, noise, mu_mode, config,
+                               np.asarray(train_mu)))
+    if "oracle" in out:
+        o = out["oracle"]["mu"]
+        gap = {"vi": {"msll": out["test"]["mu"]["msll"] - o["msll"],
+                      "mae": out["test"]["mu"]["mae"] - o["mae"]},
+               "grid": {"msll": out["grid"]["mu"]["msll"] - o["msll"],
+                        "mae": out["grid"]["mu"]["mae"] - o["mae"]}}
+        if "deterministic" in out:
+            gap["deterministic"] = {"mae": out["deterministic"]["mu"]["mae"] - o["mae"]}
+        out["gap_to_oracle"] = gap
+    out["config"] = {"max_rows": config.max_rows, "seed": config.seed,
+                     "grid_size": config.grid_size, "nodes": list(config.nodes),
+                     "mu_mode": mu_mode,
+                     "oracle_prior_range": list(oracle_prior_range(mu_mode))}
+    return Evaluation(out, rows)
+
+
+def _references(table: pd.DataFrame, observe: Sequence[str], tire: TireParams, noise: Mapping,
+                mu_mode: str, config: EvalConfig, train_mu: np.ndarray) -> dict:
+    y = table["mu"].to_numpy(np.float64)
+    obs = table[list(observe)].to_numpy(np.float64)
+    kw = dict(observe=tuple(observe), force_std=noise["force_std"], mz_std=noise["mz_std"],
+              slip_rel_std=noise["slip_rel_std"], mu_range=oracle_prior_range(mu_mode),
+              grid_size=config.grid_size, mu_true=y, progress=config.progress)
+    noisy = exact_posterior(tire, table[["kappa", "alpha", "Fz"]].to_numpy(), obs,
+                            noisy_inputs=True, nodes=config.nodes, **kw)
+    clean = exact_posterior(tire, table[["kappa_true", "alpha_true", "Fz_true"]].to_numpy(),
+                            obs, noisy_inputs=False, **kw)
+    disc = discrete_bayes(tire, table[["kappa", "alpha", "Fz"]].to_numpy(), obs,
+                          tuple(observe), noise["force_std"], noise["mz_std"], mu_true=y)
+    table["oracle_mean"], table["oracle_sd"] = noisy.mean, noisy.sd
+    table["oracle_nll"], table["oracle_pit"] = noisy.nll, noisy.pit
+    table["grid_mean"] = disc.mean
+    res = {}
+    for name, post in (("oracle", noisy), ("oracle_clean", clean)):
+        q = _grid_quantiles(post.grid, post.cdf(), TAUS)
+        res[name] = {"mu": _mu_metrics(y, post.mean, post.nll, post.pit, q, train_mu)}
+    res["grid"] = {"mu": _mu_metrics(y, disc.mean, disc.nll, disc.pit, None, train_mu),
+                   "levels": disc.levels.tolist()}
+    return res
+
+
+def _grid_quantiles(grid: np.ndarray, cdf: np.ndarray, taus: np.ndarray) -> np.ndarray:
+    out = np.empty((len(cdf), len(taus)))
+    for i, c in enumerate(cdf):
+        out[i] = np.interp(taus, c / max(c[-1], 1e-12), grid)
+    return out

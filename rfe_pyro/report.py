@@ -1,0 +1,86 @@
+"""Markdown reports from metrics dicts (Table II layout of the paper, plus references)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+__all__ = ["table_ii", "methods_table", "render_report", "PAPER_TABLE_II"]
+
+#: The paper's Table II (simulation, share of ground truth inside the interval).
+PAPER_TABLE_II = {
+    "68": {"mu": (0.9688, 0.9393), "Fx": (0.9851, 0.9784), "Fy": (0.9722, 0.9827)},
+    "95": {"mu": (0.9897, 0.9666), "Fx": (0.9930, 0.9891), "Fy": (0.9872, 0.9912)},
+    "99": {"mu": (0.9937, 0.9752), "Fx": (0.9945, 0.9915), "Fy": (0.9898, 0.9933)},
+}
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.2f} %"
+
+
+def table_ii(m: Mapping, with_paper: bool = False) -> str:
+    """Coverage of mu, Fx, Fy at 68/95/99 % on train and test, as the paper's Table II."""
+    forces = [f for f in ("Fx", "Fy", "Mz") if f in m.get("test", {})]
+    head = ["interval", "mu train", "mu test"] + [f"{f} {s}" for f in forces
+                                                  for s in ("train", "test")]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for lv in ("68", "95", "99"):
+        row = [f"{lv} %"]
+        for q in ("mu", *forces):
+            for split in ("train", "test"):
+                row.append(_pct(m.get(split, {}).get(q, {}).get("coverage", {}).get(lv)))
+        lines.append("| " + " | ".join(row) + " |")
+        if with_paper:
+            p = PAPER_TABLE_II[lv]
+            prow = [f"paper {lv} %"] + [_pct(v) for q in ("mu", *forces) if q in p
+                                        for v in p[q]]
+            lines.append("| " + " | ".join(prow) + " |")
+    return "\n".join(lines)
+
+
+def methods_table(m: Mapping) -> str:
+    """MSLL, MAE, RMSE, CRPS and coverage of mu on the test rows, for every method."""
+    rows = [("amortized VI (ours)", m["test"]["mu"])]
+    for key, name in (("oracle", "oracle, noisy inputs (fair target)"),
+                      ("oracle_clean", "oracle, noise-free states"),
+                      ("grid", "discrete Bayes, 10 hypotheses (eq. 2)"),
+                      ("deterministic", "deterministic MLP (L2)")):
+        if key in m:
+            rows.append((name, m[key]["mu"]))
+    o = m.get("oracle", {}).get("mu")
+
+    def f(x: float | None, p: int = 3) -> str:
+        return "-" if x is None else f"{x:.{p}f}"
+
+    lines = ["| method | MSLL | gap to oracle | MAE | RMSE | CRPS | 68 % | 95 % | 99 % |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, r in rows:
+        cov = r.get("coverage", {})
+        gap = f(r["msll"] - o["msll"]) if (o and "msll" in r) else "-"
+        lines.append(f"| {name} | {f(r.get('msll'))} | {gap} | {f(r['mae'])} | "
+                     f"{f(r['rmse'])} | {f(r.get('crps'))} | {_pct(cov.get('68'))} | "
+                     f"{_pct(cov.get('95'))} | {_pct(cov.get('99'))} |")
+    return "\n".join(lines)
+
+
+def render_report(m: Mapping, title: str, figures: list[str]) -> str:
+    parts = [f"# {title}", "", "## Coverage (the paper's Table II layout)", "",
+             "Share of ground truth inside the central interval: mu under the amortized "
+             "posterior q(mu | F, state); each force (measured) under the tire model "
+             "p(F | mu_GT, state).", "", table_ii(m, with_paper=True), "",
+             "## Friction estimates against the references (test rows)", "",
+             methods_table(m), "",
+             "MSLL: mean -log density of mu_GT (paper eq. 7; lower is better). Discrete "
+             "Bayes spreads each hypothesis' mass over its bin for the log score.", ""]
+    cfg = m.get("config", {})
+    if "oracle" in m:
+        rng = cfg.get("oracle_prior_range")
+        strict = cfg.get("mu_mode") == "continuous"
+        parts += [f"Oracle prior: uniform on {rng}. " + (
+            "This is the data's own prior, so no estimator can beat the noisy-input oracle's "
+            "expected log loss." if strict else
+            "The data use the paper's 10 discrete levels, so the oracle is a reference, not "
+            "a strict bound."), ""]
+    parts += [f"Rows scored per split: at most {cfg.get('max_rows')} (seeded subset).", ""]
+    parts += ["## Figures", ""] + [f"![{f}]({f})" for f in figures] + [""]
+    return "\n".join(parts)
