@@ -26,7 +26,7 @@ from rfe_pyro.train import TrainConfig, fit, joint_parameters, label_rows, make_
 def steps_per_second(data: TireData, decoder: str, elbo_name: str, n: int = 300) -> float:
     norm = Normalizer(2).fit(data.inputs, data.obs)
     model = build_model(ModelSpec(decoder=decoder), norm, read_tir(default_tire_path()))
-    guide = build_guide(GuideSpec(), norm, model.prior.support)
+    guide = build_guide(GuideSpec(), norm, model.prior, model.label_sigma)
     opt = torch.optim.Adam(joint_parameters(model, guide), lr=1e-3)
     elbo = make_elbo(elbo_name)
     labels = label_rows(data.mu, 0.5, 0)
@@ -64,7 +64,7 @@ def main() -> None:
         return
     norm = Normalizer(2).fit(data.inputs, data.obs)
     model = build_model(ModelSpec(), norm)
-    guide = build_guide(GuideSpec(), norm, model.prior.support)
+    guide = build_guide(GuideSpec(), norm, model.prior, model.label_sigma)
     cfg = TrainConfig(progress=False)
     res = fit(model, guide, data, cfg)
     print(f"convergence (default TrainConfig, mlp, meanfield): {res.seconds:.0f} s, "

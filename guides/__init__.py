@@ -3,9 +3,9 @@
 >>> from guides import GuideSpec, build_guide
 """
 
-from .amortized import AmortizedBoundedGuide, AmortizedNormalGuide
+from .amortized import AmortizedBoundedGuide, AmortizedNormalGuide, LabelUpdate
 from .per_row import PerRowGuide
 from .spec import GUIDES, GuideSpec, build_guide, guide_spec_from_dict
 
-__all__ = ["AmortizedNormalGuide", "AmortizedBoundedGuide", "PerRowGuide", "GuideSpec",
+__all__ = ["AmortizedNormalGuide", "AmortizedBoundedGuide", "LabelUpdate", "PerRowGuide", "GuideSpec",
            "build_guide", "guide_spec_from_dict", "GUIDES"]

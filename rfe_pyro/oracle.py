@@ -32,7 +32,8 @@ from tqdm.auto import tqdm
 from .magic_formula import magic_formula
 from .tir import TireParams
 
-__all__ = ["GridPosterior", "exact_posterior", "discrete_bayes", "oracle_prior_range"]
+__all__ = ["GridPosterior", "exact_posterior", "discrete_bayes", "oracle_prior_range",
+           "grid_read_outs"]
 
 _OUT = {"Fx": 0, "Fy": 1, "Mz": 2}
 
@@ -124,7 +125,6 @@ def exact_posterior(tire: TireParams, inputs: np.ndarray, obs: np.ndarray,
     grid = torch.linspace(lo, hi, grid_size, dtype=torch.float64)
     stds = torch.tensor([mz_std if f == "Mz" else force_std for f in observe],
                         dtype=torch.float64)
-    dmu = float(grid[1] - grid[0])
     out = {k: [] for k in ("density", "mean", "sd", "nll", "pit")}
     truth = None if mu_true is None else torch.tensor(np.asarray(mu_true, dtype=np.float64))
     it = range(0, len(x), chunk)
@@ -139,23 +139,32 @@ def exact_posterior(tire: TireParams, inputs: np.ndarray, obs: np.ndarray,
             if truth is not None:
                 mu = torch.cat([mu, truth[i: i + chunk, None].clamp(lo, hi)], dim=1)
             ll = _loglik(tire, states, yi, mu, observe, stds, logw)
-            lg = ll[:, :grid_size]
-            trap = torch.full((grid_size,), dmu, dtype=torch.float64)
-            trap[0] = trap[-1] = dmu / 2
-            logz = torch.logsumexp(lg + torch.log(trap), dim=1, keepdim=True)
-            dens = torch.exp(lg - logz)
-            mean = (dens * grid * trap).sum(1)
-            var = (dens * (grid - mean[:, None]) ** 2 * trap).sum(1)
-            out["density"].append(dens.float())
-            out["mean"].append(mean)
-            out["sd"].append(var.clamp(min=0).sqrt())
-            if truth is not None:
-                ti = truth[i: i + chunk]
-                out["nll"].append(-(ll[:, -1] - logz[:, 0]))
-                out["pit"].append(_cdf_at(grid, dens, ti, torch.exp(ll[:, -1] - logz[:, 0])))
+            ti = None if truth is None else truth[i: i + chunk].clamp(lo, hi)
+            for k, v in grid_read_outs(grid, ll, ti).items():
+                out[k].append(v)
     cat = {k: torch.cat(v).numpy() if v else None for k, v in out.items()}
     return GridPosterior(grid.numpy(), cat["density"], cat["mean"], cat["sd"], cat["nll"],
                          cat["pit"])
+
+
+def grid_read_outs(grid: torch.Tensor, logpost: torch.Tensor,
+                   truth: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """Normalize an unnormalized log posterior on ``grid`` (n, G) (plus, when ``truth`` is
+    given, its value at the truth as a last column) by the trapezoid rule; return density,
+    mean, sd and, with the truth, -log density and CDF there."""
+    G = len(grid)
+    lg = logpost[:, :G]
+    trap = torch.diff(grid, prepend=grid[:1]) / 2 + torch.diff(grid, append=grid[-1:]) / 2
+    logz = torch.logsumexp(lg + torch.log(trap), dim=1, keepdim=True)
+    dens = torch.exp(lg - logz)
+    mean = (dens * grid * trap).sum(1)
+    var = (dens * (grid - mean[:, None]) ** 2 * trap).sum(1)
+    out = {"density": dens.float(), "mean": mean, "sd": var.clamp(min=0).sqrt()}
+    if truth is not None:
+        log_t = logpost[:, -1] - logz[:, 0]
+        out["nll"] = -log_t
+        out["pit"] = _cdf_at(grid, dens, truth, torch.exp(log_t))
+    return out
 
 
 def _cdf_at(grid: torch.Tensor, dens: torch.Tensor, t: torch.Tensor,

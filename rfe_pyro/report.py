@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-__all__ = ["table_ii", "methods_table", "render_report", "PAPER_TABLE_II"]
+__all__ = ["table_ii", "methods_table", "render_report", "render_results", "PAPER_TABLE_II"]
 
 #: The paper's Table II (simulation, share of ground truth inside the interval).
 PAPER_TABLE_II = {
@@ -84,3 +84,27 @@ def render_report(m: Mapping, title: str, figures: list[str]) -> str:
     parts += [f"Rows scored per split: at most {cfg.get('max_rows')} (seeded subset).", ""]
     parts += ["## Figures", ""] + [f"![{f}]({f})" for f in figures] + [""]
     return "\n".join(parts)
+
+
+def render_results(m: Mapping, command: str, eval_dir) -> str:
+    """docs/results.md: our numbers next to the paper's Table II, and the targets."""
+    test = m["test"]["mu"]
+    cov = test.get("coverage", {})
+    lines = ["# Results", "", f"Written by `{command}` (do not edit by hand).", "",
+             "## Coverage next to the paper's Table II", "", table_ii(m, with_paper=True), "",
+             "## Against the references (test rows)", "", methods_table(m), "",
+             "## Targets", "", "| target | value | met |", "|---|---|---|"]
+    for lv in ("68", "95", "99"):
+        c = cov.get(lv)
+        lines.append(f"| test mu coverage {lv} % within 3 points | {100 * c:.1f} % | "
+                     f"{'yes' if abs(c - int(lv) / 100) <= 0.03 else 'no'} |")
+    if "oracle" in m:
+        gap = m["gap_to_oracle"]["vi"]["msll"]
+        lines.append(f"| MSLL within 0.1 nats of the noisy-input oracle | gap {gap:.3f} nats | "
+                     f"{'yes' if gap <= 0.1 else 'no'} |")
+    if "deterministic" in m:
+        a, b = test["mae"], m["deterministic"]["mu"]["mae"]
+        lines.append(f"| MAE below the deterministic baseline | {a:.3f} vs {b:.3f} | "
+                     f"{'yes' if a < b else 'no'} |")
+    lines += ["", f"Figures and the full report: `{eval_dir}/`.", ""]
+    return "\n".join(lines)

@@ -44,6 +44,9 @@ class TrainConfig:
     patience: int = 8
     seed: int = 0
     progress: bool = True
+    #: weight of Kingma et al.'s (2014) labelled term: -weight * mean log q(mu_GT | F, state)
+    #: on labelled rows, which trains the encoder directly where labels exist (0: off)
+    supervised_weight: float = 1.0
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 1 or self.num_particles < 1:
@@ -56,6 +59,8 @@ class TrainConfig:
             raise ValueError("labelled_fraction must be in [0, 1]")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError("val_fraction must be in [0, 1)")
+        if self.supervised_weight < 0:
+            raise ValueError("supervised_weight must be >= 0")
         if self.val_every < 1 or self.patience < 1 or self.val_rows < 1:
             raise ValueError("val_every, val_rows and patience must be >= 1")
 
@@ -147,6 +152,11 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
         idx = next(batches)
         loss = elbo.differentiable_loss(model, guide, data.inputs[idx], data.obs[idx],
                                         mu_label=mu_label[idx], index=idx, num_data=n) / n
+        if config.supervised_weight > 0:
+            lab = torch.isfinite(mu_label[idx])
+            if lab.any():
+                q = guide.posterior(data.inputs[idx][lab], data.obs[idx][lab], idx[lab])
+                loss = loss - config.supervised_weight * q.log_prob(mu_label[idx][lab]).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -106,10 +106,12 @@ def _cmd_train(args: argparse.Namespace) -> None:
     try:
         mspec = ModelSpec(prior=args.prior, likelihood=args.likelihood, decoder=args.decoder,
                           observe=observe, hidden=tuple(args.hidden))
-        gspec = GuideSpec(guide=args.guide, hidden=tuple(args.hidden))
+        gspec = GuideSpec(guide=args.guide, hidden=tuple(args.hidden),
+                          label_update=not args.paper_guide)
         tcfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                            elbo=args.elbo, labelled_fraction=args.labelled_fraction,
-                           seed=args.seed, progress=not args.quiet)
+                           seed=args.seed, progress=not args.quiet,
+                           supervised_weight=args.supervised_weight)
     except ValueError as exc:
         raise CLIError(f"rfe train: {exc}") from None
     require = ("kappa", "alpha", "Fz", *observe, "mu")
@@ -167,6 +169,37 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
     if meta is not None and "oracle" not in ev.metrics and not args.no_oracle:
         print("(no oracle: the simulator's tire could not be matched by SHA-256)")
     print(f"wrote {out}/report.md, metrics.json and figures")
+
+
+def _cmd_demo(args: argparse.Namespace) -> None:
+    import json
+    import time
+
+    t0 = time.perf_counter()
+    data, run = args.out / "data", args.out / "run"
+    steps = args.steps or (4000 if args.scale == "small" else 20000)
+    print(f"[1/3] simulating the {args.scale} dataset into {data}")
+    if main(["simulate", "--out", str(data), "--scale", args.scale, "--seed", str(args.seed),
+             *(["--mu", args.mu]), *(["--quiet"] if args.quiet else [])]) != 0:
+        raise CLIError("rfe demo: simulation failed")
+    print(f"[2/3] training the default model (at most {steps} SVI steps) into {run}")
+    if main(["train", str(data), "--out", str(run), "--steps", str(steps), "--seed",
+             str(args.seed), *(["--quiet"] if args.quiet else [])]) != 0:
+        raise CLIError("rfe demo: training failed")
+    print("[3/3] evaluating against the oracle, discrete Bayes and the L2 baseline")
+    if main(["evaluate", str(run), "--data", str(data), "--max-rows", str(args.max_rows),
+             *(["--quiet"] if args.quiet else [])]) != 0:
+        raise CLIError("rfe demo: evaluation failed")
+    metrics = json.loads((run / "eval" / "metrics.json").read_text())
+    if args.results is not None:
+        from ..report import render_results
+
+        args.results.parent.mkdir(parents=True, exist_ok=True)
+        cmd = " ".join(["rfe demo", "--scale", args.scale, "--mu", args.mu, "--seed",
+                        str(args.seed), "--out", str(args.out), "--results", str(args.results)])
+        args.results.write_text(render_results(metrics, cmd, run / "eval"))
+        print(f"wrote {args.results}")
+    print(f"demo done in {time.perf_counter() - t0:.0f} s; report: {run / 'eval' / 'report.md'}")
 
 
 def pd_counts(items: list[str]) -> str:
@@ -245,6 +278,11 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--columns", help="column mapping for other names, e.g. kappa=SR,alpha=SA")
     tr.add_argument("--alpha-unit", choices=("rad", "deg"), default="rad")
+    tr.add_argument("--supervised-weight", type=float, default=1.0,
+                    help="weight of the labelled term -log q(mu_GT | F) (Kingma et al. 2014)")
+    tr.add_argument("--paper-guide", action="store_true",
+                    help="labelled rows use the plain amortized q (the paper) instead of q "
+                    "updated in closed form by their informative prior")
     tr.add_argument("--no-baseline", action="store_true", help="skip the L2 baseline")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=_cmd_train)
@@ -264,6 +302,21 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--alpha-unit", choices=("rad", "deg"), default="rad")
     ev.add_argument("--quiet", action="store_true")
     ev.set_defaults(func=_cmd_evaluate)
+
+    de = sub.add_parser("demo", help="simulate, train and evaluate in one go",
+                        description="The main job on the built-in default: simulate a dataset, "
+                        "train the default model, evaluate it and print the Table II layout.",
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    de.add_argument("--out", type=Path, default=Path("runs/demo"))
+    de.add_argument("--scale", choices=("small", "paper"), default="small")
+    de.add_argument("--mu", choices=("discrete", "continuous"), default="discrete")
+    de.add_argument("--seed", type=int, default=0)
+    de.add_argument("--steps", type=int, help="maximum SVI steps (default 4000 small, "
+                    "20000 paper)")
+    de.add_argument("--max-rows", type=int, default=20000, help="rows scored per split")
+    de.add_argument("--results", type=Path, help="also write a results page (docs/results.md)")
+    de.add_argument("--quiet", action="store_true")
+    de.set_defaults(func=_cmd_demo)
     return p
 
 

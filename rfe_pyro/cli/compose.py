@@ -32,7 +32,8 @@ def build_modules(config: dict, run_dir: Path | None = None, tire: TireParams | 
         tire = parse_tir((Path(run_dir) / "tire.tir").read_text(), source="tire.tir")
     norm = Normalizer(len(spec.observe))
     model = build_model(spec, norm, tire)
-    guide = build_guide(gspec, norm, model.prior.support, num_rows=config["data"]["rows"])
+    guide = build_guide(gspec, norm, model.prior, model.label_sigma,
+                        num_rows=config["data"]["rows"])
     baseline = (DeterministicEstimator(norm, gspec.hidden, gspec.activation)
                 if config.get("baseline") else None)
     return model, guide, baseline
@@ -85,8 +86,13 @@ def evaluate_run(run_dir: str | Path, test: pd.DataFrame, train: pd.DataFrame | 
     import json
 
     from ..evaluate import EvalConfig, evaluate
-    from ..plots.evaluation import (plot_calibration, plot_error_histogram, plot_force_bins,
-                                    plot_slip_bins, plot_tire_fit)
+    from ..plots.evaluation import (
+        plot_calibration,
+        plot_error_histogram,
+        plot_force_bins,
+        plot_slip_bins,
+        plot_tire_fit,
+    )
     from ..report import render_report
 
     run = load_trained(run_dir)

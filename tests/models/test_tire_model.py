@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from guides import GuideSpec, build_guide
-from models import ModelSpec, build_model
+from models import ModelSpec, NormalPrior, build_model
 from rfe_pyro.nets import Normalizer
 from rfe_pyro.train import joint_parameters, label_rows, make_elbo
 from tests.helpers import synthetic
@@ -27,7 +27,8 @@ def _build(tire, prior="normal", likelihood="gaussian", decoder="mlp", guide="am
     norm = Normalizer(len(observe)).fit(data.inputs, data.obs)
     model = build_model(ModelSpec(prior=prior, likelihood=likelihood, decoder=decoder,
                                   observe=observe), norm, tire)
-    g = build_guide(GuideSpec(guide=guide), norm, model.prior.support, num_rows=len(data))
+    g = build_guide(GuideSpec(guide=guide), norm, model.prior, model.label_sigma,
+                    num_rows=len(data))
     return data, model, g
 
 
@@ -97,9 +98,9 @@ def test_bad_specs_are_refused(tire) -> None:
         build_model(ModelSpec(decoder="mf"), norm, None)
     bounded = build_model(ModelSpec(prior="truncnormal"), norm)
     with pytest.raises(ValueError, match="use guide 'bounded'"):
-        build_guide(GuideSpec("amortized"), norm, bounded.prior.support)
+        build_guide(GuideSpec("amortized"), norm, bounded.prior)
     with pytest.raises(ValueError, match="needs a bounded prior"):
-        build_guide(GuideSpec("bounded"), norm, (-float("inf"), float("inf")))
+        build_guide(GuideSpec("bounded"), norm, NormalPrior())
     data, model, g = _build(tire)
     with pytest.raises(ValueError, match="obs must have shape"):
         model(data.inputs, data.obs[:, :1])

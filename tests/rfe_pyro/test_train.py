@@ -30,7 +30,7 @@ def test_posterior_tracks_mu_where_excitation_is_high() -> None:
     data = synthetic(20000, runs=20)
     norm = Normalizer(2).fit(data.inputs, data.obs)
     model = build_model(ModelSpec(), norm)
-    guide = build_guide(GuideSpec(), norm, model.prior.support)
+    guide = build_guide(GuideSpec(), norm, model.prior, model.label_sigma)
     fit(model, guide, data, TrainConfig(steps=3000, batch_size=512, lr=3e-3, progress=False))
     test = synthetic(5000, seed=9)
     pred = predict(model, guide, test)

@@ -1,0 +1,63 @@
+"""rfe evaluate on the small run: the report's keys, the figures, sane references."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from rfe_pyro.cli import main
+
+KEYS = ["test.mu.msll", "test.mu.mae", "test.mu.coverage.68", "test.mu.coverage.95",
+        "test.mu.coverage.99", "test.Fx.coverage.68", "test.Fx.coverage.95",
+        "test.Fx.coverage.99", "test.Fy.coverage.68", "test.Fy.coverage.95",
+        "test.Fy.coverage.99", "oracle.mu.msll", "oracle.mu.mae", "oracle_clean.mu.msll",
+        "deterministic.mu.mae", "grid.mu.msll", "grid.mu.mae"]
+
+
+@pytest.fixture(scope="module")
+def evaluated(small_run: Path, small_dataset: Path) -> dict:
+    assert main(["evaluate", str(small_run), "--data", str(small_dataset), "--max-rows",
+                 "1500", "--quiet"]) == 0
+    return json.loads((small_run / "eval" / "metrics.json").read_text())
+
+
+def _get(d: dict, dotted: str):
+    for k in dotted.split("."):
+        d = d[k]
+    return d
+
+
+@pytest.mark.parametrize("key", KEYS + [k.replace("test.", "train.") for k in KEYS[:11]])
+def test_metrics_json_has_key(evaluated: dict, key: str) -> None:
+    v = _get(evaluated, key)
+    assert isinstance(v, float)
+    if ".coverage." in key:
+        assert 0.0 <= v <= 1.0
+
+
+def test_references_are_ordered_sensibly(evaluated: dict) -> None:
+    # perfect slip sensors cannot hurt; the fair oracle is calibrated on its own terms
+    assert evaluated["oracle_clean"]["mu"]["msll"] <= evaluated["oracle"]["mu"]["msll"] + 0.05
+    assert abs(evaluated["oracle"]["mu"]["coverage"]["95"] - 0.95) < 0.05
+    assert "gap_to_oracle" in evaluated
+
+
+def test_report_and_figures(small_run: Path, evaluated: dict) -> None:
+    ev = small_run / "eval"
+    report = (ev / "report.md").read_text()
+    assert "| 68 % |" in report and "paper 68 %" in report and "oracle, noisy inputs" in report
+    for name in ("fig4_slip_bins.png", "fig5_force_bins.png", "fig6_error_hist.png",
+                 "fig9_tire_fit.png", "calibration.png"):
+        assert (ev / name).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_evaluate_refuses_a_tampered_run(small_run: Path, tmp_path: Path, capsys) -> None:
+    import shutil
+
+    run = tmp_path / "r"
+    shutil.copytree(small_run, run)
+    (run / "model.pt").write_bytes(b"junk")
+    assert main(["evaluate", str(run)]) == 2
+    assert "model.pt" in capsys.readouterr().err
