@@ -7,5 +7,5 @@ from .amortized import AmortizedBoundedGuide, AmortizedNormalGuide, LabelUpdate
 from .per_row import PerRowGuide
 from .spec import GUIDES, GuideSpec, build_guide, guide_spec_from_dict
 
-__all__ = ["AmortizedNormalGuide", "AmortizedBoundedGuide", "LabelUpdate", "PerRowGuide", "GuideSpec",
-           "build_guide", "guide_spec_from_dict", "GUIDES"]
+__all__ = ["AmortizedNormalGuide", "AmortizedBoundedGuide", "LabelUpdate", "PerRowGuide",
+           "GuideSpec", "build_guide", "guide_spec_from_dict", "GUIDES"]

@@ -98,7 +98,8 @@ def _score_split(model: nn.Module, guide: nn.Module, baseline: nn.Module | None,
         cal = M.run_calibration(np.clip(fp[:, j], 0, 1))
         res[f] = {"coverage": {f"{round(lv * 100)}": c for lv, c in cal.coverage.items()},
                   "mae": float(err.mean()), "mean_sd": float(at_truth.force_scale[:, j].mean())}
-        table[f"{f}_loc"], table[f"{f}_scale"] = at_truth.force_loc[:, j], at_truth.force_scale[:, j]
+        table[f"{f}_loc"] = at_truth.force_loc[:, j]
+        table[f"{f}_scale"] = at_truth.force_scale[:, j]
     if baseline is not None:
         with torch.no_grad():
             det = baseline(data.inputs, data.obs).double().numpy()

@@ -18,7 +18,8 @@ from scipy import special, stats
 
 __all__ = [
     "gaussian_nll", "gaussian_pit", "mean_nll", "standardized_nll", "mae", "rmse",
-    "crps_gaussian", "crps_quantiles", "coverage", "CalibrationResult", "run_calibration", "check_calibration",
+    "crps_gaussian", "crps_quantiles", "coverage", "CalibrationResult", "run_calibration",
+    "check_calibration",
     "CheckResult", "LEVELS",
 ]
 

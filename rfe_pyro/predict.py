@@ -99,7 +99,8 @@ def posterior_at_truth(guide: nn.Module, data: TireData, taus: np.ndarray,
     nll, pit, qs = [], [], []
     for i in range(0, len(data), chunk):
         sl = slice(i, i + chunk)
-        q = guide.posterior(data.inputs[sl], data.obs[sl], torch.arange(i, i + len(data.inputs[sl])))
+        n = len(data.inputs[sl])
+        q = guide.posterior(data.inputs[sl], data.obs[sl], torch.arange(i, i + n))
         y = data.mu[sl]
         nll.append(-q.log_prob(y))
         pit.append(q.cdf(y))

@@ -46,7 +46,8 @@ def test_nll_and_crps_prefer_the_true_posterior() -> None:
         assert M.mean_nll(M.gaussian_nll(y, l2, s2)) > good + 0.02
         assert M.crps_gaussian(y, l2, s2).mean() > M.crps_gaussian(y, loc, scale).mean()
     # the paper's eq. 7 by hand, and the standardized variant of a trivial predictor is 0
-    assert M.gaussian_nll(np.array([1.0]), 0.0, 1.0)[0] == pytest.approx(0.5 * np.log(2 * np.pi) + 0.5)
+    by_hand = 0.5 * np.log(2 * np.pi) + 0.5
+    assert M.gaussian_nll(np.array([1.0]), 0.0, 1.0)[0] == pytest.approx(by_hand)
     assert M.standardized_nll(M.gaussian_nll(y, 0.5, 0.2), y, 0.5, 0.2) == pytest.approx(0.0)
 
 
