@@ -13,11 +13,13 @@ __all__ = ["PerRowGuide"]
 
 
 class _Table(nn.Module):
-    def __init__(self, num_rows: int, loc: float, scale: float) -> None:
+    def __init__(self, num_rows: int, loc: float | Tensor, scale: float | Tensor) -> None:
         super().__init__()
-        self.loc = nn.Parameter(torch.full((num_rows,), loc))
+        loc_t = torch.as_tensor(loc, dtype=torch.float32).expand(num_rows).clone()
+        scale_t = torch.as_tensor(scale, dtype=torch.float32).expand(num_rows).clone()
+        self.loc = nn.Parameter(loc_t)
         # inverse softplus, so that the initial scale is `scale`
-        self.raw_scale = nn.Parameter(torch.full((num_rows,), scale).expm1().log())
+        self.raw_scale = nn.Parameter(scale_t.expm1().log())
 
 
 class PerRowGuide(PyroModule):
@@ -27,7 +29,8 @@ class PerRowGuide(PyroModule):
     ``forward(inputs, obs=None, *, mu_label=None, index=None, num_data=None)``.
     """
 
-    def __init__(self, num_rows: int, init_loc: float = 0.55, init_scale: float = 0.3) -> None:
+    def __init__(self, num_rows: int, init_loc: float | Tensor = 0.55,
+                 init_scale: float | Tensor = 0.3) -> None:
         super().__init__()
         if num_rows < 1:
             raise ValueError("PerRowGuide needs num_rows >= 1")

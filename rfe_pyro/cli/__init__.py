@@ -202,6 +202,31 @@ def _cmd_demo(args: argparse.Namespace) -> None:
     print(f"demo done in {time.perf_counter() - t0:.0f} s; report: {run / 'eval' / 'report.md'}")
 
 
+def _cmd_reference(args: argparse.Namespace) -> None:
+    from ..data_io import load_table
+    from ..vi_check import ReferenceConfig
+    from .compose import load_trained, reference_run
+
+    run = load_trained(args.run)
+    if args.data is None:
+        src = run.config["data"].get("path")
+        if not src:
+            raise CLIError("rfe reference: the run does not record its data; give --data")
+        path = _data_file(Path(src).parent, "test")
+    else:
+        path = _data_file(args.data, "test")
+    observe = tuple(run.config["model"]["observe"])
+    df = load_table(path, require=("kappa", "alpha", "Fz", *observe))
+    try:
+        cfg = ReferenceConfig(points=args.points, chains=args.chains, warmup=args.warmup,
+                              draws=args.draws, seed=args.seed, progress=not args.quiet)
+    except ValueError as exc:
+        raise CLIError(f"rfe reference: {exc}") from None
+    m, out = reference_run(args.run, df, cfg)
+    print((out / "report.md").read_text().split("## ArviZ")[0])
+    print(f"wrote {out}")
+
+
 def pd_counts(items: list[str]) -> str:
     from collections import Counter
 
@@ -302,6 +327,22 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--alpha-unit", choices=("rad", "deg"), default="rad")
     ev.add_argument("--quiet", action="store_true")
     ev.set_defaults(func=_cmd_evaluate)
+
+    rf = sub.add_parser("reference", help="NUTS and exact posteriors vs the amortized VI",
+                        description="Reference posteriors on a subset of rows under the trained "
+                        "model (NUTS, quadrature), compared with VI: agreement, gaps, PSIS, SBC; "
+                        "writes RUN_DIR/reference/.",
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    rf.add_argument("run", type=Path)
+    rf.add_argument("--data", type=Path, help="data directory or file (default: the run's "
+                    "test.parquet)")
+    rf.add_argument("--points", type=int, default=200)
+    rf.add_argument("--chains", type=int, default=2)
+    rf.add_argument("--warmup", type=int, default=300)
+    rf.add_argument("--draws", type=int, default=500)
+    rf.add_argument("--seed", type=int, default=0)
+    rf.add_argument("--quiet", action="store_true")
+    rf.set_defaults(func=_cmd_reference)
 
     de = sub.add_parser("demo", help="simulate, train and evaluate in one go",
                         description="The main job on the built-in default: simulate a dataset, "

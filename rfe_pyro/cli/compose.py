@@ -21,7 +21,7 @@ from ..runs import LoadedRun, load_run, save_run
 from ..tir import TireParams, parse_tir
 from ..train import TrainConfig, fit
 
-__all__ = ["build_modules", "train_run", "load_trained", "evaluate_run"]
+__all__ = ["build_modules", "train_run", "load_trained", "evaluate_run", "reference_run"]
 
 
 def build_modules(config: dict, run_dir: Path | None = None, tire: TireParams | None = None):
@@ -136,3 +136,75 @@ def _true_tire(meta: dict, run_dir: Path):
         if Path(cand).exists() and read_tir(cand).sha256 == want:
             return read_tir(cand)
     return None
+
+
+def reference_run(run_dir: str | Path, data: pd.DataFrame, config=None) -> tuple[dict, Path]:
+    """NUTS, quadrature and VI on a subset of ``data`` for a saved run; writes
+    RUN_DIR/reference/ (metrics.json, netCDF, figures, report.md)."""
+    import json
+
+    import arviz as az
+
+    from guides import PerRowGuide
+
+    from ..plots.reference import plot_gaps_khat, plot_intervals, plot_sbc
+    from ..vi_check import ReferenceConfig, compare_to_references
+
+    run = load_trained(run_dir)
+    cfg = config or ReferenceConfig()
+    td = TireData.from_frame(data, tuple(run.config["model"]["observe"]))
+    metrics, arr = compare_to_references(
+        run.model, run.guide, td, lambda n, loc, scale: PerRowGuide(n, loc, scale), cfg)
+    out = Path(run_dir) / "reference"
+    out.mkdir(parents=True, exist_ok=True)
+    arr["nuts"].idata.to_netcdf(str(out / "nuts.nc"))
+    arr["vi_idata"].to_netcdf(str(out / "vi.nc"))
+    nuts = arr["nuts"].samples.reshape(-1, metrics["points"])
+    figs = {
+        "intervals.png": plot_intervals(arr["inputs"], nuts, arr["vi_loc"], arr["vi_scale"],
+                                        arr["exact"].mean),
+        "gaps_khat.png": plot_gaps_khat(arr["inputs"], arr["gaps"].amortization,
+                                        arr["gaps"].approximation, arr["psis"].khat),
+        "sbc.png": plot_sbc(arr["sbc"].ranks, arr["sbc"].num_draws, arr["sbc"].z,
+                            arr["sbc"].contraction),
+    }
+    for name, fig in figs.items():
+        fig.savefig(out / name, dpi=100)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    both = az.summary(arr["nuts"].idata, var_names=["mu"]).head(8)
+    vi = az.summary(arr["vi_idata"], var_names=["mu"], kind="stats").head(8)
+    (out / "report.md").write_text(_reference_report(metrics, both, vi, list(figs)))
+    return metrics, out
+
+
+def _reference_report(m: dict, nuts_summary, vi_summary, figs: list[str]) -> str:
+    n, v, g = m["nuts"], m["vi_vs_nuts"], m["gap"]
+    lines = [
+        "# VI vs NUTS vs exact", "",
+        f"{m['points']} rows spanning excitation and friction; the trained model fixed.", "",
+        "| check | value |", "|---|---|",
+        f"| NUTS r_hat max (share of rows > 1.01) | {n['rhat_max']:.3f} "
+        f"({n['rhat_share_above_1_01']:.1%}) |",
+        f"| NUTS ESS bulk / tail min | {n['ess_bulk_min']:.0f} / {n['ess_tail_min']:.0f} |",
+        f"| NUTS divergences | {n['divergences']} |",
+        f"| NUTS step sizes | {', '.join(f'{s:.3g}' for s in n['step_sizes'])} |",
+        f"| NUTS vs exact: W1 / sd max, median (share > 0.05) | "
+        f"{m['nuts_vs_exact']['w1_over_sd_max']:.3f}, "
+        f"{m['nuts_vs_exact']['w1_over_sd_median']:.3f} "
+        f"({m['nuts_vs_exact']['w1_over_sd_share_above_0_05']:.1%}) |",
+        f"| VI vs NUTS: median mean diff / sd | {v['mean_diff_over_sd_median']:.3f} |",
+        f"| VI vs NUTS: median sd ratio | {v['sd_ratio_median']:.3f} |",
+        f"| VI vs exact: median W1 / sd, mean KL(q\\|\\|p) | "
+        f"{m['vi_vs_exact']['w1_over_sd_median']:.3f}, {m['vi_vs_exact']['kl_mean']:.3f} |",
+        f"| amortization gap (mean, nats) | {g['amortization_mean']:.3f} |",
+        f"| approximation gap (mean, nats) | {g['approximation_mean']:.3f} |",
+        f"| PSIS share k-hat > 0.7 | {m['psis']['khat_share_above_0_7']:.1%} |",
+        f"| SBC chi2 p-value | {m['sbc']['pvalue']:.3g} |",
+        f"| seconds per row: NUTS / VI | {n['seconds_per_row']:.3g} / "
+        f"{m['vi']['seconds_per_row']:.2g} |", "",
+        "Checks: " + "; ".join(f"{k}: {val}" for k, val in m["checks"].items()), "",
+        "## ArviZ summaries (first rows)", "", "NUTS (`nuts.nc`):", "",
+        "```\n" + str(nuts_summary) + "\n```",
+        "", "VI (`vi.nc`):", "", "```\n" + str(vi_summary) + "\n```", "", "## Figures", "",
+        *[f"![{f}]({f})" for f in figs], ""]
+    return "\n".join(lines)

@@ -1,0 +1,204 @@
+"""VI-versus-MCMC-versus-exact diagnostics, as pure functions on samples and grids.
+
+Each ``run_*`` computes named per-row results; each ``check_*`` judges them and says why.
+Reference posteriors are given as samples (NUTS) or as a density on a grid (quadrature);
+approximate ones as location/scale (amortized Gaussian q) or samples.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import special, stats
+
+from .metrics import CheckResult
+
+__all__ = [
+    "AgreementResult", "run_agreement", "check_agreement", "wasserstein1_samples_grid",
+    "GapResult", "run_gaps", "PsisResult", "run_psis", "check_psis", "SbcResult", "run_sbc",
+    "check_sbc", "kl_q_p_grid",
+]
+
+
+def _grid_quantiles(grid: np.ndarray, density: np.ndarray, taus: np.ndarray) -> np.ndarray:
+    steps = 0.5 * (density[:, 1:] + density[:, :-1]) * np.diff(grid)
+    cdf = np.concatenate([np.zeros((len(density), 1)), np.cumsum(steps, 1)], 1)
+    cdf /= cdf[:, -1:]
+    return np.stack([np.interp(taus, c, grid) for c in cdf])
+
+
+def wasserstein1_samples_grid(samples: np.ndarray, grid: np.ndarray,
+                              density: np.ndarray) -> np.ndarray:
+    """W1 per row between samples (S, N) and a grid density (N, G): mean |quantile gap|."""
+    s = np.sort(samples, axis=0)
+    taus = (np.arange(len(s)) + 0.5) / len(s)
+    q = _grid_quantiles(grid, density, taus)
+    return np.mean(np.abs(s.T - q), axis=1)
+
+
+def kl_q_p_grid(loc: np.ndarray, scale: np.ndarray, grid: np.ndarray,
+                density: np.ndarray) -> np.ndarray:
+    """KL(q || p) per row for Gaussian q and the exact p on a grid (quadrature; q's mass
+    beyond the grid is ignored, p floored at 1e-300)."""
+    z = (grid[None, :] - loc[:, None]) / scale[:, None]
+    logq = -0.5 * z * z - np.log(scale[:, None]) - 0.5 * np.log(2 * np.pi)
+    q = np.exp(logq)
+    integrand = q * (logq - np.log(np.maximum(density, 1e-300)))
+    return np.trapezoid(integrand, grid, axis=1) / np.maximum(np.trapezoid(q, grid, axis=1), 1e-12)
+
+
+@dataclass(frozen=True)
+class AgreementResult:
+    """Approximation q against a reference p, per row."""
+
+    mean_diff_over_sd: np.ndarray  # (E_q - E_p) / sd_p
+    sd_ratio: np.ndarray  # sd_q / sd_p
+    w1_over_sd: np.ndarray  # W1(q, p) / sd_p
+    interval_mass: dict[float, np.ndarray]  # p's mass inside q's central interval
+
+    def summary(self) -> dict[str, float]:
+        return {"mean_diff_over_sd_median": float(np.median(np.abs(self.mean_diff_over_sd))),
+                "sd_ratio_median": float(np.median(self.sd_ratio)),
+                "w1_over_sd_median": float(np.median(self.w1_over_sd)),
+                "w1_over_sd_max": float(np.max(self.w1_over_sd)),
+                **{f"interval_mass_{round(100 * k)}_median": float(np.median(v))
+                   for k, v in self.interval_mass.items()}}
+
+
+def run_agreement(q_samples: np.ndarray, p_samples: np.ndarray,
+                  levels: tuple[float, ...] = (0.68, 0.95)) -> AgreementResult:
+    """Compare two sample sets (S, N) row by row (both may come from grids or NUTS)."""
+    mp, sp = p_samples.mean(0), p_samples.std(0)
+    mq, sq = q_samples.mean(0), q_samples.std(0)
+    sp = np.maximum(sp, 1e-12)
+    s_q, s_p = np.sort(q_samples, 0), np.sort(p_samples, 0)
+    taus = (np.arange(200) + 0.5) / 200
+    qq = np.quantile(s_q, taus, axis=0)
+    qp = np.quantile(s_p, taus, axis=0)
+    w1 = np.mean(np.abs(qq - qp), axis=0)
+    mass = {}
+    for lv in levels:
+        lo, hi = np.quantile(q_samples, [(1 - lv) / 2, (1 + lv) / 2], axis=0)
+        mass[lv] = np.mean((p_samples >= lo) & (p_samples <= hi), axis=0)
+    return AgreementResult((mq - mp) / sp, sq / sp, w1 / sp, mass)
+
+
+def check_agreement(r: AgreementResult, mean_tol: float = 0.25, sd_tol: float = 0.2,
+                    mass_tol: float = 0.06) -> CheckResult:
+    """Pass when, on the median row, means agree within ``mean_tol`` reference sds, sds within
+    a factor 1 +- ``sd_tol``, and p's mass in q's 68 / 95 % intervals within ``mass_tol``."""
+    s = r.summary()
+    problems = []
+    if s["mean_diff_over_sd_median"] > mean_tol:
+        bias = np.median(r.mean_diff_over_sd)
+        problems.append(f"means differ by {s['mean_diff_over_sd_median']:.2f} sd "
+                        f"({'q above' if bias > 0 else 'q below'} the reference)")
+    if abs(s["sd_ratio_median"] - 1) > sd_tol:
+        problems.append(f"sd ratio {s['sd_ratio_median']:.2f} ("
+                        f"{'over' if s['sd_ratio_median'] > 1 else 'under'}-dispersed)")
+    for lv, m in r.interval_mass.items():
+        if abs(np.median(m) - lv) > mass_tol:
+            problems.append(f"{lv:.0%} interval of q holds {np.median(m):.1%} of p")
+    if problems:
+        return CheckResult(False, "; ".join(problems))
+    return CheckResult(True, "q agrees with the reference on the median row")
+
+
+@dataclass(frozen=True)
+class GapResult:
+    """Per row, nats: log p(F) by quadrature, ELBO of the amortized and of the per-row
+    optimized guide; gaps as in Cremer et al. (2018)."""
+
+    log_evidence: np.ndarray
+    elbo_amortized: np.ndarray
+    elbo_optimal: np.ndarray
+
+    @property
+    def approximation(self) -> np.ndarray:
+        return self.log_evidence - self.elbo_optimal
+
+    @property
+    def amortization(self) -> np.ndarray:
+        return self.elbo_optimal - self.elbo_amortized
+
+
+def _elbo_grid(loc: np.ndarray, scale: np.ndarray, grid: np.ndarray,
+               log_joint: np.ndarray) -> np.ndarray:
+    z = (grid[None, :] - loc[:, None]) / scale[:, None]
+    logq = -0.5 * z * z - np.log(scale[:, None]) - 0.5 * np.log(2 * np.pi)
+    q = np.exp(logq)
+    return np.trapezoid(q * (log_joint - logq), grid, axis=1)
+
+
+def run_gaps(grid: np.ndarray, log_joint: np.ndarray, amortized: tuple[np.ndarray, np.ndarray],
+             optimal: tuple[np.ndarray, np.ndarray]) -> GapResult:
+    """Gaussian guides' ELBOs by quadrature (exact, no Monte Carlo noise) against the log
+    evidence log int p(F, mu) d mu on ``grid``; ``log_joint`` is (N, G)."""
+    m = log_joint.max(1, keepdims=True)
+    log_ev = np.log(np.trapezoid(np.exp(log_joint - m), grid, axis=1)) + m[:, 0]
+    return GapResult(log_ev, _elbo_grid(*amortized, grid, log_joint),
+                     _elbo_grid(*optimal, grid, log_joint))
+
+
+@dataclass(frozen=True)
+class PsisResult:
+    khat: np.ndarray  # Pareto k-hat of p/q per row
+    is_mean: np.ndarray  # importance-reweighted posterior mean
+    is_sd: np.ndarray
+
+    def share_above(self, k: float = 0.7) -> float:
+        return float(np.mean(self.khat > k))
+
+
+def run_psis(log_joint_at: np.ndarray, log_q_at: np.ndarray, draws: np.ndarray) -> PsisResult:
+    """PSIS on weights p(F, mu)/q(mu) of ``draws`` (S, N) from q: k-hat per row and what
+    importance reweighting recovers."""
+    import arviz as az
+
+    lw = log_joint_at - log_q_at  # (S, N)
+    lw_s, k = az.psislw(lw.T.copy())
+    w = np.exp(lw_s - special.logsumexp(lw_s, axis=1, keepdims=True))
+    mean = (w * draws.T).sum(1)
+    sd = np.sqrt(np.maximum((w * draws.T**2).sum(1) - mean**2, 0))
+    return PsisResult(np.asarray(k), mean, sd)
+
+
+def check_psis(r: PsisResult, k: float = 0.7, max_share: float = 0.1) -> CheckResult:
+    share = r.share_above(k)
+    if share > max_share:
+        return CheckResult(False, f"{share:.0%} of rows have k-hat > {k}: q misses mass "
+                           "there; do not trust those rows")
+    return CheckResult(True, f"{share:.0%} of rows have k-hat > {k}")
+
+
+@dataclass(frozen=True)
+class SbcResult:
+    ranks: np.ndarray  # rank of the true draw among L posterior draws, per replicate
+    num_draws: int
+    chi2_pvalue: float
+    z: np.ndarray  # (posterior mean - truth) / posterior sd
+    contraction: np.ndarray  # 1 - posterior var / prior var
+
+
+def run_sbc(truth: np.ndarray, posterior_draws: np.ndarray, prior_var: float,
+            bins: int = 20) -> SbcResult:
+    """Simulation-based calibration (Talts et al. 2018): ``truth`` (R,) drawn from the prior,
+    data from the model, ``posterior_draws`` (L, R) from the posterior given those data."""
+    L = posterior_draws.shape[0]
+    ranks = np.sum(posterior_draws < truth[None, :], axis=0)
+    counts = np.histogram(ranks, bins=bins, range=(0, L + 1))[0]
+    p = stats.chisquare(counts).pvalue
+    m, s = posterior_draws.mean(0), posterior_draws.std(0)
+    return SbcResult(ranks, L, float(p), (m - truth) / np.maximum(s, 1e-12),
+                     1 - s**2 / prior_var)
+
+
+def check_sbc(r: SbcResult, alpha: float = 0.01) -> CheckResult:
+    if r.chi2_pvalue < alpha:
+        mid = np.mean(np.abs(r.ranks / r.num_draws - 0.5) < 0.25)
+        shape = ("over-dispersed (ranks pile in the middle)" if mid > 0.55 else
+                 "under-dispersed or biased (ranks pile at the edges or one side)")
+        return CheckResult(False, f"rank histogram not uniform (chi2 p = {r.chi2_pvalue:.2g}):"
+                           f" {shape}")
+    return CheckResult(True, f"rank histogram uniform (chi2 p = {r.chi2_pvalue:.2g})")

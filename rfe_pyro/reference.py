@@ -1,0 +1,117 @@
+"""Reference posteriors under a trained tire model: NUTS and exact 1-D quadrature.
+
+The model is the very one used for training (its decoder fixed: its weights are plain
+tensors, not sample sites), run unchanged under Pyro's NUTS on a subset of rows. Because
+mu is one-dimensional per row, the exact posterior under the same model is also computable
+on a grid, which checks NUTS itself.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from pyro.infer import MCMC, NUTS
+from torch import nn
+
+from .batch import TireData
+from .oracle import GridPosterior, grid_read_outs
+
+__all__ = ["select_rows", "NutsResult", "run_nuts", "quadrature_posterior", "log_joint_grid"]
+
+
+def select_rows(data: TireData, n: int = 200, seed: int = 0) -> np.ndarray:
+    """Indices of ``n`` rows spanning excitation (|kappa|/0.02, |alpha|/0.05 quantile bins)
+    and friction: a stratified draw, so that the subset is not all low-excitation rows."""
+    if n < 1 or n > len(data):
+        raise ValueError(f"points must be in [1, {len(data)}], got {n}")
+    x = data.inputs.numpy()
+    e = np.hypot(x[:, 0] / 0.02, x[:, 1] / 0.05)
+    mu = np.nan_to_num(data.mu.numpy(), nan=0.5)
+    eb = np.digitize(e, np.quantile(e, [0.25, 0.5, 0.75, 0.9]))
+    mb = np.digitize(mu, [0.35, 0.65])
+    strata = eb * 3 + mb
+    rng = np.random.default_rng(seed)
+    groups = [np.flatnonzero(strata == s) for s in np.unique(strata)]
+    out: list[int] = []
+    while len(out) < n:
+        for g in groups:
+            left = np.setdiff1d(g, out, assume_unique=False)
+            if len(left) and len(out) < n:
+                out.append(int(rng.choice(left)))
+    return np.sort(np.asarray(out))
+
+
+@dataclass(frozen=True)
+class NutsResult:
+    samples: np.ndarray  # (chains, draws, N)
+    idata: object  # arviz.InferenceData from az.from_pyro, chains concatenated
+    seconds: float
+    divergences: int
+    step_sizes: list[float]
+
+
+def run_nuts(model: nn.Module, data: TireData, chains: int = 2, warmup: int = 300,
+             draws: int = 500, seed: int = 0, progress: bool = False) -> NutsResult:
+    """NUTS over the rows' mu with the model's decoder fixed. Chains run one after another
+    in this process (seeds seed, seed+1, ...), each an ``MCMC`` turned into InferenceData by
+    ``az.from_pyro`` and concatenated along ``chain``."""
+    import arviz as az
+    import pyro
+
+    if chains < 1 or warmup < 1 or draws < 1:
+        raise ValueError("chains, warmup and draws must be >= 1")
+    parts, samples, div, steps = [], [], 0, []
+    t0 = time.perf_counter()
+    for c in range(chains):
+        pyro.set_rng_seed(seed + c)
+        kernel = NUTS(model, adapt_step_size=True, adapt_mass_matrix=True, max_tree_depth=8)
+        mcmc = MCMC(kernel, num_samples=draws, warmup_steps=warmup, num_chains=1,
+                    disable_progbar=not progress)
+        mcmc.run(data.inputs, data.obs)
+        samples.append(mcmc.get_samples()["mu"].numpy())
+        diag = mcmc.diagnostics()
+        div += sum(len(v) for v in diag.get("divergences", {}).values())
+        steps.append(float(kernel.step_size))
+        parts.append(az.from_pyro(mcmc, log_likelihood=False))
+    seconds = time.perf_counter() - t0
+    idata = parts[0] if chains == 1 else az.concat(*parts, dim="chain")
+    return NutsResult(np.stack(samples), idata, seconds, div, steps)
+
+
+def log_joint_grid(model: nn.Module, data: TireData, grid: torch.Tensor,
+                   chunk: int = 256) -> torch.Tensor:
+    """log p(F, mu | state) on ``grid`` (G,) for every row: (N, G), the model's own terms."""
+    out = []
+    with torch.no_grad():
+        prior = model.prior_dist(data.inputs)
+        for i in range(0, len(grid), chunk):
+            mu = grid[i: i + chunk, None].expand(-1, len(data)).to(data.inputs.dtype)
+            lp = model.likelihood_dist(mu, data.inputs).log_prob(data.obs) + prior.log_prob(mu)
+            out.append(lp.T.double())
+    return torch.cat(out, 1)
+
+
+def quadrature_posterior(model: nn.Module, data: TireData, grid_size: int = 6001,
+                         span: tuple[float, float] | None = None) -> GridPosterior:
+    """The exact posterior of mu per row under the model, by quadrature on a grid over the
+    prior's support (or ``span`` for unbounded priors, default (-0.5, 1.6))."""
+    lo, hi = model.prior.support
+    lo, hi = (max(lo, -0.5), min(hi, 1.6)) if span is None else span
+    eps = 1e-6 * (hi - lo)
+    grid = torch.linspace(lo + eps, hi - eps, grid_size, dtype=torch.float64)
+    lp = log_joint_grid(model, data, grid)
+    if not torch.isfinite(data.mu).all():
+        r = grid_read_outs(grid, lp)
+        return GridPosterior(grid.numpy(), r["density"].numpy(), r["mean"].numpy(),
+                             r["sd"].numpy(), None, None)
+    t = data.mu.double().clamp(lo + eps, hi - eps)
+    with torch.no_grad():
+        tt = t.to(data.inputs.dtype)
+        lt = (model.likelihood_dist(tt, data.inputs).log_prob(data.obs)
+              + model.prior_dist(data.inputs).log_prob(tt)).double()
+    r = grid_read_outs(grid, torch.cat([lp, lt[:, None]], 1), t)
+    return GridPosterior(grid.numpy(), r["density"].numpy(), r["mean"].numpy(),
+                         r["sd"].numpy(), r["nll"].numpy(), r["pit"].numpy())

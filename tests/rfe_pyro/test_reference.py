@@ -1,0 +1,118 @@
+"""NUTS reproduces quadrature; every VI-vs-reference check cuts both ways."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy import stats
+
+from models import NormalPrior, TireModel
+from models.likelihoods import GaussianLikelihood
+from rfe_pyro import diagnostics as D
+from rfe_pyro.nets import Normalizer
+from rfe_pyro.reference import quadrature_posterior, run_nuts, select_rows
+from tests.helpers import synthetic
+
+
+class SaturatingDecoder(torch.nn.Module):
+    """Fixed toy tire: F = mu Fz tanh(c slip), scale 150 N: a posterior of any width."""
+
+    def forward(self, mu, inputs):
+        loc = mu[..., None] * inputs[..., 2:3] * torch.tanh(torch.tensor([15.0, -10.0]) *
+                                                            inputs[..., :2])
+        return loc, torch.full_like(loc, 150.0)
+
+
+def _toy():
+    data = synthetic(8, seed=3)
+    model = TireModel(SaturatingDecoder(), GaussianLikelihood(), NormalPrior(), Normalizer(2))
+    return model, data
+
+
+def test_nuts_reproduces_quadrature_posterior() -> None:
+    model, data = _toy()
+    nuts = run_nuts(model, data, chains=2, warmup=300, draws=1500, seed=1)
+    exact = quadrature_posterior(model, data, grid_size=2001)
+    s = nuts.samples.reshape(-1, len(data))
+    w1 = D.wasserstein1_samples_grid(s, exact.grid, exact.density) / exact.sd
+    assert np.max(w1) <= 0.05, w1
+    assert nuts.divergences == 0
+    summ = __import__("arviz").summary(nuts.idata, var_names=["mu"])
+    assert summ["r_hat"].max() < 1.02 and summ["ess_bulk"].min() > 400
+
+
+def _posterior_pair(n=300, S=4000, bias=0.0, sd_factor=1.0, seed=0):
+    rng = np.random.default_rng(seed)
+    m, s = rng.uniform(0.2, 0.9, n), rng.uniform(0.02, 0.2, n)
+    p = m + s * rng.standard_normal((S, n))
+    q = m + bias * s + sd_factor * s * rng.standard_normal((S, n))
+    return q, p, m, s
+
+
+def test_agreement_passes_for_the_same_posterior() -> None:
+    q, p, *_ = _posterior_pair()
+    assert D.check_agreement(D.run_agreement(q, p)).passed
+
+
+@pytest.mark.parametrize(("bias", "sd_factor", "word"), [
+    (0.0, 1.6, "over-dispersed"), (0.0, 0.6, "under-dispersed"), (0.8, 1.0, "q above")])
+def test_agreement_flags_wrong_posteriors(bias, sd_factor, word) -> None:
+    q, p, *_ = _posterior_pair(bias=bias, sd_factor=sd_factor)
+    check = D.check_agreement(D.run_agreement(q, p))
+    assert not check.passed and word in check.message
+
+
+def test_kl_and_gaps_by_quadrature() -> None:
+    grid = np.linspace(-1, 2, 3001)
+    m, s = np.array([0.5, 0.3]), np.array([0.1, 0.05])
+    dens = stats.norm.pdf(grid[None], m[:, None], s[:, None])
+    assert np.allclose(D.kl_q_p_grid(m, s, grid, dens), 0, atol=1e-6)
+    kl = D.kl_q_p_grid(m + 0.1, s, grid, dens)  # closed form: (dm/s)^2 / 2
+    np.testing.assert_allclose(kl, 0.5 * (0.1 / s) ** 2, rtol=1e-3)
+    log_joint = np.log(dens) + np.log(3.0)  # evidence = 3
+    g = D.run_gaps(grid, log_joint, amortized=(m + 0.1, s * 1.5), optimal=(m, s))
+    np.testing.assert_allclose(g.log_evidence, np.log(3.0), atol=1e-6)
+    np.testing.assert_allclose(g.approximation, 0, atol=1e-6)
+    assert np.all(g.amortization > 0.05)
+
+
+def test_psis_khat_cuts_both_ways() -> None:
+    rng = np.random.default_rng(0)
+    S, n = 2000, 50
+    # target N(0, 1): a wider proposal is fine, a much narrower one is not
+    for q_sd, ok in ((1.3, True), (0.3, False)):
+        draws = q_sd * rng.standard_normal((S, n))
+        r = D.run_psis(stats.norm.logpdf(draws), stats.norm.logpdf(draws, scale=q_sd), draws)
+        assert D.check_psis(r).passed is ok
+        if ok:
+            assert np.allclose(r.is_mean, 0, atol=0.15)
+
+
+@pytest.mark.parametrize(("sd_factor", "bias", "ok", "word"), [
+    (1.0, 0.0, True, ""), (2.0, 0.0, False, "over-dispersed"), (0.5, 0.0, False, "under"),
+    (1.0, 0.7, False, "under-dispersed or biased")])
+def test_sbc_cuts_both_ways(sd_factor, bias, ok, word) -> None:
+    # conjugate normal model: truth ~ N(0, 1), y ~ N(truth, 0.5^2); exact posterior known
+    rng = np.random.default_rng(1)
+    R, L = 2000, 99
+    truth = rng.standard_normal(R)
+    y = truth + 0.5 * rng.standard_normal(R)
+    pm, ps = y / 1.25, np.sqrt(0.2)
+    draws = pm + bias * ps + sd_factor * ps * rng.standard_normal((L, R))
+    r = D.run_sbc(truth, draws, prior_var=1.0)
+    check = D.check_sbc(r)
+    assert check.passed is ok and word in check.message
+    if ok:
+        assert abs(np.mean(r.contraction) - 0.8) < 0.05
+
+
+def test_select_rows_spans_excitation() -> None:
+    data = synthetic(2000)
+    idx = select_rows(data, 100)
+    assert len(np.unique(idx)) == 100
+    x = data.inputs.numpy()[idx]
+    e = np.hypot(x[:, 0] / 0.02, x[:, 1] / 0.05)
+    assert (e < 0.2).any() and (e > 2).any()
+    with pytest.raises(ValueError):
+        select_rows(data, 0)
