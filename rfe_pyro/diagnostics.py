@@ -16,7 +16,7 @@ from .metrics import CheckResult
 
 __all__ = [
     "AgreementResult", "run_agreement", "check_agreement", "wasserstein1_samples_grid",
-    "GapResult", "run_gaps", "PsisResult", "run_psis", "check_psis", "SbcResult", "run_sbc",
+    "GapResult", "run_gaps", "log_evidence_grid", "PsisResult", "run_psis", "check_psis", "SbcResult", "run_sbc",
     "check_sbc", "kl_q_p_grid",
 ]
 
@@ -131,13 +131,18 @@ def _elbo_grid(loc: np.ndarray, scale: np.ndarray, grid: np.ndarray,
     return np.trapezoid(q * (log_joint - logq), grid, axis=1)
 
 
+def log_evidence_grid(grid: np.ndarray, log_joint: np.ndarray) -> np.ndarray:
+    """log int p(F, mu) d mu per row by the trapezoid rule; ``log_joint`` is (N, G)."""
+    m = log_joint.max(1, keepdims=True)
+    return np.log(np.trapezoid(np.exp(log_joint - m), grid, axis=1)) + m[:, 0]
+
+
 def run_gaps(grid: np.ndarray, log_joint: np.ndarray, amortized: tuple[np.ndarray, np.ndarray],
              optimal: tuple[np.ndarray, np.ndarray]) -> GapResult:
-    """Gaussian guides' ELBOs by quadrature (exact, no Monte Carlo noise) against the log
-    evidence log int p(F, mu) d mu on ``grid``; ``log_joint`` is (N, G)."""
-    m = log_joint.max(1, keepdims=True)
-    log_ev = np.log(np.trapezoid(np.exp(log_joint - m), grid, axis=1)) + m[:, 0]
-    return GapResult(log_ev, _elbo_grid(*amortized, grid, log_joint),
+    """Gaussian guides' ELBOs by quadrature against the log evidence on ``grid``. Exact when
+    the grid resolves every q; for sharp guides pass Monte Carlo ELBOs to :class:`GapResult`
+    directly (as ``rfe reference`` does)."""
+    return GapResult(log_evidence_grid(grid, log_joint), _elbo_grid(*amortized, grid, log_joint),
                      _elbo_grid(*optimal, grid, log_joint))
 
 

@@ -101,9 +101,11 @@ def compare_to_references(model: nn.Module, guide: nn.Module, data: TireData,
     with torch.no_grad():
         qo = opt.posterior(sub.inputs, sub.obs)
         opt_loc, opt_scale = qo.mean.double().numpy(), qo.stddev.double().numpy()
-    grid_t = torch.as_tensor(exact.grid)
-    lj = log_joint_grid(model, sub, grid_t).numpy()
-    gaps = D.run_gaps(exact.grid, lj, (loc, scale), (opt_loc, opt_scale))
+    lj = log_joint_grid(model, sub, torch.as_tensor(exact.grid)).numpy()
+    # ELBOs by Monte Carlo (a grid cannot resolve a collapsed per-row q); log p(F) by grid
+    gaps = D.GapResult(D.log_evidence_grid(exact.grid, lj),
+                       _elbo_mc(model, sub, q, config.vi_draws, config.seed),
+                       _elbo_mc(model, sub, qo, config.vi_draws, config.seed))
     # PSIS of p/q on q's own draws
     with torch.no_grad():
         lj_draws = (model.likelihood_dist(q_draws, sub.inputs).log_prob(sub.obs)
@@ -142,6 +144,17 @@ def compare_to_references(model: nn.Module, guide: nn.Module, data: TireData,
               "vi_idata": vi_idata, "gaps": gaps, "psis": psis, "sbc": sbc, "kl": kl,
               "inputs": sub.inputs.numpy(), "agreement": vi_nuts}
     return metrics, arrays
+
+
+def _elbo_mc(model: nn.Module, data: TireData, q, draws: int, seed: int) -> np.ndarray:
+    """Per-row ELBO E_q[log p(F, mu) - log q(mu)] from ``draws`` reparameterized draws."""
+    g = torch.Generator().manual_seed(seed + 3)
+    with torch.no_grad():
+        u = torch.rand((draws, len(data)), generator=g, dtype=data.inputs.dtype)
+        mu = q.icdf(u.clamp(1e-6, 1 - 1e-6))
+        lj = (model.likelihood_dist(mu, data.inputs).log_prob(data.obs)
+              + model.prior_dist(data.inputs).log_prob(mu))
+        return (lj - q.log_prob(mu)).double().mean(0).numpy()
 
 
 def _sbc(model: nn.Module, guide: nn.Module, data: TireData, config: ReferenceConfig):

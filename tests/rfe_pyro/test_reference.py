@@ -116,3 +116,32 @@ def test_select_rows_spans_excitation() -> None:
     assert (e < 0.2).any() and (e > 2).any()
     with pytest.raises(ValueError):
         select_rows(data, 0)
+
+
+REF_KEYS = ["nuts.rhat_max", "nuts.divergences", "nuts.ess_bulk_min",
+            "nuts_vs_exact.w1_over_sd_max", "vi_vs_nuts.mean_diff_over_sd_median",
+            "vi_vs_nuts.sd_ratio_median", "gap.amortization_mean", "gap.approximation_mean",
+            "psis.khat_share_above_0_7", "sbc.pvalue"]
+
+
+def test_cli_reference_writes_metrics_netcdf_figures(small_run, small_dataset) -> None:
+    import json
+
+    import arviz as az
+
+    from rfe_pyro.cli import main
+
+    assert main(["reference", str(small_run), "--data", str(small_dataset), "--points", "12",
+                 "--warmup", "60", "--draws", "120", "--quiet"]) == 0
+    out = small_run / "reference"
+    m = json.loads((out / "metrics.json").read_text())
+    for key in REF_KEYS:
+        v = m
+        for k in key.split("."):
+            v = v[k]
+        assert isinstance(v, int | float)
+    assert m["gap"]["approximation_mean"] >= -1e-3  # log p(F) bounds every ELBO
+    nuts, vi = az.from_netcdf(out / "nuts.nc"), az.from_netcdf(out / "vi.nc")
+    assert nuts.posterior["mu"].shape[:2] == (2, 120) and vi.posterior["mu"].shape[-1] == 12
+    for name in ("intervals.png", "gaps_khat.png", "sbc.png", "report.md"):
+        assert (out / name).stat().st_size > 0
