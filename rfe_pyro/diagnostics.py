@@ -16,8 +16,8 @@ from .metrics import CheckResult
 
 __all__ = [
     "AgreementResult", "run_agreement", "check_agreement", "wasserstein1_samples_grid",
-    "GapResult", "run_gaps", "log_evidence_grid", "PsisResult", "run_psis", "check_psis", "SbcResult", "run_sbc",
-    "check_sbc", "kl_q_p_grid",
+    "GapResult", "run_gaps", "log_evidence_grid", "PsisResult", "run_psis", "check_psis",
+    "SbcResult", "run_sbc", "check_sbc", "kl_q_p_grid",
 ]
 
 

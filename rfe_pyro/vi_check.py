@@ -100,7 +100,6 @@ def compare_to_references(model: nn.Module, guide: nn.Module, data: TireData,
     optimize_per_row(model, opt, sub, config.per_row_steps, seed=config.seed)
     with torch.no_grad():
         qo = opt.posterior(sub.inputs, sub.obs)
-        opt_loc, opt_scale = qo.mean.double().numpy(), qo.stddev.double().numpy()
     lj = log_joint_grid(model, sub, torch.as_tensor(exact.grid)).numpy()
     # ELBOs by Monte Carlo (a grid cannot resolve a collapsed per-row q); log p(F) by grid
     gaps = D.GapResult(D.log_evidence_grid(exact.grid, lj),
