@@ -197,7 +197,15 @@ def _cmd_demo(args: argparse.Namespace) -> None:
         args.results.parent.mkdir(parents=True, exist_ok=True)
         cmd = " ".join(["rfe demo", "--scale", args.scale, "--mu", args.mu, "--seed",
                         str(args.seed), "--out", str(args.out), "--results", str(args.results)])
-        args.results.write_text(render_results(metrics, cmd, run / "eval"))
+        import shutil
+
+        img = args.results.parent / "img" / "results"
+        img.mkdir(parents=True, exist_ok=True)
+        figs = sorted((run / "eval").glob("*.png"))
+        for f in figs:
+            shutil.copy(f, img / f.name)
+        links = [f"img/results/{f.name}" for f in figs]
+        args.results.write_text(render_results(metrics, cmd, run / "eval", links))
         print(f"wrote {args.results}")
     print(f"demo done in {time.perf_counter() - t0:.0f} s; report: {run / 'eval' / 'report.md'}")
 
