@@ -133,7 +133,7 @@ def _misses(m: Mapping) -> list[str]:
             "(MSLL -0.34 vs -0.38): the learned tire model limits. Under a Magic Formula "
             "decoder the exact posterior reached -0.78 while the encoder stayed near -0.40: "
             "there the Gaussian amortized guide limits. The MLP decoder fits the noisy forces "
-            "well on average (force 
+            "well on average (force "
             "coverage is nominal) but not their sharp dependence on mu near saturation at "
             "low friction, and the test set's unseen maneuvers (CB, BC, HSW, CHB) lie partly "
             "outside the training slips. A physics decoder (`--decoder hybrid`), a noise model "
