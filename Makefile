@@ -17,7 +17,7 @@ $(STAMP): $(BIN)/python pyproject.toml constraints.txt
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/rfe tire --plot runs/demo/tire_curves.png
+	$(BIN)/rfe demo --out runs/demo
 
 test: $(STAMP)
 	$(BIN)/ruff check .
