@@ -51,6 +51,14 @@ def _labels(mu_label: Tensor | None, n: int, like: Tensor) -> tuple[Tensor, Tens
     return labelled, torch.nan_to_num(mu_label, nan=0.5).to(like.dtype)
 
 
+def _mixed_params(inputs: Tensor, mu_label: Tensor | None, sigma: LabelSigma, loc: float,
+                  scale: float) -> tuple[Tensor, Tensor]:
+    """Per-row (loc, scale): the population prior's, or (mu_GT, sigma(state)) if labelled."""
+    labelled, mu_gt = _labels(mu_label, inputs.shape[0], inputs)
+    return (torch.where(labelled, mu_gt, torch.full_like(mu_gt, loc)),
+            torch.where(labelled, sigma(inputs), torch.full_like(mu_gt, scale)))
+
+
 @dataclass(frozen=True)
 class NormalPrior:
     """mu ~ Normal(loc, scale) (the paper's choice); default matches friction 0.1..1.0."""
@@ -69,9 +77,7 @@ class NormalPrior:
 
     def distribution(self, inputs: Tensor, mu_label: Tensor | None = None,
                      sigma: LabelSigma = LabelSigma()) -> dist.Distribution:
-        labelled, mu_gt = _labels(mu_label, inputs.shape[0], inputs)
-        loc = torch.where(labelled, mu_gt, torch.full_like(mu_gt, self.loc))
-        scale = torch.where(labelled, sigma(inputs), torch.full_like(mu_gt, self.scale))
+        loc, scale = _mixed_params(inputs, mu_label, sigma, self.loc, self.scale)
         return dist.Normal(loc, scale)  # one family: TraceMeanField_ELBO's KL stays analytic
 
 
@@ -95,9 +101,7 @@ class TruncatedNormalPrior:
 
     def distribution(self, inputs: Tensor, mu_label: Tensor | None = None,
                      sigma: LabelSigma = LabelSigma()) -> dist.Distribution:
-        labelled, mu_gt = _labels(mu_label, inputs.shape[0], inputs)
-        loc = torch.where(labelled, mu_gt, torch.full_like(mu_gt, self.loc))
-        scale = torch.where(labelled, sigma(inputs), torch.full_like(mu_gt, self.scale))
+        loc, scale = _mixed_params(inputs, mu_label, sigma, self.loc, self.scale)
         return TruncatedNormal(loc, scale, self.low, self.high)
 
 

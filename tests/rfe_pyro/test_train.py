@@ -70,6 +70,16 @@ def _mg(run):
     return run.model, run.guide
 
 
+def _resign(run: Path, name: str) -> None:
+    """Update the manifest entry of ``name`` so that only the content check remains."""
+    import hashlib
+
+    manifest = json.loads((run / "manifest.json").read_text())
+    raw = (run / name).read_bytes()
+    manifest[name] = {"sha256": hashlib.sha256(raw).hexdigest(), "bytes": len(raw)}
+    (run / "manifest.json").write_text(json.dumps(manifest))
+
+
 def _copy(src: Path, dst: Path) -> Path:
     shutil.copytree(src, dst)
     return dst
@@ -96,13 +106,7 @@ def test_mismatched_checkpoint_is_refused(small_run: Path, tmp_path: Path) -> No
     cfg = json.loads((run / "config.json").read_text())
     cfg["model"]["hidden"] = [30, 100]
     (run / "config.json").write_text(json.dumps(cfg))
-    # re-sign the manifest, as someone editing the config by hand might
-    manifest = json.loads((run / "manifest.json").read_text())
-    import hashlib
-
-    raw = (run / "config.json").read_bytes()
-    manifest["config.json"] = {"sha256": hashlib.sha256(raw).hexdigest(), "bytes": len(raw)}
-    (run / "manifest.json").write_text(json.dumps(manifest))
+    _resign(run, "config.json")  # as someone editing the config by hand might
     with pytest.raises(CheckpointError, match="model.pt: does not match the model"):
         load_trained(run)
 
@@ -124,12 +128,7 @@ def test_weights_are_not_unpickled_blindly(small_run: Path, tmp_path: Path) -> N
             return (print, ("pwned",))
 
     torch.save({"x": Evil()}, run / "model.pt")
-    manifest = json.loads((run / "manifest.json").read_text())
-    import hashlib
-
-    raw = (run / "model.pt").read_bytes()
-    manifest["model.pt"] = {"sha256": hashlib.sha256(raw).hexdigest(), "bytes": len(raw)}
-    (run / "manifest.json").write_text(json.dumps(manifest))
+    _resign(run, "model.pt")
     with pytest.raises(CheckpointError, match="cannot be read as weights"):
         load_trained(run)
 
