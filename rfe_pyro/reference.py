@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from pyro.infer import MCMC, NUTS
+from pyro.infer.autoguide.initialization import init_to_median
 from torch import nn
 
 from .batch import TireData
@@ -67,7 +68,10 @@ def run_nuts(model: nn.Module, data: TireData, chains: int = 2, warmup: int = 30
     t0 = time.perf_counter()
     for c in range(chains):
         pyro.set_rng_seed(seed + c)
-        kernel = NUTS(model, adapt_step_size=True, adapt_mass_matrix=True, max_tree_depth=8)
+        # start at the prior's median: a learned decoder can have spurious, nearly massless
+        # local modes far outside the physical range that trap a chain started at random
+        kernel = NUTS(model, adapt_step_size=True, adapt_mass_matrix=True, max_tree_depth=8,
+                      init_strategy=init_to_median(num_samples=51))
         mcmc = MCMC(kernel, num_samples=draws, warmup_steps=warmup, num_chains=1,
                     disable_progbar=not progress)
         mcmc.run(data.inputs, data.obs)
@@ -94,12 +98,17 @@ def log_joint_grid(model: nn.Module, data: TireData, grid: torch.Tensor,
     return torch.cat(out, 1)
 
 
-def quadrature_posterior(model: nn.Module, data: TireData, grid_size: int = 6001,
+def quadrature_posterior(model: nn.Module, data: TireData, grid_size: int = 12001,
                          span: tuple[float, float] | None = None) -> GridPosterior:
     """The exact posterior of mu per row under the model, by quadrature on a grid over the
-    prior's support (or ``span`` for unbounded priors, default (-0.5, 1.6))."""
+    prior's support; for an unbounded prior over its location +- 12 scales (a learned decoder
+    can put modes far outside the physical range, and NUTS finds them)."""
     lo, hi = model.prior.support
-    lo, hi = (max(lo, -0.5), min(hi, 1.6)) if span is None else span
+    if span is not None:
+        lo, hi = span
+    elif lo == -float("inf") or hi == float("inf"):
+        c, s = getattr(model.prior, "loc", 0.55), getattr(model.prior, "scale", 0.3)
+        lo, hi = max(lo, c - 12 * s), min(hi, c + 12 * s)
     eps = 1e-6 * (hi - lo)
     grid = torch.linspace(lo + eps, hi - eps, grid_size, dtype=torch.float64)
     lp = log_joint_grid(model, data, grid)

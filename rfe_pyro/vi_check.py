@@ -113,8 +113,13 @@ def compare_to_references(model: nn.Module, guide: nn.Module, data: TireData,
     psis = D.run_psis(lj_draws, lq_draws, qd)
     sbc = _sbc(model, guide, data, config)
     vi_idata = az.from_dict(posterior={"mu": qd[None]})
+    cdf = exact.cdf()
+    inside = (np.array([np.interp(1.5, exact.grid, c) for c in cdf])
+              - np.array([np.interp(0.0, exact.grid, c) for c in cdf]))
     metrics = {
         "points": n,
+        "exact": {"mass_outside_0_1p5_mean": float(np.mean(1 - inside)),
+                  "rows_with_mass_outside_0_1p5_above_1pct": float(np.mean(1 - inside > 0.01))},
         "nuts": {"rhat_max": float(summ["r_hat"].max()),
                  "rhat_share_above_1_01": float((summ["r_hat"] > 1.01).mean()),
                  "ess_bulk_min": float(summ["ess_bulk"].min()),

@@ -192,6 +192,8 @@ def _reference_report(m: dict, nuts_summary, vi_summary, figs: list[str]) -> str
         f"{m['nuts_vs_exact']['w1_over_sd_max']:.3f}, "
         f"{m['nuts_vs_exact']['w1_over_sd_median']:.3f} "
         f"({m['nuts_vs_exact']['w1_over_sd_share_above_0_05']:.1%}) |",
+        f"| exact posterior: share of rows with > 1 % mass outside mu in [0, 1.5] | "
+        f"{m['exact']['rows_with_mass_outside_0_1p5_above_1pct']:.1%} |",
         f"| VI vs NUTS: median mean diff / sd | {v['mean_diff_over_sd_median']:.3f} |",
         f"| VI vs NUTS: median sd ratio | {v['sd_ratio_median']:.3f} |",
         f"| VI vs exact: median W1 / sd, mean KL(q\\|\\|p) | "
