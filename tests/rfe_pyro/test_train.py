@@ -51,7 +51,7 @@ def test_training_history_and_files(small_run: Path) -> None:
                  "loss.png", "manifest.json"):
         assert (small_run / name).exists()
     h = json.loads((small_run / "history.json").read_text())
-    assert h["val_loss"] and h["val_loss"][-1] < h["val_loss"][0]
+    assert h["val_loss"] and min(h["val_loss"]) < h["val_loss"][0]  # the best is restored
     assert h["baseline"]["val_mse"]
     cfg = json.loads((small_run / "config.json").read_text())
     assert cfg["model"]["decoder"] == "mlp" and cfg["train"]["labelled_fraction"] == 0.5
