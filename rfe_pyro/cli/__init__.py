@@ -180,7 +180,7 @@ def _cmd_demo(args: argparse.Namespace) -> None:
     steps = args.steps or (4000 if args.scale == "small" else 20000)
     print(f"[1/3] simulating the {args.scale} dataset into {data}")
     if main(["simulate", "--out", str(data), "--scale", args.scale, "--seed", str(args.seed),
-             *(["--mu", args.mu]), *(["--quiet"] if args.quiet else [])]) != 0:
+             "--mu", args.mu, *(["--quiet"] if args.quiet else [])]) != 0:
         raise CLIError("rfe demo: simulation failed")
     print(f"[2/3] training the default model (at most {steps} SVI steps) into {run}")
     if main(["train", str(data), "--out", str(run), "--steps", str(steps), "--seed",
