@@ -13,6 +13,7 @@ import numpy as np
 from scipy import special, stats
 
 from .metrics import CheckResult
+from .oracle import grid_quantiles
 
 __all__ = [
     "AgreementResult", "run_agreement", "check_agreement", "wasserstein1_samples_grid",
@@ -21,19 +22,12 @@ __all__ = [
 ]
 
 
-def _grid_quantiles(grid: np.ndarray, density: np.ndarray, taus: np.ndarray) -> np.ndarray:
-    steps = 0.5 * (density[:, 1:] + density[:, :-1]) * np.diff(grid)
-    cdf = np.concatenate([np.zeros((len(density), 1)), np.cumsum(steps, 1)], 1)
-    cdf /= cdf[:, -1:]
-    return np.stack([np.interp(taus, c, grid) for c in cdf])
-
-
 def wasserstein1_samples_grid(samples: np.ndarray, grid: np.ndarray,
                               density: np.ndarray) -> np.ndarray:
     """W1 per row between samples (S, N) and a grid density (N, G): mean |quantile gap|."""
     s = np.sort(samples, axis=0)
     taus = (np.arange(len(s)) + 0.5) / len(s)
-    q = _grid_quantiles(grid, density, taus)
+    q = grid_quantiles(grid, density, taus)
     return np.mean(np.abs(s.T - q), axis=1)
 
 

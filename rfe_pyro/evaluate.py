@@ -164,15 +164,8 @@ def _references(table: pd.DataFrame, observe: Sequence[str], tire: TireParams, n
     table["grid_mean"] = disc.mean
     res = {}
     for name, post in (("oracle", noisy), ("oracle_clean", clean)):
-        q = _grid_quantiles(post.grid, post.cdf(), TAUS)
-        res[name] = {"mu": _mu_metrics(y, post.mean, post.nll, post.pit, q, train_mu)}
+        res[name] = {"mu": _mu_metrics(y, post.mean, post.nll, post.pit,
+                                         post.quantiles(TAUS), train_mu)}
     res["grid"] = {"mu": _mu_metrics(y, disc.mean, disc.nll, disc.pit, None, train_mu),
                    "levels": disc.levels.tolist()}
     return res
-
-
-def _grid_quantiles(grid: np.ndarray, cdf: np.ndarray, taus: np.ndarray) -> np.ndarray:
-    out = np.empty((len(cdf), len(taus)))
-    for i, c in enumerate(cdf):
-        out[i] = np.interp(taus, c / max(c[-1], 1e-12), grid)
-    return out

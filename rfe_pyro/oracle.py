@@ -33,7 +33,7 @@ from .magic_formula import magic_formula
 from .tir import TireParams
 
 __all__ = ["GridPosterior", "exact_posterior", "discrete_bayes", "oracle_prior_range",
-           "grid_read_outs"]
+           "grid_read_outs", "grid_cdf", "grid_quantiles"]
 
 _OUT = {"Fx": 0, "Fy": 1, "Mz": 2}
 
@@ -54,12 +54,28 @@ class GridPosterior:
     sd: np.ndarray
     nll: np.ndarray | None  # -log p(mu_true | data), NaN-free when truth given
     pit: np.ndarray | None  # P(mu <= mu_true | data)
+    log_evidence: np.ndarray | None = None  # log of the normalizer, when it is p(F)
 
     def cdf(self) -> np.ndarray:
         """(N, G) cumulative distribution on the grid."""
-        d = self.density
-        steps = 0.5 * (d[:, 1:] + d[:, :-1]) * np.diff(self.grid)
-        return np.concatenate([np.zeros((len(d), 1)), np.cumsum(steps, axis=1)], axis=1)
+        return grid_cdf(self.grid, self.density)
+
+    def quantiles(self, taus: np.ndarray) -> np.ndarray:
+        """(N, T) quantiles at levels ``taus``."""
+        return grid_quantiles(self.grid, self.density, taus)
+
+
+def grid_cdf(grid: np.ndarray, density: np.ndarray) -> np.ndarray:
+    """(N, G) trapezoid CDF of densities (N, G) on ``grid``."""
+    steps = 0.5 * (density[:, 1:] + density[:, :-1]) * np.diff(grid)
+    return np.concatenate([np.zeros((len(density), 1)), np.cumsum(steps, axis=1)], axis=1)
+
+
+def grid_quantiles(grid: np.ndarray, density: np.ndarray, taus: np.ndarray) -> np.ndarray:
+    """(N, T) quantiles of densities on ``grid`` (the CDF renormalized to end at 1)."""
+    cdf = grid_cdf(grid, density)
+    cdf = cdf / np.maximum(cdf[:, -1:], 1e-12)
+    return np.stack([np.interp(taus, c, grid) for c in cdf])
 
 
 def _nodes(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -141,7 +157,8 @@ def exact_posterior(tire: TireParams, inputs: np.ndarray, obs: np.ndarray,
             ll = _loglik(tire, states, yi, mu, observe, stds, logw)
             ti = None if truth is None else truth[i: i + chunk].clamp(lo, hi)
             for k, v in grid_read_outs(grid, ll, ti).items():
-                out[k].append(v)
+                if k in out:
+                    out[k].append(v)
     cat = {k: torch.cat(v).numpy() if v else None for k, v in out.items()}
     return GridPosterior(grid.numpy(), cat["density"], cat["mean"], cat["sd"], cat["nll"],
                          cat["pit"])
@@ -159,7 +176,8 @@ def grid_read_outs(grid: torch.Tensor, logpost: torch.Tensor,
     dens = torch.exp(lg - logz)
     mean = (dens * grid * trap).sum(1)
     var = (dens * (grid - mean[:, None]) ** 2 * trap).sum(1)
-    out = {"density": dens.float(), "mean": mean, "sd": var.clamp(min=0).sqrt()}
+    out = {"density": dens.float(), "mean": mean, "sd": var.clamp(min=0).sqrt(),
+           "log_norm": logz[:, 0]}
     if truth is not None:
         log_t = logpost[:, -1] - logz[:, 0]
         out["nll"] = -log_t

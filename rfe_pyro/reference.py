@@ -115,7 +115,7 @@ def quadrature_posterior(model: nn.Module, data: TireData, grid_size: int = 1200
     if not torch.isfinite(data.mu).all():
         r = grid_read_outs(grid, lp)
         return GridPosterior(grid.numpy(), r["density"].numpy(), r["mean"].numpy(),
-                             r["sd"].numpy(), None, None)
+                             r["sd"].numpy(), None, None, r["log_norm"].numpy())
     t = data.mu.double().clamp(lo + eps, hi - eps)
     with torch.no_grad():
         tt = t.to(data.inputs.dtype)
@@ -123,4 +123,5 @@ def quadrature_posterior(model: nn.Module, data: TireData, grid_size: int = 1200
               + model.prior_dist(data.inputs).log_prob(tt)).double()
     r = grid_read_outs(grid, torch.cat([lp, lt[:, None]], 1), t)
     return GridPosterior(grid.numpy(), r["density"].numpy(), r["mean"].numpy(),
-                         r["sd"].numpy(), r["nll"].numpy(), r["pit"].numpy())
+                         r["sd"].numpy(), r["nll"].numpy(), r["pit"].numpy(),
+                         r["log_norm"].numpy())  # the log joint includes the prior: log p(F)

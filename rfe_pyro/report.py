@@ -128,11 +128,11 @@ def _misses(m: Mapping) -> list[str]:
     if gap is not None and gap > 0.1:
         out.append(
             f"**MSLL.** The amortized posterior is {gap:.2f} nats per row above the "
-            "noisy-input oracle. In exploratory runs (6,000 test rows) the exact posterior "
-            "under a learned MLP decoder, by quadrature, scored no better than the encoder "
-            "(MSLL -0.34 vs -0.38): the learned tire model limits. Under a Magic Formula "
-            "decoder the exact posterior reached -0.78 while the encoder stayed near -0.40: "
-            "there the Gaussian amortized guide limits. The MLP decoder fits the noisy forces "
+            "noisy-input oracle. To tell the tire model from the amortization, compare with "
+            "the exact posterior under the learned model (`rfe reference`: quadrature): in "
+            "our exploratory runs it scored no better than the encoder under an MLP decoder "
+            "(the learned tire model limits), and much better under a Magic Formula decoder "
+            "(there the Gaussian amortized guide limits). The MLP decoder fits the noisy forces "
             "well on average (force "
             "coverage is nominal) but not their sharp dependence on mu near saturation at "
             "low friction, and the test set's unseen maneuvers (CB, BC, HSW, CHB) lie partly "

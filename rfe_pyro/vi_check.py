@@ -17,7 +17,7 @@ from torch import nn
 
 from . import diagnostics as D
 from .batch import TireData
-from .reference import log_joint_grid, quadrature_posterior, run_nuts, select_rows
+from .reference import quadrature_posterior, run_nuts, select_rows
 from .train import make_elbo
 
 __all__ = ["ReferenceConfig", "compare_to_references", "optimize_per_row"]
@@ -100,9 +100,8 @@ def compare_to_references(model: nn.Module, guide: nn.Module, data: TireData,
     optimize_per_row(model, opt, sub, config.per_row_steps, seed=config.seed)
     with torch.no_grad():
         qo = opt.posterior(sub.inputs, sub.obs)
-    lj = log_joint_grid(model, sub, torch.as_tensor(exact.grid)).numpy()
     # ELBOs by Monte Carlo (a grid cannot resolve a collapsed per-row q); log p(F) by grid
-    gaps = D.GapResult(D.log_evidence_grid(exact.grid, lj),
+    gaps = D.GapResult(exact.log_evidence,
                        _elbo_mc(model, sub, q, config.vi_draws, config.seed),
                        _elbo_mc(model, sub, qo, config.vi_draws, config.seed))
     # PSIS of p/q on q's own draws

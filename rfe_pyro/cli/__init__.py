@@ -76,7 +76,7 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     table = summary_table(train, test)
     table["low_excitation"] = (100 * table["low_excitation"]).map("{:.1f} %".format)
     print(table.to_string(index=False))
-    ends = pd_counts([r["end"] for r in meta["runs"]])
+    ends = _counts([r["end"] for r in meta["runs"]])
     print(f"runs ended: {ends}")
     print(f"wrote {args.out}/train.parquet ({len(train):,} rows), test.parquet "
           f"({len(test):,} rows), meta.json in {elapsed:.1f} s")
@@ -235,7 +235,7 @@ def _cmd_reference(args: argparse.Namespace) -> None:
     print(f"wrote {out}")
 
 
-def pd_counts(items: list[str]) -> str:
+def _counts(items: list[str]) -> str:
     from collections import Counter
 
     return ", ".join(f"{k} {v}" for k, v in sorted(Counter(items).items()))
