@@ -26,7 +26,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .validation import DataError, check_finite, check_positive, require_columns
+from .validation import (
+    DataError,
+    check_finite,
+    check_positive,
+    check_units,
+    read_csv_strict,
+    require_columns,
+)
 
 __all__ = ["REQUIRED", "OPTIONAL_NUMERIC", "load_table", "validate_table", "parse_column_map"]
 
@@ -53,9 +60,10 @@ def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUI
                    alpha_unit: str = "rad") -> pd.DataFrame:
     """Check a table in the schema and return it with float64 numeric columns.
 
-    Refuses: an empty table, missing columns, NaN or inf, Fz <= 0, mu <= 0, slip angles that
-    look like degrees (unless ``alpha_unit="deg"``, which converts them), slip ratios that
-    look like percent.
+    Refuses: an empty table, missing columns, NaN or inf, Fz <= 0, slip angles that look
+    like degrees (unless ``alpha_unit="deg"``, which converts them), slip ratios that look
+    like percent, loads in kN and friction outside (0, 2] (:func:`check_units`, which uses
+    the tire's slip stiffness, not only thresholds).
     """
     if alpha_unit not in ("rad", "deg"):
         raise DataError(f"alpha unit must be 'rad' or 'deg', got {alpha_unit!r}")
@@ -91,6 +99,7 @@ def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUI
                 f"{df['kappa'].iloc[big[0]]!r} exceeds 5; the column looks like percent. "
                 "Divide it by 100."
             )
+    check_units(df, source)
     return df
 
 
@@ -109,7 +118,7 @@ def load_table(path: str | Path, columns: Mapping[str, str] | None = None,
         if suffix == ".parquet":
             df = pd.read_parquet(path)
         elif suffix in (".csv", ".txt"):
-            df = pd.read_csv(path)
+            df = read_csv_strict(path, source)
         else:
             raise DataError(f"{source}: unknown format {suffix!r}; use .parquet or .csv")
     except pd.errors.EmptyDataError:
@@ -124,5 +133,11 @@ def load_table(path: str | Path, columns: Mapping[str, str] | None = None,
             raise DataError(f"{source}: mapped column(s) not in the file: "
                             + ", ".join(f"{k}={v}" for k, v in absent.items())
                             + f"; the file has {', '.join(map(repr, df.columns))}")
+        clash = [k for k, v in columns.items() if k in df.columns and k != v
+                 and k not in columns.values()]
+        if clash:
+            raise DataError(f"{source}: column mapping {clash[0]}={columns[clash[0]]} would "
+                            f"give two columns named {clash[0]!r} (the file has one already); "
+                            f"drop that mapping or also map the existing {clash[0]!r} away")
         df = df.rename(columns={v: k for k, v in columns.items()})
     return validate_table(df, source, require=require, alpha_unit=alpha_unit)

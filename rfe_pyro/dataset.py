@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -189,8 +188,12 @@ def _meta(cfg: SimConfig, front: TireParams, rear: TireParams, runs: list[dict],
         "seed": cfg.seed, "scale": cfg.scale, "mu_mode": cfg.mu_mode, "rate_hz": cfg.rate,
         "mu_label": "road friction scale: Magic Formula LMUX = LMUY = mu; the tire's peak "
                     "friction coefficient on that road is mu * mux0(Fz) (about 1.1-1.2 mu)",
-        "tire_front": {"file": Path(front.source).name, "sha256": front.sha256},
-        "tire_rear": {"file": Path(rear.source).name, "sha256": rear.sha256},
+        # copies of the tire files travel with the data, so the oracle exists for any tire
+        "tire_front": {"file": Path(front.source).name, "sha256": front.sha256,
+                       "copy": "tire_front.tir"},
+        "tire_rear": {"file": Path(rear.source).name, "sha256": rear.sha256,
+                      "copy": "tire_front.tir" if rear.sha256 == front.sha256
+                      else "tire_rear.tir"},
         "noise": {**asdict(cfg.noise), "note": "white Gaussian; slip noise std is "
                   "slip_rel_std * |true value|; Fz, Fx, Fy std force_std; Mz std mz_std"},
         "vehicle": asdict(cfg.vehicle),
@@ -203,20 +206,24 @@ def _meta(cfg: SimConfig, front: TireParams, rear: TireParams, runs: list[dict],
 
 
 def write_dataset(out_dir: str | Path, train: pd.DataFrame, test: pd.DataFrame,
-                  meta: dict) -> Path:
-    """Write the three files into ``out_dir`` all at once (a failure leaves nothing new)."""
+                  meta: dict, *, force: bool = False, figures: dict | None = None,
+                  tires: tuple[TireParams, TireParams] | None = None) -> Path:
+    """Write train.parquet, test.parquet, meta.json, byte copies of the front and rear
+    ``tires`` under the names meta.json gives them, and ``figures`` ({name: figure}) into
+    ``out_dir``, all at once (see
+    :func:`rfe_pyro.outputs.building`: a failure leaves the previous folder as it was;
+    an earlier dataset is replaced only with ``force``)."""
+    from .outputs import building
+
     out = Path(out_dir)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with building(out, "dataset", force, command="rfe simulate") as tmp:
         train.to_parquet(tmp / "train.parquet", index=False, compression="zstd")
         test.to_parquet(tmp / "test.parquet", index=False, compression="zstd")
         (tmp / "meta.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
-        out.mkdir(exist_ok=True)
-        for name in ("train.parquet", "test.parquet", "meta.json"):
-            (tmp / name).replace(out / name)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        for key, tire in zip(("tire_front", "tire_rear"), tires or (), strict=False):
+            shutil.copyfile(tire.source, tmp / meta[key]["copy"])
+        for name, fig in (figures or {}).items():
+            fig.savefig(tmp / name, dpi=110)
     return out
 
 

@@ -106,12 +106,16 @@ def _state_nodes(inputs: torch.Tensor, rel: float, fz_std: float,
 
 
 def _loglik(tire: TireParams, states: torch.Tensor, obs: torch.Tensor, mu: torch.Tensor,
-            observe: Sequence[str], stds: torch.Tensor, logw: torch.Tensor) -> torch.Tensor:
+            observe: Sequence[str], stds: torch.Tensor, logw: torch.Tensor,
+            mf_dtype: torch.dtype = torch.float32) -> torch.Tensor:
     """log p(obs | mu) (n, G) marginalizing the K state nodes; mu is (n, G)."""
-    m = mu[:, None, :]
-    o = magic_formula(tire, states[..., 2:3], states[..., 0:1], states[..., 1:2], LMUX=m,
-                      LMUY=m, dtype=states.dtype)
-    pred = (o.Fx, o.Fy, o.Mz)
+    m = mu[:, None, :].to(mf_dtype)
+    st = states.to(mf_dtype)
+    # the Magic Formula in float32 (within 1e-4 relative of float64, i.e. < 1 N against
+    # 100 N of sensor noise) at half the cost; the log densities are summed in float64
+    o = magic_formula(tire, st[..., 2:3], st[..., 0:1], st[..., 1:2], LMUX=m, LMUY=m,
+                      dtype=mf_dtype)
+    pred = tuple(t.to(states.dtype) for t in (o.Fx, o.Fy, o.Mz))
     ll = 0.0
     for j, f in enumerate(observe):
         z = (obs[:, None, None, j] - pred[_OUT[f]]) / stds[j]
@@ -141,7 +145,11 @@ def exact_posterior(tire: TireParams, inputs: np.ndarray, obs: np.ndarray,
     grid = torch.linspace(lo, hi, grid_size, dtype=torch.float64)
     stds = torch.tensor([mz_std if f == "Mz" else force_std for f in observe],
                         dtype=torch.float64)
-    out = {k: [] for k in ("density", "mean", "sd", "nll", "pit")}
+    # results go into arrays allocated once: small per-chunk tensors kept alive between the
+    # large temporaries fragment the heap (measured: 3.6 GB instead of 0.7 GB for 20k rows)
+    n = len(x)
+    out = {"density": np.empty((n, grid_size), np.float32),
+           **{k: np.empty(n) for k in ("mean", "sd", "nll", "pit")}}
     truth = None if mu_true is None else torch.tensor(np.asarray(mu_true, dtype=np.float64))
     it = range(0, len(x), chunk)
     with torch.no_grad():
@@ -158,10 +166,11 @@ def exact_posterior(tire: TireParams, inputs: np.ndarray, obs: np.ndarray,
             ti = None if truth is None else truth[i: i + chunk].clamp(lo, hi)
             for k, v in grid_read_outs(grid, ll, ti).items():
                 if k in out:
-                    out[k].append(v)
-    cat = {k: torch.cat(v).numpy() if v else None for k, v in out.items()}
-    return GridPosterior(grid.numpy(), cat["density"], cat["mean"], cat["sd"], cat["nll"],
-                         cat["pit"])
+                    out[k][i: i + chunk] = v.numpy()
+    if truth is None:
+        out["nll"] = out["pit"] = None
+    return GridPosterior(grid.numpy(), out["density"], out["mean"], out["sd"], out["nll"],
+                         out["pit"])
 
 
 def grid_read_outs(grid: torch.Tensor, logpost: torch.Tensor,

@@ -9,7 +9,7 @@ Layout::
     RUN_DIR/tire.tir       the .tir that initialized a Magic Formula decoder (optional)
     RUN_DIR/history.json   loss history
     RUN_DIR/loss.png       loss curve
-    RUN_DIR/manifest.json  SHA-256 and size of every file above
+    RUN_DIR/manifest.json  kind "run", SHA-256 and size of every file above
 
 Weights are read with ``torch.load(weights_only=True)`` (no arbitrary unpickling), and only
 after their SHA-256 matches the manifest: a tampered, truncated or mismatched checkpoint is
@@ -18,10 +18,7 @@ refused with a message that says which file and why.
 
 from __future__ import annotations
 
-import hashlib
 import json
-import shutil
-import tempfile
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,80 +27,88 @@ from typing import Any
 import torch
 from torch import nn
 
+from .jsonio import json_dumps
+from .outputs import MANIFEST, sha256_file
+
 __all__ = ["CheckpointError", "save_run", "load_run", "LoadedRun", "FORMAT_VERSION"]
 
-FORMAT_VERSION = 1
-_WEIGHTS = ("model.pt", "guide.pt", "baseline.pt")
+FORMAT_VERSION = 2
+#: files every run has; the manifest must list them
+_REQUIRED = ("config.json", "model.pt", "guide.pt", "history.json")
 
 
 class CheckpointError(RuntimeError):
     """A run directory that cannot be trusted or does not fit the model it describes."""
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def save_run(run_dir: str | Path, *, config: Mapping[str, Any], model: nn.Module,
              guide: nn.Module, baseline: nn.Module | None = None,
              history: Mapping[str, Any] | None = None, tire_text: str | None = None,
              figures: Mapping[str, Any] | None = None) -> Path:
-    """Write a run directory atomically (a failure leaves the old one, or none)."""
+    """Write the files of a run into ``run_dir`` (a folder being built, see
+    :func:`rfe_pyro.outputs.building`, which adds the manifest and swaps it into place)."""
     run_dir = Path(run_dir)
-    run_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{run_dir.name}.", dir=run_dir.parent))
-    try:
-        (tmp / "config.json").write_text(json.dumps(
-            {"format_version": FORMAT_VERSION, **config}, indent=2, sort_keys=True) + "\n")
-        torch.save(model.state_dict(), tmp / "model.pt")
-        torch.save(guide.state_dict(), tmp / "guide.pt")
-        if baseline is not None:
-            torch.save(baseline.state_dict(), tmp / "baseline.pt")
-        if tire_text is not None:
-            (tmp / "tire.tir").write_text(tire_text)
-        (tmp / "history.json").write_text(json.dumps(history or {}, indent=1) + "\n")
-        for name, fig in (figures or {}).items():
-            fig.savefig(tmp / name, dpi=110)
-        files = sorted(p.name for p in tmp.iterdir())
-        manifest = {n: {"sha256": _sha256(tmp / n), "bytes": (tmp / n).stat().st_size}
-                    for n in files}
-        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
-        if run_dir.exists():
-            shutil.rmtree(run_dir / "eval", ignore_errors=True)
-            for p in run_dir.iterdir():
-                if p.is_file():
-                    p.unlink()
-        run_dir.mkdir(exist_ok=True)
-        for p in tmp.iterdir():
-            p.replace(run_dir / p.name)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(json.dumps(
+        {"format_version": FORMAT_VERSION, **config}, indent=2, sort_keys=True) + "\n")
+    torch.save(model.state_dict(), run_dir / "model.pt")
+    torch.save(guide.state_dict(), run_dir / "guide.pt")
+    if baseline is not None:
+        torch.save(baseline.state_dict(), run_dir / "baseline.pt")
+    if tire_text is not None:
+        (run_dir / "tire.tir").write_text(tire_text)
+    (run_dir / "history.json").write_text(json_dumps(history or {}, indent=1) + "\n")
+    for name, fig in (figures or {}).items():
+        fig.savefig(run_dir / name, dpi=110)
     return run_dir
 
 
-def _verified(run_dir: Path) -> dict[str, dict]:
-    mf = run_dir / "manifest.json"
+def _manifest_files(run_dir: Path) -> dict[str, dict]:
+    mf = run_dir / MANIFEST
     if not run_dir.is_dir():
         raise CheckpointError(f"{run_dir}: no such run directory")
     if not mf.exists():
-        raise CheckpointError(f"{run_dir}: manifest.json is missing; not a run directory "
+        raise CheckpointError(f"{run_dir}: {MANIFEST} is missing; not a run directory "
                               "written by rfe train (or it was damaged)")
     try:
         manifest = json.loads(mf.read_text())
-    except json.JSONDecodeError as exc:
-        raise CheckpointError(f"{mf}: unreadable manifest ({exc})") from None
-    for name, entry in manifest.items():
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"{mf}: unreadable manifest ({exc}); the run was damaged, "
+                              "train it again") from None
+    files = manifest.get("files") if isinstance(manifest, dict) else None
+    if not isinstance(files, dict) or not all(
+            isinstance(e, dict) and isinstance(e.get("sha256"), str)
+            and isinstance(e.get("bytes"), int) for e in files.values()):
+        raise CheckpointError(f"{mf}: malformed manifest (it needs a 'files' table of sha256 "
+                              "and bytes per file); the run was damaged, train it again")
+    if manifest.get("kind") != "run":
+        raise CheckpointError(f"{mf}: this is the manifest of a {manifest.get('kind')!r} "
+                              "output, not of a run")
+    return files
+
+
+def _verified(run_dir: Path) -> dict[str, dict]:
+    files = _manifest_files(run_dir)
+    missing = [n for n in _REQUIRED if n not in files]
+    if missing:
+        raise CheckpointError(f"{run_dir}/{MANIFEST}: does not list {', '.join(missing)}; "
+                              "the manifest was edited or damaged, refusing the run")
+    extra = sorted(p.name for p in run_dir.glob("*.pt") if p.name not in files)
+    if extra:
+        raise CheckpointError(f"{run_dir}: weights file(s) {', '.join(extra)} not in the "
+                              f"manifest; refusing to load a run with unlisted weights")
+    for name, entry in files.items():
         path = run_dir / name
-        if not path.exists():
+        if not path.is_file():
             raise CheckpointError(f"{path}: listed in the manifest but missing")
         size = path.stat().st_size
         if size != entry["bytes"]:
             raise CheckpointError(f"{path}: {size} bytes, the manifest says {entry['bytes']}: "
                                   "the file is truncated or was changed")
-        if _sha256(path) != entry["sha256"]:
+        if sha256_file(path) != entry["sha256"]:
             raise CheckpointError(f"{path}: SHA-256 does not match the manifest: the file was "
                                   "modified after training; refusing to load it")
-    return manifest
+    return files
 
 
 def _load_state(module: nn.Module, path: Path) -> None:
@@ -143,7 +148,13 @@ def load_run(run_dir: str | Path,
     if config.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(f"{run_dir}: format version {config.get('format_version')}, "
                               f"this rfe_pyro reads {FORMAT_VERSION}")
-    model, guide, baseline = build(config, run_dir)
+    try:
+        model, guide, baseline = build(config, run_dir)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{run_dir}/config.json: cannot rebuild the run's modules "
+                              f"({type(exc).__name__}: {exc}); was it written by another "
+                              "version of rfe_pyro, or does it need a user part imported "
+                              "first?") from None
     _load_state(model, run_dir / "model.pt")
     _load_state(guide, run_dir / "guide.pt")
     if baseline is not None:

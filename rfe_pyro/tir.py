@@ -152,6 +152,11 @@ def parse_tir(text: str, source: str = "<string>") -> TireParams:
         if m is None:
             raise TirError(f"{source}:{lineno}: expected 'KEY = value', got {line!r}")
         key, value = m.group(1).upper(), m.group(2)
+        seen = units if section == "UNITS" else lines
+        if key in seen:
+            first = seen[key][1] if section == "UNITS" else seen[key]
+            raise TirError(f"{source}:{lineno}: duplicate key {key} (first at line {first}); "
+                           "keep one of them")
         if section == "UNITS":
             units[key] = (value.strip("'\"").strip().lower(), lineno)
             continue

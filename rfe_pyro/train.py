@@ -12,8 +12,9 @@ from __future__ import annotations
 import copy
 import math
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import pyro
 import torch
@@ -23,8 +24,12 @@ from tqdm.auto import tqdm
 
 from .batch import TireData
 
-__all__ = ["TrainConfig", "FitResult", "fit", "make_elbo", "label_rows", "minibatches",
-           "joint_parameters"]
+__all__ = ["TrainConfig", "FitResult", "TrainingError", "fit", "make_elbo", "label_rows",
+           "minibatches", "Minibatches", "joint_parameters", "load_checkpoint"]
+
+
+class TrainingError(RuntimeError):
+    """Training that diverged or did not learn: never saved as a result."""
 
 
 @dataclass(frozen=True)
@@ -47,6 +52,8 @@ class TrainConfig:
     #: weight of Kingma et al.'s (2014) labelled term: -weight * mean log q(mu_GT | F, state)
     #: on labelled rows, which trains the encoder directly where labels exist (0: off)
     supervised_weight: float = 1.0
+    #: steps between checkpoints (when fit is given a checkpoint path); resume restarts there
+    checkpoint_every: int = 1000
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 1 or self.num_particles < 1:
@@ -61,19 +68,22 @@ class TrainConfig:
             raise ValueError("val_fraction must be in [0, 1)")
         if self.supervised_weight < 0:
             raise ValueError("supervised_weight must be >= 0")
-        if self.val_every < 1 or self.patience < 1 or self.val_rows < 1:
-            raise ValueError("val_every, val_rows and patience must be >= 1")
+        if min(self.val_every, self.patience, self.val_rows, self.checkpoint_every) < 1:
+            raise ValueError("val_every, val_rows, patience and checkpoint_every must be >= 1")
 
 
 @dataclass
 class FitResult:
-    """Loss history (per row, nats) and how training ended."""
+    """Loss history (per row, nats) and how training ended. ``steps_run`` is the number of
+    SVI steps taken; ``val_loss0`` the validation loss before the first step."""
 
     steps: list[int] = field(default_factory=list)
     train_loss: list[float] = field(default_factory=list)
     val_steps: list[int] = field(default_factory=list)
     val_loss: list[float] = field(default_factory=list)
+    val_loss0: float | None = None
     best_step: int = 0
+    steps_run: int = 0
     stopped_early: bool = False
     seconds: float = 0.0
 
@@ -93,6 +103,35 @@ def label_rows(mu: Tensor, fraction: float, seed: int) -> Tensor:
     g = torch.Generator().manual_seed(seed)
     keep = torch.rand(mu.shape, generator=g) < fraction
     return torch.where(keep, mu, torch.full_like(mu, float("nan")))
+
+
+class Minibatches:
+    """Endless shuffled index batches (epochs without replacement) whose position can be
+    saved and restored, so a resumed fit draws the batches an uninterrupted one would."""
+
+    def __init__(self, n: int, batch_size: int, seed: int) -> None:
+        self.n, self.batch_size = n, min(batch_size, n)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.perm: Tensor | None = None
+        self.pos = 0
+
+    def __iter__(self) -> Iterator[Tensor]:
+        return self
+
+    def __next__(self) -> Tensor:
+        if self.perm is None or self.pos + self.batch_size > self.n:
+            self.perm = torch.randperm(self.n, generator=self.generator)
+            self.pos = 0
+        idx = self.perm[self.pos : self.pos + self.batch_size]
+        self.pos += self.batch_size
+        return idx
+
+    def state_dict(self) -> dict:
+        return {"generator": self.generator.get_state(), "perm": self.perm, "pos": self.pos}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.generator.set_state(state["generator"])
+        self.perm, self.pos = state["perm"], int(state["pos"])
 
 
 def minibatches(n: int, batch_size: int, generator: torch.Generator) -> Iterator[Tensor]:
@@ -121,11 +160,111 @@ def _val_loss(elbo, model, guide, data: TireData) -> float:
     return total / len(data)
 
 
+def _diverged(step: int, what: str, value: float, lr: float) -> TrainingError:
+    return TrainingError(
+        f"training diverged: {what} is {value:.6g} at step {step}; the learning rate "
+        f"({lr:g}) is likely too high, try --lr {lr / 10:g} (or check the data for outliers)")
+
+
+@dataclass
+class _State:
+    """Everything that changes during a fit; what a checkpoint stores."""
+
+    step: int = 0
+    running: float | None = None
+    best: float = math.inf
+    bad: int = 0
+    best_state: tuple[dict, dict] | None = None
+    res: FitResult = field(default_factory=FitResult)
+
+
+def _rng_state() -> dict:
+    st = pyro.util.get_rng_state()
+    name, keys, pos, has_gauss, cached = st["numpy"]
+    # plain types only, so the checkpoint loads with torch.load(weights_only=True)
+    return {"torch": st["torch"], "random": st["random"],
+            "numpy": [name, keys.tolist(), pos, has_gauss, cached]}
+
+
+def _set_rng_state(st: dict) -> None:
+    import numpy as np
+
+    name, keys, pos, has_gauss, cached = st["numpy"]
+    pyro.util.set_rng_state({"torch": st["torch"], "random": st["random"],
+                             "numpy": (name, np.asarray(keys, dtype=np.uint32), pos, has_gauss,
+                                       cached)})
+
+
+def _save_checkpoint(path: Path, state: _State, model, guide, opt, batches: Minibatches,
+                     meta: dict) -> None:
+    from .validation import atomic_path
+
+    blob = {"meta": meta, "step": state.step, "running": state.running, "best": state.best,
+            "bad": state.bad, "best_state": state.best_state, "res": state.res.to_dict(),
+            "model": model.state_dict(), "guide": guide.state_dict(),
+            "opt": opt.state_dict(), "batches": batches.state_dict(), "rng": _rng_state()}
+    with atomic_path(path) as tmp:
+        torch.save(blob, tmp)
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """A checkpoint written by :func:`fit` (weights-only unpickling)."""
+    return torch.load(path, weights_only=True, map_location="cpu")
+
+
+def _restore(blob: dict, model, guide, opt, batches: Minibatches) -> _State:
+    model.load_state_dict(blob["model"])
+    guide.load_state_dict(blob["guide"])
+    opt.load_state_dict(blob["opt"])
+    batches.load_state_dict(blob["batches"])
+    _set_rng_state(blob["rng"])
+    return _State(step=blob["step"], running=blob["running"], best=blob["best"],
+                  bad=blob["bad"], best_state=blob["best_state"],
+                  res=FitResult(**blob["res"]))
+
+
+def _svi_loss(elbo, model, guide, data: TireData, mu_label: Tensor, idx: Tensor,
+              supervised_weight: float) -> Tensor:
+    n = len(data)
+    loss = elbo.differentiable_loss(model, guide, data.inputs[idx], data.obs[idx],
+                                    mu_label=mu_label[idx], index=idx, num_data=n) / n
+    if supervised_weight > 0:
+        lab = torch.isfinite(mu_label[idx])
+        if lab.any():
+            q = guide.posterior(data.inputs[idx][lab], data.obs[idx][lab], idx[lab])
+            loss = loss - supervised_weight * q.log_prob(mu_label[idx][lab]).mean()
+    return loss
+
+
+def _check_val(st: _State, v: float, step: int, config: TrainConfig, model, guide) -> bool:
+    """Record a validation loss; True when early stopping says stop."""
+    res = st.res
+    if not math.isfinite(v):
+        raise _diverged(step, "the validation -ELBO", v, config.lr)
+    res.val_steps.append(step)
+    res.val_loss.append(v)
+    if v < st.best - 1e-4:
+        st.best, st.bad, res.best_step = v, 0, step
+        st.best_state = (copy.deepcopy(model.state_dict()), copy.deepcopy(guide.state_dict()))
+        return False
+    st.bad += 1
+    return st.bad >= config.patience
+
+
 def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig = TrainConfig(),
-        val: TireData | None = None) -> FitResult:
+        val: TireData | None = None, *, checkpoint: str | Path | None = None,
+        resume: dict | None = None,
+        on_step: Callable[[int, float], None] | None = None) -> FitResult:
     """Train ``model`` and ``guide`` jointly on ``data`` (which must carry ground-truth mu for
     the labelled fraction). Without ``val``, ``config.val_fraction`` of the runs is held out.
-    Restores the parameters of the best validation ELBO; returns the history."""
+    Restores the parameters of the best validation ELBO; returns the history.
+
+    ``checkpoint``: a file to save the whole state to every ``config.checkpoint_every``
+    steps (atomically); ``resume``: such a checkpoint, loaded, to continue from (the result
+    equals an uninterrupted fit with the same seed). ``on_step(step, loss)`` is called after
+    every step. Raises :class:`TrainingError` when the loss becomes non-finite or the best
+    validation loss is no better than before training.
+    """
     torch.manual_seed(config.seed)
     pyro.set_rng_seed(config.seed)
     if config.labelled_fraction > 0 and not torch.isfinite(data.mu).any():
@@ -137,55 +276,59 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
         val = val.subset(torch.randperm(len(val), generator=g)[: config.val_rows])
     mu_label = label_rows(data.mu, config.labelled_fraction, config.seed)
     elbo = make_elbo(config.elbo, config.num_particles)
-    params = joint_parameters(model, guide)
-    opt = torch.optim.Adam(params, lr=config.lr)
-    g = torch.Generator().manual_seed(config.seed)
-    batches = minibatches(len(data), min(config.batch_size, len(data)), g)
-    n = len(data)
-    res = FitResult()
-    best, best_state, bad = math.inf, None, 0
+    opt = torch.optim.Adam(joint_parameters(model, guide), lr=config.lr)
+    batches = Minibatches(len(data), config.batch_size, config.seed)
     t0 = time.perf_counter()
-    bar = tqdm(range(1, config.steps + 1), desc="SVI", disable=not config.progress,
-               mininterval=0.5)
-    running = None
+    if resume is not None:
+        st = _restore(resume, model, guide, opt, batches)
+    else:
+        st = _State()
+        if val is not None:
+            st.res.val_loss0 = _val_loss(elbo, model, guide, val)
+    res = st.res
+    seconds0 = res.seconds
+    bar = tqdm(range(st.step + 1, config.steps + 1), desc="SVI", disable=not config.progress,
+               mininterval=0.5, initial=st.step, total=config.steps)
+    stop = False
     for step in bar:
-        idx = next(batches)
-        loss = elbo.differentiable_loss(model, guide, data.inputs[idx], data.obs[idx],
-                                        mu_label=mu_label[idx], index=idx, num_data=n) / n
-        if config.supervised_weight > 0:
-            lab = torch.isfinite(mu_label[idx])
-            if lab.any():
-                q = guide.posterior(data.inputs[idx][lab], data.obs[idx][lab], idx[lab])
-                loss = loss - config.supervised_weight * q.log_prob(mu_label[idx][lab]).mean()
+        loss = _svi_loss(elbo, model, guide, data, mu_label, next(batches),
+                         config.supervised_weight)
+        value = loss.item()
+        if not math.isfinite(value):
+            raise _diverged(step, "the training loss", value, config.lr)
         opt.zero_grad()
         loss.backward()
         opt.step()
-        value = loss.item()
-        if not math.isfinite(value):
-            raise FloatingPointError(f"ELBO is {value} at step {step}; lower lr or check data")
-        running = value if running is None else 0.98 * running + 0.02 * value
+        st.step = res.steps_run = step
+        st.running = value if st.running is None else 0.98 * st.running + 0.02 * value
         if step % 50 == 0 or step == 1:
             res.steps.append(step)
-            res.train_loss.append(running)
-            bar.set_postfix(loss=f"{running:.3f}")
+            res.train_loss.append(st.running)
+            bar.set_postfix(loss=f"{st.running:.3f}")
         if val is not None and (step % config.val_every == 0 or step == config.steps):
-            v = _val_loss(elbo, model, guide, val)
-            res.val_steps.append(step)
-            res.val_loss.append(v)
-            bar.set_postfix(loss=f"{running:.3f}", val=f"{v:.3f}")
-            if v < best - 1e-4:
-                best, bad, res.best_step = v, 0, step
-                best_state = (copy.deepcopy(model.state_dict()), copy.deepcopy(guide.state_dict()))
-            else:
-                bad += 1
-                if bad >= config.patience:
-                    res.stopped_early = True
-                    break
+            stop = _check_val(st, _val_loss(elbo, model, guide, val), step, config, model,
+                              guide)
+            bar.set_postfix(loss=f"{st.running:.3f}", val=f"{res.val_loss[-1]:.3f}")
+        if checkpoint is not None and step % config.checkpoint_every == 0 and not stop:
+            res.seconds = seconds0 + time.perf_counter() - t0
+            _save_checkpoint(Path(checkpoint), st, model, guide, opt, batches,
+                             {"seed": config.seed})
+        if on_step is not None:
+            on_step(step, value)
+        if stop:
+            res.stopped_early = True
+            break
     bar.close()
-    if best_state is not None:
-        model.load_state_dict(best_state[0])
-        guide.load_state_dict(best_state[1])
+    if res.val_loss0 is not None and st.best_state is not None and not (
+            st.best < res.val_loss0):
+        raise TrainingError(
+            f"training did not learn: the best validation -ELBO ({st.best:.6g} nats/row) is "
+            f"no better than before training ({res.val_loss0:.6g}); lower the learning rate "
+            f"(now {config.lr:g}) or train longer")
+    if st.best_state is not None:
+        model.load_state_dict(st.best_state[0])
+        guide.load_state_dict(st.best_state[1])
     else:
-        res.best_step = res.steps[-1] if res.steps else 0
-    res.seconds = time.perf_counter() - t0
+        res.best_step = res.steps_run
+    res.seconds = seconds0 + time.perf_counter() - t0
     return res

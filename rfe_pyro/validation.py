@@ -11,7 +11,22 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-__all__ = ["DataError", "require_columns", "check_finite", "check_positive", "atomic_path"]
+__all__ = ["DataError", "require_columns", "check_finite", "check_positive", "atomic_path",
+           "read_csv_strict", "check_units", "slip_stiffness"]
+
+#: the friction labels a tire-road pair can have (Magic Formula LMUX = LMUY scale)
+MU_RANGE = (0.0, 2.0)
+#: a passenger-car or truck tire's normal load is kilonewtons; a median below this, in N,
+#: means the column is in kN
+FZ_MIN_MEDIAN_N = 100.0
+#: normalized slip stiffnesses (F / (Fz * slip)) are about 10-30 per unit slip ratio and
+#: 8-25 per radian; in percent or degrees they come out 100x or 57x smaller. Measured on
+#: simulated logs of single friction levels 0.1-1.0, the slope over the linear region falls
+#: to about 1 on ice (noise and saturation), so a refusal needs the slope confidently
+#: (4 standard errors) below this
+STIFFNESS_MIN = {"kappa": 0.5, "alpha": 0.5}
+#: the share of rows with the smallest nonzero |slip| taken as the linear region
+LINEAR_QUANTILE = 0.25
 
 
 class DataError(ValueError):
@@ -56,6 +71,94 @@ def check_positive(df: pd.DataFrame, columns: Iterable[str], source: str) -> Non
     """Every value > 0 (normal loads); else name the first bad row and column."""
     for i, c, v in _first_bad(df, columns, lambda x: ~(x > 0)):
         raise DataError(f"{_where(source, i + 1, c)}: value {v!r} must be > 0")
+
+
+def read_csv_strict(path: str | Path, source: str | None = None) -> pd.DataFrame:
+    """Read a CSV, refusing what pandas would accept silently: an empty or header-only
+    file, duplicate column names, and rows with more or fewer fields than the header
+    (which shift columns)."""
+    import csv
+    from collections import Counter
+
+    source = source or str(path)
+    with open(path, newline="", encoding="utf-8-sig") as f:
+        reader = csv.reader(f)
+        header = next(reader, None)
+        if not header:
+            raise DataError(f"{source}: the file is empty")
+        dups = [c for c, n in Counter(header).items() if n > 1]
+        if dups:
+            raise DataError(f"{source}, line 1: duplicate column name(s) "
+                            f"{', '.join(map(repr, dups))}; rename them so each is unique")
+        rows = 0
+        for row in reader:
+            if not row:
+                continue
+            rows += 1
+            if len(row) != len(header):
+                raise DataError(f"{source}, line {reader.line_num}: {len(row)} fields, the "
+                                f"header has {len(header)}; fix that row (a stray comma or "
+                                "a missing value shifts the columns)")
+    if rows == 0:
+        raise DataError(f"{source}: only a header, no data rows")
+    return pd.read_csv(path, encoding="utf-8-sig")
+
+
+def slip_stiffness(slip: np.ndarray, force: np.ndarray, fz: np.ndarray,
+                   ) -> tuple[float, float, int] | None:
+    """Least-squares slope of F/Fz on slip through the origin over the data's own linear
+    region (the rows with the smallest nonzero |slip|, :data:`LINEAR_QUANTILE` of them):
+    (slope, standard error, rows), or None when there are too few rows to tell."""
+    a = np.abs(slip)
+    nz = a > 0
+    if nz.sum() < 200:
+        return None
+    lin = nz & (a <= np.quantile(a[nz], LINEAR_QUANTILE))
+    x, y = slip[lin], force[lin] / fz[lin]
+    sxx = float(np.dot(x, x))
+    if sxx == 0:
+        return None
+    slope = float(np.dot(x, y)) / sxx
+    resid = y - slope * x
+    se = float(np.sqrt(np.dot(resid, resid) / max(len(x) - 1, 1) / sxx))
+    return abs(slope), se, int(lin.sum())
+
+
+def check_units(df: pd.DataFrame, source: str) -> None:
+    """Unit mistakes that thresholds miss, found with the physics: loads in kN, friction
+    outside (0, 2], and slips whose slope of force over load (the tire's normalized slip
+    stiffness, measured in the data's own linear region) is far too small for fractions and
+    radians, as it is for percent and degrees. Each refusal names the evidence and the fix.
+    """
+    if "Fz" in df.columns:
+        med = float(np.median(df["Fz"]))
+        if med < FZ_MIN_MEDIAN_N:
+            raise DataError(f"{source}, column 'Fz': median load {med:.4g} N is far below a "
+                            "tire's (kilonewtons); the column looks like kN: multiply it by "
+                            "1000 (or map the right column with --columns Fz=NAME)")
+    if "mu" in df.columns:
+        mu = df["mu"].to_numpy()
+        bad = np.flatnonzero(~((mu > MU_RANGE[0]) & (mu <= MU_RANGE[1])))
+        if bad.size:
+            raise DataError(f"{_where(source, int(bad[0]) + 1, 'mu')}: friction {mu[bad[0]]:g} "
+                            f"is outside ({MU_RANGE[0]:g}, {MU_RANGE[1]:g}]; mu is the road's "
+                            "friction coefficient (dry asphalt about 1), not a percentage")
+    fixes = {"kappa": ("Fx", "slip ratio", "percent", "divide it by 100"),
+             "alpha": ("Fy", "slip angle", "degrees",
+                       "load with alpha_unit='deg' (CLI: --alpha-unit deg)")}
+    for slip, (force, name, unit, fix) in fixes.items():
+        if not {slip, force, "Fz"} <= set(df.columns):
+            continue
+        est = slip_stiffness(df[slip].to_numpy(), df[force].to_numpy(), df["Fz"].to_numpy())
+        if est is None:
+            continue
+        slope, se, n = est
+        if slope + 4 * se < STIFFNESS_MIN[slip]:
+            raise DataError(
+                f"{source}, column {slip!r}: the tire's normalized {name} stiffness in the "
+                f"data's linear region is {slope:.3g} +- {se:.2g} ({force}/(Fz*{slip}) over "
+                f"{n} rows), far below a tire's (about 10-30); the column looks like {unit}: "
+                f"{fix}")
 
 
 @contextmanager

@@ -15,71 +15,97 @@ class CLIError(Exception):
     """An error to print as one line, without a traceback."""
 
 
-def _cmd_tire(args: argparse.Namespace) -> None:
-    import pandas as pd
+def _figure_format(path: Path, flag: str) -> str:
+    """The image format a figure path asks for, or a one-line refusal."""
+    from matplotlib.figure import Figure
 
+    fmt = path.suffix.lstrip(".").lower()
+    supported = Figure().canvas.get_supported_filetypes()
+    if fmt not in supported:
+        raise CLIError(f"{flag} {path}: unknown image format {path.suffix or '(none)'!r}; use "
+                       f"one of {', '.join('.' + k for k in sorted(supported))}")
+    return fmt
+
+
+def _check_file_target(path: Path, flag: str) -> None:
+    """An output file path that can be written: not a folder, in a writable folder."""
+    import os
+
+    if path.is_dir():
+        raise CLIError(f"{flag} {path}: is a folder; give a file name, e.g. {path / 'out.csv'}")
+    parent = path.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise CLIError(f"{flag} {path}: cannot write in {parent} (permission denied)")
+
+
+def _cmd_tire(args: argparse.Namespace) -> None:
     from ..tir import read_tir
     from ..tire_table import evaluate_table
-    from ..validation import atomic_path
+    from ..validation import atomic_path, read_csv_strict
 
-    tire = read_tir(args.tir)
     if args.inputs is None and args.plot is None:
         raise CLIError("rfe tire: give --inputs IN.csv --out OUT.csv, or --plot OUT.png")
+    if args.inputs is not None and args.out is None:
+        raise CLIError("rfe tire: --inputs needs --out OUT.csv")
+    if args.out is not None:
+        _check_file_target(args.out, "--out")
+    fmt = None
+    if args.plot is not None:
+        _check_file_target(args.plot, "--plot")
+        fmt = _figure_format(args.plot, "--plot")
+    tire = read_tir(args.tir)
     if args.inputs is not None:
-        if args.out is None:
-            raise CLIError("rfe tire: --inputs needs --out OUT.csv")
-        try:
-            df = pd.read_csv(args.inputs)
-        except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
-            raise CLIError(f"{args.inputs}: cannot read CSV: {exc}") from None
-        res = evaluate_table(tire, df, source=str(args.inputs))
+        if not args.inputs.is_file():
+            raise CLIError(f"--inputs {args.inputs}: no such file")
+        res = evaluate_table(tire, read_csv_strict(args.inputs), source=str(args.inputs))
         with atomic_path(args.out) as tmp:
             res.to_csv(tmp, index=False, float_format="%.17g")
-        print(f"wrote {len(res)} rows to {args.out}")
+        n = int(res["clamped"].sum())
+        note = (f"; {n} row(s) had inputs outside the tire file's range and were evaluated "
+                "at its limits (column 'clamped')") if n else ""
+        print(f"wrote {len(res)} rows to {args.out}{note}")
     if args.plot is not None:
         from ..plots import plot_tire_curves
 
         fig = plot_tire_curves(tire)
         with atomic_path(args.plot) as tmp:
-            fig.savefig(tmp, dpi=110, format=Path(args.plot).suffix.lstrip(".") or "png")
+            fig.savefig(tmp, dpi=110, format=fmt)
         print(f"wrote {args.plot}")
-
-
-def _save(fig, path: Path) -> None:
-    from ..validation import atomic_path
-
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format=path.suffix.lstrip(".") or "png")
 
 
 def _cmd_simulate(args: argparse.Namespace) -> None:
     import time
 
+    import pandas as pd
+
     from ..dataset import SimConfig, simulate_dataset, summary_table, write_dataset
+    from ..outputs import check_target
     from ..plots import plot_coverage, plot_maneuver_overview
 
+    check_target(args.out, "dataset", args.force)
     try:
         cfg = SimConfig(seed=args.seed, scale=args.scale, mu_mode=args.mu, rate=args.rate,
                         tire_front=str(args.tire) if args.tire else None,
                         tire_rear=str(args.tire_rear) if args.tire_rear else None)
     except ValueError as exc:
         raise CLIError(f"rfe simulate: {exc}") from None
+    tires = cfg.tires()
     t0 = time.perf_counter()
     train, test, meta = simulate_dataset(cfg, progress=not args.quiet)
-    write_dataset(args.out, train, test, meta)
+    figs = {} if args.no_figures else {
+        "coverage.png": plot_coverage(train, test),
+        "maneuvers.png": plot_maneuver_overview(pd.concat([train, test]))}
+    write_dataset(args.out, train, test, meta, force=args.force, figures=figs, tires=tires)
     elapsed = time.perf_counter() - t0
-    if not args.no_figures:
-        import pandas as pd
-
-        _save(plot_coverage(train, test), args.out / "coverage.png")
-        _save(plot_maneuver_overview(pd.concat([train, test])), args.out / "maneuvers.png")
     table = summary_table(train, test)
     table["low_excitation"] = (100 * table["low_excitation"]).map("{:.1f} %".format)
     print(table.to_string(index=False))
     ends = _counts([r["end"] for r in meta["runs"]])
     print(f"runs ended: {ends}")
     print(f"wrote {args.out}/train.parquet ({len(train):,} rows), test.parquet "
-          f"({len(test):,} rows), meta.json in {elapsed:.1f} s")
+          f"({len(test):,} rows), meta.json and the tire file(s) in {elapsed:.1f} s")
 
 
 def _data_file(path: Path, split: str = "train") -> Path:
@@ -96,10 +122,22 @@ def _cmd_train(args: argparse.Namespace) -> None:
     from models import ModelSpec
 
     from ..data_io import load_table, parse_column_map
-    from ..tir import read_tir
+    from ..outputs import check_target
+    from ..tir import default_tire_path, read_tir
     from ..train import TrainConfig
-    from .compose import train_run
+    from .compose import resume_run, train_run
 
+    _threads(1)  # tiny networks: one intra-op thread is fastest, also on a busy machine
+    if args.resume is not None:
+        if args.data is not None or args.out is not None:
+            raise CLIError("rfe train --resume RUN takes no DATA or --out: the checkpoint "
+                           "knows them")
+        run = resume_run(args.resume)
+        _print_trained(run, args.resume)
+        return
+    if args.data is None or args.out is None:
+        raise CLIError("rfe train: give DATA and --out RUN (or --resume RUN)")
+    check_target(args.out, "run", args.force)
     src = _data_file(args.data)
     columns = parse_column_map(args.columns)
     observe = tuple(s.strip() for s in args.observe.split(","))
@@ -111,63 +149,57 @@ def _cmd_train(args: argparse.Namespace) -> None:
         tcfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                            elbo=args.elbo, labelled_fraction=args.labelled_fraction,
                            seed=args.seed, progress=not args.quiet,
-                           supervised_weight=args.supervised_weight)
+                           supervised_weight=args.supervised_weight,
+                           checkpoint_every=args.checkpoint_every)
     except ValueError as exc:
         raise CLIError(f"rfe train: {exc}") from None
     require = ("kappa", "alpha", "Fz", *observe, "mu")
     df = load_table(src, columns=columns, require=require, alpha_unit=args.alpha_unit)
-    tire = read_tir(args.tire) if mspec.decoder != "mlp" else None
+    tire = read_tir(args.tire or default_tire_path()) if mspec.decoder != "mlp" else None
     try:
         run = train_run(df, args.out, mspec, gspec, tcfg, tire=tire,
-                        baseline=not args.no_baseline,
-                        data_info={"path": str(src), "columns": columns,
-                                   "alpha_unit": args.alpha_unit})
+                        baseline=not args.no_baseline, force=args.force, data_file=src,
+                        data_info={"columns": columns, "alpha_unit": args.alpha_unit})
     except ValueError as exc:
         raise CLIError(f"rfe train: {exc}") from None
-    h = run.history
-    print(f"trained {mspec.decoder} decoder, {mspec.prior} prior, {mspec.likelihood} "
-          f"likelihood, {gspec.guide} guide on {len(df):,} rows: {h['steps'][-1]} steps in "
-          f"{h['seconds']:.0f} s, best validation -ELBO {min(h['val_loss'] or [float('nan')]):.3f}"
-          f" nats/row at step {h['best_step']}{' (early stop)' if h['stopped_early'] else ''}")
-    print(f"wrote {args.out}")
+    _print_trained(run, args.out)
+
+
+def _print_trained(run, out: Path) -> None:
+    h, m, g = run.history, run.config["model"], run.config["guide"]
+    best = min((v for v in h["val_loss"]), default=float("nan"))
+    print(f"trained {m['decoder']} decoder, {m['prior']} prior, {m['likelihood']} "
+          f"likelihood, {g['guide']} guide on {run.config['data']['rows']:,} rows: "
+          f"{h['steps_run']} steps in {h['seconds']:.0f} s, best validation -ELBO "
+          f"{best:.3f} nats/row at step {h['best_step']}"
+          f"{' (early stop)' if h['stopped_early'] else ''}")
+    print(f"wrote {out}")
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> None:
-    import json
-
-    from ..data_io import load_table, parse_column_map
+    from ..data_io import parse_column_map
     from ..evaluate import EvalConfig
+    from ..outputs import check_target
     from ..report import methods_table, table_ii
-    from .compose import evaluate_run, load_trained
+    from .compose import evaluate_run, load_trained, run_data
 
+    _threads(2)  # batched read-outs and quadrature gain from both cores
+    out = args.out if args.out is not None else args.run / "eval"
+    try:
+        cfg = EvalConfig(max_rows=args.max_rows, oracle=not args.no_oracle,
+                         progress=not args.quiet)
+    except ValueError as exc:
+        raise CLIError(f"rfe evaluate: {exc}") from None
     run = load_trained(args.run)
-    observe = tuple(run.config["model"]["observe"])
-    require = ("kappa", "alpha", "Fz", *observe, "mu")
-    columns = parse_column_map(args.columns)
-    if args.data is None:
-        src = run.config["data"].get("path")
-        if not src:
-            raise CLIError("rfe evaluate: the run does not record its data; give --data")
-        data_dir = Path(src).parent
-    else:
-        data_dir = args.data if args.data.is_dir() else None
-    meta = None
-    if data_dir is not None:
-        test = load_table(_data_file(data_dir, "test"), columns, require, args.alpha_unit)
-        train_f = data_dir / "train.parquet"
-        train = load_table(train_f, columns, require, args.alpha_unit) if train_f.exists() else None
-        if (data_dir / "meta.json").exists():
-            meta = json.loads((data_dir / "meta.json").read_text())
-    else:
-        test = load_table(args.data, columns, require, args.alpha_unit)
-        train = None
-    cfg = EvalConfig(max_rows=args.max_rows, oracle=not args.no_oracle, progress=not args.quiet)
-    ev, out = evaluate_run(args.run, test, train, meta, cfg)
+    check_target(out, "evaluation", args.force)
+    columns = parse_column_map(args.columns) if args.columns else None
+    data = run_data(run, args.data, columns, args.alpha_unit)
+    ev, out, note = evaluate_run(args.run, data, cfg, out, force=args.force)
     print(table_ii(ev.metrics))
     print()
     print(methods_table(ev.metrics))
-    if meta is not None and "oracle" not in ev.metrics and not args.no_oracle:
-        print("(no oracle: the simulator's tire could not be matched by SHA-256)")
+    if note is not None and not args.no_oracle:
+        print(f"(no oracle: {note})")
     print(f"wrote {out}/report.md, metrics.json and figures")
 
 
@@ -175,64 +207,82 @@ def _cmd_demo(args: argparse.Namespace) -> None:
     import json
     import time
 
+    from ..outputs import building, check_target
+
     t0 = time.perf_counter()
-    data, run = args.out / "data", args.out / "run"
+    check_target(args.out, "demo", args.force)
+    if args.results is not None:
+        _check_file_target(args.results, "--results")
     steps = args.steps or (4000 if args.scale == "small" else 20000)
-    print(f"[1/3] simulating the {args.scale} dataset into {data}")
-    if main(["simulate", "--out", str(data), "--scale", args.scale, "--seed", str(args.seed),
-             "--mu", args.mu, *(["--quiet"] if args.quiet else [])]) != 0:
-        raise CLIError("rfe demo: simulation failed")
-    print(f"[2/3] training the default model (at most {steps} SVI steps) into {run}")
-    if main(["train", str(data), "--out", str(run), "--steps", str(steps), "--seed",
-             str(args.seed), *(["--quiet"] if args.quiet else [])]) != 0:
-        raise CLIError("rfe demo: training failed")
-    print("[3/3] evaluating against the oracle, discrete Bayes and the L2 baseline")
-    if main(["evaluate", str(run), "--data", str(data), "--max-rows", str(args.max_rows),
-             *(["--quiet"] if args.quiet else [])]) != 0:
-        raise CLIError("rfe demo: evaluation failed")
+    quiet = ["--quiet"] if args.quiet else []
+    with building(args.out, "demo", args.force, command="rfe demo") as tmp:
+        data, run = tmp / "data", tmp / "run"
+        print(f"[1/3] simulating the {args.scale} dataset into {args.out / 'data'}")
+        if main(["simulate", "--out", str(data), "--scale", args.scale, "--seed",
+                 str(args.seed), "--mu", args.mu, *quiet]) != 0:
+            raise CLIError("rfe demo: simulation failed")
+        print(f"[2/3] training the default model (at most {steps} SVI steps) into "
+              f"{args.out / 'run'}")
+        if main(["train", str(data), "--out", str(run), "--steps", str(steps), "--seed",
+                 str(args.seed), *quiet]) != 0:
+            raise CLIError("rfe demo: training failed")
+        print("[3/3] evaluating against the oracle, discrete Bayes and the L2 baseline")
+        if main(["evaluate", str(run), "--max-rows", str(args.max_rows), *quiet]) != 0:
+            raise CLIError("rfe demo: evaluation failed")
+    run = args.out / "run"
     metrics = json.loads((run / "eval" / "metrics.json").read_text())
     if args.results is not None:
-        from ..report import render_results
-
-        args.results.parent.mkdir(parents=True, exist_ok=True)
-        cmd = " ".join(["rfe demo", "--scale", args.scale, "--mu", args.mu, "--seed",
-                        str(args.seed), "--out", str(args.out), "--results", str(args.results)])
-        import shutil
-
-        img = args.results.parent / "img" / "results"
-        img.mkdir(parents=True, exist_ok=True)
-        figs = sorted((run / "eval").glob("*.png"))
-        for f in figs:
-            shutil.copy(f, img / f.name)
-        links = [f"img/results/{f.name}" for f in figs]
-        args.results.write_text(render_results(metrics, cmd, run / "eval", links))
-        print(f"wrote {args.results}")
+        _write_results(args, run, metrics)
     print(f"demo done in {time.perf_counter() - t0:.0f} s; report: {run / 'eval' / 'report.md'}")
 
 
-def _cmd_reference(args: argparse.Namespace) -> None:
-    from ..data_io import load_table
-    from ..vi_check import ReferenceConfig
-    from .compose import load_trained, reference_run
+def _write_results(args: argparse.Namespace, run: Path, metrics: dict) -> None:
+    """The results page and its figures (docs/results.md, docs/img/results/)."""
+    import shutil
 
-    run = load_trained(args.run)
-    if args.data is None:
-        src = run.config["data"].get("path")
-        if not src:
-            raise CLIError("rfe reference: the run does not record its data; give --data")
-        path = _data_file(Path(src).parent, "test")
-    else:
-        path = _data_file(args.data, "test")
-    observe = tuple(run.config["model"]["observe"])
-    df = load_table(path, require=("kappa", "alpha", "Fz", *observe))
+    from ..report import render_results
+    from ..validation import atomic_path
+
+    cmd = " ".join(["rfe demo", "--scale", args.scale, "--mu", args.mu, "--seed",
+                    str(args.seed), "--out", str(args.out), "--results", str(args.results)])
+    img = args.results.parent / "img" / "results"
+    img.mkdir(parents=True, exist_ok=True)
+    figs = sorted((run / "eval").glob("*.png"))
+    for f in figs:
+        with atomic_path(img / f.name) as tmp:
+            shutil.copyfile(f, tmp)
+    links = [f"img/results/{f.name}" for f in figs]
+    with atomic_path(args.results) as tmp:
+        tmp.write_text(render_results(metrics, cmd, run / "eval", links))
+    print(f"wrote {args.results}")
+
+
+def _cmd_reference(args: argparse.Namespace) -> None:
+    from ..outputs import check_target
+    from ..vi_check import ReferenceConfig
+    from .compose import load_trained, reference_run, run_data
+
+    _threads(1)  # NUTS and per-row fits are sequential small work
+    out = args.out if args.out is not None else args.run / "reference"
     try:
         cfg = ReferenceConfig(points=args.points, chains=args.chains, warmup=args.warmup,
                               draws=args.draws, seed=args.seed, progress=not args.quiet)
     except ValueError as exc:
         raise CLIError(f"rfe reference: {exc}") from None
-    m, out = reference_run(args.run, df, cfg)
+    run = load_trained(args.run)
+    check_target(out, "reference", args.force)
+    data = run_data(run, args.data, require_mu=False)
+    m, out = reference_run(args.run, data.test, cfg, out_dir=out, force=args.force,
+                           data_files=data.files)
     print((out / "report.md").read_text().split("## ArviZ")[0])
     print(f"wrote {out}")
+
+
+def _threads(n: int) -> None:
+    """Intra-op threads for this command's workload (set at its entry, never at import)."""
+    import torch
+
+    torch.set_num_threads(n)
 
 
 def _counts(items: list[str]) -> str:
@@ -241,53 +291,93 @@ def _counts(items: list[str]) -> str:
     return ", ".join(f"{k} {v}" for k, v in sorted(Counter(items).items()))
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from ..tir import default_tire_path
+class _Help(argparse.HelpFormatter):
+    """Shows a flag's default only where it has one (no "(default: None)")."""
 
-    p = argparse.ArgumentParser(prog="rfe", description="Road friction estimation on Pyro.")
-    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if ("%(default)" not in text and action.default not in (None, False, argparse.SUPPRESS)
+                and action.option_strings):
+            text += " (default: %(default)s)"
+        return text
+
+
+def _force(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--force", action="store_true",
+                   help=f"replace an earlier {what} at that path (it stays intact until the "
+                   "new one is complete); folders of other kinds are never touched")
+
+
+def _quiet(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                   help="show tracebacks of errors")
+
+
+def _add_tire(sub) -> None:
+    from ..tir import default_tire_path
 
     t = sub.add_parser("tire", help="evaluate a Magic Formula .tir file on a table, or plot it",
                        description="Evaluate MF 6.1 (MFeval useMode 111) on a CSV of tire "
-                       "states, or draw its classic curves.")
-    t.add_argument("tir", nargs="?", type=Path, default=default_tire_path(),
-                   help="tire property file (default: the shipped MF 6.1 sample tire)")
+                       "states, or draw its classic curves.", formatter_class=_Help)
+    t.add_argument("tir", nargs="?", type=Path, default=None,
+                   help=f"tire property file (default: the shipped MF 6.1 sample tire, "
+                   f"{default_tire_path().name})")
     t.add_argument("--inputs", type=Path, help="CSV with Fz_N,kappa,alpha_rad,gamma_rad,Vx_mps"
                    " and optional LMUX,LMUY (default 1)")
-    t.add_argument("--out", type=Path, help="output CSV: the inputs plus Fx_N,Fy_N,Mz_Nm,mux,muy")
-    t.add_argument("--plot", type=Path, help="write the tire-curve figure (PNG) here")
+    t.add_argument("--out", type=Path, help="output CSV: the inputs plus Fx_N,Fy_N,Mz_Nm,mux,"
+                   "muy and clamped (1 where an input was outside the tire file's range)")
+    t.add_argument("--plot", type=Path, help="write the tire-curve figure here (.png, .pdf, "
+                   ".svg, ...)")
+    t.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                   help="show tracebacks of errors")
     t.set_defaults(func=_cmd_tire)
 
+
+def _add_simulate(sub) -> None:
     s = sub.add_parser("simulate", help="simulate the maneuver dataset (paper Table I)",
                        description="Simulate the paper's handling maneuvers on roads of known "
                        "friction with a two-track vehicle and Magic Formula tires; write "
-                       "train.parquet, test.parquet, meta.json and two figures.")
-    s.add_argument("--out", type=Path, required=True, help="output directory")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--tire", type=Path, help="front (and rear) .tir file; default shipped tire")
-    s.add_argument("--tire-rear", type=Path, help="rear .tir file if different")
+                       "train.parquet, test.parquet, meta.json, the tire file(s) and two "
+                       "figures.", formatter_class=_Help)
+    s.add_argument("--out", type=Path, required=True, help="dataset folder to write (new, "
+                   "empty, or an earlier dataset with --force)")
+    s.add_argument("--seed", type=int, default=0, help="random seed; one seed gives "
+                   "byte-identical files")
+    s.add_argument("--tire", type=Path, help="front (and rear) .tir file (default: the "
+                   "shipped MF 6.1 sample tire)")
+    s.add_argument("--tire-rear", type=Path, help="rear .tir file if different from --tire")
     s.add_argument("--scale", choices=("small", "paper"), default="paper",
                    help="paper: 129 runs split as in the paper; small: 17 runs for tests/demo")
     s.add_argument("--mu", choices=("discrete", "continuous"), default="discrete",
                    help="road friction: the 10 levels 0.1..1.0, or uniform on [0.1, 1.0]")
     s.add_argument("--rate", type=float, default=100.0, help="sample rate, Hz")
     s.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    _force(s, "dataset")
+    _quiet(s)
     s.set_defaults(func=_cmd_simulate)
 
+
+def _add_train(sub) -> None:
     from guides import GUIDES
     from models.decoders import DECODERS
     from models.likelihoods import LIKELIHOODS
     from models.priors import PRIORS
 
+    from ..tir import default_tire_path
+
     tr = sub.add_parser(
         "train", help="train the tire model and friction estimator by SVI",
         description="Learn p(F | mu, kappa, alpha, Fz) and q(mu | F, kappa, alpha, Fz) jointly "
-        "by SVI, and the L2 baseline; write a run directory.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    tr.add_argument("data", type=Path, help="directory with train.parquet (rfe simulate), or a "
-                    "Parquet/CSV file in the data schema")
-    tr.add_argument("--out", type=Path, required=True, help="run directory to write")
+        "by SVI, and the L2 baseline; write a run folder. A checkpoint is kept beside it while "
+        "training; after an interruption, rfe train --resume RUN continues.",
+        formatter_class=_Help)
+    tr.add_argument("data", type=Path, nargs="?", help="folder with train.parquet (rfe "
+                    "simulate), or a Parquet/CSV file in the data schema")
+    tr.add_argument("--out", type=Path, help="run folder to write (new, empty, or an earlier "
+                    "run with --force)")
+    tr.add_argument("--resume", type=Path, metavar="RUN", help="continue the interrupted "
+                    "training of RUN from its last checkpoint (same result as uninterrupted)")
     tr.add_argument("--prior", choices=sorted(PRIORS), default="normal",
                     help="prior on mu: normal (paper), truncnormal on (0, 1.5), beta on (0, 1.2)")
     tr.add_argument("--likelihood", choices=sorted(LIKELIHOODS), default="gaussian",
@@ -297,89 +387,158 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--guide", choices=GUIDES, default="amortized",
                     help="amortized Normal (paper), bounded (TruncatedNormal; needs a bounded "
                     "prior), per-row (non-amortized)")
-    tr.add_argument("--tire", type=Path, default=default_tire_path(),
-                    help="initial .tir for the mf and hybrid decoders")
+    tr.add_argument("--tire", type=Path, help="initial .tir for the mf and hybrid decoders "
+                    f"(default: the shipped sample tire, {default_tire_path().name})")
     tr.add_argument("--labelled-fraction", type=float, default=0.5,
                     help="share of training rows with the informative prior N(mu_GT, sigma^2)")
     tr.add_argument("--observe", default="Fx,Fy", help="observed forces: Fx,Fy or Fx,Fy,Mz")
-    tr.add_argument("--hidden", type=int, nargs="+", default=[20, 100], help="hidden sizes")
+    tr.add_argument("--hidden", type=int, nargs="+", default=[20, 100],
+                    help="hidden layer sizes of the encoder and decoder networks")
     tr.add_argument("--elbo", choices=("meanfield", "trace"), default="meanfield",
                     help="TraceMeanField_ELBO (analytic KL, paper) or Trace_ELBO")
     tr.add_argument("--steps", type=int, default=20000, help="maximum SVI steps")
-    tr.add_argument("--batch-size", type=int, default=1024)
-    tr.add_argument("--lr", type=float, default=1e-3)
-    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--batch-size", type=int, default=1024, help="rows per SVI step")
+    tr.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
+    tr.add_argument("--seed", type=int, default=0, help="random seed; one seed gives "
+                    "byte-identical weights")
+    tr.add_argument("--checkpoint-every", type=int, default=1000,
+                    help="SVI steps between checkpoints (for --resume)")
     tr.add_argument("--columns", help="column mapping for other names, e.g. kappa=SR,alpha=SA")
-    tr.add_argument("--alpha-unit", choices=("rad", "deg"), default="rad")
+    tr.add_argument("--alpha-unit", choices=("rad", "deg"), default="rad",
+                    help="unit of the slip-angle column")
     tr.add_argument("--supervised-weight", type=float, default=1.0,
                     help="weight of the labelled term -log q(mu_GT | F) (Kingma et al. 2014)")
     tr.add_argument("--paper-guide", action="store_true",
                     help="labelled rows use the plain amortized q (the paper) instead of q "
                     "updated in closed form by their informative prior")
     tr.add_argument("--no-baseline", action="store_true", help="skip the L2 baseline")
-    tr.add_argument("--quiet", action="store_true", help="no progress bar")
+    _force(tr, "run")
+    _quiet(tr)
     tr.set_defaults(func=_cmd_train)
 
+
+def _add_evaluate(sub) -> None:
     ev = sub.add_parser("evaluate", help="score a trained run (Table II, references, figures)",
                         description="Evaluate a run on test (and train) data: the paper's "
                         "measures, the L2 baseline and, for simulated data, the exact oracle "
-                        "posteriors and discrete Bayes; writes RUN_DIR/eval/.",
-                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ev.add_argument("run", type=Path, help="run directory from rfe train")
-    ev.add_argument("--data", type=Path, help="data directory (test.parquet, train.parquet, "
-                    "meta.json) or one file to score as test; default: the run's training data "
-                    "directory")
+                        "posteriors and discrete Bayes; writes RUN/eval/ (or --out).",
+                        formatter_class=_Help)
+    ev.add_argument("run", type=Path, help="run folder from rfe train")
+    ev.add_argument("--data", type=Path, help="data folder (test.parquet, train.parquet, "
+                    "meta.json) or one file to score as test (default: the data the run "
+                    "records, checked by SHA-256)")
+    ev.add_argument("--out", type=Path, help="evaluation folder to write (default: RUN/eval)")
     ev.add_argument("--max-rows", type=int, default=30000, help="rows scored per split")
     ev.add_argument("--no-oracle", action="store_true", help="skip the reference posteriors")
-    ev.add_argument("--columns", help="column mapping, e.g. kappa=SR,alpha=SA")
-    ev.add_argument("--alpha-unit", choices=("rad", "deg"), default="rad")
-    ev.add_argument("--quiet", action="store_true")
+    ev.add_argument("--columns", help="column mapping, e.g. kappa=SR,alpha=SA (default: the "
+                    "run's)")
+    ev.add_argument("--alpha-unit", choices=("rad", "deg"),
+                    help="unit of the slip-angle column (default: the run's)")
+    _force(ev, "evaluation")
+    _quiet(ev)
     ev.set_defaults(func=_cmd_evaluate)
 
+
+def _add_reference(sub) -> None:
     rf = sub.add_parser("reference", help="NUTS and exact posteriors vs the amortized VI",
                         description="Reference posteriors on a subset of rows under the trained "
                         "model (NUTS, quadrature), compared with VI: agreement, gaps, PSIS, SBC; "
-                        "writes RUN_DIR/reference/.",
-                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    rf.add_argument("run", type=Path)
-    rf.add_argument("--data", type=Path, help="data directory or file (default: the run's "
-                    "test.parquet)")
-    rf.add_argument("--points", type=int, default=200)
-    rf.add_argument("--chains", type=int, default=2)
-    rf.add_argument("--warmup", type=int, default=300)
-    rf.add_argument("--draws", type=int, default=500)
-    rf.add_argument("--seed", type=int, default=0)
-    rf.add_argument("--quiet", action="store_true")
+                        "writes RUN/reference/ (or --out).", formatter_class=_Help)
+    rf.add_argument("run", type=Path, help="run folder from rfe train")
+    rf.add_argument("--data", type=Path, help="data folder or file (default: the run's "
+                    "recorded test data)")
+    rf.add_argument("--out", type=Path, help="reference folder (default: RUN/reference)")
+    rf.add_argument("--points", type=int, default=200, help="rows to compare")
+    rf.add_argument("--chains", type=int, default=2, help="NUTS chains")
+    rf.add_argument("--warmup", type=int, default=300, help="NUTS warm-up steps per chain")
+    rf.add_argument("--draws", type=int, default=500, help="NUTS draws per chain")
+    rf.add_argument("--seed", type=int, default=0, help="random seed")
+    _force(rf, "reference")
+    _quiet(rf)
     rf.set_defaults(func=_cmd_reference)
 
+
+def _add_demo(sub) -> None:
     de = sub.add_parser("demo", help="simulate, train and evaluate in one go",
                         description="The main job on the built-in default: simulate a dataset, "
                         "train the default model, evaluate it and print the Table II layout.",
-                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    de.add_argument("--out", type=Path, default=Path("runs/demo"))
-    de.add_argument("--scale", choices=("small", "paper"), default="small")
-    de.add_argument("--mu", choices=("discrete", "continuous"), default="discrete")
-    de.add_argument("--seed", type=int, default=0)
+                        formatter_class=_Help)
+    de.add_argument("--out", type=Path, default=Path("runs/demo"), help="demo folder "
+                    "(data/ and run/ inside)")
+    de.add_argument("--scale", choices=("small", "paper"), default="small",
+                    help="dataset scale (see rfe simulate)")
+    de.add_argument("--mu", choices=("discrete", "continuous"), default="discrete",
+                    help="road friction levels (see rfe simulate)")
+    de.add_argument("--seed", type=int, default=0, help="random seed")
     de.add_argument("--steps", type=int, help="maximum SVI steps (default 4000 small, "
                     "20000 paper)")
     de.add_argument("--max-rows", type=int, default=20000, help="rows scored per split")
     de.add_argument("--results", type=Path, help="also write a results page (docs/results.md)")
-    de.add_argument("--quiet", action="store_true")
+    _force(de, "demo")
+    _quiet(de)
     de.set_defaults(func=_cmd_demo)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rfe", description="Road friction estimation on Pyro.",
+                                formatter_class=_Help)
+    p.add_argument("--debug", action="store_true", help="show tracebacks of errors")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in (_add_tire, _add_simulate, _add_train, _add_evaluate, _add_reference,
+                _add_demo):
+        add(sub)
     return p
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+#: exit code for a user's mistake (as argparse uses), and for an interrupt (128 + SIGINT)
+EXIT_USAGE, EXIT_INTERRUPT = 2, 130
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    from ..outputs import OutputError
     from ..runs import CheckpointError
     from ..tir import TirError
     from ..validation import DataError
 
+    return CLIError, TirError, DataError, CheckpointError, OutputError
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command; a user's mistake prints one line and returns 2, a diverged fit 1,
+    Ctrl-C 130; tracebacks only with ``--debug``."""
+    from ..train import TrainingError
+
     args = build_parser().parse_args(argv)
     try:
+        if args.command == "tire" and args.tir is None:
+            from ..tir import default_tire_path
+
+            args.tir = default_tire_path()
         args.func(args)
-    except (CLIError, TirError, DataError, CheckpointError) as exc:
+    except _user_errors() as exc:
+        if args.debug:
+            raise
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
+    except TrainingError as exc:
+        if args.debug:
+            raise
+        print(f"error: {exc}; nothing was written", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        if args.debug:
+            raise
+        print(f"interrupted: rfe {args.command} stopped; nothing was replaced"
+              + (f" (continue with: rfe train --resume {args.out})"
+                 if args.command == "train" and getattr(args, "out", None) else ""),
+              file=sys.stderr)
+        return EXIT_INTERRUPT
+    except Exception as exc:  # noqa: BLE001 - a bug: one line here, the traceback with --debug
+        if args.debug:
+            raise
+        print(f"internal error: {type(exc).__name__}: {exc} (rerun with --debug for the "
+              "traceback, and please report it)", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -1,0 +1,221 @@
+"""Output folders that never lose a user's files.
+
+Every command that writes a folder (a dataset, a run, an evaluation, a reference, a demo)
+goes through :func:`building`:
+
+1. the target is checked before any work starts: an existing file, a non-empty folder that
+   is not this command's own kind of output (recognized by its ``manifest.json``), an earlier
+   output of the same kind without ``force``, or a parent folder that cannot be written are
+   refused with one line that names what is there and a path to use instead;
+2. a lock file beside the target makes a second concurrent writer fail at once, naming the
+   first;
+3. the output is built in a hidden folder beside the target and swapped in by rename only
+   when it is complete, with its manifest (kind, SHA-256 and size of every file), so a
+   failure at any point leaves the previous output intact and loadable.
+
+Files get the usual modes (0644 and 0755 under the default umask), not the 0600 of
+temporary files.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+__all__ = ["OutputError", "MANIFEST", "KINDS", "output_kind", "check_target", "building",
+           "write_manifest", "file_record", "sha256_file", "lock", "fix_modes"]
+
+MANIFEST = "manifest.json"
+MANIFEST_VERSION = 2
+KINDS = ("dataset", "run", "evaluation", "reference", "demo")
+
+
+class OutputError(ValueError):
+    """An output path that cannot be written without losing or mixing files."""
+
+
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def file_record(path: str | Path) -> dict:
+    """SHA-256 and size of one file, as manifests and run configs store them."""
+    path = Path(path)
+    return {"sha256": sha256_file(path), "bytes": path.stat().st_size}
+
+
+def output_kind(path: str | Path) -> str | None:
+    """The kind of rfe output a folder holds, from its manifest; None if it is not one."""
+    mf = Path(path) / MANIFEST
+    if not mf.is_file():
+        return None
+    try:
+        data = json.loads(mf.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    if isinstance(data, dict) and data.get("kind") in KINDS:
+        return str(data["kind"])
+    return None
+
+
+def _absolute(path: str | Path) -> Path:
+    """An absolute path without '.' or '..' parts (so ``--out .`` has a name)."""
+    return Path(os.path.abspath(path))
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def fix_modes(root: str | Path) -> None:
+    """Give a built tree the modes an ordinary write would (temporary files are 0600)."""
+    mask = _umask()
+    root = Path(root)
+    for dirpath, _dirs, files in os.walk(root):
+        os.chmod(dirpath, 0o777 & ~mask)
+        for f in files:
+            os.chmod(os.path.join(dirpath, f), 0o666 & ~mask)
+
+
+def _suggest(path: Path) -> Path:
+    for i in range(2, 1000):
+        cand = path.with_name(f"{path.name}-{i}")
+        if not cand.exists():
+            return cand
+    return path.with_name(f"{path.name}-new")
+
+
+def _listing(path: Path, most: int = 4) -> str:
+    names = sorted(p.name + ("/" if p.is_dir() else "") for p in path.iterdir())
+    more = f" and {len(names) - most} more" if len(names) > most else ""
+    return ", ".join(names[:most]) + more
+
+
+def check_target(path: str | Path, kind: str, force: bool = False) -> None:
+    """Refuse a target that would lose or mix files; check that it can be written."""
+    if kind not in KINDS:
+        raise ValueError(f"unknown output kind {kind!r}")
+    path = _absolute(path)
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"{path}: is an existing file, not a folder; give a folder path for "
+                          f"the {kind}, e.g. {_suggest(path)}")
+    if path.is_dir() and any(path.iterdir()):
+        found = output_kind(path)
+        if found != kind:
+            what = f"an rfe {found}" if found else "files that are not an rfe output"
+            raise OutputError(f"{path}: not empty and holds {what} ({_listing(path)}); it is "
+                              f"left untouched. Give a new folder for the {kind}, e.g. "
+                              f"{_suggest(path)}")
+        if not force:
+            raise OutputError(f"{path}: holds an earlier {kind}; pass --force to replace it "
+                              f"(it stays intact until the new one is complete), or give a "
+                              f"new folder, e.g. {_suggest(path)}")
+    parent = _existing_parent(path)
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputError(f"{path}: cannot write in {parent} (permission denied); choose a "
+                          "folder you can write")
+
+
+def _existing_parent(path: Path) -> Path:
+    parent = path.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise OutputError(f"{path}: {parent} is a file, not a folder")
+    return parent
+
+
+@contextmanager
+def lock(path: str | Path, what: str = "rfe") -> Iterator[None]:
+    """An exclusive lock on ``path`` (a file ``.NAME.lock`` beside it); a second holder fails
+    at once with a message naming the first."""
+    path = _absolute(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lf = path.parent / f".{path.name}.lock"
+    fd = os.open(lf, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "another process"
+            raise OutputError(f"{path}: {holder} is writing it now; wait for it to finish or "
+                              "choose another folder") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{what} (pid {os.getpid()})".encode(), 0)
+        try:
+            yield
+        finally:
+            try:
+                lf.unlink()
+            except FileNotFoundError:
+                pass
+    finally:
+        os.close(fd)
+
+
+def write_manifest(root: str | Path, kind: str, skip: Iterable[str] = ()) -> dict:
+    """Write ``root/manifest.json``: the kind and every file below ``root`` (subfolders
+    named in ``skip`` excepted) with SHA-256 and size."""
+    root = Path(root)
+    skip = set(skip)
+    files = {}
+    for p in sorted(root.rglob("*")):
+        rel = p.relative_to(root)
+        if p.is_dir() or rel.parts[0] in skip or rel.as_posix() == MANIFEST:
+            continue
+        files[rel.as_posix()] = file_record(p)
+    manifest = {"kind": kind, "manifest_version": MANIFEST_VERSION, "files": files}
+    (root / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    return manifest
+
+
+@contextmanager
+def building(path: str | Path, kind: str, force: bool = False, *,
+             command: str = "rfe") -> Iterator[Path]:
+    """Build an output of ``kind`` for ``path``: yields a fresh hidden folder beside it; on
+    success writes the manifest and swaps it in by rename; on any failure removes it and
+    leaves ``path`` as it was. A replaced output goes whole (a retrained run keeps no stale
+    ``eval/`` or ``reference/``)."""
+    path = _absolute(path)
+    check_target(path, kind, force)
+    with lock(path, command):
+        check_target(path, kind, force)  # again, now that no one else is writing
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.building-", dir=path.parent))
+        try:
+            yield tmp
+            write_manifest(tmp, kind)
+            fix_modes(tmp)
+            _swap(tmp, path)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _swap(new: Path, target: Path) -> None:
+    """Put ``new`` at ``target``: the old folder is renamed aside first and deleted only
+    after the new one is in place (a folder cannot be renamed onto a non-empty one)."""
+    if not target.exists():
+        new.rename(target)
+        return
+    old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old-", dir=target.parent))
+    old.rmdir()
+    target.rename(old)
+    try:
+        new.rename(target)
+    except BaseException:
+        old.rename(target)
+        raise
+    shutil.rmtree(old, ignore_errors=True)

@@ -1,0 +1,62 @@
+"""Where a run's data came from: absolute path, path relative to the run, SHA-256.
+
+A run records each data file it was trained beside (train, test, meta.json of a simulated
+dataset) so that ``rfe evaluate`` and ``rfe reference`` find them from any working directory
+(also after the run and its data were moved together), and refuse a file that changed.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from .outputs import file_record, sha256_file
+from .validation import DataError
+
+__all__ = ["record_data", "resolve_data", "DATASET_FILES"]
+
+#: the files of a dataset folder, by role
+DATASET_FILES = {"train": ("train.parquet", "train.csv"), "test": ("test.parquet", "test.csv"),
+                 "meta": ("meta.json",)}
+
+
+def _entry(path: Path, run_dir: Path) -> dict:
+    path = path.absolute()
+    return {"path": str(path), "relative": os.path.relpath(path, run_dir.absolute()),
+            **file_record(path)}
+
+
+def record_data(train_file: str | Path, run_dir: str | Path) -> dict:
+    """Records of ``train_file`` and, when it lies in a dataset folder, of its test and meta
+    files; relative paths are taken from ``run_dir`` (the run's final place)."""
+    train_file, run_dir = Path(train_file), Path(run_dir)
+    files = {"train": _entry(train_file, run_dir)}
+    if train_file.name in DATASET_FILES["train"]:
+        for role in ("test", "meta"):
+            for name in DATASET_FILES[role]:
+                cand = train_file.parent / name
+                if cand.is_file():
+                    files[role] = _entry(cand, run_dir)
+                    break
+    return {"dir": str(train_file.absolute().parent), "files": files}
+
+
+def resolve_data(data: dict, run_dir: str | Path, role: str) -> Path | None:
+    """The recorded file for ``role`` (train, test, meta), found by absolute path or by its
+    place relative to the run, with its SHA-256 checked; None if the run records none.
+    Raises :class:`DataError` when the file is gone or changed."""
+    entry = data.get("files", {}).get(role)
+    if entry is None:
+        return None
+    changed = []
+    for cand in (Path(entry["path"]), Path(run_dir) / entry["relative"]):
+        if cand.is_file():
+            if sha256_file(cand) == entry["sha256"]:
+                return cand
+            changed.append(cand)
+    if changed:
+        raise DataError(f"{changed[0]}: changed since the run was trained (SHA-256 differs "
+                        f"from the run's record); give --data {changed[0].parent} to score it "
+                        "anyway")
+    raise DataError(f"{entry['path']}: the run's {role} data is gone (also not at "
+                    f"{entry['relative']} beside the run); give --data")
