@@ -17,7 +17,7 @@ $(STAMP): $(BIN)/python pyproject.toml constraints.txt
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/rfe demo --out runs/demo
+	$(BIN)/rfe demo --out runs/demo --force  # --force replaces only an earlier demo
 
 test: $(STAMP)
 	$(BIN)/ruff check .

@@ -63,6 +63,15 @@ def methods_table(m: Mapping) -> str:
     return "\n".join(lines)
 
 
+def data_table(files: Mapping) -> list[str]:
+    """Markdown lines naming each data file scored, with its SHA-256."""
+    if not files:
+        return []
+    return ["## Data", "", "| role | file | bytes | SHA-256 |", "|---|---|---|---|",
+            *[f"| {role} | `{e['path']}` | {e['bytes']:,} | `{e['sha256']}` |"
+              for role, e in files.items()], ""]
+
+
 def render_report(m: Mapping, title: str, figures: list[str]) -> str:
     parts = [f"# {title}", "", "## Coverage (the paper's Table II layout)", "",
              "Share of ground truth inside the central interval: mu under the amortized "
@@ -81,7 +90,10 @@ def render_report(m: Mapping, title: str, figures: list[str]) -> str:
             "expected log loss." if strict else
             "The data use the paper's 10 discrete levels, so the oracle is a reference, not "
             "a strict bound."), ""]
+    if "oracle_note" in m:
+        parts += [f"No oracle: {m['oracle_note']}.", ""]
     parts += [f"Rows scored per split: at most {cfg.get('max_rows')} (seeded subset).", ""]
+    parts += data_table(m.get("data", {}))
     parts += ["## Figures", ""] + [f"![{f}]({f})" for f in figures] + [""]
     return "\n".join(parts)
 

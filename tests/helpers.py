@@ -21,3 +21,26 @@ def synthetic(n: int = 512, seed: int = 0, observe: tuple[str, ...] = ("Fx", "Fy
     obs = torch.stack(forces, -1) + 100 * torch.randn(n, len(observe), generator=g)
     run = torch.arange(n) % runs
     return TireData(torch.stack([kappa, alpha, fz], -1), obs, mu, run, observe)
+
+
+def resign(run, name: str) -> None:
+    """Update the manifest entry of ``name`` so that only the content check remains (as
+    someone editing a run by hand might)."""
+    import hashlib
+    import json
+
+    manifest = json.loads((run / "manifest.json").read_text())
+    raw = (run / name).read_bytes()
+    manifest["files"][name] = {"sha256": hashlib.sha256(raw).hexdigest(), "bytes": len(raw)}
+    (run / "manifest.json").write_text(json.dumps(manifest))
+
+
+def tree_state(root) -> dict:
+    """{relative path: (bytes, SHA-256)} of every file below ``root``: to show that a
+    command changed nothing."""
+    import hashlib
+    from pathlib import Path
+
+    root = Path(root)
+    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}

@@ -503,6 +503,17 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     return CLIError, TirError, DataError, CheckpointError, OutputError
 
 
+def _resume_hint(args: argparse.Namespace) -> str:
+    from .compose import checkpoint_dir
+
+    run = getattr(args, "resume", None) or getattr(args, "out", None)
+    if args.command != "train" or run is None:
+        return ""
+    if not (checkpoint_dir(run) / "checkpoint.pt").is_file():
+        return " (no checkpoint was reached yet)"
+    return f" (continue with: rfe train --resume {run})"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; a user's mistake prints one line and returns 2, a diverged fit 1,
     Ctrl-C 130; tracebacks only with ``--debug``."""
@@ -529,9 +540,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.debug:
             raise
         print(f"interrupted: rfe {args.command} stopped; nothing was replaced"
-              + (f" (continue with: rfe train --resume {args.out})"
-                 if args.command == "train" and getattr(args, "out", None) else ""),
-              file=sys.stderr)
+              + _resume_hint(args), file=sys.stderr)
         return EXIT_INTERRUPT
     except Exception as exc:  # noqa: BLE001 - a bug: one line here, the traceback with --debug
         if args.debug:

@@ -98,7 +98,7 @@ def train_run(train: pd.DataFrame, out_dir: str | Path, model_spec: ModelSpec = 
     pyro.set_rng_seed(config.seed)
     model, guide, est = build_modules(cfg, tire=tire)
     model.normalizer.fit(data.inputs, data.obs)
-    ckpt_dir.mkdir(exist_ok=True)
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
     (ckpt_dir / "run.json").write_text(json_dumps(
         {"config": cfg, "force": force,
          "tire_path": None if tire is None else str(Path(tire.source).absolute())}) + "\n")
@@ -107,6 +107,10 @@ def train_run(train: pd.DataFrame, out_dir: str | Path, model_spec: ModelSpec = 
                       resume=blob, on_step=on_step).to_dict()
     except TrainingError:
         shutil.rmtree(ckpt_dir, ignore_errors=True)  # a diverged fit is nothing to resume
+        raise
+    except KeyboardInterrupt:
+        if not (ckpt_dir / "checkpoint.pt").is_file():  # stopped before the first checkpoint
+            shutil.rmtree(ckpt_dir, ignore_errors=True)
         raise
     if est is not None:
         history["baseline"] = fit_deterministic(est, data, config)
@@ -346,6 +350,8 @@ def reference_run(run_dir: str | Path, data: pd.DataFrame, config=None, *,
 
 
 def _reference_report(m: dict, nuts_summary, vi_summary, figs: list[str]) -> str:
+    from ..report import data_table
+
     n, v, g = m["nuts"], m["vi_vs_nuts"], m["gap"]
     lines = [
         "# VI vs NUTS vs exact", "",
@@ -373,7 +379,7 @@ def _reference_report(m: dict, nuts_summary, vi_summary, figs: list[str]) -> str
         f"| seconds per row: NUTS / VI | {n['seconds_per_row']:.3g} / "
         f"{m['vi']['seconds_per_row']:.2g} |", "",
         "Checks: " + "; ".join(f"{k}: {val}" for k, val in m["checks"].items()), "",
-        "## ArviZ summaries (first rows)", "", "NUTS (`nuts.nc`):", "",
+        *data_table(m.get("data", {})), "## ArviZ summaries (first rows)", "", "NUTS (`nuts.nc`):", "",
         "```\n" + str(nuts_summary) + "\n```",
         "", "VI (`vi.nc`):", "", "```\n" + str(vi_summary) + "\n```", "", "## Figures", "",
         *[f"![{f}]({f})" for f in figs], ""]

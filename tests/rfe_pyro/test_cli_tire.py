@@ -17,7 +17,7 @@ def test_tire_csv_roundtrip_matches_golden(tire_path, golden, tmp_path: Path) ->
     out = tmp_path / "out.csv"
     assert main(["tire", str(tire_path), "--inputs", str(src), "--out", str(out)]) == 0
     res = pd.read_csv(out)
-    assert list(res.columns) == INPUTS + ["Fx_N", "Fy_N", "Mz_Nm", "mux", "muy"]
+    assert list(res.columns) == INPUTS + ["Fx_N", "Fy_N", "Mz_Nm", "mux", "muy", "clamped"]
     ref = golden.iloc[::50]
     np.testing.assert_allclose(res.Fy_N, ref.Fy_N, atol=1e-6)
 

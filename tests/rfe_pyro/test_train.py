@@ -17,6 +17,7 @@ from rfe_pyro.data_io import load_table
 from rfe_pyro.predict import predict
 from rfe_pyro.runs import CheckpointError
 from rfe_pyro.train import TrainConfig
+from tests.helpers import resign as _resign
 
 
 def test_posterior_tracks_mu_where_excitation_is_high() -> None:
@@ -68,16 +69,6 @@ def test_reload_predicts_bit_for_bit(small_run: Path, small_dataset: Path) -> No
 
 def _mg(run):
     return run.model, run.guide
-
-
-def _resign(run: Path, name: str) -> None:
-    """Update the manifest entry of ``name`` so that only the content check remains."""
-    import hashlib
-
-    manifest = json.loads((run / "manifest.json").read_text())
-    raw = (run / name).read_bytes()
-    manifest[name] = {"sha256": hashlib.sha256(raw).hexdigest(), "bytes": len(raw)}
-    (run / "manifest.json").write_text(json.dumps(manifest))
 
 
 def _copy(src: Path, dst: Path) -> Path:

@@ -1,0 +1,279 @@
+"""The CLI as a tool people trust with their files: a table of bad invocations (exit code,
+one-line message, nothing written or changed), output folders that are never destroyed,
+the lock, diverged fits, interrupts, and data provenance."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from rfe_pyro.cli import main
+from rfe_pyro.cli.compose import load_trained
+from rfe_pyro.outputs import lock
+from tests.helpers import resign, tree_state
+
+
+@pytest.fixture
+def ws(tmp_path: Path, small_dataset: Path, small_run: Path, monkeypatch) -> Path:
+    """A workspace: copies of the session's dataset (d) and run (r), trained on d, and a
+    user's folder (u) with files of their own; the working directory is the workspace."""
+    shutil.copytree(small_dataset, tmp_path / "d")
+    shutil.copytree(small_run, tmp_path / "r")
+    cfg = json.loads((tmp_path / "r" / "config.json").read_text())
+    for role in cfg["data"]["files"]:  # point the run copy at the data copy
+        name = Path(cfg["data"]["files"][role]["path"]).name
+        cfg["data"]["files"][role]["path"] = str(tmp_path / "d" / name)
+        cfg["data"]["files"][role]["relative"] = f"../d/{name}"
+    (tmp_path / "r" / "config.json").write_text(json.dumps(cfg))
+    resign(tmp_path / "r", "config.json")
+    (tmp_path / "u").mkdir()
+    (tmp_path / "u" / "README.md").write_text("mine\n")
+    (tmp_path / "u" / "Makefile").write_text("all:\n")
+    monkeypatch.chdir(tmp_path)
+    return tmp_path
+
+
+def _csv(ws: Path, name: str, change: Callable[[pd.DataFrame], pd.DataFrame]) -> str:
+    df = pd.read_parquet(ws / "d" / "train.parquet").iloc[::4]
+    change(df).to_csv(ws / name, index=False)
+    return name
+
+
+def _scaled(col: str, factor: float) -> Callable[[pd.DataFrame], pd.DataFrame]:
+    def f(df: pd.DataFrame) -> pd.DataFrame:
+        return df.assign(**{col: df[col] * factor})
+    return f
+
+
+def _tire_csv(ws: Path, name: str, text: str) -> str:
+    (ws / name).write_text(text)
+    return name
+
+
+_TIRE_HEAD = "Fz_N,kappa,alpha_rad,gamma_rad,Vx_mps\n"
+
+
+def _edit_config(ws: Path, edit: Callable[[dict], None]) -> None:
+    cfg = json.loads((ws / "r" / "config.json").read_text())
+    edit(cfg)
+    (ws / "r" / "config.json").write_text(json.dumps(cfg))
+    resign(ws / "r", "config.json")
+
+
+def _edit_manifest(ws: Path, edit: Callable[[dict], object]) -> None:
+    mf = ws / "r" / "manifest.json"
+    m = json.loads(mf.read_text())
+    out = edit(m)
+    mf.write_text(json.dumps(m if out is None else out))
+
+
+def _set(cfg: dict, *keys_value) -> None:
+    *keys, last, value = keys_value
+    for k in keys:
+        cfg = cfg[k]
+    cfg[last] = value
+
+
+@dataclass
+class Case:
+    name: str
+    argv: list[str]
+    code: int
+    message: str
+    setup: Callable[[Path], object] | None = None
+
+
+T = ["train", "d", "--steps", "20", "--quiet", "--no-baseline"]
+CASES = [
+    # output folders that hold other things, or an earlier output, or are files
+    Case("train into its own data", ["train", "d", "--out", "d", "--steps", "20"], 2,
+         "holds an rfe dataset"),
+    Case("train into a user's folder", [*T, "--out", "u"], 2, "not an rfe output"),
+    Case("train into the working directory", [*T, "--out", "."], 2, "not an rfe output"),
+    Case("train over a run without --force", [*T, "--out", "r"], 2, "pass --force"),
+    Case("train --out an existing file", [*T, "--out", "u/README.md"], 2, "existing file"),
+    Case("train --out below a file", [*T, "--out", "u/README.md/run"], 2, "is a file"),
+    Case("simulate into a user's folder", ["simulate", "--out", "u", "--scale", "small"], 2,
+         "not an rfe output"),
+    Case("simulate over a run", ["simulate", "--out", "r", "--scale", "small", "--force"], 2,
+         "holds an rfe run"),
+    Case("evaluate --out a dataset", ["evaluate", "r", "--out", "d"], 2,
+         "holds an rfe dataset"),
+    Case("evaluate over an evaluation without --force", ["evaluate", "r", "--out", "e"], 2,
+         "pass --force", lambda ws: (ws / "e").mkdir() or (ws / "e" / "manifest.json")
+         .write_text('{"kind": "evaluation", "files": {}}')),
+    Case("evaluate --out a user's folder", ["evaluate", "r", "--out", "u"], 2,
+         "not an rfe output"),
+    Case("demo into a user's folder", ["demo", "--out", "u"], 2, "not an rfe output"),
+    Case("reference into a user's folder", ["reference", "r", "--out", "u"], 2,
+         "not an rfe output"),
+    # diverged training
+    Case("train --lr 10", [*T, "--out", "new", "--lr", "10", "--steps", "60"], 1,
+         "learning rate"),
+    # rfe tire
+    Case("tire --out a folder", ["tire", "--inputs", "x.csv", "--out", "u"], 2, "is a folder",
+         lambda ws: _tire_csv(ws, "x.csv", _TIRE_HEAD + "4000,0,0,0,10\n")),
+    Case("tire --plot x.xyz", ["tire", "--plot", "x.xyz"], 2, "unknown image format"),
+    Case("tire header-only CSV", ["tire", "--inputs", "x.csv", "--out", "o.csv"], 2,
+         "only a header", lambda ws: _tire_csv(ws, "x.csv", _TIRE_HEAD)),
+    Case("tire row with an extra field", ["tire", "--inputs", "x.csv", "--out", "o.csv"], 2,
+         "line 3: 6 fields", lambda ws: _tire_csv(ws, "x.csv", _TIRE_HEAD
+                                                  + "4000,0,0,0,10\n4000,0,0,0,10,5\n")),
+    Case("tire duplicate column names", ["tire", "--inputs", "x.csv", "--out", "o.csv"], 2,
+         "duplicate column", lambda ws: _tire_csv(ws, "x.csv", _TIRE_HEAD.strip()
+                                                  + ",kappa\n4000,0,0,0,10,0\n")),
+    Case("tire slip angle in degrees", ["tire", "--inputs", "x.csv", "--out", "o.csv"], 2,
+         "looks like degrees", lambda ws: _tire_csv(ws, "x.csv", _TIRE_HEAD
+                                                    + "4000,0,5,0,10\n")),
+    Case("tire loads in kN", ["tire", "--inputs", "x.csv", "--out", "o.csv"], 2, "kN",
+         lambda ws: _tire_csv(ws, "x.csv", _TIRE_HEAD + "4,0,0.01,0,10\n")),
+    Case("tire file with a duplicate key", ["tire", "dup.tir", "--plot", "p.png"], 2,
+         "duplicate key", lambda ws: (ws / "dup.tir").write_text(
+             (ws / "d" / "tire_front.tir").read_text() + "\nLMUX = 2\n")),
+    # data that cannot be right
+    Case("--columns onto an existing column", [*T, "--out", "new", "--columns",
+                                               "kappa=kappa_true"], 2, "two columns named"),
+    Case("slip ratio in percent", ["train", "pct.csv", "--out", "new", "--steps", "20"], 2,
+         "looks like percent", lambda ws: _csv(ws, "pct.csv", _scaled("kappa", 100))),
+    Case("slip angle in degrees", ["train", "deg.csv", "--out", "new", "--steps", "20"], 2,
+         "looks like degrees", lambda ws: _csv(ws, "deg.csv", _scaled("alpha", 180 / np.pi))),
+    Case("loads in kN", ["train", "kn.csv", "--out", "new", "--steps", "20"], 2, "kN",
+         lambda ws: _csv(ws, "kn.csv", _scaled("Fz", 1e-3))),
+    Case("friction 3.5", ["train", "mu.csv", "--out", "new", "--steps", "20"], 2,
+         "outside (0, 2]", lambda ws: _csv(ws, "mu.csv", lambda df: df.assign(mu=3.5))),
+    Case("CSV row with an extra field", ["train", "x.csv", "--out", "new"], 2, "fields",
+         lambda ws: (ws / "x.csv").write_text(
+             "kappa,alpha,Fz,Fx,Fy,mu\n0,0,4000,0,0,0.5\n0,0,4000,0,0,0.5,7\n")),
+    Case("CSV duplicate column names", ["train", "x.csv", "--out", "new"], 2,
+         "duplicate column", lambda ws: (ws / "x.csv").write_text(
+             "kappa,alpha,Fz,Fx,Fy,mu,Fx\n0,0,4000,0,0,0.5,0\n")),
+    # runs that cannot be trusted
+    Case("evaluate --max-rows 0", ["evaluate", "r", "--max-rows", "0", "--out", "e"], 2,
+         "max_rows"),
+    Case("unknown decoder in config.json", ["evaluate", "r", "--out", "e"], 2,
+         "cannot rebuild", lambda ws: _edit_config(ws, lambda c: _set(c, "model", "decoder",
+                                                                       "nope"))),
+    Case("manifest omits model.pt", ["evaluate", "r", "--out", "e"], 2,
+         "does not list model.pt",
+         lambda ws: _edit_manifest(ws, lambda m: m["files"].pop("model.pt") and None)),
+    Case("malformed manifest", ["evaluate", "r", "--out", "e"], 2, "malformed manifest",
+         lambda ws: _edit_manifest(ws, lambda m: {"kind": "run", "files": [1, 2]})),
+    Case("unreadable manifest", ["evaluate", "r", "--out", "e"], 2, "unreadable manifest",
+         lambda ws: (ws / "r" / "manifest.json").write_text("{not json")),
+    Case("extra weights file", ["evaluate", "r", "--out", "e"], 2, "not in the manifest",
+         lambda ws: shutil.copy(ws / "r" / "model.pt", ws / "r" / "model2.pt")),
+    Case("changed data file", ["evaluate", "r", "--out", "e"], 2, "changed since",
+         lambda ws: (ws / "d" / "test.parquet").write_bytes(
+             (ws / "d" / "train.parquet").read_bytes())),
+    Case("resume without a checkpoint", ["train", "--resume", "r"], 2,
+         "no checkpoint to resume"),
+]
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
+def test_bad_invocation(case: Case, ws: Path, capsys) -> None:
+    if case.setup is not None:
+        case.setup(ws)
+    before = tree_state(ws)
+    code = main(case.argv)
+    err = capsys.readouterr().err
+    assert code == case.code, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and case.message in lines[0], err
+    assert "Traceback" not in err
+    assert tree_state(ws) == before, "the command wrote or changed files"
+    assert not list(ws.glob(".*")), "the command left hidden files behind"
+
+
+def test_debug_shows_the_traceback(ws: Path) -> None:
+    from rfe_pyro.outputs import OutputError
+
+    with pytest.raises(OutputError):
+        main(["--debug", "train", "d", "--out", "d"])
+    with pytest.raises(OutputError):
+        main(["train", "d", "--out", "d", "--debug"])
+
+
+def test_second_writer_fails_at_once(ws: Path, capsys) -> None:
+    with lock(ws / "new", "rfe train (test)"):
+        assert main([*T, "--out", "new"]) == 2
+    err = capsys.readouterr().err
+    assert "rfe train (test) (pid" in err and "is writing it now" in err
+    assert not (ws / "new").exists()
+
+
+def test_ctrl_c_stops_with_one_line(ws: Path, capsys, monkeypatch) -> None:
+    import rfe_pyro.train as train
+
+    def interrupt(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train, "_svi_loss", interrupt)
+    before = tree_state(ws)
+    assert main([*T, "--out", "r", "--force"]) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "interrupted" in err[0] and "no checkpoint" in err[0]
+    assert tree_state(ws) == before
+
+
+def test_failed_save_leaves_the_old_run_loadable(ws: Path, capsys, monkeypatch) -> None:
+    import rfe_pyro.cli.compose as compose
+
+    real = compose.save_run
+
+    def broken(run_dir, **kw):
+        real(run_dir, **kw)
+        raise OSError("disk full (simulated)")
+
+    monkeypatch.setattr(compose, "save_run", broken)
+    before = tree_state(ws / "r")
+    assert main([*T, "--out", "r", "--force"]) == 1
+    assert "disk full" in capsys.readouterr().err
+    assert tree_state(ws / "r") == before
+    load_trained(ws / "r")
+
+
+def test_force_replaces_a_run_whole(ws: Path) -> None:
+    assert main(["evaluate", "r", "--max-rows", "200", "--no-oracle", "--quiet"]) == 0
+    (ws / "r" / "reference").mkdir()  # stands for an earlier reference
+    assert main([*T, "--out", "r", "--force"]) == 0
+    assert not (ws / "r" / "eval").exists() and not (ws / "r" / "reference").exists()
+    load_trained(ws / "r")
+    assert (ws / "u" / "README.md").read_text() == "mine\n"
+
+
+def test_outputs_have_ordinary_modes(ws: Path) -> None:
+    assert main([*T, "--out", "new"]) == 0
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (ws / "new").stat().st_mode & 0o777 == 0o777 & ~mask
+    for p in (ws / "new").iterdir():
+        assert p.stat().st_mode & 0o777 == 0o666 & ~mask, p
+
+
+def test_evaluate_finds_the_data_from_any_folder(ws: Path, monkeypatch) -> None:
+    monkeypatch.chdir(ws / "u")
+    assert main(["evaluate", "../r", "--max-rows", "200", "--no-oracle", "--quiet"]) == 0
+    metrics = json.loads((ws / "r" / "eval" / "metrics.json").read_text())
+    assert Path(metrics["data"]["test"]["path"]) == (ws / "d" / "test.parquet")
+    assert len(metrics["data"]["test"]["sha256"]) == 64
+    assert "test.parquet" in (ws / "r" / "eval" / "report.md").read_text()
+    # moved together with its data, the run still finds it (by its relative path)
+    shutil.move(ws / "d", ws / "u" / "d")
+    shutil.move(ws / "r", ws / "u" / "r")
+    assert main(["evaluate", "r", "--max-rows", "200", "--no-oracle", "--quiet",
+                 "--force"]) == 0
+
+
+def test_metrics_json_is_strict(ws: Path) -> None:
+    assert main(["evaluate", "r", "--max-rows", "200", "--quiet"]) == 0
+    text = (ws / "r" / "eval" / "metrics.json").read_text()
+    json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in metrics.json"))
