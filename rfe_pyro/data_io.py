@@ -86,7 +86,7 @@ def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUI
         if big.size:
             raise DataError(
                 f"{source}, row {big[0] + 1}, column 'alpha': slip angle "
-                f"{df['alpha'].iloc[big[0]]!r} exceeds pi/2 rad; the column looks like "
+                f"{df['alpha'].iloc[big[0]]:g} exceeds pi/2 rad; the column looks like "
                 "degrees. Convert it (alpha_rad = alpha_deg * pi / 180) or load with "
                 "alpha_unit='deg' "
                 "(CLI: --alpha-unit deg)."
@@ -96,7 +96,7 @@ def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUI
         if big.size:
             raise DataError(
                 f"{source}, row {big[0] + 1}, column 'kappa': slip ratio "
-                f"{df['kappa'].iloc[big[0]]!r} exceeds 5; the column looks like percent. "
+                f"{df['kappa'].iloc[big[0]]:g} exceeds 5; the column looks like percent. "
                 "Divide it by 100."
             )
     check_units(df, source)

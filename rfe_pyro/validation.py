@@ -58,7 +58,8 @@ def _first_bad(df: pd.DataFrame, columns: Iterable[str],
         values = pd.to_numeric(df[c], errors="coerce").to_numpy(dtype=float)
         idx = np.flatnonzero(bad(values))
         if idx.size:
-            yield int(idx[0]), c, df[c].iloc[idx[0]]
+            v = df[c].iloc[idx[0]]
+            yield int(idx[0]), c, v.item() if isinstance(v, np.generic) else v
 
 
 def check_finite(df: pd.DataFrame, columns: Iterable[str], source: str) -> None:

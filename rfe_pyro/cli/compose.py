@@ -379,7 +379,8 @@ def _reference_report(m: dict, nuts_summary, vi_summary, figs: list[str]) -> str
         f"| seconds per row: NUTS / VI | {n['seconds_per_row']:.3g} / "
         f"{m['vi']['seconds_per_row']:.2g} |", "",
         "Checks: " + "; ".join(f"{k}: {val}" for k, val in m["checks"].items()), "",
-        *data_table(m.get("data", {})), "## ArviZ summaries (first rows)", "", "NUTS (`nuts.nc`):", "",
+        *data_table(m.get("data", {})),
+        "## ArviZ summaries (first rows)", "", "NUTS (`nuts.nc`):", "",
         "```\n" + str(nuts_summary) + "\n```",
         "", "VI (`vi.nc`):", "", "```\n" + str(vi_summary) + "\n```", "", "## Figures", "",
         *[f"![{f}]({f})" for f in figs], ""]

@@ -71,3 +71,14 @@ def test_plot(tire_path, tmp_path: Path) -> None:
 def test_nothing_to_do_is_an_error(tire_path, capsys) -> None:
     assert main(["tire", str(tire_path)]) == 2
     assert "--inputs" in capsys.readouterr().err
+
+
+def test_clamped_inputs_are_flagged(tmp_path: Path, capsys) -> None:
+    src = tmp_path / "in.csv"
+    src.write_text("Fz_N,kappa,alpha_rad,gamma_rad,Vx_mps\n4000,0.01,0.01,0,10\n1e9,0.01,0,0,10\n")
+    out = tmp_path / "out.csv"
+    assert main(["tire", "--inputs", str(src), "--out", str(out)]) == 0
+    assert "1 row(s) had inputs outside" in capsys.readouterr().out
+    res = pd.read_csv(out)
+    assert res["clamped"].tolist() == [0, 1]
+    assert res["Fz_N"].iloc[1] == 1e9  # written back as given, flagged

@@ -98,3 +98,38 @@ def test_good_table_passes_unchanged(tmp_path: Path) -> None:
     df.to_csv(src, index=False)
     out = load_table(src)
     pd.testing.assert_frame_equal(out, df, check_dtype=False)
+
+
+def test_unit_checks_pass_real_data_at_every_friction(small_dataset: Path) -> None:
+    # the physics check cuts both ways: logs in fractions and radians pass, on every single
+    # road (ice included); the same logs in percent or degrees are refused, always on whole
+    # splits and on most single roads (a short log on one road may not carry the evidence,
+    # and then the check stays silent rather than guess)
+    from rfe_pyro.validation import DataError, check_units
+
+    def refused(df: pd.DataFrame) -> bool:
+        try:
+            check_units(df, "x")
+        except DataError:
+            return True
+        return False
+
+    pct = lambda d: d.assign(kappa=d.kappa * 100)  # noqa: E731
+    deg = lambda d: d.assign(alpha=np.rad2deg(d.alpha))  # noqa: E731
+    roads = []
+    for split in ("train", "test"):
+        df = pd.read_parquet(small_dataset / f"{split}.parquet")
+        assert not refused(df) and refused(pct(df)) and refused(deg(df))
+        roads += [g for _, g in df.groupby("mu")]
+    assert not any(refused(r) for r in roads)
+    assert np.mean([refused(pct(r)) for r in roads]) >= 0.8
+    assert np.mean([refused(deg(r)) for r in roads]) >= 0.8
+
+
+def test_unit_check_says_nothing_without_evidence() -> None:
+    from rfe_pyro.validation import check_units
+
+    # too few excited rows to tell: no refusal on a guess
+    df = pd.DataFrame({"kappa": [0.0] * 50 + [2.0] * 10, "alpha": 0.0, "Fz": 4000.0,
+                       "Fx": 10.0, "Fy": 0.0, "mu": 0.5})
+    check_units(df, "quiet")

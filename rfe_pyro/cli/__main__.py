@@ -1,0 +1,7 @@
+"""``python -m rfe_pyro.cli``: the ``rfe`` command."""
+
+import sys
+
+from . import main
+
+sys.exit(main())
