@@ -10,8 +10,8 @@ import time
 
 import torch
 
-from rfe_pyro.magic_formula import magic_formula
-from rfe_pyro.tir import default_tire_path, read_tir
+from rfe_pyro.physics.magic_formula import magic_formula
+from rfe_pyro.physics.tir import default_tire_path, read_tir
 
 
 def main() -> None:

@@ -12,11 +12,11 @@ from pathlib import Path
 
 import torch
 
-from rfe_pyro.batch import TireData
+from rfe_pyro import load_run
 from rfe_pyro.cli import main as rfe
-from rfe_pyro.cli.compose import load_trained
-from rfe_pyro.data_io import load_table
-from rfe_pyro.reference import run_nuts, select_rows
+from rfe_pyro.data.io import load_table
+from rfe_pyro.data.tensors import TireData
+from rfe_pyro.references.nuts import run_nuts, select_rows
 
 
 def main() -> None:
@@ -30,7 +30,7 @@ def main() -> None:
         data = args.run.parent / "data"
         rfe(["simulate", "--out", str(data), "--scale", "small", "--quiet", "--no-figures"])
         rfe(["train", str(data), "--out", str(args.run), "--steps", "3000", "--quiet"])
-    run = load_trained(args.run)
+    run = load_run(args.run)
     test = TireData.from_frame(load_table(Path(run.config["data"]["path"]).parent /
                                           "test.parquet"))
     sub = test.subset(select_rows(test, args.points))

@@ -10,7 +10,7 @@ import time
 
 import torch
 
-from rfe_pyro.dataset import SimConfig, simulate_dataset
+from rfe_pyro.simulation.dataset import SimConfig, simulate_dataset
 
 
 def main() -> None:

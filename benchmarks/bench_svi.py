@@ -15,12 +15,12 @@ import torch
 
 from guides import GuideSpec, build_guide
 from models import ModelSpec, build_model
-from rfe_pyro.batch import TireData
-from rfe_pyro.data_io import load_table
-from rfe_pyro.dataset import SimConfig, simulate_dataset, write_dataset
+from rfe_pyro.data.io import load_table
+from rfe_pyro.data.tensors import TireData
+from rfe_pyro.inference.svi import TrainConfig, fit, joint_parameters, label_rows, make_elbo
 from rfe_pyro.nets import Normalizer
-from rfe_pyro.tir import default_tire_path, read_tir
-from rfe_pyro.train import TrainConfig, fit, joint_parameters, label_rows, make_elbo
+from rfe_pyro.physics.tir import default_tire_path, read_tir
+from rfe_pyro.simulation.dataset import SimConfig, simulate_dataset, write_dataset
 
 
 def steps_per_second(data: TireData, decoder: str, elbo_name: str, n: int = 300) -> float:

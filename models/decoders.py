@@ -14,9 +14,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from rfe_pyro.magic_formula import magic_formula
 from rfe_pyro.nets import MLP, Normalizer
-from rfe_pyro.tir import MF61_COEFFICIENTS, TireParams
+from rfe_pyro.physics.magic_formula import magic_formula
+from rfe_pyro.physics.tir import MF61_COEFFICIENTS, TireParams
 
 __all__ = ["MLPDecoder", "MagicFormulaDecoder", "HybridDecoder", "DECODERS"]
 

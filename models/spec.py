@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from rfe_pyro.nets import ACTIVATIONS, Normalizer
-from rfe_pyro.tir import TireParams
+from rfe_pyro.physics.tir import TireParams
 
 from .decoders import DECODERS, HybridDecoder, MagicFormulaDecoder, MLPDecoder
 from .likelihoods import LIKELIHOODS, GaussianLikelihood, StudentTLikelihood

@@ -24,7 +24,7 @@ def tire_path() -> Path:
 
 @pytest.fixture(scope="session")
 def tire(tire_path: Path):
-    from rfe_pyro.tir import read_tir
+    from rfe_pyro.physics.tir import read_tir
 
     return read_tir(tire_path)
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import torch
 
-from rfe_pyro.batch import TireData
-from rfe_pyro.brush import brush_forces
+from rfe_pyro.data.tensors import TireData
+from rfe_pyro.physics.brush import brush_forces
 
 
 def synthetic(n: int = 512, seed: int = 0, observe: tuple[str, ...] = ("Fx", "Fy"),

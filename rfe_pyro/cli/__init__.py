@@ -41,9 +41,9 @@ def _check_file_target(path: Path, flag: str) -> None:
 
 
 def _cmd_tire(args: argparse.Namespace) -> None:
-    from ..tir import read_tir
-    from ..tire_table import evaluate_table
-    from ..validation import atomic_path, read_csv_strict
+    from rfe_pyro.data.validation import atomic_path, read_csv_strict
+    from rfe_pyro.physics.tir import read_tir
+    from rfe_pyro.physics.tire_table import evaluate_table
 
     if args.inputs is None and args.plot is None:
         raise CLIError("rfe tire: give --inputs IN.csv --out OUT.csv, or --plot OUT.png")
@@ -67,7 +67,7 @@ def _cmd_tire(args: argparse.Namespace) -> None:
                 "at its limits (column 'clamped')") if n else ""
         print(f"wrote {len(res)} rows to {args.out}{note}")
     if args.plot is not None:
-        from ..plots import plot_tire_curves
+        from rfe_pyro.plots import plot_tire_curves
 
         fig = plot_tire_curves(tire)
         with atomic_path(args.plot) as tmp:
@@ -80,9 +80,14 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
 
     import pandas as pd
 
-    from ..dataset import SimConfig, simulate_dataset, summary_table, write_dataset
-    from ..outputs import check_target
-    from ..plots import plot_coverage, plot_maneuver_overview
+    from rfe_pyro.data.outputs import check_target
+    from rfe_pyro.plots import plot_coverage, plot_maneuver_overview
+    from rfe_pyro.simulation.dataset import (
+        SimConfig,
+        simulate_dataset,
+        summary_table,
+        write_dataset,
+    )
 
     check_target(args.out, "dataset", args.force)
     try:
@@ -120,12 +125,11 @@ def _data_file(path: Path, split: str = "train") -> Path:
 def _cmd_train(args: argparse.Namespace) -> None:
     from guides import GuideSpec
     from models import ModelSpec
-
-    from ..data_io import load_table, parse_column_map
-    from ..outputs import check_target
-    from ..tir import default_tire_path, read_tir
-    from ..train import TrainConfig
-    from .compose import resume_run, train_run
+    from rfe_pyro.data.io import load_table, parse_column_map
+    from rfe_pyro.data.outputs import check_target
+    from rfe_pyro.inference.svi import TrainConfig
+    from rfe_pyro.inference.workflow import resume_run, train_run
+    from rfe_pyro.physics.tir import default_tire_path, read_tir
 
     _threads(1)  # tiny networks: one intra-op thread is fastest, also on a busy machine
     if args.resume is not None:
@@ -177,11 +181,12 @@ def _print_trained(run, out: Path) -> None:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> None:
-    from ..data_io import parse_column_map
-    from ..evaluate import EvalConfig
-    from ..outputs import check_target
-    from ..report import methods_table, table_ii
-    from .compose import evaluate_run, load_trained, run_data
+    from rfe_pyro.data.io import parse_column_map
+    from rfe_pyro.data.outputs import check_target
+    from rfe_pyro.evaluation.evaluate import EvalConfig
+    from rfe_pyro.evaluation.report import methods_table, table_ii
+    from rfe_pyro.evaluation.workflow import evaluate_run, run_data
+    from rfe_pyro.inference.workflow import load_run
 
     _threads(2)  # batched read-outs and quadrature gain from both cores
     out = args.out if args.out is not None else args.run / "eval"
@@ -190,7 +195,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
                          progress=not args.quiet)
     except ValueError as exc:
         raise CLIError(f"rfe evaluate: {exc}") from None
-    run = load_trained(args.run)
+    run = load_run(args.run)
     check_target(out, "evaluation", args.force)
     columns = parse_column_map(args.columns) if args.columns else None
     data = run_data(run, args.data, columns, args.alpha_unit)
@@ -207,7 +212,7 @@ def _cmd_demo(args: argparse.Namespace) -> None:
     import json
     import time
 
-    from ..outputs import building, check_target
+    from rfe_pyro.data.outputs import building, check_target
 
     t0 = time.perf_counter()
     check_target(args.out, "demo", args.force)
@@ -240,8 +245,8 @@ def _write_results(args: argparse.Namespace, run: Path, metrics: dict) -> None:
     """The results page and its figures (docs/results.md, docs/img/results/)."""
     import shutil
 
-    from ..report import render_results
-    from ..validation import atomic_path
+    from rfe_pyro.data.validation import atomic_path
+    from rfe_pyro.evaluation.report import render_results
 
     cmd = " ".join(["rfe demo", "--scale", args.scale, "--mu", args.mu, "--seed",
                     str(args.seed), "--out", str(args.out), "--results", str(args.results)])
@@ -258,9 +263,11 @@ def _write_results(args: argparse.Namespace, run: Path, metrics: dict) -> None:
 
 
 def _cmd_reference(args: argparse.Namespace) -> None:
-    from ..outputs import check_target
-    from ..vi_check import ReferenceConfig
-    from .compose import load_trained, reference_run, run_data
+    from rfe_pyro.data.outputs import check_target
+    from rfe_pyro.evaluation.workflow import run_data
+    from rfe_pyro.inference.workflow import load_run
+    from rfe_pyro.references.compare import ReferenceConfig
+    from rfe_pyro.references.workflow import reference_run
 
     _threads(1)  # NUTS and per-row fits are sequential small work
     out = args.out if args.out is not None else args.run / "reference"
@@ -269,7 +276,7 @@ def _cmd_reference(args: argparse.Namespace) -> None:
                               draws=args.draws, seed=args.seed, progress=not args.quiet)
     except ValueError as exc:
         raise CLIError(f"rfe reference: {exc}") from None
-    run = load_trained(args.run)
+    run = load_run(args.run)
     check_target(out, "reference", args.force)
     data = run_data(run, args.data, require_mu=False)
     m, out = reference_run(args.run, data.test, cfg, out_dir=out, force=args.force,
@@ -315,7 +322,7 @@ def _quiet(p: argparse.ArgumentParser) -> None:
 
 
 def _add_tire(sub) -> None:
-    from ..tir import default_tire_path
+    from rfe_pyro.physics.tir import default_tire_path
 
     t = sub.add_parser("tire", help="evaluate a Magic Formula .tir file on a table, or plot it",
                        description="Evaluate MF 6.1 (MFeval useMode 111) on a CSV of tire "
@@ -363,8 +370,7 @@ def _add_train(sub) -> None:
     from models.decoders import DECODERS
     from models.likelihoods import LIKELIHOODS
     from models.priors import PRIORS
-
-    from ..tir import default_tire_path
+    from rfe_pyro.physics.tir import default_tire_path
 
     tr = sub.add_parser(
         "train", help="train the tire model and friction estimator by SVI",
@@ -495,16 +501,16 @@ EXIT_USAGE, EXIT_INTERRUPT = 2, 130
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
-    from ..outputs import OutputError
-    from ..runs import CheckpointError
-    from ..tir import TirError
-    from ..validation import DataError
+    from rfe_pyro.data.outputs import OutputError
+    from rfe_pyro.data.validation import DataError
+    from rfe_pyro.inference.runs import CheckpointError
+    from rfe_pyro.physics.tir import TirError
 
     return CLIError, TirError, DataError, CheckpointError, OutputError
 
 
 def _resume_hint(args: argparse.Namespace) -> str:
-    from .compose import checkpoint_dir
+    from rfe_pyro.inference.workflow import checkpoint_dir
 
     run = getattr(args, "resume", None) or getattr(args, "out", None)
     if args.command != "train" or run is None:
@@ -517,12 +523,12 @@ def _resume_hint(args: argparse.Namespace) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; a user's mistake prints one line and returns 2, a diverged fit 1,
     Ctrl-C 130; tracebacks only with ``--debug``."""
-    from ..train import TrainingError
+    from rfe_pyro.inference.svi import TrainingError
 
     args = build_parser().parse_args(argv)
     try:
         if args.command == "tire" and args.tir is None:
-            from ..tir import default_tire_path
+            from rfe_pyro.physics.tir import default_tire_path
 
             args.tir = default_tire_path()
         args.func(args)

@@ -2,6 +2,6 @@
 
 import sys
 
-from . import main
+from rfe_pyro.cli import main
 
 sys.exit(main())

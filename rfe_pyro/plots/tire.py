@@ -6,8 +6,8 @@ from __future__ import annotations
 import torch
 from matplotlib.figure import Figure
 
-from ..magic_formula import magic_formula
-from ..tir import TireParams
+from rfe_pyro.physics.magic_formula import magic_formula
+from rfe_pyro.physics.tir import TireParams
 
 __all__ = ["plot_tire_curves"]
 

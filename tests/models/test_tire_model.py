@@ -11,8 +11,8 @@ import torch
 
 from guides import GuideSpec, build_guide
 from models import ModelSpec, NormalPrior, build_model
+from rfe_pyro.inference.svi import joint_parameters, label_rows, make_elbo
 from rfe_pyro.nets import Normalizer
-from rfe_pyro.train import joint_parameters, label_rows, make_elbo
 from tests.helpers import synthetic
 
 GUIDE_FOR = {"normal": ("amortized", "per-row"), "truncnormal": ("bounded",), "beta": ("bounded",)}

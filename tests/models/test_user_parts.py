@@ -8,9 +8,9 @@ from torch import nn
 
 from guides import AmortizedNormalGuide
 from models import NormalPrior, TireModel
+from rfe_pyro.inference.predict import predict
+from rfe_pyro.inference.svi import TrainConfig, fit
 from rfe_pyro.nets import Normalizer
-from rfe_pyro.predict import predict
-from rfe_pyro.train import TrainConfig, fit
 from tests.helpers import synthetic
 
 

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import torch
 
-from rfe_pyro.brush import brush_forces
+from rfe_pyro.physics.brush import brush_forces
 
 
 def test_linear_at_small_slip_with_stated_stiffness() -> None:

@@ -15,9 +15,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from rfe_pyro import load_run
 from rfe_pyro.cli import main
-from rfe_pyro.cli.compose import load_trained
-from rfe_pyro.outputs import lock
+from rfe_pyro.data.outputs import lock
 from tests.helpers import resign, tree_state
 
 
@@ -194,7 +194,7 @@ def test_bad_invocation(case: Case, ws: Path, capsys) -> None:
 
 
 def test_debug_shows_the_traceback(ws: Path) -> None:
-    from rfe_pyro.outputs import OutputError
+    from rfe_pyro.data.outputs import OutputError
 
     with pytest.raises(OutputError):
         main(["--debug", "train", "d", "--out", "d"])
@@ -211,7 +211,7 @@ def test_second_writer_fails_at_once(ws: Path, capsys) -> None:
 
 
 def test_ctrl_c_stops_with_one_line(ws: Path, capsys, monkeypatch) -> None:
-    import rfe_pyro.train as train
+    import rfe_pyro.inference.svi as train
 
     def interrupt(*a, **k):
         raise KeyboardInterrupt
@@ -225,7 +225,7 @@ def test_ctrl_c_stops_with_one_line(ws: Path, capsys, monkeypatch) -> None:
 
 
 def test_failed_save_leaves_the_old_run_loadable(ws: Path, capsys, monkeypatch) -> None:
-    import rfe_pyro.cli.compose as compose
+    import rfe_pyro.inference.workflow as compose
 
     real = compose.save_run
 
@@ -238,7 +238,7 @@ def test_failed_save_leaves_the_old_run_loadable(ws: Path, capsys, monkeypatch) 
     assert main([*T, "--out", "r", "--force"]) == 1
     assert "disk full" in capsys.readouterr().err
     assert tree_state(ws / "r") == before
-    load_trained(ws / "r")
+    load_run(ws / "r")
 
 
 def test_force_replaces_a_run_whole(ws: Path) -> None:
@@ -246,7 +246,7 @@ def test_force_replaces_a_run_whole(ws: Path) -> None:
     (ws / "r" / "reference").mkdir()  # stands for an earlier reference
     assert main([*T, "--out", "r", "--force"]) == 0
     assert not (ws / "r" / "eval").exists() and not (ws / "r" / "reference").exists()
-    load_trained(ws / "r")
+    load_run(ws / "r")
     assert (ws / "u" / "README.md").read_text() == "mine\n"
 
 

@@ -10,8 +10,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from rfe_pyro.data_io import REQUIRED, load_table, parse_column_map
-from rfe_pyro.validation import DataError
+from rfe_pyro.data.io import REQUIRED, load_table, parse_column_map
+from rfe_pyro.data.validation import DataError
 
 
 def _table(n: int = 6) -> pd.DataFrame:
@@ -105,7 +105,7 @@ def test_unit_checks_pass_real_data_at_every_friction(small_dataset: Path) -> No
     # road (ice included); the same logs in percent or degrees are refused, always on whole
     # splits and on most single roads (a short log on one road may not carry the evidence,
     # and then the check stays silent rather than guess)
-    from rfe_pyro.validation import DataError, check_units
+    from rfe_pyro.data.validation import DataError, check_units
 
     def refused(df: pd.DataFrame) -> bool:
         try:
@@ -127,7 +127,7 @@ def test_unit_checks_pass_real_data_at_every_friction(small_dataset: Path) -> No
 
 
 def test_unit_check_says_nothing_without_evidence() -> None:
-    from rfe_pyro.validation import check_units
+    from rfe_pyro.data.validation import check_units
 
     # too few excited rows to tell: no refusal on a guess
     df = pd.DataFrame({"kappa": [0.0] * 50 + [2.0] * 10, "alpha": 0.0, "Fz": 4000.0,

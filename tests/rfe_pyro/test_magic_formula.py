@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 import torch
 
-from rfe_pyro.magic_formula import magic_formula
+from rfe_pyro.physics.magic_formula import magic_formula
 
 OUT = {"Fx": "Fx_N", "Fy": "Fy_N", "Mz": "Mz_Nm", "mux": "mux", "muy": "muy",
        "Kxk": "Kxk_N", "Kya": "Kya_Nprad"}

@@ -7,8 +7,8 @@ import pytest
 import torch
 from scipy import stats
 
-from rfe_pyro import metrics as M
-from rfe_pyro.oracle import discrete_bayes, exact_posterior, grid_read_outs
+from rfe_pyro.evaluation import metrics as M
+from rfe_pyro.references.oracle import discrete_bayes, exact_posterior, grid_read_outs
 
 
 def _gaussian_case(n=20000, bias=0.0, sd_factor=1.0, seed=0):
@@ -85,7 +85,7 @@ def test_grid_read_outs_match_a_closed_form_gaussian() -> None:
 
 
 def _rows(tire, mu, n=60, seed=0):
-    from rfe_pyro.magic_formula import magic_formula
+    from rfe_pyro.physics.magic_formula import magic_formula
 
     g = np.random.default_rng(seed)
     x = np.stack([g.uniform(-0.05, 0.05, n), g.uniform(-0.08, 0.08, n),

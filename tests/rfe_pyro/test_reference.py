@@ -9,9 +9,9 @@ from scipy import stats
 
 from models import NormalPrior, TireModel
 from models.likelihoods import GaussianLikelihood
-from rfe_pyro import diagnostics as D
 from rfe_pyro.nets import Normalizer
-from rfe_pyro.reference import quadrature_posterior, run_nuts, select_rows
+from rfe_pyro.references import diagnostics as D
+from rfe_pyro.references.nuts import quadrature_posterior, run_nuts, select_rows
 from tests.helpers import synthetic
 
 

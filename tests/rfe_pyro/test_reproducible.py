@@ -18,9 +18,9 @@ from pathlib import Path
 import pandas as pd, torch
 from guides import GuideSpec
 from models import ModelSpec
-from rfe_pyro.cli.compose import train_run
-from rfe_pyro.tir import default_tire_path, read_tir
-from rfe_pyro.train import TrainConfig
+from rfe_pyro import train_run
+from rfe_pyro.physics.tir import default_tire_path, read_tir
+from rfe_pyro.inference.svi import TrainConfig
 from tests.helpers import synthetic
 
 torch.set_num_threads(1)
@@ -67,7 +67,7 @@ def _weights(run: Path) -> dict[str, bytes]:
 
 def test_resume_equals_uninterrupted(small_dataset: Path, tmp_path: Path, monkeypatch,
                                      capsys) -> None:
-    import rfe_pyro.train as train
+    import rfe_pyro.inference.svi as train
 
     argv = ["train", str(small_dataset), "--steps", "300", "--checkpoint-every", "100",
             "--quiet", "--seed", "3"]
@@ -98,8 +98,8 @@ def test_resume_equals_uninterrupted(small_dataset: Path, tmp_path: Path, monkey
 def test_diverged_fit_raises() -> None:
     from guides import GuideSpec, build_guide
     from models import ModelSpec, build_model
+    from rfe_pyro.inference.svi import TrainConfig, TrainingError, fit
     from rfe_pyro.nets import Normalizer
-    from rfe_pyro.train import TrainConfig, TrainingError, fit
     from tests.helpers import synthetic
 
     data = synthetic(2048, runs=8)

@@ -11,7 +11,8 @@ import pandas as pd
 import pytest
 import torch
 
-from rfe_pyro.dataset import (
+from rfe_pyro.physics.magic_formula import magic_formula
+from rfe_pyro.simulation.dataset import (
     SPLITS,
     SimConfig,
     draw_programs,
@@ -19,9 +20,8 @@ from rfe_pyro.dataset import (
     summary_table,
     write_dataset,
 )
-from rfe_pyro.magic_formula import magic_formula
-from rfe_pyro.maneuvers import MANEUVERS, make_program
-from rfe_pyro.vehicle import VehicleParams, simulate
+from rfe_pyro.simulation.maneuvers import MANEUVERS, make_program
+from rfe_pyro.simulation.vehicle import VehicleParams, simulate
 
 COUNTS = {"train": {"SS": 1, "B/A": 1, "Slalom18": 1, "CBM": 1, "SIS": 1},
           "test": {"HSW": 1, "CHB": 1}}

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from rfe_pyro.tir import MF61_REQUIRED, TirError, parse_tir, read_tir
+from rfe_pyro.physics.tir import MF61_REQUIRED, TirError, parse_tir, read_tir
 
 
 def test_reads_shipped_tire(tire) -> None:

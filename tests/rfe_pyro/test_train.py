@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 import torch
 
-from rfe_pyro.batch import TireData
+from rfe_pyro import load_run
 from rfe_pyro.cli import main
-from rfe_pyro.cli.compose import load_trained
-from rfe_pyro.data_io import load_table
-from rfe_pyro.predict import predict
-from rfe_pyro.runs import CheckpointError
-from rfe_pyro.train import TrainConfig
+from rfe_pyro.data.io import load_table
+from rfe_pyro.data.tensors import TireData
+from rfe_pyro.inference.predict import predict
+from rfe_pyro.inference.runs import CheckpointError
+from rfe_pyro.inference.svi import TrainConfig
 from tests.helpers import resign as _resign
 
 
@@ -24,8 +24,8 @@ def test_posterior_tracks_mu_where_excitation_is_high() -> None:
     # many friction values and log-uniform slips (brush tire): the learning problem, clean
     from guides import GuideSpec, build_guide
     from models import ModelSpec, build_model
+    from rfe_pyro.inference.svi import fit
     from rfe_pyro.nets import Normalizer
-    from rfe_pyro.train import fit
     from tests.helpers import synthetic
 
     data = synthetic(20000, runs=20)
@@ -61,8 +61,8 @@ def test_training_history_and_files(small_run: Path) -> None:
 def test_reload_predicts_bit_for_bit(small_run: Path, small_dataset: Path) -> None:
     df = load_table(small_dataset / "test.parquet")
     data = TireData.from_frame(df)
-    a = predict(*_mg(load_trained(small_run)), data)
-    b = predict(*_mg(load_trained(small_run)), data)
+    a = predict(*_mg(load_run(small_run)), data)
+    b = predict(*_mg(load_run(small_run)), data)
     for field in ("mu_loc", "mu_scale", "force_loc", "force_scale"):
         assert np.array_equal(getattr(a, field), getattr(b, field))
 
@@ -82,14 +82,14 @@ def test_tampered_checkpoint_is_refused(small_run: Path, tmp_path: Path) -> None
     raw[len(raw) // 2] ^= 0xFF
     (run / "guide.pt").write_bytes(bytes(raw))
     with pytest.raises(CheckpointError, match="guide.pt: SHA-256 does not match"):
-        load_trained(run)
+        load_run(run)
 
 
 def test_truncated_checkpoint_is_refused(small_run: Path, tmp_path: Path) -> None:
     run = _copy(small_run, tmp_path / "r")
     (run / "model.pt").write_bytes((run / "model.pt").read_bytes()[:100])
     with pytest.raises(CheckpointError, match="model.pt: 100 bytes.*truncated"):
-        load_trained(run)
+        load_run(run)
 
 
 def test_mismatched_checkpoint_is_refused(small_run: Path, tmp_path: Path) -> None:
@@ -99,15 +99,15 @@ def test_mismatched_checkpoint_is_refused(small_run: Path, tmp_path: Path) -> No
     (run / "config.json").write_text(json.dumps(cfg))
     _resign(run, "config.json")  # as someone editing the config by hand might
     with pytest.raises(CheckpointError, match="model.pt: does not match the model"):
-        load_trained(run)
+        load_run(run)
 
 
 def test_missing_manifest_and_not_a_run(tmp_path: Path) -> None:
     with pytest.raises(CheckpointError, match="no such run directory"):
-        load_trained(tmp_path / "nope")
+        load_run(tmp_path / "nope")
     (tmp_path / "x").mkdir()
     with pytest.raises(CheckpointError, match="manifest.json is missing"):
-        load_trained(tmp_path / "x")
+        load_run(tmp_path / "x")
 
 
 def test_weights_are_not_unpickled_blindly(small_run: Path, tmp_path: Path) -> None:
@@ -121,7 +121,7 @@ def test_weights_are_not_unpickled_blindly(small_run: Path, tmp_path: Path) -> N
     torch.save({"x": Evil()}, run / "model.pt")
     _resign(run, "model.pt")
     with pytest.raises(CheckpointError, match="cannot be read as weights"):
-        load_trained(run)
+        load_run(run)
 
 
 def test_train_config_validation() -> None:

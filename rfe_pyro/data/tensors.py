@@ -10,7 +10,7 @@ import pandas as pd
 import torch
 from torch import Tensor
 
-from .nets import STATE_COLUMNS
+from rfe_pyro.nets import STATE_COLUMNS
 
 __all__ = ["TireData"]
 

@@ -17,8 +17,8 @@ from pyro.infer import MCMC, NUTS
 from pyro.infer.autoguide.initialization import init_to_median
 from torch import nn
 
-from .batch import TireData
-from .oracle import GridPosterior, grid_read_outs
+from rfe_pyro.data.tensors import TireData
+from rfe_pyro.references.oracle import GridPosterior, grid_read_outs
 
 __all__ = ["select_rows", "NutsResult", "run_nuts", "quadrature_posterior", "log_joint_grid"]
 

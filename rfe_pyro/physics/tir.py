@@ -217,4 +217,5 @@ def read_tir(path: str | Path) -> TireParams:
 
 def default_tire_path() -> Path:
     """Path of the shipped MF 6.1 sample tire (MFeval's, BSD-3-Clause)."""
-    return Path(str(resources.files("rfe_pyro") / "data" / "MagicFormula61_Parameters.tir"))
+    tires = resources.files("rfe_pyro.physics") / "tires"
+    return Path(str(tires / "MagicFormula61_Parameters.tir"))

@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .maneuvers import MANEUVERS, Program, make_program
-from .tir import TireParams, default_tire_path, read_tir
-from .vehicle import WHEELS, VehicleParams, simulate
+from rfe_pyro.physics.tir import TireParams, default_tire_path, read_tir
+from rfe_pyro.simulation.maneuvers import MANEUVERS, Program, make_program
+from rfe_pyro.simulation.vehicle import WHEELS, VehicleParams, simulate
 
 __all__ = ["NoiseModel", "SimConfig", "SPLITS", "draw_programs", "simulate_dataset",
            "write_dataset", "summary_table", "LOW_EXCITATION"]
@@ -178,7 +178,7 @@ def _meta(cfg: SimConfig, front: TireParams, rear: TireParams, runs: list[dict],
     import pyro
     import torch
 
-    from . import __version__
+    from rfe_pyro import __version__
 
     def counts(df: pd.DataFrame) -> dict[str, dict[str, int]]:
         g = df.groupby("maneuver", sort=True)
@@ -213,7 +213,7 @@ def write_dataset(out_dir: str | Path, train: pd.DataFrame, test: pd.DataFrame,
     ``out_dir``, all at once (see
     :func:`rfe_pyro.outputs.building`: a failure leaves the previous folder as it was;
     an earlier dataset is replaced only with ``force``)."""
-    from .outputs import building
+    from rfe_pyro.data.outputs import building
 
     out = Path(out_dir)
     with building(out, "dataset", force, command="rfe simulate") as tmp:

@@ -29,8 +29,8 @@ import torch
 from numpy.polynomial.hermite_e import hermegauss
 from tqdm.auto import tqdm
 
-from .magic_formula import magic_formula
-from .tir import TireParams
+from rfe_pyro.physics.magic_formula import magic_formula
+from rfe_pyro.physics.tir import TireParams
 
 __all__ = ["GridPosterior", "exact_posterior", "discrete_bayes", "oracle_prior_range",
            "grid_read_outs", "grid_cdf", "grid_quantiles"]

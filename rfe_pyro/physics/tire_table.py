@@ -8,15 +8,15 @@ import numpy as np
 import pandas as pd
 import torch
 
-from .magic_formula import magic_formula
-from .tir import TireParams
-from .validation import (
+from rfe_pyro.data.validation import (
     FZ_MIN_MEDIAN_N,
     DataError,
     check_finite,
     check_positive,
     require_columns,
 )
+from rfe_pyro.physics.magic_formula import magic_formula
+from rfe_pyro.physics.tir import TireParams
 
 __all__ = ["TIRE_INPUT_COLUMNS", "TIRE_OUTPUT_COLUMNS", "evaluate_table"]
 

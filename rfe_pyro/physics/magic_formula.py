@@ -22,7 +22,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from .tir import TireParams
+from rfe_pyro.physics.tir import TireParams
 
 __all__ = ["MFOutput", "magic_formula", "EPS"]
 

@@ -17,11 +17,11 @@ import pandas as pd
 import torch
 from torch import nn
 
-from . import metrics as M
-from .batch import TireData
-from .oracle import discrete_bayes, exact_posterior, oracle_prior_range
-from .predict import force_pit, posterior_at_truth, predict
-from .tir import TireParams
+from rfe_pyro.data.tensors import TireData
+from rfe_pyro.evaluation import metrics as M
+from rfe_pyro.inference.predict import force_pit, posterior_at_truth, predict
+from rfe_pyro.physics.tir import TireParams
+from rfe_pyro.references.oracle import discrete_bayes, exact_posterior, oracle_prior_range
 
 __all__ = ["EvalConfig", "Evaluation", "evaluate", "TAUS"]
 

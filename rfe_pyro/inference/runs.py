@@ -27,10 +27,10 @@ from typing import Any
 import torch
 from torch import nn
 
-from .jsonio import json_dumps
-from .outputs import MANIFEST, sha256_file
+from rfe_pyro.data.jsonio import json_dumps
+from rfe_pyro.data.outputs import MANIFEST, sha256_file
 
-__all__ = ["CheckpointError", "save_run", "load_run", "LoadedRun", "FORMAT_VERSION"]
+__all__ = ["CheckpointError", "save_run", "read_run", "LoadedRun", "FORMAT_VERSION"]
 
 FORMAT_VERSION = 2
 #: files every run has; the manifest must list them
@@ -127,7 +127,7 @@ def _load_state(module: nn.Module, path: Path) -> None:
 
 @dataclass
 class LoadedRun:
-    """What :func:`load_run` returns."""
+    """What :func:`read_run` returns."""
 
     config: dict
     model: nn.Module
@@ -137,7 +137,7 @@ class LoadedRun:
     run_dir: Path
 
 
-def load_run(run_dir: str | Path,
+def read_run(run_dir: str | Path,
              build: Callable[[dict, Path], tuple[nn.Module, nn.Module, nn.Module | None]],
              ) -> LoadedRun:
     """Verify a run directory, rebuild its modules with ``build(config, run_dir)`` (the

@@ -10,8 +10,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from .outputs import file_record, sha256_file
-from .validation import DataError
+from rfe_pyro.data.outputs import file_record, sha256_file
+from rfe_pyro.data.validation import DataError
 
 __all__ = ["record_data", "resolve_data", "DATASET_FILES"]
 

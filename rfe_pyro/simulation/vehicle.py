@@ -25,9 +25,9 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from .magic_formula import magic_formula
-from .maneuvers import PATH_CIRCLE, PATH_LANE_CHANGE, PATH_SLALOM, Program
-from .tir import TireParams
+from rfe_pyro.physics.magic_formula import magic_formula
+from rfe_pyro.physics.tir import TireParams
+from rfe_pyro.simulation.maneuvers import PATH_CIRCLE, PATH_LANE_CHANGE, PATH_SLALOM, Program
 
 __all__ = ["VehicleParams", "SimResult", "simulate"]
 

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from .batch import TireData
+from rfe_pyro.data.tensors import TireData
 
 __all__ = ["Prediction", "predict", "force_predictive", "force_pit", "posterior_at_truth"]
 

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .validation import (
+from rfe_pyro.data.validation import (
     DataError,
     check_finite,
     check_positive,

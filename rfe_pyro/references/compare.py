@@ -15,10 +15,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from . import diagnostics as D
-from .batch import TireData
-from .reference import quadrature_posterior, run_nuts, select_rows
-from .train import make_elbo
+from rfe_pyro.data.tensors import TireData
+from rfe_pyro.inference.svi import make_elbo
+from rfe_pyro.references import diagnostics as D
+from rfe_pyro.references.nuts import quadrature_posterior, run_nuts, select_rows
 
 __all__ = ["ReferenceConfig", "compare_to_references", "optimize_per_row"]
 

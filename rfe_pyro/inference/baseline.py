@@ -11,9 +11,9 @@ import torch
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from .batch import TireData
-from .nets import MLP, Normalizer
-from .train import TrainConfig, minibatches
+from rfe_pyro.data.tensors import TireData
+from rfe_pyro.inference.svi import TrainConfig, minibatches
+from rfe_pyro.nets import MLP, Normalizer
 
 __all__ = ["DeterministicEstimator", "fit_deterministic"]
 

@@ -22,7 +22,7 @@ from pyro.infer import Trace_ELBO, TraceMeanField_ELBO
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from .batch import TireData
+from rfe_pyro.data.tensors import TireData
 
 __all__ = ["TrainConfig", "FitResult", "TrainingError", "fit", "make_elbo", "label_rows",
            "minibatches", "Minibatches", "joint_parameters", "load_checkpoint"]
@@ -204,7 +204,7 @@ def _set_rng_state(st: dict) -> None:
 
 def _save_checkpoint(path: Path, state: _State, model, guide, opt, batches: Minibatches,
                      meta: dict) -> None:
-    from .validation import atomic_path
+    from rfe_pyro.data.validation import atomic_path
 
     blob = {"meta": meta, "step": state.step, "running": state.running, "best": state.best,
             "bad": state.bad, "best_state": state.best_state, "res": state.res.to_dict(),

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import special, stats
 
-from .metrics import CheckResult
-from .oracle import grid_quantiles
+from rfe_pyro.evaluation.metrics import CheckResult
+from rfe_pyro.references.oracle import grid_quantiles
 
 __all__ = [
     "AgreementResult", "run_agreement", "check_agreement", "wasserstein1_samples_grid",

@@ -1,0 +1,1 @@
+"""Evaluation: the paper's measures, scoring a run against the references, reports."""

@@ -1,0 +1,154 @@
+"""Score a saved run: find its data (by the run's record or a given path), evaluate it
+against the references, and write the evaluation folder."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+
+from rfe_pyro.data.jsonio import json_dumps
+from rfe_pyro.inference.runs import LoadedRun
+from rfe_pyro.inference.workflow import load_run
+
+__all__ = ["RunData", "run_data", "evaluate_run", "true_tire", "close_figures"]
+
+
+@dataclass
+class RunData:
+    """The tables a saved run is scored on, with where they came from."""
+
+    test: pd.DataFrame
+    train: pd.DataFrame | None
+    meta: dict | None
+    folder: Path | None  # the dataset folder (for its copy of the simulator's tire)
+    files: dict[str, dict]  # role -> {"path", "sha256", "bytes"}
+
+
+def run_data(run: LoadedRun, data: str | Path | None = None, columns: dict | None = None,
+             alpha_unit: str | None = None, require_mu: bool = True) -> RunData:
+    """Load what ``run`` is evaluated on: by default the data it records (found from any
+    working directory, refused if changed); else ``data`` (a dataset folder or one file,
+    scored as test)."""
+    import json
+
+    from rfe_pyro.data.io import load_table
+    from rfe_pyro.data.outputs import file_record
+    from rfe_pyro.data.provenance import DATASET_FILES, resolve_data
+    from rfe_pyro.data.validation import DataError
+
+    observe = tuple(run.config["model"]["observe"])
+    require = ("kappa", "alpha", "Fz", *observe, *(("mu",) if require_mu else ()))
+    recorded = run.config["data"]
+    columns = recorded.get("columns") if columns is None else columns
+    unit = alpha_unit or recorded.get("alpha_unit", "rad")
+    paths: dict[str, Path | None] = {}
+    if data is None:
+        for role in ("test", "train", "meta"):
+            paths[role] = resolve_data(recorded, run.run_dir, role)
+        if paths["test"] is None:
+            raise DataError(f"{run.run_dir}: the run records no test data (it was trained on "
+                            "a single file); give --data")
+    elif Path(data).is_dir():
+        for role, names in DATASET_FILES.items():
+            paths[role] = next((Path(data) / n for n in names if (Path(data) / n).is_file()),
+                               None)
+        if paths["test"] is None:
+            raise DataError(f"{data}: no test.parquet or test.csv in this folder")
+    else:
+        paths = {"test": Path(data), "train": None, "meta": None}
+
+    def load(p: Path) -> pd.DataFrame:
+        return load_table(p, columns, require, unit)
+
+    meta = json.loads(paths["meta"].read_text()) if paths.get("meta") else None
+    files = {r: {"path": str(p.absolute()), **file_record(p)} for r, p in paths.items() if p}
+    folder = paths["test"].parent if meta is not None else None
+    return RunData(load(paths["test"]), load(paths["train"]) if paths.get("train") else None,
+                   meta, folder, files)
+
+
+def evaluate_run(run_dir: str | Path, data: RunData, config=None,
+                 out_dir: str | Path | None = None, force: bool = False):
+    """Score a saved run on ``data`` (test, and train when present); with the simulator's
+    meta (true tire from the dataset's copy, noise model) also the references. Writes
+    metrics.json, report.md and the figures into ``out_dir`` (default RUN_DIR/eval),
+    replacing an earlier evaluation only with ``force``. Returns (Evaluation, out, note):
+    ``note`` says why there is no oracle, or is None."""
+    from rfe_pyro.data.outputs import building, check_target
+    from rfe_pyro.evaluation.evaluate import EvalConfig, evaluate
+    from rfe_pyro.evaluation.report import render_report
+    from rfe_pyro.plots.evaluation import (
+        plot_calibration,
+        plot_error_histogram,
+        plot_force_bins,
+        plot_slip_bins,
+        plot_tire_fit,
+    )
+
+    out = Path(out_dir) if out_dir is not None else Path(run_dir) / "eval"
+    check_target(out, "evaluation", force)
+    run = load_run(run_dir)
+    cfg = config or EvalConfig()
+    observe = tuple(run.config["model"]["observe"])
+    frames = {"test": data.test} if data.train is None else {"train": data.train,
+                                                             "test": data.test}
+    tire = noise = None
+    mu_mode = "discrete"
+    note = None
+    if data.meta is not None:
+        noise, mu_mode = data.meta["noise"], data.meta.get("mu_mode", "discrete")
+        tire, note = true_tire(data.meta, data.folder, Path(run_dir))
+    elif cfg.oracle:
+        note = "the data have no simulator meta.json, so the true tire and noise are unknown"
+    ev = evaluate(run.model, run.guide, run.baseline, frames, observe, tire, noise, mu_mode,
+                  cfg)
+    ev.metrics["data"] = data.files
+    if note is not None:
+        ev.metrics["oracle_note"] = note
+    t = ev.rows["test"]
+    curves = {"amortized VI": ev.metrics["test"]["mu"]["calibration_curve"]}
+    for key, name in (("oracle", "oracle (noisy inputs)"), ("grid", "discrete Bayes")):
+        if key in ev.metrics:
+            curves[name] = ev.metrics[key]["mu"]["calibration_curve"]
+    figs = {"fig4_slip_bins.png": plot_slip_bins(t),
+            "fig5_force_bins.png": plot_force_bins(t, observe),
+            "fig6_error_hist.png": plot_error_histogram(t),
+            "fig9_tire_fit.png": plot_tire_fit(run.model, t),
+            "calibration.png": plot_calibration(curves)}
+    with building(out, "evaluation", force, command="rfe evaluate") as tmp:
+        for name, fig in figs.items():
+            fig.savefig(tmp / name, dpi=100)
+        (tmp / "metrics.json").write_text(json_dumps(ev.metrics, indent=2) + "\n")
+        (tmp / "report.md").write_text(render_report(ev.metrics, f"Evaluation of {run_dir}",
+                                                     list(figs)))
+    close_figures(figs)
+    return ev, out, note
+
+
+def close_figures(figs: dict) -> None:
+    import matplotlib.pyplot as plt
+
+    for fig in figs.values():
+        plt.close(fig)
+
+
+def true_tire(meta: dict, folder: Path | None, run_dir: Path):
+    """(the simulator's tire, None) found by SHA-256 among the dataset's copy, the shipped
+    tire and the run's; or (None, the reason)."""
+    from rfe_pyro.physics.tir import default_tire_path, read_tir
+
+    want = meta["tire_front"]["sha256"]
+    if meta.get("tire_rear", {}).get("sha256", want) != want:
+        return None, ("front and rear tires differ; the per-row oracle for two tires is not "
+                      "implemented")
+    cands = [default_tire_path(), run_dir / "tire.tir"]
+    if folder is not None and meta["tire_front"].get("copy"):
+        cands.insert(0, folder / meta["tire_front"]["copy"])
+    for cand in cands:
+        if Path(cand).is_file() and read_tir(cand).sha256 == want:
+            return read_tir(cand), None
+    return None, (f"the simulator's tire {meta['tire_front']['file']} (SHA-256 "
+                  f"{want[:12]}...) is not in the dataset folder, the package or the run; "
+                  "simulate again with this version (it copies the tire)")

@@ -1,0 +1,1 @@
+"""Inference: SVI with early stopping and checkpoints, the L2 baseline, predictions, run folders."""

@@ -1,0 +1,163 @@
+"""Train, resume and reload runs: the one place below the CLI that turns part names into
+modules (through the registries in ``models`` and ``guides``). Public as
+``rfe_pyro.train_run`` and ``rfe_pyro.load_run``; everything else in rfe_pyro receives a
+model and a guide as arguments.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from pathlib import Path
+
+import pandas as pd
+
+from guides import GuideSpec, build_guide, guide_spec_from_dict
+from models import ModelSpec, build_model
+from rfe_pyro.data.jsonio import json_dumps
+from rfe_pyro.data.tensors import TireData
+from rfe_pyro.inference.baseline import DeterministicEstimator, fit_deterministic
+from rfe_pyro.inference.runs import LoadedRun, read_run, save_run
+from rfe_pyro.inference.svi import TrainConfig, TrainingError, fit
+from rfe_pyro.nets import Normalizer
+from rfe_pyro.physics.tir import TireParams, parse_tir
+from rfe_pyro.plots import plot_loss
+
+__all__ = ["build_modules", "train_run", "resume_run", "checkpoint_dir", "load_run"]
+
+
+def build_modules(config: dict, run_dir: Path | None = None, tire: TireParams | None = None):
+    """(model, guide, baseline or None) described by a run's ``config``, untrained."""
+    spec = ModelSpec.from_dict(config["model"])
+    gspec = guide_spec_from_dict(config["guide"])
+    if tire is None and run_dir is not None and (Path(run_dir) / "tire.tir").exists():
+        tire = parse_tir((Path(run_dir) / "tire.tir").read_text(), source="tire.tir")
+    norm = Normalizer(len(spec.observe))
+    model = build_model(spec, norm, tire)
+    guide = build_guide(gspec, norm, model.prior, model.label_sigma,
+                        num_rows=config["data"]["rows"])
+    baseline = (DeterministicEstimator(norm, gspec.hidden, gspec.activation)
+                if config.get("baseline") else None)
+    return model, guide, baseline
+
+
+def checkpoint_dir(out_dir: str | Path) -> Path:
+    """Where an interrupted :func:`train_run` keeps its checkpoint: ``.NAME.checkpoint``
+    beside the run (never inside a folder the user owns)."""
+    import os
+
+    out_dir = Path(os.path.abspath(out_dir))
+    return out_dir.parent / f".{out_dir.name}.checkpoint"
+
+
+def train_run(train: pd.DataFrame, out_dir: str | Path, model_spec: ModelSpec = ModelSpec(),
+              guide_spec: GuideSpec = GuideSpec(), config: TrainConfig = TrainConfig(),
+              tire: TireParams | None = None, tire_text: str | None = None,
+              baseline: bool = True, data_info: dict | None = None, *, force: bool = False,
+              data_file: str | Path | None = None, resume: bool = False,
+              on_step=None) -> LoadedRun:
+    """Fit normalizer, model, guide (and the L2 baseline) on ``train``; save to ``out_dir``.
+
+    Every network is built under ``config.seed``, so one seed gives byte-identical weights.
+    ``data_file``: the file ``train`` was read from, recorded by absolute path and SHA-256
+    (with its dataset's test and meta files). ``out_dir`` must be new, empty or, with
+    ``force``, an earlier run; it is replaced only when the new run is complete. A checkpoint
+    is kept beside it while training (see :func:`checkpoint_dir`); ``resume`` continues from
+    it. Raises :class:`~rfe_pyro.train.TrainingError` for a diverged fit (nothing written).
+    """
+    import pyro
+    import torch
+
+    from rfe_pyro import __version__
+    from rfe_pyro.data.outputs import building, check_target
+    from rfe_pyro.data.provenance import record_data
+    from rfe_pyro.inference.svi import load_checkpoint
+
+    out_dir = Path(out_dir)
+    check_target(out_dir, "run", force)
+    data = TireData.from_frame(train, model_spec.observe)
+    info = dict(data_info or {})
+    if data_file is not None:
+        info.update(record_data(data_file, out_dir))
+    cfg = {
+        "model": dataclasses.asdict(model_spec), "guide": dataclasses.asdict(guide_spec),
+        "train": dataclasses.asdict(config), "baseline": baseline,
+        "data": {"rows": len(data), **info},
+        "tire": None if tire is None else {"file": Path(tire.source).name,
+                                           "sha256": tire.sha256},
+        "versions": {"rfe_pyro": __version__, "torch": torch.__version__,
+                     "pyro": pyro.__version__},
+    }
+    ckpt_dir = checkpoint_dir(out_dir)
+    blob = None
+    if resume:
+        blob = load_checkpoint(ckpt_dir / "checkpoint.pt")
+    torch.manual_seed(config.seed)  # the networks' initial weights come from the seed
+    pyro.set_rng_seed(config.seed)
+    model, guide, est = build_modules(cfg, tire=tire)
+    model.normalizer.fit(data.inputs, data.obs)
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    (ckpt_dir / "run.json").write_text(json_dumps(
+        {"config": cfg, "force": force,
+         "tire_path": None if tire is None else str(Path(tire.source).absolute())}) + "\n")
+    try:
+        history = fit(model, guide, data, config, checkpoint=ckpt_dir / "checkpoint.pt",
+                      resume=blob, on_step=on_step).to_dict()
+    except TrainingError:
+        shutil.rmtree(ckpt_dir, ignore_errors=True)  # a diverged fit is nothing to resume
+        raise
+    except KeyboardInterrupt:
+        if not (ckpt_dir / "checkpoint.pt").is_file():  # stopped before the first checkpoint
+            shutil.rmtree(ckpt_dir, ignore_errors=True)
+        raise
+    if est is not None:
+        history["baseline"] = fit_deterministic(est, data, config)
+    fig = plot_loss(history)
+    if tire is not None and tire_text is None:
+        tire_text = Path(tire.source).read_text()
+    with building(out_dir, "run", force, command="rfe train") as tmp:
+        save_run(tmp, config=cfg, model=model, guide=guide, baseline=est, history=history,
+                 tire_text=tire_text if model_spec.decoder != "mlp" else None,
+                 figures={"loss.png": fig})
+    shutil.rmtree(ckpt_dir, ignore_errors=True)
+    return load_run(out_dir)
+
+
+def resume_run(out_dir: str | Path, train: pd.DataFrame | None = None,
+               on_step=None) -> LoadedRun:
+    """Continue an interrupted :func:`train_run` from its last checkpoint; the result
+    equals an uninterrupted run with the same seed. ``train``: the training table, needed
+    only when the run was not trained from a file."""
+    import json
+
+    from rfe_pyro.data.io import load_table
+    from rfe_pyro.data.provenance import resolve_data
+    from rfe_pyro.inference.runs import CheckpointError
+    from rfe_pyro.physics.tir import read_tir
+
+    ckpt = checkpoint_dir(out_dir)
+    if not (ckpt / "checkpoint.pt").is_file() or not (ckpt / "run.json").is_file():
+        raise CheckpointError(f"{out_dir}: no checkpoint to resume from (looked in {ckpt}); "
+                              "start the training again")
+    saved = json.loads((ckpt / "run.json").read_text())
+    cfg = saved["config"]
+    mspec = ModelSpec.from_dict(cfg["model"])
+    src = resolve_data(cfg["data"], out_dir, "train")
+    if train is None:
+        if src is None:
+            raise CheckpointError(f"{out_dir}: the run was trained on a table, not a file; "
+                                  "pass the same table to resume_run")
+        train = load_table(src, cfg["data"].get("columns"),
+                           ("kappa", "alpha", "Fz", *mspec.observe, "mu"),
+                           cfg["data"].get("alpha_unit", "rad"))
+    tire = read_tir(saved["tire_path"]) if saved.get("tire_path") else None
+    keep = {k: cfg["data"][k] for k in ("columns", "alpha_unit") if k in cfg["data"]}
+    return train_run(train, out_dir, mspec, guide_spec_from_dict(cfg["guide"]),
+                     TrainConfig(**cfg["train"]), tire=tire, baseline=cfg["baseline"],
+                     data_info=keep, force=saved["force"], data_file=src, resume=True,
+                     on_step=on_step)
+
+
+def load_run(run_dir: str | Path) -> LoadedRun:
+    """Reload a run written by :func:`train_run`, verified against its manifest."""
+    return read_run(run_dir, build_modules)

@@ -1,0 +1,3 @@
+"""References: exact posteriors by quadrature (oracle and model), NUTS, VI-vs-reference
+diagnostics.
+"""
