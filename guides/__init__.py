@@ -1,11 +1,13 @@
 """Pyro guides for the friction latent: amortized encoders and a per-row guide.
 
->>> from guides import GuideSpec, build_guide
+>>> from guides import GuideSpec, build_guide, register_guide
 """
 
 from .amortized import AmortizedBoundedGuide, AmortizedNormalGuide, LabelUpdate
 from .per_row import PerRowGuide
-from .spec import GUIDES, GuideSpec, build_guide, guide_spec_from_dict
+from .protocols import Guide
+from .spec import GUIDES, GuideSpec, build_guide, guide_spec_from_dict, register_guide
 
 __all__ = ["AmortizedNormalGuide", "AmortizedBoundedGuide", "LabelUpdate", "PerRowGuide",
-           "GuideSpec", "build_guide", "guide_spec_from_dict", "GUIDES"]
+           "Guide", "GuideSpec", "build_guide", "guide_spec_from_dict", "GUIDES",
+           "register_guide"]

@@ -12,12 +12,13 @@ import torch.nn.functional as F
 from pyro.nn import PyroModule
 from torch import Tensor
 
+from rfe_pyro.data.schema import MU_LOC, MU_SCALE
 from rfe_pyro.distributions import TruncatedNormal
 from rfe_pyro.nets import MLP, Normalizer
 
 __all__ = ["AmortizedNormalGuide", "AmortizedBoundedGuide", "LabelUpdate"]
 
-_MU_LOC, _MU_SCALE = 0.55, 0.3
+_MU_LOC, _MU_SCALE = MU_LOC, MU_SCALE
 
 
 @dataclass(frozen=True)
@@ -73,7 +74,7 @@ class _Encoder(PyroModule):
     def family(self, loc: Tensor, scale: Tensor) -> dist.Distribution:
         raise NotImplementedError
 
-    def posterior(self, inputs: Tensor, obs: Tensor, index: Tensor | None = None,
+    def posterior(self, inputs: Tensor, obs: Tensor, *, index: Tensor | None = None,
                   mu_label: Tensor | None = None) -> dist.Distribution:
         """q(mu | F, state) of each row (``index`` unused: amortized). With ``mu_label`` and a
         :class:`LabelUpdate`, labelled rows fold in their informative prior."""

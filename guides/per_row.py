@@ -9,6 +9,8 @@ import torch.nn.functional as F
 from pyro.nn import PyroModule
 from torch import Tensor, nn
 
+from rfe_pyro.data.schema import MU_LOC, MU_SCALE
+
 __all__ = ["PerRowGuide"]
 
 
@@ -29,16 +31,18 @@ class PerRowGuide(PyroModule):
     ``forward(inputs, obs=None, *, mu_label=None, index=None, num_data=None)``.
     """
 
-    def __init__(self, num_rows: int, init_loc: float | Tensor = 0.55,
-                 init_scale: float | Tensor = 0.3) -> None:
+    def __init__(self, num_rows: int, init_loc: float | Tensor = MU_LOC,
+                 init_scale: float | Tensor = MU_SCALE) -> None:
         super().__init__()
         if num_rows < 1:
             raise ValueError("PerRowGuide needs num_rows >= 1")
         self.table = _Table(num_rows, init_loc, init_scale)
         self.num_rows = num_rows
 
-    def posterior(self, inputs: Tensor, obs: Tensor | None = None,
-                  index: Tensor | None = None) -> dist.Distribution:
+    def posterior(self, inputs: Tensor, obs: Tensor | None = None, *,
+                  index: Tensor | None = None,
+                  mu_label: Tensor | None = None) -> dist.Distribution:
+        """q(mu_i) of the rows ``index`` (``obs`` and ``mu_label`` unused: per-row)."""
         idx = torch.arange(inputs.shape[0]) if index is None else index
         if int(idx.max()) >= self.num_rows:
             raise IndexError(f"row index {int(idx.max())} beyond the guide's {self.num_rows}")
@@ -51,4 +55,4 @@ class PerRowGuide(PyroModule):
         idx = torch.arange(n) if index is None else index
         with pyro.settings.context(module_local_params=True), pyro.plate(
                 "data", num_data or n, subsample=idx):
-            return pyro.sample("mu", self.posterior(inputs, obs, idx))
+            return pyro.sample("mu", self.posterior(inputs, obs, index=idx))

@@ -8,19 +8,22 @@ physical states (N, 3) = [kappa, alpha, Fz]; ``loc`` and ``scale`` of shape
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from rfe_pyro.data.schema import MU_LOC, MU_SCALE
 from rfe_pyro.nets import MLP, Normalizer
+from rfe_pyro.physics.brush import brush_forces
 from rfe_pyro.physics.magic_formula import magic_formula
 from rfe_pyro.physics.tir import MF61_COEFFICIENTS, TireParams
 
-__all__ = ["MLPDecoder", "MagicFormulaDecoder", "HybridDecoder", "DECODERS"]
+__all__ = ["MLPDecoder", "MagicFormulaDecoder", "HybridDecoder", "BrushDecoder"]
 
-_MU_LOC, _MU_SCALE = 0.55, 0.3  # friction feature scaling (the simulated range 0.1..1.0)
+_MU_LOC, _MU_SCALE = MU_LOC, MU_SCALE  # friction feature scaling
 _OUT = {"Fx": "Fx", "Fy": "Fy", "Mz": "Mz"}
 
 
@@ -110,4 +113,36 @@ class HybridDecoder(nn.Module):
         return loc, scale
 
 
-DECODERS = ("mlp", "mf", "hybrid")
+
+
+
+class BrushDecoder(nn.Module):
+    """The combined-slip brush model with learnable friction scale and stiffnesses.
+
+    Mean force = brush(Fz, kappa, alpha; friction = c_mu * mu, cx, cy), with c_mu, cx and cy
+    learnable (positive, through logs; started at ``c_mu``, ``cx``, ``cy``); Mz is not
+    modelled, so observe Fx,Fy. The scale per force is ``sqrt(s0^2 + (r |loc|)^2)`` with
+    learnable s0 (N) and r (relative), as in :class:`MagicFormulaDecoder`.
+    """
+
+    def __init__(self, observe: Sequence[str] = ("Fx", "Fy"), c_mu: float = 1.15,
+                 cx: float = 20.0, cy: float = 12.0) -> None:
+        super().__init__()
+        self.observe = tuple(observe)
+        if self.observe != ("Fx", "Fy"):
+            raise ValueError("the brush decoder models Fx and Fy only: observe Fx,Fy")
+        if min(c_mu, cx, cy) <= 0:
+            raise ValueError("brush decoder c_mu, cx and cy must be > 0")
+        self.log_c_mu = nn.Parameter(torch.tensor(math.log(c_mu)))
+        self.log_cx = nn.Parameter(torch.tensor(math.log(cx)))
+        self.log_cy = nn.Parameter(torch.tensor(math.log(cy)))
+        self.log_s0 = nn.Parameter(torch.full((2,), math.log(150.0)))
+        self.log_r = nn.Parameter(torch.full((2,), math.log(0.05)))
+
+    def forward(self, mu: Tensor, inputs: Tensor) -> tuple[Tensor, Tensor]:
+        friction = torch.exp(self.log_c_mu) * mu.clamp(min=0.02)
+        o = brush_forces(inputs[..., 2], inputs[..., 0], inputs[..., 1], friction,
+                         torch.exp(self.log_cx), torch.exp(self.log_cy))
+        loc = torch.stack([o.Fx, o.Fy], dim=-1)
+        scale = torch.sqrt(torch.exp(2 * self.log_s0) + (torch.exp(self.log_r) * loc) ** 2)
+        return loc, scale

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import pyro.distributions as dist
 from torch import Tensor
 
-__all__ = ["GaussianLikelihood", "StudentTLikelihood", "LIKELIHOODS"]
+__all__ = ["GaussianLikelihood", "StudentTLikelihood"]
 
 
 @dataclass(frozen=True)
@@ -40,4 +40,4 @@ class StudentTLikelihood:
         return dist.StudentT(self.df, loc, scale).to_event(1)
 
 
-LIKELIHOODS = {"gaussian": GaussianLikelihood, "studentt": StudentTLikelihood}
+

@@ -13,9 +13,10 @@ import pyro.distributions as dist
 import torch
 from torch import Tensor
 
+from rfe_pyro.data.schema import MU_LOC, MU_SCALE, SLIP_REF
 from rfe_pyro.distributions import TruncatedNormal, scaled_beta
 
-__all__ = ["LabelSigma", "NormalPrior", "TruncatedNormalPrior", "BetaPrior", "PRIORS"]
+__all__ = ["LabelSigma", "NormalPrior", "TruncatedNormalPrior", "BetaPrior"]
 
 
 @dataclass(frozen=True)
@@ -30,8 +31,8 @@ class LabelSigma:
 
     high_excitation: float = 0.03
     low_excitation: float = 0.3
-    kappa_ref: float = 0.02
-    alpha_ref: float = 0.05
+    kappa_ref: float = SLIP_REF["kappa"]
+    alpha_ref: float = SLIP_REF["alpha"]
 
     def __post_init__(self) -> None:
         if not 0 < self.high_excitation <= self.low_excitation:
@@ -63,8 +64,8 @@ def _mixed_params(inputs: Tensor, mu_label: Tensor | None, sigma: LabelSigma, lo
 class NormalPrior:
     """mu ~ Normal(loc, scale) (the paper's choice); default matches friction 0.1..1.0."""
 
-    loc: float = 0.55
-    scale: float = 0.3
+    loc: float = MU_LOC
+    scale: float = MU_SCALE
     name = "normal"
 
     def __post_init__(self) -> None:
@@ -74,6 +75,11 @@ class NormalPrior:
     @property
     def support(self) -> tuple[float, float]:
         return (-float("inf"), float("inf"))
+
+    @property
+    def gaussian_params(self) -> tuple[float, float]:
+        """(loc, scale) of the Gaussian kernel: what a label update divides out."""
+        return (self.loc, self.scale)
 
     def distribution(self, inputs: Tensor, mu_label: Tensor | None = None,
                      sigma: LabelSigma = LabelSigma()) -> dist.Distribution:
@@ -85,11 +91,16 @@ class NormalPrior:
 class TruncatedNormalPrior:
     """mu ~ TruncatedNormal(loc, scale; low, high), by default on (0, 1.5)."""
 
-    loc: float = 0.55
+    loc: float = MU_LOC
     scale: float = 0.35
     low: float = 0.0
     high: float = 1.5
     name = "truncnormal"
+
+    @property
+    def gaussian_params(self) -> tuple[float, float]:
+        """(loc, scale) of the Gaussian kernel: what a label update divides out."""
+        return (self.loc, self.scale)
 
     def __post_init__(self) -> None:
         if self.scale <= 0 or not self.low < self.high:
@@ -114,6 +125,8 @@ class BetaPrior:
     low: float = 0.0
     high: float = 1.2
     name = "beta"
+    #: no Gaussian kernel: a labelled row cannot be updated in closed form
+    gaussian_params = None
 
     def __post_init__(self) -> None:
         if self.a <= 0 or self.b <= 0 or not self.low < self.high:
@@ -136,4 +149,4 @@ class BetaPrior:
         return dist.MaskedMixture(labelled, base, informative)
 
 
-PRIORS = {"normal": NormalPrior, "truncnormal": TruncatedNormalPrior, "beta": BetaPrior}
+

@@ -1,27 +1,62 @@
-"""Named model parts and a builder, for configs, the CLI and saved runs."""
+"""Registries of model parts and the spec that names them, for configs, the CLI and runs.
+
+Every prior, likelihood and decoder is registered under a name with its constructor
+arguments; a user adds their own with ``@register_prior("name")``,
+``@register_likelihood(...)`` or ``@register_decoder(...)``. A :class:`ModelSpec` holds a name
+and JSON arguments per part (and, for user parts, the ``module:qualname`` to import on
+reload), validates them against the registry, and goes to and from JSON.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
+from typing import Any
 
 from rfe_pyro.nets import ACTIVATIONS, Normalizer
+from rfe_pyro.parts import Registry
 from rfe_pyro.physics.tir import TireParams
 
-from .decoders import DECODERS, HybridDecoder, MagicFormulaDecoder, MLPDecoder
-from .likelihoods import LIKELIHOODS, GaussianLikelihood, StudentTLikelihood
-from .priors import PRIORS, BetaPrior, LabelSigma, NormalPrior, TruncatedNormalPrior
+from .decoders import BrushDecoder, HybridDecoder, MagicFormulaDecoder, MLPDecoder
+from .likelihoods import GaussianLikelihood, StudentTLikelihood
+from .priors import BetaPrior, LabelSigma, NormalPrior, TruncatedNormalPrior
+from .protocols import Decoder, Likelihood, Prior, check_part
 from .tire_model import TireModel
 
-__all__ = ["ModelSpec", "build_model"]
+__all__ = ["ModelSpec", "build_model", "PRIORS", "LIKELIHOODS", "DECODERS", "register_prior",
+           "register_likelihood", "register_decoder"]
+
+#: priors and likelihoods take only the user's arguments
+PRIORS = Registry("prior")
+LIKELIHOODS = Registry("likelihood")
+#: decoders may also declare what the builder knows: the fitted normalizer, the tire file,
+#: the observed forces and the network sizes
+DECODERS = Registry("decoder", context=("normalizer", "tire", "observe", "hidden", "activation"))
+
+register_prior = PRIORS.register
+register_likelihood = LIKELIHOODS.register
+register_decoder = DECODERS.register
+
+for _name, _cls in (("normal", NormalPrior), ("truncnormal", TruncatedNormalPrior),
+                    ("beta", BetaPrior)):
+    PRIORS.register(_name, _cls, builtin=True)
+LIKELIHOODS.register("gaussian", GaussianLikelihood, builtin=True)
+LIKELIHOODS.register("studentt", StudentTLikelihood, builtin=True)
+for _name, _cls in (("mlp", MLPDecoder), ("mf", MagicFormulaDecoder),
+                    ("hybrid", HybridDecoder), ("brush", BrushDecoder)):
+    DECODERS.register(_name, _cls, builtin=True)
+
+_PARTS = {"prior": PRIORS, "likelihood": LIKELIHOODS, "decoder": DECODERS}
 
 
 @dataclass(frozen=True)
 class ModelSpec:
-    """Which prior, likelihood and decoder; all JSON-serializable.
+    """Which prior, likelihood and decoder, with their arguments; all JSON-serializable.
 
-    ``prior``: normal | truncnormal | beta; ``likelihood``: gaussian | studentt;
-    ``decoder``: mlp | mf | hybrid (mf and hybrid need a tire file);
-    ``observe``: ("Fx", "Fy") or ("Fx", "Fy", "Mz").
+    Built-in names: prior ``normal`` | ``truncnormal`` | ``beta``; likelihood ``gaussian`` |
+    ``studentt``; decoder ``mlp`` | ``mf`` | ``hybrid`` | ``brush`` (mf and hybrid need a
+    tire file); ``observe``: ("Fx", "Fy") or ("Fx", "Fy", "Mz"). ``*_args`` go to the part's
+    constructor, e.g. ``ModelSpec(prior="truncnormal", prior_args={"low": 0.0, "high": 1.2})``.
+    ``imports`` is filled in for user parts: their ``module:qualname``.
     """
 
     prior: str = "normal"
@@ -30,17 +65,21 @@ class ModelSpec:
     observe: tuple[str, ...] = ("Fx", "Fy")
     hidden: tuple[int, ...] = (20, 100)
     activation: str = "tanh"
-    student_df: float = 4.0
     label_sigma: LabelSigma = field(default_factory=LabelSigma)
+    prior_args: dict[str, Any] = field(default_factory=dict)
+    likelihood_args: dict[str, Any] = field(default_factory=dict)
+    decoder_args: dict[str, Any] = field(default_factory=dict)
+    imports: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if self.prior not in PRIORS:
-            raise ValueError(f"prior must be one of {sorted(PRIORS)}, got {self.prior!r}")
-        if self.likelihood not in LIKELIHOODS:
-            raise ValueError(f"likelihood must be one of {sorted(LIKELIHOODS)}, got "
-                             f"{self.likelihood!r}")
-        if self.decoder not in DECODERS:
-            raise ValueError(f"decoder must be one of {list(DECODERS)}, got {self.decoder!r}")
+        imports = dict(self.imports)
+        for kind, reg in _PARTS.items():
+            name = getattr(self, kind)
+            reg.validate(name, getattr(self, f"{kind}_args"), imports.get(kind))
+            path = reg.import_path(name)
+            if path is not None:
+                imports[kind] = path
+        object.__setattr__(self, "imports", imports)
         if tuple(self.observe) not in (("Fx", "Fy"), ("Fx", "Fy", "Mz")):
             raise ValueError(f"observe must be Fx,Fy or Fx,Fy,Mz, got {','.join(self.observe)}")
         if self.activation not in ACTIVATIONS:
@@ -49,35 +88,43 @@ class ModelSpec:
             raise ValueError("hidden sizes must be >= 1")
         object.__setattr__(self, "observe", tuple(self.observe))
         object.__setattr__(self, "hidden", tuple(self.hidden))
+        for kind in _PARTS:
+            object.__setattr__(self, f"{kind}_args", dict(getattr(self, f"{kind}_args")))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> ModelSpec:
-        """Inverse of ``dataclasses.asdict`` (e.g. from config.json)."""
+        """Inverse of :meth:`to_dict` (e.g. from config.json); imports user parts first."""
         d = dict(d)
         d["label_sigma"] = LabelSigma(**d.get("label_sigma", {}))
         d["observe"] = tuple(d.get("observe", ("Fx", "Fy")))
         d["hidden"] = tuple(d.get("hidden", (20, 100)))
         return cls(**d)
 
-    def make_prior(self) -> NormalPrior | TruncatedNormalPrior | BetaPrior:
-        return PRIORS[self.prior]()
+    def make_prior(self) -> Prior:
+        prior = PRIORS.build(self.prior, self.prior_args, self.imports.get("prior"))
+        check_part(prior, Prior, "prior", self.prior)
+        return prior
 
-    def make_likelihood(self) -> GaussianLikelihood | StudentTLikelihood:
-        if self.likelihood == "studentt":
-            return StudentTLikelihood(self.student_df)
-        return GaussianLikelihood()
+    def make_likelihood(self) -> Likelihood:
+        lik = LIKELIHOODS.build(self.likelihood, self.likelihood_args,
+                                self.imports.get("likelihood"))
+        check_part(lik, Likelihood, "likelihood", self.likelihood)
+        return lik
 
 
 def build_model(spec: ModelSpec, normalizer: Normalizer,
                 tire: TireParams | None = None) -> TireModel:
     """A :class:`TireModel` from a spec; ``tire`` initializes the mf and hybrid decoders."""
-    if spec.decoder in ("mf", "hybrid") and tire is None:
+    entry = DECODERS.entry(spec.decoder, spec.imports.get("decoder"))
+    tire_param = entry.parameters().get("tire")
+    if tire is None and tire_param is not None and tire_param.default is tire_param.empty:
         raise ValueError(f"decoder {spec.decoder!r} needs a tire (.tir) to start from")
-    if spec.decoder == "mlp":
-        decoder = MLPDecoder(normalizer, spec.hidden, spec.activation)
-    elif spec.decoder == "mf":
-        decoder = MagicFormulaDecoder(tire, spec.observe)
-    else:
-        decoder = HybridDecoder(tire, normalizer, spec.observe, spec.hidden, spec.activation)
+    decoder = DECODERS.build(spec.decoder, spec.decoder_args, spec.imports.get("decoder"),
+                             normalizer=normalizer, tire=tire, observe=spec.observe,
+                             hidden=spec.hidden, activation=spec.activation)
+    check_part(decoder, Decoder, "decoder", spec.decoder)
     return TireModel(decoder, spec.make_likelihood(), spec.make_prior(), normalizer,
                      spec.observe, spec.label_sigma)

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 from typing import Any
 
-__version__ = "0.1.0"
+from rfe_pyro._version import __version__
+
 __all__ = ["train_run", "load_run", "resume_run", "__version__"]
 
 

@@ -11,10 +11,9 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-__all__ = ["MLP", "Normalizer", "STATE_COLUMNS", "FORCE_COLUMNS", "ACTIVATIONS"]
+from rfe_pyro.data.schema import FORCE_COLUMNS, STATE_COLUMNS
 
-STATE_COLUMNS = ("kappa", "alpha", "Fz")  # columns of ``inputs``
-FORCE_COLUMNS = ("Fx", "Fy", "Mz")  # observable forces, a prefix or all of them
+__all__ = ["MLP", "Normalizer", "STATE_COLUMNS", "FORCE_COLUMNS", "ACTIVATIONS"]
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "silu": nn.SiLU, "elu": nn.ELU}
 
 

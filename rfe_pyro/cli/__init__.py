@@ -124,11 +124,12 @@ def _data_file(path: Path, split: str = "train") -> Path:
 
 def _cmd_train(args: argparse.Namespace) -> None:
     from guides import GuideSpec
-    from models import ModelSpec
+    from models import DECODERS, ModelSpec
     from rfe_pyro.data.io import load_table, parse_column_map
     from rfe_pyro.data.outputs import check_target
     from rfe_pyro.inference.svi import TrainConfig
     from rfe_pyro.inference.workflow import resume_run, train_run
+    from rfe_pyro.parts import parse_part
     from rfe_pyro.physics.tir import default_tire_path, read_tir
 
     _threads(1)  # tiny networks: one intra-op thread is fastest, also on a busy machine
@@ -146,10 +147,15 @@ def _cmd_train(args: argparse.Namespace) -> None:
     columns = parse_column_map(args.columns)
     observe = tuple(s.strip() for s in args.observe.split(","))
     try:
-        mspec = ModelSpec(prior=args.prior, likelihood=args.likelihood, decoder=args.decoder,
-                          observe=observe, hidden=tuple(args.hidden))
-        gspec = GuideSpec(guide=args.guide, hidden=tuple(args.hidden),
-                          label_update=not args.paper_guide)
+        parts = {k: parse_part(getattr(args, k))
+                 for k in ("prior", "likelihood", "decoder", "guide")}
+        mspec = ModelSpec(prior=parts["prior"][0], prior_args=parts["prior"][1],
+                          likelihood=parts["likelihood"][0],
+                          likelihood_args=parts["likelihood"][1], decoder=parts["decoder"][0],
+                          decoder_args=parts["decoder"][1], observe=observe,
+                          hidden=tuple(args.hidden))
+        gspec = GuideSpec(guide=parts["guide"][0], guide_args=parts["guide"][1],
+                          hidden=tuple(args.hidden), label_update=not args.paper_guide)
         tcfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                            elbo=args.elbo, labelled_fraction=args.labelled_fraction,
                            seed=args.seed, progress=not args.quiet,
@@ -159,7 +165,8 @@ def _cmd_train(args: argparse.Namespace) -> None:
         raise CLIError(f"rfe train: {exc}") from None
     require = ("kappa", "alpha", "Fz", *observe, "mu")
     df = load_table(src, columns=columns, require=require, alpha_unit=args.alpha_unit)
-    tire = read_tir(args.tire or default_tire_path()) if mspec.decoder != "mlp" else None
+    needs_tire = "tire" in DECODERS.entry(mspec.decoder).parameters()
+    tire = read_tir(args.tire or default_tire_path()) if needs_tire else None
     try:
         run = train_run(df, args.out, mspec, gspec, tcfg, tire=tire,
                         baseline=not args.no_baseline, force=args.force, data_file=src,
@@ -367,16 +374,15 @@ def _add_simulate(sub) -> None:
 
 def _add_train(sub) -> None:
     from guides import GUIDES
-    from models.decoders import DECODERS
-    from models.likelihoods import LIKELIHOODS
-    from models.priors import PRIORS
+    from models import DECODERS, LIKELIHOODS, PRIORS
     from rfe_pyro.physics.tir import default_tire_path
 
     tr = sub.add_parser(
         "train", help="train the tire model and friction estimator by SVI",
         description="Learn p(F | mu, kappa, alpha, Fz) and q(mu | F, kappa, alpha, Fz) jointly "
         "by SVI, and the L2 baseline; write a run folder. A checkpoint is kept beside it while "
-        "training; after an interruption, rfe train --resume RUN continues.",
+        "training; after an interruption, rfe train --resume RUN continues. Each part is "
+        "NAME or NAME:arg=value,arg=value (e.g. --prior truncnormal:low=0,high=1.2).",
         formatter_class=_Help)
     tr.add_argument("data", type=Path, nargs="?", help="folder with train.parquet (rfe "
                     "simulate), or a Parquet/CSV file in the data schema")
@@ -384,15 +390,17 @@ def _add_train(sub) -> None:
                     "run with --force)")
     tr.add_argument("--resume", type=Path, metavar="RUN", help="continue the interrupted "
                     "training of RUN from its last checkpoint (same result as uninterrupted)")
-    tr.add_argument("--prior", choices=sorted(PRIORS), default="normal",
-                    help="prior on mu: normal (paper), truncnormal on (0, 1.5), beta on (0, 1.2)")
-    tr.add_argument("--likelihood", choices=sorted(LIKELIHOODS), default="gaussian",
-                    help="force likelihood: gaussian (paper) or studentt (robust)")
-    tr.add_argument("--decoder", choices=DECODERS, default="mlp",
-                    help="mlp (paper), mf (Magic Formula, learnable), hybrid (MF + MLP)")
-    tr.add_argument("--guide", choices=GUIDES, default="amortized",
+    tr.add_argument("--prior", default="normal", metavar="NAME[:ARGS]",
+                    help=f"prior on mu (normal is the paper's); registered: {PRIORS.describe()}")
+    tr.add_argument("--likelihood", default="gaussian", metavar="NAME[:ARGS]",
+                    help=f"force likelihood (gaussian is the paper's); registered: "
+                    f"{LIKELIHOODS.describe()}")
+    tr.add_argument("--decoder", default="mlp", metavar="NAME[:ARGS]",
+                    help=f"tire model: mlp (paper), mf (Magic Formula, learnable), hybrid (MF + "
+                    f"MLP), brush (learnable brush model); registered: {DECODERS.describe()}")
+    tr.add_argument("--guide", default="amortized", metavar="NAME[:ARGS]",
                     help="amortized Normal (paper), bounded (TruncatedNormal; needs a bounded "
-                    "prior), per-row (non-amortized)")
+                    f"prior), per-row (non-amortized); registered: {GUIDES.describe()}")
     tr.add_argument("--tire", type=Path, help="initial .tir for the mf and hybrid decoders "
                     f"(default: the shipped sample tire, {default_tire_path().name})")
     tr.add_argument("--labelled-fraction", type=float, default=0.5,

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from rfe_pyro.data.schema import OPTIONAL_NUMERIC, REQUIRED
 from rfe_pyro.data.validation import (
     DataError,
     check_finite,
@@ -37,8 +38,6 @@ from rfe_pyro.data.validation import (
 
 __all__ = ["REQUIRED", "OPTIONAL_NUMERIC", "load_table", "validate_table", "parse_column_map"]
 
-REQUIRED: tuple[str, ...] = ("kappa", "alpha", "Fz", "Fx", "Fy")
-OPTIONAL_NUMERIC: tuple[str, ...] = ("Mz", "mu", "t", "vx")
 
 
 def parse_column_map(spec: str | None) -> dict[str, str]:

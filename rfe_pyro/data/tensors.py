@@ -10,7 +10,7 @@ import pandas as pd
 import torch
 from torch import Tensor
 
-from rfe_pyro.nets import STATE_COLUMNS
+from rfe_pyro.data.schema import STATE_COLUMNS
 
 __all__ = ["TireData"]
 

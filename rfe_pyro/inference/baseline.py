@@ -11,6 +11,7 @@ import torch
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
+from rfe_pyro.data.schema import MU_LOC, MU_SCALE
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.inference.svi import TrainConfig, minibatches
 from rfe_pyro.nets import MLP, Normalizer
@@ -28,7 +29,7 @@ class DeterministicEstimator(nn.Module):
         self.net = MLP(3 + normalizer.n_forces, hidden, 1, activation)
 
     def forward(self, inputs: Tensor, obs: Tensor) -> Tensor:
-        return 0.55 + 0.3 * self.net(self.normalizer.encoder_features(inputs, obs))[..., 0]
+        return MU_LOC + MU_SCALE * self.net(self.normalizer.encoder_features(inputs, obs))[..., 0]
 
 
 def fit_deterministic(est: DeterministicEstimator, data: TireData,

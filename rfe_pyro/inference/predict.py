@@ -57,7 +57,7 @@ def predict(model: nn.Module, guide: nn.Module, data: TireData, *, mu: Tensor | 
     for i in range(0, len(data), chunk):
         sl = slice(i, i + chunk)
         x, y = data.inputs[sl], data.obs[sl]
-        q = guide.posterior(x, y, torch.arange(i, i + len(x)))
+        q = guide.posterior(x, y, index=torch.arange(i, i + len(x)))
         out["mu_loc"].append(q.mean)
         out["mu_scale"].append(q.stddev)
         draws = mu[sl][None] if mu is not None else q.icdf(p[:, None].expand(nodes, len(x)))
@@ -100,7 +100,7 @@ def posterior_at_truth(guide: nn.Module, data: TireData, taus: np.ndarray,
     for i in range(0, len(data), chunk):
         sl = slice(i, i + chunk)
         n = len(data.inputs[sl])
-        q = guide.posterior(data.inputs[sl], data.obs[sl], torch.arange(i, i + n))
+        q = guide.posterior(data.inputs[sl], data.obs[sl], index=torch.arange(i, i + n))
         y = data.mu[sl]
         nll.append(-q.log_prob(y))
         pit.append(q.cdf(y))

@@ -238,7 +238,7 @@ def _svi_loss(elbo, model, guide, data: TireData, mu_label: Tensor, idx: Tensor,
     if supervised_weight > 0:
         lab = torch.isfinite(mu_label[idx])
         if lab.any():
-            q = guide.posterior(data.inputs[idx][lab], data.obs[idx][lab], idx[lab])
+            q = guide.posterior(data.inputs[idx][lab], data.obs[idx][lab], index=idx[lab])
             loss = loss - supervised_weight * q.log_prob(mu_label[idx][lab]).mean()
     return loss
 

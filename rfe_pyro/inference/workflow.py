@@ -68,7 +68,7 @@ def train_run(train: pd.DataFrame, out_dir: str | Path, model_spec: ModelSpec = 
     import pyro
     import torch
 
-    from rfe_pyro import __version__
+    from rfe_pyro._version import __version__
     from rfe_pyro.data.outputs import building, check_target
     from rfe_pyro.data.provenance import record_data
     from rfe_pyro.inference.svi import load_checkpoint

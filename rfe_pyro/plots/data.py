@@ -6,6 +6,8 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
+from rfe_pyro.data.schema import LOW_EXCITATION
+
 __all__ = ["plot_coverage", "plot_maneuver_overview"]
 
 _EDGES = np.logspace(-5, 0, 41)
@@ -28,8 +30,8 @@ def plot_coverage(train: pd.DataFrame, test: pd.DataFrame, kappa: str = "kappa",
         runs = f", {df['run_id'].nunique()} runs" if "run_id" in df else ""
         ax.set(xscale="log", yscale="log", xlabel="|kappa| [-]",
                title=f"{name}: {len(df):,} rows{runs}")
-        ax.axvline(0.02, color="w", lw=0.8, ls="--")
-        ax.axhline(0.05, color="w", lw=0.8, ls="--")
+        ax.axvline(LOW_EXCITATION["kappa"], color="w", lw=0.8, ls="--")
+        ax.axhline(LOW_EXCITATION["alpha"], color="w", lw=0.8, ls="--")
     axes[0].set_ylabel("|alpha| [rad]")
     fig.colorbar(m, ax=axes, label="share of rows")
     fig.suptitle("Slip coverage (dashed: low-excitation limits |kappa| = 0.02, |alpha| = 0.05)")

@@ -6,11 +6,13 @@ import numpy as np
 from matplotlib.figure import Figure
 from scipy import stats
 
+from rfe_pyro.data.schema import excitation
+
 __all__ = ["plot_intervals", "plot_gaps_khat", "plot_sbc"]
 
 
 def _excitation(inputs: np.ndarray) -> np.ndarray:
-    return np.hypot(inputs[:, 0] / 0.02, inputs[:, 1] / 0.05)
+    return excitation(inputs[:, 0], inputs[:, 1])
 
 
 def plot_intervals(inputs: np.ndarray, nuts: np.ndarray, vi_loc: np.ndarray,

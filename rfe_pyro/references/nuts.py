@@ -17,6 +17,7 @@ from pyro.infer import MCMC, NUTS
 from pyro.infer.autoguide.initialization import init_to_median
 from torch import nn
 
+from rfe_pyro.data.schema import MU_LOC, MU_SCALE, excitation
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.references.oracle import GridPosterior, grid_read_outs
 
@@ -29,7 +30,7 @@ def select_rows(data: TireData, n: int = 200, seed: int = 0) -> np.ndarray:
     if n < 1 or n > len(data):
         raise ValueError(f"points must be in [1, {len(data)}], got {n}")
     x = data.inputs.numpy()
-    e = np.hypot(x[:, 0] / 0.02, x[:, 1] / 0.05)
+    e = excitation(x[:, 0], x[:, 1])
     mu = np.nan_to_num(data.mu.numpy(), nan=0.5)
     eb = np.digitize(e, np.quantile(e, [0.25, 0.5, 0.75, 0.9]))
     mb = np.digitize(mu, [0.35, 0.65])
@@ -107,7 +108,7 @@ def quadrature_posterior(model: nn.Module, data: TireData, grid_size: int = 1200
     if span is not None:
         lo, hi = span
     elif lo == -float("inf") or hi == float("inf"):
-        c, s = getattr(model.prior, "loc", 0.55), getattr(model.prior, "scale", 0.3)
+        c, s = getattr(model.prior, "loc", MU_LOC), getattr(model.prior, "scale", MU_SCALE)
         lo, hi = max(lo, c - 12 * s), min(hi, c + 12 * s)
     eps = 1e-6 * (hi - lo)
     grid = torch.linspace(lo + eps, hi - eps, grid_size, dtype=torch.float64)

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from rfe_pyro.data.schema import LOW_EXCITATION
 from rfe_pyro.physics.tir import TireParams, default_tire_path, read_tir
 from rfe_pyro.simulation.maneuvers import MANEUVERS, Program, make_program
 from rfe_pyro.simulation.vehicle import WHEELS, VehicleParams, simulate
@@ -38,8 +39,6 @@ SPLITS: dict[str, dict[str, dict[str, int]]] = {
         "test": {"B/A": 1, "CBM": 1, "SIS": 1, "CB": 1, "BC": 1, "HSW": 1, "CHB": 1},
     },
 }
-#: Low excitation as in the paper: |alpha| < 0.05 rad and |kappa| < 0.02.
-LOW_EXCITATION = {"alpha": 0.05, "kappa": 0.02}
 
 
 @dataclass(frozen=True)
@@ -178,7 +177,7 @@ def _meta(cfg: SimConfig, front: TireParams, rear: TireParams, runs: list[dict],
     import pyro
     import torch
 
-    from rfe_pyro import __version__
+    from rfe_pyro._version import __version__
 
     def counts(df: pd.DataFrame) -> dict[str, dict[str, int]]:
         g = df.groupby("maneuver", sort=True)

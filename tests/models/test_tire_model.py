@@ -10,14 +10,15 @@ import pytest
 import torch
 
 from guides import GuideSpec, build_guide
-from models import ModelSpec, NormalPrior, build_model
+from models import LabelSigma, ModelSpec, NormalPrior, build_model
 from rfe_pyro.inference.svi import joint_parameters, label_rows, make_elbo
 from rfe_pyro.nets import Normalizer
 from tests.helpers import synthetic
 
 GUIDE_FOR = {"normal": ("amortized", "per-row"), "truncnormal": ("bounded",), "beta": ("bounded",)}
 COMBOS = [(p, lik, dec, g) for p, lik, dec in itertools.product(
-    ("normal", "truncnormal", "beta"), ("gaussian", "studentt"), ("mlp", "mf", "hybrid"))
+    ("normal", "truncnormal", "beta"), ("gaussian", "studentt"), ("mlp", "mf", "hybrid",
+                                                                  "brush"))
     for g in GUIDE_FOR[p]]
 
 
@@ -27,8 +28,9 @@ def _build(tire, prior="normal", likelihood="gaussian", decoder="mlp", guide="am
     norm = Normalizer(len(observe)).fit(data.inputs, data.obs)
     model = build_model(ModelSpec(prior=prior, likelihood=likelihood, decoder=decoder,
                                   observe=observe), norm, tire)
-    g = build_guide(GuideSpec(guide=guide), norm, model.prior, model.label_sigma,
-                    num_rows=len(data))
+    # the Beta prior has no Gaussian kernel for the closed-form label update
+    g = build_guide(GuideSpec(guide=guide, label_update=prior != "beta"), norm, model.prior,
+                    model.label_sigma, num_rows=len(data))
     return data, model, g
 
 
@@ -89,8 +91,13 @@ def test_model_samples_forces_without_obs(tire) -> None:
 
 
 def test_bad_specs_are_refused(tire) -> None:
-    with pytest.raises(ValueError, match="prior must be one of"):
+    with pytest.raises(ValueError, match="unknown prior 'laplace'; registered: beta, normal"):
         ModelSpec(prior="laplace")
+    with pytest.raises(ValueError, match="has no argument.*hihg.*it takes loc, scale, low, high"):
+        ModelSpec(prior="truncnormal", prior_args={"hihg": 1.2})
+    with pytest.raises(ValueError, match="no Gaussian kernel"):
+        build_guide(GuideSpec("bounded"), norm := Normalizer(2),
+                    build_model(ModelSpec(prior="beta"), norm).prior, LabelSigma())
     with pytest.raises(ValueError, match="observe must be"):
         ModelSpec(observe=("Fy",))
     norm = Normalizer(2)

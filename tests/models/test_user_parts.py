@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pyro.distributions as dist
+import pytest
 import torch
 from torch import nn
 
@@ -46,3 +47,93 @@ def test_user_likelihood_and_decoder_train_and_predict() -> None:
     assert res.train_loss[-1] < res.train_loss[0]
     pred = predict(model, guide, data)
     assert pred.force_scale.shape == (400, 2) and (pred.force_scale > 0).all()
+
+
+_RELOAD = r"""
+import hashlib, sys
+import torch
+import rfe_pyro
+from rfe_pyro.data.io import load_table
+from rfe_pyro.data.tensors import TireData
+from rfe_pyro.inference.predict import predict
+run = rfe_pyro.load_run(sys.argv[1])  # imports the user's module from the recorded path
+p = predict(run.model, run.guide, TireData.from_frame(load_table(sys.argv[2], require=())))
+print(hashlib.sha256(p.mu_loc.tobytes() + p.mu_scale.tobytes() + p.force_loc.tobytes()
+                     ).hexdigest())
+"""
+
+
+def _predict_hash(run, data_file) -> str:
+    import hashlib
+
+    from rfe_pyro.data.io import load_table
+    from rfe_pyro.data.tensors import TireData
+
+    p = predict(run.model, run.guide, TireData.from_frame(load_table(data_file, require=())))
+    return hashlib.sha256(p.mu_loc.tobytes() + p.mu_scale.tobytes() + p.force_loc.tobytes()
+                          ).hexdigest()
+
+
+def _fresh_hash(run_dir, data_file) -> str:
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    proc = subprocess.run([sys.executable, "-c", _RELOAD, str(run_dir), str(data_file)],
+                          capture_output=True, text=True, cwd=root, check=False)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return proc.stdout.strip().splitlines()[-1]
+
+
+def test_user_parts_save_and_reload_in_a_fresh_process(small_dataset, tmp_path) -> None:
+    import json
+
+    import rfe_pyro
+    from guides import GuideSpec
+    from models import ModelSpec
+    from rfe_pyro.data.io import load_table
+    from tests.models import user_parts  # noqa: F401 - registers the user's parts
+
+    spec = ModelSpec(prior="user-normal", prior_args={"loc": 0.6, "scale": 0.45},
+                     decoder="user-linear", decoder_args={"gain": 8.0})
+    assert spec.imports == {"prior": "tests.models.user_parts:ShiftedNormalPrior",
+                            "decoder": "tests.models.user_parts:LinearDecoder"}
+    train = load_table(small_dataset / "train.parquet")
+    run = rfe_pyro.train_run(train, tmp_path / "run", spec, GuideSpec(),
+                             TrainConfig(steps=60, batch_size=256, val_every=20,
+                                         progress=False))
+    cfg = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert cfg["model"]["prior_args"] == {"loc": 0.6, "scale": 0.45}
+    assert cfg["model"]["imports"]["decoder"] == "tests.models.user_parts:LinearDecoder"
+    assert float(run.model.prior.scale) == 0.45 and float(run.model.decoder.a[0].detach()) != 10.0
+    test_file = small_dataset / "test.parquet"
+    assert _fresh_hash(tmp_path / "run", test_file) == _predict_hash(run, test_file)
+
+
+def test_cli_part_arguments_save_and_reload(small_dataset, tmp_path) -> None:
+    import json
+
+    import rfe_pyro
+    from rfe_pyro.cli import main
+
+    out = tmp_path / "run"
+    assert main(["train", str(small_dataset), "--out", str(out), "--steps", "60",
+                 "--prior", "truncnormal:low=0,high=1.2", "--guide", "bounded", "--quiet",
+                 "--no-baseline"]) == 0
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["model"]["prior"] == "truncnormal"
+    assert cfg["model"]["prior_args"] == {"low": 0, "high": 1.2}
+    run = rfe_pyro.load_run(out)
+    assert run.model.prior.support == (0, 1.2) and run.guide.high == 1.2
+    test_file = small_dataset / "test.parquet"
+    assert _fresh_hash(out, test_file) == _predict_hash(run, test_file)
+
+
+def test_unknown_part_names_its_module(tmp_path) -> None:
+    from models import ModelSpec
+
+    with pytest.raises(ValueError, match="defined in nowhere_module, which cannot be imported"):
+        ModelSpec.from_dict({"decoder": "gone", "imports": {"decoder": "nowhere_module:X"}})
+    with pytest.raises(ValueError, match="unknown decoder 'gone'; registered: brush, hybrid"):
+        ModelSpec(decoder="gone")

@@ -45,7 +45,7 @@ print(json.dumps(res, sort_keys=True))
 
 
 def _train_all(out: Path) -> dict:
-    root = Path(__file__).resolve().parents[2]
+    root = Path(__file__).resolve().parents[3]
     proc = subprocess.run([sys.executable, "-c", _SCRIPT, str(out)], capture_output=True,
                           text=True, cwd=root, check=False)
     assert proc.returncode == 0, proc.stderr[-2000:]

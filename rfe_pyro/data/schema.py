@@ -1,0 +1,31 @@
+"""The data schema's names and the constants every layer shares, each in one place."""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["STATE_COLUMNS", "FORCE_COLUMNS", "REQUIRED", "OPTIONAL_NUMERIC", "SLIP_REF",
+           "LOW_EXCITATION", "MU_LOC", "MU_SCALE", "excitation"]
+
+#: columns of a model's ``inputs`` tensor, in order
+STATE_COLUMNS: tuple[str, ...] = ("kappa", "alpha", "Fz")
+#: observable forces, a prefix or all of them
+FORCE_COLUMNS: tuple[str, ...] = ("Fx", "Fy", "Mz")
+#: columns every table in the schema has
+REQUIRED: tuple[str, ...] = ("kappa", "alpha", "Fz", "Fx", "Fy")
+#: optional numeric columns (validated when present)
+OPTIONAL_NUMERIC: tuple[str, ...] = ("Mz", "mu", "t", "vx")
+
+#: the paper's low-excitation limits, |kappa| < 0.02 and |alpha| < 0.05 rad; also the slip
+#: scales of the excitation measure
+SLIP_REF = {"kappa": 0.02, "alpha": 0.05}
+LOW_EXCITATION = SLIP_REF
+
+#: centre and half-width of the simulated friction range 0.1..1.0: networks see
+#: (mu - MU_LOC) / MU_SCALE and emit friction as MU_LOC + MU_SCALE * output
+MU_LOC, MU_SCALE = 0.55, 0.3
+
+
+def excitation(kappa: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """Slip magnitude in units of the low-excitation limits: < 1 is low excitation."""
+    return np.hypot(np.asarray(kappa) / SLIP_REF["kappa"], np.asarray(alpha) / SLIP_REF["alpha"])
