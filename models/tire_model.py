@@ -64,6 +64,13 @@ class TireModel(PyroModule):
         loc, scale = self.decoder(mu, inputs)
         return self.likelihood(loc, scale)
 
+    def log_joint(self, mu: Tensor, inputs: Tensor, obs: Tensor) -> Tensor:
+        """log p(F = obs, mu | state) per row: the one log density that NUTS' check by
+        quadrature, the gaps, PSIS and every exact posterior use. ``mu`` is (N,) or (S, N)
+        (S values per row); the result has its shape."""
+        return (self.likelihood_dist(mu, inputs).log_prob(obs)
+                + self.prior_dist(inputs).log_prob(mu))
+
     def forward(self, inputs: Tensor, obs: Tensor | None = None, *,
                 mu_label: Tensor | None = None, index: Tensor | None = None,
                 num_data: int | None = None) -> Tensor:

@@ -15,9 +15,10 @@ def _excitation(inputs: np.ndarray) -> np.ndarray:
     return excitation(inputs[:, 0], inputs[:, 1])
 
 
-def plot_intervals(inputs: np.ndarray, nuts: np.ndarray, vi_loc: np.ndarray,
-                   vi_scale: np.ndarray, exact_mean: np.ndarray) -> Figure:
-    """Per row, sorted by excitation: NUTS and VI 95 % intervals and the exact mean."""
+def plot_intervals(inputs: np.ndarray, nuts: np.ndarray, vi_lo: np.ndarray,
+                   vi_hi: np.ndarray, exact_mean: np.ndarray) -> Figure:
+    """NUTS and VI central 95 % intervals per row, sorted by excitation. ``vi_lo``, ``vi_hi``:
+    the guide's own 2.5 and 97.5 % quantiles (its icdf), so any family is drawn right."""
     e = _excitation(inputs)
     order = np.argsort(e)
     x = np.arange(len(order))
@@ -25,8 +26,7 @@ def plot_intervals(inputs: np.ndarray, nuts: np.ndarray, vi_loc: np.ndarray,
     fig = Figure(figsize=(12, 4.5), layout="constrained")
     ax = fig.subplots()
     ax.vlines(x - 0.15, lo, hi, color="C1", lw=1.5, label="NUTS 95 %")
-    ax.vlines(x + 0.15, vi_loc[order] - 1.96 * vi_scale[order],
-              vi_loc[order] + 1.96 * vi_scale[order], color="C0", lw=1.5, label="VI 95 %")
+    ax.vlines(x + 0.15, vi_lo[order], vi_hi[order], color="C0", lw=1.5, label="VI 95 %")
     ax.plot(x, exact_mean[order], "k.", ms=3, label="exact mean (quadrature)")
     ax.set(xlabel="rows sorted by excitation |(kappa/0.02, alpha/0.05)| (low -> high)",
            ylabel="mu", title="Amortized VI vs NUTS under the same trained model")

@@ -7,6 +7,7 @@ the arrays behind them, ArviZ InferenceData of both posteriors included.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -18,9 +19,11 @@ from torch import nn
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.inference.svi import make_elbo
 from rfe_pyro.references import diagnostics as D
-from rfe_pyro.references.nuts import quadrature_posterior, run_nuts, select_rows
+from rfe_pyro.references.nuts import NutsResult, quadrature_posterior, run_nuts, select_rows
+from rfe_pyro.references.oracle import GridPosterior
 
-__all__ = ["ReferenceConfig", "compare_to_references", "optimize_per_row"]
+__all__ = ["ReferenceConfig", "ReferenceComparison", "compare_to_references",
+           "optimize_per_row"]
 
 
 @dataclass(frozen=True)
@@ -64,58 +67,122 @@ def optimize_per_row(model: nn.Module, guide: nn.Module, data: TireData, steps: 
     return guide
 
 
+@dataclass
+class ReferenceComparison:
+    """What :func:`compare_to_references` returns: the metrics (as in metrics.json) and the
+    per-row arrays behind them."""
+
+    metrics: dict
+    index: np.ndarray  # rows of the data compared
+    inputs: np.ndarray
+    nuts: NutsResult
+    exact: GridPosterior
+    vi_draws: np.ndarray  # (S, N) draws of q by its icdf
+    vi_lo: np.ndarray  # q's 2.5 % and 97.5 % quantiles
+    vi_hi: np.ndarray
+    vi_idata: object  # ArviZ InferenceData of the VI draws
+    agreement: D.AgreementResult
+    kl: np.ndarray
+    gaps: D.GapResult
+    psis: D.PsisResult
+    sbc: D.SbcResult
+
+
 def compare_to_references(model: nn.Module, guide: nn.Module, data: TireData,
                           make_per_row_guide: Callable[[int, torch.Tensor, torch.Tensor],
                                                        nn.Module],
-                          config: ReferenceConfig = ReferenceConfig()) -> tuple[dict, dict]:
-    """NUTS and quadrature on ``config.points`` rows of ``data``; VI against both."""
+                          config: ReferenceConfig = ReferenceConfig()) -> ReferenceComparison:
+    """NUTS and quadrature on ``config.points`` rows of ``data``; VI against both. Every
+    read-out of q (draws, quantiles, KL, ELBO, PSIS) uses the guide's distribution itself."""
     import arviz as az
 
     model.eval()
     guide.eval()
     idx = select_rows(data, min(config.points, len(data)), config.seed)
     sub = data.subset(idx)
-    n = len(sub)
     nuts = run_nuts(model, sub, config.chains, config.warmup, config.draws, config.seed,
                     config.progress)
-    summ = az.summary(nuts.idata, var_names=["mu"], kind="diagnostics")
     exact = quadrature_posterior(model, sub)
-    nuts_flat = nuts.samples.reshape(-1, n)
+    q, vi_seconds = _timed_posterior(guide, sub)
+    draws = _icdf_draws(q, config.vi_draws, len(sub), config.seed)
+    qd = draws.double().numpy()
+    nuts_flat = nuts.samples.reshape(-1, len(sub))
+    agreement = D.run_agreement(qd, nuts_flat)
+    kl = D.kl_q_p_grid(_log_q_grid(q, exact.grid), exact.grid, exact.density.astype(np.float64))
+    gaps = _gaps(model, guide, sub, q, exact, make_per_row_guide, config)
+    with torch.no_grad():
+        psis = D.run_psis(model.log_joint(draws, sub.inputs, sub.obs).double().numpy(),
+                          q.log_prob(draws).double().numpy(), qd)
+        lo, hi = (q.icdf(torch.full((len(sub),), t, dtype=sub.inputs.dtype)).double().numpy()
+                  for t in (0.025, 0.975))
+    sbc = _sbc(model, guide, data, config)
+    res = ReferenceComparison({}, idx, sub.inputs.numpy(), nuts, exact, qd, lo, hi,
+                              az.from_dict(posterior={"mu": qd[None]}), agreement, kl, gaps,
+                              psis, sbc)
+    res.metrics = _metrics(res, nuts_flat, vi_seconds)
+    return res
+
+
+def _timed_posterior(guide: nn.Module, data: TireData):
     with torch.no_grad():
         t0 = time.perf_counter()
-        q = guide.posterior(sub.inputs, sub.obs)
-        vi_seconds = time.perf_counter() - t0
-        g = torch.Generator().manual_seed(config.seed)
-        u = torch.rand((config.vi_draws, n), generator=g, dtype=sub.inputs.dtype)
-        q_draws = q.icdf(u.clamp(1e-6, 1 - 1e-6))
-        loc, scale = q.mean.double().numpy(), q.stddev.double().numpy()
-    qd = q_draws.double().numpy()
-    vi_nuts = D.run_agreement(qd, nuts_flat)
-    vi_exact_w1 = D.wasserstein1_samples_grid(qd, exact.grid, exact.density) / exact.sd
-    nuts_w1 = D.wasserstein1_samples_grid(nuts_flat, exact.grid, exact.density) / exact.sd
-    kl = D.kl_q_p_grid(loc, scale, exact.grid, exact.density.astype(np.float64))
-    # gaps: the amortized guide, a per-row optimized Gaussian, log p(F) by quadrature
-    opt = make_per_row_guide(n, torch.as_tensor(loc, dtype=torch.float32),
-                             torch.as_tensor(scale, dtype=torch.float32))
+        q = guide.posterior(data.inputs, data.obs)
+        return q, time.perf_counter() - t0
+
+
+def _icdf_draws(q, draws: int, n: int, seed: int) -> torch.Tensor:
+    """(draws, n) reparameterized draws of q through its own icdf (any family)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        u = torch.rand((draws, n), generator=g)
+        return q.icdf(u.clamp(1e-6, 1 - 1e-6).to(q.mean.dtype))
+
+
+def _log_q_grid(q, grid: np.ndarray) -> np.ndarray:
+    """(N, G) log q on ``grid`` from the distribution itself (-inf outside its support)."""
+    g = torch.as_tensor(grid, dtype=q.mean.dtype)[:, None].expand(-1, q.batch_shape[0])
+    lo, hi = _support(q)
+    inside = (g >= lo) & (g <= hi)
+    with torch.no_grad():
+        lq = q.log_prob(torch.minimum(torch.maximum(g, lo), hi))
+    return torch.where(inside, lq, torch.full_like(lq, -math.inf)).T.double().numpy()
+
+
+def _support(q) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-row lower and upper bounds of q's support (infinite when unbounded)."""
+    sup, shape, dt = q.support, q.batch_shape, q.mean.dtype
+    bounds = [torch.as_tensor(getattr(sup, k, v), dtype=dt).expand(shape)
+              for k, v in (("lower_bound", -math.inf), ("upper_bound", math.inf))]
+    return bounds[0], bounds[1]
+
+
+def _gaps(model, guide, sub: TireData, q, exact: GridPosterior, make_per_row_guide,
+          config: ReferenceConfig) -> D.GapResult:
+    """Amortization and approximation gaps (Cremer et al. 2018): the amortized guide, a
+    per-row optimized Gaussian started at q's mean and sd, and log p(F) by quadrature. The
+    ELBOs are Monte Carlo (a grid cannot resolve a collapsed per-row q)."""
+    opt = make_per_row_guide(len(sub), q.mean.detach().float(), q.stddev.detach().float())
     optimize_per_row(model, opt, sub, config.per_row_steps, seed=config.seed)
     with torch.no_grad():
         qo = opt.posterior(sub.inputs, sub.obs)
-    # ELBOs by Monte Carlo (a grid cannot resolve a collapsed per-row q); log p(F) by grid
-    gaps = D.GapResult(exact.log_evidence,
+    return D.GapResult(exact.log_evidence,
                        _elbo_mc(model, sub, q, config.vi_draws, config.seed),
                        _elbo_mc(model, sub, qo, config.vi_draws, config.seed))
-    # PSIS of p/q on q's own draws
-    with torch.no_grad():
-        lj_draws = (model.likelihood_dist(q_draws, sub.inputs).log_prob(sub.obs)
-                    + model.prior_dist(sub.inputs).log_prob(q_draws)).double().numpy()
-        lq_draws = q.log_prob(q_draws).double().numpy()
-    psis = D.run_psis(lj_draws, lq_draws, qd)
-    sbc = _sbc(model, guide, data, config)
-    vi_idata = az.from_dict(posterior={"mu": qd[None]})
-    cdf = exact.cdf()
-    inside = (np.array([np.interp(1.5, exact.grid, c) for c in cdf])
-              - np.array([np.interp(0.0, exact.grid, c) for c in cdf]))
-    metrics = {
+
+
+def _metrics(r: ReferenceComparison, nuts_flat: np.ndarray, vi_seconds: float) -> dict:
+    import arviz as az
+
+    n = len(r.index)
+    summ = az.summary(r.nuts.idata, var_names=["mu"], kind="diagnostics")
+    vi_exact_w1 = D.wasserstein1_samples_grid(r.vi_draws, r.exact.grid, r.exact.density)
+    nuts_w1 = D.wasserstein1_samples_grid(nuts_flat, r.exact.grid, r.exact.density)
+    vi_exact_w1, nuts_w1 = vi_exact_w1 / r.exact.sd, nuts_w1 / r.exact.sd
+    cdf = r.exact.cdf()
+    inside = (np.array([np.interp(1.5, r.exact.grid, c) for c in cdf])
+              - np.array([np.interp(0.0, r.exact.grid, c) for c in cdf]))
+    nuts = r.nuts
+    return {
         "points": n,
         "exact": {"mass_outside_0_1p5_mean": float(np.mean(1 - inside)),
                   "rows_with_mass_outside_0_1p5_above_1pct": float(np.mean(1 - inside > 0.01))},
@@ -128,36 +195,29 @@ def compare_to_references(model: nn.Module, guide: nn.Module, data: TireData,
         "nuts_vs_exact": {"w1_over_sd_max": float(nuts_w1.max()),
                           "w1_over_sd_share_above_0_05": float((nuts_w1 > 0.05).mean()),
                           "w1_over_sd_median": float(np.median(nuts_w1))},
-        "vi_vs_nuts": vi_nuts.summary(),
+        "vi_vs_nuts": r.agreement.summary(),
         "vi_vs_exact": {"w1_over_sd_median": float(np.median(vi_exact_w1)),
-                        "kl_mean": float(kl.mean()), "kl_median": float(np.median(kl))},
-        "gap": {"amortization_mean": float(gaps.amortization.mean()),
-                "approximation_mean": float(gaps.approximation.mean()),
-                "log_evidence_mean": float(gaps.log_evidence.mean())},
-        "psis": {"khat_share_above_0_7": psis.share_above(0.7),
-                 "khat_median": float(np.median(psis.khat))},
-        "sbc": {"pvalue": sbc.chi2_pvalue, "replicates": len(sbc.ranks),
-                "z_mean": float(sbc.z.mean()), "z_sd": float(sbc.z.std()),
-                "contraction_mean": float(sbc.contraction.mean())},
+                        "kl_mean": float(r.kl.mean()), "kl_median": float(np.median(r.kl))},
+        "gap": {"amortization_mean": float(r.gaps.amortization.mean()),
+                "approximation_mean": float(r.gaps.approximation.mean()),
+                "log_evidence_mean": float(r.gaps.log_evidence.mean())},
+        "psis": {"khat_share_above_0_7": r.psis.share_above(0.7),
+                 "khat_median": float(np.median(r.psis.khat))},
+        "sbc": {"pvalue": r.sbc.chi2_pvalue, "replicates": len(r.sbc.ranks),
+                "z_mean": float(r.sbc.z.mean()), "z_sd": float(r.sbc.z.std()),
+                "contraction_mean": float(r.sbc.contraction.mean())},
         "vi": {"seconds_per_row": vi_seconds / n},
-        "checks": {"vi_vs_nuts": D.check_agreement(vi_nuts).message,
-                   "psis": D.check_psis(psis).message, "sbc": D.check_sbc(sbc).message},
+        "checks": {"vi_vs_nuts": D.check_agreement(r.agreement).message,
+                   "psis": D.check_psis(r.psis).message, "sbc": D.check_sbc(r.sbc).message},
     }
-    arrays = {"index": idx, "nuts": nuts, "exact": exact, "vi_loc": loc, "vi_scale": scale,
-              "vi_idata": vi_idata, "gaps": gaps, "psis": psis, "sbc": sbc, "kl": kl,
-              "inputs": sub.inputs.numpy(), "agreement": vi_nuts}
-    return metrics, arrays
 
 
 def _elbo_mc(model: nn.Module, data: TireData, q, draws: int, seed: int) -> np.ndarray:
     """Per-row ELBO E_q[log p(F, mu) - log q(mu)] from ``draws`` reparameterized draws."""
-    g = torch.Generator().manual_seed(seed + 3)
+    mu = _icdf_draws(q, draws, len(data), seed + 3)
     with torch.no_grad():
-        u = torch.rand((draws, len(data)), generator=g, dtype=data.inputs.dtype)
-        mu = q.icdf(u.clamp(1e-6, 1 - 1e-6))
-        lj = (model.likelihood_dist(mu, data.inputs).log_prob(data.obs)
-              + model.prior_dist(data.inputs).log_prob(mu))
-        return (lj - q.log_prob(mu)).double().mean(0).numpy()
+        return (model.log_joint(mu, data.inputs, data.obs) - q.log_prob(mu)).double().mean(
+            0).numpy()
 
 
 def _sbc(model: nn.Module, guide: nn.Module, data: TireData, config: ReferenceConfig):

@@ -31,15 +31,19 @@ def wasserstein1_samples_grid(samples: np.ndarray, grid: np.ndarray,
     return np.mean(np.abs(s.T - q), axis=1)
 
 
-def kl_q_p_grid(loc: np.ndarray, scale: np.ndarray, grid: np.ndarray,
-                density: np.ndarray) -> np.ndarray:
-    """KL(q || p) per row for Gaussian q and the exact p on a grid (quadrature; q's mass
-    beyond the grid is ignored, p floored at 1e-300)."""
-    z = (grid[None, :] - loc[:, None]) / scale[:, None]
-    logq = -0.5 * z * z - np.log(scale[:, None]) - 0.5 * np.log(2 * np.pi)
+def _q_times(logq: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """q * f with 0 where q is 0 (outside a bounded q's support log q = -inf)."""
     q = np.exp(logq)
-    integrand = q * (logq - np.log(np.maximum(density, 1e-300)))
-    return np.trapezoid(integrand, grid, axis=1) / np.maximum(np.trapezoid(q, grid, axis=1), 1e-12)
+    return np.where(q > 0, q * np.where(q > 0, f, 0.0), 0.0)
+
+
+def kl_q_p_grid(logq: np.ndarray, grid: np.ndarray, density: np.ndarray) -> np.ndarray:
+    """KL(q || p) per row by quadrature, from log q evaluated on ``grid`` by the guide's own
+    distribution (any family: Normal, truncated, mixture, flow) and the exact p's density
+    there; both (N, G). q's mass beyond the grid is ignored, p floored at 1e-300."""
+    q_mass = np.maximum(np.trapezoid(np.exp(logq), grid, axis=1), 1e-12)
+    integrand = _q_times(logq, logq - np.log(np.maximum(density, 1e-300)))
+    return np.trapezoid(integrand, grid, axis=1) / q_mass
 
 
 @dataclass(frozen=True)
@@ -117,12 +121,8 @@ class GapResult:
         return self.elbo_optimal - self.elbo_amortized
 
 
-def _elbo_grid(loc: np.ndarray, scale: np.ndarray, grid: np.ndarray,
-               log_joint: np.ndarray) -> np.ndarray:
-    z = (grid[None, :] - loc[:, None]) / scale[:, None]
-    logq = -0.5 * z * z - np.log(scale[:, None]) - 0.5 * np.log(2 * np.pi)
-    q = np.exp(logq)
-    return np.trapezoid(q * (log_joint - logq), grid, axis=1)
+def _elbo_grid(logq: np.ndarray, grid: np.ndarray, log_joint: np.ndarray) -> np.ndarray:
+    return np.trapezoid(_q_times(logq, log_joint - logq), grid, axis=1)
 
 
 def log_evidence_grid(grid: np.ndarray, log_joint: np.ndarray) -> np.ndarray:
@@ -131,13 +131,15 @@ def log_evidence_grid(grid: np.ndarray, log_joint: np.ndarray) -> np.ndarray:
     return np.log(np.trapezoid(np.exp(log_joint - m), grid, axis=1)) + m[:, 0]
 
 
-def run_gaps(grid: np.ndarray, log_joint: np.ndarray, amortized: tuple[np.ndarray, np.ndarray],
-             optimal: tuple[np.ndarray, np.ndarray]) -> GapResult:
-    """Gaussian guides' ELBOs by quadrature against the log evidence on ``grid``. Exact when
-    the grid resolves every q; for sharp guides pass Monte Carlo ELBOs to :class:`GapResult`
-    directly (as ``rfe reference`` does)."""
-    return GapResult(log_evidence_grid(grid, log_joint), _elbo_grid(*amortized, grid, log_joint),
-                     _elbo_grid(*optimal, grid, log_joint))
+def run_gaps(grid: np.ndarray, log_joint: np.ndarray, amortized_logq: np.ndarray,
+             optimal_logq: np.ndarray) -> GapResult:
+    """ELBOs by quadrature of two guides (log q on ``grid``, (N, G), from their own
+    distributions) against the log evidence. Exact when the grid resolves every q; for sharp
+    guides pass Monte Carlo ELBOs to :class:`GapResult` directly (as ``rfe reference``
+    does)."""
+    return GapResult(log_evidence_grid(grid, log_joint),
+                     _elbo_grid(amortized_logq, grid, log_joint),
+                     _elbo_grid(optimal_logq, grid, log_joint))
 
 
 @dataclass(frozen=True)

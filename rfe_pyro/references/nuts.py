@@ -91,11 +91,9 @@ def log_joint_grid(model: nn.Module, data: TireData, grid: torch.Tensor,
     """log p(F, mu | state) on ``grid`` (G,) for every row: (N, G), the model's own terms."""
     out = []
     with torch.no_grad():
-        prior = model.prior_dist(data.inputs)
         for i in range(0, len(grid), chunk):
             mu = grid[i: i + chunk, None].expand(-1, len(data)).to(data.inputs.dtype)
-            lp = model.likelihood_dist(mu, data.inputs).log_prob(data.obs) + prior.log_prob(mu)
-            out.append(lp.T.double())
+            out.append(model.log_joint(mu, data.inputs, data.obs).T.double())
     return torch.cat(out, 1)
 
 
@@ -120,8 +118,7 @@ def quadrature_posterior(model: nn.Module, data: TireData, grid_size: int = 1200
     t = data.mu.double().clamp(lo + eps, hi - eps)
     with torch.no_grad():
         tt = t.to(data.inputs.dtype)
-        lt = (model.likelihood_dist(tt, data.inputs).log_prob(data.obs)
-              + model.prior_dist(data.inputs).log_prob(tt)).double()
+        lt = model.log_joint(tt, data.inputs, data.obs).double()
     r = grid_read_outs(grid, torch.cat([lp, lt[:, None]], 1), t)
     return GridPosterior(grid.numpy(), r["density"].numpy(), r["mean"].numpy(),
                          r["sd"].numpy(), r["nll"].numpy(), r["pit"].numpy(),

@@ -33,24 +33,25 @@ def reference_run(run_dir: str | Path, data: pd.DataFrame, config=None, *,
     run = load_run(run_dir)
     cfg = config or ReferenceConfig()
     td = TireData.from_frame(data, tuple(run.config["model"]["observe"]))
-    metrics, arr = compare_to_references(
+    res = compare_to_references(
         run.model, run.guide, td, lambda n, loc, scale: PerRowGuide(n, loc, scale), cfg)
+    metrics = res.metrics
     if data_files is not None:
         metrics["data"] = data_files
-    nuts = arr["nuts"].samples.reshape(-1, metrics["points"])
+    nuts = res.nuts.samples.reshape(-1, metrics["points"])
     figs = {
-        "intervals.png": plot_intervals(arr["inputs"], nuts, arr["vi_loc"], arr["vi_scale"],
-                                        arr["exact"].mean),
-        "gaps_khat.png": plot_gaps_khat(arr["inputs"], arr["gaps"].amortization,
-                                        arr["gaps"].approximation, arr["psis"].khat),
-        "sbc.png": plot_sbc(arr["sbc"].ranks, arr["sbc"].num_draws, arr["sbc"].z,
-                            arr["sbc"].contraction),
+        "intervals.png": plot_intervals(res.inputs, nuts, res.vi_lo, res.vi_hi,
+                                        res.exact.mean),
+        "gaps_khat.png": plot_gaps_khat(res.inputs, res.gaps.amortization,
+                                        res.gaps.approximation, res.psis.khat),
+        "sbc.png": plot_sbc(res.sbc.ranks, res.sbc.num_draws, res.sbc.z,
+                            res.sbc.contraction),
     }
-    both = az.summary(arr["nuts"].idata, var_names=["mu"]).head(8)
-    vi = az.summary(arr["vi_idata"], var_names=["mu"], kind="stats").head(8)
+    both = az.summary(res.nuts.idata, var_names=["mu"]).head(8)
+    vi = az.summary(res.vi_idata, var_names=["mu"], kind="stats").head(8)
     with building(out, "reference", force, command="rfe reference") as tmp:
-        arr["nuts"].idata.to_netcdf(str(tmp / "nuts.nc"))
-        arr["vi_idata"].to_netcdf(str(tmp / "vi.nc"))
+        res.nuts.idata.to_netcdf(str(tmp / "nuts.nc"))
+        res.vi_idata.to_netcdf(str(tmp / "vi.nc"))
         for name, fig in figs.items():
             fig.savefig(tmp / name, dpi=100)
         (tmp / "metrics.json").write_text(json_dumps(metrics, indent=2) + "\n")

@@ -63,18 +63,53 @@ def test_agreement_flags_wrong_posteriors(bias, sd_factor, word) -> None:
     assert not check.passed and word in check.message
 
 
+def _logq(m, s, grid):
+    return stats.norm.logpdf(grid[None], m[:, None], s[:, None])
+
+
 def test_kl_and_gaps_by_quadrature() -> None:
     grid = np.linspace(-1, 2, 3001)
     m, s = np.array([0.5, 0.3]), np.array([0.1, 0.05])
     dens = stats.norm.pdf(grid[None], m[:, None], s[:, None])
-    assert np.allclose(D.kl_q_p_grid(m, s, grid, dens), 0, atol=1e-6)
-    kl = D.kl_q_p_grid(m + 0.1, s, grid, dens)  # closed form: (dm/s)^2 / 2
+    assert np.allclose(D.kl_q_p_grid(_logq(m, s, grid), grid, dens), 0, atol=1e-6)
+    kl = D.kl_q_p_grid(_logq(m + 0.1, s, grid), grid, dens)  # closed form: (dm/s)^2 / 2
     np.testing.assert_allclose(kl, 0.5 * (0.1 / s) ** 2, rtol=1e-3)
     log_joint = np.log(dens) + np.log(3.0)  # evidence = 3
-    g = D.run_gaps(grid, log_joint, amortized=(m + 0.1, s * 1.5), optimal=(m, s))
+    g = D.run_gaps(grid, log_joint, _logq(m + 0.1, s * 1.5, grid), _logq(m, s, grid))
     np.testing.assert_allclose(g.log_evidence, np.log(3.0), atol=1e-6)
     np.testing.assert_allclose(g.approximation, 0, atol=1e-6)
     assert np.all(g.amortization > 0.05)
+
+
+def test_bounded_guide_read_outs_match_quadrature() -> None:
+    # a truncated q near its bound: a Gaussian formula would be wrong by a lot here
+    from rfe_pyro.distributions import TruncatedNormal
+    from rfe_pyro.references.compare import _icdf_draws, _log_q_grid
+
+    loc, scale = torch.tensor([0.05, 0.9]), torch.tensor([0.2, 0.3])
+    q = TruncatedNormal(loc.double(), scale.double(), 0.0, 1.2)
+    grid = np.linspace(1e-6, 1.2 - 1e-6, 24001)
+    logq = _log_q_grid(q, grid)
+    # its own density integrates to 1 on the support; KL(q || q) = 0
+    np.testing.assert_allclose(np.trapezoid(np.exp(logq), grid, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(D.kl_q_p_grid(logq, grid, np.exp(logq)), 0.0, atol=1e-6)
+    # against another truncated p: the quadrature KL equals a Monte Carlo KL from q's draws
+    p = TruncatedNormal(torch.tensor([0.3, 0.7]).double(), scale.double(), 0.0, 1.2)
+    kl = D.kl_q_p_grid(logq, grid, np.exp(_log_q_grid(p, grid)))
+    x = _icdf_draws(q, 200000, 2, seed=1)
+    kl_mc = (q.log_prob(x) - p.log_prob(x)).mean(0).numpy()
+    np.testing.assert_allclose(kl, kl_mc, rtol=0.02)
+    naive = D.kl_q_p_grid(_logq(loc.numpy(), scale.numpy(), grid), grid,
+                          np.exp(_log_q_grid(p, grid)))
+    assert abs(naive[0] - kl[0]) > 0.05  # the Gaussian formula misses the truncation
+    # interval mass: p's mass inside q's central 95 % interval, from q's draws, equals the
+    # exact value from q's icdf and p's cdf
+    draws = x.numpy()
+    r = D.run_agreement(draws, p.icdf(torch.rand(200000, 2).double()).numpy(),
+                        levels=(0.95,))
+    lo, hi = (q.icdf(torch.full((2,), t).double()) for t in (0.025, 0.975))
+    exact = (p.cdf(hi) - p.cdf(lo)).numpy()
+    np.testing.assert_allclose(r.interval_mass[0.95], exact, atol=0.01)
 
 
 def test_psis_khat_cuts_both_ways() -> None:
