@@ -4,7 +4,6 @@ trained by L2 on ground-truth friction of the same rows."""
 from __future__ import annotations
 
 import copy
-import math
 from collections.abc import Sequence
 
 import torch
@@ -13,7 +12,7 @@ from tqdm.auto import tqdm
 
 from rfe_pyro.data.schema import MU_LOC, MU_SCALE
 from rfe_pyro.data.tensors import TireData
-from rfe_pyro.inference.svi import TrainConfig, minibatches
+from rfe_pyro.inference.svi import EarlyStopping, Minibatches, TrainConfig
 from rfe_pyro.nets import MLP, Normalizer
 
 __all__ = ["DeterministicEstimator", "fit_deterministic"]
@@ -35,7 +34,7 @@ class DeterministicEstimator(nn.Module):
 def fit_deterministic(est: DeterministicEstimator, data: TireData,
                       config: TrainConfig = TrainConfig()) -> dict:
     """Minimize the mean squared error to ground-truth mu (all rows with a label), with the
-    same minibatches, Adam and early stopping on held-out runs as :func:`~rfe_pyro.train.fit`.
+    same minibatches, Adam and early stopping on held-out runs as :func:`~rfe_pyro.inference.svi.fit`.
     """
     labelled = torch.nonzero(torch.isfinite(data.mu)).flatten()
     if len(labelled) == 0:
@@ -45,9 +44,9 @@ def fit_deterministic(est: DeterministicEstimator, data: TireData,
         data, None)
     torch.manual_seed(config.seed)
     opt = torch.optim.Adam(est.parameters(), lr=config.lr)
-    g = torch.Generator().manual_seed(config.seed)
-    batches = minibatches(len(train), min(config.batch_size, len(train)), g)
-    best, best_state, bad, hist = math.inf, None, 0, {"val_steps": [], "val_mse": []}
+    batches = Minibatches(len(train), config.batch_size, config.seed)
+    stopper = EarlyStopping(config.patience, min_delta=1e-6)
+    hist: dict = {"val_steps": [], "val_mse": []}
     for step in tqdm(range(1, config.steps + 1), desc="L2 baseline",
                      disable=not config.progress, mininterval=0.5):
         idx = next(batches)
@@ -60,12 +59,8 @@ def fit_deterministic(est: DeterministicEstimator, data: TireData,
                 v = float(((est(val.inputs, val.obs) - val.mu) ** 2).mean())
             hist["val_steps"].append(step)
             hist["val_mse"].append(v)
-            if v < best - 1e-6:
-                best, bad, best_state = v, 0, copy.deepcopy(est.state_dict())
-            else:
-                bad += 1
-                if bad >= config.patience:
-                    break
-    if best_state is not None:
-        est.load_state_dict(best_state)
+            if stopper.update(v, step, lambda: copy.deepcopy(est.state_dict())):
+                break
+    if stopper.best_state is not None:
+        est.load_state_dict(stopper.best_state)
     return hist

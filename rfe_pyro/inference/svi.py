@@ -24,8 +24,8 @@ from tqdm.auto import tqdm
 
 from rfe_pyro.data.tensors import TireData
 
-__all__ = ["TrainConfig", "FitResult", "TrainingError", "fit", "make_elbo", "label_rows",
-           "minibatches", "Minibatches", "joint_parameters", "load_checkpoint"]
+__all__ = ["TrainConfig", "FitResult", "TrainingError", "EarlyStopping", "fit", "make_elbo",
+           "label_rows", "Minibatches", "joint_parameters", "load_checkpoint"]
 
 
 #: a fit whose best validation -ELBO is worse than the untrained model's by more than this
@@ -141,14 +141,6 @@ class Minibatches:
         self.perm, self.pos = state["perm"], int(state["pos"])
 
 
-def minibatches(n: int, batch_size: int, generator: torch.Generator) -> Iterator[Tensor]:
-    """Endless shuffled index batches (epochs without replacement)."""
-    while True:
-        perm = torch.randperm(n, generator=generator)
-        for i in range(0, n - batch_size + 1 if n >= batch_size else 1, batch_size):
-            yield perm[i : i + batch_size]
-
-
 def joint_parameters(*modules: nn.Module) -> list[nn.Parameter]:
     """Parameters of several modules, each once (they may share a submodule)."""
     seen: dict[int, nn.Parameter] = {}
@@ -174,14 +166,43 @@ def _diverged(step: int, what: str, value: float, lr: float) -> TrainingError:
 
 
 @dataclass
+class EarlyStopping:
+    """The one early-stopping rule (SVI and the L2 baseline): keep the best validation
+    value's parameters; stop after ``patience`` checks without an improvement of at least
+    ``min_delta``."""
+
+    patience: int
+    min_delta: float = 1e-4
+    best: float = math.inf
+    best_step: int = 0
+    bad: int = 0
+    best_state: object = None
+
+    def update(self, value: float, step: int, snapshot: Callable[[], object]) -> bool:
+        """Record one validation value; True when training should stop."""
+        if value < self.best - self.min_delta:
+            self.best, self.best_step, self.bad = value, step, 0
+            self.best_state = snapshot()
+            return False
+        self.bad += 1
+        return self.bad >= self.patience
+
+    def state_dict(self) -> dict:
+        return {"best": self.best, "best_step": self.best_step, "bad": self.bad,
+                "best_state": self.best_state}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.best, self.best_step, self.bad = d["best"], d["best_step"], d["bad"]
+        self.best_state = d["best_state"]
+
+
+@dataclass
 class _State:
     """Everything that changes during a fit; what a checkpoint stores."""
 
+    stopper: EarlyStopping
     step: int = 0
     running: float | None = None
-    best: float = math.inf
-    bad: int = 0
-    best_state: tuple[dict, dict] | None = None
     res: FitResult = field(default_factory=FitResult)
 
 
@@ -206,8 +227,8 @@ def _save_checkpoint(path: Path, state: _State, model, guide, opt, batches: Mini
                      meta: dict) -> None:
     from rfe_pyro.data.validation import atomic_path
 
-    blob = {"meta": meta, "step": state.step, "running": state.running, "best": state.best,
-            "bad": state.bad, "best_state": state.best_state, "res": state.res.to_dict(),
+    blob = {"meta": meta, "step": state.step, "running": state.running,
+            "stopper": state.stopper.state_dict(), "res": state.res.to_dict(),
             "model": model.state_dict(), "guide": guide.state_dict(),
             "opt": opt.state_dict(), "batches": batches.state_dict(), "rng": _rng_state()}
     with atomic_path(path) as tmp:
@@ -219,14 +240,15 @@ def load_checkpoint(path: str | Path) -> dict:
     return torch.load(path, weights_only=True, map_location="cpu")
 
 
-def _restore(blob: dict, model, guide, opt, batches: Minibatches) -> _State:
+def _restore(blob: dict, model, guide, opt, batches: Minibatches, stopper: EarlyStopping,
+             ) -> _State:
     model.load_state_dict(blob["model"])
     guide.load_state_dict(blob["guide"])
     opt.load_state_dict(blob["opt"])
     batches.load_state_dict(blob["batches"])
+    stopper.load_state_dict(blob["stopper"])
     _set_rng_state(blob["rng"])
-    return _State(step=blob["step"], running=blob["running"], best=blob["best"],
-                  bad=blob["bad"], best_state=blob["best_state"],
+    return _State(stopper, step=blob["step"], running=blob["running"],
                   res=FitResult(**blob["res"]))
 
 
@@ -245,17 +267,14 @@ def _svi_loss(elbo, model, guide, data: TireData, mu_label: Tensor, idx: Tensor,
 
 def _check_val(st: _State, v: float, step: int, config: TrainConfig, model, guide) -> bool:
     """Record a validation loss; True when early stopping says stop."""
-    res = st.res
     if not math.isfinite(v):
         raise _diverged(step, "the validation -ELBO", v, config.lr)
-    res.val_steps.append(step)
-    res.val_loss.append(v)
-    if v < st.best - 1e-4:
-        st.best, st.bad, res.best_step = v, 0, step
-        st.best_state = (copy.deepcopy(model.state_dict()), copy.deepcopy(guide.state_dict()))
-        return False
-    st.bad += 1
-    return st.bad >= config.patience
+    st.res.val_steps.append(step)
+    st.res.val_loss.append(v)
+    stop = st.stopper.update(v, step, lambda: (copy.deepcopy(model.state_dict()),
+                                               copy.deepcopy(guide.state_dict())))
+    st.res.best_step = st.stopper.best_step
+    return stop
 
 
 def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig = TrainConfig(),
@@ -286,10 +305,11 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     opt = torch.optim.Adam(joint_parameters(model, guide), lr=config.lr)
     batches = Minibatches(len(data), config.batch_size, config.seed)
     t0 = time.perf_counter()
+    stopper = EarlyStopping(config.patience)
     if resume is not None:
-        st = _restore(resume, model, guide, opt, batches)
+        st = _restore(resume, model, guide, opt, batches, stopper)
     else:
-        st = _State()
+        st = _State(stopper)
         if val is not None:
             st.res.val_loss0 = _val_loss(elbo, model, guide, val)
     res = st.res
@@ -326,15 +346,16 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
             res.stopped_early = True
             break
     bar.close()
-    if res.val_loss0 is not None and st.best_state is not None and (
-            st.best > res.val_loss0 + DIVERGENCE_TOL * abs(res.val_loss0) + 1.0):
+    best = stopper.best_state
+    if res.val_loss0 is not None and best is not None and (
+            stopper.best > res.val_loss0 + DIVERGENCE_TOL * abs(res.val_loss0) + 1.0):
         raise TrainingError(
-            f"training diverged: the best validation -ELBO ({st.best:.6g} nats/row) is worse "
+            f"training diverged: the best validation -ELBO ({stopper.best:.6g} nats/row) is worse "
             f"than before training ({res.val_loss0:.6g}); the learning rate (now "
             f"{config.lr:g}) is likely too high, or train longer")
-    if st.best_state is not None:
-        model.load_state_dict(st.best_state[0])
-        guide.load_state_dict(st.best_state[1])
+    if best is not None:
+        model.load_state_dict(best[0])
+        guide.load_state_dict(best[1])
     else:
         res.best_step = res.steps_run
     res.seconds = seconds0 + time.perf_counter() - t0
