@@ -157,7 +157,8 @@ def _cmd_train(args: argparse.Namespace) -> None:
         gspec = GuideSpec(guide=parts["guide"][0], guide_args=parts["guide"][1],
                           hidden=tuple(args.hidden), label_update=not args.paper_guide)
         tcfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                           elbo=args.elbo, labelled_fraction=args.labelled_fraction,
+                           elbo=args.elbo, num_particles=args.particles,
+                           labelled_fraction=args.labelled_fraction,
                            seed=args.seed, progress=not args.quiet,
                            supervised_weight=args.supervised_weight,
                            checkpoint_every=args.checkpoint_every)
@@ -184,6 +185,13 @@ def _print_trained(run, out: Path) -> None:
           f"{h['steps_run']} steps in {h['seconds']:.0f} s, best validation -ELBO "
           f"{best:.3f} nats/row at step {h['best_step']}"
           f"{' (early stop)' if h['stopped_early'] else ''}")
+    conv = h.get("convergence", {})
+    if conv and not conv["converged"]:
+        slope = conv.get("val_slope_per_1000_steps")
+        change = ("too few validation checks to tell" if slope is None else
+                  f"validation -ELBO changing by {slope:.3g} nats/row per 1000 steps")
+        print(f"warning: NOT converged ({conv['reason']}; {change}); train longer (--steps) "
+              "before trusting the estimates", file=sys.stderr)
     print(f"wrote {out}")
 
 
@@ -375,6 +383,7 @@ def _add_simulate(sub) -> None:
 def _add_train(sub) -> None:
     from guides import GUIDES
     from models import DECODERS, LIKELIHOODS, PRIORS
+    from rfe_pyro.inference.svi import ELBOS
     from rfe_pyro.physics.tir import default_tire_path
 
     tr = sub.add_parser(
@@ -408,8 +417,10 @@ def _add_train(sub) -> None:
     tr.add_argument("--observe", default="Fx,Fy", help="observed forces: Fx,Fy or Fx,Fy,Mz")
     tr.add_argument("--hidden", type=int, nargs="+", default=[20, 100],
                     help="hidden layer sizes of the encoder and decoder networks")
-    tr.add_argument("--elbo", choices=("meanfield", "trace"), default="meanfield",
-                    help="TraceMeanField_ELBO (analytic KL, paper) or Trace_ELBO")
+    tr.add_argument("--elbo", choices=ELBOS, default="meanfield",
+                    help="TraceMeanField_ELBO (analytic KL, paper), Trace_ELBO, or iwae "
+                    "(RenyiELBO alpha=0, the importance-weighted bound; use --particles > 1)")
+    tr.add_argument("--particles", type=int, default=1, help="samples per row and step")
     tr.add_argument("--steps", type=int, default=20000, help="maximum SVI steps")
     tr.add_argument("--batch-size", type=int, default=1024, help="rows per SVI step")
     tr.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")

@@ -34,8 +34,8 @@ class DeterministicEstimator(nn.Module):
 def fit_deterministic(est: DeterministicEstimator, data: TireData,
                       config: TrainConfig = TrainConfig()) -> dict:
     """Minimize the mean squared error to ground-truth mu (all rows with a label), with the
-    same minibatches, Adam and early stopping on held-out runs as :func:`~rfe_pyro.inference.svi.fit`.
-    """
+    same minibatches, Adam and early stopping on held-out runs as
+    :func:`~rfe_pyro.inference.svi.fit`."""
     labelled = torch.nonzero(torch.isfinite(data.mu)).flatten()
     if len(labelled) == 0:
         raise ValueError("the deterministic baseline needs ground-truth mu")

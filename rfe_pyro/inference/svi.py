@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pyro
 import torch
-from pyro.infer import Trace_ELBO, TraceMeanField_ELBO
+from pyro.infer import RenyiELBO, Trace_ELBO, TraceMeanField_ELBO
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
@@ -33,6 +33,10 @@ __all__ = ["TrainConfig", "FitResult", "TrainingError", "EarlyStopping", "fit", 
 #: validation -ELBO by a few nats before it falls (measured: +1.1 nats at step 300 of the
 #: small dataset, seed 3), while a too-high learning rate gives 1e2-1e9 times the start.
 DIVERGENCE_TOL = 0.25
+
+
+#: the training objectives by name (see :func:`make_elbo`)
+ELBOS = ("meanfield", "trace", "iwae")
 
 
 class TrainingError(RuntimeError):
@@ -61,14 +65,22 @@ class TrainConfig:
     supervised_weight: float = 1.0
     #: steps between checkpoints (when fit is given a checkpoint path); resume restarts there
     checkpoint_every: int = 1000
+    #: learning-rate schedule: multiply by lr_factor after lr_patience checks without gain
+    lr_factor: float = 0.3
+    lr_patience: int = 3
+    #: a run at its step limit counts as converged when its validation loss changes by less
+    #: than this many nats/row per 1000 steps
+    converged_slope: float = 0.002
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 1 or self.num_particles < 1:
             raise ValueError("steps, batch_size and num_particles must be >= 1")
         if not self.lr > 0:
             raise ValueError("lr must be > 0")
-        if self.elbo not in ("trace", "meanfield"):
-            raise ValueError(f"elbo must be 'trace' or 'meanfield', got {self.elbo!r}")
+        if self.elbo not in ELBOS:
+            raise ValueError(f"elbo must be one of {', '.join(ELBOS)}, got {self.elbo!r}")
+        if not 0 < self.lr_factor <= 1 or self.lr_patience < 1:
+            raise ValueError("lr_factor must be in (0, 1] and lr_patience >= 1")
         if not 0.0 <= self.labelled_fraction <= 1.0:
             raise ValueError("labelled_fraction must be in [0, 1]")
         if not 0.0 <= self.val_fraction < 1.0:
@@ -93,13 +105,20 @@ class FitResult:
     steps_run: int = 0
     stopped_early: bool = False
     seconds: float = 0.0
+    lr: list[float] = field(default_factory=list)  # learning rate after each validation
+    convergence: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
 
 
 def make_elbo(name: str, num_particles: int = 1):
-    """Pyro's ELBO by name: 'trace' (Trace_ELBO) or 'meanfield' (analytic KL)."""
+    """Pyro's objective by name: 'trace' (Trace_ELBO), 'meanfield' (TraceMeanField_ELBO,
+    analytic KL) or 'iwae' (RenyiELBO with alpha = 0, the importance-weighted bound; it
+    needs num_particles > 1 to differ from the ELBO)."""
+    if name == "iwae":
+        return RenyiELBO(alpha=0.0, num_particles=num_particles,
+                         vectorize_particles=num_particles > 1, max_plate_nesting=1)
     cls = {"trace": Trace_ELBO, "meanfield": TraceMeanField_ELBO}[name]
     return cls(num_particles=num_particles, vectorize_particles=num_particles > 1,
                max_plate_nesting=1)
@@ -150,13 +169,47 @@ def joint_parameters(*modules: nn.Module) -> list[nn.Parameter]:
     return list(seen.values())
 
 
-def _val_loss(elbo, model, guide, data: TireData) -> float:
+#: quantile levels of the deterministic validation objective: the expectation over q of the
+#: 1-D friction by the midpoint rule in probability (any family with an icdf)
+VAL_NODES = 32
+
+
+def validation_loss(model, guide, data: TireData, nodes: int = VAL_NODES) -> float:
+    """-ELBO per row, deterministic: E_q[log p(F, mu) - log q(mu)] by ``nodes`` quantile
+    nodes of each row's q (its icdf at (k + 0.5) / nodes), on unlabelled rows. Unlike a
+    one-particle Monte Carlo ELBO (noise about 0.015 nats/row on 20k rows) it has no
+    sampling noise, so early stopping compares like with like."""
+    taus = (torch.arange(nodes, dtype=torch.float64) + 0.5) / nodes
+    total = 0.0
     with torch.no_grad():
-        total = 0.0
-        for i in range(0, len(data), 8192):
-            d = data.subset(torch.arange(i, min(i + 8192, len(data))))
-            total += elbo.loss(model, guide, d.inputs, d.obs)
+        for i in range(0, len(data), 4096):
+            d = data.subset(torch.arange(i, min(i + 4096, len(data))))
+            q = guide.posterior(d.inputs, d.obs, index=torch.arange(i, i + len(d)))
+            mu = q.icdf(taus[:, None].to(d.inputs.dtype).expand(-1, len(d)))
+            total -= float((model.log_joint(mu, d.inputs, d.obs) - q.log_prob(mu)).mean(0).sum())
     return total / len(data)
+
+
+def _grad_norm(opt) -> float:
+    sq = [float(p.grad.detach().pow(2).sum()) for g in opt.param_groups for p in g["params"]
+          if p.grad is not None]
+    return math.sqrt(sum(sq))
+
+
+def convergence_report(res: FitResult, config: TrainConfig, grad_norm: float) -> dict:
+    """How training ended, for history.json and the CLI: early stopped (the deterministic
+    validation loss stopped improving), or still improving at the step limit (by how much
+    per 1000 steps over the last quarter of the checks)."""
+    v, s = res.val_loss, res.val_steps
+    k = max(2, len(v) // 4)
+    slope = ((v[-1] - v[-k]) / (s[-1] - s[-k]) * 1000) if len(v) >= 2 else float("nan")
+    converged = res.stopped_early or (len(v) >= 2 and abs(slope) < config.converged_slope)
+    reason = ("early stop: no improvement in the last checks" if res.stopped_early else
+              "step limit reached" + ("" if converged else ", still improving"))
+    return {"converged": bool(converged), "reason": reason,
+            "val_slope_per_1000_steps": slope, "final_grad_norm": grad_norm,
+            "final_lr": res.lr[-1] if res.lr else config.lr, "validation": "quantile nodes "
+            f"({VAL_NODES}) of q, deterministic"}
 
 
 def _diverged(step: int, what: str, value: float, lr: float) -> TrainingError:
@@ -224,13 +277,14 @@ def _set_rng_state(st: dict) -> None:
 
 
 def _save_checkpoint(path: Path, state: _State, model, guide, opt, batches: Minibatches,
-                     meta: dict) -> None:
+                     meta: dict, sched) -> None:
     from rfe_pyro.data.validation import atomic_path
 
     blob = {"meta": meta, "step": state.step, "running": state.running,
             "stopper": state.stopper.state_dict(), "res": state.res.to_dict(),
             "model": model.state_dict(), "guide": guide.state_dict(),
-            "opt": opt.state_dict(), "batches": batches.state_dict(), "rng": _rng_state()}
+            "opt": opt.state_dict(), "batches": batches.state_dict(), "rng": _rng_state(),
+            "sched": sched.state_dict()}
     with atomic_path(path) as tmp:
         torch.save(blob, tmp)
 
@@ -303,15 +357,21 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     mu_label = label_rows(data.mu, config.labelled_fraction, config.seed)
     elbo = make_elbo(config.elbo, config.num_particles)
     opt = torch.optim.Adam(joint_parameters(model, guide), lr=config.lr)
+    # the learning rate falls by lr_factor after lr_patience checks without improvement, so
+    # the last checks before early stopping refine instead of bouncing
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
+        opt, factor=config.lr_factor, patience=config.lr_patience, threshold=1e-4,
+        threshold_mode="abs")
     batches = Minibatches(len(data), config.batch_size, config.seed)
     t0 = time.perf_counter()
     stopper = EarlyStopping(config.patience)
     if resume is not None:
         st = _restore(resume, model, guide, opt, batches, stopper)
+        sched.load_state_dict(resume["sched"])
     else:
         st = _State(stopper)
         if val is not None:
-            st.res.val_loss0 = _val_loss(elbo, model, guide, val)
+            st.res.val_loss0 = validation_loss(model, guide, val)
     res = st.res
     seconds0 = res.seconds
     bar = tqdm(range(st.step + 1, config.steps + 1), desc="SVI", disable=not config.progress,
@@ -333,13 +393,15 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
             res.train_loss.append(st.running)
             bar.set_postfix(loss=f"{st.running:.3f}")
         if val is not None and (step % config.val_every == 0 or step == config.steps):
-            stop = _check_val(st, _val_loss(elbo, model, guide, val), step, config, model,
+            stop = _check_val(st, validation_loss(model, guide, val), step, config, model,
                               guide)
+            sched.step(res.val_loss[-1])
+            res.lr.append(opt.param_groups[0]["lr"])
             bar.set_postfix(loss=f"{st.running:.3f}", val=f"{res.val_loss[-1]:.3f}")
         if checkpoint is not None and step % config.checkpoint_every == 0 and not stop:
             res.seconds = seconds0 + time.perf_counter() - t0
             _save_checkpoint(Path(checkpoint), st, model, guide, opt, batches,
-                             {"seed": config.seed})
+                             {"seed": config.seed}, sched)
         if on_step is not None:
             on_step(step, value)
         if stop:
@@ -358,5 +420,7 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
         guide.load_state_dict(best[1])
     else:
         res.best_step = res.steps_run
+    # the gradients of the last step are still in .grad (zeroed only before a backward)
+    res.convergence = convergence_report(res, config, _grad_norm(opt))
     res.seconds = seconds0 + time.perf_counter() - t0
     return res

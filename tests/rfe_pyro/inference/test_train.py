@@ -125,8 +125,10 @@ def test_weights_are_not_unpickled_blindly(small_run: Path, tmp_path: Path) -> N
 
 
 def test_train_config_validation() -> None:
-    with pytest.raises(ValueError, match="elbo"):
-        TrainConfig(elbo="iwae")
+    with pytest.raises(ValueError, match="elbo must be one of meanfield, trace, iwae"):
+        TrainConfig(elbo="rws")
+    with pytest.raises(ValueError, match="lr_factor"):
+        TrainConfig(lr_factor=0)
     with pytest.raises(ValueError, match="labelled_fraction"):
         TrainConfig(labelled_fraction=1.5)
 
@@ -137,3 +139,24 @@ def test_cli_train_errors(small_dataset: Path, tmp_path: Path, capsys) -> None:
     assert main(["train", str(small_dataset), "--out", str(tmp_path / "r"),
                  "--prior", "truncnormal", "--steps", "1"]) == 2
     assert "use guide 'bounded'" in capsys.readouterr().err
+
+
+def test_validation_objective_is_deterministic_and_reports_convergence() -> None:
+    from guides import GuideSpec, build_guide
+    from models import ModelSpec, build_model
+    from rfe_pyro.inference.svi import fit, validation_loss
+    from rfe_pyro.nets import Normalizer
+    from tests.helpers import synthetic
+
+    data = synthetic(4000, runs=10)
+    norm = Normalizer(2).fit(data.inputs, data.obs)
+    model = build_model(ModelSpec(), norm)
+    guide = build_guide(GuideSpec(), norm, model.prior, model.label_sigma)
+    assert validation_loss(model, guide, data) == validation_loss(model, guide, data)
+    res = fit(model, guide, data, TrainConfig(steps=300, val_every=50, batch_size=256,
+                                              lr=3e-3, progress=False))
+    c = res.convergence
+    assert set(c) >= {"converged", "reason", "val_slope_per_1000_steps", "final_grad_norm"}
+    assert c["final_grad_norm"] > 0 and len(res.lr) == len(res.val_loss)
+    # 300 steps from scratch are not enough: the report says so instead of posing as done
+    assert not c["converged"] and "still improving" in c["reason"]
