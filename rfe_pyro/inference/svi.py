@@ -203,9 +203,16 @@ def convergence_report(res: FitResult, config: TrainConfig, grad_norm: float) ->
     v, s = res.val_loss, res.val_steps
     k = max(2, len(v) // 4)
     slope = ((v[-1] - v[-k]) / (s[-1] - s[-k]) * 1000) if len(v) >= 2 else float("nan")
-    converged = res.stopped_early or (len(v) >= 2 and abs(slope) < config.converged_slope)
-    reason = ("early stop: no improvement in the last checks" if res.stopped_early else
-              "step limit reached" + ("" if converged else ", still improving"))
+    flat = len(v) >= 2 and abs(slope) < config.converged_slope
+    past_best = len(v) >= 2 and slope > 0 and res.best_step < s[-1]
+    converged = res.stopped_early or flat or past_best
+    if res.stopped_early:
+        reason = "early stop: no improvement in the last checks"
+    elif past_best:
+        reason = (f"step limit reached; the validation loss rose after its best at step "
+                  f"{res.best_step} (those parameters are kept)")
+    else:
+        reason = "step limit reached" + ("" if flat else ", still improving")
     return {"converged": bool(converged), "reason": reason,
             "val_slope_per_1000_steps": slope, "final_grad_norm": grad_norm,
             "final_lr": res.lr[-1] if res.lr else config.lr, "validation": "quantile nodes "
@@ -331,6 +338,28 @@ def _check_val(st: _State, v: float, step: int, config: TrainConfig, model, guid
     return stop
 
 
+def _split_and_label(data: TireData, val: TireData | None, config: TrainConfig,
+                     ) -> tuple[TireData, TireData | None, Tensor]:
+    """Hold out validation runs (at most ``val_rows`` rows) and label a fraction of the rest."""
+    if config.labelled_fraction > 0 and not torch.isfinite(data.mu).any():
+        raise ValueError("labelled_fraction > 0 needs ground-truth mu in the training data")
+    if val is None and config.val_fraction > 0:
+        data, val = data.split_runs(config.val_fraction, seed=config.seed)
+    if val is not None and len(val) > config.val_rows:
+        g = torch.Generator().manual_seed(config.seed + 1)
+        val = val.subset(torch.randperm(len(val), generator=g)[: config.val_rows])
+    return data, val, label_rows(data.mu, config.labelled_fraction, config.seed)
+
+
+def _check_learned(res: FitResult, stopper: EarlyStopping, config: TrainConfig) -> None:
+    if res.val_loss0 is not None and stopper.best_state is not None and (
+            stopper.best > res.val_loss0 + DIVERGENCE_TOL * abs(res.val_loss0) + 1.0):
+        raise TrainingError(
+            f"training diverged: the best validation -ELBO ({stopper.best:.6g} nats/row) is "
+            f"worse than before training ({res.val_loss0:.6g}); the learning rate (now "
+            f"{config.lr:g}) is likely too high, or train longer")
+
+
 def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig = TrainConfig(),
         val: TireData | None = None, *, checkpoint: str | Path | None = None,
         resume: dict | None = None,
@@ -347,14 +376,7 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     """
     torch.manual_seed(config.seed)
     pyro.set_rng_seed(config.seed)
-    if config.labelled_fraction > 0 and not torch.isfinite(data.mu).any():
-        raise ValueError("labelled_fraction > 0 needs ground-truth mu in the training data")
-    if val is None and config.val_fraction > 0:
-        data, val = data.split_runs(config.val_fraction, seed=config.seed)
-    if val is not None and len(val) > config.val_rows:
-        g = torch.Generator().manual_seed(config.seed + 1)
-        val = val.subset(torch.randperm(len(val), generator=g)[: config.val_rows])
-    mu_label = label_rows(data.mu, config.labelled_fraction, config.seed)
+    data, val, mu_label = _split_and_label(data, val, config)
     elbo = make_elbo(config.elbo, config.num_particles)
     opt = torch.optim.Adam(joint_parameters(model, guide), lr=config.lr)
     # the learning rate falls by lr_factor after lr_patience checks without improvement, so
@@ -408,13 +430,8 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
             res.stopped_early = True
             break
     bar.close()
+    _check_learned(res, stopper, config)
     best = stopper.best_state
-    if res.val_loss0 is not None and best is not None and (
-            stopper.best > res.val_loss0 + DIVERGENCE_TOL * abs(res.val_loss0) + 1.0):
-        raise TrainingError(
-            f"training diverged: the best validation -ELBO ({stopper.best:.6g} nats/row) is worse "
-            f"than before training ({res.val_loss0:.6g}); the learning rate (now "
-            f"{config.lr:g}) is likely too high, or train longer")
     if best is not None:
         model.load_state_dict(best[0])
         guide.load_state_dict(best[1])

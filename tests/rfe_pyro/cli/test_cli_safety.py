@@ -277,3 +277,31 @@ def test_metrics_json_is_strict(ws: Path) -> None:
     assert main(["evaluate", "r", "--max-rows", "200", "--quiet"]) == 0
     text = (ws / "r" / "eval" / "metrics.json").read_text()
     json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in metrics.json"))
+
+
+def test_replaced_dataset_has_no_stale_figures(tmp_path: Path) -> None:
+    from matplotlib.figure import Figure
+
+    from rfe_pyro.simulation.dataset import write_dataset
+
+    df = pd.DataFrame({"kappa": [0.0], "alpha": [0.0], "Fz": [4000.0], "Fx": [0.0],
+                       "Fy": [0.0]})
+    meta = {"tire_front": {"copy": "tire_front.tir"}, "tire_rear": {"copy": "tire_front.tir"}}
+    write_dataset(tmp_path / "d", df, df, meta, figures={"coverage.png": Figure()})
+    assert (tmp_path / "d" / "coverage.png").is_file()
+    write_dataset(tmp_path / "d", df, df, meta, force=True)  # as `simulate --no-figures`
+    assert not (tmp_path / "d" / "coverage.png").exists()
+
+
+@pytest.mark.parametrize("command", ["tire", "simulate", "train", "evaluate", "reference",
+                                     "demo"])
+def test_help_names_every_flag(command: str, capsys) -> None:
+    with pytest.raises(SystemExit):
+        main([command, "--help"])
+    out = capsys.readouterr().out
+    assert "(default: None)" not in out
+    from rfe_pyro.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command").choices[command]
+    for action in sub._actions:
+        assert action.help, f"rfe {command} {action.option_strings or action.dest} has no help"

@@ -29,7 +29,7 @@ df = pd.DataFrame({"kappa": d.inputs[:, 0], "alpha": d.inputs[:, 1], "Fz": d.inp
                    "Fx": d.obs[:, 0], "Fy": d.obs[:, 1], "mu": d.mu, "run_id": d.run_id})
 out = Path(sys.argv[1])
 res = {}
-for decoder in ("mlp", "mf", "hybrid"):
+for decoder in ("mlp", "mf", "hybrid", "brush"):
     for elbo in ("meanfield", "trace"):
         run = out / f"{decoder}-{elbo}"
         train_run(df, run, ModelSpec(decoder=decoder), GuideSpec(),
@@ -54,7 +54,7 @@ def _train_all(out: Path) -> dict:
 
 def test_same_seed_gives_byte_identical_runs_in_fresh_processes(tmp_path: Path) -> None:
     a, b = _train_all(tmp_path / "a"), _train_all(tmp_path / "b")
-    assert set(a) == {f"{d}-{e}" for d in ("mlp", "mf", "hybrid")
+    assert set(a) == {f"{d}-{e}" for d in ("mlp", "mf", "hybrid", "brush")
                       for e in ("meanfield", "trace")}
     assert a == b
     # and the seed matters: not every run is the same
