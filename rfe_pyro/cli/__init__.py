@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from contextlib import contextmanager, redirect_stdout
 from pathlib import Path
 
 __all__ = ["main", "build_parser"]
@@ -235,7 +236,8 @@ def _cmd_demo(args: argparse.Namespace) -> None:
         _check_file_target(args.results, "--results")
     steps = args.steps or (4000 if args.scale == "small" else 20000)
     quiet = ["--quiet"] if args.quiet else []
-    with building(args.out, "demo", args.force, command="rfe demo") as tmp:
+    with building(args.out, "demo", args.force, command="rfe demo") as tmp, \
+            _shown_as(tmp, args.out):
         data, run = tmp / "data", tmp / "run"
         print(f"[1/3] simulating the {args.scale} dataset into {args.out / 'data'}")
         if main(["simulate", "--out", str(data), "--scale", args.scale, "--seed",
@@ -254,6 +256,23 @@ def _cmd_demo(args: argparse.Namespace) -> None:
     if args.results is not None:
         _write_results(args, run, metrics)
     print(f"demo done in {time.perf_counter() - t0:.0f} s; report: {run / 'eval' / 'report.md'}")
+
+
+@contextmanager
+def _shown_as(tmp: Path, final: Path):
+    """Print the final path where inner commands print the folder being built."""
+    class _Out:
+        def __init__(self, stream):
+            self.stream = stream
+
+        def write(self, text: str) -> int:
+            return self.stream.write(text.replace(str(tmp), str(final)))
+
+        def __getattr__(self, name: str):
+            return getattr(self.stream, name)
+
+    with redirect_stdout(_Out(sys.stdout)):
+        yield
 
 
 def _write_results(args: argparse.Namespace, run: Path, metrics: dict) -> None:

@@ -67,8 +67,10 @@ def data_table(files: Mapping) -> list[str]:
     """Markdown lines naming each data file scored, with its SHA-256."""
     if not files:
         return []
-    return ["## Data", "", "| role | file | bytes | SHA-256 |", "|---|---|---|---|",
-            *[f"| {role} | `{e['path']}` | {e['bytes']:,} | `{e['sha256']}` |"
+    return ["## Data", "", "| role | file (relative to the run) | bytes | SHA-256 |",
+            "|---|---|---|---|",
+            *[f"| {role} | `{e.get('relative_to_run', e['path'])}` | {e['bytes']:,} | "
+              f"`{e['sha256']}` |"
               for role, e in files.items()], ""]
 
 

@@ -3,6 +3,7 @@ against the references, and write the evaluation folder."""
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -63,7 +64,10 @@ def run_data(run: LoadedRun, data: str | Path | None = None, columns: dict | Non
         return load_table(p, columns, require, unit)
 
     meta = json.loads(paths["meta"].read_text()) if paths.get("meta") else None
-    files = {r: {"path": str(p.absolute()), **file_record(p)} for r, p in paths.items() if p}
+    # the path relative to the run stays right when run and data move together (rfe demo)
+    files = {r: {"path": str(p.absolute()),
+                 "relative_to_run": os.path.relpath(p.absolute(), run.run_dir.absolute()),
+                 **file_record(p)} for r, p in paths.items() if p}
     folder = paths["test"].parent if meta is not None else None
     return RunData(load(paths["test"]), load(paths["train"]) if paths.get("train") else None,
                    meta, folder, files)
@@ -121,8 +125,8 @@ def evaluate_run(run_dir: str | Path, data: RunData, config=None,
         for name, fig in figs.items():
             fig.savefig(tmp / name, dpi=100)
         (tmp / "metrics.json").write_text(json_dumps(ev.metrics, indent=2) + "\n")
-        (tmp / "report.md").write_text(render_report(ev.metrics, f"Evaluation of {run_dir}",
-                                                     list(figs)))
+        title = f"Evaluation of run `{Path(run_dir).absolute().name}`"
+        (tmp / "report.md").write_text(render_report(ev.metrics, title, list(figs)))
     close_figures(figs)
     return ev, out, note
 

@@ -265,7 +265,7 @@ def test_evaluate_finds_the_data_from_any_folder(ws: Path, monkeypatch) -> None:
     metrics = json.loads((ws / "r" / "eval" / "metrics.json").read_text())
     assert Path(metrics["data"]["test"]["path"]) == (ws / "d" / "test.parquet")
     assert len(metrics["data"]["test"]["sha256"]) == 64
-    assert "test.parquet" in (ws / "r" / "eval" / "report.md").read_text()
+    assert "../d/test.parquet" in (ws / "r" / "eval" / "report.md").read_text()
     # moved together with its data, the run still finds it (by its relative path)
     shutil.move(ws / "d", ws / "u" / "d")
     shutil.move(ws / "r", ws / "u" / "r")
