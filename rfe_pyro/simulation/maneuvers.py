@@ -67,10 +67,18 @@ def _road(rng: np.random.Generator, length: float, mu_mode: str, split: bool,
         return rng.choice(np.asarray(FRICTION_LEVELS), n)
 
     left = draw(len(ends))
-    if split:  # one side on a clearly lower friction than the other
+    if split and mu_mode == "continuous":
+        # the other side: the first shifted by 0.3-0.6 around the range [0.1, 1] taken as a
+        # circle, so both sides stay exactly uniform on [0.1, 1] (the oracle's prior) and
+        # differ by 0.3-0.6. Clipping a difference at 0.1 instead put 4 % of all test rows
+        # on an atom at 0.1 and made the oracle cover 66/92/95 % instead of 68/95/99 %.
+        shift = rng.uniform(0.3, 0.6, len(ends))
+        right = np.round(0.1 + np.mod(left - 0.1 + shift, 0.9), 4)
+        if rng.random() < 0.5:
+            left, right = right, left
+    elif split:  # one side on a clearly lower friction than the other
         right = np.clip(left - rng.uniform(0.3, 0.7, len(ends)), 0.1, 1.0)
-        right = np.round(right, 1) if mu_mode != "continuous" else np.round(right, 4)
-        right = np.maximum(right, 0.1)
+        right = np.maximum(np.round(right, 1), 0.1)
         if rng.random() < 0.5:
             left, right = right, left
     else:

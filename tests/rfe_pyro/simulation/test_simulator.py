@@ -156,3 +156,25 @@ def test_failed_write_leaves_nothing(tmp_path: Path, sim) -> None:
         write_dataset(tmp_path / "out", train, test, bad)
     assert not (tmp_path / "out").exists()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_continuous_split_friction_is_uniform_on_both_sides() -> None:
+    # the oracle's prior on continuous data is U(0.1, 1); split roads must keep each side
+    # exactly that (no atom at 0.1 from clipping) and the sides clearly apart
+    from scipy import stats
+
+    from rfe_pyro.simulation.maneuvers import _road
+
+    rng = np.random.default_rng(0)
+    pairs = [_road(rng, 1e4, "continuous", True)[1:] for _ in range(300)]
+    left = np.concatenate([p[0] for p in pairs])
+    right = np.concatenate([p[1] for p in pairs])
+    for side in (left, right):
+        assert side.min() >= 0.1 and side.max() <= 1.0 and (side == 0.1).mean() < 0.001
+        assert stats.kstest((side - 0.1) / 0.9, "uniform").pvalue > 0.01
+    gap = np.abs(left - right)
+    assert gap.min() >= 0.3 - 1e-4 and gap.max() <= 0.6 + 1e-4
+    # and the check cuts the other way: the old clipped construction fails it
+    clipped = np.clip(left - rng.uniform(0.3, 0.7, len(left)), 0.1, 1.0)
+    assert (clipped == 0.1).mean() > 0.05
+    assert stats.kstest((clipped - 0.1) / 0.9, "uniform").pvalue < 0.01
