@@ -307,7 +307,8 @@ def _cmd_reference(args: argparse.Namespace) -> None:
     out = args.out if args.out is not None else args.run / "reference"
     try:
         cfg = ReferenceConfig(points=args.points, chains=args.chains, warmup=args.warmup,
-                              draws=args.draws, seed=args.seed, progress=not args.quiet)
+                              draws=args.draws, seed=args.seed, progress=not args.quiet,
+                              nuts=args.nuts, workers=args.workers)
     except ValueError as exc:
         raise CLIError(f"rfe reference: {exc}") from None
     run = load_run(args.run)
@@ -497,6 +498,10 @@ def _add_reference(sub) -> None:
     rf.add_argument("--warmup", type=int, default=300, help="NUTS warm-up steps per chain")
     rf.add_argument("--draws", type=int, default=500, help="NUTS draws per chain")
     rf.add_argument("--seed", type=int, default=0, help="random seed")
+    rf.add_argument("--nuts", choices=("per-row", "joint"), default="per-row",
+                    help="NUTS on each row's posterior with its own adaptation (spread over "
+                    "--workers processes), or one chain over all rows")
+    rf.add_argument("--workers", type=int, default=2, help="processes for per-row NUTS")
     _force(rf, "reference")
     _quiet(rf)
     rf.set_defaults(func=_cmd_reference)

@@ -19,7 +19,13 @@ from torch import nn
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.inference.svi import make_elbo
 from rfe_pyro.references import diagnostics as D
-from rfe_pyro.references.nuts import NutsResult, quadrature_posterior, run_nuts, select_rows
+from rfe_pyro.references.nuts import (
+    NutsResult,
+    quadrature_posterior,
+    run_nuts,
+    run_nuts_per_row,
+    select_rows,
+)
 from rfe_pyro.references.oracle import GridPosterior
 
 __all__ = ["ReferenceConfig", "ReferenceComparison", "compare_to_references",
@@ -38,11 +44,17 @@ class ReferenceConfig:
     sbc_replicates: int = 1000
     sbc_draws: int = 99
     progress: bool = False
+    #: "per-row": NUTS on each row's 1-D posterior with its own adaptation, rows spread
+    #: over ``workers`` processes; "joint": one chain over all rows (one step size)
+    nuts: str = "per-row"
+    workers: int = 2
 
     def __post_init__(self) -> None:
         if min(self.points, self.chains, self.warmup, self.draws, self.vi_draws,
                self.per_row_steps, self.sbc_replicates, self.sbc_draws) < 1:
             raise ValueError("every ReferenceConfig count must be >= 1")
+        if self.nuts not in ("per-row", "joint") or self.workers < 1:
+            raise ValueError("nuts must be 'per-row' or 'joint', and workers >= 1")
 
 
 def optimize_per_row(model: nn.Module, guide: nn.Module, data: TireData, steps: int = 1500,
@@ -100,8 +112,12 @@ def compare_to_references(model: nn.Module, guide: nn.Module, data: TireData,
     guide.eval()
     idx = select_rows(data, min(config.points, len(data)), config.seed)
     sub = data.subset(idx)
-    nuts = run_nuts(model, sub, config.chains, config.warmup, config.draws, config.seed,
-                    config.progress)
+    if config.nuts == "per-row":
+        nuts = run_nuts_per_row(model, sub, config.chains, config.warmup, config.draws,
+                                config.seed, config.workers, config.progress)
+    else:
+        nuts = run_nuts(model, sub, config.chains, config.warmup, config.draws, config.seed,
+                        config.progress)
     exact = quadrature_posterior(model, sub)
     q, vi_seconds = _timed_posterior(guide, sub)
     draws = _icdf_draws(q, config.vi_draws, len(sub), config.seed)

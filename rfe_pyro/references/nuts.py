@@ -21,7 +21,8 @@ from rfe_pyro.data.schema import MU_LOC, MU_SCALE, excitation
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.references.oracle import GridPosterior, grid_read_outs
 
-__all__ = ["select_rows", "NutsResult", "run_nuts", "quadrature_posterior", "log_joint_grid"]
+__all__ = ["select_rows", "NutsResult", "run_nuts", "run_nuts_per_row", "quadrature_posterior",
+           "log_joint_grid"]
 
 
 def select_rows(data: TireData, n: int = 200, seed: int = 0) -> np.ndarray:
@@ -84,6 +85,102 @@ def run_nuts(model: nn.Module, data: TireData, chains: int = 2, warmup: int = 30
     seconds = time.perf_counter() - t0
     idata = parts[0] if chains == 1 else az.concat(*parts, dim="chain")
     return NutsResult(np.stack(samples), idata, seconds, div, steps)
+
+
+def _nuts_rows(task: tuple) -> tuple[np.ndarray, int, list[float]]:
+    """One worker's share: NUTS on each row's 1-D posterior, its own adaptation per chain.
+    Returns samples (chains, draws, rows), divergences and the per-chain step sizes."""
+    import pyro
+
+    model_bytes, inputs, obs, starts, seeds, chains, warmup, draws = task
+    torch.set_num_threads(1)
+    model = _unpickle(model_bytes)
+    out = np.empty((chains, draws, len(inputs)))
+    div, steps = 0, []
+    for j in range(len(inputs)):
+        x, f = inputs[j: j + 1], obs[j: j + 1]
+
+        def potential(params, x=x, f=f):
+            return -model.log_joint(params["mu"], x, f).sum()
+
+        for c in range(chains):
+            pyro.set_rng_seed(int(seeds[j]) + c)
+            kernel = NUTS(potential_fn=potential, adapt_step_size=True,
+                          adapt_mass_matrix=True, max_tree_depth=8)
+            mcmc = MCMC(kernel, num_samples=draws, warmup_steps=warmup, num_chains=1,
+                        initial_params={"mu": starts[j: j + 1].clone()},
+                        disable_progbar=True)
+            mcmc.run()
+            out[c, :, j] = mcmc.get_samples()["mu"][:, 0].double().numpy()
+            div += sum(len(v) for v in mcmc.diagnostics().get("divergences", {}).values())
+            steps.append(float(kernel.step_size))
+    return out, div, steps
+
+
+def _pickle(model: nn.Module) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    torch.save(model, buf)
+    return buf.getvalue()
+
+
+def _unpickle(raw: bytes) -> nn.Module:
+    import io
+
+    # our own bytes from this process's model, never a file: full unpickling is safe here
+    return torch.load(io.BytesIO(raw), weights_only=False)
+
+
+def run_nuts_per_row(model: nn.Module, data: TireData, chains: int = 2, warmup: int = 300,
+                     draws: int = 500, seed: int = 0, workers: int = 2,
+                     progress: bool = False) -> NutsResult:
+    """NUTS on each row's posterior of mu separately (the decoder fixed): every row gets its
+    own step size and mass adaptation, which a joint chain over all rows cannot give rows
+    whose posteriors differ by orders of magnitude in width. Rows are spread over
+    ``workers`` processes (spawned, one intra-op thread each); a model that cannot be
+    pickled (defined in a notebook's ``__main__``) runs in this process. Chains start at
+    the prior's median."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    import arviz as az
+    from tqdm.auto import tqdm
+
+    if chains < 1 or warmup < 1 or draws < 1:
+        raise ValueError("chains, warmup and draws must be >= 1")
+    n = len(data)
+    with torch.no_grad():
+        start = model.prior_dist(data.inputs).icdf(torch.full((n,), 0.5,
+                                                               dtype=data.inputs.dtype))
+    seeds = seed * 100003 + np.arange(n) * chains
+    model_bytes = _pickle(model)
+    parts = np.array_split(np.arange(n), max(1, min(n, 8 * workers)))
+    tasks = [(model_bytes, data.inputs[i], data.obs[i], start[i], seeds[i], chains, warmup,
+              draws) for i in parts if len(i)]
+    t0 = time.perf_counter()
+    if workers > 1 and _picklable(model):
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            results = list(tqdm(pool.map(_nuts_rows, tasks), total=len(tasks), desc="NUTS",
+                                disable=not progress))
+    else:  # one worker, or a user's module from a notebook's __main__: run here
+        results = [_nuts_rows(t) for t in tqdm(tasks, desc="NUTS", disable=not progress)]
+    samples = np.concatenate([r[0] for r in results], axis=2)
+    seconds = time.perf_counter() - t0
+    idata = az.from_dict(posterior={"mu": samples})
+    return NutsResult(samples, idata, seconds, sum(r[1] for r in results),
+                      [float(np.median([s for r in results for s in r[2]]))])
+
+
+def _picklable(model: nn.Module) -> bool:
+    """Whether a spawned worker can rebuild the model (its classes importable by name)."""
+    import pickle
+
+    try:
+        pickle.dumps(model)
+    except (pickle.PicklingError, AttributeError, TypeError):
+        return False
+    return all(type(m).__module__ != "__main__" for m in model.modules())
 
 
 def log_joint_grid(model: nn.Module, data: TireData, grid: torch.Tensor,

@@ -42,6 +42,20 @@ def test_nuts_reproduces_quadrature_posterior() -> None:
     assert summ["r_hat"].max() < 1.02 and summ["ess_bulk"].min() > 400
 
 
+def test_per_row_nuts_reproduces_quadrature_in_worker_processes() -> None:
+    from rfe_pyro.references.nuts import run_nuts_per_row
+
+    model, data = _toy()
+    data = data.subset(np.arange(4))
+    nuts = run_nuts_per_row(model, data, chains=2, warmup=200, draws=700, seed=2, workers=2)
+    exact = quadrature_posterior(model, data, grid_size=2001)
+    w1 = D.wasserstein1_samples_grid(nuts.samples.reshape(-1, len(data)), exact.grid,
+                                     exact.density) / exact.sd
+    # 1,400 draws: the W1 of a perfect sampler is about 0.03-0.05 sd here
+    assert nuts.samples.shape == (2, 700, 4) and np.max(w1) <= 0.08, w1
+    assert nuts.divergences == 0
+
+
 def _posterior_pair(n=300, S=4000, bias=0.0, sd_factor=1.0, seed=0):
     rng = np.random.default_rng(seed)
     m, s = rng.uniform(0.2, 0.9, n), rng.uniform(0.02, 0.2, n)
