@@ -64,12 +64,14 @@ class TireModel(PyroModule):
         loc, scale = self.decoder(mu, inputs)
         return self.likelihood(loc, scale)
 
-    def log_joint(self, mu: Tensor, inputs: Tensor, obs: Tensor) -> Tensor:
-        """log p(F = obs, mu | state) per row: the one log density that NUTS' check by
-        quadrature, the gaps, PSIS and every exact posterior use. ``mu`` is (N,) or (S, N)
-        (S values per row); the result has its shape."""
+    def log_joint(self, mu: Tensor, inputs: Tensor, obs: Tensor,
+                  mu_label: Tensor | None = None) -> Tensor:
+        """log p(F = obs, mu | state) per row: the one log density that NUTS, quadrature, the
+        gaps, PSIS and the validation objective use. ``mu`` is (N,) or (S, N) (S values per
+        row); the result has its shape. With ``mu_label``, labelled rows use their
+        informative prior, as in training."""
         return (self.likelihood_dist(mu, inputs).log_prob(obs)
-                + self.prior_dist(inputs).log_prob(mu))
+                + self.prior_dist(inputs, mu_label).log_prob(mu))
 
     def forward(self, inputs: Tensor, obs: Tensor | None = None, *,
                 mu_label: Tensor | None = None, index: Tensor | None = None,

@@ -159,6 +159,7 @@ def _cmd_train(args: argparse.Namespace) -> None:
                           hidden=tuple(args.hidden), label_update=not args.paper_guide)
         tcfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                            elbo=args.elbo, num_particles=args.particles,
+                           validate_on=args.validate_on,
                            labelled_fraction=args.labelled_fraction,
                            seed=args.seed, progress=not args.quiet,
                            supervised_weight=args.supervised_weight,
@@ -441,6 +442,9 @@ def _add_train(sub) -> None:
                     help="TraceMeanField_ELBO (analytic KL, paper), Trace_ELBO, or iwae "
                     "(RenyiELBO alpha=0, the importance-weighted bound; use --particles > 1)")
     tr.add_argument("--particles", type=int, default=1, help="samples per row and step")
+    tr.add_argument("--validate-on", choices=("objective", "unlabelled"), default="objective",
+                    help="early stopping on the training objective of held-out runs, or on "
+                    "their unlabelled -ELBO only")
     tr.add_argument("--steps", type=int, default=20000, help="maximum SVI steps")
     tr.add_argument("--batch-size", type=int, default=1024, help="rows per SVI step")
     tr.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")

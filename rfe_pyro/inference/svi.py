@@ -65,6 +65,9 @@ class TrainConfig:
     supervised_weight: float = 1.0
     #: steps between checkpoints (when fit is given a checkpoint path); resume restarts there
     checkpoint_every: int = 1000
+    #: early stopping watches "objective" (the training objective on held-out runs, labelled
+    #: in the same proportion) or "unlabelled" (their unlabelled -ELBO only)
+    validate_on: str = "objective"
     #: learning-rate schedule: multiply by lr_factor after lr_patience checks without gain
     lr_factor: float = 0.3
     lr_patience: int = 3
@@ -79,6 +82,8 @@ class TrainConfig:
             raise ValueError("lr must be > 0")
         if self.elbo not in ELBOS:
             raise ValueError(f"elbo must be one of {', '.join(ELBOS)}, got {self.elbo!r}")
+        if self.validate_on not in ("objective", "unlabelled"):
+            raise ValueError("validate_on must be 'objective' or 'unlabelled'")
         if not 0 < self.lr_factor <= 1 or self.lr_patience < 1:
             raise ValueError("lr_factor must be in (0, 1] and lr_patience >= 1")
         if not 0.0 <= self.labelled_fraction <= 1.0:
@@ -174,20 +179,35 @@ def joint_parameters(*modules: nn.Module) -> list[nn.Parameter]:
 VAL_NODES = 32
 
 
-def validation_loss(model, guide, data: TireData, nodes: int = VAL_NODES) -> float:
-    """-ELBO per row, deterministic: E_q[log p(F, mu) - log q(mu)] by ``nodes`` quantile
-    nodes of each row's q (its icdf at (k + 0.5) / nodes), on unlabelled rows. Unlike a
-    one-particle Monte Carlo ELBO (noise about 0.015 nats/row on 20k rows) it has no
-    sampling noise, so early stopping compares like with like."""
+def validation_loss(model, guide, data: TireData, nodes: int = VAL_NODES,
+                    mu_label: Tensor | None = None, supervised_weight: float = 0.0) -> float:
+    """The training objective on held-out rows, per row, deterministic: -E_q[log p(F, mu) -
+    log q(mu)] by ``nodes`` quantile nodes of each row's q (its icdf at (k + 0.5) / nodes),
+    with labelled rows (``mu_label`` finite) under their informative prior and label-updated
+    q, plus ``supervised_weight`` times the labelled term -log q(mu_GT | F), as in training.
+    Unlike a one-particle Monte Carlo ELBO (noise about 0.015 nats/row on 20k rows) it has no
+    sampling noise, and unlike the unlabelled ELBO alone it does not rise while the objective
+    being trained still falls (measured on the small dataset: best at step 750, then up)."""
     taus = (torch.arange(nodes, dtype=torch.float64) + 0.5) / nodes
-    total = 0.0
+    elbo, sup, n_lab = 0.0, 0.0, 0
     with torch.no_grad():
         for i in range(0, len(data), 4096):
             d = data.subset(torch.arange(i, min(i + 4096, len(data))))
-            q = guide.posterior(d.inputs, d.obs, index=torch.arange(i, i + len(d)))
+            idx = torch.arange(i, i + len(d))
+            lab = None if mu_label is None else mu_label[idx]
+            q = guide.posterior(d.inputs, d.obs, index=idx, mu_label=lab)
             mu = q.icdf(taus[:, None].to(d.inputs.dtype).expand(-1, len(d)))
-            total -= float((model.log_joint(mu, d.inputs, d.obs) - q.log_prob(mu)).mean(0).sum())
-    return total / len(data)
+            lj = model.log_joint(mu, d.inputs, d.obs, lab)
+            elbo += float((lj - q.log_prob(mu)).mean(0).sum())
+            if supervised_weight > 0 and lab is not None and torch.isfinite(lab).any():
+                m = torch.isfinite(lab)
+                q0 = guide.posterior(d.inputs[m], d.obs[m], index=idx[m])
+                sup += float(q0.log_prob(lab[m]).sum())
+                n_lab += int(m.sum())
+    loss = -elbo / len(data)
+    if n_lab:
+        loss -= supervised_weight * sup / n_lab
+    return loss
 
 
 def _grad_norm(opt) -> float:
@@ -215,8 +235,9 @@ def convergence_report(res: FitResult, config: TrainConfig, grad_norm: float) ->
         reason = "step limit reached" + ("" if flat else ", still improving")
     return {"converged": bool(converged), "reason": reason,
             "val_slope_per_1000_steps": slope, "final_grad_norm": grad_norm,
-            "final_lr": res.lr[-1] if res.lr else config.lr, "validation": "quantile nodes "
-            f"({VAL_NODES}) of q, deterministic"}
+            "final_lr": res.lr[-1] if res.lr else config.lr,
+            "validation": f"{config.validate_on} on held-out runs by {VAL_NODES} quantile "
+            "nodes of q, deterministic"}
 
 
 def _diverged(step: int, what: str, value: float, lr: float) -> TrainingError:
@@ -377,6 +398,10 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     torch.manual_seed(config.seed)
     pyro.set_rng_seed(config.seed)
     data, val, mu_label = _split_and_label(data, val, config)
+    # validation: the training objective on held-out runs, labelled in the same proportion
+    val_kw = {} if val is None or config.validate_on == "unlabelled" else {
+        "mu_label": label_rows(val.mu, config.labelled_fraction, config.seed + 2),
+        "supervised_weight": config.supervised_weight}
     elbo = make_elbo(config.elbo, config.num_particles)
     opt = torch.optim.Adam(joint_parameters(model, guide), lr=config.lr)
     # the learning rate falls by lr_factor after lr_patience checks without improvement, so
@@ -393,7 +418,7 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     else:
         st = _State(stopper)
         if val is not None:
-            st.res.val_loss0 = validation_loss(model, guide, val)
+            st.res.val_loss0 = validation_loss(model, guide, val, **val_kw)
     res = st.res
     seconds0 = res.seconds
     bar = tqdm(range(st.step + 1, config.steps + 1), desc="SVI", disable=not config.progress,
@@ -415,8 +440,8 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
             res.train_loss.append(st.running)
             bar.set_postfix(loss=f"{st.running:.3f}")
         if val is not None and (step % config.val_every == 0 or step == config.steps):
-            stop = _check_val(st, validation_loss(model, guide, val), step, config, model,
-                              guide)
+            stop = _check_val(st, validation_loss(model, guide, val, **val_kw), step, config,
+                              model, guide)
             sched.step(res.val_loss[-1])
             res.lr.append(opt.param_groups[0]["lr"])
             bar.set_postfix(loss=f"{st.running:.3f}", val=f"{res.val_loss[-1]:.3f}")
