@@ -1,5 +1,6 @@
 """SVI steps per second at batch 1024 (paper sizes: hidden 20, 100), side by side for the
-ELBOs and decoders, and time to convergence on the paper-scale dataset.
+ELBOs and decoders; the default model with 1 and 2 intra-op threads on an idle machine and
+beside one busy process; and time to convergence on the paper-scale dataset.
 
 Run: .venv/bin/python benchmarks/bench_svi.py [--data runs/paper] [--no-convergence]
 (the paper-scale data are simulated into --data first when absent, not timed).
@@ -46,13 +47,43 @@ def steps_per_second(data: TireData, decoder: str, elbo_name: str, n: int = 300)
     return 1.0 / times[len(times) // 2]
 
 
+def _burn(stop) -> None:
+    """A busy process, as another job on the machine would be."""
+    x = 0
+    while not stop.is_set():
+        x = (x * 1103515245 + 12345) % 2147483648
+
+
+def threads_table(data: TireData) -> None:
+    """The default model's steps/s for 1 and 2 threads, idle and beside one busy process."""
+    import multiprocessing as mp
+
+    print(f"{'threads':>8} {'idle':>8} {'beside one busy process':>24}")
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        idle = steps_per_second(data, "mlp", "meanfield", n=200)
+        stop = mp.Event()
+        burner = mp.Process(target=_burn, args=(stop,))
+        burner.start()
+        try:
+            time.sleep(0.5)
+            loaded = steps_per_second(data, "mlp", "meanfield", n=200)
+        finally:
+            stop.set()
+            burner.join()
+        print(f"{threads:>8} {idle:8.0f} {loaded:24.0f}")
+    torch.set_num_threads(1)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--data", type=Path, default=Path("runs/paper"))
     ap.add_argument("--no-convergence", action="store_true")
     args = ap.parse_args()
     if not (args.data / "train.parquet").exists():
-        write_dataset(args.data, *simulate_dataset(SimConfig(scale="paper"), progress=False))
+        cfg = SimConfig(scale="paper")
+        write_dataset(args.data, *simulate_dataset(cfg, progress=False), tires=cfg.tires())
+    torch.set_num_threads(1)  # as rfe train does
     data = TireData.from_frame(load_table(args.data / "train.parquet"))
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, "
           f"train rows {len(data):,}, batch 1024")
@@ -60,6 +91,7 @@ def main() -> None:
     for decoder in ("mlp", "hybrid", "mf"):
         for elbo in ("meanfield", "trace"):
             print(f"{decoder:>8} {elbo:>10} {steps_per_second(data, decoder, elbo):17.0f}")
+    threads_table(data)
     if args.no_convergence:
         return
     norm = Normalizer(2).fit(data.inputs, data.obs)
@@ -68,7 +100,7 @@ def main() -> None:
     cfg = TrainConfig(progress=False)
     res = fit(model, guide, data, cfg)
     print(f"convergence (default TrainConfig, mlp, meanfield): {res.seconds:.0f} s, "
-          f"{res.steps[-1]} steps, best at {res.best_step}, early stop {res.stopped_early}, "
+          f"{res.steps_run} steps, best at {res.best_step}, early stop {res.stopped_early}, "
           f"best validation -ELBO {min(res.val_loss):.3f} nats/row")
 
 
