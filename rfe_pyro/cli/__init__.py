@@ -28,12 +28,16 @@ def _figure_format(path: Path, flag: str) -> str:
     return fmt
 
 
-def _check_file_target(path: Path, flag: str) -> None:
-    """An output file path that can be written: not a folder, in a writable folder."""
+def _check_file_target(path: Path, flag: str, force: bool) -> None:
+    """An output file path that can be written: not a folder, in a writable folder, and not
+    an existing file unless ``force`` (it is replaced whole, by rename, when complete)."""
     import os
 
     if path.is_dir():
         raise CLIError(f"{flag} {path}: is a folder; give a file name, e.g. {path / 'out.csv'}")
+    if path.exists() and not force:
+        raise CLIError(f"{flag} {path}: exists; pass --force to replace it, or give a new "
+                       "file name")
     parent = path.absolute().parent
     while not parent.exists():
         parent = parent.parent
@@ -51,10 +55,10 @@ def _cmd_tire(args: argparse.Namespace) -> None:
     if args.inputs is not None and args.out is None:
         raise CLIError("rfe tire: --inputs needs --out OUT.csv")
     if args.out is not None:
-        _check_file_target(args.out, "--out")
+        _check_file_target(args.out, "--out", args.force)
     fmt = None
     if args.plot is not None:
-        _check_file_target(args.plot, "--plot")
+        _check_file_target(args.plot, "--plot", args.force)
         fmt = _figure_format(args.plot, "--plot")
     tire = read_tir(args.tir)
     if args.inputs is not None:
@@ -234,7 +238,7 @@ def _cmd_demo(args: argparse.Namespace) -> None:
     t0 = time.perf_counter()
     check_target(args.out, "demo", args.force)
     if args.results is not None:
-        _check_file_target(args.results, "--results")
+        _check_file_target(args.results, "--results", args.force)
     steps = args.steps or (4000 if args.scale == "small" else 20000)
     quiet = ["--quiet"] if args.quiet else []
     with building(args.out, "demo", args.force, command="rfe demo") as tmp, \
@@ -372,6 +376,8 @@ def _add_tire(sub) -> None:
                    "muy and clamped (1 where an input was outside the tire file's range)")
     t.add_argument("--plot", type=Path, help="write the tire-curve figure here (.png, .pdf, "
                    ".svg, ...)")
+    t.add_argument("--force", action="store_true",
+                   help="replace existing --out and --plot files")
     t.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                    help="show tracebacks of errors")
     t.set_defaults(func=_cmd_tire)

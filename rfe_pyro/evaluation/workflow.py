@@ -64,10 +64,17 @@ def run_data(run: LoadedRun, data: str | Path | None = None, columns: dict | Non
         return load_table(p, columns, require, unit)
 
     meta = json.loads(paths["meta"].read_text()) if paths.get("meta") else None
-    # the path relative to the run stays right when run and data move together (rfe demo)
-    files = {r: {"path": str(p.absolute()),
-                 "relative_to_run": os.path.relpath(p.absolute(), run.run_dir.absolute()),
-                 **file_record(p)} for r, p in paths.items() if p}
+    # the path relative to the run stays right when run and data move together (rfe demo);
+    # files resolved from the run's record were just hashed against it, so reuse that
+    def record(role: str, p: Path) -> dict:
+        entry = recorded.get("files", {}).get(role) if data is None else None
+        rec = ({"sha256": entry["sha256"], "bytes": entry["bytes"]} if entry
+               else file_record(p))
+        return {"path": str(p.absolute()),
+                "relative_to_run": os.path.relpath(p.absolute(), run.run_dir.absolute()),
+                **rec}
+
+    files = {r: record(r, p) for r, p in paths.items() if p}
     folder = paths["test"].parent if meta is not None else None
     return RunData(load(paths["test"]), load(paths["train"]) if paths.get("train") else None,
                    meta, folder, files)

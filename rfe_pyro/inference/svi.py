@@ -45,8 +45,9 @@ class TrainingError(RuntimeError):
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """SVI settings. ``steps`` is a maximum: early stopping on the validation ELBO (held-out
-    runs, no labels) ends sooner once it has not improved for ``patience`` checks."""
+    """SVI settings. ``steps`` is a maximum: early stopping on the deterministic validation
+    loss of held-out runs (``validate_on``) ends sooner once it has not improved for
+    ``patience`` checks."""
 
     steps: int = 20000
     batch_size: int = 1024
@@ -199,15 +200,24 @@ def validation_loss(model, guide, data: TireData, nodes: int = VAL_NODES,
             mu = q.icdf(taus[:, None].to(d.inputs.dtype).expand(-1, len(d)))
             lj = model.log_joint(mu, d.inputs, d.obs, lab)
             elbo += float((lj - q.log_prob(mu)).mean(0).sum())
-            if supervised_weight > 0 and lab is not None and torch.isfinite(lab).any():
-                m = torch.isfinite(lab)
-                q0 = guide.posterior(d.inputs[m], d.obs[m], index=idx[m])
-                sup += float(q0.log_prob(lab[m]).sum())
-                n_lab += int(m.sum())
+            if supervised_weight > 0 and lab is not None:
+                total, count = _labelled_log_q(guide, d.inputs, d.obs, idx, lab)
+                sup, n_lab = sup + float(total), n_lab + count
     loss = -elbo / len(data)
     if n_lab:
         loss -= supervised_weight * sup / n_lab
     return loss
+
+
+def _labelled_log_q(guide, inputs: Tensor, obs: Tensor, index: Tensor, mu_label: Tensor,
+                    ) -> tuple[Tensor, int]:
+    """(sum of log q(mu_GT | F) over the labelled rows, their number): Kingma et al.'s
+    labelled term, for training and validation alike."""
+    lab = torch.isfinite(mu_label)
+    if not bool(lab.any()):
+        return torch.zeros(()), 0
+    q = guide.posterior(inputs[lab], obs[lab], index=index[lab])
+    return q.log_prob(mu_label[lab]).sum(), int(lab.sum())
 
 
 def _grad_norm(opt) -> float:
@@ -340,10 +350,10 @@ def _svi_loss(elbo, model, guide, data: TireData, mu_label: Tensor, idx: Tensor,
     loss = elbo.differentiable_loss(model, guide, data.inputs[idx], data.obs[idx],
                                     mu_label=mu_label[idx], index=idx, num_data=n) / n
     if supervised_weight > 0:
-        lab = torch.isfinite(mu_label[idx])
-        if lab.any():
-            q = guide.posterior(data.inputs[idx][lab], data.obs[idx][lab], index=idx[lab])
-            loss = loss - supervised_weight * q.log_prob(mu_label[idx][lab]).mean()
+        total, count = _labelled_log_q(guide, data.inputs[idx], data.obs[idx], idx,
+                                       mu_label[idx])
+        if count:
+            loss = loss - supervised_weight * total / count
     return loss
 
 
