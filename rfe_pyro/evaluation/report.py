@@ -75,7 +75,11 @@ def data_table(files: Mapping) -> list[str]:
 
 
 def render_report(m: Mapping, title: str, figures: list[str]) -> str:
-    parts = [f"# {title}", "", "## Coverage (the paper's Table II layout)", "",
+    conv = m.get("training") or {}
+    warn = ([f"**Warning: the training did not converge ({conv.get('reason')}); these figures "
+             "are not those of a finished fit.**", ""] if conv and not conv.get("converged")
+            else [])
+    parts = [f"# {title}", "", *warn, "## Coverage (the paper's Table II layout)", "",
              "Share of ground truth inside the central interval: mu under the amortized "
              "posterior q(mu | F, state); each force (measured) under the tire model "
              "p(F | mu_GT, state).", "", table_ii(m, with_paper=True), "",

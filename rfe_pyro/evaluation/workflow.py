@@ -116,6 +116,7 @@ def evaluate_run(run_dir: str | Path, data: RunData, config=None,
     ev = evaluate(run.model, run.guide, run.baseline, frames, observe, tire, noise, mu_mode,
                   cfg)
     ev.metrics["data"] = data.files
+    ev.metrics["training"] = run.history.get("convergence", {})
     if note is not None:
         ev.metrics["oracle_note"] = note
     t = ev.rows["test"]

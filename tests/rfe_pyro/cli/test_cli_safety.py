@@ -310,3 +310,15 @@ def test_help_names_every_flag(command: str, capsys) -> None:
     sub = next(a for a in build_parser()._actions if a.dest == "command").choices[command]
     for action in sub._actions:
         assert action.help, f"rfe {command} {action.option_strings or action.dest} has no help"
+
+
+def test_an_unconverged_run_says_so_in_its_report(ws: Path) -> None:
+    assert main([*T, "--out", "short", "--steps", "30"]) == 0  # 30 steps: not converged
+    assert main(["evaluate", "short", "--max-rows", "200", "--no-oracle", "--quiet"]) == 0
+    metrics = json.loads((ws / "short" / "eval" / "metrics.json").read_text())
+    assert metrics["training"]["converged"] is False
+    assert "did not converge" in (ws / "short" / "eval" / "report.md").read_text()
+    # and the other way: the session's run, trained to early stopping, carries no warning
+    assert main(["evaluate", "r", "--max-rows", "200", "--no-oracle", "--quiet"]) == 0
+    assert json.loads((ws / "r" / "eval" / "metrics.json").read_text())["training"]["converged"]
+    assert "did not converge" not in (ws / "r" / "eval" / "report.md").read_text()
