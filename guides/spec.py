@@ -15,7 +15,13 @@ from typing import Any
 from rfe_pyro.nets import ACTIVATIONS, Normalizer
 from rfe_pyro.parts import Registry
 
-from .amortized import AmortizedBoundedGuide, AmortizedNormalGuide, LabelUpdate
+from .amortized import (
+    AmortizedBoundedGuide,
+    AmortizedFlowGuide,
+    AmortizedMixtureGuide,
+    AmortizedNormalGuide,
+    LabelUpdate,
+)
 from .per_row import PerRowGuide
 from .protocols import Guide
 
@@ -50,6 +56,32 @@ def amortized_bounded(normalizer: Normalizer, prior, hidden, activation,
     return AmortizedBoundedGuide(normalizer, low, high, hidden, activation, label_update)
 
 
+def _unbounded_only(name: str, prior) -> None:
+    if _bounded(prior):
+        raise ValueError(f"the {name} guide lives on the real line, but the prior's support "
+                         f"{prior.support} is bounded: use guide 'bounded', or a Normal prior")
+
+
+@register_guide("mixture", builtin=True)
+def amortized_mixture(normalizer: Normalizer, prior, hidden, activation,
+                      label_update: LabelUpdate | None, components: int = 3,
+                      ) -> AmortizedMixtureGuide:
+    """An amortized mixture of ``components`` Normals (unbounded priors)."""
+    _unbounded_only("mixture", prior)
+    return AmortizedMixtureGuide(normalizer, int(components), hidden, activation, label_update)
+
+
+@register_guide("flow", builtin=True)
+def amortized_flow(normalizer: Normalizer, prior, hidden, activation,
+                   label_update: LabelUpdate | None, bins: int = 8, bound: float = 3.0,
+                   ) -> AmortizedFlowGuide:
+    """An amortized conditional spline flow with ``bins`` bins on [-bound, bound] (in
+    standard units of its base Normal; unbounded priors)."""
+    _unbounded_only("flow", prior)
+    return AmortizedFlowGuide(normalizer, int(bins), float(bound), hidden, activation,
+                              label_update)
+
+
 @register_guide("per-row", builtin=True)
 def per_row(num_rows: int | None) -> PerRowGuide:
     """Free (loc, scale) per row: the non-amortized reference."""
@@ -60,7 +92,8 @@ def per_row(num_rows: int | None) -> PerRowGuide:
 
 @dataclass(frozen=True)
 class GuideSpec:
-    """``guide``: a registered family (built-in: amortized | bounded | per-row) and its
+    """``guide``: a registered family (built-in: amortized | bounded | mixture | flow |
+    per-row) and its
     ``guide_args``. ``label_update``: labelled rows fold their informative prior into q in
     closed form (:class:`LabelUpdate`; needs a prior with a Gaussian kernel), so the encoder
     learns the unlabelled posterior from every row. False: the paper's guide."""

@@ -445,8 +445,10 @@ def _add_train(sub) -> None:
     tr.add_argument("--hidden", type=int, nargs="+", default=[20, 100],
                     help="hidden layer sizes of the encoder and decoder networks")
     tr.add_argument("--elbo", choices=ELBOS, default="meanfield",
-                    help="TraceMeanField_ELBO (analytic KL, paper), Trace_ELBO, or iwae "
-                    "(RenyiELBO alpha=0, the importance-weighted bound; use --particles > 1)")
+                    help="TraceMeanField_ELBO (analytic KL, paper), Trace_ELBO, iwae "
+                    "(the importance-weighted bound per row; use --particles > 1) "
+                    "or rws (reweighted wake-sleep, per-row weights: the guide fits the "
+                    "mass-covering KL; needs --particles > 1)")
     tr.add_argument("--particles", type=int, default=1, help="samples per row and step")
     tr.add_argument("--validate-on", choices=("objective", "unlabelled"), default="objective",
                     help="early stopping on the training objective of held-out runs, or on "

@@ -1,7 +1,8 @@
 """Joint training of a tire model and a friction guide by SVI (paper eqs. 4-6).
 
 The ELBO is Pyro's (``Trace_ELBO``, or ``TraceMeanField_ELBO`` with the KL term analytic as in
-the paper), maximized with Adam on minibatches. Model and guide are ``PyroModule``s whose
+the paper) or a per-row multi-particle objective (:mod:`rfe_pyro.inference.objectives`),
+maximized with Adam on minibatches. Model and guide are ``PyroModule``s whose
 networks are plain ``torch.nn`` modules, so the optimizer is ``torch.optim.Adam`` over their
 parameters and the loss is ``elbo.differentiable_loss``: this is SVI without Pyro's global
 param store, so several fitted models coexist and a saved run reloads exactly.
@@ -18,11 +19,12 @@ from pathlib import Path
 
 import pyro
 import torch
-from pyro.infer import RenyiELBO, Trace_ELBO, TraceMeanField_ELBO
+from pyro.infer import Trace_ELBO, TraceMeanField_ELBO
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from rfe_pyro.data.tensors import TireData
+from rfe_pyro.inference.objectives import PerRowIWAE, PerRowRWS
 
 __all__ = ["TrainConfig", "FitResult", "TrainingError", "EarlyStopping", "fit", "make_elbo",
            "label_rows", "Minibatches", "joint_parameters", "load_checkpoint"]
@@ -36,7 +38,7 @@ DIVERGENCE_TOL = 0.25
 
 
 #: the training objectives by name (see :func:`make_elbo`)
-ELBOS = ("meanfield", "trace", "iwae")
+ELBOS = ("meanfield", "trace", "iwae", "rws")
 
 
 class TrainingError(RuntimeError):
@@ -83,6 +85,8 @@ class TrainConfig:
             raise ValueError("lr must be > 0")
         if self.elbo not in ELBOS:
             raise ValueError(f"elbo must be one of {', '.join(ELBOS)}, got {self.elbo!r}")
+        if self.elbo == "rws" and self.num_particles < 2:
+            raise ValueError("elbo 'rws' needs num_particles >= 2 (e.g. 8)")
         if self.validate_on not in ("objective", "unlabelled"):
             raise ValueError("validate_on must be 'objective' or 'unlabelled'")
         if not 0 < self.lr_factor <= 1 or self.lr_patience < 1:
@@ -119,12 +123,15 @@ class FitResult:
 
 
 def make_elbo(name: str, num_particles: int = 1):
-    """Pyro's objective by name: 'trace' (Trace_ELBO), 'meanfield' (TraceMeanField_ELBO,
-    analytic KL) or 'iwae' (RenyiELBO with alpha = 0, the importance-weighted bound; it
-    needs num_particles > 1 to differ from the ELBO)."""
+    """The objective by name: 'trace' (Pyro's Trace_ELBO), 'meanfield' (TraceMeanField_ELBO,
+    analytic KL), 'iwae' (the importance-weighted bound per row, :class:`PerRowIWAE`; it
+    needs num_particles > 1 to differ from the ELBO) or 'rws' (reweighted wake-sleep with
+    per-row weights, :class:`PerRowRWS`: the guide trained on the mass-covering KL; needs
+    num_particles > 1). Each has ``differentiable_loss(model, guide, inputs, obs, ...)``."""
+    if name == "rws":
+        return PerRowRWS(num_particles)
     if name == "iwae":
-        return RenyiELBO(alpha=0.0, num_particles=num_particles,
-                         vectorize_particles=num_particles > 1, max_plate_nesting=1)
+        return PerRowIWAE(num_particles)
     cls = {"trace": Trace_ELBO, "meanfield": TraceMeanField_ELBO}[name]
     return cls(num_particles=num_particles, vectorize_particles=num_particles > 1,
                max_plate_nesting=1)

@@ -11,6 +11,7 @@ import shutil
 from pathlib import Path
 
 import pandas as pd
+import torch
 
 from guides import GuideSpec, build_guide, guide_spec_from_dict
 from models import ModelSpec, build_model
@@ -36,8 +37,12 @@ def build_modules(config: dict, run_dir: Path | None = None, tire: TireParams | 
     model = build_model(spec, norm, tire)
     guide = build_guide(gspec, norm, model.prior, model.label_sigma,
                         num_rows=config["data"]["rows"])
-    baseline = (DeterministicEstimator(norm, gspec.hidden, gspec.activation)
-                if config.get("baseline") else None)
+    baseline = None
+    if config.get("baseline"):
+        # under its own seed: the same baseline whichever guide or decoder came before it
+        with torch.random.fork_rng():
+            torch.manual_seed(config["train"]["seed"])
+            baseline = DeterministicEstimator(norm, gspec.hidden, gspec.activation)
     return model, guide, baseline
 
 
@@ -66,7 +71,6 @@ def train_run(train: pd.DataFrame, out_dir: str | Path, model_spec: ModelSpec = 
     it. Raises :class:`~rfe_pyro.train.TrainingError` for a diverged fit (nothing written).
     """
     import pyro
-    import torch
 
     from rfe_pyro._version import __version__
     from rfe_pyro.data.outputs import building, check_target

@@ -15,7 +15,8 @@ from rfe_pyro.inference.svi import joint_parameters, label_rows, make_elbo
 from rfe_pyro.nets import Normalizer
 from tests.helpers import synthetic
 
-GUIDE_FOR = {"normal": ("amortized", "per-row"), "truncnormal": ("bounded",), "beta": ("bounded",)}
+GUIDE_FOR = {"normal": ("amortized", "mixture", "flow", "per-row"), "truncnormal": ("bounded",),
+             "beta": ("bounded",)}
 COMBOS = [(p, lik, dec, g) for p, lik, dec in itertools.product(
     ("normal", "truncnormal", "beta"), ("gaussian", "studentt"), ("mlp", "mf", "hybrid",
                                                                   "brush"))

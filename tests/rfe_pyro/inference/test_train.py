@@ -160,3 +160,36 @@ def test_validation_objective_is_deterministic_and_reports_convergence() -> None
     assert c["final_grad_norm"] > 0 and len(res.lr) == len(res.val_loss)
     # 300 steps from scratch are not enough: the report says so instead of posing as done
     assert not c["converged"] and "still improving" in c["reason"]
+
+
+def test_per_row_rws_weights_each_row_and_fits_the_mass_covering_kl() -> None:
+    """One latent per row with an exact Gaussian posterior: the wake-phi gradient at q = p is
+    zero in expectation, and q too narrow is widened (the inclusive KL punishes it)."""
+    import pyro.distributions as dist
+
+    from rfe_pyro.inference.objectives import PerRowRWS
+
+    class _Model:  # p(mu) = N(0, 1), p(F | mu) = N(mu, 0.5^2): posterior N(0.8 F, 0.2)
+        def log_joint(self, mu, inputs, obs, mu_label=None):
+            return (dist.Normal(0.0, 1.0).log_prob(mu)
+                    + dist.Normal(mu, 0.5).log_prob(obs[:, 0]))
+
+    class _Guide(torch.nn.Module):
+        def __init__(self, log_scale: float) -> None:
+            super().__init__()
+            self.log_scale = torch.nn.Parameter(torch.tensor(log_scale))
+
+        def posterior(self, inputs, obs, *, index=None, mu_label=None):
+            return dist.Normal(0.8 * obs[:, 0], self.log_scale.exp().expand(len(obs)))
+
+    obs = torch.randn(4000, 1) * 1.2
+    exact = 0.5 * torch.log(torch.tensor(0.2))
+    grads = {}
+    for name, ls in (("exact", float(exact)), ("narrow", float(exact) - 0.7)):
+        g = _Guide(ls)
+        PerRowRWS(16).differentiable_loss(_Model(), g, obs, obs).backward()
+        grads[name] = float(g.log_scale.grad) / len(obs)
+    assert abs(grads["exact"]) < 0.05
+    assert grads["narrow"] < -0.3  # gradient descent widens the narrow guide
+    with pytest.raises(ValueError, match="num_particles"):
+        PerRowRWS(1)

@@ -1,0 +1,99 @@
+"""The guide families' distributions: their own read-outs agree with integrals of their
+density, and their reparameterized draws carry the right gradients."""
+
+from __future__ import annotations
+
+import pyro.distributions as dist
+import pytest
+import torch
+
+from rfe_pyro.distributions import NormalMixture1D, SplineNormal, TruncatedNormal, Where1D
+
+
+def _mixture(n: int = 6, k: int = 3) -> NormalMixture1D:
+    g = torch.Generator().manual_seed(1)
+    return NormalMixture1D(torch.randn(n, k, generator=g, dtype=torch.float64),
+                           torch.randn(n, k, generator=g, dtype=torch.float64),
+                           0.2 + torch.rand(n, k, generator=g, dtype=torch.float64))
+
+
+def _spline(n: int = 6, k: int = 8, spread: float = 1.0) -> SplineNormal:
+    g = torch.Generator().manual_seed(2)
+    r = lambda *s: spread * torch.randn(*s, generator=g, dtype=torch.float64)  # noqa: E731
+    return SplineNormal(r(n), 0.1 + torch.rand(n, generator=g, dtype=torch.float64),
+                        torch.softmax(r(n, k), -1), torch.softmax(r(n, k), -1),
+                        torch.nn.functional.softplus(r(n, k - 1)), torch.sigmoid(r(n, k)))
+
+
+def _grid_moments(q, lo: float = -25.0, hi: float = 25.0, points: int = 400_001):
+    x = torch.linspace(lo, hi, points, dtype=torch.float64)[:, None]
+    f = q.log_prob(x.expand(-1, q.batch_shape[0])).exp() * ((hi - lo) / (points - 1))
+    mass = f.sum(0)
+    m = (f * x).sum(0) / mass
+    return mass, m, ((f * (x - m) ** 2).sum(0) / mass).sqrt()
+
+
+@pytest.mark.parametrize("make", [_mixture, _spline], ids=["mixture", "spline"])
+def test_density_integrates_to_one_and_moments_match_it(make) -> None:
+    q = make()
+    mass, m, s = _grid_moments(q)
+    assert torch.allclose(mass, torch.ones_like(mass), atol=1e-4)
+    assert torch.allclose(q.mean, m, atol=1e-4 * float(s.max()))
+    assert torch.allclose(q.stddev, s, rtol=1e-3)
+
+
+@pytest.mark.parametrize("make", [_mixture, _spline], ids=["mixture", "spline"])
+def test_icdf_inverts_cdf(make) -> None:
+    q = make()
+    p = torch.tensor([1e-4, 0.05, 0.5, 0.95, 0.9999], dtype=torch.float64)[:, None]
+    x = q.icdf(p.expand(-1, q.batch_shape[0]))
+    assert torch.allclose(q.cdf(x), p.expand_as(x), atol=1e-7)
+    assert (x.diff(dim=0) > 0).all()
+
+
+def test_spline_with_zero_outputs_is_the_base_normal() -> None:
+    n, k = 4, 8
+    loc, scale = torch.linspace(0.2, 0.9, n), torch.full((n,), 0.1)
+    d = torch.nn.functional.softplus(torch.full((n, k - 1), 0.5413))  # slope 1
+    q = SplineNormal(loc, scale, torch.full((n, k), 1 / k), torch.full((n, k), 1 / k), d,
+                     torch.full((n, k), 0.5))
+    x = loc + scale * torch.linspace(-4, 4, 9)[:, None]
+    assert torch.allclose(q.log_prob(x), dist.Normal(loc, scale).log_prob(x), atol=1e-3)
+    assert torch.allclose(q.mean, loc, atol=1e-4) and torch.allclose(q.stddev, scale, rtol=1e-3)
+
+
+def test_spline_moments_would_fail_with_one_rule_across_bins() -> None:
+    # the per-bin Gauss-Legendre rule matters: with 2 nodes per bin, extreme knots are off
+    q = _spline(200, spread=2.0)
+    exact = q.mean
+    coarse = _spline(200, spread=2.0)
+    coarse._LEGENDRE = 2
+    assert (coarse.mean - exact).abs().max() > 0.1 * float(q.stddev.min())
+
+
+def test_mixture_rsample_gradients_are_those_of_the_mean() -> None:
+    # d E[x] / d loc_k = w_k and d E[x] / d logits through the implicit reparameterization;
+    # without pathwise gradients through the weights the second check fails
+    logits = torch.tensor([[0.3, -0.5, 0.1]], dtype=torch.float64, requires_grad=True)
+    loc = torch.tensor([[-1.0, 0.5, 2.0]], dtype=torch.float64, requires_grad=True)
+    scale = torch.tensor([[0.4, 0.3, 0.6]], dtype=torch.float64)
+    NormalMixture1D(logits, loc, scale).rsample((400_000,)).mean().backward()
+    mc_logits, mc_loc = logits.grad.clone(), loc.grad.clone()
+    logits.grad = loc.grad = None
+    NormalMixture1D(logits, loc, scale).mean.sum().backward()
+    assert torch.allclose(mc_loc, loc.grad, atol=0.01)
+    assert torch.allclose(mc_logits, logits.grad, atol=0.02)
+    assert logits.grad.abs().max() > 0.2  # the check has something to see
+
+
+def test_where_selects_rows() -> None:
+    a = dist.Normal(torch.zeros(4), torch.ones(4))
+    b = TruncatedNormal(torch.full((4,), 0.5), torch.full((4,), 0.2), 0.0, 1.0)
+    mask = torch.tensor([True, False, True, False])
+    q = Where1D(mask, a, b)
+    x = torch.full((4,), 0.3)
+    assert torch.equal(q.log_prob(x), torch.where(mask, a.log_prob(x), b.log_prob(x)))
+    assert torch.equal(q.icdf(torch.full((4,), 0.9)),
+                       torch.where(mask, a.icdf(torch.full((4,), 0.9)),
+                                   b.icdf(torch.full((4,), 0.9))))
+    assert q.expand((3, 4)).sample().shape == (3, 4)
