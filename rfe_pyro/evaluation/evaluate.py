@@ -23,7 +23,7 @@ from rfe_pyro.inference.predict import force_pit, posterior_at_truth, predict
 from rfe_pyro.physics.tir import TireParams
 from rfe_pyro.references.oracle import discrete_bayes, exact_posterior, oracle_prior_range
 
-__all__ = ["EvalConfig", "Evaluation", "evaluate", "TAUS"]
+__all__ = ["EvalConfig", "Evaluation", "evaluate", "TAUS", "mu_metrics", "subset_rows"]
 
 TAUS = (np.arange(99) + 0.5) / 99
 
@@ -55,7 +55,7 @@ class Evaluation:
     rows: dict[str, pd.DataFrame]  # per split: states, truth, estimates, scores
 
 
-def _mu_metrics(y: np.ndarray, est: np.ndarray, nll: np.ndarray | None, pit: np.ndarray | None,
+def mu_metrics(y: np.ndarray, est: np.ndarray, nll: np.ndarray | None, pit: np.ndarray | None,
                 quantiles: np.ndarray | None, train_mu: np.ndarray) -> dict:
     out: dict = {"mae": M.mae(y, est), "rmse": M.rmse(y, est)}
     if nll is not None:
@@ -72,7 +72,7 @@ def _mu_metrics(y: np.ndarray, est: np.ndarray, nll: np.ndarray | None, pit: np.
     return out
 
 
-def _subset(df: pd.DataFrame, n: int, seed: int) -> pd.DataFrame:
+def subset_rows(df: pd.DataFrame, n: int, seed: int) -> pd.DataFrame:
     if len(df) <= n:
         return df.reset_index(drop=True)
     return df.sample(n=n, random_state=seed).sort_index().reset_index(drop=True)
@@ -85,7 +85,7 @@ def _score_split(model: nn.Module, guide: nn.Module, baseline: nn.Module | None,
     pred = predict(model, guide, data)
     s = posterior_at_truth(guide, data, TAUS)
     y = df["mu"].to_numpy(np.float64)
-    res = {"rows": len(df), "mu": _mu_metrics(y, pred.mu_loc, s["nll"], s["pit"],
+    res = {"rows": len(df), "mu": mu_metrics(y, pred.mu_loc, s["nll"], s["pit"],
                                               s["quantiles"], train_mu)}
     at_truth = predict(model, guide, data, mu=data.mu)
     fp = force_pit(model, data.mu, data)
@@ -120,7 +120,7 @@ def evaluate(model: nn.Module, guide: nn.Module, baseline: nn.Module | None,
     out: dict = {}
     rows: dict[str, pd.DataFrame] = {}
     for split, df in frames.items():
-        sub = _subset(df, config.max_rows, config.seed)
+        sub = subset_rows(df, config.max_rows, config.seed)
         res, table = _score_split(model, guide, baseline, sub, observe, np.asarray(train_mu))
         det = res.pop("deterministic_mu", None)
         out[split] = res
@@ -164,8 +164,8 @@ def _references(table: pd.DataFrame, observe: Sequence[str], tire: TireParams, n
     table["grid_mean"] = disc.mean
     res = {}
     for name, post in (("oracle", noisy), ("oracle_clean", clean)):
-        res[name] = {"mu": _mu_metrics(y, post.mean, post.nll, post.pit,
+        res[name] = {"mu": mu_metrics(y, post.mean, post.nll, post.pit,
                                          post.quantiles(TAUS), train_mu)}
-    res["grid"] = {"mu": _mu_metrics(y, disc.mean, disc.nll, disc.pit, None, train_mu),
+    res["grid"] = {"mu": mu_metrics(y, disc.mean, disc.nll, disc.pit, None, train_mu),
                    "levels": disc.levels.tolist()}
     return res

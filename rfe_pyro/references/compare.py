@@ -29,7 +29,7 @@ from rfe_pyro.references.nuts import (
 from rfe_pyro.references.oracle import GridPosterior
 
 __all__ = ["ReferenceConfig", "ReferenceComparison", "compare_to_references",
-           "optimize_per_row"]
+           "optimize_per_row", "run_exact_check"]
 
 
 @dataclass(frozen=True)
@@ -253,3 +253,34 @@ def _sbc(model: nn.Module, guide: nn.Module, data: TireData, config: ReferenceCo
         draws = q.sample((config.sbc_draws,))
         prior_var = float(prior.variance.mean())
     return D.run_sbc(mu.double().numpy(), draws.double().numpy(), prior_var)
+
+
+def run_exact_check(model: nn.Module, guide: nn.Module, data: TireData,
+                    config: ReferenceConfig = ReferenceConfig()) -> dict:
+    """VI against its own model's exact posterior (quadrature, no NUTS) on ``config.points``
+    rows: mean KL(q || p), median |mean difference| in exact sds, median sd ratio, the share
+    of rows with PSIS k-hat > 0.7 and the SBC p-value. A cheap companion of
+    :func:`compare_to_references` for studies over many runs."""
+    model.eval()
+    guide.eval()
+    idx = select_rows(data, min(config.points, len(data)), config.seed)
+    sub = data.subset(idx)
+    exact = quadrature_posterior(model, sub)
+    with torch.no_grad():
+        q = guide.posterior(sub.inputs, sub.obs)
+    draws = _icdf_draws(q, config.vi_draws, len(sub), config.seed)
+    g = np.random.default_rng(config.seed)
+    u = g.random((config.vi_draws, len(sub)))
+    exact_draws = np.stack([np.interp(u[:, i], c, exact.grid)
+                            for i, c in enumerate(exact.cdf())], 1)
+    agreement = D.run_agreement(draws.double().numpy(), exact_draws)
+    kl = D.kl_q_p_grid(_log_q_grid(q, exact.grid), exact.grid, exact.density.astype(np.float64))
+    with torch.no_grad():
+        psis = D.run_psis(model.log_joint(draws, sub.inputs, sub.obs).double().numpy(),
+                          q.log_prob(draws).double().numpy(), draws.double().numpy())
+    sbc = _sbc(model, guide, data, config)
+    s = agreement.summary()
+    return {"points": len(sub), "kl_mean": float(kl.mean()),
+            "mean_diff_over_sd_median": s["mean_diff_over_sd_median"],
+            "sd_ratio_median": s["sd_ratio_median"],
+            "khat_share_above_0_7": psis.share_above(0.7), "sbc_pvalue": sbc.chi2_pvalue}

@@ -180,6 +180,34 @@ CASES = [
              (ws / "d" / "train.parquet").read_bytes())),
     Case("resume without a checkpoint", ["train", "--resume", "r"], 2,
          "no checkpoint to resume"),
+    # rfe estimate: outputs and logs
+    Case("estimate onto its own log", ["estimate", "r", "--data", "d/test.parquet", "--out",
+                                       "d/test.parquet", "--force"], 2, "is the input log"),
+    Case("estimate over a user's file", ["estimate", "r", "--data", "d/test.parquet",
+                                         "--out", "u/mine.csv"], 2, "pass --force",
+         lambda ws: (ws / "u" / "mine.csv").write_text("a\n1\n")),
+    Case("estimate --out a folder", ["estimate", "r", "--data", "d/test.parquet", "--out",
+                                     "u.parquet"], 2, "is a folder",
+         lambda ws: (ws / "u.parquet").mkdir()),
+    Case("estimate --out an unknown format", ["estimate", "r", "--data", "d/test.parquet",
+                                              "--out", "est.xlsx"], 2, ".parquet or .csv"),
+    Case("estimate a missing log", ["estimate", "r", "--data", "nope.csv", "--out",
+                                    "est.parquet"], 2, "no such file"),
+    Case("estimate a log in degrees", ["estimate", "r", "--data", "deg.csv", "--out",
+                                       "est.parquet"], 2, "degrees",
+         lambda ws: _csv(ws, "deg.csv", _scaled("alpha", 57.3))),
+    Case("estimate a log without Fy", ["estimate", "r", "--data", "nofy.csv", "--out",
+                                       "est.csv"], 2, "Fy",
+         lambda ws: _csv(ws, "nofy.csv", lambda df: df.drop(columns=["Fy"]))),
+    Case("estimate with a bad filter setting", ["estimate", "r", "--data", "d/test.parquet",
+                                                "--out", "est.parquet", "--drift", "-1"], 2,
+         "drift"),
+    Case("estimate a log out of time order", ["estimate", "r", "--data", "back.csv", "--out",
+                                              "est.parquet"], 2, "go back in time",
+         lambda ws: _csv(ws, "back.csv", lambda df: df.iloc[::-1])),
+    Case("estimate --plot an unknown format", ["estimate", "r", "--data", "d/test.parquet",
+                                               "--out", "est.parquet", "--plot", "p.xyz"], 2,
+         "unknown image format"),
 ]
 
 
@@ -299,7 +327,7 @@ def test_replaced_dataset_has_no_stale_figures(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("command", ["tire", "simulate", "train", "evaluate", "reference",
-                                     "demo"])
+                                     "demo", "estimate"])
 def test_help_names_every_flag(command: str, capsys) -> None:
     with pytest.raises(SystemExit):
         main([command, "--help"])

@@ -1,0 +1,144 @@
+"""Ablation study: train a grid of configurations on two seeds per dataset, evaluate each
+against the oracle and its own model's exact posterior, and write a Markdown table.
+
+Run (paper scale, about an hour on 2 cores):
+    .venv/bin/rfe simulate --out runs/study/cont --mu continuous --seed 5 --no-figures
+    .venv/bin/rfe simulate --out runs/study/disc --mu discrete --seed 0 --no-figures
+    .venv/bin/python benchmarks/study.py --data runs/study/cont runs/study/disc \\
+        --out docs/study.md
+Finished runs under --work are reused, so an interrupted study continues. Each cell is the
+mean over seeds with the spread (max - min) in brackets. Columns: MSLL (mean -log q at the
+truth), its gap to the noisy-input oracle, CRPS, mean KL(q || exact) and median |mean
+difference| / exact sd and median sd ratio on 200 test rows of the run's own model
+(quadrature), the share of rows with PSIS k-hat > 0.7, the SBC p-value (median over seeds),
+mu coverage of central 68/95/99 % intervals, MAE (and the deterministic L2 baseline's), and
+training seconds (two jobs share the 2 cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+RFE = [sys.executable, "-m", "rfe_pyro.cli"]
+
+#: configuration name -> extra `rfe train` arguments; the first is the default
+CONFIGS = {
+    "normal guide (default)": [],
+    "paper guide (no label update)": ["--paper-guide"],
+    "mixture guide, 3 components": ["--guide", "mixture:components=3"],
+    "flow guide, 8 bins": ["--guide", "flow:bins=8"],
+    "reweighted wake-sleep, 8 particles": ["--elbo", "rws", "--particles", "8"],
+}
+
+
+def _job(data: Path, work: Path, name: str, args: list[str], seed: int) -> Path:
+    slug = "".join(c if c.isalnum() else "-" for c in name).strip("-")
+    run = work / data.name / f"{slug}-s{seed}"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    if not (run / "history.json").is_file():
+        subprocess.run([*RFE, "train", str(data), "--out", str(run), "--seed", str(seed),
+                        "--quiet", "--force", *args], check=True, env=env,
+                       stdout=subprocess.DEVNULL)
+    if not (run / "eval" / "metrics.json").is_file():
+        subprocess.run([*RFE, "evaluate", str(run), "--quiet"], check=True, env=env,
+                       stdout=subprocess.DEVNULL)
+    if not (run / "exact_check.json").is_file():
+        subprocess.run([sys.executable, __file__, "--exact-check", str(run)], check=True,
+                       env=env)
+    return run
+
+
+def exact_check(run_dir: Path) -> None:
+    """Write RUN/exact_check.json: VI against the run's exact posterior (quadrature)."""
+    import torch
+
+    from rfe_pyro import load_run
+    from rfe_pyro.data.tensors import TireData
+    from rfe_pyro.evaluation.workflow import run_data
+    from rfe_pyro.references.compare import run_exact_check
+
+    torch.set_num_threads(1)
+    run = load_run(run_dir)
+    data = TireData.from_frame(run_data(run).test, tuple(run.config["model"]["observe"]))
+    res = run_exact_check(run.model, run.guide, data)
+    (run_dir / "exact_check.json").write_text(json.dumps(res, indent=1) + "\n")
+
+
+def _cell(values: list[float], fmt: str, pct: bool = False) -> str:
+    v = np.asarray(values, dtype=float) * (100 if pct else 1)
+    if len(v) == 1:
+        return format(v[0], fmt)
+    return f"{format(v.mean(), fmt)} ({format(v.max() - v.min(), fmt)})"
+
+
+def _row(name: str, runs: list[Path]) -> str:
+    ev = [json.loads((r / "eval" / "metrics.json").read_text()) for r in runs]
+    ex = [json.loads((r / "exact_check.json").read_text()) for r in runs]
+    hist = [json.loads((r / "history.json").read_text()) for r in runs]
+    mu = [e["test"]["mu"] for e in ev]
+    gap = [e["gap_to_oracle"]["vi"]["msll"] for e in ev if "gap_to_oracle" in e]
+    cov = " / ".join(_cell([m["coverage"][k] for m in mu], ".1f", pct=True)
+                     for k in ("68", "95", "99"))
+    det = [e["deterministic"]["mu"]["mae"] for e in ev if "deterministic" in e]
+    return " | ".join([
+        name, _cell([m["msll"] for m in mu], ".3f"), _cell(gap, ".3f") if gap else "-",
+        _cell([m["crps"] for m in mu], ".4f"), _cell([x["kl_mean"] for x in ex], ".3f"),
+        _cell([x["mean_diff_over_sd_median"] for x in ex], ".2f"),
+        _cell([x["sd_ratio_median"] for x in ex], ".2f"),
+        _cell([x["khat_share_above_0_7"] for x in ex], ".0f", pct=True),
+        f"{np.median([x['sbc_pvalue'] for x in ex]):.2g}", cov,
+        _cell([m["mae"] for m in mu], ".4f"), _cell(det, ".4f") if det else "-",
+        _cell([h["seconds"] for h in hist], ".0f")])
+
+
+HEADER = ("configuration | MSLL | gap to oracle | CRPS | KL(q‖exact) | median |Δmean|/sd | "
+          "median sd ratio | k̂ > 0.7 % | SBC p | coverage 68 / 95 / 99 | MAE | L2 MAE | "
+          "train s")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", nargs="+", type=Path, default=[])
+    ap.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
+    ap.add_argument("--work", type=Path, default=Path("runs/study"))
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--out", type=Path, help="Markdown file to write (default: print)")
+    ap.add_argument("--exact-check", type=Path, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.exact_check is not None:
+        return exact_check(args.exact_check)
+    jobs = [(d, name, seed) for d in args.data for name in args.configs for seed in args.seeds]
+    with ThreadPoolExecutor(args.jobs) as pool:
+        done = list(pool.map(lambda j: _job(j[0], args.work, j[1], CONFIGS[j[1]], j[2]), jobs))
+    runs = dict(zip(jobs, done, strict=True))
+    lines = ["# Ablation study", "", "Written by `python benchmarks/study.py "
+             + " ".join(sys.argv[1:]) + "`; see the script's docstring for the columns.", ""]
+    for d in args.data:
+        meta = json.loads((d / "meta.json").read_text())
+        lines += [f"## {d.name}: {meta.get('mu_mode', 'discrete')} friction, seeds "
+                  f"{', '.join(map(str, args.seeds))}", "", "| " + HEADER + " |",
+                  "|" + "---|" * len(HEADER.split(" | ")),
+                  *["| " + _row(n, [runs[(d, n, s)] for s in args.seeds]) + " |"
+                    for n in args.configs], ""]
+    text = "\n".join(lines)
+    if args.out is None:
+        print(text)
+        return None
+    tmp = args.out.with_name(f".{args.out.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, args.out)
+    print(f"wrote {args.out}")
+    return None
+
+
+if __name__ == "__main__":
+    main()

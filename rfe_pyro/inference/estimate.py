@@ -1,0 +1,270 @@
+"""Friction on a measurement log: per-sample posteriors and their fusion over time, streamed
+in chunks so that a log of any length runs in bounded memory.
+
+Per row: the amortized posterior's mean, sd and 5/50/95 % quantiles (from the distribution
+itself, any guide family), the excitation level and, with fusion, the filtered posterior
+(:mod:`rfe_pyro.inference.fusion`) per wheel or per vehicle.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+from torch import nn
+
+from rfe_pyro.data.io import validate_table
+from rfe_pyro.data.schema import excitation
+from rfe_pyro.data.tensors import TireData
+from rfe_pyro.data.validation import DataError, atomic_path
+from rfe_pyro.inference.fusion import FilterState, FusionConfig, fuse
+
+__all__ = ["EstimateConfig", "EstimateSummary", "estimate_log", "iter_log", "estimate_rows",
+           "FUSE_BY", "PASS_THROUGH"]
+
+#: how rows are grouped into filtered sequences: the columns that name one sequence
+FUSE_BY = {"wheel": ("run_id", "wheel"), "vehicle": ("run_id",), "none": None}
+#: input columns copied to the output beside the estimates, when present
+PASS_THROUGH = ("run_id", "wheel", "t", "mu")
+_PER_SAMPLE_TAUS = (0.05, 0.5, 0.95)
+
+
+@dataclass(frozen=True)
+class EstimateConfig:
+    """``chunk_rows``: rows read, estimated and written at a time (memory is bounded by it);
+    ``fuse``: "wheel" (one filter per run and wheel), "vehicle" (all wheels of a run in one
+    filter: they share the road) or "none"; ``fusion``: the filter's settings."""
+
+    chunk_rows: int = 65536
+    fuse: str = "wheel"
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    alpha_unit: str = "rad"
+
+    def __post_init__(self) -> None:
+        if self.chunk_rows < 1:
+            raise ValueError("chunk_rows must be >= 1")
+        if self.fuse not in FUSE_BY:
+            raise ValueError(f"fuse must be one of {', '.join(FUSE_BY)}, got {self.fuse!r}")
+
+
+@dataclass
+class EstimateSummary:
+    """Rows, seconds and, when the log carries the true ``mu``, per-sample and fused MAE and
+    90 % interval coverage (the fused ones compound any miscalibration of the per-sample q)."""
+
+    rows: int = 0
+    seconds: float = 0.0
+    scored: int = 0
+    abs_err: float = 0.0
+    inside: float = 0.0
+    fused_abs_err: float = 0.0
+    fused_inside: float = 0.0
+
+    def add(self, out: pd.DataFrame) -> None:
+        self.rows += len(out)
+        if "mu" not in out:
+            return
+        y = out["mu"].to_numpy()
+        self.scored += len(y)
+        self.abs_err += float(np.abs(out["mu_mean"].to_numpy() - y).sum())
+        self.inside += float(((out["mu_q05"] <= y) & (y <= out["mu_q95"])).sum())
+        if "mu_fused_mean" in out:
+            self.fused_abs_err += float(np.abs(out["mu_fused_mean"].to_numpy() - y).sum())
+            self.fused_inside += float(((out["mu_fused_q05"] <= y)
+                                        & (y <= out["mu_fused_q95"])).sum())
+
+    def to_dict(self) -> dict:
+        d = {"rows": self.rows, "seconds": self.seconds,
+             "rows_per_second": self.rows / max(self.seconds, 1e-9)}
+        if self.scored:
+            n = self.scored
+            d.update(mae=self.abs_err / n, coverage_90=self.inside / n)
+            if self.fused_abs_err or self.fused_inside:
+                d.update(fused_mae=self.fused_abs_err / n, fused_coverage_90=self.fused_inside / n)
+        return d
+
+
+def iter_log(path: str | Path, chunk_rows: int, require: tuple[str, ...],
+             alpha_unit: str = "rad") -> Iterator[pd.DataFrame]:
+    """Validated chunks of a Parquet or CSV log, each checked like a whole table (columns,
+    finite values, units); errors name the file and the row in the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: no such file")
+    suffix = path.suffix.lower()
+    if suffix not in (".parquet", ".csv", ".txt"):
+        raise DataError(f"{path}: unknown format {suffix!r}; use .parquet or .csv")
+    if suffix != ".parquet":
+        _check_csv_header(path)
+    start = 0
+    with _reader(path, chunk_rows) as batches:  # closed also when a chunk is refused
+        try:
+            for df in batches:
+                try:
+                    out = validate_table(df, str(path), require, alpha_unit)
+                except DataError as exc:
+                    if start == 0:  # the first chunk's rows are the file's
+                        raise
+                    raise DataError(f"{exc} (row numbers count from data row {start + 1} "
+                                    "of the file)") from None
+                start += len(df)
+                yield out.reset_index(drop=True)
+        except pd.errors.ParserError as exc:
+            raise DataError(f"{path}: {exc}") from None
+    if start == 0:
+        raise DataError(f"{path}: the log has no data rows")
+
+
+@contextmanager
+def _reader(path: Path, chunk_rows: int) -> Iterator[Iterator[pd.DataFrame]]:
+    if path.suffix.lower() == ".parquet":
+        import pyarrow.parquet as pq
+
+        try:
+            f = pq.ParquetFile(path)
+        except Exception as exc:  # noqa: BLE001 - any reader failure is a bad file
+            raise DataError(f"{path}: cannot read as Parquet: {exc}") from None
+        try:
+            yield (b.to_pandas() for b in f.iter_batches(chunk_rows))
+        finally:
+            f.close()
+    else:
+        with pd.read_csv(path, chunksize=chunk_rows, encoding="utf-8-sig") as r:
+            yield iter(r)
+
+
+def _check_csv_header(path: Path) -> None:
+    import csv
+    from collections import Counter
+
+    with open(path, newline="", encoding="utf-8-sig") as f:
+        header = next(csv.reader(f), None)
+    if not header:
+        raise DataError(f"{path}: the file is empty")
+    dups = [c for c, n in Counter(header).items() if n > 1]
+    if dups:
+        raise DataError(f"{path}, line 1: duplicate column name(s) {', '.join(map(repr, dups))}")
+
+
+@torch.no_grad()
+def estimate_rows(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
+                  observe: tuple[str, ...], grid: np.ndarray | None = None,
+                  ) -> tuple[pd.DataFrame, np.ndarray | None]:
+    """Per-sample estimates of ``df``'s rows and, with ``grid``, each row's log likelihood
+    term log q(mu | F) - log p(mu) on it (N, G), for fusion."""
+    data = TireData.from_frame(df, observe)
+    q = guide.posterior(data.inputs, data.obs)
+    out = pd.DataFrame({c: df[c].to_numpy() for c in PASS_THROUGH if c in df.columns})
+    out["mu_mean"] = q.mean.double().numpy()
+    out["mu_sd"] = q.stddev.double().numpy()
+    for tau in _PER_SAMPLE_TAUS:
+        p = torch.full((len(df),), tau, dtype=data.inputs.dtype)
+        out[f"mu_q{round(100 * tau):02d}"] = q.icdf(p).double().numpy()
+    out["excitation"] = excitation(df["kappa"].to_numpy(), df["alpha"].to_numpy())
+    if grid is None:
+        return out, None
+    g = torch.as_tensor(grid, dtype=data.inputs.dtype)[:, None].expand(-1, len(df))
+    prior = model.prior_dist(data.inputs)
+    log_lik = (q.log_prob(g) - prior.log_prob(g)).T.double().numpy()
+    return out, np.where(np.isfinite(log_lik), log_lik, -1e30)
+
+
+def _log_prior(model: nn.Module, grid: np.ndarray) -> np.ndarray:
+    g = torch.as_tensor(grid, dtype=torch.float32)
+    with torch.no_grad():
+        prior = model.prior_dist(torch.zeros(len(g), 3))  # the population prior
+        lp = prior.log_prob(g).double().numpy()
+    return np.where(np.isfinite(lp), lp, -1e30)
+
+
+class _Fuser:
+    """The filters of every sequence seen so far, carried from chunk to chunk."""
+
+    def __init__(self, model: nn.Module, config: EstimateConfig) -> None:
+        self.config = config.fusion
+        self.by = FUSE_BY[config.fuse]
+        self.grid = self.config.points()
+        self.log_prior = _log_prior(model, self.grid)
+        self.states: dict[tuple, FilterState] = {}
+        self.counts: dict[tuple, int] = {}
+
+    def __call__(self, df: pd.DataFrame, out: pd.DataFrame, log_lik: np.ndarray) -> None:
+        keys = [c for c in self.by if c in df.columns]
+        groups = (df.groupby(keys, sort=False).indices if keys
+                  else {(): np.arange(len(df))})
+        cols = {k: np.empty(len(df)) for k in ("mean", "sd", "q05", "q50", "q95")}
+        for key, idx in groups.items():
+            key = key if isinstance(key, tuple) else (key,)
+            if "t" in df.columns:
+                t = df["t"].to_numpy()[idx]
+            else:  # no clock: the sample rate
+                t = (self.counts.get(key, 0) + np.arange(len(idx))) / self.config.rate_hz
+            self.counts[key] = self.counts.get(key, 0) + len(idx)
+            prev = self.states.get(key)
+            back = np.flatnonzero(np.diff(t) < 0)
+            if back.size or (prev is not None and len(t) and t[0] < prev.t):
+                where = ", ".join(f"{c} {v}" for c, v in zip(keys, key, strict=True))
+                raise DataError(f"the log's rows{' of ' + where if where else ''} go back in "
+                                "time (column 't'); sort the log by t within each sequence "
+                                "before fusing, or pass --fuse none")
+            res, self.states[key] = fuse(log_lik[idx], t, self.log_prior, self.config,
+                                         self.states.get(key))
+            for k in cols:
+                cols[k][idx] = res[k]
+        out["mu_fused_mean"], out["mu_fused_sd"] = cols["mean"], cols["sd"]
+        for k in ("q05", "q50", "q95"):
+            out[f"mu_fused_{k}"] = cols[k]
+
+
+def estimate_log(model: nn.Module, guide: nn.Module, source: str | Path, out_path: str | Path,
+                 observe: tuple[str, ...], config: EstimateConfig = EstimateConfig(),
+                 on_chunk: Callable[[pd.DataFrame], None] | None = None) -> EstimateSummary:
+    """Estimate every row of the log ``source`` and write ``out_path`` (.parquet or .csv),
+    chunk by chunk, into a temporary file beside it that replaces it only when complete.
+    ``on_chunk(output_rows)`` is called after each chunk (progress, plots)."""
+    model.eval()
+    guide.eval()
+    out_path = Path(out_path)
+    fmt = out_path.suffix.lower()
+    if fmt not in (".parquet", ".csv"):
+        raise DataError(f"{out_path}: unknown output format {fmt!r}; use .parquet or .csv")
+    fuser = _Fuser(model, config) if FUSE_BY[config.fuse] is not None else None
+    require = ("kappa", "alpha", "Fz", *observe)
+    summary, t0 = EstimateSummary(), time.perf_counter()
+    writer = None
+    with atomic_path(out_path) as tmp:
+        try:
+            for df in iter_log(source, config.chunk_rows, require, config.alpha_unit):
+                out, log_lik = estimate_rows(model, guide, df, observe,
+                                             fuser.grid if fuser else None)
+                if fuser is not None:
+                    fuser(df, out, log_lik)
+                writer = _write(out, tmp, fmt, writer)
+                summary.add(out)
+                if on_chunk is not None:
+                    on_chunk(out)
+        finally:
+            if writer is not None and fmt == ".parquet":
+                writer.close()
+    summary.seconds = time.perf_counter() - t0
+    return summary
+
+
+def _write(out: pd.DataFrame, tmp: Path, fmt: str, writer):
+    if fmt == ".csv":
+        out.to_csv(tmp, mode="a" if writer else "w", header=writer is None, index=False)
+        return True
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.Table.from_pandas(out, preserve_index=False)
+    if writer is None:
+        writer = pq.ParquetWriter(tmp, table.schema)
+    writer.write_table(table)
+    return writer

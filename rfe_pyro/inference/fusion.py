@@ -1,0 +1,170 @@
+"""Fusion over time: a Bayesian filter over mu on a 1-D grid, per wheel or per vehicle.
+
+Each sample's measurement update is its likelihood term q(mu | F) / p(mu) (the amortized
+posterior divided by the population prior it was trained under), exact on the grid for any
+guide family. Between updates mu follows a random walk (``drift``, sd of mu per sqrt(second))
+and with rate ``hazard`` per second jumps to a fresh draw from the prior (a change point:
+a new road patch), so the filter forgets at a stated speed:
+
+    p_t(mu) ~ [(1 - h) (K_dt * p_{t-1})(mu) + h p(mu)] * q(mu | F_t) / p(mu),
+    h = 1 - exp(-hazard * dt), K_dt = N(0, drift^2 dt).
+
+The process step is applied once per ``block`` samples (at 100 Hz, 8 samples = 80 ms);
+within a block every row gets the posterior after its own and the earlier samples, so no row
+sees the future. Any miscalibration of the per-sample q compounds over many samples: compare
+the fused coverage with the per-sample one (``rfe estimate`` reports both).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["FusionConfig", "FilterState", "fuse", "FUSION_TAUS"]
+
+#: quantile levels of the fused posterior written per row
+FUSION_TAUS = (0.05, 0.5, 0.95)
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """``drift``: random-walk sd of mu per sqrt(s); ``hazard``: change points per second;
+    ``temper``: power on each sample's likelihood term (1: samples independent given mu;
+    below 1 discounts the evidence of consecutive samples whose errors are correlated);
+    ``block``: samples per process step; ``grid``: points on [low, high]; ``rate_hz``: the
+    sample rate assumed when a log has no time column ``t``."""
+
+    # defaults chosen on the small dataset's *training* log with its demo run (a grid of
+    # temper x drift x hazard; fused 90 % coverage 58 %, MAE 0.087 vs 0.121 per sample): the
+    # per-sample errors are correlated in time, so full-strength products were overconfident
+    drift: float = 0.05
+    hazard: float = 0.2
+    temper: float = 0.1
+    block: int = 8
+    #: 481 points on [0, 1.5]: steps of 0.003; a fused posterior narrower than about two
+    #: steps is resolved poorly (its intervals shrink to the grid), so raise it for long
+    #: untempered fusion
+    grid: int = 481
+    low: float = 0.0
+    high: float = 1.5
+    rate_hz: float = 100.0
+
+    def __post_init__(self) -> None:
+        if self.drift < 0 or self.hazard < 0:
+            raise ValueError("drift and hazard must be >= 0")
+        if not 0 < self.temper <= 1:
+            raise ValueError("temper must be in (0, 1]")
+        if self.block < 1 or self.grid < 11:
+            raise ValueError("block must be >= 1 and grid >= 11")
+        if not self.low < self.high or self.rate_hz <= 0:
+            raise ValueError("fusion needs low < high and rate_hz > 0")
+
+    def points(self) -> np.ndarray:
+        return np.linspace(self.low, self.high, self.grid)
+
+
+@dataclass
+class FilterState:
+    """The filtered log density on the grid after the last sample, that sample's time and
+    the number of samples seen (blocks are counted from the sequence's first sample, so a
+    sequence split into chunks anywhere is filtered exactly as in one pass)."""
+
+    log_post: np.ndarray
+    t: float
+    count: int = 0
+
+
+def _normalize(logp: np.ndarray) -> np.ndarray:
+    m = logp.max(-1, keepdims=True)
+    p = np.exp(logp - m)
+    return p / p.sum(-1, keepdims=True)
+
+
+def _predict(p: np.ndarray, prior: np.ndarray, dt: float, config: FusionConfig,
+             spacing: float) -> np.ndarray:
+    """The process step on a normalized density ``p``: random walk, then the hazard mix."""
+    sd = config.drift * np.sqrt(max(dt, 0.0)) / spacing  # in grid steps
+    if sd >= 1.0:
+        half = int(np.ceil(4 * sd))
+        k = np.exp(-0.5 * (np.arange(-half, half + 1) / sd) ** 2)
+        k = k / k.sum()
+    elif sd > 0:  # under one step: the 3-point kernel of the same variance (never skipped)
+        a = 0.5 * sd * sd
+        k = np.array([a, 1 - 2 * a, a])
+    else:
+        k = None
+    if k is not None:
+        p = np.convolve(p, k, mode="same")
+        p = p / p.sum()  # mass pushed past the grid's ends is dropped, then renormalized
+    h = 1.0 - np.exp(-config.hazard * max(dt, 0.0))
+    return (1 - h) * p + h * prior
+
+
+def _summaries(p: np.ndarray, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean, sd and FUSION_TAUS quantiles (linear interpolation of the CDF) per row of p."""
+    mean = p @ grid
+    sd = np.sqrt(np.clip(p @ grid**2 - mean**2, 0, None))
+    cdf = np.cumsum(p, -1)
+    qs = np.empty((len(p), len(FUSION_TAUS)))
+    for j, tau in enumerate(FUSION_TAUS):
+        i = np.clip((cdf < tau).sum(-1), 1, len(grid) - 1)
+        c0, c1 = np.take_along_axis(cdf, (i - 1)[:, None], 1)[:, 0], np.take_along_axis(
+            cdf, i[:, None], 1)[:, 0]
+        w = np.clip((tau - c0) / np.maximum(c1 - c0, 1e-300), 0, 1)
+        qs[:, j] = grid[i - 1] + w * (grid[i] - grid[i - 1])
+    return mean, sd, qs
+
+
+#: rows filtered per piece: its arrays stay in cache (whole chunks of 65k rows x 241 points
+#: spent most of their time allocating and touching memory)
+_PIECE = 4096
+
+
+def fuse(log_lik: np.ndarray, t: np.ndarray, log_prior: np.ndarray, config: FusionConfig,
+         state: FilterState | None = None) -> tuple[dict[str, np.ndarray], FilterState]:
+    """Filter one sequence (rows in time order): ``log_lik`` (n, G) each sample's log
+    q(mu | F) - log p(mu) on ``config.points()``, ``t`` (n,) seconds, ``log_prior`` (G,).
+    ``state`` carries the filter from an earlier chunk of the same sequence. Returns per row
+    ``mean``, ``sd``, ``q05``, ``q50``, ``q95`` and the state after the last row."""
+    piece = _PIECE
+    parts = []
+    for i in range(0, max(len(log_lik), 1), piece):
+        out, state = _fuse_piece(log_lik[i:i + piece], t[i:i + piece], log_prior, config,
+                                 state)
+        parts.append(out)
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}, state
+
+
+def _fuse_piece(log_lik: np.ndarray, t: np.ndarray, log_prior: np.ndarray, config: FusionConfig,
+                state: FilterState | None) -> tuple[dict[str, np.ndarray], FilterState]:
+    grid = config.points()
+    spacing = grid[1] - grid[0]
+    prior = _normalize(log_prior)
+    if state is None:
+        p, t_prev, seen = prior, float(t[0]) if len(t) else 0.0, 0
+    else:
+        p, t_prev, seen = _normalize(state.log_post), state.t, state.count
+    n, b = len(log_lik), config.block
+    lead = seen % b  # rows of an unfinished block of the previous chunk: no process step
+    nb = -(-(lead + n) // b)
+    # the running sums within each block, in one vectorized pass (the lead rows are zeros)
+    within = np.zeros((nb * b, len(grid)))
+    within[lead:lead + n] = config.temper * log_lik if config.temper != 1 else log_lik
+    within = within.reshape(nb, b, -1)
+    for j in range(1, b):  # b - 1 adds over all blocks (numpy's cumsum on axis 1 is slow)
+        within[:, j] += within[:, j - 1]
+    post = np.empty((n, len(grid)))  # every row's filtered density, summarized at once below
+    for k in range(nb):
+        lo, hi = max(k * b - lead, 0), min((k + 1) * b - lead, n)
+        if k > 0 or lead == 0:
+            p = _predict(p, prior, float(t[lo]) - t_prev, config, spacing)
+        # the block's rows: its starting density times the running product of their terms
+        post[lo:hi] = _normalize(np.log(np.maximum(p, 1e-300))
+                                 + within[k, lo + lead - k * b:hi + lead - k * b])
+        p, t_prev = post[hi - 1], float(t[hi - 1])
+    mean, sd, qs = _summaries(post, grid)
+    out = {"mean": mean, "sd": sd}
+    for j, tau in enumerate(FUSION_TAUS):
+        out[f"q{round(100 * tau):02d}"] = qs[:, j]
+    return out, FilterState(np.log(np.maximum(p, 1e-300)), t_prev, seen + n)

@@ -1,0 +1,36 @@
+"""Friction over time on a log: per-sample and fused posteriors, with the truth if known."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+from matplotlib.figure import Figure
+
+__all__ = ["plot_mu_over_time"]
+
+
+def plot_mu_over_time(est: pd.DataFrame, title: str = "") -> Figure:
+    """mu over time for one sequence of ``rfe estimate``'s output: the per-sample posterior
+    mean with its 90 % band (light), the fused one (dark) and ``mu`` (the truth) if present;
+    below, the excitation level (samples under 1 carry little information)."""
+    t = est["t"].to_numpy() if "t" in est else np.arange(len(est), dtype=float)
+    fig = Figure(figsize=(9, 5.2), constrained_layout=True)
+    ax, ex = fig.subplots(2, 1, sharex=True, height_ratios=(3, 1))
+    ax.fill_between(t, est["mu_q05"], est["mu_q95"], color="tab:blue", alpha=0.15, lw=0,
+                    label="per sample, 90 %")
+    ax.plot(t, est["mu_mean"], color="tab:blue", lw=0.4, alpha=0.6, label="per sample, mean")
+    if "mu_fused_mean" in est:
+        ax.fill_between(t, est["mu_fused_q05"], est["mu_fused_q95"], color="tab:orange",
+                        alpha=0.35, lw=0, label="fused, 90 %")
+        ax.plot(t, est["mu_fused_mean"], color="tab:orange", lw=1.4, label="fused, mean")
+    if "mu" in est:
+        ax.plot(t, est["mu"], color="k", lw=1.2, ls="--", label="true mu")
+    ax.set_ylabel("friction mu")
+    ax.set_ylim(0, 1.5)
+    ax.legend(loc="upper right", fontsize=8, ncols=3)
+    ax.set_title(title or "friction estimate over time")
+    ex.semilogy(t, np.maximum(est["excitation"].to_numpy(), 1e-3), color="0.4", lw=0.5)
+    ex.axhline(1.0, color="tab:red", lw=0.8, ls=":")
+    ex.set_ylabel("excitation")
+    ex.set_xlabel("time [s]" if "t" in est else "sample")
+    return fig

@@ -1,0 +1,103 @@
+"""A well-specified model whose exact posterior is known in closed form: the trained amortized
+guide must match it (issue 12: median |mean error| <= 0.05 sd, sd within 5 %, coverage
+within 2 points), and the same check refuses a biased or mis-dispersed posterior.
+
+The model is built through the public swap API: a registered decoder that is linear in mu,
+``F_j = mu * Fz * tanh(c_j * slip_j) + N(0, noise^2)``, under the Normal prior, so that
+p(mu | F) is Normal with precision 1/s0^2 + sum_j a_j^2 / noise^2.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from guides import GuideSpec, build_guide
+from models import ModelSpec, NormalPrior, build_model, register_decoder
+from rfe_pyro.data.tensors import TireData
+from rfe_pyro.inference.svi import TrainConfig, fit
+from rfe_pyro.nets import Normalizer
+
+NOISE, GAIN = 150.0, (12.0, -9.0)
+
+
+@register_decoder("test-linear-in-mu")
+class LinearInMu(nn.Module):
+    """loc_j = mu * a_j(state), a fixed (parameter-free) scale: the exact posterior is Normal."""
+
+    def __init__(self) -> None:  # no context wanted (nn.Module's own takes **kwargs)
+        super().__init__()
+
+    def forward(self, mu: torch.Tensor, inputs: torch.Tensor):
+        return mu[..., None] * _gains(inputs), torch.full(
+            mu.shape + (2,), NOISE, dtype=inputs.dtype)
+
+
+def _gains(inputs: torch.Tensor) -> torch.Tensor:
+    return inputs[..., 2:3] * torch.tanh(torch.tensor(GAIN) * inputs[..., :2])
+
+
+def _draw(n: int, seed: int) -> TireData:
+    g = torch.Generator().manual_seed(seed)
+    prior = NormalPrior()
+    mu = prior.loc + prior.scale * torch.randn(n, generator=g)
+    def slip() -> torch.Tensor:  # log-uniform magnitudes, random signs
+        return (torch.sign(torch.randn(n, generator=g))
+                * 10 ** (-3.5 + 2.5 * torch.rand(n, generator=g)))
+
+    kappa, alpha = slip(), slip()
+    fz = 2500 + 5000 * torch.rand(n, generator=g)
+    inputs = torch.stack([kappa, alpha, fz], -1)
+    obs = mu[:, None] * _gains(inputs) + NOISE * torch.randn(n, 2, generator=g)
+    return TireData(inputs, obs, mu, torch.arange(n) % 40, ("Fx", "Fy"))
+
+
+def _exact(data: TireData) -> tuple[np.ndarray, np.ndarray]:
+    prior = NormalPrior()
+    a = _gains(data.inputs).double()
+    prec = 1 / prior.scale**2 + (a**2).sum(-1) / NOISE**2
+    mean = (prior.loc / prior.scale**2 + (a * data.obs.double()).sum(-1) / NOISE**2) / prec
+    return mean.numpy(), prec.rsqrt().numpy()
+
+
+def posterior_errors(mean, sd, exact_mean, exact_sd, mu_true) -> dict[str, float]:
+    """Median |mean error| in exact sd, median |sd ratio - 1|, and the worst coverage error
+    (points) of the central 68/95/99 % intervals of N(mean, sd) over the truth."""
+    from scipy.stats import norm
+
+    z = np.abs(mu_true - mean) / sd
+    cover = [abs(100 * float(np.mean(z <= norm.ppf(0.5 + c / 2))) - 100 * c)
+             for c in (0.68, 0.95, 0.99)]
+    return {"mean": float(np.median(np.abs(mean - exact_mean) / exact_sd)),
+            "sd": float(np.median(np.abs(sd / exact_sd - 1))), "coverage": max(cover)}
+
+
+def _within(e: dict[str, float]) -> bool:
+    return e["mean"] <= 0.05 and e["sd"] <= 0.05 and e["coverage"] <= 2.0
+
+
+def test_the_check_refuses_a_biased_or_mis_dispersed_posterior() -> None:
+    test = _draw(20000, seed=11)
+    m, s = _exact(test)
+    assert _within(posterior_errors(m, s, m, s, test.mu.numpy()))
+    assert not _within(posterior_errors(m + 0.1 * s, s, m, s, test.mu.numpy()))
+    assert not _within(posterior_errors(m, 1.1 * s, m, s, test.mu.numpy()))
+
+
+@pytest.mark.parametrize("guide", ["amortized"])
+def test_trained_guide_matches_the_exact_posterior(guide: str) -> None:
+    train, test = _draw(40000, seed=10), _draw(20000, seed=11)
+    norm = Normalizer(2).fit(train.inputs, train.obs)
+    torch.manual_seed(0)
+    model = build_model(ModelSpec(decoder="test-linear-in-mu"), norm)
+    g = build_guide(GuideSpec(guide=guide), norm, model.prior, model.label_sigma)
+    fit(model, g, train, TrainConfig(steps=6000, batch_size=1024, lr=3e-3,
+                                     labelled_fraction=0.5, progress=False))
+    with torch.no_grad():
+        q = g.posterior(test.inputs, test.obs)
+    m, s = _exact(test)
+    e = posterior_errors(q.mean.double().numpy(), q.stddev.double().numpy(), m, s,
+                         test.mu.numpy())
+    assert _within(e), e
