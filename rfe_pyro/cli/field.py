@@ -7,7 +7,7 @@ import argparse
 import os
 from pathlib import Path
 
-__all__ = ["add_estimate"]
+__all__ = ["add_estimate", "add_export"]
 
 #: rows of the first sequence kept in memory for --plot
 _PLOT_ROWS = 200_000
@@ -128,3 +128,103 @@ def add_estimate(sub, help_class, force, quiet) -> None:
     force(es, "output file")
     quiet(es)
     es.set_defaults(func=_cmd_estimate)
+
+
+#: test rows on which an export is checked against the PyroModule it came from
+_CHECK_ROWS = 20_000
+#: the agreement an export must reach (absolute, on mu's mean, sd and quantiles)
+EXPORT_TOLERANCE = 1e-6
+
+
+def _cmd_export(args: argparse.Namespace) -> None:
+    import hashlib
+
+    import torch
+
+    from rfe_pyro._version import __version__
+    from rfe_pyro.cli import CLIError, _check_file_target, _threads
+    from rfe_pyro.data.schema import STATE_COLUMNS
+    from rfe_pyro.data.tensors import TireData
+    from rfe_pyro.data.validation import atomic_path
+    from rfe_pyro.evaluation.workflow import run_data
+    from rfe_pyro.inference.export import (
+        OUTPUTS,
+        PosteriorSummary,
+        export_onnx,
+        export_torchscript,
+    )
+    from rfe_pyro.inference.workflow import load_run
+
+    _threads(1)
+    fmt = {".pt": "torchscript", ".onnx": "onnx"}.get(args.out.suffix.lower())
+    if fmt is None:
+        raise CLIError(f"--out {args.out}: use a .pt file (TorchScript) or .onnx (ONNX)")
+    _check_file_target(args.out, "--out", args.force)
+    if fmt == "onnx":
+        try:
+            import onnx  # noqa: F401
+            import onnxruntime  # noqa: F401
+        except ImportError:
+            raise CLIError("--out .onnx needs onnx and onnxruntime (pip install -c "
+                           "constraints.txt -e '.[export]'); or export TorchScript (.pt)"
+                           ) from None
+    run = load_run(args.run)
+    observe = tuple(run.config["model"]["observe"])
+    rows = run_data(run, require_mu=False).test.iloc[:_CHECK_ROWS]
+    data = TireData.from_frame(rows, observe)
+    meta = {"format": fmt, "rfe_pyro": __version__, "run": str(args.run.absolute()),
+            "guide": run.config["guide"]["guide"], "inputs": list(STATE_COLUMNS),
+            "forces": list(observe), "outputs": list(OUTPUTS),
+            "guide_sha256": hashlib.sha256((args.run / "guide.pt").read_bytes()).hexdigest(),
+            "units": "inputs: kappa [-], alpha [rad], Fz [N]; forces [N]"}
+    with atomic_path(args.out) as tmp:
+        try:
+            if fmt == "torchscript":
+                export_torchscript(run.guide, tmp, data.inputs[:256], data.obs[:256], meta)
+            else:
+                export_onnx(run.guide, tmp, data.inputs[:256], data.obs[:256], meta)
+        except ValueError as exc:
+            raise CLIError(f"rfe export: {exc}") from None
+        got = _run_export(tmp, fmt, data)
+        with torch.no_grad():
+            want = PosteriorSummary(run.guide).eval()(data.inputs, data.obs).double().numpy()
+        diff = float(abs(got - want).max())
+        if not diff <= EXPORT_TOLERANCE:
+            raise RuntimeError(f"the exported estimator differs from the run's by {diff:.3g} "
+                               f"(more than {EXPORT_TOLERANCE:g}) on its test rows")
+    print(f"wrote {args.out} ({fmt}; {args.out.stat().st_size / 1024:.0f} KiB): largest "
+          f"difference to the run's posterior on {len(data):,} test rows {diff:.2g}")
+
+
+def _run_export(path: Path, fmt: str, data):
+    import numpy as np
+
+    if fmt == "torchscript":
+        import torch
+
+        from rfe_pyro.inference.export import load_exported
+
+        module, _ = load_exported(path)
+        with torch.no_grad():
+            return module(data.inputs, data.obs).double().numpy()
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return np.asarray(sess.run(None, {"inputs": data.inputs.numpy(),
+                                      "forces": data.obs.numpy()})[0], dtype=np.float64)
+
+
+def add_export(sub, help_class, force, quiet) -> None:
+    ex = sub.add_parser(
+        "export", help="the trained estimator as one TorchScript (.pt) or ONNX (.onnx) file",
+        description="Export the amortized friction estimator with its normalizer and "
+        "metadata: forward(inputs [kappa, alpha rad, Fz N], forces [N]) -> [mu_mean, mu_sd, "
+        "mu_q05, mu_q50, mu_q95]. Loading needs only torch (or onnxruntime). The export is "
+        "checked against the run on its test rows before it is written.",
+        formatter_class=help_class)
+    ex.add_argument("run", type=Path, help="run folder from rfe train")
+    ex.add_argument("--out", type=Path, required=True,
+                    help="file to write: .pt (TorchScript) or .onnx (ONNX, Normal guide)")
+    force(ex, "export")
+    quiet(ex)
+    ex.set_defaults(func=_cmd_export)

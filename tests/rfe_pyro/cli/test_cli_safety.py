@@ -327,7 +327,7 @@ def test_replaced_dataset_has_no_stale_figures(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("command", ["tire", "simulate", "train", "evaluate", "reference",
-                                     "demo", "estimate"])
+                                     "demo", "estimate", "export"])
 def test_help_names_every_flag(command: str, capsys) -> None:
     with pytest.raises(SystemExit):
         main([command, "--help"])

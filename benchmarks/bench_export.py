@@ -1,0 +1,103 @@
+"""Single-row latency and batched throughput of the friction estimator: the PyroModule
+(guide.posterior and its read-outs), the TorchScript export and the ONNX export (when
+onnxruntime is installed), side by side in one run, one thread each.
+
+Run: .venv/bin/python benchmarks/bench_export.py [RUN]   (default: runs/demo/run)
+Single row: median of 20 repeats of 500 calls; batched: rows/s over the run's test rows
+(up to 200,000, tiled).
+"""
+
+from __future__ import annotations
+
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rfe_pyro import load_run
+from rfe_pyro.data.tensors import TireData
+from rfe_pyro.evaluation.workflow import run_data
+from rfe_pyro.inference.export import (
+    PosteriorSummary,
+    export_onnx,
+    export_torchscript,
+    load_exported,
+)
+
+
+def _latency(fn, repeats: int = 20, calls: int = 500) -> float:
+    for _ in range(200):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        times.append((time.perf_counter() - t0) / calls)
+    return statistics.median(times) * 1e6
+
+
+def _throughput(fn, rows: int) -> float:
+    fn()
+    t0 = time.perf_counter()
+    for _ in range(3):
+        fn()
+    return 3 * rows / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    torch.set_num_threads(1)
+    run_dir = Path(sys.argv[1] if len(sys.argv) > 1 else "runs/demo/run")
+    run = load_run(run_dir)
+    observe = tuple(run.config["model"]["observe"])
+    df = run_data(run, require_mu=False).test
+    reps = -(-200_000 // len(df))
+    data = TireData.from_frame(df, observe)
+    x, f = data.inputs.repeat(reps, 1)[:200_000], data.obs.repeat(reps, 1)[:200_000]
+    x1, f1 = x[:1].clone(), f[:1].clone()
+    eager = PosteriorSummary(run.guide).eval()
+    rows = []
+    with torch.no_grad(), tempfile.TemporaryDirectory() as tmp:
+        rows.append(("PyroModule (eager)", _latency(lambda: eager(x1, f1)),
+                     _throughput(lambda: eager(x, f), len(x))))
+        export_torchscript(run.guide, Path(tmp) / "e.pt", x[:256], f[:256], {})
+        ts, _ = load_exported(Path(tmp) / "e.pt")
+        ts = torch.jit.optimize_for_inference(torch.jit.freeze(ts)) if hasattr(
+            ts, "graph") else ts
+        rows.append(("TorchScript (frozen)", _latency(lambda: ts(x1, f1)),
+                     _throughput(lambda: ts(x, f), len(x))))
+        try:
+            import onnxruntime as ort
+        except ImportError:
+            ort = None
+        if ort is not None:
+            try:
+                export_onnx(run.guide, Path(tmp) / "e.onnx", x[:256], f[:256], {})
+            except ValueError as exc:
+                print(f"(no ONNX: {exc})")
+            else:
+                so = ort.SessionOptions()
+                so.intra_op_num_threads = so.inter_op_num_threads = 1
+                sess = ort.InferenceSession(str(Path(tmp) / "e.onnx"), so,
+                                            providers=["CPUExecutionProvider"])
+                a1, b1 = x1.numpy(), f1.numpy()
+                a, b = x.numpy(), f.numpy()
+                rows.append(("ONNX Runtime", _latency(
+                    lambda: sess.run(None, {"inputs": a1, "forces": b1})),
+                    _throughput(lambda: sess.run(None, {"inputs": a, "forces": b}), len(a))))
+        ref = eager(x[:20000], f[:20000]).numpy()
+        diff = np.abs(ts(x[:20000], f[:20000]).numpy() - ref).max()
+    print(f"run {run_dir} ({run.config['guide']['guide']} guide), one thread")
+    print("| estimator | single row [us] | batched [M rows/s] |")
+    print("|---|---|---|")
+    for name, lat, thr in rows:
+        print(f"| {name} | {lat:.1f} | {thr / 1e6:.2f} |")
+    print(f"frozen TorchScript vs eager, max |difference| on 20,000 rows: {diff:.2g}")
+
+
+if __name__ == "__main__":
+    main()

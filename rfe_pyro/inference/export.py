@@ -1,0 +1,121 @@
+"""Deployment: the trained friction estimator as one self-contained TorchScript file.
+
+The exported module maps physical inputs to the posterior summary in one forward pass,
+normalizer included: ``forward(inputs (N, 3) [kappa, alpha rad, Fz N], forces (N, F) [N])
+-> (N, 5) [mean, sd, q05, q50, q95] of mu``, computed by the guide's own distribution
+(any family). The file carries its metadata (``rfe_meta.json``: columns, guide, source
+run and the SHA-256 of its weights), and loading it needs only torch::
+
+    import json, torch
+    extra = {"rfe_meta.json": ""}
+    est = torch.jit.load("estimator.pt", _extra_files=extra)
+    meta = json.loads(extra["rfe_meta.json"])
+    summary = est(inputs, forces)
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+__all__ = ["PosteriorSummary", "export_torchscript", "export_onnx", "load_exported",
+           "OUTPUTS", "META_NAME"]
+
+OUTPUTS = ("mu_mean", "mu_sd", "mu_q05", "mu_q50", "mu_q95")
+META_NAME = "rfe_meta.json"
+
+
+#: standard Normal quantiles at 5, 50 and 95 %: a Normal q's quantiles without erfinv,
+#: which ONNX lacks (equal to its icdf to float precision)
+_Z = (-1.6448536269514722, 0.0, 1.6448536269514722)
+
+
+class PosteriorSummary(nn.Module):
+    """The guide's q(mu | F, state) read out as (mean, sd, 5/50/95 % quantiles) per row."""
+
+    def __init__(self, guide: nn.Module) -> None:
+        super().__init__()
+        self.guide = guide
+
+    def forward(self, inputs: Tensor, forces: Tensor) -> Tensor:
+        q = self.guide.posterior(inputs, forces)
+        mean = q.mean
+        cols = [mean, q.stddev]
+        if type(q) is torch.distributions.Normal or type(q).__name__ == "Normal":
+            cols += [q.loc + z * q.scale for z in _Z]
+        else:
+            cols += [q.icdf(torch.full_like(mean, tau)) for tau in (0.05, 0.5, 0.95)]
+        return torch.stack(cols, -1)
+
+
+class _NoValidation:
+    """Distributions built without argument checks (a traced graph cannot branch on data)."""
+
+    def __enter__(self) -> None:
+        self.was = torch.distributions.Distribution._validate_args
+        torch.distributions.Distribution.set_default_validate_args(False)
+
+    def __exit__(self, *exc) -> None:
+        torch.distributions.Distribution.set_default_validate_args(self.was)
+
+
+def export_torchscript(guide: nn.Module, path: str | Path, example_inputs: Tensor,
+                       example_forces: Tensor, meta: dict) -> nn.Module:
+    """Trace :class:`PosteriorSummary` of ``guide`` on example rows, check it on another
+    batch size, and save it (with ``meta`` as rfe_meta.json) to ``path``."""
+    module = PosteriorSummary(guide).eval()
+    with _NoValidation(), torch.no_grad(), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
+        warnings.filterwarnings("ignore", category=DeprecationWarning)  # jit.trace's own
+        half = max(len(example_inputs) // 2, 1)
+        traced = torch.jit.trace(module, (example_inputs, example_forces),
+                                 check_inputs=[(example_inputs[:half], example_forces[:half])],
+                                 check_trace=True)
+    with warnings.catch_warnings():
+        # torch 2.13 deprecates TorchScript for torch.export; its files still load with
+        # torch.jit.load, and it is what a C++ or Python deployment without Pyro can run
+        warnings.filterwarnings("ignore", category=DeprecationWarning)
+        torch.jit.save(traced, str(path), _extra_files={META_NAME: json.dumps(meta)})
+    return traced
+
+
+def export_onnx(guide: nn.Module, path: str | Path, example_inputs: Tensor,
+                example_forces: Tensor, meta: dict) -> None:
+    """The same summary as ONNX (run by onnxruntime), ``meta`` in the model's metadata.
+    Families whose quantiles need erfinv or ndtri (all but the Normal) are refused: ONNX has
+    neither; export them with TorchScript."""
+    import onnx
+
+    with torch.no_grad():
+        q = guide.posterior(example_inputs[:2], example_forces[:2])
+    if type(q).__name__ != "Normal":
+        raise ValueError(f"ONNX export supports the Normal guide only (this one is "
+                         f"{type(q).__name__}: its quantiles need erfinv or ndtri, which ONNX "
+                         "lacks); use a .pt file for TorchScript")
+    # torch's ONNX exporter has no symbolic for asinh (the slip features); ONNX has Asinh
+    torch.onnx.register_custom_op_symbolic("aten::asinh", lambda g, x: g.op("Asinh", x), 9)
+    module = PosteriorSummary(guide).eval()
+    with _NoValidation(), torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(module, (example_inputs, example_forces), str(path),
+                          input_names=["inputs", "forces"], output_names=["summary"],
+                          dynamic_axes={"inputs": {0: "rows"}, "forces": {0: "rows"},
+                                        "summary": {0: "rows"}},
+                          opset_version=17, dynamo=False)
+    model = onnx.load(str(path))
+    entry = model.metadata_props.add()
+    entry.key, entry.value = META_NAME, json.dumps(meta)
+    onnx.save(model, str(path))
+
+
+def load_exported(path: str | Path) -> tuple[torch.jit.ScriptModule, dict]:
+    """The exported estimator and its metadata (needs only torch)."""
+    extra = {META_NAME: ""}
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=DeprecationWarning)  # as in the export
+        module = torch.jit.load(str(path), _extra_files=extra)
+    return module, json.loads(extra[META_NAME])
