@@ -36,6 +36,7 @@ CONFIGS = {
     "mixture guide, 3 components": ["--guide", "mixture:components=3"],
     "flow guide, 8 bins": ["--guide", "flow:bins=8"],
     "reweighted wake-sleep, 8 particles": ["--elbo", "rws", "--particles", "8"],
+    "no labelled term (supervised weight 0)": ["--supervised-weight", "0"],
 }
 
 

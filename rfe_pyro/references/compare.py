@@ -221,10 +221,12 @@ def _metrics(r: ReferenceComparison, nuts_flat: np.ndarray, vi_seconds: float) -
                  "khat_median": float(np.median(r.psis.khat))},
         "sbc": {"pvalue": r.sbc.chi2_pvalue, "replicates": len(r.sbc.ranks),
                 "z_mean": float(r.sbc.z.mean()), "z_sd": float(r.sbc.z.std()),
-                "contraction_mean": float(r.sbc.contraction.mean())},
+                "contraction_mean": float(r.sbc.contraction.mean()),
+                "expected_coverage_max_error": r.sbc.expected.max_abs_error},
         "vi": {"seconds_per_row": vi_seconds / n},
         "checks": {"vi_vs_nuts": D.check_agreement(r.agreement).message,
-                   "psis": D.check_psis(r.psis).message, "sbc": D.check_sbc(r.sbc).message},
+                   "psis": D.check_psis(r.psis).message, "sbc": D.check_sbc(r.sbc).message,
+                   "expected_coverage": D.check_expected_coverage(r.sbc.expected).message},
     }
 
 
@@ -283,4 +285,5 @@ def run_exact_check(model: nn.Module, guide: nn.Module, data: TireData,
     return {"points": len(sub), "kl_mean": float(kl.mean()),
             "mean_diff_over_sd_median": s["mean_diff_over_sd_median"],
             "sd_ratio_median": s["sd_ratio_median"],
-            "khat_share_above_0_7": psis.share_above(0.7), "sbc_pvalue": sbc.chi2_pvalue}
+            "khat_share_above_0_7": psis.share_above(0.7), "sbc_pvalue": sbc.chi2_pvalue,
+            "expected_coverage_max_error": sbc.expected.max_abs_error}

@@ -18,7 +18,8 @@ from rfe_pyro.references.oracle import grid_quantiles
 __all__ = [
     "AgreementResult", "run_agreement", "check_agreement", "wasserstein1_samples_grid",
     "GapResult", "run_gaps", "log_evidence_grid", "PsisResult", "run_psis", "check_psis",
-    "SbcResult", "run_sbc", "check_sbc", "kl_q_p_grid",
+    "SbcResult", "run_sbc", "check_sbc", "kl_q_p_grid", "ExpectedCoverageResult",
+    "run_expected_coverage", "check_expected_coverage",
 ]
 
 
@@ -174,12 +175,45 @@ def check_psis(r: PsisResult, k: float = 0.7, max_share: float = 0.1) -> CheckRe
 
 
 @dataclass(frozen=True)
+class ExpectedCoverageResult:
+    """Expected coverage (Hermans et al. 2022; TARP in one dimension): the share of
+    replicates whose truth lies inside q's central interval at each credibility level."""
+
+    levels: np.ndarray
+    coverage: np.ndarray
+    max_abs_error: float
+
+
+def run_expected_coverage(truth: np.ndarray, posterior_draws: np.ndarray,
+                          levels: np.ndarray | None = None) -> ExpectedCoverageResult:
+    """``truth`` (R,) from the prior, ``posterior_draws`` (L, R) given the data simulated
+    from each: the truth's level is that of the smallest central interval holding it."""
+    levels = np.linspace(0.05, 0.95, 19) if levels is None else np.asarray(levels)
+    u = (posterior_draws < truth[None, :]).mean(0) + 0.5 / posterior_draws.shape[0]
+    level_of_truth = np.abs(2 * u - 1)
+    cov = np.array([np.mean(level_of_truth <= a) for a in levels])
+    return ExpectedCoverageResult(levels, cov, float(np.max(np.abs(cov - levels))))
+
+
+def check_expected_coverage(r: ExpectedCoverageResult, tolerance: float = 0.05,
+                            ) -> CheckResult:
+    """Pass when every level's expected coverage is within ``tolerance`` of nominal."""
+    if r.max_abs_error > tolerance:
+        worst = int(np.argmax(np.abs(r.coverage - r.levels)))
+        side = "over-confident" if r.coverage[worst] < r.levels[worst] else "under-confident"
+        return CheckResult(False, f"expected coverage {r.coverage[worst]:.0%} at level "
+                           f"{r.levels[worst]:.0%}: {side}")
+    return CheckResult(True, f"expected coverage within {r.max_abs_error:.1%} of nominal")
+
+
+@dataclass(frozen=True)
 class SbcResult:
     ranks: np.ndarray  # rank of the true draw among L posterior draws, per replicate
     num_draws: int
     chi2_pvalue: float
     z: np.ndarray  # (posterior mean - truth) / posterior sd
     contraction: np.ndarray  # 1 - posterior var / prior var
+    expected: ExpectedCoverageResult | None = None
 
 
 def run_sbc(truth: np.ndarray, posterior_draws: np.ndarray, prior_var: float,
@@ -192,7 +226,7 @@ def run_sbc(truth: np.ndarray, posterior_draws: np.ndarray, prior_var: float,
     p = stats.chisquare(counts).pvalue
     m, s = posterior_draws.mean(0), posterior_draws.std(0)
     return SbcResult(ranks, L, float(p), (m - truth) / np.maximum(s, 1e-12),
-                     1 - s**2 / prior_var)
+                     1 - s**2 / prior_var, run_expected_coverage(truth, posterior_draws))
 
 
 def check_sbc(r: SbcResult, alpha: float = 0.01) -> CheckResult:

@@ -156,6 +156,20 @@ def test_sbc_cuts_both_ways(sd_factor, bias, ok, word) -> None:
         assert abs(np.mean(r.contraction) - 0.8) < 0.05
 
 
+@pytest.mark.parametrize(("sd_factor", "ok", "word"), [
+    (1.0, True, "within"), (0.6, False, "over-confident"), (1.6, False, "under-confident")])
+def test_expected_coverage_cuts_both_ways(sd_factor, ok, word) -> None:
+    rng = np.random.default_rng(2)
+    R, L = 3000, 199
+    truth = rng.standard_normal(R)
+    y = truth + 0.5 * rng.standard_normal(R)
+    draws = y / 1.25 + sd_factor * np.sqrt(0.2) * rng.standard_normal((L, R))
+    r = D.run_expected_coverage(truth, draws)
+    check = D.check_expected_coverage(r)
+    assert check.passed is ok and word in check.message, check.message
+    assert r.coverage.shape == r.levels.shape and np.all(np.diff(r.coverage) >= 0)
+
+
 def test_select_rows_spans_excitation() -> None:
     data = synthetic(2000)
     idx = select_rows(data, 100)
