@@ -20,6 +20,7 @@ def setup(seed: int = 0, steps: int = 4000, smoke_steps: int = 400) -> tuple[boo
     import torch
 
     warnings.filterwarnings("ignore", category=FutureWarning)
+    warnings.filterwarnings("ignore", message="IProgress not found")  # tqdm without widgets
     torch.set_num_threads(1)
     pyro.set_rng_seed(seed)
     smoke = "CI" in os.environ

@@ -103,7 +103,13 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
         raise CLIError(f"rfe simulate: {exc}") from None
     tires = cfg.tires()
     t0 = time.perf_counter()
-    train, test, meta = simulate_dataset(cfg, progress=not args.quiet)
+    if args.scenario == "trailer":
+        from rfe_pyro.simulation.dataset import simulate_trailer_dataset
+
+        train, test, meta = simulate_trailer_dataset(cfg)
+        tires = (tires[0], tires[0])
+    else:
+        train, test, meta = simulate_dataset(cfg, progress=not args.quiet)
     figs = {} if args.no_figures else {
         "coverage.png": plot_coverage(train, test),
         "maneuvers.png": plot_maneuver_overview(pd.concat([train, test]))}
@@ -401,6 +407,10 @@ def _add_simulate(sub) -> None:
     s.add_argument("--mu", choices=("discrete", "continuous"), default="discrete",
                    help="road friction: the 10 levels 0.1..1.0, or uniform on [0.1, 1.0]")
     s.add_argument("--rate", type=float, default=100.0, help="sample rate, Hz")
+    s.add_argument("--scenario", choices=("maneuvers", "trailer"), default="maneuvers",
+                   help="the paper's vehicle maneuvers, or a tire-test-trailer campaign like "
+                   "its field tests: one tire, low-friction surfaces, fixed slip angles, "
+                   "braking sweeps (--scale and --mu do not apply)")
     s.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     _force(s, "dataset")
     _quiet(s)

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-__all__ = ["table_ii", "methods_table", "render_report", "render_results", "PAPER_TABLE_II"]
+__all__ = ["table_ii", "methods_table", "render_report", "render_results", "PAPER_TABLE_II",
+           "trailer_bins", "trailer_section", "PAPER_TRAILER_ERROR"]
 
 #: The paper's Table II (simulation, share of ground truth inside the interval).
 PAPER_TABLE_II = {
@@ -168,3 +169,51 @@ def _misses(m: Mapping) -> list[str]:
             "the Bayesian model (and the oracle, with its flat prior) ignores. A prior "
             "p(mu | state) learned from the labelled rows would let the posterior use it.")
     return [x for p in out for x in (p, "")]
+
+
+#: slip bins of the trailer report (|kappa| edges; the slip angles are the runs' own)
+TRAILER_KAPPA_EDGES = (0.0, 1e-3, 0.01, 0.03, 0.1, 1.0)
+#: the paper's field-test figures (Sec. IV-B): mean |error| under 0.02, MSLL below 0
+PAPER_TRAILER_ERROR = 0.02
+
+
+def trailer_bins(table, train_mean: float, train_sd: float):
+    """Fig. 8's numbers per (|kappa| bin, |alpha| level): rows, mean |error|, mean sd and
+    MSLL (standardized: -log q(mu_GT) minus the trivial Gaussian's at the training mean and
+    sd, so below 0 beats predicting the training distribution)."""
+    import numpy as np
+    import pandas as pd
+
+    from rfe_pyro.evaluation.metrics import gaussian_nll
+
+    y = table["mu"].to_numpy()
+    kb = pd.cut(table["kappa"].abs(), TRAILER_KAPPA_EDGES, include_lowest=True)
+    ab = np.round(np.rad2deg(table["alpha_true" if "alpha_true" in table else "alpha"]
+                             .abs()), 1)
+    frame = pd.DataFrame({
+        "kappa_bin": kb.astype(str), "alpha_deg": ab,
+        "err": np.abs(table["mu_loc"].to_numpy() - y), "sd": table["mu_scale"].to_numpy(),
+        "msll": table["mu_nll"].to_numpy() - gaussian_nll(y, train_mean, train_sd)})
+    g = frame.groupby(["kappa_bin", "alpha_deg"], observed=True)
+    out = g.agg(rows=("err", "size"), mean_abs_error=("err", "mean"), mean_sd=("sd", "mean"),
+                msll=("msll", "mean")).reset_index()
+    return out[out["rows"] >= 20]
+
+
+def trailer_section(bins) -> str:
+    """The trailer report's section: per-bin error and MSLL beside the paper's claims."""
+    lines = ["", "## Tire-trailer field test (simulated; paper Sec. IV-B, Figs. 7-9)", "",
+             f"The paper reports a mean |error| under {PAPER_TRAILER_ERROR} and MSLL below 0 "
+             "in every slip bin of its field test. Ours, per |kappa| bin and slip angle "
+             "(bins with at least 20 test rows):", "",
+             f"- bins with mean |error| < {PAPER_TRAILER_ERROR}: "
+             f"{int((bins.mean_abs_error < PAPER_TRAILER_ERROR).sum())} of {len(bins)}; "
+             f"worst {bins.mean_abs_error.max():.3f}",
+             f"- bins with MSLL < 0: {int((bins.msll < 0).sum())} of {len(bins)}; worst "
+             f"{bins.msll.max():.2f}", "",
+             "| abs(kappa) bin | abs(alpha) [deg] | rows | mean abs error | mean sd | MSLL |",
+             "|---|---|---|---|---|---|"]
+    for r in bins.itertuples():
+        lines.append(f"| {r.kappa_bin} | {r.alpha_deg:g} | {r.rows} | "
+                     f"{r.mean_abs_error:.4f} | {r.mean_sd:.4f} | {r.msll:.2f} |")
+    return "\n".join(lines) + "\n"

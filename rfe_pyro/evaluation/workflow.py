@@ -95,7 +95,6 @@ def evaluate_run(run_dir: str | Path, data: RunData, config=None,
         plot_error_histogram,
         plot_force_bins,
         plot_slip_bins,
-        plot_tire_fit,
     )
 
     out = Path(out_dir) if out_dir is not None else Path(run_dir) / "eval"
@@ -127,16 +126,36 @@ def evaluate_run(run_dir: str | Path, data: RunData, config=None,
     figs = {"fig4_slip_bins.png": plot_slip_bins(t),
             "fig5_force_bins.png": plot_force_bins(t, observe),
             "fig6_error_hist.png": plot_error_histogram(t),
-            "fig9_tire_fit.png": plot_tire_fit(run.model, t),
+            "fig9_tire_fit.png": _tire_fit(run.model, t, data.meta),
             "calibration.png": plot_calibration(curves)}
+    extra = ""
+    if (data.meta or {}).get("scenario") == "trailer":
+        from rfe_pyro.evaluation.report import trailer_bins, trailer_section
+        from rfe_pyro.plots import plot_coverage
+
+        train_mu = (data.train if data.train is not None else data.test)["mu"].to_numpy()
+        bins = trailer_bins(t, float(train_mu.mean()), float(train_mu.std()))
+        ev.metrics["trailer_bins"] = bins.to_dict(orient="records")
+        figs["fig7_slip_distribution.png"] = plot_coverage(
+            data.train if data.train is not None else data.test, data.test)
+        extra = trailer_section(bins)
     with building(out, "evaluation", force, command="rfe evaluate") as tmp:
         for name, fig in figs.items():
             fig.savefig(tmp / name, dpi=100)
         (tmp / "metrics.json").write_text(json_dumps(ev.metrics, indent=2) + "\n")
         title = f"Evaluation of run `{Path(run_dir).absolute().name}`"
-        (tmp / "report.md").write_text(render_report(ev.metrics, title, list(figs)))
+        (tmp / "report.md").write_text(render_report(ev.metrics, title, list(figs)) + extra)
     close_figures(figs)
     return ev, out, note
+
+
+def _tire_fit(model, table: pd.DataFrame, meta: dict | None):
+    """Fig. 9: on the trailer data the paper's surface (about 0.42) and its three loads."""
+    from rfe_pyro.plots.evaluation import plot_tire_fit
+
+    if (meta or {}).get("scenario") == "trailer":
+        return plot_tire_fit(model, table, mu=0.42, loads=meta["loads_N"])
+    return plot_tire_fit(model, table)
 
 
 def close_figures(figs: dict) -> None:

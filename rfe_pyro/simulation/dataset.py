@@ -13,6 +13,7 @@ import json
 import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -21,6 +22,9 @@ from rfe_pyro.data.schema import LOW_EXCITATION
 from rfe_pyro.physics.tir import TireParams, default_tire_path, read_tir
 from rfe_pyro.simulation.maneuvers import MANEUVERS, Program, make_program
 from rfe_pyro.simulation.vehicle import WHEELS, VehicleParams, simulate
+
+if TYPE_CHECKING:
+    from rfe_pyro.simulation.trailer import TrailerConfig
 
 __all__ = ["NoiseModel", "SimConfig", "SPLITS", "draw_programs", "simulate_dataset",
            "write_dataset", "summary_table", "LOW_EXCITATION"]
@@ -238,3 +242,25 @@ def summary_table(train: pd.DataFrame, test: pd.DataFrame) -> pd.DataFrame:
         rows.append({"split": split, "maneuver": "all", "runs": df.run_id.nunique(),
                      "rows": len(df), "low_excitation": low.mean()})
     return pd.DataFrame(rows)
+
+
+def simulate_trailer_dataset(cfg: SimConfig, trailer: TrailerConfig | None = None,
+                             ) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
+    """The tire-test-trailer scenario (:mod:`rfe_pyro.simulation.trailer`) with the front
+    tire and ``cfg``'s noise model; meta.json records the surfaces, loads and slip angles."""
+    from rfe_pyro.simulation.trailer import (
+        LOADS,
+        SLIP_ANGLES_DEG,
+        TrailerConfig,
+        simulate_trailer,
+    )
+
+    trailer = trailer or TrailerConfig(seed=cfg.seed, rate=cfg.rate)
+    front, _ = cfg.tires()
+    train, test, runs = simulate_trailer(trailer, front, cfg.noise)
+    meta = _meta(cfg, front, front, runs, train, test)
+    meta.update({"scenario": "trailer", "mu_mode": "discrete", "scale": "trailer",
+                 "surfaces": trailer.surfaces, "loads_N": list(LOADS),
+                 "slip_angles_deg": list(SLIP_ANGLES_DEG), "speed_m_s": trailer.speed,
+                 "vehicle": None})
+    return train, test, meta
