@@ -20,9 +20,6 @@ def setup(seed: int = 0, steps: int = 4000, smoke_steps: int = 400) -> tuple[boo
     import torch
 
     warnings.filterwarnings("ignore", category=FutureWarning)
-    with warnings.catch_warnings():  # tqdm.auto warns on import when ipywidgets is absent
-        warnings.simplefilter("ignore")
-        import tqdm.auto  # noqa: F401
     torch.set_num_threads(1)
     pyro.set_rng_seed(seed)
     smoke = "CI" in os.environ
