@@ -45,7 +45,7 @@ def main() -> None:
     ap.add_argument("--rows", type=int, default=10_000_000)
     args = ap.parse_args()
     test = run_data(load_run(args.run)).test
-    with tempfile.TemporaryDirectory(dir=".") as tmp:
+    with tempfile.TemporaryDirectory() as tmp:
         log, out = Path(tmp) / "log.parquet", Path(tmp) / "est.parquet"
         _tile(test, args.rows, log)
         t0 = time.perf_counter()
