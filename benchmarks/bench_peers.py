@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -81,6 +83,8 @@ def main() -> None:
     ap.add_argument("--estimators", nargs="+", default=["mdn", "nsf"])
     ap.add_argument("--max-epochs", type=int, default=200)
     args = ap.parse_args()
+    args.runs = [p.absolute() for p in args.runs]
+    os.chdir(tempfile.mkdtemp(prefix="rfe-peers-"))  # sbi writes sbi-logs/ into the cwd
     torch.set_num_threads(1)
     warnings.filterwarnings("ignore", module="sbi")
     for path in args.runs:
