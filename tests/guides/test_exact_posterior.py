@@ -101,3 +101,34 @@ def test_trained_guide_matches_the_exact_posterior(guide: str) -> None:
     e = posterior_errors(q.mean.double().numpy(), q.stddev.double().numpy(), m, s,
                          test.mu.numpy())
     assert _within(e), e
+
+
+class _ExactGuide(nn.Module):
+    """q = the exact posterior, optionally shifted or widened: what run_exact_check judges."""
+
+    def __init__(self, shift: float = 0.0, widen: float = 1.0) -> None:
+        super().__init__()
+        self.shift, self.widen = shift, widen
+
+    def posterior(self, inputs, obs, *, index=None, mu_label=None):
+        import pyro.distributions as dist
+
+        m, s = _exact(TireData(inputs, obs, torch.zeros(len(obs)), torch.zeros(len(obs)),
+                               ("Fx", "Fy")))
+        m, s = torch.as_tensor(m, dtype=torch.float32), torch.as_tensor(s, dtype=torch.float32)
+        return dist.Normal(m + self.shift * s, self.widen * s)
+
+
+@pytest.mark.parametrize(("shift", "widen", "good"), [(0.0, 1.0, True), (0.5, 1.0, False),
+                                                      (0.0, 0.7, False)])
+def test_exact_check_judges_a_guide_against_the_quadrature(shift, widen, good) -> None:
+    from rfe_pyro.references.compare import ReferenceConfig, run_exact_check
+
+    data = _draw(3000, seed=12)
+    norm = Normalizer(2).fit(data.inputs, data.obs)
+    model = build_model(ModelSpec(decoder="test-linear-in-mu"), norm)
+    r = run_exact_check(model, _ExactGuide(shift, widen), data,
+                        ReferenceConfig(points=100, sbc_replicates=400, vi_draws=1000))
+    ok = (r["kl_mean"] < 0.02 and r["mean_diff_over_sd_median"] < 0.1
+          and 0.9 < r["sd_ratio_median"] < 1.1 and r["sbc_pvalue"] > 0.01)
+    assert ok is good, r
