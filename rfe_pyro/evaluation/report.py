@@ -187,7 +187,9 @@ def trailer_bins(table, train_mean: float, train_sd: float):
     from rfe_pyro.evaluation.metrics import gaussian_nll
 
     y = table["mu"].to_numpy()
-    kb = pd.cut(table["kappa"].abs(), TRAILER_KAPPA_EDGES, include_lowest=True)
+    edges = TRAILER_KAPPA_EDGES
+    kb = pd.cut(table["kappa"].abs(), edges, include_lowest=True,
+                labels=[f"{lo:g}-{hi:g}" for lo, hi in zip(edges[:-1], edges[1:], strict=True)])
     ab = np.round(np.rad2deg(table["alpha_true" if "alpha_true" in table else "alpha"]
                              .abs()), 1)
     frame = pd.DataFrame({

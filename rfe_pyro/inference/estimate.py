@@ -33,6 +33,8 @@ FUSE_BY = {"wheel": ("run_id", "wheel"), "vehicle": ("run_id",), "none": None}
 #: input columns copied to the output beside the estimates, when present
 PASS_THROUGH = ("run_id", "wheel", "t", "mu")
 _PER_SAMPLE_TAUS = (0.05, 0.5, 0.95)
+#: rows per piece of the fusion's log-likelihood grid (N x 481 temporaries of log_prob)
+_LOG_LIK_PIECE = 8192
 
 
 @dataclass(frozen=True)
@@ -169,10 +171,15 @@ def estimate_rows(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
     out["excitation"] = excitation(df["kappa"].to_numpy(), df["alpha"].to_numpy())
     if grid is None:
         return out, None
-    g = torch.as_tensor(grid, dtype=data.inputs.dtype)[:, None].expand(-1, len(df))
-    prior = model.prior_dist(data.inputs)
-    log_lik = (q.log_prob(g) - prior.log_prob(g)).T.double().numpy()
-    return out, np.where(np.isfinite(log_lik), log_lik, -1e30)
+    # (N, G) in float32, filled in pieces: the temporaries of log_prob stay small
+    log_lik = np.empty((len(df), len(grid)), dtype=np.float32)
+    for i in range(0, len(df), _LOG_LIK_PIECE):
+        sl = slice(i, i + _LOG_LIK_PIECE)
+        x, f = data.inputs[sl], data.obs[sl]
+        qi, prior = guide.posterior(x, f), model.prior_dist(x)
+        g = torch.as_tensor(grid, dtype=x.dtype)[:, None].expand(-1, len(x))
+        log_lik[sl] = (qi.log_prob(g) - prior.log_prob(g)).T.numpy()
+    return out, np.where(np.isfinite(log_lik), log_lik, np.float32(-1e30))
 
 
 def _log_prior(model: nn.Module, grid: np.ndarray) -> np.ndarray:
