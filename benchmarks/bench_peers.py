@@ -60,7 +60,7 @@ def npe(run, train, test, estimator: str, seed: int, max_epochs: int) -> dict:
         us = (time.perf_counter() - t0) / len(y) * 1e6
         s = torch.cat([de.sample((DRAWS,), condition=xt[i:i + 4096])[..., 0]
                        for i in range(0, len(xt), 4096)], 1).double().numpy()
-    pit = (s <= y).mean(0) + 0.5 / DRAWS  # mid-rank, so that ties do not bias coverage
+    pit = ((s <= y).sum(0) + 0.5) / (DRAWS + 1)  # a rank in (0, 1), never on its ends
     quant = np.quantile(s, TAUS, axis=0).T
     m = mu_metrics(y, s.mean(0), -lp[0].double().numpy(), pit, quant,
                    train["mu"].to_numpy())
