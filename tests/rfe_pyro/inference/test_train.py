@@ -125,7 +125,9 @@ def test_weights_are_not_unpickled_blindly(small_run: Path, tmp_path: Path) -> N
 
 
 def test_train_config_validation() -> None:
-    with pytest.raises(ValueError, match="elbo must be one of meanfield, trace, iwae"):
+    with pytest.raises(ValueError, match="elbo must be one of meanfield, trace, iwae, rws"):
+        TrainConfig(elbo="wake-sleep")
+    with pytest.raises(ValueError, match="rws' needs num_particles >= 2"):
         TrainConfig(elbo="rws")
     with pytest.raises(ValueError, match="lr_factor"):
         TrainConfig(lr_factor=0)
