@@ -2,7 +2,7 @@
 (guide.posterior and its read-outs), the TorchScript export and the ONNX export (when
 onnxruntime is installed), side by side in one run, one thread each.
 
-Run: .venv/bin/python benchmarks/bench_export.py [RUN]   (default: runs/demo/run)
+Run: .venv/bin/python benchmarks/bench_export.py [RUN] [--threads N]   (default: runs/demo/run, 1)
 Single row: median of 20 repeats of 500 calls; batched: rows/s over the run's test rows
 (up to 200,000, tiled).
 """
@@ -10,7 +10,6 @@ Single row: median of 20 repeats of 500 calls; batched: rows/s over the run's te
 from __future__ import annotations
 
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -50,8 +49,14 @@ def _throughput(fn, rows: int) -> float:
 
 
 def main() -> None:
-    torch.set_num_threads(1)
-    run_dir = Path(sys.argv[1] if len(sys.argv) > 1 else "runs/demo/run")
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run", nargs="?", type=Path, default=Path("runs/demo/run"))
+    ap.add_argument("--threads", type=int, default=1, help="intra-op threads of torch and ORT")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    run_dir = args.run
     run = load_run(run_dir)
     observe = tuple(run.config["model"]["observe"])
     df = run_data(run, require_mu=False).test
@@ -81,7 +86,7 @@ def main() -> None:
                 print(f"(no ONNX: {exc})")
             else:
                 so = ort.SessionOptions()
-                so.intra_op_num_threads = so.inter_op_num_threads = 1
+                so.intra_op_num_threads, so.inter_op_num_threads = args.threads, 1
                 sess = ort.InferenceSession(str(Path(tmp) / "e.onnx"), so,
                                             providers=["CPUExecutionProvider"])
                 a1, b1 = x1.numpy(), f1.numpy()
@@ -91,7 +96,7 @@ def main() -> None:
                     _throughput(lambda: sess.run(None, {"inputs": a, "forces": b}), len(a))))
         ref = eager(x[:20000], f[:20000]).numpy()
         diff = np.abs(ts(x[:20000], f[:20000]).numpy() - ref).max()
-    print(f"run {run_dir} ({run.config['guide']['guide']} guide), one thread")
+    print(f"run {run_dir} ({run.config['guide']['guide']} guide), {args.threads} thread(s)")
     print("| estimator | single row [us] | batched [M rows/s] |")
     print("|---|---|---|")
     for name, lat, thr in rows:

@@ -100,7 +100,7 @@ def _row(name: str, runs: list[Path]) -> str:
         _cell([h["seconds"] for h in hist], ".0f")])
 
 
-HEADER = ("configuration | MSLL | gap to oracle | CRPS | KL(q‖exact) | median |Δmean|/sd | "
+HEADER = ("configuration | MSLL | gap to oracle | CRPS | KL(q‖exact) | median abs(Δmean)/sd | "
           "median sd ratio | k̂ > 0.7 % | SBC p | coverage 68 / 95 / 99 | MAE | L2 MAE | "
           "train s")
 
