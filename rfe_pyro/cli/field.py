@@ -18,6 +18,7 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
 
     from rfe_pyro.cli import CLIError, _check_file_target, _figure_format, _threads
     from rfe_pyro.data.jsonio import json_dumps
+    from rfe_pyro.data.validation import atomic_path
     from rfe_pyro.inference.estimate import EstimateConfig, estimate_log
     from rfe_pyro.inference.fusion import FusionConfig
     from rfe_pyro.inference.workflow import load_run
@@ -33,6 +34,8 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
     if args.plot is not None:
         _figure_format(args.plot, "--plot")
         _check_file_target(args.plot, "--plot", args.force)
+    if args.summary is not None:
+        _check_file_target(args.summary, "--summary", args.force)
     try:
         cfg = EstimateConfig(chunk_rows=args.chunk_rows, fuse=args.fuse,
                              alpha_unit=args.alpha_unit,
@@ -71,7 +74,6 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
     if args.plot is not None:
         import pandas as pd
 
-        from rfe_pyro.data.validation import atomic_path
         from rfe_pyro.plots.field import plot_mu_over_time
 
         fig = plot_mu_over_time(pd.concat(kept, ignore_index=True).iloc[:_PLOT_ROWS],
@@ -80,7 +82,8 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
             fig.savefig(tmp, format=args.plot.suffix.lstrip(".").lower(), dpi=130)
         print(f"wrote {args.plot}")
     if args.summary is not None:
-        args.summary.write_text(json_dumps(s) + "\n")
+        with atomic_path(args.summary) as tmp:
+            tmp.write_text(json_dumps(s) + "\n")
 
 
 def _first_sequence(out, kept: list):
