@@ -27,8 +27,9 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
+# bench_peers.py needs the peers extra and a trained run: run it by hand (see its docstring)
 bench: $(STAMP)
-	for f in benchmarks/bench_*.py; do $(BIN)/python $$f; done
+	for f in benchmarks/bench_*.py; do [ $$f = benchmarks/bench_peers.py ] || $(BIN)/python $$f; done
 
 clean:
 	rm -rf $(VENV) runs build *.egg-info
