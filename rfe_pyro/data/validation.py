@@ -74,23 +74,29 @@ def check_positive(df: pd.DataFrame, columns: Iterable[str], source: str) -> Non
         raise DataError(f"{_where(source, i + 1, c)}: value {v!r} must be > 0")
 
 
+def check_csv_header(header: list[str] | None, source: str) -> list[str]:
+    """A CSV's header row, refused when absent or when a column name repeats."""
+    from collections import Counter
+
+    if not header:
+        raise DataError(f"{source}: the file is empty")
+    dups = [c for c, n in Counter(header).items() if n > 1]
+    if dups:
+        raise DataError(f"{source}, line 1: duplicate column name(s) "
+                        f"{', '.join(map(repr, dups))}; rename them so each is unique")
+    return header
+
+
 def read_csv_strict(path: str | Path, source: str | None = None) -> pd.DataFrame:
     """Read a CSV, refusing what pandas would accept silently: an empty or header-only
     file, duplicate column names, and rows with more or fewer fields than the header
     (which shift columns)."""
     import csv
-    from collections import Counter
 
     source = source or str(path)
     with open(path, newline="", encoding="utf-8-sig") as f:
         reader = csv.reader(f)
-        header = next(reader, None)
-        if not header:
-            raise DataError(f"{source}: the file is empty")
-        dups = [c for c, n in Counter(header).items() if n > 1]
-        if dups:
-            raise DataError(f"{source}, line 1: duplicate column name(s) "
-                            f"{', '.join(map(repr, dups))}; rename them so each is unique")
+        header = check_csv_header(next(reader, None), source)
         rows = 0
         for row in reader:
             if not row:

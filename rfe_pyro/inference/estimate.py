@@ -22,8 +22,9 @@ from torch import nn
 from rfe_pyro.data.io import validate_table
 from rfe_pyro.data.schema import excitation
 from rfe_pyro.data.tensors import TireData
-from rfe_pyro.data.validation import DataError, atomic_path
+from rfe_pyro.data.validation import DataError, atomic_path, check_csv_header
 from rfe_pyro.inference.fusion import FilterState, FusionConfig, fuse
+from rfe_pyro.inference.predict import SUMMARY_COLUMNS, posterior_summary
 
 __all__ = ["EstimateConfig", "EstimateSummary", "estimate_log", "iter_log", "estimate_rows",
            "FUSE_BY", "PASS_THROUGH"]
@@ -32,9 +33,8 @@ __all__ = ["EstimateConfig", "EstimateSummary", "estimate_log", "iter_log", "est
 FUSE_BY = {"wheel": ("run_id", "wheel"), "vehicle": ("run_id",), "none": None}
 #: input columns copied to the output beside the estimates, when present
 PASS_THROUGH = ("run_id", "wheel", "t", "mu")
-_PER_SAMPLE_TAUS = (0.05, 0.5, 0.95)
-#: rows per piece of the fusion's log-likelihood grid (N x 481 temporaries of log_prob)
-_LOG_LIK_PIECE = 8192
+#: rows per piece of the read-out (the fusion grid's N x 481 log_prob temporaries)
+_PIECE = 8192
 
 
 @dataclass(frozen=True)
@@ -143,15 +143,9 @@ def _reader(path: Path, chunk_rows: int) -> Iterator[Iterator[pd.DataFrame]]:
 
 def _check_csv_header(path: Path) -> None:
     import csv
-    from collections import Counter
 
     with open(path, newline="", encoding="utf-8-sig") as f:
-        header = next(csv.reader(f), None)
-    if not header:
-        raise DataError(f"{path}: the file is empty")
-    dups = [c for c, n in Counter(header).items() if n > 1]
-    if dups:
-        raise DataError(f"{path}, line 1: duplicate column name(s) {', '.join(map(repr, dups))}")
+        check_csv_header(next(csv.reader(f), None), str(path))
 
 
 @torch.no_grad()
@@ -161,24 +155,23 @@ def estimate_rows(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
     """Per-sample estimates of ``df``'s rows and, with ``grid``, each row's log likelihood
     term log q(mu | F) - log p(mu) on it (N, G), for fusion."""
     data = TireData.from_frame(df, observe)
-    q = guide.posterior(data.inputs, data.obs)
     out = pd.DataFrame({c: df[c].to_numpy() for c in PASS_THROUGH if c in df.columns})
-    out["mu_mean"] = q.mean.double().numpy()
-    out["mu_sd"] = q.stddev.double().numpy()
-    for tau in _PER_SAMPLE_TAUS:
-        p = torch.full((len(df),), tau, dtype=data.inputs.dtype)
-        out[f"mu_q{round(100 * tau):02d}"] = q.icdf(p).double().numpy()
-    out["excitation"] = excitation(df["kappa"].to_numpy(), df["alpha"].to_numpy())
-    if grid is None:
-        return out, None
+    summary = np.empty((len(df), len(SUMMARY_COLUMNS)))
     # (N, G) in float32, filled in pieces: the temporaries of log_prob stay small
-    log_lik = np.empty((len(df), len(grid)), dtype=np.float32)
-    for i in range(0, len(df), _LOG_LIK_PIECE):
-        sl = slice(i, i + _LOG_LIK_PIECE)
+    log_lik = None if grid is None else np.empty((len(df), len(grid)), dtype=np.float32)
+    for i in range(0, len(df), _PIECE):
+        sl = slice(i, i + _PIECE)
         x, f = data.inputs[sl], data.obs[sl]
-        qi, prior = guide.posterior(x, f), model.prior_dist(x)
-        g = torch.as_tensor(grid, dtype=x.dtype)[:, None].expand(-1, len(x))
-        log_lik[sl] = (qi.log_prob(g) - prior.log_prob(g)).T.numpy()
+        q = guide.posterior(x, f)
+        summary[sl] = posterior_summary(q).double().numpy()
+        if log_lik is not None:
+            g = torch.as_tensor(grid, dtype=x.dtype)[:, None].expand(-1, len(x))
+            log_lik[sl] = (q.log_prob(g) - model.prior_dist(x).log_prob(g)).T.numpy()
+    for j, col in enumerate(SUMMARY_COLUMNS):
+        out[col] = summary[:, j]
+    out["excitation"] = excitation(df["kappa"].to_numpy(), df["alpha"].to_numpy())
+    if log_lik is None:
+        return out, None
     return out, np.where(np.isfinite(log_lik), log_lik, np.float32(-1e30))
 
 
@@ -199,7 +192,6 @@ class _Fuser:
         self.grid = self.config.points()
         self.log_prior = _log_prior(model, self.grid)
         self.states: dict[tuple, FilterState] = {}
-        self.counts: dict[tuple, int] = {}
 
     def __call__(self, df: pd.DataFrame, out: pd.DataFrame, log_lik: np.ndarray) -> None:
         keys = [c for c in self.by if c in df.columns]
@@ -208,12 +200,12 @@ class _Fuser:
         cols = {k: np.empty(len(df)) for k in ("mean", "sd", "q05", "q50", "q95")}
         for key, idx in groups.items():
             key = key if isinstance(key, tuple) else (key,)
+            prev = self.states.get(key)
             if "t" in df.columns:
                 t = df["t"].to_numpy()[idx]
-            else:  # no clock: the sample rate
-                t = (self.counts.get(key, 0) + np.arange(len(idx))) / self.config.rate_hz
-            self.counts[key] = self.counts.get(key, 0) + len(idx)
-            prev = self.states.get(key)
+            else:  # no clock: the sample rate, counted on from the samples seen
+                seen = prev.count if prev is not None else 0
+                t = (seen + np.arange(len(idx))) / self.config.rate_hz
             back = np.flatnonzero(np.diff(t) < 0)
             if back.size or (prev is not None and len(t) and t[0] < prev.t):
                 where = ", ".join(f"{c} {v}" for c, v in zip(keys, key, strict=True))

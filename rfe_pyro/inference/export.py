@@ -22,34 +22,24 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
+from rfe_pyro.inference.predict import SUMMARY_COLUMNS, posterior_summary
+
 __all__ = ["PosteriorSummary", "export_torchscript", "export_onnx", "load_exported",
            "OUTPUTS", "META_NAME"]
 
-OUTPUTS = ("mu_mean", "mu_sd", "mu_q05", "mu_q50", "mu_q95")
+OUTPUTS = SUMMARY_COLUMNS
 META_NAME = "rfe_meta.json"
 
 
-#: standard Normal quantiles at 5, 50 and 95 %: a Normal q's quantiles without erfinv,
-#: which ONNX lacks (equal to its icdf to float precision)
-_Z = (-1.6448536269514722, 0.0, 1.6448536269514722)
-
-
 class PosteriorSummary(nn.Module):
-    """The guide's q(mu | F, state) read out as (mean, sd, 5/50/95 % quantiles) per row."""
+    """The guide's q(mu | F, state) read out by :func:`posterior_summary` per row."""
 
     def __init__(self, guide: nn.Module) -> None:
         super().__init__()
         self.guide = guide
 
     def forward(self, inputs: Tensor, forces: Tensor) -> Tensor:
-        q = self.guide.posterior(inputs, forces)
-        mean = q.mean
-        cols = [mean, q.stddev]
-        if type(q) is torch.distributions.Normal or type(q).__name__ == "Normal":
-            cols += [q.loc + z * q.scale for z in _Z]
-        else:
-            cols += [q.icdf(torch.full_like(mean, tau)) for tau in (0.05, 0.5, 0.95)]
-        return torch.stack(cols, -1)
+        return posterior_summary(self.guide.posterior(inputs, forces))
 
 
 class _NoValidation:
@@ -92,7 +82,7 @@ def export_onnx(guide: nn.Module, path: str | Path, example_inputs: Tensor,
 
     with torch.no_grad():
         q = guide.posterior(example_inputs[:2], example_forces[:2])
-    if type(q).__name__ != "Normal":
+    if not isinstance(q, torch.distributions.Normal):
         raise ValueError(f"ONNX export supports the Normal guide only (this one is "
                          f"{type(q).__name__}: its quantiles need erfinv or ndtri, which ONNX "
                          "lacks); use a .pt file for TorchScript")

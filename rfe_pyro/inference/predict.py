@@ -10,7 +10,27 @@ from torch import Tensor, nn
 
 from rfe_pyro.data.tensors import TireData
 
-__all__ = ["Prediction", "predict", "force_predictive", "force_pit", "posterior_at_truth"]
+__all__ = ["Prediction", "predict", "force_predictive", "force_pit", "posterior_at_truth",
+           "posterior_summary", "SUMMARY_COLUMNS"]
+
+#: the columns of :func:`posterior_summary`
+SUMMARY_COLUMNS = ("mu_mean", "mu_sd", "mu_q05", "mu_q50", "mu_q95")
+#: standard Normal quantiles at 5, 50 and 95 %: a Normal q's quantiles without erfinv, which
+#: ONNX lacks (equal to its icdf to float precision)
+_Z = (-1.6448536269514722, 0.0, 1.6448536269514722)
+
+
+def posterior_summary(q) -> Tensor:
+    """(N, 5) [mean, sd, 5 %, 50 %, 95 % quantiles] of each row's q, from the distribution
+    itself (any family; a Normal's quantiles by its closed form, so exports need no
+    erfinv)."""
+    mean = q.mean
+    cols = [mean, q.stddev]
+    if isinstance(q, torch.distributions.Normal):
+        cols += [q.loc + z * q.scale for z in _Z]
+    else:
+        cols += [q.icdf(torch.full_like(mean, tau)) for tau in (0.05, 0.5, 0.95)]
+    return torch.stack(cols, -1)
 
 
 @dataclass(frozen=True)

@@ -57,6 +57,27 @@ class NoiseModel:
         if min(self.force_std, self.mz_std, self.slip_rel_std) < 0:
             raise ValueError("noise standard deviations must be >= 0")
 
+    def measure(self, true: dict[str, np.ndarray], rng: np.random.Generator,
+                ) -> dict[str, np.ndarray]:
+        """Measured kappa, alpha, Fz, Fx, Fy, Mz from the true ones (this draw order keeps
+        a seed's datasets byte-identical)."""
+        shape = true["Fx"].shape
+
+        def slip(x: np.ndarray) -> np.ndarray:
+            return x + self.slip_rel_std * np.abs(x) * rng.standard_normal(x.shape)
+
+        meas = {
+            "kappa": slip(true["kappa"]),
+            "alpha": slip(true["alpha"]),
+            "Fz": true["Fz"] + self.force_std * rng.standard_normal(shape),
+            "Fx": true["Fx"] + self.force_std * rng.standard_normal(shape),
+            "Fy": true["Fy"] + self.force_std * rng.standard_normal(shape),
+            "Mz": true["Mz"] + self.mz_std * rng.standard_normal(shape),
+        }
+        # a noisy load can in principle dip below zero on a lifted wheel; keep it physical
+        meas["Fz"] = np.maximum(meas["Fz"], 1.0)
+        return meas
+
 
 @dataclass(frozen=True)
 class SimConfig:
@@ -126,28 +147,13 @@ def simulate_dataset(cfg: SimConfig, progress: bool = True,
     res = simulate([p for _, p in progs], front, rear, cfg.vehicle, rate=cfg.rate,
                    progress=progress)
     rng = np.random.default_rng(np.random.SeedSequence(cfg.seed).spawn(3)[2])
-    nz = cfg.noise
     frames: dict[str, list[pd.DataFrame]] = {"train": [], "test": []}
     runs = []
     for i, (split, prog) in enumerate(progs):
         a = res.active[i]
         n = int(a.sum())
         true = {k: getattr(res, k)[i][a] for k in ("kappa", "alpha", "Fz", "Fx", "Fy", "Mz")}
-        shape = true["Fx"].shape
-
-        def slip(x: np.ndarray) -> np.ndarray:
-            return x + nz.slip_rel_std * np.abs(x) * rng.standard_normal(x.shape)
-
-        meas = {
-            "kappa": slip(true["kappa"]),
-            "alpha": slip(true["alpha"]),
-            "Fz": true["Fz"] + nz.force_std * rng.standard_normal(shape),
-            "Fx": true["Fx"] + nz.force_std * rng.standard_normal(shape),
-            "Fy": true["Fy"] + nz.force_std * rng.standard_normal(shape),
-            "Mz": true["Mz"] + nz.mz_std * rng.standard_normal(shape),
-        }
-        # a noisy load can in principle dip below zero on a lifted wheel; keep it physical
-        meas["Fz"] = np.maximum(meas["Fz"], 1.0)
+        meas = cfg.noise.measure(true, rng)
         df = pd.DataFrame({
             "run_id": np.full(n * 4, i, dtype=np.int32),
             "maneuver": prog.maneuver,

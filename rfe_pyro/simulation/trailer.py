@@ -98,14 +98,7 @@ def simulate_trailer(cfg: TrailerConfig, tire: TireParams, noise,
             true = {"kappa": kappa, "alpha": alpha, "Fz": fz, "Fx": out.Fx.numpy(),
                     "Fy": out.Fy.numpy(), "Mz": out.Mz.numpy()}
 
-            def slip(x: np.ndarray) -> np.ndarray:
-                return x + noise.slip_rel_std * np.abs(x) * rng.standard_normal(x.shape)
-
-            meas = {"kappa": slip(kappa), "alpha": slip(alpha),
-                    "Fz": np.maximum(fz + noise.force_std * rng.standard_normal(n), 1.0),
-                    "Fx": true["Fx"] + noise.force_std * rng.standard_normal(n),
-                    "Fy": true["Fy"] + noise.force_std * rng.standard_normal(n),
-                    "Mz": true["Mz"] + noise.mz_std * rng.standard_normal(n)}
+            meas = noise.measure(true, rng)
             frames[split].append(pd.DataFrame({
                 "run_id": np.full(n, run_id, dtype=np.int32),
                 "maneuver": f"trailer/{surface}", "wheel": "trailer", "t": t,
