@@ -33,23 +33,34 @@ class LabelUpdate:
     Gaussian again (on the same support for truncated families). Using that as the guide of
     labelled rows makes every row train the encoder towards the same, unlabelled target, so
     that the estimator is calibrated where no labels exist. ``sigma`` is the model's
-    sigma(state) callable.
+    sigma(state) callable. A prior whose kernel depends on the state (a learned p(mu | state))
+    gives ``kernel(inputs) -> (loc, scale)`` per row; it is detached here, so the prior is
+    fitted by the model's terms alone, not bent to shape the labelled rows' guide.
     """
 
     loc: float
     scale: float
     sigma: Callable[[Tensor], Tensor]
+    kernel: Callable[[Tensor], tuple[Tensor, Tensor]] | None = None
+
+    def prior_kernel(self, inputs: Tensor) -> tuple[Tensor | float, Tensor | float]:
+        """(loc, scale) of the unlabelled rows' prior that the encoder's q includes."""
+        if self.kernel is None:
+            return self.loc, self.scale
+        loc, scale = self.kernel(inputs)
+        return loc.detach(), scale.detach()
 
     def __call__(self, m: Tensor, s: Tensor, inputs: Tensor, mu_label: Tensor,
                  ) -> tuple[Tensor, Tensor]:
         labelled = torch.isfinite(mu_label)
         y = torch.nan_to_num(mu_label, nan=self.loc)
         sig2 = self.sigma(inputs) ** 2
+        p_loc, p_scale = self.prior_kernel(inputs)
         # precision and natural mean the encoder's q implies for the force likelihood alone
-        lam = 1 / s**2 - 1 / self.scale**2
+        lam = 1 / s**2 - 1 / p_scale**2
         implied = lam > 0
         lam = torch.where(implied, lam, torch.zeros_like(lam))
-        eta = torch.where(implied, m / s**2 - self.loc / self.scale**2, torch.zeros_like(m))
+        eta = torch.where(implied, m / s**2 - p_loc / p_scale**2, torch.zeros_like(m))
         prec = lam + 1 / sig2
         loc = (eta + y / sig2) / prec
         return torch.where(labelled, loc, m), torch.where(labelled, prec.rsqrt(), s)

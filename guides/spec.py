@@ -12,6 +12,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from rfe_pyro.data.schema import MU_LOC, MU_SCALE
 from rfe_pyro.nets import ACTIVATIONS, Normalizer
 from rfe_pyro.parts import Registry
 
@@ -129,10 +130,14 @@ def guide_spec_from_dict(d: dict) -> GuideSpec:
 def build_guide(spec: GuideSpec, normalizer: Normalizer, prior: object,
                 label_sigma: Callable | None = None, num_rows: int | None = None) -> Guide:
     """A guide for the model's ``prior``. With ``label_update``, labelled rows are updated
-    in closed form, which needs the prior's Gaussian kernel (``gaussian_params``); a prior
+    in closed form, which needs the prior's Gaussian kernel (``gaussian_params``, or
+    ``gaussian_kernel(inputs)`` per row for a prior that depends on the state); a prior
     without one is refused rather than silently trained another way."""
     update = None
-    if spec.label_update and label_sigma is not None:
+    kernel = getattr(prior, "gaussian_kernel", None)
+    if spec.label_update and label_sigma is not None and kernel is not None:
+        update = LabelUpdate(MU_LOC, MU_SCALE, label_sigma, kernel)
+    elif spec.label_update and label_sigma is not None:
         params = getattr(prior, "gaussian_params", None)
         if params is None:
             raise ValueError(f"the {type(prior).__name__} has no Gaussian kernel, so labelled "

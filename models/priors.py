@@ -7,16 +7,20 @@ prior's support) for labelled rows, so that the latent means friction (paper Sec
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import pyro.distributions as dist
 import torch
-from torch import Tensor
+import torch.nn.functional as F
+from torch import Tensor, nn
 
 from rfe_pyro.data.schema import MU_LOC, MU_SCALE, SLIP_REF
 from rfe_pyro.distributions import TruncatedNormal, scaled_beta
+from rfe_pyro.nets import MLP, Normalizer
 
-__all__ = ["LabelSigma", "NormalPrior", "TruncatedNormalPrior", "BetaPrior"]
+__all__ = ["LabelSigma", "NormalPrior", "TruncatedNormalPrior", "BetaPrior", "StatePrior"]
 
 
 @dataclass(frozen=True)
@@ -149,4 +153,57 @@ class BetaPrior:
         return dist.MaskedMixture(labelled, base, informative)
 
 
+class StatePrior(nn.Module):
+    """mu ~ Normal(m(state), s(state)), learned: what the tire state alone says about friction.
 
+    A large load transfer or a large slip at high force needs grip, so the state (kappa,
+    alpha, Fz) carries information about mu outside the force likelihood (the deterministic
+    baseline uses it). ``m`` and ``s`` come from a small MLP of the normalized state, started
+    at the population prior N(MU_LOC, MU_SCALE^2). The parameters are fitted by maximum
+    likelihood on the labelled rows' mu_GT (:meth:`label_log_prob`, a ``pyro.factor`` of the
+    model: constant in mu, so no posterior changes by it) and by the ELBO's prior term on the
+    unlabelled rows. Labelled rows keep the informative prior N(mu_GT, sigma(state)^2).
+    """
+
+    name = "state"
+    #: where the state says nothing: what a filter over many rows starts from and returns to
+    population = NormalPrior()
+
+    def __init__(self, normalizer: Normalizer, hidden: Sequence[int] = (32, 32),
+                 activation: str = "tanh", min_scale: float = 0.02) -> None:
+        super().__init__()
+        if not 0 < min_scale < MU_SCALE:
+            raise ValueError(f"StatePrior.min_scale must be in (0, {MU_SCALE})")
+        self.normalizer = normalizer
+        self.min_scale = float(min_scale)
+        self.net = MLP(3, tuple(hidden), 2, activation)
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+        # softplus(raw + shift) = 1 at raw = 0, so the start is the population prior's scale
+        self._shift = math.log(math.expm1(1.0))
+
+    @property
+    def support(self) -> tuple[float, float]:
+        return (-float("inf"), float("inf"))
+
+    def gaussian_kernel(self, inputs: Tensor) -> tuple[Tensor, Tensor]:
+        """Per-row (loc, scale) of the unlabelled rows' prior."""
+        out = self.net(self.normalizer.states(inputs))
+        loc = MU_LOC + MU_SCALE * out[..., 0]
+        scale = self.min_scale + (MU_SCALE - self.min_scale) * F.softplus(out[..., 1]
+                                                                          + self._shift)
+        return loc, scale
+
+    def label_log_prob(self, inputs: Tensor, mu_label: Tensor) -> Tensor:
+        """log p(mu_GT | state) on labelled rows, 0 elsewhere: the labels' fit of the prior."""
+        labelled, mu_gt = _labels(mu_label, inputs.shape[0], inputs)
+        loc, scale = self.gaussian_kernel(inputs)
+        return torch.where(labelled, dist.Normal(loc, scale).log_prob(mu_gt),
+                           torch.zeros_like(mu_gt))
+
+    def distribution(self, inputs: Tensor, mu_label: Tensor | None = None,
+                     sigma: LabelSigma = LabelSigma()) -> dist.Distribution:
+        loc, scale = self.gaussian_kernel(inputs)
+        labelled, mu_gt = _labels(mu_label, inputs.shape[0], inputs)
+        return dist.Normal(torch.where(labelled, mu_gt, loc),
+                           torch.where(labelled, sigma(inputs), scale))

@@ -18,15 +18,16 @@ from rfe_pyro.physics.tir import TireParams
 
 from .decoders import BrushDecoder, HybridDecoder, MagicFormulaDecoder, MLPDecoder
 from .likelihoods import GaussianLikelihood, StudentTLikelihood
-from .priors import BetaPrior, LabelSigma, NormalPrior, TruncatedNormalPrior
+from .priors import BetaPrior, LabelSigma, NormalPrior, StatePrior, TruncatedNormalPrior
 from .protocols import Decoder, Likelihood, Prior, check_part
 from .tire_model import TireModel
 
 __all__ = ["ModelSpec", "build_model", "PRIORS", "LIKELIHOODS", "DECODERS", "register_prior",
            "register_likelihood", "register_decoder"]
 
-#: priors and likelihoods take only the user's arguments
-PRIORS = Registry("prior")
+#: priors may declare the fitted normalizer and the network activation (a learned prior);
+#: likelihoods take only the user's arguments
+PRIORS = Registry("prior", context=("normalizer", "activation"))
 LIKELIHOODS = Registry("likelihood")
 #: decoders may also declare what the builder knows: the fitted normalizer, the tire file,
 #: the observed forces and the network sizes
@@ -37,7 +38,7 @@ register_likelihood = LIKELIHOODS.register
 register_decoder = DECODERS.register
 
 for _name, _cls in (("normal", NormalPrior), ("truncnormal", TruncatedNormalPrior),
-                    ("beta", BetaPrior)):
+                    ("beta", BetaPrior), ("state", StatePrior)):
     PRIORS.register(_name, _cls, builtin=True)
 LIKELIHOODS.register("gaussian", GaussianLikelihood, builtin=True)
 LIKELIHOODS.register("studentt", StudentTLikelihood, builtin=True)
@@ -52,7 +53,8 @@ _PARTS = {"prior": PRIORS, "likelihood": LIKELIHOODS, "decoder": DECODERS}
 class ModelSpec:
     """Which prior, likelihood and decoder, with their arguments; all JSON-serializable.
 
-    Built-in names: prior ``normal`` | ``truncnormal`` | ``beta``; likelihood ``gaussian`` |
+    Built-in names: prior ``normal`` | ``truncnormal`` | ``beta`` | ``state`` (learned
+    p(mu | state)); likelihood ``gaussian`` |
     ``studentt``; decoder ``mlp`` | ``mf`` | ``hybrid`` | ``brush`` (mf and hybrid need a
     tire file); ``observe``: ("Fx", "Fy") or ("Fx", "Fy", "Mz"). ``*_args`` go to the part's
     constructor, e.g. ``ModelSpec(prior="truncnormal", prior_args={"low": 0.0, "high": 1.2})``.
@@ -103,8 +105,9 @@ class ModelSpec:
         d["hidden"] = tuple(d.get("hidden", (20, 100)))
         return cls(**d)
 
-    def make_prior(self) -> Prior:
-        prior = PRIORS.build(self.prior, self.prior_args, self.imports.get("prior"))
+    def make_prior(self, normalizer: Normalizer | None = None) -> Prior:
+        prior = PRIORS.build(self.prior, self.prior_args, self.imports.get("prior"),
+                             normalizer=normalizer, activation=self.activation)
         check_part(prior, Prior, "prior", self.prior)
         return prior
 
@@ -126,5 +129,5 @@ def build_model(spec: ModelSpec, normalizer: Normalizer,
                              normalizer=normalizer, tire=tire, observe=spec.observe,
                              hidden=spec.hidden, activation=spec.activation)
     check_part(decoder, Decoder, "decoder", spec.decoder)
-    return TireModel(decoder, spec.make_likelihood(), spec.make_prior(), normalizer,
+    return TireModel(decoder, spec.make_likelihood(), spec.make_prior(normalizer), normalizer,
                      spec.observe, spec.label_sigma)

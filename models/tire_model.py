@@ -22,7 +22,7 @@ Likelihood = Callable[[Tensor, Tensor], dist.Distribution]
 class TireModel(PyroModule):
     """Generative process, for rows i = 1..N in one plate ``"data"``::
 
-        mu_i ~ p(mu)                       (the prior; for labelled rows
+        mu_i ~ p(mu | state_i)             (the prior, learned or fixed; for labelled rows
                                             N(mu_GT_i, sigma(state_i)^2) on the prior's support)
         loc_i, scale_i = decoder(mu_i, kappa_i, alpha_i, Fz_i)
         F_i  ~ likelihood(loc_i, scale_i)   F = (Fx, Fy) or (Fx, Fy, Mz), diagonal
@@ -30,7 +30,9 @@ class TireModel(PyroModule):
     Args:
         decoder: ``nn.Module`` with ``forward(mu, inputs) -> (loc, scale)``.
         likelihood: callable ``(loc, scale) -> Distribution`` with event dim 1.
-        prior: object with ``distribution(inputs, mu_label, sigma)`` and ``support``.
+        prior: object with ``distribution(inputs, mu_label, sigma)`` and ``support``; a
+            learned prior (an ``nn.Module``) may add ``label_log_prob(inputs, mu_label)``,
+            the labels' fit of its parameters, entered as a ``pyro.factor``.
         normalizer: fitted :class:`~rfe_pyro.nets.Normalizer` (stored with the model).
         observe: which forces F holds, in order.
         label_sigma: sigma(state) of the informative prior.
@@ -87,4 +89,8 @@ class TireModel(PyroModule):
                 "data", num_data or n, subsample=index):
             mu = pyro.sample("mu", self.prior_dist(inputs, mu_label))
             pyro.sample("F", self.likelihood_dist(mu, inputs), obs=obs)
+            fit = getattr(self.prior, "label_log_prob", None)
+            if fit is not None and mu_label is not None:
+                # a learned prior's fit to the labels: constant in mu, so no posterior moves
+                pyro.factor("mu_label_fit", fit(inputs, mu_label))
         return mu

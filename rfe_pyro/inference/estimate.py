@@ -178,7 +178,10 @@ def estimate_rows(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
 def _log_prior(model: nn.Module, grid: np.ndarray) -> np.ndarray:
     g = torch.as_tensor(grid, dtype=torch.float32)
     with torch.no_grad():
-        prior = model.prior_dist(torch.zeros(len(g), 3))  # the population prior
+        # the population prior (a learned p(mu | state) names its own: state 0 is no state)
+        population = getattr(model.prior, "population", None)
+        prior = (population.distribution(torch.zeros(len(g), 3)) if population is not None
+                 else model.prior_dist(torch.zeros(len(g), 3)))
         lp = prior.log_prob(g).double().numpy()
     return np.where(np.isfinite(lp), lp, -1e30)
 

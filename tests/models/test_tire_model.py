@@ -21,6 +21,9 @@ COMBOS = [(p, lik, dec, g) for p, lik, dec in itertools.product(
     ("normal", "truncnormal", "beta"), ("gaussian", "studentt"), ("mlp", "mf", "hybrid",
                                                                   "brush"))
     for g in GUIDE_FOR[p]]
+# the learned prior p(mu | state) with every guide (its kernel varies per row)
+COMBOS += [("state", "gaussian", dec, g) for dec in ("mlp", "hybrid")
+           for g in ("amortized", "mixture", "flow", "per-row")]
 
 
 def _build(tire, prior="normal", likelihood="gaussian", decoder="mlp", guide="amortized",

@@ -1,0 +1,107 @@
+"""The learned prior p(mu | state): it learns what the state says (and nothing where it says
+nothing), its label fit moves no posterior, labelled rows' guides divide out each row's own
+prior, and a run with it saves and reloads."""
+
+from __future__ import annotations
+
+import pyro.poutine as poutine
+import torch
+
+from guides.amortized import LabelUpdate
+from models import LabelSigma, ModelSpec, build_model
+from rfe_pyro.nets import Normalizer
+from tests.helpers import synthetic
+
+
+def _fit_prior(mu: torch.Tensor, steps: int = 400):
+    data = synthetic(len(mu))
+    norm = Normalizer(2).fit(data.inputs, data.obs)
+    prior = build_model(ModelSpec(prior="state"), norm).prior
+    opt = torch.optim.Adam(prior.parameters(), lr=1e-2)
+    for _ in range(steps):
+        opt.zero_grad()
+        (-prior.label_log_prob(data.inputs, mu).mean()).backward()
+        opt.step()
+    with torch.no_grad():
+        return data, *prior.gaussian_kernel(data.inputs)
+
+
+def test_state_prior_learns_a_friction_the_load_reveals() -> None:
+    data = synthetic(8000)
+    mu = 0.1 + 0.9 * (data.inputs[:, 2] - 2500) / 5000 + 0.03 * torch.randn(8000)
+    _, loc, scale = _fit_prior(mu)
+    assert torch.corrcoef(torch.stack([loc, mu]))[0, 1] > 0.95
+    assert float(scale.median()) < 0.08
+
+
+def test_state_prior_stays_the_population_where_the_state_says_nothing() -> None:
+    mu = 0.1 + 0.9 * torch.rand(8000)  # independent of the state
+    _, loc, scale = _fit_prior(mu)
+    assert float(loc.std()) < 0.05 and abs(float(loc.mean()) - 0.55) < 0.03
+    assert 0.2 < float(scale.median()) < 0.32  # uniform(0.1, 1.0) has sd 0.26
+
+
+def test_label_fit_is_a_factor_constant_in_mu() -> None:
+    data = synthetic(64)
+    norm = Normalizer(2).fit(data.inputs, data.obs)
+    model = build_model(ModelSpec(prior="state"), norm)
+    labels = torch.where(torch.arange(64) % 2 == 0, data.mu, torch.nan)
+
+    @torch.no_grad()
+    def total(mu: torch.Tensor) -> torch.Tensor:
+        tr = poutine.trace(poutine.condition(model, {"mu": mu})).get_trace(
+            data.inputs, data.obs, mu_label=labels)
+        tr.compute_log_prob()
+        return sum(s["log_prob_sum"] for s in tr.nodes.values() if s["type"] == "sample"), tr
+
+    a, tr = total(data.mu)
+    b, _ = total(data.mu + 0.1)
+    fit = tr.nodes["mu_label_fit"]["log_prob_sum"]
+    assert float(fit) != 0.0
+    joint = model.log_joint
+    # the trace's total differs from log_joint by the fit only, the same for every mu
+    with torch.no_grad():
+        assert torch.allclose(a - joint(data.mu, data.inputs, data.obs, labels).sum(), fit,
+                              atol=1e-3)
+        assert torch.allclose(b - joint(data.mu + 0.1, data.inputs, data.obs, labels).sum(),
+                              fit, atol=1e-3)
+
+
+def test_label_update_divides_out_each_rows_prior() -> None:
+    n = 5
+    inputs = torch.zeros(n, 3)
+    p_loc, p_scale = torch.linspace(0.3, 0.9, n), torch.linspace(0.1, 0.3, n)
+    l_loc, l_scale = torch.full((n,), 0.6), torch.full((n,), 0.15)  # force likelihood
+    sigma = LabelSigma()
+    # the encoder's q = prior x likelihood (Gaussian product), per row
+    s = (1 / p_scale**2 + 1 / l_scale**2).rsqrt()
+    m = s**2 * (p_loc / p_scale**2 + l_loc / l_scale**2)
+    y = torch.full((n,), 0.5)
+    sig = sigma(inputs)
+    want_s = (1 / l_scale**2 + 1 / sig**2).rsqrt()
+    want_m = want_s**2 * (l_loc / l_scale**2 + y / sig**2)
+    per_row = LabelUpdate(0.55, 0.3, sigma, lambda x: (p_loc, p_scale))
+    loc, scale = per_row(m, s, inputs, y)
+    assert torch.allclose(loc, want_m, atol=1e-6) and torch.allclose(scale, want_s, atol=1e-6)
+    constant = LabelUpdate(0.55, 0.3, sigma)  # ignores that the prior varies with the state
+    loc_c, _ = constant(m, s, inputs, y)
+    assert not torch.allclose(loc_c, want_m, atol=1e-3)
+
+
+def test_state_prior_run_saves_and_reloads(small_dataset, tmp_path) -> None:
+    import rfe_pyro
+    from rfe_pyro.cli import main
+    from rfe_pyro.data.io import load_table
+    from rfe_pyro.data.tensors import TireData
+
+    out = tmp_path / "run"
+    assert main(["train", str(small_dataset), "--out", str(out), "--steps", "60",
+                 "--batch-size", "256", "--prior", "state:hidden=[16]", "--no-baseline",
+                 "--quiet"]) == 0
+    run = rfe_pyro.load_run(out)
+    assert len(run.model.prior.net) == 3  # one hidden layer, as asked
+    data = TireData.from_frame(load_table(small_dataset / "test.parquet"), ("Fx", "Fy"))
+    with torch.no_grad():
+        loc, _ = run.model.prior.gaussian_kernel(data.inputs)
+        again = rfe_pyro.load_run(out).model.prior.gaussian_kernel(data.inputs)[0]
+    assert torch.equal(loc, again) and float(loc.std()) > 0  # trained, not the start
