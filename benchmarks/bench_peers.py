@@ -27,6 +27,7 @@ import torch
 
 from rfe_pyro import load_run
 from rfe_pyro.data.tensors import TireData
+from rfe_pyro.data.validation import has_section, write_section
 from rfe_pyro.evaluation.evaluate import TAUS, EvalConfig, mu_metrics, subset_rows
 from rfe_pyro.evaluation.workflow import run_data
 
@@ -82,8 +83,25 @@ def main() -> None:
     ap.add_argument("runs", nargs="+", type=Path)
     ap.add_argument("--estimators", nargs="+", default=["mdn", "nsf"])
     ap.add_argument("--max-epochs", type=int, default=200)
+    ap.add_argument("--results", type=Path,
+                    help="also write the tables into the 'peers' section of this page "
+                         "(docs/results.md); other sections stay")
+    ap.add_argument("--force", action="store_true", help="replace an earlier peers section")
     args = ap.parse_args()
     args.runs = [p.absolute() for p in args.runs]
+    if args.results is not None:
+        args.results = args.results.absolute()
+        if has_section(args.results, "peers") and not args.force:
+            raise SystemExit(f"--results {args.results}: holds a 'peers' section already; "
+                             "pass --force to replace it")
+    lines = ["## The peer: sbi's NPE on the same rows", "",
+             "Written by `python benchmarks/bench_peers.py "
+             + " ".join(a if " " not in a else repr(a) for a in os.sys.argv[1:]) + "`.", ""]
+
+    def say(text: str) -> None:
+        print(text, flush=True)
+        lines.append(text)
+
     os.chdir(tempfile.mkdtemp(prefix="rfe-peers-"))  # sbi writes sbi-logs/ into the cwd
     torch.set_num_threads(1)
     warnings.filterwarnings("ignore", module="sbi")
@@ -97,17 +115,19 @@ def main() -> None:
         rd = run_data(run)
         test = subset_rows(rd.test, cfg.max_rows, cfg.seed)
         mode = (rd.meta or {}).get("mu_mode", "discrete")
-        print(f"\n### {path.name}: {mode} friction, {len(rd.train):,} training rows, "
-              f"{len(test):,} test rows (seed {run.config['train']['seed']})\n")
-        print("| method | MSLL | CRPS | MAE | coverage 68 / 95 / 99 | train s | us/row |")
-        print("|---|---|---|---|---|---|---|")
-        print(_row(f"ours ({run.config['guide']['guide']})", ev["test"]["mu"]))
+        say(f"\n### {path.name}: {mode} friction, {len(rd.train):,} training rows, "
+            f"{len(test):,} test rows (seed {run.config['train']['seed']})\n")
+        say("| method | MSLL | CRPS | MAE | coverage 68 / 95 / 99 | train s | us/row |")
+        say("|---|---|---|---|---|---|---|")
+        say(_row(f"ours ({run.config['guide']['guide']})", ev["test"]["mu"]))
         if "oracle" in ev:
-            print(_row("oracle, noisy inputs", ev["oracle"]["mu"]))
+            say(_row("oracle, noisy inputs", ev["oracle"]["mu"]))
         for est in args.estimators:
-            print(_row(f"sbi NPE ({est})", npe(run, rd.train, test, est,
-                                               run.config["train"]["seed"], args.max_epochs)),
-                  flush=True)
+            say(_row(f"sbi NPE ({est})", npe(run, rd.train, test, est,
+                                             run.config["train"]["seed"], args.max_epochs)))
+    if args.results is not None:
+        write_section(args.results, "peers", "\n".join(lines))
+        print(f"wrote the peers section of {args.results}")
 
 
 if __name__ == "__main__":

@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rfe_pyro.data.validation import has_section, write_section
+
 RFE = [sys.executable, "-m", "rfe_pyro.cli"]
 
 #: configuration name -> extra `rfe train` arguments; the first is the default
@@ -37,6 +39,10 @@ CONFIGS = {
     "flow guide, 8 bins": ["--guide", "flow:bins=8"],
     "reweighted wake-sleep, 8 particles": ["--elbo", "rws", "--particles", "8"],
     "no labelled term (supervised weight 0)": ["--supervised-weight", "0"],
+    "hybrid decoder (MF from the .tir + MLP)": ["--decoder", "hybrid"],
+    "hybrid decoder, no labelled term": ["--decoder", "hybrid", "--supervised-weight", "0"],
+    "learned prior p(mu | state)": ["--prior", "state"],
+    "learned prior, no labelled term": ["--prior", "state", "--supervised-weight", "0"],
 }
 
 
@@ -113,10 +119,17 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("runs/study"))
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", type=Path, help="Markdown file to write (default: print)")
+    ap.add_argument("--results", type=Path,
+                    help="also write the tables into the 'study' section of this page "
+                         "(docs/results.md); other sections stay")
+    ap.add_argument("--force", action="store_true", help="replace an earlier study section")
     ap.add_argument("--exact-check", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.exact_check is not None:
         return exact_check(args.exact_check)
+    if args.results is not None and has_section(args.results, "study") and not args.force:
+        raise SystemExit(f"--results {args.results}: holds a 'study' section already; pass "
+                         "--force to replace it")
     jobs = [(d, name, seed) for d in args.data for name in args.configs for seed in args.seeds]
     with ThreadPoolExecutor(args.jobs) as pool:
         done = list(pool.map(lambda j: _job(j[0], args.work, j[1], CONFIGS[j[1]], j[2]), jobs))
@@ -131,6 +144,12 @@ def main() -> None:
                   *["| " + _row(n, [runs[(d, n, s)] for s in args.seeds]) + " |"
                     for n in args.configs], ""]
     text = "\n".join(lines)
+    if args.results is not None:
+        write_section(args.results, "study", "\n".join(
+            ["## Ablation study (paper scale, two seeds per configuration)", "",
+             *[line.replace("## ", "### ", 1) if line.startswith("## ") else line
+               for line in lines[2:]]]))
+        print(f"wrote the study section of {args.results}")
     if args.out is None:
         print(text)
         return None

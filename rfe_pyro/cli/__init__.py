@@ -28,14 +28,22 @@ def _figure_format(path: Path, flag: str) -> str:
     return fmt
 
 
-def _check_file_target(path: Path, flag: str, force: bool) -> None:
+def _check_file_target(path: Path, flag: str, force: bool, section: str | None = None,
+                       ) -> None:
     """An output file path that can be written: not a folder, in a writable folder, and not
-    an existing file unless ``force`` (it is replaced whole, by rename, when complete)."""
+    an existing file unless ``force`` (it is replaced whole, by rename, when complete). With
+    ``section``, the file is a shared page: only that section is replaced, so only an
+    earlier section of that name needs ``force``."""
     import os
+
+    from rfe_pyro.data.validation import has_section
 
     if path.is_dir():
         raise CLIError(f"{flag} {path}: is a folder; give a file name, e.g. {path / 'out.csv'}")
-    if path.exists() and not force:
+    if section is not None and has_section(path, section) and not force:
+        raise CLIError(f"{flag} {path}: holds a {section!r} section already; pass --force to "
+                       "replace that section (the rest of the page stays), or give a new file")
+    if section is None and path.exists() and not force:
         raise CLIError(f"{flag} {path}: exists; pass --force to replace it, or give a new "
                        "file name")
     parent = path.absolute().parent
@@ -244,7 +252,7 @@ def _cmd_demo(args: argparse.Namespace) -> None:
     t0 = time.perf_counter()
     check_target(args.out, "demo", args.force)
     if args.results is not None:
-        _check_file_target(args.results, "--results", args.force)
+        _check_file_target(args.results, "--results", args.force, section="demo")
     steps = args.steps or (4000 if args.scale == "small" else 20000)
     quiet = ["--quiet"] if args.quiet else []
     with building(args.out, "demo", args.force, command="rfe demo") as tmp, \
@@ -290,7 +298,7 @@ def _write_results(args: argparse.Namespace, run: Path, metrics: dict) -> None:
     """The results page and its figures (docs/results.md, docs/img/results/)."""
     import shutil
 
-    from rfe_pyro.data.validation import atomic_path
+    from rfe_pyro.data.validation import atomic_path, write_section
     from rfe_pyro.evaluation.report import render_results
 
     cmd = " ".join(["rfe demo", "--scale", args.scale, "--mu", args.mu, "--seed",
@@ -302,9 +310,8 @@ def _write_results(args: argparse.Namespace, run: Path, metrics: dict) -> None:
         with atomic_path(img / f.name) as tmp:
             shutil.copyfile(f, tmp)
     links = [f"img/results/{f.name}" for f in figs]
-    with atomic_path(args.results) as tmp:
-        tmp.write_text(render_results(metrics, cmd, run / "eval", links))
-    print(f"wrote {args.results}")
+    write_section(args.results, "demo", render_results(metrics, cmd, run / "eval", links))
+    print(f"wrote the demo section of {args.results}")
 
 
 def _cmd_reference(args: argparse.Namespace) -> None:
@@ -544,7 +551,9 @@ def _add_demo(sub) -> None:
     de.add_argument("--steps", type=int, help="maximum SVI steps (default 4000 small, "
                     "20000 paper)")
     de.add_argument("--max-rows", type=int, default=20000, help="rows scored per split")
-    de.add_argument("--results", type=Path, help="also write a results page (docs/results.md)")
+    de.add_argument("--results", type=Path,
+                    help="also write the demo section of a results page (docs/results.md; "
+                         "other sections, e.g. the study's, stay)")
     _force(de, "demo")
     _quiet(de)
     de.set_defaults(func=_cmd_demo)

@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 
 __all__ = ["DataError", "require_columns", "check_finite", "check_positive", "atomic_path",
-           "read_csv_strict", "check_units", "slip_stiffness"]
+           "read_csv_strict", "check_units", "slip_stiffness", "has_section", "write_section"]
 
 #: the friction labels a tire-road pair can have (Magic Formula LMUX = LMUY scale)
 MU_RANGE = (0.0, 2.0)
@@ -185,3 +185,39 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+def _section_markers(name: str) -> tuple[str, str]:
+    return (f"<!-- rfe section {name}: written by a command, do not edit -->",
+            f"<!-- rfe end {name} -->")
+
+
+def has_section(path: str | Path, name: str) -> bool:
+    """Whether the page at ``path`` holds the section ``name`` (see :func:`write_section`)."""
+    path = Path(path)
+    return path.is_file() and _section_markers(name)[0] in path.read_text()
+
+
+def write_section(path: str | Path, name: str, body: str, title: str = "# Results") -> None:
+    """Put ``body`` into section ``name`` of the Markdown page at ``path``, atomically.
+
+    A page such as docs/results.md is shared by several commands; each owns the part between
+    its markers and replaces only that, so one command never overwrites what another wrote
+    (text outside every section stays as it is). A missing section is appended; a missing
+    page starts with ``title``. Callers decide whether replacing their earlier section needs
+    ``--force`` (:func:`has_section`)."""
+    path = Path(path)
+    begin, end = _section_markers(name)
+    block = f"{begin}\n{body.strip()}\n{end}"
+    old = path.read_text() if path.is_file() else f"{title}\n"
+    i = old.find(begin)
+    if i >= 0:
+        j = old.find(end, i)
+        if j < 0:
+            raise ValueError(f"{path}: section {name!r} has no end marker {end!r}; repair "
+                             "or remove the section by hand")
+        new = old[:i] + block + old[j + len(end):]
+    else:
+        new = old.rstrip("\n") + "\n\n" + block + "\n"
+    with atomic_path(path) as tmp:
+        tmp.write_text(new)

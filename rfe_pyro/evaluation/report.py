@@ -106,13 +106,15 @@ def render_report(m: Mapping, title: str, figures: list[str]) -> str:
 
 
 def render_results(m: Mapping, command: str, eval_dir, figures: list[str] | None = None) -> str:
-    """docs/results.md: our numbers next to the paper's Table II, and the targets."""
+    """The demo's section of docs/results.md: our numbers next to the paper's Table II, and
+    the targets."""
     test = m["test"]["mu"]
     cov = test.get("coverage", {})
-    lines = ["# Results", "", f"Written by `{command}` (do not edit by hand).", "",
-             "## Coverage next to the paper's Table II", "", table_ii(m, with_paper=True), "",
-             "## Against the references (test rows)", "", methods_table(m), "",
-             "## Targets", "", "| target | value | met |", "|---|---|---|"]
+    lines = ["## One run of the default configuration (`rfe demo`)", "",
+             f"Written by `{command}`.", "",
+             "### Coverage next to the paper's Table II", "", table_ii(m, with_paper=True), "",
+             "### Against the references (test rows)", "", methods_table(m), "",
+             "### Targets", "", "| target | value | met |", "|---|---|---|"]
     for lv in ("68", "95", "99"):
         c = cov.get(lv)
         lines.append(f"| test mu coverage {lv} % within 3 points | {100 * c:.1f} % | "
@@ -127,7 +129,7 @@ def render_results(m: Mapping, command: str, eval_dir, figures: list[str] | None
                      f"{'yes' if a < b else 'no'} |")
     lines += ["", *_misses(m), f"The full report: `{eval_dir}/report.md` (not committed).", ""]
     if figures:
-        lines += ["## Figures", ""] + [f"![{f}]({f})" for f in figures] + [""]
+        lines += ["### Figures", ""] + [f"![{f}]({f})" for f in figures] + [""]
     return "\n".join(lines)
 
 

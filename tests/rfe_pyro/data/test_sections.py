@@ -1,0 +1,46 @@
+"""A page shared by commands (docs/results.md): each replaces only its own section."""
+
+from __future__ import annotations
+
+import pytest
+
+from rfe_pyro.cli import CLIError, _check_file_target
+from rfe_pyro.data.validation import has_section, write_section
+
+
+def test_sections_replace_only_their_own_part(tmp_path) -> None:
+    page = tmp_path / "results.md"
+    write_section(page, "demo", "## demo\n\nfirst")
+    write_section(page, "study", "## study\n\ntable")
+    text = page.read_text()
+    assert text.startswith("# Results\n") and text.index("first") < text.index("table")
+    page.write_text(page.read_text() + "\na note someone added\n")
+    write_section(page, "demo", "## demo\n\nsecond")
+    text = page.read_text()
+    assert "second" in text and "first" not in text
+    assert "table" in text and "a note someone added" in text
+    assert text.index("second") < text.index("table")  # replaced in place
+    assert has_section(page, "study") and not has_section(page, "peers")
+
+
+def test_a_broken_section_is_refused_and_the_page_kept(tmp_path) -> None:
+    page = tmp_path / "results.md"
+    write_section(page, "demo", "body")
+    broken = page.read_text().replace("<!-- rfe end demo -->", "")
+    page.write_text(broken)
+    with pytest.raises(ValueError, match="no end marker"):
+        write_section(page, "demo", "new")
+    assert page.read_text() == broken
+    assert [p.name for p in tmp_path.iterdir()] == ["results.md"]  # no temporary left
+
+
+def test_an_earlier_section_needs_force_another_does_not(tmp_path) -> None:
+    page = tmp_path / "results.md"
+    write_section(page, "study", "table")
+    _check_file_target(page, "--results", False, section="demo")  # appends: allowed
+    write_section(page, "demo", "run")
+    with pytest.raises(CLIError, match="holds a 'demo' section already; pass --force"):
+        _check_file_target(page, "--results", False, section="demo")
+    _check_file_target(page, "--results", True, section="demo")
+    with pytest.raises(CLIError, match="exists; pass --force"):
+        _check_file_target(page, "--out", False)  # a whole file still needs force
