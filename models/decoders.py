@@ -9,7 +9,7 @@ physical states (N, 3) = [kappa, alpha, Fz]; ``loc`` and ``scale`` of shape
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -30,6 +30,36 @@ _OUT = {"Fx": "Fx", "Fy": "Fy", "Mz": "Mz"}
 def _features(mu: Tensor, inputs: Tensor, norm: Normalizer) -> Tensor:
     s = norm.states(inputs).expand(*mu.shape, 3)
     return torch.cat([((mu - _MU_LOC) / _MU_SCALE).unsqueeze(-1), s], dim=-1)
+
+
+def _slip_spread(mean: Callable[[Tensor, Tensor], Tensor], mu: Tensor, inputs: Tensor,
+                 log_rel: Tensor) -> Tensor:
+    """Variance (..., N, k) that slip-sensor noise puts on the forces, through the slope.
+
+    A slip measured with relative noise (kappa_meas = kappa (1 + r eps)) moves the force by
+    about dF/dkappa * r |kappa| (likewise alpha), so the spread grows with slip and with the
+    tire's slope: largest in the linear range at moderate slip, small where the force
+    saturates. Slopes by forward differences (one step per slip, 1e-3 relative)."""
+    rel = torch.exp(log_rel)
+    base = mean(mu, inputs)
+    var = torch.zeros_like(base)
+    for j in (0, 1):
+        x = inputs[..., j]
+        h = 1e-3 * (x.abs() + 1e-4)
+        step = torch.zeros_like(inputs)
+        step[..., j] = h
+        slope = (mean(mu, inputs + step) - base) / h.unsqueeze(-1)
+        var = var + (slope * rel[j] * x.abs().unsqueeze(-1)) ** 2
+    return var
+
+
+def _slip_noise_param(slip_noise: float) -> nn.Parameter | None:
+    """log of the relative slip noise (kappa, alpha), learnable; None when 0 (off)."""
+    if slip_noise < 0:
+        raise ValueError("slip_noise must be >= 0 (relative slip-sensor noise; 0 turns it off)")
+    if slip_noise == 0:
+        return None
+    return nn.Parameter(torch.full((2,), math.log(slip_noise)))
 
 
 class MLPDecoder(nn.Module):
@@ -59,12 +89,15 @@ class MagicFormulaDecoder(nn.Module):
 
     The latent friction enters as LMUX = LMUY = mu (clamped to >= 0.02). The scale per force
     is ``sqrt(s0^2 + (r |loc|)^2)`` with learnable s0 (N) and r (relative), which covers the
-    100 N force noise and the force spread caused by slip noise.
+    100 N force noise and, roughly, the force spread caused by slip noise. With
+    ``slip_noise`` > 0 (the slip sensors' relative noise, learnable from that start) the
+    spread that slip noise causes through the tire's slope is added to the variance.
     """
 
     def __init__(self, tire: TireParams, observe: Sequence[str] = ("Fx", "Fy"),
-                 learn: Sequence[str] | None = None) -> None:
+                 learn: Sequence[str] | None = None, slip_noise: float = 0.0) -> None:
         super().__init__()
+        self.log_slip_noise = _slip_noise_param(slip_noise)
         self.tire = tire
         self.observe = tuple(observe)
         names = tuple(learn) if learn is not None else MF61_COEFFICIENTS
@@ -87,18 +120,24 @@ class MagicFormulaDecoder(nn.Module):
 
     def forward(self, mu: Tensor, inputs: Tensor) -> tuple[Tensor, Tensor]:
         loc = self.mean(mu, inputs)
-        scale = torch.sqrt(torch.exp(2 * self.log_s0) + (torch.exp(self.log_r) * loc) ** 2)
-        return loc, scale
+        var = torch.exp(2 * self.log_s0) + (torch.exp(self.log_r) * loc) ** 2
+        if self.log_slip_noise is not None:
+            var = var + _slip_spread(self.mean, mu, inputs, self.log_slip_noise)
+        return loc, torch.sqrt(var)
 
 
 class HybridDecoder(nn.Module):
-    """Magic Formula mean plus an MLP residual (in units of Fz) and an MLP scale."""
+    """Magic Formula mean plus an MLP residual (in units of Fz) and an MLP scale; with
+    ``slip_noise`` > 0 the slip-noise spread through the Magic Formula's slope is added to
+    the variance (see :class:`MagicFormulaDecoder`)."""
 
     def __init__(self, tire: TireParams, normalizer: Normalizer,
                  observe: Sequence[str] = ("Fx", "Fy"), hidden: Sequence[int] = (20, 100),
-                 activation: str = "tanh", learn: Sequence[str] | None = ()) -> None:
+                 activation: str = "tanh", learn: Sequence[str] | None = (),
+                 slip_noise: float = 0.0) -> None:
         super().__init__()
         self.physics = MagicFormulaDecoder(tire, observe, learn=learn)
+        self.log_slip_noise = _slip_noise_param(slip_noise)
         self.normalizer = normalizer
         self.net = MLP(4, hidden, 2 * len(tuple(observe)), activation)
         nn.init.zeros_(self.net[-1].weight)  # start as the pure Magic Formula
@@ -110,6 +149,9 @@ class HybridDecoder(nn.Module):
         fz = inputs[..., 2:3]
         loc = self.physics.mean(mu, inputs) + fz * self.normalizer.f_std * res
         scale = fz * self.normalizer.f_std * F.softplus(z_scale - 2.0) + 1.0
+        if self.log_slip_noise is not None:
+            spread = _slip_spread(self.physics.mean, mu, inputs, self.log_slip_noise)
+            scale = torch.sqrt(scale**2 + spread)
         return loc, scale
 
 
@@ -122,12 +164,14 @@ class BrushDecoder(nn.Module):
     Mean force = brush(Fz, kappa, alpha; friction = c_mu * mu, cx, cy), with c_mu, cx and cy
     learnable (positive, through logs; started at ``c_mu``, ``cx``, ``cy``); Mz is not
     modelled, so observe Fx,Fy. The scale per force is ``sqrt(s0^2 + (r |loc|)^2)`` with
-    learnable s0 (N) and r (relative), as in :class:`MagicFormulaDecoder`.
+    learnable s0 (N) and r (relative), plus the slip-noise spread with ``slip_noise`` > 0,
+    as in :class:`MagicFormulaDecoder`.
     """
 
     def __init__(self, observe: Sequence[str] = ("Fx", "Fy"), c_mu: float = 1.15,
-                 cx: float = 20.0, cy: float = 12.0) -> None:
+                 cx: float = 20.0, cy: float = 12.0, slip_noise: float = 0.0) -> None:
         super().__init__()
+        self.log_slip_noise = _slip_noise_param(slip_noise)
         self.observe = tuple(observe)
         if self.observe != ("Fx", "Fy"):
             raise ValueError("the brush decoder models Fx and Fy only: observe Fx,Fy")
@@ -139,10 +183,15 @@ class BrushDecoder(nn.Module):
         self.log_s0 = nn.Parameter(torch.full((2,), math.log(150.0)))
         self.log_r = nn.Parameter(torch.full((2,), math.log(0.05)))
 
-    def forward(self, mu: Tensor, inputs: Tensor) -> tuple[Tensor, Tensor]:
+    def mean(self, mu: Tensor, inputs: Tensor) -> Tensor:
         friction = torch.exp(self.log_c_mu) * mu.clamp(min=0.02)
         o = brush_forces(inputs[..., 2], inputs[..., 0], inputs[..., 1], friction,
                          torch.exp(self.log_cx), torch.exp(self.log_cy))
-        loc = torch.stack([o.Fx, o.Fy], dim=-1)
-        scale = torch.sqrt(torch.exp(2 * self.log_s0) + (torch.exp(self.log_r) * loc) ** 2)
-        return loc, scale
+        return torch.stack([o.Fx, o.Fy], dim=-1)
+
+    def forward(self, mu: Tensor, inputs: Tensor) -> tuple[Tensor, Tensor]:
+        loc = self.mean(mu, inputs)
+        var = torch.exp(2 * self.log_s0) + (torch.exp(self.log_r) * loc) ** 2
+        if self.log_slip_noise is not None:
+            var = var + _slip_spread(self.mean, mu, inputs, self.log_slip_noise)
+        return loc, torch.sqrt(var)
