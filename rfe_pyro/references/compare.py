@@ -194,6 +194,8 @@ def _metrics(r: ReferenceComparison, nuts_flat: np.ndarray, vi_seconds: float) -
     vi_exact_w1 = D.wasserstein1_samples_grid(r.vi_draws, r.exact.grid, r.exact.density)
     nuts_w1 = D.wasserstein1_samples_grid(nuts_flat, r.exact.grid, r.exact.density)
     vi_exact_w1, nuts_w1 = vi_exact_w1 / r.exact.sd, nuts_w1 / r.exact.sd
+    # W1 of a finite chain is never 0: compare it with the floor its own ESS sets
+    over_floor = nuts_w1 / D.w1_noise_floor(summ["ess_bulk"].to_numpy())
     cdf = r.exact.cdf()
     inside = (np.array([np.interp(1.5, r.exact.grid, c) for c in cdf])
               - np.array([np.interp(0.0, r.exact.grid, c) for c in cdf]))
@@ -210,7 +212,10 @@ def _metrics(r: ReferenceComparison, nuts_flat: np.ndarray, vi_seconds: float) -
                  "seconds": nuts.seconds, "seconds_per_row": nuts.seconds / n},
         "nuts_vs_exact": {"w1_over_sd_max": float(nuts_w1.max()),
                           "w1_over_sd_share_above_0_05": float((nuts_w1 > 0.05).mean()),
-                          "w1_over_sd_median": float(np.median(nuts_w1))},
+                          "w1_over_sd_median": float(np.median(nuts_w1)),
+                          "w1_over_noise_floor_median": float(np.median(over_floor)),
+                          "w1_over_noise_floor_max": float(over_floor.max()),
+                          "share_above_2x_noise_floor": float((over_floor > 2).mean())},
         "vi_vs_nuts": r.agreement.summary(),
         "vi_vs_exact": {"w1_over_sd_median": float(np.median(vi_exact_w1)),
                         "kl_mean": float(r.kl.mean()), "kl_median": float(np.median(r.kl))},

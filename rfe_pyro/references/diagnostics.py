@@ -19,7 +19,7 @@ __all__ = [
     "AgreementResult", "run_agreement", "check_agreement", "wasserstein1_samples_grid",
     "GapResult", "run_gaps", "log_evidence_grid", "PsisResult", "run_psis", "check_psis",
     "SbcResult", "run_sbc", "check_sbc", "kl_q_p_grid", "ExpectedCoverageResult",
-    "run_expected_coverage", "check_expected_coverage",
+    "run_expected_coverage", "check_expected_coverage", "w1_noise_floor",
 ]
 
 
@@ -30,6 +30,22 @@ def wasserstein1_samples_grid(samples: np.ndarray, grid: np.ndarray,
     taus = (np.arange(len(s)) + 0.5) / len(s)
     q = grid_quantiles(grid, density, taus)
     return np.mean(np.abs(s.T - q), axis=1)
+
+
+def w1_noise_floor(ess: np.ndarray) -> np.ndarray:
+    """Expected W1 / sd between ``ess`` independent draws from a Normal and the Normal itself:
+    the Monte Carlo floor below which no sampler's W1 to the exact posterior can go.
+
+    For n draws E W1 = integral of E|F_n - F| ~ sqrt(2 / (pi n)) * integral sqrt(F (1 - F)),
+    about 1.28 / sqrt(n) in sd units (so 500 draws already give 0.057). A chain's effective
+    sample size stands in for n. Dividing a sampler's W1 / sd by this says whether it differs
+    from the exact posterior beyond its own Monte Carlo noise (ratio about 1 if it does not).
+    """
+    from scipy.stats import norm
+
+    x = np.linspace(-9.0, 9.0, 20001)
+    c = np.sqrt(2 / np.pi) * np.trapezoid(np.sqrt(norm.cdf(x) * norm.sf(x)), x)
+    return c / np.sqrt(np.maximum(np.asarray(ess, dtype=float), 1.0))
 
 
 def _q_times(logq: np.ndarray, f: np.ndarray) -> np.ndarray:

@@ -77,6 +77,10 @@ def _reference_report(m: dict, nuts_summary, vi_summary, figs: list[str]) -> str
         f"{m['nuts_vs_exact']['w1_over_sd_max']:.3f}, "
         f"{m['nuts_vs_exact']['w1_over_sd_median']:.3f} "
         f"({m['nuts_vs_exact']['w1_over_sd_share_above_0_05']:.1%}) |",
+        f"| NUTS vs exact: W1 over its Monte Carlo floor (1.28 / sqrt(ESS)) median, max "
+        f"(share > 2) | {m['nuts_vs_exact']['w1_over_noise_floor_median']:.2f}, "
+        f"{m['nuts_vs_exact']['w1_over_noise_floor_max']:.2f} "
+        f"({m['nuts_vs_exact']['share_above_2x_noise_floor']:.1%}) |",
         f"| exact posterior: share of rows with > 1 % mass outside mu in [0, 1.5] | "
         f"{m['exact']['rows_with_mass_outside_0_1p5_above_1pct']:.1%} |",
         f"| VI vs NUTS: median mean diff / sd | {v['mean_diff_over_sd_median']:.3f} |",

@@ -208,3 +208,19 @@ def test_cli_reference_writes_metrics_netcdf_figures(small_run, small_dataset) -
     assert nuts.posterior["mu"].shape[:2] == (2, 120) and vi.posterior["mu"].shape[-1] == 12
     for name in ("intervals.png", "gaps_khat.png", "sbc.png", "report.md"):
         assert (out / name).stat().st_size > 0
+
+
+@pytest.mark.parametrize(("shift", "exact_sampler"), [(0.0, True), (0.2, False)])
+def test_w1_noise_floor_tells_monte_carlo_noise_from_error(shift, exact_sampler) -> None:
+    # 400 draws per row from N(shift, 1) against the exact N(0, 1) on a grid: an exact
+    # sampler sits at its floor (W1 / sd about 0.064, above a 0.05 target by noise alone),
+    # a 0.2 sd bias stands well above it
+    rng = np.random.default_rng(0)
+    grid = np.linspace(-8, 8, 4001)
+    density = np.tile(stats.norm.pdf(grid), (50, 1))
+    draws = rng.standard_normal((400, 50)) + shift
+    ratio = D.wasserstein1_samples_grid(draws, grid, density) / D.w1_noise_floor(400)
+    if exact_sampler:
+        assert 0.8 < np.median(ratio) < 1.25 and (ratio > 2).mean() < 0.05
+    else:
+        assert np.median(ratio) > 2.5
