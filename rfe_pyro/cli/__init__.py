@@ -234,13 +234,49 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
     check_target(out, "evaluation", args.force)
     columns = parse_column_map(args.columns) if args.columns else None
     data = run_data(run, args.data, columns, args.alpha_unit)
+    section = ("trailer" if (data.meta or {}).get("scenario") == "trailer"
+               else f"evaluation {args.run.absolute().name}")
+    if args.results is not None:
+        _check_file_target(args.results, "--results", args.force, section=section)
     ev, out, note = evaluate_run(args.run, data, cfg, out, force=args.force)
+    if args.results is not None:
+        _write_evaluation_section(args, section, out, ev.metrics)
     print(table_ii(ev.metrics))
     print()
     print(methods_table(ev.metrics))
     if note is not None and not args.no_oracle:
         print(f"(no oracle: {note})")
     print(f"wrote {out}/report.md, metrics.json and figures")
+
+
+def _copy_figures(src: Path, page: Path, folder: str) -> list[str]:
+    """Copy src/*.png beside a results page (page.parent/img/folder/), each atomically;
+    returns the links relative to the page."""
+    import shutil
+
+    from rfe_pyro.data.validation import atomic_path
+
+    img = page.parent / "img" / folder
+    img.mkdir(parents=True, exist_ok=True)
+    figs = sorted(src.glob("*.png"))
+    for f in figs:
+        with atomic_path(img / f.name) as tmp:
+            shutil.copyfile(f, tmp)
+    return [f"img/{folder}/{f.name}" for f in figs]
+
+
+def _write_evaluation_section(args: argparse.Namespace, section: str, eval_dir: Path,
+                              metrics: dict) -> None:
+    from rfe_pyro.data.validation import write_section
+    from rfe_pyro.evaluation.report import render_evaluation_section
+
+    cmd = " ".join(["rfe evaluate", str(args.run), "--max-rows", str(args.max_rows),
+                    "--results", str(args.results)])
+    links = _copy_figures(eval_dir, args.results, "".join(
+        c if c.isalnum() else "-" for c in section))
+    write_section(args.results, section,
+                  render_evaluation_section(metrics, section, cmd, eval_dir, links))
+    print(f"wrote the {section} section of {args.results}")
 
 
 def _cmd_demo(args: argparse.Namespace) -> None:
@@ -295,21 +331,13 @@ def _shown_as(tmp: Path, final: Path):
 
 
 def _write_results(args: argparse.Namespace, run: Path, metrics: dict) -> None:
-    """The results page and its figures (docs/results.md, docs/img/results/)."""
-    import shutil
-
-    from rfe_pyro.data.validation import atomic_path, write_section
+    """The demo's section of the results page and its figures (docs/img/results/)."""
+    from rfe_pyro.data.validation import write_section
     from rfe_pyro.evaluation.report import render_results
 
     cmd = " ".join(["rfe demo", "--scale", args.scale, "--mu", args.mu, "--seed",
                     str(args.seed), "--out", str(args.out), "--results", str(args.results)])
-    img = args.results.parent / "img" / "results"
-    img.mkdir(parents=True, exist_ok=True)
-    figs = sorted((run / "eval").glob("*.png"))
-    for f in figs:
-        with atomic_path(img / f.name) as tmp:
-            shutil.copyfile(f, tmp)
-    links = [f"img/results/{f.name}" for f in figs]
+    links = _copy_figures(run / "eval", args.results, "results")
     write_section(args.results, "demo", render_results(metrics, cmd, run / "eval", links))
     print(f"wrote the demo section of {args.results}")
 
@@ -508,6 +536,10 @@ def _add_evaluate(sub) -> None:
                     "run's)")
     ev.add_argument("--alpha-unit", choices=("rad", "deg"),
                     help="unit of the slip-angle column (default: the run's)")
+    ev.add_argument("--results", type=Path,
+                    help="also write this evaluation's section of a results page "
+                         "(docs/results.md; the trailer scenario's Figs. 7-9 and per-bin "
+                         "table; other sections stay)")
     _force(ev, "evaluation")
     _quiet(ev)
     ev.set_defaults(func=_cmd_evaluate)

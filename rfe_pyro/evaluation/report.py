@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-__all__ = ["table_ii", "methods_table", "render_report", "render_results", "PAPER_TABLE_II",
+__all__ = ["table_ii", "methods_table", "render_report", "render_results",
+           "render_evaluation_section", "PAPER_TABLE_II",
            "trailer_bins", "trailer_section", "PAPER_TRAILER_ERROR"]
 
 #: The paper's Table II (simulation, share of ground truth inside the interval).
@@ -130,6 +131,28 @@ def render_results(m: Mapping, command: str, eval_dir, figures: list[str] | None
     lines += ["", *_misses(m), f"The full report: `{eval_dir}/report.md` (not committed).", ""]
     if figures:
         lines += ["### Figures", ""] + [f"![{f}]({f})" for f in figures] + [""]
+    return "\n".join(lines)
+
+
+def render_evaluation_section(m: Mapping, section: str, command: str, eval_dir,
+                              figures: list[str]) -> str:
+    """One evaluation's section of docs/results.md: headline figures, the trailer
+    campaign's per-bin table beside the paper's claims when the data is one, the figures."""
+    import pandas as pd
+
+    title = ("Tire-trailer field test, simulated (paper Sec. IV-B, Figs. 7-9)"
+             if section == "trailer" else f"Evaluation: {section}")
+    t = m["test"]["mu"]
+    cov = " / ".join(f"{100 * t['coverage'][k]:.1f}" for k in ("68", "95", "99"))
+    lines = [f"## {title}", "", f"Written by `{command}`; the full report is "
+             f"`{eval_dir}/report.md` (not committed).", "",
+             "| test mu | MAE | MSLL | CRPS | coverage 68 / 95 / 99 % |", "|---|---|---|---|---|",
+             f"| amortized VI | {t['mae']:.4f} | {t['msll']:.3f} | {t['crps']:.4f} | {cov} |",
+             ""]
+    if "trailer_bins" in m:
+        body = trailer_section(pd.DataFrame(m["trailer_bins"])).strip().splitlines()
+        lines += body[2:] + [""]  # its own heading and blank line replaced by ours
+    lines += [f"![{f}]({f})" for f in figures] + [""]
     return "\n".join(lines)
 
 

@@ -17,10 +17,36 @@ KEYS = ["test.mu.msll", "test.mu.mae", "test.mu.coverage.68", "test.mu.coverage.
 
 
 @pytest.fixture(scope="module")
-def evaluated(small_run: Path, small_dataset: Path) -> dict:
+def page(tmp_path_factory) -> Path:
+    """A results page that another command wrote a section of already."""
+    from rfe_pyro.data.validation import write_section
+
+    path = tmp_path_factory.mktemp("docs") / "results.md"
+    write_section(path, "study", "the study's table")
+    return path
+
+
+@pytest.fixture(scope="module")
+def evaluated(small_run: Path, small_dataset: Path, page: Path) -> dict:
     assert main(["evaluate", str(small_run), "--data", str(small_dataset), "--max-rows",
-                 "1500", "--quiet"]) == 0
+                 "1500", "--quiet", "--results", str(page)]) == 0
     return json.loads((small_run / "eval" / "metrics.json").read_text())
+
+
+def test_results_section_beside_the_others(evaluated: dict, page: Path, small_run: Path,
+                                           small_dataset: Path) -> None:
+    import re
+
+    text = page.read_text()
+    assert "the study's table" in text and f"## Evaluation: evaluation {small_run.name}" in text
+    links = re.findall(r"!\[[^]]*\]\(([^)]+)\)", text)
+    assert len(links) >= 5 and all((page.parent / link).is_file() for link in links)
+    # a second write of the same section needs --force (nothing is written without it)
+    before = text
+    assert main(["evaluate", str(small_run), "--data", str(small_dataset), "--max-rows",
+                 "200", "--quiet", "--out", str(page.parent / "e2"), "--results",
+                 str(page)]) == 2
+    assert page.read_text() == before and not (page.parent / "e2").exists()
 
 
 def _get(d: dict, dotted: str):
