@@ -359,11 +359,28 @@ def _cmd_reference(args: argparse.Namespace) -> None:
         raise CLIError(f"rfe reference: {exc}") from None
     run = load_run(args.run)
     check_target(out, "reference", args.force)
+    section = f"reference {args.run.absolute().name}"
+    if args.results is not None:
+        _check_file_target(args.results, "--results", args.force, section=section)
     data = run_data(run, args.data, require_mu=False)
     m, out = reference_run(args.run, data.test, cfg, out_dir=out, force=args.force,
                            data_files=data.files)
-    print((out / "report.md").read_text().split("## ArviZ")[0])
+    report = (out / "report.md").read_text()
+    print(report.split("## ArviZ")[0])
     print(f"wrote {out}")
+    if args.results is not None:
+        from rfe_pyro.data.validation import write_section
+
+        cmd = " ".join(["rfe reference", str(args.run), "--points", str(args.points),
+                        "--nuts", args.nuts, "--results", str(args.results)])
+        links = _copy_figures(out, args.results, "".join(
+            c if c.isalnum() else "-" for c in section))
+        body = report.split("## Data")[0].replace("# VI vs NUTS vs exact",
+                                                 f"## VI vs NUTS vs exact: run `{args.run}`", 1)
+        write_section(args.results, section, "\n".join(
+            [body.rstrip(), "", f"Written by `{cmd}`; the full report is `{out}/report.md`.",
+             "", *[f"![{f}]({f})" for f in links], ""]))
+        print(f"wrote the {section} section of {args.results}")
 
 
 def _threads(n: int) -> None:
@@ -563,6 +580,9 @@ def _add_reference(sub) -> None:
                     help="NUTS on each row's posterior with its own adaptation (spread over "
                     "--workers processes), or one chain over all rows")
     rf.add_argument("--workers", type=int, default=2, help="processes for per-row NUTS")
+    rf.add_argument("--results", type=Path,
+                    help="also write this reference's section of a results page "
+                         "(docs/results.md; other sections stay)")
     _force(rf, "reference")
     _quiet(rf)
     rf.set_defaults(func=_cmd_reference)

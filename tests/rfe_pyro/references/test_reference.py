@@ -187,15 +187,20 @@ REF_KEYS = ["nuts.rhat_max", "nuts.divergences", "nuts.ess_bulk_min",
             "psis.khat_share_above_0_7", "sbc.pvalue"]
 
 
-def test_cli_reference_writes_metrics_netcdf_figures(small_run, small_dataset) -> None:
+def test_cli_reference_writes_metrics_netcdf_figures(small_run, small_dataset,
+                                                     tmp_path) -> None:
     import json
 
     import arviz as az
 
     from rfe_pyro.cli import main
 
+    page = tmp_path / "results.md"
     assert main(["reference", str(small_run), "--data", str(small_dataset), "--points", "12",
-                 "--warmup", "60", "--draws", "120", "--quiet"]) == 0
+                 "--warmup", "60", "--draws", "120", "--quiet", "--results", str(page)]) == 0
+    text = page.read_text()
+    assert "## VI vs NUTS vs exact" in text and "over its Monte Carlo floor" in text
+    assert (tmp_path / "img" / f"reference-{small_run.name}" / "sbc.png").is_file()
     out = small_run / "reference"
     m = json.loads((out / "metrics.json").read_text())
     for key in REF_KEYS:
