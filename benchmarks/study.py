@@ -43,6 +43,10 @@ CONFIGS = {
     "hybrid decoder, no labelled term": ["--decoder", "hybrid", "--supervised-weight", "0"],
     "learned prior p(mu | state)": ["--prior", "state"],
     "learned prior, no labelled term": ["--prior", "state", "--supervised-weight", "0"],
+    "learned prior, sd >= 0.1, 16 hidden": ["--prior", "state:min_scale=0.1,hidden=[16]"],
+    "Magic Formula decoder + slip noise": ["--decoder", "mf:slip_noise=0.1"],
+    "Magic Formula + slip noise, no labelled term": ["--decoder", "mf:slip_noise=0.1",
+                                                     "--supervised-weight", "0"],
 }
 
 
@@ -96,7 +100,8 @@ def _row(name: str, runs: list[Path]) -> str:
                      for k in ("68", "95", "99"))
     det = [e["deterministic"]["mu"]["mae"] for e in ev if "deterministic" in e]
     return " | ".join([
-        name, _cell([m["msll"] for m in mu], ".3f"), _cell(gap, ".3f") if gap else "-",
+        name.replace("|", "\\|"), _cell([m["msll"] for m in mu], ".3f"),
+        _cell(gap, ".3f") if gap else "-",
         _cell([m["crps"] for m in mu], ".4f"), _cell([x["kl_mean"] for x in ex], ".3f"),
         _cell([x["mean_diff_over_sd_median"] for x in ex], ".2f"),
         _cell([x["sd_ratio_median"] for x in ex], ".2f"),
