@@ -69,6 +69,23 @@ def npe(run, train, test, estimator: str, seed: int, max_epochs: int) -> dict:
             "epochs": int(inf.summary["epochs_trained"][-1])}
 
 
+def _cached(cache: Path, run_dir: Path, est: str, epochs: int, fit) -> dict:
+    """NPE's figures for (run, estimator, epochs), trained once: a finished fit is read back
+    from ``cache`` (keyed by the run's manifest hash), so a page can be rewritten at once."""
+    import hashlib
+
+    key = hashlib.sha256((run_dir / "manifest.json").read_bytes()).hexdigest()[:16]
+    f = cache / f"{run_dir.name}-{key}-{est}-e{epochs}.json"
+    if f.is_file():
+        return json.loads(f.read_text())
+    m = fit()
+    cache.mkdir(parents=True, exist_ok=True)
+    tmp = f.with_name(f".{f.name}.tmp")
+    tmp.write_text(json.dumps(m, indent=1, default=float) + "\n")
+    os.replace(tmp, f)
+    return m
+
+
 def _row(name: str, m: dict) -> str:
     c = m.get("coverage", {})
     cov = " / ".join(f"{100 * c[k]:.1f}" for k in ("68", "95", "99")) if c else "-"
@@ -83,17 +100,22 @@ def main() -> None:
     ap.add_argument("runs", nargs="+", type=Path)
     ap.add_argument("--estimators", nargs="+", default=["mdn", "nsf"])
     ap.add_argument("--max-epochs", type=int, default=200)
+    ap.add_argument("--cache", type=Path, default=Path("runs/peers"),
+                    help="folder keeping each finished NPE fit's figures (reused on rerun)")
     ap.add_argument("--results", type=Path,
-                    help="also write the tables into the 'peers' section of this page "
+                    help="also write the tables into a section of this page "
                          "(docs/results.md); other sections stay")
-    ap.add_argument("--force", action="store_true", help="replace an earlier peers section")
+    ap.add_argument("--section", default="peers",
+                    help="the section's name on the page (one per invocation)")
+    ap.add_argument("--force", action="store_true", help="replace an earlier section")
     args = ap.parse_args()
     args.runs = [p.absolute() for p in args.runs]
+    args.cache = args.cache.absolute()
     if args.results is not None:
         args.results = args.results.absolute()
-        if has_section(args.results, "peers") and not args.force:
-            raise SystemExit(f"--results {args.results}: holds a 'peers' section already; "
-                             "pass --force to replace it")
+        if has_section(args.results, args.section) and not args.force:
+            raise SystemExit(f"--results {args.results}: holds a {args.section!r} section "
+                             "already; pass --force to replace it")
     lines = ["## The peer: sbi's NPE on the same rows", "",
              "Written by `python benchmarks/bench_peers.py "
              + " ".join(a if " " not in a else repr(a) for a in os.sys.argv[1:]) + "`.", ""]
@@ -123,11 +145,13 @@ def main() -> None:
         if "oracle" in ev:
             say(_row("oracle, noisy inputs", ev["oracle"]["mu"]))
         for est in args.estimators:
-            say(_row(f"sbi NPE ({est})", npe(run, rd.train, test, est,
-                                             run.config["train"]["seed"], args.max_epochs)))
+            say(_row(f"sbi NPE ({est})", _cached(
+                args.cache, path, est, args.max_epochs,
+                lambda est=est, run=run, rd=rd, test=test: npe(
+                    run, rd.train, test, est, run.config["train"]["seed"], args.max_epochs))))
     if args.results is not None:
-        write_section(args.results, "peers", "\n".join(lines))
-        print(f"wrote the peers section of {args.results}")
+        write_section(args.results, args.section, "\n".join(lines))
+        print(f"wrote the {args.section} section of {args.results}")
 
 
 if __name__ == "__main__":

@@ -125,16 +125,18 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", type=Path, help="Markdown file to write (default: print)")
     ap.add_argument("--results", type=Path,
-                    help="also write the tables into the 'study' section of this page "
+                    help="also write the tables into a section of this page "
                          "(docs/results.md); other sections stay")
-    ap.add_argument("--force", action="store_true", help="replace an earlier study section")
+    ap.add_argument("--section", default="study",
+                    help="the section's name on the page (one per invocation)")
+    ap.add_argument("--force", action="store_true", help="replace an earlier section")
     ap.add_argument("--exact-check", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.exact_check is not None:
         return exact_check(args.exact_check)
-    if args.results is not None and has_section(args.results, "study") and not args.force:
-        raise SystemExit(f"--results {args.results}: holds a 'study' section already; pass "
-                         "--force to replace it")
+    if args.results is not None and has_section(args.results, args.section) and not args.force:
+        raise SystemExit(f"--results {args.results}: holds a {args.section!r} section "
+                         "already; pass --force to replace it")
     jobs = [(d, name, seed) for d in args.data for name in args.configs for seed in args.seeds]
     with ThreadPoolExecutor(args.jobs) as pool:
         done = list(pool.map(lambda j: _job(j[0], args.work, j[1], CONFIGS[j[1]], j[2]), jobs))
@@ -150,11 +152,11 @@ def main() -> None:
                     for n in args.configs], ""]
     text = "\n".join(lines)
     if args.results is not None:
-        write_section(args.results, "study", "\n".join(
-            ["## Ablation study (paper scale, two seeds per configuration)", "",
+        write_section(args.results, args.section, "\n".join(
+            [f"## Ablation study, paper scale: {', '.join(d.name for d in args.data)}", "",
              *[line.replace("## ", "### ", 1) if line.startswith("## ") else line
                for line in lines[2:]]]))
-        print(f"wrote the study section of {args.results}")
+        print(f"wrote the {args.section} section of {args.results}")
     if args.out is None:
         print(text)
         return None
