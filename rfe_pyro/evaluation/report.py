@@ -157,32 +157,24 @@ def render_evaluation_section(m: Mapping, section: str, command: str, eval_dir,
 
 
 def _misses(m: Mapping) -> list[str]:
-    """Why a missed target is missed and what would close it (from what we measured)."""
+    """What a missed target means and where its measured causes are (the study and the
+    reference sections of the same page, and ``rfe reference``)."""
     out = []
     cov = m["test"]["mu"].get("coverage", {})
     if any(abs(cov[lv] - int(lv) / 100) > 0.03 for lv in cov):
         out.append(
-            "**Coverage.** Where an interval misses by more than 3 points the posterior's "
-            "shape, not only its width, is off: a Gaussian q cannot be both near-uniform at "
-            "low excitation (the exact posterior is then the prior, bounded) and sharp at high "
-            "excitation, so its central intervals err in opposite directions at 68 % and "
-            "99 %. A bounded guide (`--prior truncnormal --guide bounded`) or a richer family "
-            "(a mixture or a flow over mu) would close it.")
+            "**Coverage.** An interval is more than 3 points off nominal: the posterior's "
+            "width or shape is off on these rows. The ablation study on this page measures "
+            "how each guide family, objective, decoder and prior moves coverage, and "
+            "`rfe reference` tells whether q or the model's own posterior is off.")
     gap = m.get("gap_to_oracle", {}).get("vi", {}).get("msll")
     if gap is not None and gap > 0.1:
         out.append(
             f"**MSLL.** The amortized posterior is {gap:.2f} nats per row above the "
-            "noisy-input oracle. To tell the tire model from the amortization, compare with "
-            "the exact posterior under the learned model (`rfe reference`: quadrature): in "
-            "our exploratory runs it scored no better than the encoder under an MLP decoder "
-            "(the learned tire model limits), and much better under a Magic Formula decoder "
-            "(there the Gaussian amortized guide limits). The MLP decoder fits the noisy forces "
-            "well on average (force "
-            "coverage is nominal) but not their sharp dependence on mu near saturation at "
-            "low friction, and the test set's unseen maneuvers (CB, BC, HSW, CHB) lie partly "
-            "outside the training slips. A physics decoder (`--decoder hybrid`), a noise model "
-            "that carries the slip-sensor noise through the tire slope, and training data "
-            "covering combined slip would close it.")
+            "noisy-input oracle. The gap has two parts, the learned model's own exact "
+            "posterior against the oracle's and q against that posterior (`rfe reference`, "
+            "quadrature); the ablation study on this page gives both for every "
+            "configuration.")
     det = m.get("deterministic", {}).get("mu", {}).get("mae")
     if det is not None and m["test"]["mu"]["mae"] >= det:
         o = m.get("oracle", {}).get("mu", {}).get("mae")
@@ -191,8 +183,9 @@ def _misses(m: Mapping) -> list[str]:
             f"**MAE.** The L2 baseline's MAE is {det:.3f}.{extra} It regresses mu on the "
             "whole measurement, and the loads carry the vehicle's accelerations, which only a "
             "high-friction road allows: information outside the single-tire likelihood that "
-            "the Bayesian model (and the oracle, with its flat prior) ignores. A prior "
-            "p(mu | state) learned from the labelled rows would let the posterior use it.")
+            "the Bayesian model (and the oracle, with its flat prior) ignores. A learned prior "
+            "p(mu | state) (`--prior state`) puts it into the model; its row in the study "
+            "shows whether it carries over to the held-out maneuvers.")
     return [x for p in out for x in (p, "")]
 
 
