@@ -40,6 +40,14 @@ def _latency(fn, repeats: int = 20, calls: int = 500) -> float:
     return statistics.median(times) * 1e6
 
 
+def _ort_session(ort, path: str, threads: int):
+    so = ort.SessionOptions()
+    so.intra_op_num_threads, so.inter_op_num_threads = threads, 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+
+
 def _throughput(fn, rows: int) -> float:
     fn()
     t0 = time.perf_counter()
@@ -85,22 +93,30 @@ def main() -> None:
             except ValueError as exc:
                 print(f"(no ONNX: {exc})")
             else:
-                so = ort.SessionOptions()
-                so.intra_op_num_threads, so.inter_op_num_threads = args.threads, 1
-                sess = ort.InferenceSession(str(Path(tmp) / "e.onnx"), so,
-                                            providers=["CPUExecutionProvider"])
+                onnx = str(Path(tmp) / "e.onnx")
+                sess = _ort_session(ort, onnx, args.threads)
+                # one row: a single-thread session (a thread pool only adds hand-over time)
+                # with the input and output buffers bound once, as a real-time loop runs it
+                single = _ort_session(ort, onnx, 1)
                 a1, b1 = x1.numpy(), f1.numpy()
                 a, b = x.numpy(), f.numpy()
                 rows.append(("ONNX Runtime", _latency(
-                    lambda: sess.run(None, {"inputs": a1, "forces": b1})),
+                    lambda: single.run(None, {"inputs": a1, "forces": b1})),
                     _throughput(lambda: sess.run(None, {"inputs": a, "forces": b}), len(a))))
+                io = single.io_binding()
+                io.bind_cpu_input("inputs", a1)
+                io.bind_cpu_input("forces", b1)
+                for o in single.get_outputs():
+                    io.bind_output(o.name)
+                rows.append(("ONNX Runtime, IO bound", _latency(
+                    lambda: single.run_with_iobinding(io)), float("nan")))
         ref = eager(x[:20000], f[:20000]).numpy()
         diff = np.abs(ts(x[:20000], f[:20000]).numpy() - ref).max()
     print(f"run {run_dir} ({run.config['guide']['guide']} guide), {args.threads} thread(s)")
     print("| estimator | single row [us] | batched [M rows/s] |")
     print("|---|---|---|")
     for name, lat, thr in rows:
-        print(f"| {name} | {lat:.1f} | {thr / 1e6:.2f} |")
+        print(f"| {name} | {lat:.1f} | {'-' if thr != thr else f'{thr / 1e6:.2f}'} |")
     print(f"frozen TorchScript vs eager, max |difference| on 20,000 rows: {diff:.2g}")
 
 
