@@ -24,10 +24,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _page import add_page_arguments, check_page  # the helper beside this script
 
 from rfe_pyro import load_run
 from rfe_pyro.data.tensors import TireData
-from rfe_pyro.data.validation import has_section, write_section
+from rfe_pyro.data.validation import write_section
 from rfe_pyro.evaluation.evaluate import TAUS, EvalConfig, mu_metrics, subset_rows
 from rfe_pyro.evaluation.workflow import run_data
 
@@ -102,20 +103,11 @@ def main() -> None:
     ap.add_argument("--max-epochs", type=int, default=200)
     ap.add_argument("--cache", type=Path, default=Path("runs/peers"),
                     help="folder keeping each finished NPE fit's figures (reused on rerun)")
-    ap.add_argument("--results", type=Path,
-                    help="also write the tables into a section of this page "
-                         "(docs/results.md); other sections stay")
-    ap.add_argument("--section", default="peers",
-                    help="the section's name on the page (one per invocation)")
-    ap.add_argument("--force", action="store_true", help="replace an earlier section")
+    add_page_arguments(ap, "peers")
     args = ap.parse_args()
     args.runs = [p.absolute() for p in args.runs]
     args.cache = args.cache.absolute()
-    if args.results is not None:
-        args.results = args.results.absolute()
-        if has_section(args.results, args.section) and not args.force:
-            raise SystemExit(f"--results {args.results}: holds a {args.section!r} section "
-                             "already; pass --force to replace it")
+    check_page(args)
     lines = ["## The peer: sbi's NPE on the same rows", "",
              "Written by `python benchmarks/bench_peers.py "
              + " ".join(a if " " not in a else repr(a) for a in os.sys.argv[1:]) + "`.", ""]

@@ -26,8 +26,9 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+from _page import add_page_arguments, check_page  # the helper beside this script
 
-from rfe_pyro.data.validation import has_section, write_section
+from rfe_pyro.data.validation import write_section
 
 RFE = [sys.executable, "-m", "rfe_pyro.cli"]
 
@@ -124,19 +125,12 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("runs/study"))
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", type=Path, help="Markdown file to write (default: print)")
-    ap.add_argument("--results", type=Path,
-                    help="also write the tables into a section of this page "
-                         "(docs/results.md); other sections stay")
-    ap.add_argument("--section", default="study",
-                    help="the section's name on the page (one per invocation)")
-    ap.add_argument("--force", action="store_true", help="replace an earlier section")
+    add_page_arguments(ap, "study")
     ap.add_argument("--exact-check", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.exact_check is not None:
         return exact_check(args.exact_check)
-    if args.results is not None and has_section(args.results, args.section) and not args.force:
-        raise SystemExit(f"--results {args.results}: holds a {args.section!r} section "
-                         "already; pass --force to replace it")
+    check_page(args)
     jobs = [(d, name, seed) for d in args.data for name in args.configs for seed in args.seeds]
     with ThreadPoolExecutor(args.jobs) as pool:
         done = list(pool.map(lambda j: _job(j[0], args.work, j[1], CONFIGS[j[1]], j[2]), jobs))

@@ -62,6 +62,25 @@ def _slip_noise_param(slip_noise: float) -> nn.Parameter | None:
     return nn.Parameter(torch.full((2,), math.log(slip_noise)))
 
 
+class _PhysicalDecoder(nn.Module):
+    """A physical mean (:meth:`mean`) with the scale ``sqrt(s0^2 + (r |loc|)^2 [+ slip
+    spread])``: learnable s0 (N), r (relative) and, when set, the slip noise."""
+
+    log_s0: nn.Parameter
+    log_r: nn.Parameter
+    log_slip_noise: nn.Parameter | None
+
+    def mean(self, mu: Tensor, inputs: Tensor) -> Tensor:
+        raise NotImplementedError
+
+    def forward(self, mu: Tensor, inputs: Tensor) -> tuple[Tensor, Tensor]:
+        loc = self.mean(mu, inputs)
+        var = torch.exp(2 * self.log_s0) + (torch.exp(self.log_r) * loc) ** 2
+        if self.log_slip_noise is not None:
+            var = var + _slip_spread(self.mean, mu, inputs, self.log_slip_noise)
+        return loc, torch.sqrt(var)
+
+
 class MLPDecoder(nn.Module):
     """The paper's tire model: an MLP (hidden 20, 100) giving a mean and a scale per force.
 
@@ -84,7 +103,7 @@ class MLPDecoder(nn.Module):
         return loc, scale
 
 
-class MagicFormulaDecoder(nn.Module):
+class MagicFormulaDecoder(_PhysicalDecoder):
     """Magic Formula 6.1 with learnable coefficients (initialized from a .tir file).
 
     The latent friction enters as LMUX = LMUY = mu (clamped to >= 0.02). The scale per force
@@ -118,12 +137,6 @@ class MagicFormulaDecoder(nn.Module):
                           dtype=inputs.dtype)
         return torch.stack([getattr(o, _OUT[f]) for f in self.observe], dim=-1)
 
-    def forward(self, mu: Tensor, inputs: Tensor) -> tuple[Tensor, Tensor]:
-        loc = self.mean(mu, inputs)
-        var = torch.exp(2 * self.log_s0) + (torch.exp(self.log_r) * loc) ** 2
-        if self.log_slip_noise is not None:
-            var = var + _slip_spread(self.mean, mu, inputs, self.log_slip_noise)
-        return loc, torch.sqrt(var)
 
 
 class HybridDecoder(nn.Module):
@@ -158,7 +171,7 @@ class HybridDecoder(nn.Module):
 
 
 
-class BrushDecoder(nn.Module):
+class BrushDecoder(_PhysicalDecoder):
     """The combined-slip brush model with learnable friction scale and stiffnesses.
 
     Mean force = brush(Fz, kappa, alpha; friction = c_mu * mu, cx, cy), with c_mu, cx and cy
@@ -189,9 +202,3 @@ class BrushDecoder(nn.Module):
                          torch.exp(self.log_cx), torch.exp(self.log_cy))
         return torch.stack([o.Fx, o.Fy], dim=-1)
 
-    def forward(self, mu: Tensor, inputs: Tensor) -> tuple[Tensor, Tensor]:
-        loc = self.mean(mu, inputs)
-        var = torch.exp(2 * self.log_s0) + (torch.exp(self.log_r) * loc) ** 2
-        if self.log_slip_noise is not None:
-            var = var + _slip_spread(self.mean, mu, inputs, self.log_slip_noise)
-        return loc, torch.sqrt(var)
