@@ -17,6 +17,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
+import sys
 import tempfile
 import time
 import warnings
@@ -110,7 +112,7 @@ def main() -> None:
     check_page(args)
     lines = ["## The peer: sbi's NPE on the same rows", "",
              "Written by `python benchmarks/bench_peers.py "
-             + " ".join(a if " " not in a else repr(a) for a in os.sys.argv[1:]) + "`.", ""]
+             + shlex.join(sys.argv[1:]) + "`.", ""]
 
     def say(text: str) -> None:
         print(text, flush=True)

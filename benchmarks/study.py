@@ -4,8 +4,8 @@ against the oracle and its own model's exact posterior, and write a Markdown tab
 Run (paper scale, about an hour on 2 cores):
     .venv/bin/rfe simulate --out runs/study/cont --mu continuous --seed 5 --no-figures
     .venv/bin/rfe simulate --out runs/study/disc --mu discrete --seed 0 --no-figures
-    .venv/bin/python benchmarks/study.py --data runs/study/cont runs/study/disc \\
-        --out docs/study.md
+    .venv/bin/python benchmarks/study.py --data runs/study/cont \\
+        --results docs/results.md --section "study continuous"
 Finished runs under --work are reused, so an interrupted study continues. Each cell is the
 mean over seeds with the spread (max - min) in brackets. Columns: MSLL (mean -log q at the
 truth), its gap to the noisy-input oracle, CRPS, mean KL(q || exact) and median |mean
@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -136,7 +137,7 @@ def main() -> None:
         done = list(pool.map(lambda j: _job(j[0], args.work, j[1], CONFIGS[j[1]], j[2]), jobs))
     runs = dict(zip(jobs, done, strict=True))
     lines = ["# Ablation study", "", "Written by `python benchmarks/study.py "
-             + " ".join(sys.argv[1:]) + "`; see the script's docstring for the columns.", ""]
+             + shlex.join(sys.argv[1:]) + "`; see the script's docstring for the columns.", ""]
     for d in args.data:
         meta = json.loads((d / "meta.json").read_text())
         lines += [f"## {d.name}: {meta.get('mu_mode', 'discrete')} friction, seeds "
