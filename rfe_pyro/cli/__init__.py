@@ -271,6 +271,7 @@ def _write_evaluation_section(args: argparse.Namespace, section: str, eval_dir: 
     from rfe_pyro.evaluation.report import render_evaluation_section
 
     cmd = " ".join(["rfe evaluate", str(args.run), "--max-rows", str(args.max_rows),
+                    *(["--out", str(args.out)] if args.out else []),
                     "--results", str(args.results)])
     links = _copy_figures(eval_dir, args.results, "".join(
         c if c.isalnum() else "-" for c in section))
@@ -372,7 +373,8 @@ def _cmd_reference(args: argparse.Namespace) -> None:
         from rfe_pyro.data.validation import write_section
 
         cmd = " ".join(["rfe reference", str(args.run), "--points", str(args.points),
-                        "--nuts", args.nuts, "--results", str(args.results)])
+                        "--nuts", args.nuts, *(["--out", str(args.out)] if args.out else []),
+                        "--results", str(args.results)])
         links = _copy_figures(out, args.results, "".join(
             c if c.isalnum() else "-" for c in section))
         body = report.split("## Data")[0].replace("# VI vs NUTS vs exact",
