@@ -33,15 +33,15 @@ def _features(mu: Tensor, inputs: Tensor, norm: Normalizer) -> Tensor:
 
 
 def _slip_spread(mean: Callable[[Tensor, Tensor], Tensor], mu: Tensor, inputs: Tensor,
-                 log_rel: Tensor) -> Tensor:
+                 base: Tensor, log_rel: Tensor) -> Tensor:
     """Variance (..., N, k) that slip-sensor noise puts on the forces, through the slope.
 
     A slip measured with relative noise (kappa_meas = kappa (1 + r eps)) moves the force by
     about dF/dkappa * r |kappa| (likewise alpha), so the spread grows with slip and with the
     tire's slope: largest in the linear range at moderate slip, small where the force
-    saturates. Slopes by forward differences (one step per slip, 1e-3 relative)."""
+    saturates. Slopes by forward differences from ``base`` = mean(mu, inputs) (one step per
+    slip, 1e-3 relative)."""
     rel = torch.exp(log_rel)
-    base = mean(mu, inputs)
     var = torch.zeros_like(base)
     for j in (0, 1):
         x = inputs[..., j]
@@ -77,7 +77,7 @@ class _PhysicalDecoder(nn.Module):
         loc = self.mean(mu, inputs)
         var = torch.exp(2 * self.log_s0) + (torch.exp(self.log_r) * loc) ** 2
         if self.log_slip_noise is not None:
-            var = var + _slip_spread(self.mean, mu, inputs, self.log_slip_noise)
+            var = var + _slip_spread(self.mean, mu, inputs, loc, self.log_slip_noise)
         return loc, torch.sqrt(var)
 
 
@@ -138,7 +138,6 @@ class MagicFormulaDecoder(_PhysicalDecoder):
         return torch.stack([getattr(o, _OUT[f]) for f in self.observe], dim=-1)
 
 
-
 class HybridDecoder(nn.Module):
     """Magic Formula mean plus an MLP residual (in units of Fz) and an MLP scale; with
     ``slip_noise`` > 0 the slip-noise spread through the Magic Formula's slope is added to
@@ -160,15 +159,14 @@ class HybridDecoder(nn.Module):
         out = self.net(_features(mu, inputs, self.normalizer))
         res, z_scale = out.chunk(2, dim=-1)
         fz = inputs[..., 2:3]
-        loc = self.physics.mean(mu, inputs) + fz * self.normalizer.f_std * res
+        physical = self.physics.mean(mu, inputs)
+        loc = physical + fz * self.normalizer.f_std * res
         scale = fz * self.normalizer.f_std * F.softplus(z_scale - 2.0) + 1.0
         if self.log_slip_noise is not None:
-            spread = _slip_spread(self.physics.mean, mu, inputs, self.log_slip_noise)
+            spread = _slip_spread(self.physics.mean, mu, inputs, physical,
+                                  self.log_slip_noise)
             scale = torch.sqrt(scale**2 + spread)
         return loc, scale
-
-
-
 
 
 class BrushDecoder(_PhysicalDecoder):
@@ -201,4 +199,3 @@ class BrushDecoder(_PhysicalDecoder):
         o = brush_forces(inputs[..., 2], inputs[..., 0], inputs[..., 1], friction,
                          torch.exp(self.log_cx), torch.exp(self.log_cy))
         return torch.stack([o.Fx, o.Fy], dim=-1)
-

@@ -40,7 +40,11 @@ def _check_file_target(path: Path, flag: str, force: bool, section: str | None =
 
     if path.is_dir():
         raise CLIError(f"{flag} {path}: is a folder; give a file name, e.g. {path / 'out.csv'}")
-    if section is not None and has_section(path, section) and not force:
+    try:
+        earlier = section is not None and has_section(path, section)
+    except UnicodeDecodeError:
+        raise CLIError(f"{flag} {path}: is not a text (Markdown) page; give a .md file") from None
+    if earlier and not force:
         raise CLIError(f"{flag} {path}: holds a {section!r} section already; pass --force to "
                        "replace that section (the rest of the page stays), or give a new file")
     if section is None and path.exists() and not force:
@@ -249,6 +253,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
     print(f"wrote {out}/report.md, metrics.json and figures")
 
 
+def _slug(section: str) -> str:
+    """A section's name as a folder name (its figures' folder beside the page)."""
+    return "".join(c if c.isalnum() else "-" for c in section)
+
+
 def _copy_figures(src: Path, page: Path, folder: str) -> list[str]:
     """Copy src/*.png beside a results page (page.parent/img/folder/), each atomically;
     returns the links relative to the page."""
@@ -273,8 +282,7 @@ def _write_evaluation_section(args: argparse.Namespace, section: str, eval_dir: 
     cmd = " ".join(["rfe evaluate", str(args.run), "--max-rows", str(args.max_rows),
                     *(["--out", str(args.out)] if args.out else []),
                     "--results", str(args.results)])
-    links = _copy_figures(eval_dir, args.results, "".join(
-        c if c.isalnum() else "-" for c in section))
+    links = _copy_figures(eval_dir, args.results, _slug(section))
     write_section(args.results, section,
                   render_evaluation_section(metrics, section, cmd, eval_dir, links))
     print(f"wrote the {section} section of {args.results}")
@@ -375,8 +383,7 @@ def _cmd_reference(args: argparse.Namespace) -> None:
         cmd = " ".join(["rfe reference", str(args.run), "--points", str(args.points),
                         "--nuts", args.nuts, *(["--out", str(args.out)] if args.out else []),
                         "--results", str(args.results)])
-        links = _copy_figures(out, args.results, "".join(
-            c if c.isalnum() else "-" for c in section))
+        links = _copy_figures(out, args.results, _slug(section))
         body = report.split("## Data")[0].replace("# VI vs NUTS vs exact",
                                                  f"## VI vs NUTS vs exact: run `{args.run}`", 1)
         write_section(args.results, section, "\n".join(

@@ -44,3 +44,11 @@ def test_an_earlier_section_needs_force_another_does_not(tmp_path) -> None:
     _check_file_target(page, "--results", True, section="demo")
     with pytest.raises(CLIError, match="exists; pass --force"):
         _check_file_target(page, "--out", False)  # a whole file still needs force
+
+
+def test_a_binary_file_is_refused_as_a_page(tmp_path) -> None:
+    png = tmp_path / "figure.png"
+    png.write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
+    with pytest.raises(CLIError, match="is not a text"):
+        _check_file_target(png, "--results", False, section="demo")
+    assert png.read_bytes() == b"\x89PNG\r\n\x1a\n\xff\xfe"
