@@ -28,6 +28,12 @@ def _figure_format(path: Path, flag: str) -> str:
     return fmt
 
 
+def _figure_folder(section: str) -> str:
+    """The folder (under the page's img/) that holds a section's figures."""
+    return "results" if section == "demo" else "".join(
+        c if c.isalnum() else "-" for c in section)
+
+
 def _check_file_target(path: Path, flag: str, force: bool, section: str | None = None,
                        ) -> None:
     """An output file path that can be written: not a folder, in a writable folder, and not
@@ -47,6 +53,12 @@ def _check_file_target(path: Path, flag: str, force: bool, section: str | None =
     if earlier and not force:
         raise CLIError(f"{flag} {path}: holds a {section!r} section already; pass --force to "
                        "replace that section (the rest of the page stays), or give a new file")
+    figures = path.parent / "img" / _figure_folder(section) if section is not None else None
+    if figures is not None and not earlier and not force and figures.is_dir() and any(
+            figures.glob("*.png")):
+        raise CLIError(f"{flag} {path}: {figures} holds figures this page's {section!r} "
+                       "section did not write; pass --force to replace them, or give a page "
+                       "in another folder")
     if section is None and path.exists() and not force:
         raise CLIError(f"{flag} {path}: exists; pass --force to replace it, or give a new "
                        "file name")
@@ -253,18 +265,14 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
     print(f"wrote {out}/report.md, metrics.json and figures")
 
 
-def _slug(section: str) -> str:
-    """A section's name as a folder name (its figures' folder beside the page)."""
-    return "".join(c if c.isalnum() else "-" for c in section)
-
-
-def _copy_figures(src: Path, page: Path, folder: str) -> list[str]:
-    """Copy src/*.png beside a results page (page.parent/img/folder/), each atomically;
-    returns the links relative to the page."""
+def _copy_figures(src: Path, page: Path, section: str) -> list[str]:
+    """Copy src/*.png into the section's figure folder beside a results page, each
+    atomically; returns the links relative to the page."""
     import shutil
 
     from rfe_pyro.data.validation import atomic_path
 
+    folder = _figure_folder(section)
     img = page.parent / "img" / folder
     img.mkdir(parents=True, exist_ok=True)
     figs = sorted(src.glob("*.png"))
@@ -282,7 +290,7 @@ def _write_evaluation_section(args: argparse.Namespace, section: str, eval_dir: 
     cmd = " ".join(["rfe evaluate", str(args.run), "--max-rows", str(args.max_rows),
                     *(["--out", str(args.out)] if args.out else []),
                     "--results", str(args.results)])
-    links = _copy_figures(eval_dir, args.results, _slug(section))
+    links = _copy_figures(eval_dir, args.results, section)
     write_section(args.results, section,
                   render_evaluation_section(metrics, section, cmd, eval_dir, links))
     print(f"wrote the {section} section of {args.results}")
@@ -346,7 +354,7 @@ def _write_results(args: argparse.Namespace, run: Path, metrics: dict) -> None:
 
     cmd = " ".join(["rfe demo", "--scale", args.scale, "--mu", args.mu, "--seed",
                     str(args.seed), "--out", str(args.out), "--results", str(args.results)])
-    links = _copy_figures(run / "eval", args.results, "results")
+    links = _copy_figures(run / "eval", args.results, "demo")
     write_section(args.results, "demo", render_results(metrics, cmd, run / "eval", links))
     print(f"wrote the demo section of {args.results}")
 
@@ -383,7 +391,7 @@ def _cmd_reference(args: argparse.Namespace) -> None:
         cmd = " ".join(["rfe reference", str(args.run), "--points", str(args.points),
                         "--nuts", args.nuts, *(["--out", str(args.out)] if args.out else []),
                         "--results", str(args.results)])
-        links = _copy_figures(out, args.results, _slug(section))
+        links = _copy_figures(out, args.results, section)
         body = report.split("## Data")[0].replace("# VI vs NUTS vs exact",
                                                  f"## VI vs NUTS vs exact: run `{args.run}`", 1)
         write_section(args.results, section, "\n".join(

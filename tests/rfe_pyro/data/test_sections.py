@@ -52,3 +52,14 @@ def test_a_binary_file_is_refused_as_a_page(tmp_path) -> None:
     with pytest.raises(CLIError, match="is not a text"):
         _check_file_target(png, "--results", False, section="demo")
     assert png.read_bytes() == b"\x89PNG\r\n\x1a\n\xff\xfe"
+
+
+def test_figures_the_section_did_not_write_need_force(tmp_path) -> None:
+    page = tmp_path / "results.md"
+    mine = tmp_path / "img" / "trailer"
+    mine.mkdir(parents=True)
+    (mine / "fig7_slip_distribution.png").write_bytes(b"a user's figure")
+    with pytest.raises(CLIError, match="holds figures this page's 'trailer' section did not"):
+        _check_file_target(page, "--results", False, section="trailer")
+    _check_file_target(page, "--results", False, section="demo")  # its folder is empty
+    _check_file_target(page, "--results", True, section="trailer")
