@@ -157,6 +157,21 @@ def _data_file(path: Path, split: str = "train") -> Path:
     return path
 
 
+def _label_sigma(text: str | None):
+    """``HIGH,LOW`` (the informative prior's sd at high and at low excitation) as a
+    :class:`~models.priors.LabelSigma`; None gives the default."""
+    from models.priors import LabelSigma
+
+    if text is None:
+        return LabelSigma()
+    try:
+        high, low = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--label-sigma takes HIGH,LOW (two numbers, e.g. 0.03,0.3), "
+                         f"got {text!r}") from None
+    return LabelSigma(high_excitation=high, low_excitation=low)
+
+
 def _cmd_train(args: argparse.Namespace) -> None:
     from guides import GuideSpec
     from models import DECODERS, ModelSpec
@@ -188,7 +203,8 @@ def _cmd_train(args: argparse.Namespace) -> None:
                           likelihood=parts["likelihood"][0],
                           likelihood_args=parts["likelihood"][1], decoder=parts["decoder"][0],
                           decoder_args=parts["decoder"][1], observe=observe,
-                          hidden=tuple(args.hidden))
+                          hidden=tuple(args.hidden),
+                          label_sigma=_label_sigma(args.label_sigma))
         gspec = GuideSpec(guide=parts["guide"][0], guide_args=parts["guide"][1],
                           hidden=tuple(args.hidden), label_update=not args.paper_guide)
         tcfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
@@ -196,7 +212,8 @@ def _cmd_train(args: argparse.Namespace) -> None:
                            validate_on=args.validate_on,
                            labelled_fraction=args.labelled_fraction,
                            seed=args.seed, progress=not args.quiet,
-                           supervised_weight=args.supervised_weight,
+                           supervised_weight=args.supervised_weight, cut=args.cut,
+                           patience=args.patience,
                            checkpoint_every=args.checkpoint_every)
     except ValueError as exc:
         raise CLIError(f"rfe train: {exc}") from None
@@ -542,8 +559,19 @@ def _add_train(sub) -> None:
     tr.add_argument("--columns", help="column mapping for other names, e.g. kappa=SR,alpha=SA")
     tr.add_argument("--alpha-unit", choices=("rad", "deg"), default="rad",
                     help="unit of the slip-angle column")
+    tr.add_argument("--label-sigma", metavar="HIGH,LOW", default=None,
+                    help="sd of the informative prior N(mu_GT, sigma^2) at high and at low "
+                    "excitation (default: 0.03,0.3, wide where the forces say little; "
+                    "exact labels, as from the simulator, allow e.g. 0.005,0.005)")
     tr.add_argument("--supervised-weight", type=float, default=1.0,
                     help="weight of the labelled term -log q(mu_GT | F) (Kingma et al. 2014)")
+    tr.add_argument("--patience", type=int, default=8,
+                    help="validation checks (every 250 steps) without improvement before "
+                    "early stopping")
+    tr.add_argument("--cut", action="store_true",
+                    help="cut feedback: the tire model learns from the labelled rows only, the "
+                    "guide from every row's ELBO under that model (the latent keeps meaning "
+                    "friction; q follows its model's posterior)")
     tr.add_argument("--paper-guide", action="store_true",
                     help="labelled rows use the plain amortized q (the paper) instead of q "
                     "updated in closed form by their informative prior")

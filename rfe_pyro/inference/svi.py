@@ -77,6 +77,11 @@ class TrainConfig:
     #: a run at its step limit counts as converged when its validation loss changes by less
     #: than this many nats/row per 1000 steps
     converged_slope: float = 0.002
+    #: cut feedback (modular inference; Plummer 2015): the tire model learns from the
+    #: labelled rows only, and the guide from every row's unlabelled ELBO under that model
+    #: (its gradient does not reach the model). Without the cut, unlabelled rows let the
+    #: latent absorb what the decoder misfits, and it stops meaning friction
+    cut: bool = False
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 1 or self.num_particles < 1:
@@ -97,6 +102,9 @@ class TrainConfig:
             raise ValueError("val_fraction must be in [0, 1)")
         if self.supervised_weight < 0:
             raise ValueError("supervised_weight must be >= 0")
+        if self.cut and self.labelled_fraction == 0:
+            raise ValueError("cut needs labelled rows (labelled_fraction > 0): with the cut "
+                             "the tire model learns from them only")
         if min(self.val_every, self.patience, self.val_rows, self.checkpoint_every) < 1:
             raise ValueError("val_every, val_rows, patience and checkpoint_every must be >= 1")
 
@@ -364,6 +372,45 @@ def _svi_loss(elbo, model, guide, data: TireData, mu_label: Tensor, idx: Tensor,
     return loss
 
 
+def _cut_step(elbo, model, guide, data: TireData, mu_label: Tensor, idx: Tensor,
+              supervised_weight: float) -> Tensor:
+    """One backward pass of the cut objective; returns its value (per row, as the joint).
+
+    The model's term is the labelled rows' objective (their share of the minibatch); the
+    guide's term is the unlabelled ELBO of every row of the minibatch, its labels hidden,
+    whose gradient goes to the guide's parameters only."""
+    lab = torch.isfinite(mu_label[idx])
+    share = float(lab.float().mean())
+    guide_params = [p for p in guide.parameters() if p.requires_grad]
+    nan = torch.full_like(mu_label, float("nan"))  # labels hidden: each row as unlabelled
+    guide_loss = _svi_loss(elbo, model, guide, data, nan, idx, 0.0)
+    grads = torch.autograd.grad(guide_loss, guide_params, allow_unused=True)
+    loss = guide_loss.detach()
+    if share > 0:
+        lab_idx = idx[lab]
+        model_loss = share * _svi_loss(elbo, model, guide, data, mu_label, lab_idx,
+                                       supervised_weight)
+        model_loss.backward()
+        loss = loss + model_loss.detach()
+    for p, g in zip(guide_params, grads):
+        if g is not None:
+            p.grad = g if p.grad is None else p.grad + g
+    return loss
+
+
+def cut_validation_loss(model, guide, data: TireData, mu_label: Tensor,
+                        supervised_weight: float = 0.0) -> float:
+    """The cut objective on held-out rows, deterministic: the labelled rows' objective
+    (weighted by their share) plus every row's unlabelled -ELBO."""
+    lab = torch.isfinite(mu_label)
+    loss = validation_loss(model, guide, data)
+    if bool(lab.any()):
+        loss += float(lab.float().mean()) * validation_loss(
+            model, guide, data.subset(torch.nonzero(lab).squeeze(1)), mu_label=mu_label[lab],
+            supervised_weight=supervised_weight)
+    return loss
+
+
 def _check_val(st: _State, v: float, step: int, config: TrainConfig, model, guide) -> bool:
     """Record a validation loss; True when early stopping says stop."""
     if not math.isfinite(v):
@@ -419,6 +466,10 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     val_kw = {} if val is None or config.validate_on == "unlabelled" else {
         "mu_label": label_rows(val.mu, config.labelled_fraction, config.seed + 2),
         "supervised_weight": config.supervised_weight}
+    if config.cut:
+        val_kw = {"mu_label": label_rows(val.mu, config.labelled_fraction, config.seed + 2),
+                  "supervised_weight": config.supervised_weight} if val is not None else {}
+    val_fn = cut_validation_loss if config.cut else validation_loss
     elbo = make_elbo(config.elbo, config.num_particles)
     opt = torch.optim.Adam(joint_parameters(model, guide), lr=config.lr)
     # the learning rate falls by lr_factor after lr_patience checks without improvement, so
@@ -435,20 +486,25 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     else:
         st = _State(stopper)
         if val is not None:
-            st.res.val_loss0 = validation_loss(model, guide, val, **val_kw)
+            st.res.val_loss0 = val_fn(model, guide, val, **val_kw)
     res = st.res
     seconds0 = res.seconds
     bar = tqdm(range(st.step + 1, config.steps + 1), desc="SVI", disable=not config.progress,
                mininterval=0.5, initial=st.step, total=config.steps)
     stop = False
     for step in bar:
-        loss = _svi_loss(elbo, model, guide, data, mu_label, next(batches),
-                         config.supervised_weight)
-        value = loss.item()
+        opt.zero_grad()
+        if config.cut:
+            value = _cut_step(elbo, model, guide, data, mu_label, next(batches),
+                              config.supervised_weight).item()
+        else:
+            loss = _svi_loss(elbo, model, guide, data, mu_label, next(batches),
+                             config.supervised_weight)
+            value = loss.item()
+            if math.isfinite(value):
+                loss.backward()
         if not math.isfinite(value):
             raise _diverged(step, "the training loss", value, config.lr)
-        opt.zero_grad()
-        loss.backward()
         opt.step()
         st.step = res.steps_run = step
         st.running = value if st.running is None else 0.98 * st.running + 0.02 * value
@@ -457,7 +513,7 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
             res.train_loss.append(st.running)
             bar.set_postfix(loss=f"{st.running:.3f}")
         if val is not None and (step % config.val_every == 0 or step == config.steps):
-            stop = _check_val(st, validation_loss(model, guide, val, **val_kw), step, config,
+            stop = _check_val(st, val_fn(model, guide, val, **val_kw), step, config,
                               model, guide)
             sched.step(res.val_loss[-1])
             res.lr.append(opt.param_groups[0]["lr"])

@@ -154,6 +154,13 @@ CASES = [
          lambda ws: _csv(ws, "kn.csv", _scaled("Fz", 1e-3))),
     Case("friction 3.5", ["train", "mu.csv", "--out", "new", "--steps", "20"], 2,
          "outside (0, 2]", lambda ws: _csv(ws, "mu.csv", lambda df: df.assign(mu=3.5))),
+    Case("label sigma not two numbers", ["train", "d", "--out", "new", "--label-sigma", "0.1"],
+         2, "--label-sigma takes HIGH,LOW"),
+    Case("label sigma wider at high excitation", ["train", "d", "--out", "new",
+                                                  "--label-sigma", "0.3,0.03"], 2,
+         "LabelSigma needs"),
+    Case("cut without labelled rows", ["train", "d", "--out", "new", "--cut",
+                                       "--labelled-fraction", "0"], 2, "cut needs labelled rows"),
     Case("CSV row with an extra field", ["train", "x.csv", "--out", "new"], 2, "fields",
          lambda ws: (ws / "x.csv").write_text(
              "kappa,alpha,Fz,Fx,Fy,mu\n0,0,4000,0,0,0.5\n0,0,4000,0,0,0.5,7\n")),
