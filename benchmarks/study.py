@@ -49,6 +49,8 @@ CONFIGS = {
     "Magic Formula decoder + slip noise": ["--decoder", "mf:slip_noise=0.1"],
     "Magic Formula + slip noise, no labelled term": ["--decoder", "mf:slip_noise=0.1",
                                                      "--supervised-weight", "0"],
+    "cut feedback, exact labels (sd 0.005), no labelled term": [
+        "--cut", "--label-sigma", "0.005,0.005", "--supervised-weight", "0"],
 }
 
 

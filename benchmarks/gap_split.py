@@ -1,0 +1,101 @@
+"""Where does the gap to the oracle sit: in the tire model or in the amortized guide?
+
+For each run, on the same test rows, the log loss at the truth (mean -log density) and the
+MAE of the posterior mean of
+
+* the guide q(mu | F) (what the estimator answers),
+* the run's own model's exact posterior p_theta(mu | F) by quadrature (what q should be),
+* the noisy-input oracle under the data's prior and under the run's own prior (the true
+  tire with the model's prior: how much of the gap the prior alone explains).
+
+A model row far above the oracle means the decoder's likelihood is the gap; a guide row far
+above its model's means the amortization is. Run (a few minutes per run on one core):
+
+    .venv/bin/python benchmarks/gap_split.py runs/study/cont/normal-guide--default-s0 ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+_ORACLE: dict = {}
+
+
+def _nll_mae(grid: np.ndarray, dens: np.ndarray, mu: np.ndarray) -> tuple[float, float]:
+    dens = dens / np.trapezoid(dens, grid, axis=1)[:, None]
+    at = np.array([np.interp(m, grid, row) for m, row in zip(mu, dens, strict=True)])
+    mean = np.trapezoid(dens * grid, grid, axis=1)
+    return float(-np.log(np.maximum(at, 1e-300)).mean()), float(np.abs(mean - mu).mean())
+
+
+def split(run_dir: Path, rows: int, seed: int) -> dict:
+    from rfe_pyro import load_run
+    from rfe_pyro.data.tensors import TireData
+    from rfe_pyro.evaluation.workflow import run_data
+    from rfe_pyro.physics.tir import read_tir
+    from rfe_pyro.references.nuts import quadrature_posterior
+    from rfe_pyro.references.oracle import exact_posterior, oracle_prior_range
+
+    run = load_run(run_dir)
+    rd = run_data(run)
+    if rd.meta is None or rd.folder is None:
+        raise SystemExit(f"{run_dir}: its data has no meta.json (simulated data needed)")
+    observe = tuple(run.config["model"]["observe"])
+    df = rd.test.sample(min(rows, len(rd.test)), random_state=seed)
+    data = TireData.from_frame(df, observe)
+    mu = data.mu.numpy()
+    exact = quadrature_posterior(run.model, data, grid_size=3001)
+    with torch.no_grad():
+        q = run.guide.posterior(data.inputs, data.obs)
+        q_nll = float(-q.log_prob(data.mu.to(data.inputs.dtype)).mean())
+        q_mae = float((q.mean - data.mu).abs().mean())
+    noise = rd.meta["noise"]
+    tire = read_tir(rd.folder / "tire_front.tir")
+    lo, hi = oracle_prior_range(rd.meta["mu_mode"])
+    key = (str(rd.folder.resolve()), rows, seed, observe)
+    if key not in _ORACLE:  # the same rows of one dataset: one oracle for all its runs
+        _ORACLE[key] = exact_posterior(
+            tire, df[["kappa", "alpha", "Fz"]].to_numpy(), data.obs.numpy(), observe,
+            noise["force_std"], noise["mz_std"], noise["slip_rel_std"], mu_range=(0.005, 1.8),
+            grid_size=1796)
+    wide = _ORACLE[key]
+    g = wide.grid
+    with torch.no_grad():  # the run's own population prior on the oracle's grid
+        lp = run.model.prior_dist(data.inputs).log_prob(
+            torch.as_tensor(g, dtype=data.inputs.dtype)[:, None].expand(-1, len(data)))
+    own = wide.density * np.exp(lp.double().numpy().T - lp.double().numpy().max())
+    flat = wide.density * ((g >= lo) & (g <= hi))[None]
+    return {"run": str(run_dir), "rows": len(data),
+            "guide": (q_nll, q_mae), "model exact": (float(exact.nll.mean()),
+                                                    float(np.abs(exact.mean - mu).mean())),
+            "oracle, data prior": _nll_mae(g, flat, mu),
+            "oracle, run's prior": _nll_mae(g, own, mu)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", type=Path)
+    ap.add_argument("--rows", type=int, default=3000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path, help="also write the figures here")
+    args = ap.parse_args()
+    torch.set_num_threads(1)  # per-row work on tiny networks: one thread is fastest
+    out = [split(r, args.rows, args.seed) for r in args.runs]
+    cols = ("guide", "model exact", "oracle, data prior", "oracle, run's prior")
+    print("| run | " + " | ".join(f"{c} NLL / MAE" for c in cols) + " |")
+    print("|---|" + "---|" * len(cols))
+    for r in out:
+        cells = " | ".join(f"{r[c][0]:.3f} / {r[c][1]:.4f}" for c in cols)
+        print(f"| {Path(r['run']).name} | {cells} |")
+    if args.json is not None:
+        args.json.write_text(json.dumps(out, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
