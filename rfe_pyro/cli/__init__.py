@@ -213,7 +213,7 @@ def _cmd_train(args: argparse.Namespace) -> None:
                            labelled_fraction=args.labelled_fraction,
                            seed=args.seed, progress=not args.quiet,
                            supervised_weight=args.supervised_weight, cut=args.cut,
-                           patience=args.patience,
+                           patience=args.patience, guide_fit=args.guide_fit,
                            checkpoint_every=args.checkpoint_every)
     except ValueError as exc:
         raise CLIError(f"rfe train: {exc}") from None
@@ -572,6 +572,9 @@ def _add_train(sub) -> None:
                     help="cut feedback: the tire model learns from the labelled rows only, the "
                     "guide from every row's ELBO under that model (the latent keeps meaning "
                     "friction; q follows its model's posterior)")
+    tr.add_argument("--guide-fit", choices=("elbo", "exact"), default="elbo",
+                    help="with --cut, the guide's objective: every row's ELBO, or the "
+                    "mass-covering KL to its model's exact posterior (1-D quadrature)")
     tr.add_argument("--paper-guide", action="store_true",
                     help="labelled rows use the plain amortized q (the paper) instead of q "
                     "updated in closed form by their informative prior")

@@ -16,7 +16,9 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["PerRowIWAE", "PerRowRWS"]
+from rfe_pyro.data.schema import MU_LOC, MU_SCALE
+
+__all__ = ["PerRowIWAE", "PerRowRWS", "ExactPosteriorFit", "grid_posterior"]
 
 
 def _scale(inputs: Tensor, num_data: int | None) -> float:
@@ -74,3 +76,71 @@ class PerRowRWS:
         wake_theta = -(log_w.logsumexp(0) - math.log(self.num_particles))
         wake_phi = -(torch.softmax(log_w.detach(), 0) * log_q).sum(0)
         return _scale(inputs, num_data) * (wake_theta + wake_phi).sum()
+
+
+def _span(prior) -> tuple[float, float]:
+    """Where a row's posterior can have mass: the prior's support, for an unbounded prior
+    its location +- 6 scales (the population prior's)."""
+    lo, hi = prior.support
+    if math.isinf(lo) or math.isinf(hi):
+        c, s = getattr(prior, "loc", MU_LOC), getattr(prior, "scale", MU_SCALE)
+        lo, hi = max(lo, c - 6 * s), min(hi, c + 6 * s)
+    return float(lo), float(hi)
+
+
+def _normalized(nodes: Tensor, lp: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Trapezoid weights (G, N) of the posterior ``exp(lp)`` on sorted ``nodes`` (G, N)
+    (normalized per row), with its mean and sd per row."""
+    h = torch.diff(nodes, dim=0)
+    trap = torch.cat([h[:1], h[1:] + h[:-1], h[-1:]]) / 2
+    w = torch.softmax(lp + torch.log(trap), dim=0)
+    mean = (w * nodes).sum(0)
+    sd = (w * (nodes - mean) ** 2).sum(0).clamp(min=0).sqrt()
+    return w, mean, sd
+
+
+@torch.no_grad()
+def grid_posterior(model, inputs: Tensor, obs: Tensor, coarse: int = 64, fine: int = 32,
+                   ) -> tuple[Tensor, Tensor]:
+    """The model's exact posterior of mu per row (population prior) on a per-row grid:
+    ``(nodes, weights)``, each (fine, N), the weights normalized per row (trapezoid rule).
+
+    Two passes of ``model.log_joint``: a coarse grid over the prior's span finds each row's
+    mass, then ``fine`` nodes cover its mean +- 6 sd (at least +- one coarse spacing). The
+    trapezoid rule is spectrally accurate for smooth integrands: with the MLP decoder the
+    mean and sd agree with the 12,001-node reference quadrature to ~1e-5 sd (tested). A
+    likelihood with kinks (the brush model's full sliding, mu clamped at 0.02) costs accuracy:
+    up to 0.08 sd in the mean and 18 % in the sd on its worst row of 400 (measured)."""
+    lo, hi = _span(model.prior)
+    n = inputs.shape[0]
+    grid = torch.linspace(lo, hi, coarse, dtype=inputs.dtype)[:, None].expand(-1, n)
+    _, mean, sd = _normalized(grid, model.log_joint(grid, inputs, obs))
+    half = torch.maximum(6 * sd, torch.full_like(sd, (hi - lo) / (coarse - 1)))
+    a, b = (mean - half).clamp(min=lo), (mean + half).clamp(max=hi)
+    t = torch.linspace(0.0, 1.0, fine, dtype=inputs.dtype)[:, None]
+    nodes = a + (b - a) * t
+    w, _, _ = _normalized(nodes, model.log_joint(nodes, inputs, obs))
+    return nodes, w
+
+
+class ExactPosteriorFit:
+    """The guide fitted to its model's exact posterior: the mass-covering
+    KL(p_theta(mu | F) || q_phi) per row, up to the posterior's entropy, as
+    ``-sum_g w_g log q(mu_g)`` on :func:`grid_posterior` nodes. No sampling noise; its
+    gradient reaches only the guide (the posterior is computed without gradient), so it is
+    the guide's term of a cut fit (``TrainConfig(cut=True, guide_fit="exact")``)."""
+
+    def __init__(self, coarse: int = 64, fine: int = 32) -> None:
+        if coarse < 8 or fine < 8:
+            raise ValueError("coarse and fine must be >= 8 nodes")
+        self.coarse, self.fine = int(coarse), int(fine)
+
+    def loss(self, model, guide, inputs: Tensor, obs: Tensor, index: Tensor | None = None,
+             ) -> Tensor:
+        """Mean over the rows of the cross-entropy -E_p[log q(mu | F)] (nats per row)."""
+        nodes, w = grid_posterior(model, inputs, obs, self.coarse, self.fine)
+        q = guide.posterior(inputs, obs, index=index)
+        log_q = q.log_prob(nodes)
+        # a bounded family gives -inf outside its support: where p has no mass, no loss
+        log_q = torch.where(w > 0, log_q, torch.zeros_like(log_q))
+        return -(w * log_q).sum(0).mean()

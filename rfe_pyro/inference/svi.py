@@ -24,7 +24,7 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from rfe_pyro.data.tensors import TireData
-from rfe_pyro.inference.objectives import PerRowIWAE, PerRowRWS
+from rfe_pyro.inference.objectives import ExactPosteriorFit, PerRowIWAE, PerRowRWS
 
 __all__ = ["TrainConfig", "FitResult", "TrainingError", "EarlyStopping", "fit", "make_elbo",
            "label_rows", "Minibatches", "joint_parameters", "load_checkpoint"]
@@ -82,6 +82,10 @@ class TrainConfig:
     #: (its gradient does not reach the model). Without the cut, unlabelled rows let the
     #: latent absorb what the decoder misfits, and it stops meaning friction
     cut: bool = False
+    #: the guide's term of a cut fit: "elbo" (every row's unlabelled ELBO, the training
+    #: objective) or "exact" (the mass-covering KL to its model's exact 1-D posterior on a
+    #: grid, :class:`~rfe_pyro.inference.objectives.ExactPosteriorFit`)
+    guide_fit: str = "elbo"
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 1 or self.num_particles < 1:
@@ -102,6 +106,11 @@ class TrainConfig:
             raise ValueError("val_fraction must be in [0, 1)")
         if self.supervised_weight < 0:
             raise ValueError("supervised_weight must be >= 0")
+        if self.guide_fit not in ("elbo", "exact"):
+            raise ValueError(f"guide_fit must be 'elbo' or 'exact', got {self.guide_fit!r}")
+        if self.guide_fit == "exact" and not self.cut:
+            raise ValueError("guide_fit 'exact' needs cut: fitted to its model's posterior, "
+                             "the guide's term must not train the model")
         if self.cut and self.labelled_fraction == 0:
             raise ValueError("cut needs labelled rows (labelled_fraction > 0): with the cut "
                              "the tire model learns from them only")
@@ -373,17 +382,21 @@ def _svi_loss(elbo, model, guide, data: TireData, mu_label: Tensor, idx: Tensor,
 
 
 def _cut_step(elbo, model, guide, data: TireData, mu_label: Tensor, idx: Tensor,
-              supervised_weight: float) -> Tensor:
+              supervised_weight: float, exact: ExactPosteriorFit | None = None) -> Tensor:
     """One backward pass of the cut objective; returns its value (per row, as the joint).
 
     The model's term is the labelled rows' objective (their share of the minibatch); the
-    guide's term is the unlabelled ELBO of every row of the minibatch, its labels hidden,
-    whose gradient goes to the guide's parameters only."""
+    guide's term is the unlabelled ELBO of every row of the minibatch, its labels hidden (or,
+    with ``exact``, the KL to the model's exact posterior), whose gradient goes to the
+    guide's parameters only."""
     lab = torch.isfinite(mu_label[idx])
     share = float(lab.float().mean())
     guide_params = [p for p in guide.parameters() if p.requires_grad]
-    nan = torch.full_like(mu_label, float("nan"))  # labels hidden: each row as unlabelled
-    guide_loss = _svi_loss(elbo, model, guide, data, nan, idx, 0.0)
+    if exact is not None:
+        guide_loss = exact.loss(model, guide, data.inputs[idx], data.obs[idx], idx)
+    else:
+        nan = torch.full_like(mu_label, float("nan"))  # labels hidden: every row unlabelled
+        guide_loss = _svi_loss(elbo, model, guide, data, nan, idx, 0.0)
     grads = torch.autograd.grad(guide_loss, guide_params, allow_unused=True)
     loss = guide_loss.detach()
     if share > 0:
@@ -398,12 +411,23 @@ def _cut_step(elbo, model, guide, data: TireData, mu_label: Tensor, idx: Tensor,
     return loss
 
 
+def _exact_fit_loss(model, guide, data: TireData, exact: ExactPosteriorFit) -> float:
+    with torch.no_grad():
+        total = sum(float(exact.loss(model, guide, d.inputs, d.obs)) * len(d)
+                    for d in (data.subset(torch.arange(i, min(i + 4096, len(data))))
+                              for i in range(0, len(data), 4096)))
+    return total / len(data)
+
+
 def cut_validation_loss(model, guide, data: TireData, mu_label: Tensor,
-                        supervised_weight: float = 0.0) -> float:
+                        supervised_weight: float = 0.0,
+                        exact: ExactPosteriorFit | None = None) -> float:
     """The cut objective on held-out rows, deterministic: the labelled rows' objective
-    (weighted by their share) plus every row's unlabelled -ELBO."""
+    (weighted by their share) plus the guide's term on every row (the unlabelled -ELBO, or
+    with ``exact`` the cross-entropy to the model's exact posterior)."""
     lab = torch.isfinite(mu_label)
-    loss = validation_loss(model, guide, data)
+    loss = (validation_loss(model, guide, data) if exact is None
+            else _exact_fit_loss(model, guide, data, exact))
     if bool(lab.any()):
         loss += float(lab.float().mean()) * validation_loss(
             model, guide, data.subset(torch.nonzero(lab).squeeze(1)), mu_label=mu_label[lab],
@@ -466,9 +490,11 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     val_kw = {} if val is None or config.validate_on == "unlabelled" else {
         "mu_label": label_rows(val.mu, config.labelled_fraction, config.seed + 2),
         "supervised_weight": config.supervised_weight}
+    exact = ExactPosteriorFit() if config.guide_fit == "exact" else None
     if config.cut:
         val_kw = {"mu_label": label_rows(val.mu, config.labelled_fraction, config.seed + 2),
-                  "supervised_weight": config.supervised_weight} if val is not None else {}
+                  "supervised_weight": config.supervised_weight,
+                  "exact": exact} if val is not None else {}
     val_fn = cut_validation_loss if config.cut else validation_loss
     elbo = make_elbo(config.elbo, config.num_particles)
     opt = torch.optim.Adam(joint_parameters(model, guide), lr=config.lr)
@@ -496,7 +522,7 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
         opt.zero_grad()
         if config.cut:
             value = _cut_step(elbo, model, guide, data, mu_label, next(batches),
-                              config.supervised_weight).item()
+                              config.supervised_weight, exact).item()
         else:
             loss = _svi_loss(elbo, model, guide, data, mu_label, next(batches),
                              config.supervised_weight)

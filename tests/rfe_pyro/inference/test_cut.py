@@ -13,9 +13,9 @@ from rfe_pyro.nets import Normalizer
 from tests.helpers import synthetic
 
 
-def _parts(data):
+def _parts(data, decoder: str = "mlp"):
     norm = Normalizer(2).fit(data.inputs, data.obs)
-    model = build_model(ModelSpec(), norm)
+    model = build_model(ModelSpec(decoder=decoder), norm)
     guide = build_guide(GuideSpec(), norm, model.prior, model.label_sigma)
     return model, guide
 
@@ -71,3 +71,56 @@ def test_a_cut_fit_learns_and_records_its_validation() -> None:
                                               progress=False, cut=True))
     assert res.val_loss0 is not None and min(res.val_loss) < res.val_loss0
     assert any(not torch.equal(a, p) for a, p in zip(before, model.parameters()))
+
+
+def test_the_training_grid_is_the_exact_posterior() -> None:
+    from rfe_pyro.inference.objectives import grid_posterior
+    from rfe_pyro.references.nuts import quadrature_posterior
+
+    data = synthetic(300)
+    model, _ = _parts(data)
+    nodes, w = grid_posterior(model, data.inputs, data.obs)
+    assert torch.allclose(w.sum(0), torch.ones(len(data)), atol=1e-5)
+    mean = (w * nodes).sum(0)
+    sd = (w * (nodes - mean) ** 2).sum(0).sqrt()
+    ref = quadrature_posterior(model, data)
+    assert (abs(mean.numpy() - ref.mean) / ref.sd).max() < 1e-3
+    assert abs(sd.numpy() / ref.sd - 1).max() < 1e-3
+
+
+def test_the_exact_fit_brings_the_guide_to_its_models_posterior() -> None:
+    from rfe_pyro.inference.objectives import ExactPosteriorFit, grid_posterior
+
+    data = synthetic(500)
+    norm = Normalizer(2).fit(data.inputs, data.obs)
+    model = build_model(ModelSpec(decoder="brush"), norm)  # physical, narrow at high slip
+    # a wider encoder than the paper's (20, 100): measured median error 0.08 vs 0.16 sd
+    guide = build_guide(GuideSpec(hidden=(64, 64)), norm, model.prior, model.label_sigma)
+    nodes, w = grid_posterior(model, data.inputs, data.obs)
+    mean = (w * nodes).sum(0)
+    sd = (w * (nodes - mean) ** 2).sum(0).sqrt()
+
+    def gaps() -> tuple[float, float]:
+        with torch.no_grad():
+            q = guide.posterior(data.inputs, data.obs)
+        return (float(((q.mean - mean).abs() / sd).median()),
+                float((q.stddev / sd).median()))
+
+    before = gaps()
+    fit_ = ExactPosteriorFit()
+    opt = torch.optim.Adam(guide.parameters(), lr=3e-3)
+    for _ in range(1500):
+        opt.zero_grad()
+        fit_.loss(model, guide, data.inputs, data.obs).backward()
+        opt.step()
+    dm, ratio = gaps()
+    assert before[0] > 0.3  # the untrained guide is not the posterior (the test can fail)
+    assert dm < 0.1 and 0.95 < ratio < 1.05
+    assert all(p.grad is None for p in model.parameters())  # the model is not trained
+
+
+def test_guide_fit_exact_needs_the_cut() -> None:
+    with pytest.raises(ValueError, match="needs cut"):
+        TrainConfig(guide_fit="exact")
+    with pytest.raises(ValueError, match="guide_fit must be"):
+        TrainConfig(cut=True, guide_fit="kl")
