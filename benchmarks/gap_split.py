@@ -23,7 +23,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-
 _ORACLE: dict = {}
 
 

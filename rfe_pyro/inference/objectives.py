@@ -126,21 +126,33 @@ def grid_posterior(model, inputs: Tensor, obs: Tensor, coarse: int = 64, fine: i
 class ExactPosteriorFit:
     """The guide fitted to its model's exact posterior: the mass-covering
     KL(p_theta(mu | F) || q_phi) per row, up to the posterior's entropy, as
-    ``-sum_g w_g log q(mu_g)`` on :func:`grid_posterior` nodes. No sampling noise; its
-    gradient reaches only the guide (the posterior is computed without gradient), so it is
-    the guide's term of a cut fit (``TrainConfig(cut=True, guide_fit="exact")``)."""
+    ``-sum_g w_g log q(mu_g)`` on :func:`grid_posterior` nodes. No sampling noise, and its
+    gradient reaches only the guide (the posterior is computed without gradient); with a
+    frozen model the targets are computed once (:meth:`targets`)."""
 
     def __init__(self, coarse: int = 64, fine: int = 32) -> None:
         if coarse < 8 or fine < 8:
             raise ValueError("coarse and fine must be >= 8 nodes")
         self.coarse, self.fine = int(coarse), int(fine)
 
+    def targets(self, model, inputs: Tensor, obs: Tensor, chunk: int = 4096,
+                ) -> tuple[Tensor, Tensor]:
+        """``(nodes, weights)`` (fine, N) of every row's exact posterior, in chunks."""
+        parts = [grid_posterior(model, inputs[i: i + chunk], obs[i: i + chunk], self.coarse,
+                                self.fine) for i in range(0, inputs.shape[0], chunk)]
+        return torch.cat([a for a, _ in parts], 1), torch.cat([b for _, b in parts], 1)
+
+    @staticmethod
+    def cross_entropy(guide, inputs: Tensor, obs: Tensor, nodes: Tensor, weights: Tensor,
+                      index: Tensor | None = None) -> Tensor:
+        """Mean over the rows of -E_p[log q(mu | F)] (nats per row) for given targets."""
+        log_q = guide.posterior(inputs, obs, index=index).log_prob(nodes)
+        # a bounded family gives -inf outside its support: where p has no mass, no loss
+        log_q = torch.where(weights > 0, log_q, torch.zeros_like(log_q))
+        return -(weights * log_q).sum(0).mean()
+
     def loss(self, model, guide, inputs: Tensor, obs: Tensor, index: Tensor | None = None,
              ) -> Tensor:
-        """Mean over the rows of the cross-entropy -E_p[log q(mu | F)] (nats per row)."""
+        """The cross-entropy to the model's current exact posterior."""
         nodes, w = grid_posterior(model, inputs, obs, self.coarse, self.fine)
-        q = guide.posterior(inputs, obs, index=index)
-        log_q = q.log_prob(nodes)
-        # a bounded family gives -inf outside its support: where p has no mass, no loss
-        log_q = torch.where(w > 0, log_q, torch.zeros_like(log_q))
-        return -(w * log_q).sum(0).mean()
+        return self.cross_entropy(guide, inputs, obs, nodes, w, index)

@@ -26,7 +26,8 @@ from tqdm.auto import tqdm
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.inference.objectives import ExactPosteriorFit, PerRowIWAE, PerRowRWS
 
-__all__ = ["TrainConfig", "FitResult", "TrainingError", "EarlyStopping", "fit", "make_elbo",
+__all__ = ["TrainConfig", "FitResult", "TrainingError", "EarlyStopping", "fit", "fit_guide",
+           "make_elbo",
            "label_rows", "Minibatches", "joint_parameters", "load_checkpoint"]
 
 
@@ -82,9 +83,10 @@ class TrainConfig:
     #: (its gradient does not reach the model). Without the cut, unlabelled rows let the
     #: latent absorb what the decoder misfits, and it stops meaning friction
     cut: bool = False
-    #: the guide's term of a cut fit: "elbo" (every row's unlabelled ELBO, the training
-    #: objective) or "exact" (the mass-covering KL to its model's exact 1-D posterior on a
-    #: grid, :class:`~rfe_pyro.inference.objectives.ExactPosteriorFit`)
+    #: the guide of a cut fit: "elbo" (trained by every row's unlabelled ELBO) or "exact"
+    #: (then, the model frozen, refitted to the model's exact 1-D posterior of every
+    #: training row by the mass-covering KL on a grid,
+    #: :class:`~rfe_pyro.inference.objectives.ExactPosteriorFit`; see :func:`fit_guide`)
     guide_fit: str = "elbo"
 
     def __post_init__(self) -> None:
@@ -134,6 +136,7 @@ class FitResult:
     seconds: float = 0.0
     lr: list[float] = field(default_factory=list)  # learning rate after each validation
     convergence: dict = field(default_factory=dict)
+    guide_fit: dict = field(default_factory=dict)  # the guide's refit (guide_fit="exact")
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -382,21 +385,17 @@ def _svi_loss(elbo, model, guide, data: TireData, mu_label: Tensor, idx: Tensor,
 
 
 def _cut_step(elbo, model, guide, data: TireData, mu_label: Tensor, idx: Tensor,
-              supervised_weight: float, exact: ExactPosteriorFit | None = None) -> Tensor:
+              supervised_weight: float) -> Tensor:
     """One backward pass of the cut objective; returns its value (per row, as the joint).
 
     The model's term is the labelled rows' objective (their share of the minibatch); the
-    guide's term is the unlabelled ELBO of every row of the minibatch, its labels hidden (or,
-    with ``exact``, the KL to the model's exact posterior), whose gradient goes to the
-    guide's parameters only."""
+    guide's term is the unlabelled ELBO of every row of the minibatch, its labels hidden,
+    whose gradient goes to the guide's parameters only."""
     lab = torch.isfinite(mu_label[idx])
     share = float(lab.float().mean())
     guide_params = [p for p in guide.parameters() if p.requires_grad]
-    if exact is not None:
-        guide_loss = exact.loss(model, guide, data.inputs[idx], data.obs[idx], idx)
-    else:
-        nan = torch.full_like(mu_label, float("nan"))  # labels hidden: every row unlabelled
-        guide_loss = _svi_loss(elbo, model, guide, data, nan, idx, 0.0)
+    nan = torch.full_like(mu_label, float("nan"))  # labels hidden: every row unlabelled
+    guide_loss = _svi_loss(elbo, model, guide, data, nan, idx, 0.0)
     grads = torch.autograd.grad(guide_loss, guide_params, allow_unused=True)
     loss = guide_loss.detach()
     if share > 0:
@@ -405,29 +404,18 @@ def _cut_step(elbo, model, guide, data: TireData, mu_label: Tensor, idx: Tensor,
                                        supervised_weight)
         model_loss.backward()
         loss = loss + model_loss.detach()
-    for p, g in zip(guide_params, grads):
+    for p, g in zip(guide_params, grads, strict=True):
         if g is not None:
             p.grad = g if p.grad is None else p.grad + g
     return loss
 
 
-def _exact_fit_loss(model, guide, data: TireData, exact: ExactPosteriorFit) -> float:
-    with torch.no_grad():
-        total = sum(float(exact.loss(model, guide, d.inputs, d.obs)) * len(d)
-                    for d in (data.subset(torch.arange(i, min(i + 4096, len(data))))
-                              for i in range(0, len(data), 4096)))
-    return total / len(data)
-
-
 def cut_validation_loss(model, guide, data: TireData, mu_label: Tensor,
-                        supervised_weight: float = 0.0,
-                        exact: ExactPosteriorFit | None = None) -> float:
+                        supervised_weight: float = 0.0) -> float:
     """The cut objective on held-out rows, deterministic: the labelled rows' objective
-    (weighted by their share) plus the guide's term on every row (the unlabelled -ELBO, or
-    with ``exact`` the cross-entropy to the model's exact posterior)."""
+    (weighted by their share) plus every row's unlabelled -ELBO."""
     lab = torch.isfinite(mu_label)
-    loss = (validation_loss(model, guide, data) if exact is None
-            else _exact_fit_loss(model, guide, data, exact))
+    loss = validation_loss(model, guide, data)
     if bool(lab.any()):
         loss += float(lab.float().mean()) * validation_loss(
             model, guide, data.subset(torch.nonzero(lab).squeeze(1)), mu_label=mu_label[lab],
@@ -469,6 +457,67 @@ def _check_learned(res: FitResult, stopper: EarlyStopping, config: TrainConfig) 
             f"{config.lr:g}) is likely too high, or train longer")
 
 
+def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | None,
+              config: TrainConfig) -> dict:
+    """Fit ``guide`` to ``model``'s exact posterior, the model frozen: minimize the
+    cross-entropy -E_p[log q(mu | F)] (the mass-covering KL up to a constant) over the
+    training rows, whose grid posteriors are computed once. Adam with the same schedule and
+    early stopping on the validation rows' cross-entropy (deterministic); the best guide is
+    kept. Returns its history; raises :class:`TrainingError` when it does not improve."""
+    exact = ExactPosteriorFit()
+    t0 = time.perf_counter()
+    nodes, w = exact.targets(model, data.inputs, data.obs)
+    vt = exact.targets(model, val.inputs, val.obs) if val is not None else None
+
+    def val_loss() -> float:
+        with torch.no_grad():
+            return float(sum(float(exact.cross_entropy(
+                guide, val.inputs[i: i + 4096], val.obs[i: i + 4096], vt[0][:, i: i + 4096],
+                vt[1][:, i: i + 4096])) * min(4096, len(val) - i)
+                for i in range(0, len(val), 4096)) / len(val))
+
+    opt = torch.optim.Adam([p for p in guide.parameters() if p.requires_grad], lr=config.lr)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
+        opt, factor=config.lr_factor, patience=config.lr_patience, threshold=1e-4,
+        threshold_mode="abs")
+    stopper = EarlyStopping(config.patience)
+    batches = Minibatches(len(data), config.batch_size, config.seed + 3)
+    out = {"objective": "cross-entropy to the model's exact posterior (grid, "
+           f"{exact.coarse} + {exact.fine} nodes), nats/row", "val_steps": [], "val_loss": [],
+           "val_loss0": val_loss() if val is not None else None, "stopped_early": False}
+    bar = tqdm(range(1, config.steps + 1), desc="guide fit", disable=not config.progress,
+               mininterval=0.5)
+    step = 0
+    for step in bar:
+        idx = next(batches)
+        loss = exact.cross_entropy(guide, data.inputs[idx], data.obs[idx], nodes[:, idx],
+                                   w[:, idx], index=idx)
+        if not math.isfinite(loss.item()):
+            raise _diverged(step, "the guide's cross-entropy", loss.item(), config.lr)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if val is not None and (step % config.val_every == 0 or step == config.steps):
+            v = val_loss()
+            out["val_steps"].append(step)
+            out["val_loss"].append(v)
+            sched.step(v)
+            bar.set_postfix(val=f"{v:.4f}")
+            if stopper.update(v, step, lambda: copy.deepcopy(guide.state_dict())):
+                out["stopped_early"] = True
+                break
+    bar.close()
+    if stopper.best_state is not None:
+        if stopper.best >= out["val_loss0"]:
+            raise TrainingError("the guide's fit to its model's exact posterior did not "
+                                f"improve ({stopper.best:.6g} vs {out['val_loss0']:.6g} "
+                                "nats/row before it); lower the learning rate")
+        guide.load_state_dict(stopper.best_state)
+    out.update(steps_run=step, best_step=stopper.best_step or step,
+               seconds=time.perf_counter() - t0)
+    return out
+
+
 def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig = TrainConfig(),
         val: TireData | None = None, *, checkpoint: str | Path | None = None,
         resume: dict | None = None,
@@ -490,11 +539,9 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     val_kw = {} if val is None or config.validate_on == "unlabelled" else {
         "mu_label": label_rows(val.mu, config.labelled_fraction, config.seed + 2),
         "supervised_weight": config.supervised_weight}
-    exact = ExactPosteriorFit() if config.guide_fit == "exact" else None
     if config.cut:
         val_kw = {"mu_label": label_rows(val.mu, config.labelled_fraction, config.seed + 2),
-                  "supervised_weight": config.supervised_weight,
-                  "exact": exact} if val is not None else {}
+                  "supervised_weight": config.supervised_weight} if val is not None else {}
     val_fn = cut_validation_loss if config.cut else validation_loss
     elbo = make_elbo(config.elbo, config.num_particles)
     opt = torch.optim.Adam(joint_parameters(model, guide), lr=config.lr)
@@ -522,7 +569,7 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
         opt.zero_grad()
         if config.cut:
             value = _cut_step(elbo, model, guide, data, mu_label, next(batches),
-                              config.supervised_weight, exact).item()
+                              config.supervised_weight).item()
         else:
             loss = _svi_loss(elbo, model, guide, data, mu_label, next(batches),
                              config.supervised_weight)
@@ -563,5 +610,7 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
         res.best_step = res.steps_run
     # the gradients of the last step are still in .grad (zeroed only before a backward)
     res.convergence = convergence_report(res, config, _grad_norm(opt))
+    if config.guide_fit == "exact":
+        res.guide_fit = fit_guide(model, guide, data, val, config)
     res.seconds = seconds0 + time.perf_counter() - t0
     return res

@@ -55,7 +55,7 @@ def test_the_model_gradient_is_the_labelled_objective_alone() -> None:
     model.zero_grad(set_to_none=True)
     pyro.set_rng_seed(3)
     _svi_loss(elbo, model, guide, data, mu_label, idx, 1.0).backward()
-    assert any(not torch.allclose(a, b, atol=1e-6) for a, b in zip(cut, _grads(model)))
+    assert any(not torch.allclose(a, b, atol=1e-6) for a, b in zip(cut, _grads(model), strict=True))
 
 
 def test_cut_needs_labelled_rows() -> None:
@@ -70,7 +70,7 @@ def test_a_cut_fit_learns_and_records_its_validation() -> None:
     res = fit(model, guide, data, TrainConfig(steps=400, batch_size=256, lr=3e-3, val_every=100,
                                               progress=False, cut=True))
     assert res.val_loss0 is not None and min(res.val_loss) < res.val_loss0
-    assert any(not torch.equal(a, p) for a, p in zip(before, model.parameters()))
+    assert any(not torch.equal(a, p) for a, p in zip(before, model.parameters(), strict=True))
 
 
 def test_the_training_grid_is_the_exact_posterior() -> None:
@@ -124,3 +124,30 @@ def test_guide_fit_exact_needs_the_cut() -> None:
         TrainConfig(guide_fit="exact")
     with pytest.raises(ValueError, match="guide_fit must be"):
         TrainConfig(cut=True, guide_fit="kl")
+
+
+def _cut_fit_gap(guide_fit: str) -> tuple[dict, float]:
+    """A short cut fit; (its guide refit's history, the median |mean - exact mean| / exact sd
+    of its guide against its own model's posterior)."""
+    from rfe_pyro.inference.objectives import grid_posterior
+
+    torch.manual_seed(0)
+    data = synthetic(3000, runs=10)
+    model, guide = _parts(data, "brush")
+    res = fit(model, guide, data, TrainConfig(steps=300, batch_size=256, lr=3e-3, val_every=50,
+                                              progress=False, cut=True, guide_fit=guide_fit))
+    nodes, w = grid_posterior(model, data.inputs, data.obs)
+    with torch.no_grad():
+        q = guide.posterior(data.inputs, data.obs)
+    mean = (w * nodes).sum(0)
+    sd = (w * (nodes - mean) ** 2).sum(0).sqrt()
+    return res.guide_fit, float(((q.mean - mean).abs() / sd).median())
+
+
+def test_the_exact_guide_fit_brings_a_cut_fits_guide_nearer_its_models_posterior() -> None:
+    history, gap_exact = _cut_fit_gap("exact")
+    assert history["val_loss"] and min(history["val_loss"]) < history["val_loss0"]
+    none, gap_elbo = _cut_fit_gap("elbo")
+    assert none == {}
+    # measured: 0.37 vs 0.60 exact sd after 300 steps (0.24 vs 0.32 after 1,500)
+    assert gap_exact < 0.8 * gap_elbo
