@@ -51,6 +51,9 @@ CONFIGS = {
                                                      "--supervised-weight", "0"],
     "cut feedback, exact labels (sd 0.005), no labelled term": [
         "--cut", "--label-sigma", "0.005,0.005", "--supervised-weight", "0"],
+    "cut, exact labels, mixture guide refitted to its model's exact posterior": [
+        "--cut", "--label-sigma", "0.005,0.005", "--supervised-weight", "0",
+        "--guide", "mixture:components=3", "--guide-fit", "exact"],
 }
 
 

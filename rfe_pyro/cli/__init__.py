@@ -238,6 +238,12 @@ def _print_trained(run, out: Path) -> None:
           f"{h['steps_run']} steps in {h['seconds']:.0f} s, best validation -ELBO "
           f"{best:.3f} nats/row at step {h['best_step']}"
           f"{' (early stop)' if h['stopped_early'] else ''}")
+    refit = h.get("guide_fit") or {}
+    if refit:
+        best_ce = min(refit["val_loss"], default=float("nan"))
+        print(f"then the guide refitted to its model's exact posterior: "
+              f"{refit['steps_run']} steps in {refit['seconds']:.0f} s, best validation "
+              f"cross-entropy {best_ce:.3f} nats/row at step {refit['best_step']}")
     conv = h.get("convergence", {})
     if conv and not conv["converged"]:
         slope = conv.get("val_slope_per_1000_steps")

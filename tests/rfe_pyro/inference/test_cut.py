@@ -151,3 +151,20 @@ def test_the_exact_guide_fit_brings_a_cut_fits_guide_nearer_its_models_posterior
     assert none == {}
     # measured: 0.37 vs 0.60 exact sd after 300 steps (0.24 vs 0.32 after 1,500)
     assert gap_exact < 0.8 * gap_elbo
+
+
+def test_rfe_train_cut_with_the_exact_guide_fit(small_dataset, tmp_path, capsys) -> None:
+    import json
+
+    from rfe_pyro import load_run
+    from rfe_pyro.cli import main
+
+    out = tmp_path / "run"
+    assert main(["train", str(small_dataset), "--out", str(out), "--steps", "200", "--cut",
+                 "--guide-fit", "exact", "--label-sigma", "0.005,0.005",
+                 "--supervised-weight", "0", "--no-baseline", "--quiet"]) == 0
+    assert "refitted to its model's exact posterior" in capsys.readouterr().out
+    h = json.loads((out / "history.json").read_text())
+    assert h["guide_fit"]["val_loss"] and h["guide_fit"]["steps_run"] > 0
+    cfg = load_run(out).config["train"]
+    assert cfg["cut"] and cfg["guide_fit"] == "exact"
