@@ -106,6 +106,25 @@ def test_trained_guide_matches_the_exact_posterior(guide: str) -> None:
     assert _within(e), e
 
 
+def test_a_guide_refitted_to_the_exact_posterior_matches_it() -> None:
+    # the cut fit (the model learns from the labelled rows, here it has nothing to learn)
+    # and then the guide refitted to the model's exact posterior (guide_fit="exact"), with
+    # an encoder wider than the paper's (measured: 20-100 gives 0.091 sd, 64-64 0.042)
+    train, test = _draw(40000, seed=10), _draw(20000, seed=11)
+    norm = Normalizer(2).fit(train.inputs, train.obs)
+    torch.manual_seed(0)
+    model = build_model(ModelSpec(decoder="test-linear-in-mu"), norm)
+    g = build_guide(GuideSpec(hidden=(64, 64)), norm, model.prior, model.label_sigma)
+    fit(model, g, train, TrainConfig(steps=6000, batch_size=1024, lr=3e-3, progress=False,
+                                     labelled_fraction=0.5, cut=True, guide_fit="exact"))
+    with torch.no_grad():
+        q = g.posterior(test.inputs, test.obs)
+    m, s = _exact(test)
+    e = posterior_errors(q.mean.double().numpy(), q.stddev.double().numpy(), m, s,
+                         test.mu.numpy())
+    assert _within(e), e
+
+
 class _ExactGuide(nn.Module):
     """q = the exact posterior, optionally shifted or widened: what run_exact_check judges."""
 
