@@ -86,23 +86,28 @@ def test_the_check_refuses_a_biased_or_mis_dispersed_posterior() -> None:
     assert not _within(posterior_errors(m, 1.1 * s, m, s, test.mu.numpy()))
 
 
+def _trained_errors(spec: GuideSpec, config: TrainConfig) -> dict[str, float]:
+    """Train on the synthetic model; the guide's errors against the exact posterior."""
+    train, test = _draw(40000, seed=10), _draw(20000, seed=11)
+    norm = Normalizer(2).fit(train.inputs, train.obs)
+    torch.manual_seed(0)
+    model = build_model(ModelSpec(decoder="test-linear-in-mu"), norm)
+    g = build_guide(spec, norm, model.prior, model.label_sigma)
+    fit(model, g, train, config)
+    with torch.no_grad():
+        q = g.posterior(test.inputs, test.obs)
+    m, s = _exact(test)
+    return posterior_errors(q.mean.double().numpy(), q.stddev.double().numpy(), m, s,
+                            test.mu.numpy())
+
+
 @pytest.mark.xfail(strict=True, reason="issue 12 target missed: the default guide's median "
                    "mean error is 0.11 exact sd (target 0.05); sd and coverage are met. "
                    "Strict: remove this mark when training reaches the target")
 @pytest.mark.parametrize("guide", ["amortized"])
 def test_trained_guide_matches_the_exact_posterior(guide: str) -> None:
-    train, test = _draw(40000, seed=10), _draw(20000, seed=11)
-    norm = Normalizer(2).fit(train.inputs, train.obs)
-    torch.manual_seed(0)
-    model = build_model(ModelSpec(decoder="test-linear-in-mu"), norm)
-    g = build_guide(GuideSpec(guide=guide), norm, model.prior, model.label_sigma)
-    fit(model, g, train, TrainConfig(steps=6000, batch_size=1024, lr=3e-3,
-                                     labelled_fraction=0.5, progress=False))
-    with torch.no_grad():
-        q = g.posterior(test.inputs, test.obs)
-    m, s = _exact(test)
-    e = posterior_errors(q.mean.double().numpy(), q.stddev.double().numpy(), m, s,
-                         test.mu.numpy())
+    e = _trained_errors(GuideSpec(guide=guide), TrainConfig(
+        steps=6000, batch_size=1024, lr=3e-3, labelled_fraction=0.5, progress=False))
     assert _within(e), e
 
 
@@ -110,18 +115,9 @@ def test_a_guide_refitted_to_the_exact_posterior_matches_it() -> None:
     # the cut fit (the model learns from the labelled rows, here it has nothing to learn)
     # and then the guide refitted to the model's exact posterior (guide_fit="exact"), with
     # an encoder wider than the paper's (measured: 20-100 gives 0.091 sd, 64-64 0.042)
-    train, test = _draw(40000, seed=10), _draw(20000, seed=11)
-    norm = Normalizer(2).fit(train.inputs, train.obs)
-    torch.manual_seed(0)
-    model = build_model(ModelSpec(decoder="test-linear-in-mu"), norm)
-    g = build_guide(GuideSpec(hidden=(64, 64)), norm, model.prior, model.label_sigma)
-    fit(model, g, train, TrainConfig(steps=6000, batch_size=1024, lr=3e-3, progress=False,
-                                     labelled_fraction=0.5, cut=True, guide_fit="exact"))
-    with torch.no_grad():
-        q = g.posterior(test.inputs, test.obs)
-    m, s = _exact(test)
-    e = posterior_errors(q.mean.double().numpy(), q.stddev.double().numpy(), m, s,
-                         test.mu.numpy())
+    e = _trained_errors(GuideSpec(hidden=(64, 64)), TrainConfig(
+        steps=6000, batch_size=1024, lr=3e-3, labelled_fraction=0.5, progress=False,
+        cut=True, guide_fit="exact"))
     assert _within(e), e
 
 
