@@ -83,7 +83,10 @@ def main() -> None:
     ap.add_argument("--rows", type=int, default=3000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, help="also write the figures here")
+    ap.add_argument("--force", action="store_true", help="replace an existing --json file")
     args = ap.parse_args()
+    if args.json is not None and args.json.exists() and not args.force:
+        ap.error(f"--json {args.json}: exists; pass --force to replace it, or give a new name")
     torch.set_num_threads(1)  # per-row work on tiny networks: one thread is fastest
     out = [split(r, args.rows, args.seed) for r in args.runs]
     cols = ("guide", "model exact", "oracle, data prior", "oracle, run's prior")
@@ -93,7 +96,10 @@ def main() -> None:
         cells = " | ".join(f"{r[c][0]:.3f} / {r[c][1]:.4f}" for c in cols)
         print(f"| {Path(r['run']).name} | {cells} |")
     if args.json is not None:
-        args.json.write_text(json.dumps(out, indent=1) + "\n")
+        from rfe_pyro.data.validation import atomic_path
+
+        with atomic_path(args.json) as tmp:  # a failure leaves the old file as it was
+            tmp.write_text(json.dumps(out, indent=1) + "\n")
 
 
 if __name__ == "__main__":

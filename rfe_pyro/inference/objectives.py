@@ -18,7 +18,7 @@ from torch import Tensor
 
 from rfe_pyro.data.schema import MU_LOC, MU_SCALE
 
-__all__ = ["PerRowIWAE", "PerRowRWS", "ExactPosteriorFit", "grid_posterior"]
+__all__ = ["PerRowIWAE", "PerRowRWS", "ExactPosteriorFit", "grid_posterior", "prior_span"]
 
 
 def _scale(inputs: Tensor, num_data: int | None) -> float:
@@ -78,13 +78,13 @@ class PerRowRWS:
         return _scale(inputs, num_data) * (wake_theta + wake_phi).sum()
 
 
-def _span(prior) -> tuple[float, float]:
-    """Where a row's posterior can have mass: the prior's support, for an unbounded prior
-    its location +- 6 scales (the population prior's)."""
+def prior_span(prior, scales: float) -> tuple[float, float]:
+    """Where a row's posterior of mu can have mass: the prior's support; for an unbounded
+    prior its location +- ``scales`` scales (the population prior's)."""
     lo, hi = prior.support
     if math.isinf(lo) or math.isinf(hi):
         c, s = getattr(prior, "loc", MU_LOC), getattr(prior, "scale", MU_SCALE)
-        lo, hi = max(lo, c - 6 * s), min(hi, c + 6 * s)
+        lo, hi = max(lo, c - scales * s), min(hi, c + scales * s)
     return float(lo), float(hi)
 
 
@@ -111,7 +111,7 @@ def grid_posterior(model, inputs: Tensor, obs: Tensor, coarse: int = 64, fine: i
     mean and sd agree with the 12,001-node reference quadrature to ~1e-5 sd (tested). A
     likelihood with kinks (the brush model's full sliding, mu clamped at 0.02) costs accuracy:
     up to 0.08 sd in the mean and 18 % in the sd on its worst row of 400 (measured)."""
-    lo, hi = _span(model.prior)
+    lo, hi = prior_span(model.prior, 6.0)
     n = inputs.shape[0]
     grid = torch.linspace(lo, hi, coarse, dtype=inputs.dtype)[:, None].expand(-1, n)
     _, mean, sd = _normalized(grid, model.log_joint(grid, inputs, obs))
@@ -127,8 +127,8 @@ class ExactPosteriorFit:
     """The guide fitted to its model's exact posterior: the mass-covering
     KL(p_theta(mu | F) || q_phi) per row, up to the posterior's entropy, as
     ``-sum_g w_g log q(mu_g)`` on :func:`grid_posterior` nodes. No sampling noise, and its
-    gradient reaches only the guide (the posterior is computed without gradient); with a
-    frozen model the targets are computed once (:meth:`targets`)."""
+    gradient reaches only the guide (the posterior is computed without gradient); the model
+    frozen, the targets are computed once (:meth:`targets`)."""
 
     def __init__(self, coarse: int = 64, fine: int = 32) -> None:
         if coarse < 8 or fine < 8:
@@ -150,9 +150,3 @@ class ExactPosteriorFit:
         # a bounded family gives -inf outside its support: where p has no mass, no loss
         log_q = torch.where(weights > 0, log_q, torch.zeros_like(log_q))
         return -(weights * log_q).sum(0).mean()
-
-    def loss(self, model, guide, inputs: Tensor, obs: Tensor, index: Tensor | None = None,
-             ) -> Tensor:
-        """The cross-entropy to the model's current exact posterior."""
-        nodes, w = grid_posterior(model, inputs, obs, self.coarse, self.fine)
-        return self.cross_entropy(guide, inputs, obs, nodes, w, index)

@@ -384,18 +384,18 @@ def _svi_loss(elbo, model, guide, data: TireData, mu_label: Tensor, idx: Tensor,
     return loss
 
 
-def _cut_step(elbo, model, guide, data: TireData, mu_label: Tensor, idx: Tensor,
-              supervised_weight: float) -> Tensor:
+def _cut_step(elbo, model, guide, data: TireData, mu_label: Tensor, hidden: Tensor,
+              idx: Tensor, supervised_weight: float) -> Tensor:
     """One backward pass of the cut objective; returns its value (per row, as the joint).
 
     The model's term is the labelled rows' objective (their share of the minibatch); the
-    guide's term is the unlabelled ELBO of every row of the minibatch, its labels hidden,
-    whose gradient goes to the guide's parameters only."""
+    guide's term is the unlabelled ELBO of every row of the minibatch, its labels hidden
+    (``hidden``: all NaN, like ``mu_label``), whose gradient goes to the guide's parameters
+    only."""
     lab = torch.isfinite(mu_label[idx])
     share = float(lab.float().mean())
     guide_params = [p for p in guide.parameters() if p.requires_grad]
-    nan = torch.full_like(mu_label, float("nan"))  # labels hidden: every row unlabelled
-    guide_loss = _svi_loss(elbo, model, guide, data, nan, idx, 0.0)
+    guide_loss = _svi_loss(elbo, model, guide, data, hidden, idx, 0.0)
     grads = torch.autograd.grad(guide_loss, guide_params, allow_unused=True)
     loss = guide_loss.detach()
     if share > 0:
@@ -536,13 +536,12 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     pyro.set_rng_seed(config.seed)
     data, val, mu_label = _split_and_label(data, val, config)
     # validation: the training objective on held-out runs, labelled in the same proportion
-    val_kw = {} if val is None or config.validate_on == "unlabelled" else {
+    # (the cut's objective needs the labels: it always validates the objective)
+    val_kw = {} if val is None or (config.validate_on == "unlabelled" and not config.cut) else {
         "mu_label": label_rows(val.mu, config.labelled_fraction, config.seed + 2),
         "supervised_weight": config.supervised_weight}
-    if config.cut:
-        val_kw = {"mu_label": label_rows(val.mu, config.labelled_fraction, config.seed + 2),
-                  "supervised_weight": config.supervised_weight} if val is not None else {}
     val_fn = cut_validation_loss if config.cut else validation_loss
+    hidden = torch.full_like(mu_label, float("nan"))  # the cut's guide term: labels hidden
     elbo = make_elbo(config.elbo, config.num_particles)
     opt = torch.optim.Adam(joint_parameters(model, guide), lr=config.lr)
     # the learning rate falls by lr_factor after lr_patience checks without improvement, so
@@ -568,7 +567,7 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     for step in bar:
         opt.zero_grad()
         if config.cut:
-            value = _cut_step(elbo, model, guide, data, mu_label, next(batches),
+            value = _cut_step(elbo, model, guide, data, mu_label, hidden, next(batches),
                               config.supervised_weight).item()
         else:
             loss = _svi_loss(elbo, model, guide, data, mu_label, next(batches),

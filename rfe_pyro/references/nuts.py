@@ -17,8 +17,9 @@ from pyro.infer import MCMC, NUTS
 from pyro.infer.autoguide.initialization import init_to_median
 from torch import nn
 
-from rfe_pyro.data.schema import MU_LOC, MU_SCALE, excitation
+from rfe_pyro.data.schema import excitation
 from rfe_pyro.data.tensors import TireData
+from rfe_pyro.inference.objectives import prior_span
 from rfe_pyro.references.oracle import GridPosterior, grid_read_outs
 
 __all__ = ["select_rows", "NutsResult", "run_nuts", "run_nuts_per_row", "quadrature_posterior",
@@ -199,12 +200,7 @@ def quadrature_posterior(model: nn.Module, data: TireData, grid_size: int = 1200
     """The exact posterior of mu per row under the model, by quadrature on a grid over the
     prior's support; for an unbounded prior over its location +- 12 scales (a learned decoder
     can put modes far outside the physical range, and NUTS finds them)."""
-    lo, hi = model.prior.support
-    if span is not None:
-        lo, hi = span
-    elif lo == -float("inf") or hi == float("inf"):
-        c, s = getattr(model.prior, "loc", MU_LOC), getattr(model.prior, "scale", MU_SCALE)
-        lo, hi = max(lo, c - 12 * s), min(hi, c + 12 * s)
+    lo, hi = span if span is not None else prior_span(model.prior, 12.0)
     eps = 1e-6 * (hi - lo)
     grid = torch.linspace(lo + eps, hi - eps, grid_size, dtype=torch.float64)
     lp = log_joint_grid(model, data, grid)

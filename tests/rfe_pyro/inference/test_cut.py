@@ -28,7 +28,8 @@ def test_unlabelled_rows_move_the_guide_but_not_the_model() -> None:
     data = synthetic(512)
     model, guide = _parts(data)
     unlabelled = torch.full((len(data),), float("nan"))
-    _cut_step(make_elbo("meanfield"), model, guide, data, unlabelled, torch.arange(256), 0.0)
+    _cut_step(make_elbo("meanfield"), model, guide, data, unlabelled, unlabelled,
+              torch.arange(256), 0.0)
     assert all(g is None for g in _grads(model))
     assert any(g is not None and g.abs().sum() > 0 for g in _grads(guide))
 
@@ -40,7 +41,8 @@ def test_the_model_gradient_is_the_labelled_objective_alone() -> None:
     idx = torch.arange(256)
     elbo = make_elbo("meanfield")
     pyro.set_rng_seed(3)
-    _cut_step(elbo, model, guide, data, mu_label, idx, 1.0)
+    _cut_step(elbo, model, guide, data, mu_label, torch.full_like(mu_label, float("nan")), idx,
+              1.0)
     cut = _grads(model)
     model.zero_grad(set_to_none=True)
     guide.zero_grad(set_to_none=True)
@@ -111,7 +113,7 @@ def test_the_exact_fit_brings_the_guide_to_its_models_posterior() -> None:
     opt = torch.optim.Adam(guide.parameters(), lr=3e-3)
     for _ in range(1500):
         opt.zero_grad()
-        fit_.loss(model, guide, data.inputs, data.obs).backward()
+        fit_.cross_entropy(guide, data.inputs, data.obs, nodes, w).backward()
         opt.step()
     dm, ratio = gaps()
     assert before[0] > 0.3  # the untrained guide is not the posterior (the test can fail)
