@@ -52,6 +52,7 @@ def test_user_likelihood_and_decoder_train_and_predict() -> None:
 _RELOAD = r"""
 import hashlib, sys
 import torch
+torch.set_num_threads(int(sys.argv[3]))  # the parent's: the same kernels, the same bytes
 import rfe_pyro
 from rfe_pyro.data.io import load_table
 from rfe_pyro.data.tensors import TireData
@@ -80,7 +81,12 @@ def _fresh_hash(run_dir, data_file) -> str:
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[2]
-    proc = subprocess.run([sys.executable, "-c", _RELOAD, str(run_dir), str(data_file)],
+    import torch
+
+    # a CLI command earlier in this process set its own thread count; a parallel reduction
+    # may round differently with another, so the fresh process uses the same
+    proc = subprocess.run([sys.executable, "-c", _RELOAD, str(run_dir), str(data_file),
+                           str(torch.get_num_threads())],
                           capture_output=True, text=True, cwd=root, check=False)
     assert proc.returncode == 0, proc.stderr[-2000:]
     return proc.stdout.strip().splitlines()[-1]
