@@ -673,9 +673,10 @@ def build_parser() -> argparse.ArgumentParser:
     for add in (_add_tire, _add_simulate, _add_train, _add_evaluate, _add_reference,
                 _add_demo):
         add(sub)
-    from rfe_pyro.cli.field import add_estimate, add_export
+    from rfe_pyro.cli.field import add_estimate, add_export, add_fusion_fit
 
     add_estimate(sub, _Help, _force, _quiet)
+    add_fusion_fit(sub, _Help, _force, _quiet)
     add_export(sub, _Help, _force, _quiet)
     return p
 

@@ -4,13 +4,53 @@ deployment. Registered by :func:`rfe_pyro.cli.build_parser`."""
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import sys
+from dataclasses import replace
 from pathlib import Path
 
-__all__ = ["add_estimate", "add_export"]
+__all__ = ["add_estimate", "add_export", "add_fusion_fit"]
 
 #: rows of the first sequence kept in memory for --plot
 _PLOT_ROWS = 200_000
+#: the filter's settings a flag of rfe estimate can set (over --fusion's)
+_FILTER_FLAGS = ("drift", "hazard", "temper", "floor", "block")
+#: the run's files whose hashes name it in a fusion fit (the estimator it was fitted for)
+_RUN_IDENTITY = ("model.pt", "guide.pt")
+
+
+def _run_identity(run: Path) -> dict[str, str]:
+    from rfe_pyro.cli import CLIError
+
+    try:
+        files = json.loads((run / "manifest.json").read_text())["files"]
+        return {name: files[name]["sha256"] for name in _RUN_IDENTITY}
+    except (OSError, ValueError, KeyError, TypeError):
+        raise CLIError(f"{run}: not a run folder (no readable manifest.json with model.pt and "
+                       "guide.pt); give a folder written by rfe train") from None
+
+
+def _fitted_fusion(path: Path, run: Path):
+    """The chosen settings of ``rfe fusion-fit``'s file, refused when it is not one or was
+    fitted for another run (its settings are only honest for the estimator they were fitted
+    with)."""
+    from rfe_pyro.cli import CLIError
+    from rfe_pyro.inference.fusion_fit import FusionFit
+
+    try:
+        d = json.loads(path.read_text())
+        fit = FusionFit.from_dict(d)
+    except OSError as exc:
+        raise CLIError(f"--fusion {path}: cannot read it ({exc.strerror})") from None
+    except (ValueError, KeyError, TypeError):
+        raise CLIError(f"--fusion {path}: not a fusion fit; write one with rfe fusion-fit "
+                       f"{run} --out {path.name}") from None
+    if d.get("run_files") != _run_identity(run):
+        raise CLIError(f"--fusion {path}: was fitted for another estimator than {run} "
+                       f"(run {d.get('run', '?')}); fit it for this one with rfe fusion-fit "
+                       f"{run}")
+    return fit.best
 
 
 def _cmd_estimate(args: argparse.Namespace) -> None:
@@ -36,11 +76,11 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
         _check_file_target(args.plot, "--plot", args.force)
     if args.summary is not None:
         _check_file_target(args.summary, "--summary", args.force)
+    base = _fitted_fusion(args.fusion, args.run) if args.fusion is not None else FusionConfig()
+    given = {k: getattr(args, k) for k in _FILTER_FLAGS if getattr(args, k) is not None}
     try:
         cfg = EstimateConfig(chunk_rows=args.chunk_rows, fuse=args.fuse,
-                             alpha_unit=args.alpha_unit,
-                             fusion=FusionConfig(drift=args.drift, hazard=args.hazard,
-                                                 block=args.block))
+                             alpha_unit=args.alpha_unit, fusion=replace(base, **given))
     except ValueError as exc:
         raise CLIError(f"rfe estimate: {exc}") from None
     run = load_run(args.run)
@@ -116,12 +156,23 @@ def add_estimate(sub, help_class, force, quiet) -> None:
     es.add_argument("--fuse", choices=tuple(FUSE_BY), default="wheel",
                     help="one filter per run and wheel, per run (all wheels share the road), "
                     "or no fusion")
-    es.add_argument("--drift", type=float, default=d.drift,
-                    help="random-walk sd of mu per sqrt(second) between samples")
-    es.add_argument("--hazard", type=float, default=d.hazard,
-                    help="friction change points per second (jumps to a fresh prior draw)")
-    es.add_argument("--block", type=int, default=d.block,
-                    help="samples per process step of the filter")
+    es.add_argument("--fusion", type=Path, metavar="FIT.json",
+                    help="the filter's settings chosen by rfe fusion-fit for this run (the "
+                    "flags below override single settings)")
+    es.add_argument("--drift", type=float,
+                    help=f"random-walk sd of mu per sqrt(second) between samples (default "
+                    f"{d.drift})")
+    es.add_argument("--hazard", type=float,
+                    help=f"friction change points per second (jumps to a fresh prior draw; "
+                    f"default {d.hazard})")
+    es.add_argument("--temper", type=float,
+                    help=f"power on each sample's term, in (0, 1]: below 1 for correlated "
+                    f"samples (default {d.temper})")
+    es.add_argument("--floor", type=float,
+                    help=f"sd of the error a stretch's samples share, added to the fused "
+                    f"posterior (default {d.floor})")
+    es.add_argument("--block", type=int,
+                    help=f"samples per process step of the filter (default {d.block})")
     es.add_argument("--chunk-rows", type=int, default=65536, help="rows per chunk")
     es.add_argument("--alpha-unit", choices=("rad", "deg"), default="rad",
                     help="unit of the slip-angle column")
@@ -231,3 +282,120 @@ def add_export(sub, help_class, force, quiet) -> None:
     force(ex, "export")
     quiet(ex)
     ex.set_defaults(func=_cmd_export)
+
+
+def _cmd_fusion_fit(args: argparse.Namespace) -> None:
+    import pandas as pd
+    from tqdm.auto import tqdm
+
+    from rfe_pyro.cli import CLIError, _check_file_target, _threads
+    from rfe_pyro.data.io import load_table
+    from rfe_pyro.data.jsonio import json_dumps
+    from rfe_pyro.data.provenance import resolve_data
+    from rfe_pyro.data.validation import DataError, atomic_path
+    from rfe_pyro.inference.estimate import iter_log
+    from rfe_pyro.inference.fusion_fit import (
+        FusionCandidates,
+        check_fusion_fit,
+        fit_for_run,
+        validation_log,
+    )
+    from rfe_pyro.inference.workflow import load_run
+
+    _threads(1)
+    if args.out.suffix.lower() != ".json":
+        raise CLIError(f"--out {args.out}: use a .json file name")
+    _check_file_target(args.out, "--out", args.force)
+    if args.data is not None and not args.data.is_file():
+        raise CLIError(f"--data {args.data}: no such file (a .parquet or .csv log with mu)")
+    identity = _run_identity(args.run)
+    try:
+        candidates = FusionCandidates(**{k: tuple(v) for k in ("temper", "drift", "hazard",
+                                                               "floor")
+                                         if (v := getattr(args, k)) is not None})
+    except ValueError as exc:
+        raise CLIError(f"rfe fusion-fit: {exc}") from None
+    run = load_run(args.run)
+    observe = tuple(run.config["model"]["observe"])
+    require = ("kappa", "alpha", "Fz", "mu", *observe)
+    if args.data is None:
+        train = resolve_data(run.config["data"], args.run, "train")
+        if train is None:
+            raise CLIError(f"{args.run}: the run's training file is not found; pass --data "
+                           "with a log (with mu) that the run was not trained on")
+        df = load_table(train, run.config["data"].get("columns"), (*require, "run_id"),
+                        run.config["data"].get("alpha_unit", "rad"))
+        try:
+            df = validation_log(df, run.config["train"])
+        except ValueError as exc:
+            raise CLIError(f"rfe fusion-fit {args.run}: {exc} (--data)") from None
+        source = f"the run's validation runs of {train}"
+    else:
+        df = pd.concat(list(iter_log(args.data, 1 << 20, require)), ignore_index=True)
+        source = str(args.data)
+    if "mu" not in df.columns or not df["mu"].notna().all():
+        raise DataError(f"{source}: needs the true mu on every row to fit the fusion")
+    if len(df) > args.max_rows:
+        raise CLIError(f"{source}: {len(df):,} rows, more than --max-rows {args.max_rows:,} "
+                       "(the fit holds every row's terms in memory, 2 kB a row); give a "
+                       "shorter log or raise --max-rows")
+    n_filters = len(candidates) // len(candidates.floor)
+    with tqdm(total=n_filters, unit=" settings", disable=args.quiet, desc="fusion fit") as bar:
+        fit = fit_for_run(run.model, run.guide, df, observe, args.fuse, candidates,
+                          rule=args.rule, on_config=lambda: bar.update(1))
+    best = fit.best_score()
+    out = {"run": str(args.run.resolve()), "run_files": identity, "data": source,
+           "fuse": args.fuse, **fit.to_dict()}
+    with atomic_path(args.out) as tmp:
+        tmp.write_text(json_dumps(out) + "\n")
+    b = fit.best
+    print(f"scored {len(candidates)} settings on {fit.rows:,} rows in {fit.sequences} "
+          f"sequences ({source})")
+    print(f"per sample: MAE {fit.per_sample['mae']:.4f}, 90 % coverage "
+          f"{100 * fit.per_sample['coverage_90']:.1f} %")
+    print(f"chosen: temper {b.temper:g}, drift {b.drift:g}, hazard {b.hazard:g}, floor "
+          f"{b.floor:g}: log score {best.log_score:.3f}, coverage 50 / 90 "
+          f"{100 * best.coverage_50:.1f} / {100 * best.coverage_90:.1f} %, MAE {best.mae:.4f}")
+    if args.rule == "covering" and not fit.covered:
+        print("note: no setting's fused 50 % and 90 % intervals covered at least nominal on "
+              "these rows, so the best log score was chosen; widen the candidates (--floor, "
+              "--temper)", file=sys.stderr)
+    elif not check_fusion_fit(best, tolerance=0.05):
+        print("note: the chosen setting's fused coverage is more than 5 points from nominal "
+              "on these rows", file=sys.stderr)
+    print(f"wrote {args.out}; use it with rfe estimate {args.run} --fusion {args.out}")
+
+
+def add_fusion_fit(sub, help_class, force, quiet) -> None:
+    from rfe_pyro.inference.estimate import FUSE_BY
+    from rfe_pyro.inference.fusion_fit import RULES, FusionCandidates
+
+    c = FusionCandidates()
+    ff = sub.add_parser(
+        "fusion-fit", help="choose the fusion filter's settings on runs the estimator did "
+        "not learn from",
+        description="Score every combination of the filter's temper, drift, hazard and "
+        "floor by the fused posterior's log density at the true mu (a proper score: it "
+        "rewards calibrated intervals) on a log with mu that the run was not trained on, by "
+        "default the run's own validation runs, and write the best setting with every "
+        "setting's score (log score, coverage 50 / 90 %, MAE) as JSON for rfe estimate "
+        "--fusion. Never fit it on the test runs you report.",
+        formatter_class=help_class)
+    ff.add_argument("run", type=Path, help="run folder from rfe train")
+    ff.add_argument("--out", type=Path, required=True, help="the fit (.json)")
+    ff.add_argument("--data", type=Path, help="a log with mu (default: the run's validation "
+                    "runs, held out of its training)")
+    ff.add_argument("--fuse", choices=tuple(k for k, v in FUSE_BY.items() if v is not None),
+                    default="wheel", help="filter per run and wheel, or per run")
+    for name in ("temper", "drift", "hazard", "floor"):
+        ff.add_argument(f"--{name}", type=float, nargs="+",
+                        help=f"candidate values (default {' '.join(map(str, getattr(c, name)))})")
+    ff.add_argument("--rule", choices=RULES, default="covering",
+                    help="covering: the best log score among settings whose 50 %% and 90 %% "
+                    "intervals cover at least nominal (they carry better to other roads); "
+                    "log_score: the best log score")
+    ff.add_argument("--max-rows", type=int, default=2_000_000,
+                    help="refuse a longer log (every row's terms are held in memory)")
+    force(ff, "output file")
+    quiet(ff)
+    ff.set_defaults(func=_cmd_fusion_fit)

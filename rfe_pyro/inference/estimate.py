@@ -27,7 +27,7 @@ from rfe_pyro.inference.fusion import FilterState, FusionConfig, fuse
 from rfe_pyro.inference.predict import SUMMARY_COLUMNS, posterior_summary
 
 __all__ = ["EstimateConfig", "EstimateSummary", "estimate_log", "iter_log", "estimate_rows",
-           "FUSE_BY", "PASS_THROUGH"]
+           "FUSE_BY", "PASS_THROUGH", "log_prior_on"]
 
 #: how rows are grouped into filtered sequences: the columns that name one sequence
 FUSE_BY = {"wheel": ("run_id", "wheel"), "vehicle": ("run_id",), "none": None}
@@ -175,7 +175,8 @@ def estimate_rows(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
     return out, np.where(np.isfinite(log_lik), log_lik, np.float32(-1e30))
 
 
-def _log_prior(model: nn.Module, grid: np.ndarray) -> np.ndarray:
+def log_prior_on(model: nn.Module, grid: np.ndarray) -> np.ndarray:
+    """The population prior's log density on ``grid`` (what each fused term divides out)."""
     g = torch.as_tensor(grid, dtype=torch.float32)
     with torch.no_grad():
         # the population prior (a learned p(mu | state) names its own: state 0 is no state)
@@ -193,7 +194,7 @@ class _Fuser:
         self.config = config.fusion
         self.by = FUSE_BY[config.fuse]
         self.grid = self.config.points()
-        self.log_prior = _log_prior(model, self.grid)
+        self.log_prior = log_prior_on(model, self.grid)
         self.states: dict[tuple, FilterState] = {}
 
     def __call__(self, df: pd.DataFrame, out: pd.DataFrame, log_lik: np.ndarray) -> None:

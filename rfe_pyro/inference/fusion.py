@@ -9,6 +9,15 @@ a new road patch), so the filter forgets at a stated speed:
     p_t(mu) ~ [(1 - h) (K_dt * p_{t-1})(mu) + h p(mu)] * q(mu | F_t) / p(mu),
     h = 1 - exp(-hazard * dt), K_dt = N(0, drift^2 dt).
 
+Consecutive samples of one road share their errors (the learned tire's misfit, the slip
+sensors' bias), which no product of per-sample terms can average out. Two settings model it:
+``temper`` discounts each term (the effective number of independent samples), and ``floor``
+is the sd of an error b ~ N(0, floor^2) common to the terms of a stretch: they measure
+mu + b, so the filter tracks mu + b and the reported posterior of mu is the filtered density
+convolved with N(0, floor^2) (the filter's own state is not widened, so b is not counted
+twice). :func:`rfe_pyro.inference.fusion_fit.fit_fusion` chooses both, and the process
+settings, by the fused log score on runs the estimator was not trained on.
+
 The process step is applied once per ``block`` samples (at 100 Hz, 8 samples = 80 ms);
 within a block every row gets the posterior after its own and the earlier samples, so no row
 sees the future. Any miscalibration of the per-sample q compounds over many samples: compare
@@ -17,11 +26,12 @@ the fused coverage with the per-sample one (``rfe estimate`` reports both).
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["FusionConfig", "FilterState", "fuse", "FUSION_TAUS"]
+__all__ = ["FusionConfig", "FilterState", "fuse", "filtered", "FUSION_TAUS"]
 
 #: quantile levels of the fused posterior written per row
 FUSION_TAUS = (0.05, 0.5, 0.95)
@@ -32,15 +42,19 @@ class FusionConfig:
     """``drift``: random-walk sd of mu per sqrt(s); ``hazard``: change points per second;
     ``temper``: power on each sample's likelihood term (1: samples independent given mu;
     below 1 discounts the evidence of consecutive samples whose errors are correlated);
-    ``block``: samples per process step; ``grid``: points on [low, high]; ``rate_hz``: the
-    sample rate assumed when a log has no time column ``t``."""
+    ``floor``: sd of the error shared by a stretch's samples (added to the reported
+    posterior, not to the filter's state); ``block``: samples per process step; ``grid``:
+    points on [low, high]; ``rate_hz``: the sample rate assumed when a log has no time
+    column ``t``."""
 
-    # defaults chosen on the small dataset's *training* log with its demo run (a grid of
-    # temper x drift x hazard; fused 90 % coverage 58 %, MAE 0.087 vs 0.121 per sample): the
-    # per-sample errors are correlated in time, so full-strength products were overconfident
-    drift: float = 0.05
-    hazard: float = 0.2
-    temper: float = 0.1
+    # defaults chosen by `rfe fusion-fit`'s covering rule on the *validation* runs of the two
+    # paper-scale default runs (continuous friction, seeds 0 and 1): the best worst-seed log
+    # score among settings covering at least 50 / 90 % on both (91.8 / 91.3 % at 90 %); the
+    # test maneuvers stay unseen. A fit for the run at hand (rfe fusion-fit) beats them.
+    drift: float = 0.01
+    hazard: float = 5.0
+    temper: float = 0.03
+    floor: float = 0.02
     block: int = 8
     #: 481 points on [0, 1.5]: steps of 0.003; a fused posterior narrower than about two
     #: steps is resolved poorly (its intervals shrink to the grid), so raise it for long
@@ -51,8 +65,8 @@ class FusionConfig:
     rate_hz: float = 100.0
 
     def __post_init__(self) -> None:
-        if self.drift < 0 or self.hazard < 0:
-            raise ValueError("drift and hazard must be >= 0")
+        if self.drift < 0 or self.hazard < 0 or self.floor < 0:
+            raise ValueError("drift, hazard and floor must be >= 0")
         if not 0 < self.temper <= 1:
             raise ValueError("temper must be in (0, 1]")
         if self.block < 1 or self.grid < 11:
@@ -62,6 +76,15 @@ class FusionConfig:
 
     def points(self) -> np.ndarray:
         return np.linspace(self.low, self.high, self.grid)
+
+    def floor_kernel(self) -> np.ndarray | None:
+        """The (G, G) matrix that convolves a density on the grid with N(0, floor^2): column j
+        spreads grid point j (mass past the grid's ends is dropped, the rows renormalized
+        after); None for floor 0."""
+        if self.floor == 0:
+            return None
+        g = self.points()
+        return np.exp(-0.5 * ((g[:, None] - g[None, :]) / self.floor) ** 2)
 
 
 @dataclass
@@ -101,8 +124,13 @@ def _predict(p: np.ndarray, prior: np.ndarray, dt: float, config: FusionConfig,
     return (1 - h) * p + h * prior
 
 
-def _summaries(p: np.ndarray, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean, sd and FUSION_TAUS quantiles (linear interpolation of the CDF) per row of p."""
+def _summaries(p: np.ndarray, grid: np.ndarray, kernel: np.ndarray | None = None,
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean, sd and FUSION_TAUS quantiles (linear interpolation of the CDF) per row of p,
+    after the shared error's convolution ``kernel`` (FusionConfig.floor_kernel) if given."""
+    if kernel is not None:
+        p = p @ kernel
+        p = p / p.sum(-1, keepdims=True)
     mean = p @ grid
     sd = np.sqrt(np.clip(p @ grid**2 - mean**2, 0, None))
     cdf = np.cumsum(p, -1)
@@ -126,18 +154,34 @@ def fuse(log_lik: np.ndarray, t: np.ndarray, log_prior: np.ndarray, config: Fusi
     """Filter one sequence (rows in time order): ``log_lik`` (n, G) each sample's log
     q(mu | F) - log p(mu) on ``config.points()``, ``t`` (n,) seconds, ``log_prior`` (G,).
     ``state`` carries the filter from an earlier chunk of the same sequence. Returns per row
-    ``mean``, ``sd``, ``q05``, ``q50``, ``q95`` and the state after the last row."""
-    piece = _PIECE
+    ``mean``, ``sd``, ``q05``, ``q50``, ``q95`` (of mu: the floor's error added) and the state
+    after the last row."""
+    grid, kernel = config.points(), config.floor_kernel()
     parts = []
-    for i in range(0, max(len(log_lik), 1), piece):
-        out, state = _fuse_piece(log_lik[i:i + piece], t[i:i + piece], log_prior, config,
-                                 state)
+    for _, post, after in filtered(log_lik, t, log_prior, config, state):
+        mean, sd, qs = _summaries(post, grid, kernel)
+        out = {"mean": mean, "sd": sd}
+        for j, tau in enumerate(FUSION_TAUS):
+            out[f"q{round(100 * tau):02d}"] = qs[:, j]
         parts.append(out)
+        state = after
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}, state
 
 
-def _fuse_piece(log_lik: np.ndarray, t: np.ndarray, log_prior: np.ndarray, config: FusionConfig,
-                state: FilterState | None) -> tuple[dict[str, np.ndarray], FilterState]:
+def filtered(log_lik: np.ndarray, t: np.ndarray, log_prior: np.ndarray, config: FusionConfig,
+             state: FilterState | None = None,
+             ) -> Iterator[tuple[int, np.ndarray, FilterState]]:
+    """One sequence's filtered densities (rows, G) of mu + b, before the floor's convolution,
+    in pieces: yields ``(first_row, densities, state after the piece)``."""
+    for i in range(0, max(len(log_lik), 1), _PIECE):
+        post, state = _filter_piece(log_lik[i:i + _PIECE], t[i:i + _PIECE], log_prior,
+                                    config, state)
+        yield i, post, state
+
+
+def _filter_piece(log_lik: np.ndarray, t: np.ndarray, log_prior: np.ndarray,
+                  config: FusionConfig, state: FilterState | None,
+                  ) -> tuple[np.ndarray, FilterState]:
     grid = config.points()
     spacing = grid[1] - grid[0]
     prior = _normalize(log_prior)
@@ -154,7 +198,7 @@ def _fuse_piece(log_lik: np.ndarray, t: np.ndarray, log_prior: np.ndarray, confi
     within = within.reshape(nb, b, -1)
     for j in range(1, b):  # b - 1 adds over all blocks (numpy's cumsum on axis 1 is slow)
         within[:, j] += within[:, j - 1]
-    post = np.empty((n, len(grid)))  # every row's filtered density, summarized at once below
+    post = np.empty((n, len(grid)))  # every row's filtered density
     for k in range(nb):
         lo, hi = max(k * b - lead, 0), min((k + 1) * b - lead, n)
         if k > 0 or lead == 0:
@@ -163,8 +207,4 @@ def _fuse_piece(log_lik: np.ndarray, t: np.ndarray, log_prior: np.ndarray, confi
         post[lo:hi] = _normalize(np.log(np.maximum(p, 1e-300))
                                  + within[k, lo + lead - k * b:hi + lead - k * b])
         p, t_prev = post[hi - 1], float(t[hi - 1])
-    mean, sd, qs = _summaries(post, grid)
-    out = {"mean": mean, "sd": sd}
-    for j, tau in enumerate(FUSION_TAUS):
-        out[f"q{round(100 * tau):02d}"] = qs[:, j]
-    return out, FilterState(np.log(np.maximum(p, 1e-300)), t_prev, seen + n)
+    return post, FilterState(np.log(np.maximum(p, 1e-300)), t_prev, seen + n)

@@ -63,3 +63,62 @@ def test_vehicle_fusion_and_no_fusion(small_run: Path, log: Path, tmp_path: Path
     spread = ev.groupby(["run_id", "t"])["mu_fused_mean"].agg(np.ptp)
     assert spread.median() < 0.02
     assert "mu_fused_mean" not in en.columns and len(en) == len(ev)
+
+
+#: a small grid of settings, so the CLI's fit takes seconds
+_GRID = ["--temper", "0.03", "1", "--drift", "0.01", "--hazard", "5", "--floor", "0", "0.05"]
+
+
+def test_fusion_fit_writes_the_settings_that_estimate_uses(small_run: Path, log: Path,
+                                                           tmp_path: Path, capsys) -> None:
+    fit = tmp_path / "fit.json"
+    assert main(["fusion-fit", str(small_run), "--out", str(fit), "--quiet", *_GRID]) == 0
+    d = json.loads(fit.read_text())
+    assert len(d["scores"]) == 4 and d["rule"] == "covering" and d["rows"] > 0
+    assert "the run's validation runs" in d["data"] and "chosen:" in capsys.readouterr().out
+    a, b = tmp_path / "a.parquet", tmp_path / "b.parquet"
+    base = ["estimate", str(small_run), "--data", str(log), "--quiet"]
+    assert main([*base, "--out", str(a), "--fusion", str(fit)]) == 0
+    flags = [x for k in ("temper", "drift", "hazard", "floor") for x in (f"--{k}",
+                                                                         str(d["best"][k]))]
+    assert main([*base, "--out", str(b), *flags]) == 0
+    fa, fb = pd.read_parquet(a), pd.read_parquet(b)
+    assert np.array_equal(fa["mu_fused_sd"], fb["mu_fused_sd"])
+    # a flag overrides the fit's setting
+    c = tmp_path / "c.parquet"
+    assert main([*base, "--out", str(c), "--fusion", str(fit), "--floor", "0.2"]) == 0
+    assert pd.read_parquet(c)["mu_fused_sd"].median() > fa["mu_fused_sd"].median() + 0.05
+    # a log with mu can be the fitting data instead
+    e = tmp_path / "e.json"
+    assert main(["fusion-fit", str(small_run), "--out", str(e), "--data", str(log),
+                 "--quiet", *_GRID]) == 0
+    assert json.loads(e.read_text())["data"] == str(log)
+
+
+def test_fusion_fit_refusals(small_run: Path, log: Path, tmp_path: Path, capsys) -> None:
+    fit = tmp_path / "fit.json"
+    assert main(["fusion-fit", str(small_run), "--out", str(fit), "--quiet", *_GRID]) == 0
+    other = tmp_path / "other.json"
+    d = json.loads(fit.read_text())
+    d["run_files"]["guide.pt"] = "0" * 64
+    other.write_text(json.dumps(d))
+    out = tmp_path / "est.parquet"
+    base = ["estimate", str(small_run), "--data", str(log), "--out", str(out), "--quiet"]
+    capsys.readouterr()
+    assert main([*base, "--fusion", str(other)]) == 2
+    assert "another estimator" in capsys.readouterr().err and not out.exists()
+    (tmp_path / "junk.json").write_text("[1, 2]")
+    assert main([*base, "--fusion", str(tmp_path / "junk.json")]) == 2
+    assert "not a fusion fit" in capsys.readouterr().err and not out.exists()
+    # bad candidates, an existing output, a log without mu: one line, nothing written
+    before = fit.read_bytes()
+    assert main(["fusion-fit", str(small_run), "--out", str(fit), "--quiet"]) == 2
+    assert "--force" in capsys.readouterr().err and fit.read_bytes() == before
+    new = tmp_path / "new.json"
+    assert main(["fusion-fit", str(small_run), "--out", str(new), "--temper", "0"]) == 2
+    assert "temper" in capsys.readouterr().err and not new.exists()
+    nomu = tmp_path / "nomu.csv"
+    pd.read_csv(log).drop(columns="mu").to_csv(nomu, index=False)
+    assert main(["fusion-fit", str(small_run), "--out", str(new), "--data", str(nomu),
+                 "--quiet"]) == 2
+    assert "mu" in capsys.readouterr().err and not new.exists()

@@ -8,13 +8,15 @@ little."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from rfe_pyro.inference.fusion import FusionConfig, fuse
 
-#: untempered (the synthetic samples are independent given mu)
-EXACT = FusionConfig(drift=0.01, hazard=0.05, temper=1.0)
+#: untempered, no shared error (the synthetic samples are independent given mu)
+EXACT = FusionConfig(drift=0.01, hazard=0.05, temper=1.0, floor=0.0)
 N, STEP = 1500, 7.5  # 15 s at 100 Hz, friction 0.8 then 0.3 from 7.5 s
 
 
@@ -81,7 +83,7 @@ def test_chunks_carry_the_filter_state() -> None:
 def test_tempering_widens_the_fused_posterior() -> None:
     t, mu, ll, lp = _sequence(2)
     full, _ = fuse(ll, t, lp, EXACT)
-    tempered, _ = fuse(ll, t, lp, FusionConfig(drift=0.01, hazard=0.05, temper=0.1))
+    tempered, _ = fuse(ll, t, lp, FusionConfig(drift=0.01, hazard=0.05, temper=0.1, floor=0.0))
     assert tempered["sd"][400:700].mean() > 2 * full["sd"][400:700].mean()
 
 
@@ -90,3 +92,14 @@ def test_tempering_widens_the_fused_posterior() -> None:
 def test_bad_settings_are_refused(bad: dict) -> None:
     with pytest.raises(ValueError):
         FusionConfig(**bad)
+
+
+def test_the_floor_widens_what_is_reported_not_the_filter() -> None:
+    t, mu, ll, lp = _sequence(3)
+    plain, s0 = fuse(ll, t, lp, EXACT)
+    floored, s1 = fuse(ll, t, lp, replace(EXACT, floor=0.05))
+    # the reported sd gains the floor's variance; the filter's state is the same
+    late = slice(400, 700)
+    assert np.allclose(floored["sd"][late] ** 2, plain["sd"][late] ** 2 + 0.05**2, rtol=0.02)
+    assert np.allclose(floored["mean"][late], plain["mean"][late], atol=1e-3)
+    assert np.array_equal(s0.log_post, s1.log_post)
