@@ -31,7 +31,6 @@ from rfe_pyro.evaluation.workflow import run_data
 from rfe_pyro.inference.estimate import log_prior_on
 from rfe_pyro.inference.fusion import FusionConfig, fuse
 from rfe_pyro.inference.fusion_fit import (
-    RULES,
     choose_setting,
     log_sequences,
     run_fusion_fit,
@@ -84,9 +83,12 @@ def measure(path: Path) -> list[dict]:
     test_seqs, test_per = log_sequences(run.model, run.guide, rd.test, observe, grid)
     rows = [{"method": "per sample", "val": val_per, "test": test_per}]
     scores = run_fusion_fit(val_seqs, lp, base=base, per_sample=val_per).scores
+    rules = [("covering", 0.0), ("covering", 1.0), ("log_score", 0.0)]
     settings = [("previous defaults", PREVIOUS, None), ("built-in defaults", base, None)] + [
-        (f"fitted, rule {rule}", setting(base, best), best)
-        for rule in RULES for best in [choose_setting(scores, rule)[0]]]
+        (f"fitted, rule {rule}" + (f", margin {margin:g}" if margin else ""),
+         setting(base, best), best)
+        for rule, margin in rules
+        for best in [choose_setting(scores, rule, margin, len(val_seqs))[0]]]
     for name, cfg, val in settings:
         if val is None:
             val = score_fusion(val_seqs, lp, replace(cfg, floor=0.0), (cfg.floor,))[0]

@@ -339,10 +339,12 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
         raise CLIError(f"{source}: {len(df):,} rows, more than --max-rows {args.max_rows:,} "
                        "(the fit holds every row's terms in memory, 2 kB a row); give a "
                        "shorter log or raise --max-rows")
+    if args.margin < 0:
+        raise CLIError(f"--margin {args.margin}: must be >= 0 (standard errors)")
     n_filters = len(candidates) // len(candidates.floor)
     with tqdm(total=n_filters, unit=" settings", disable=args.quiet, desc="fusion fit") as bar:
         fit = fit_for_run(run.model, run.guide, df, observe, args.fuse, candidates,
-                          rule=args.rule, on_config=lambda: bar.update(1))
+                          rule=args.rule, margin=args.margin, on_config=lambda: bar.update(1))
     best = fit.best_score()
     out = {"run": str(args.run.resolve()), "run_files": identity, "data": source,
            "fuse": args.fuse, **fit.to_dict()}
@@ -394,6 +396,10 @@ def add_fusion_fit(sub, help_class, force, quiet) -> None:
                     help="covering: the best log score among settings whose 50 %% and 90 %% "
                     "intervals cover at least nominal (they carry better to other roads); "
                     "log_score: the best log score")
+    ff.add_argument("--margin", type=float, default=0.0,
+                    help="covering rule: ask each level c for coverage c + MARGIN binomial "
+                    "standard errors over the fitting sequences (1 guards against picking the "
+                    "sharpest setting that covers a few roads by chance)")
     ff.add_argument("--max-rows", type=int, default=2_000_000,
                     help="refuse a longer log (every row's terms are held in memory)")
     force(ff, "output file")

@@ -91,9 +91,11 @@ class FusionFit:
     per_sample: dict = field(default_factory=dict)
     rule: str = "covering"
     covered: bool = True
+    margin: float = 0.0
 
     def to_dict(self) -> dict:
         return {"best": asdict(self.best), "rule": self.rule, "covered": self.covered,
+                "margin": self.margin,
                 "rows": self.rows, "sequences": self.sequences,
                 "per_sample": self.per_sample, "scores": [asdict(s) for s in self.scores]}
 
@@ -101,7 +103,7 @@ class FusionFit:
     def from_dict(cls, d: dict) -> FusionFit:
         return cls(FusionConfig(**d["best"]), tuple(FusionScore(**s) for s in d["scores"]),
                    int(d["rows"]), int(d["sequences"]), dict(d.get("per_sample", {})),
-                   str(d["rule"]), bool(d["covered"]))
+                   str(d["rule"]), bool(d["covered"]), float(d["margin"]))
 
     def best_score(self) -> FusionScore:
         b = self.best
@@ -208,11 +210,13 @@ def score_fusion(seqs: list[Sequence], log_prior: np.ndarray, config: FusionConf
 def run_fusion_fit(seqs: list[Sequence], log_prior: np.ndarray,
                    candidates: FusionCandidates = FusionCandidates(),
                    base: FusionConfig | None = None, per_sample: dict | None = None,
-                   rule: str = "covering", on_config=None) -> FusionFit:
+                   rule: str = "covering", margin: float = 0.0, on_config=None) -> FusionFit:
     """Score every candidate setting on ``seqs`` and choose one by ``rule`` (``RULES``); the
-    remaining settings (block, grid) are ``base``'s. ``on_config()`` is called after each
-    filter setting (progress)."""
+    remaining settings (block, grid) are ``base``'s; ``margin``: see :func:`choose_setting`.
+    ``on_config()`` is called after each filter setting (progress)."""
     base = FusionConfig() if base is None else base
+    if margin < 0:
+        raise ValueError("fusion fit: margin must be >= 0")
     if not seqs:
         raise ValueError("fusion fit: no sequences to score")
     if rule not in RULES:
@@ -223,15 +227,21 @@ def run_fusion_fit(seqs: list[Sequence], log_prior: np.ndarray,
         scores += score_fusion(seqs, log_prior, cfg, candidates.floor)
         if on_config is not None:
             on_config()
-    best, covered = choose_setting(scores, rule)
+    best, covered = choose_setting(scores, rule, margin, len(seqs))
     return FusionFit(setting(base, best), tuple(scores), sum(len(s.t) for s in seqs),
-                     len(seqs), dict(per_sample or {}), rule, covered)
+                     len(seqs), dict(per_sample or {}), rule, covered, margin)
 
 
 def choose_setting(scores: list[FusionScore] | tuple[FusionScore, ...], rule: str,
-                   ) -> tuple[FusionScore, bool]:
-    """The score ``rule`` picks and whether any setting covered at least nominal."""
-    covering = [s for s in scores if s.coverage_50 >= 0.5 and s.coverage_90 >= 0.9]
+                   margin: float = 0.0, sequences: int = 1) -> tuple[FusionScore, bool]:
+    """The score ``rule`` picks and whether any setting covered. "covering" asks each level
+    c of coverage >= c + margin * sqrt(c (1 - c) / sequences): ``margin`` binomial standard
+    errors over the fitting sequences (the independent units), against the winner's curse of
+    picking the sharpest setting that covers on a few roads."""
+    def need(c: float) -> float:
+        return c + margin * np.sqrt(c * (1 - c) / max(sequences, 1))
+
+    covering = [s for s in scores if s.coverage_50 >= need(0.5) and s.coverage_90 >= need(0.9)]
     pool = covering if rule == "covering" and covering else scores
     return max(pool, key=lambda s: s.log_score), bool(covering)
 
@@ -252,13 +262,13 @@ def fit_for_run(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
                 observe: tuple[str, ...], fuse: str = "wheel",
                 candidates: FusionCandidates = FusionCandidates(),
                 base: FusionConfig | None = None, rule: str = "covering",
-                on_config=None) -> FusionFit:
+                margin: float = 0.0, on_config=None) -> FusionFit:
     """``log_sequences`` then ``run_fusion_fit`` with the model's population prior."""
     base = FusionConfig() if base is None else base
     grid = base.points()
     seqs, per = log_sequences(model, guide, df, observe, grid, fuse, base.rate_hz)
     return run_fusion_fit(seqs, log_prior_on(model, grid), candidates, base, per, rule,
-                          on_config)
+                          margin, on_config)
 
 
 def read_fusion_fit(path: str | Path) -> FusionFit:

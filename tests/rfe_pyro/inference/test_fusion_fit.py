@@ -94,6 +94,13 @@ def test_the_rules_and_their_fallback() -> None:
     narrow = run_fusion_fit(_roads(1, 10), LOG_PRIOR,
                             replace(SMALL, temper=(1.0,), floor=(0.0,)), BASE)
     assert not narrow.covered and narrow.best.temper == 1.0
+    # a margin asks for more coverage: the pick covers by it, and too large a margin falls back
+    need = 0.9 + 0.5 * np.sqrt(0.09 / fit.sequences)
+    safe, covered = choose_setting(fit.scores, "covering", 0.5, fit.sequences)
+    assert covered and safe.coverage_90 >= need and safe.log_score <= fit.best_score().log_score
+    assert not choose_setting(fit.scores, "covering", 100.0, fit.sequences)[1]
+    with pytest.raises(ValueError, match="margin"):
+        run_fusion_fit(_roads(1, 2), LOG_PRIOR, SMALL, BASE, margin=-1)
     with pytest.raises(ValueError, match="rule"):
         run_fusion_fit(_roads(1, 2), LOG_PRIOR, SMALL, BASE, rule="best")
     assert FusionFit.from_dict(fit.to_dict()) == fit
