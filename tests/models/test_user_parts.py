@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pyro.distributions as dist
 import pytest
 import torch
@@ -51,45 +52,60 @@ def test_user_likelihood_and_decoder_train_and_predict() -> None:
 
 _RELOAD = r"""
 import hashlib, sys
+import numpy as np
 import torch
-torch.set_num_threads(int(sys.argv[3]))  # the parent's: the same kernels, the same bytes
+torch.set_num_threads(int(sys.argv[3]))
 import rfe_pyro
 from rfe_pyro.data.io import load_table
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.inference.predict import predict
 run = rfe_pyro.load_run(sys.argv[1])  # imports the user's module from the recorded path
 p = predict(run.model, run.guide, TireData.from_frame(load_table(sys.argv[2], require=())))
-print(hashlib.sha256(p.mu_loc.tobytes() + p.mu_scale.tobytes() + p.force_loc.tobytes()
-                     ).hexdigest())
+np.save(sys.argv[4], np.concatenate([p.mu_loc, p.mu_scale, p.force_loc.ravel()]))
+h = hashlib.sha256()
+for module in (run.model, run.guide):
+    for k, v in sorted(module.state_dict().items()):
+        h.update(k.encode() + v.detach().cpu().numpy().tobytes())
+print(h.hexdigest())
 """
 
 
-def _predict_hash(run, data_file) -> str:
+def _reloaded(run) -> str:
+    """The hash of a loaded run's weights (model and guide)."""
     import hashlib
 
+    h = hashlib.sha256()
+    for module in (run.model, run.guide):
+        for k, v in sorted(module.state_dict().items()):
+            h.update(k.encode() + v.detach().cpu().numpy().tobytes())
+    return h.hexdigest()
+
+
+def _predictions(run, data_file) -> np.ndarray:
     from rfe_pyro.data.io import load_table
     from rfe_pyro.data.tensors import TireData
 
     p = predict(run.model, run.guide, TireData.from_frame(load_table(data_file, require=())))
-    return hashlib.sha256(p.mu_loc.tobytes() + p.mu_scale.tobytes() + p.force_loc.tobytes()
-                          ).hexdigest()
+    return np.concatenate([p.mu_loc, p.mu_scale, p.force_loc.ravel()])
 
 
-def _fresh_hash(run_dir, data_file) -> str:
+def _check_fresh_process(run, run_dir, data_file, tmp) -> None:
+    """A fresh process that loads the run holds the same weights, byte for byte, and
+    predicts the same (to float rounding: a BLAS kernel may sum in another order with
+    another memory alignment, so predictions are compared to 1e-6, not by bytes)."""
     import subprocess
     import sys
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[2]
-    import torch
-
-    # a CLI command earlier in this process set its own thread count; a parallel reduction
-    # may round differently with another, so the fresh process uses the same
+    out = Path(tmp) / "fresh.npy"
     proc = subprocess.run([sys.executable, "-c", _RELOAD, str(run_dir), str(data_file),
-                           str(torch.get_num_threads())],
+                           str(torch.get_num_threads()), str(out)],
                           capture_output=True, text=True, cwd=root, check=False)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    return proc.stdout.strip().splitlines()[-1]
+    assert proc.stdout.strip().splitlines()[-1] == _reloaded(run)
+    np.testing.assert_allclose(np.load(out), _predictions(run, data_file), rtol=1e-6,
+                               atol=1e-6)
 
 
 def test_user_parts_save_and_reload_in_a_fresh_process(small_dataset, tmp_path) -> None:
@@ -114,7 +130,7 @@ def test_user_parts_save_and_reload_in_a_fresh_process(small_dataset, tmp_path) 
     assert cfg["model"]["imports"]["decoder"] == "tests.models.user_parts:LinearDecoder"
     assert float(run.model.prior.scale) == 0.45 and float(run.model.decoder.a[0].detach()) != 10.0
     test_file = small_dataset / "test.parquet"
-    assert _fresh_hash(tmp_path / "run", test_file) == _predict_hash(run, test_file)
+    _check_fresh_process(run, tmp_path / "run", test_file, tmp_path)
 
 
 def test_cli_part_arguments_save_and_reload(small_dataset, tmp_path) -> None:
@@ -133,7 +149,7 @@ def test_cli_part_arguments_save_and_reload(small_dataset, tmp_path) -> None:
     run = rfe_pyro.load_run(out)
     assert run.model.prior.support == (0, 1.2) and run.guide.high == 1.2
     test_file = small_dataset / "test.parquet"
-    assert _fresh_hash(out, test_file) == _predict_hash(run, test_file)
+    _check_fresh_process(run, out, test_file, tmp_path)
 
 
 def test_unknown_part_names_its_module(tmp_path) -> None:
