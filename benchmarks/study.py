@@ -55,10 +55,11 @@ CONFIGS = {
         "--cut", "--label-sigma", "0.005,0.005", "--supervised-weight", "0",
         "--guide", "mixture:components=3", "--guide-fit", "exact"],
     # the decoder learns most from every row's exact label (gap_split: its exact posterior's
-    # log loss -0.800 against -0.652 with half the rows), and a wider net fits the tire better
+    # log loss -0.800 against -0.652 with half the rows), a wider net fits the tire better,
+    # and early stopping watches what the model learns from (the labelled objective)
     "cut, every row labelled exactly, 32-128 nets, mixture guide refitted": [
         "--cut", "--labelled-fraction", "1", "--label-sigma", "0.005,0.005",
-        "--supervised-weight", "0", "--hidden", "32", "128", "--patience", "20",
+        "--supervised-weight", "0", "--hidden", "32", "128", "--validate-on", "labelled",
         "--guide", "mixture:components=3", "--guide-fit", "exact"],
 }
 

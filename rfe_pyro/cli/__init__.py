@@ -552,9 +552,11 @@ def _add_train(sub) -> None:
                     "or rws (reweighted wake-sleep, per-row weights: the guide fits the "
                     "mass-covering KL; needs --particles > 1)")
     tr.add_argument("--particles", type=int, default=1, help="samples per row and step")
-    tr.add_argument("--validate-on", choices=("objective", "unlabelled"), default="objective",
-                    help="early stopping on the training objective of held-out runs, or on "
-                    "their unlabelled -ELBO only")
+    tr.add_argument("--validate-on", choices=("objective", "unlabelled", "labelled"),
+                    default="objective",
+                    help="early stopping on the training objective of held-out runs, on "
+                    "their unlabelled -ELBO only, or (--cut --guide-fit exact) on their "
+                    "labelled rows' objective: all the tire model learns from under the cut")
     tr.add_argument("--steps", type=int, default=20000, help="maximum SVI steps")
     tr.add_argument("--batch-size", type=int, default=1024, help="rows per SVI step")
     tr.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")

@@ -42,6 +42,14 @@ DIVERGENCE_TOL = 0.25
 ELBOS = ("meanfield", "trace", "iwae", "rws")
 
 
+#: what early stopping watches on the held-out runs: the training objective, the unlabelled
+#: -ELBO, or (cut with an exact refit) the labelled rows' objective, which is all the tire
+#: model learns from under the cut; the guide's ELBO there would stop the model too early
+#: (measured: a fully labelled cut fit's best step 2,250 of 20,000, its model's exact
+#: posterior log loss -0.61 against -0.80 for the same model fitted to the end)
+VALIDATE_ON = ("objective", "unlabelled", "labelled")
+
+
 class TrainingError(RuntimeError):
     """Training that diverged or did not learn: never saved as a result."""
 
@@ -98,8 +106,11 @@ class TrainConfig:
             raise ValueError(f"elbo must be one of {', '.join(ELBOS)}, got {self.elbo!r}")
         if self.elbo == "rws" and self.num_particles < 2:
             raise ValueError("elbo 'rws' needs num_particles >= 2 (e.g. 8)")
-        if self.validate_on not in ("objective", "unlabelled"):
-            raise ValueError("validate_on must be 'objective' or 'unlabelled'")
+        if self.validate_on not in VALIDATE_ON:
+            raise ValueError(f"validate_on must be one of {', '.join(VALIDATE_ON)}")
+        if self.validate_on == "labelled" and self.guide_fit != "exact":
+            raise ValueError("validate_on 'labelled' judges the tire model only: it needs cut "
+                             "and guide_fit 'exact' (the guide is refitted afterwards)")
         if not 0 < self.lr_factor <= 1 or self.lr_patience < 1:
             raise ValueError("lr_factor must be in (0, 1] and lr_patience >= 1")
         if not 0.0 <= self.labelled_fraction <= 1.0:
@@ -410,6 +421,17 @@ def _cut_step(elbo, model, guide, data: TireData, mu_label: Tensor, hidden: Tens
     return loss
 
 
+def labelled_validation_loss(model, guide, data: TireData, mu_label: Tensor,
+                             supervised_weight: float = 0.0) -> float:
+    """The labelled held-out rows' objective alone (deterministic): under the cut, what the
+    tire model learns from."""
+    lab = torch.isfinite(mu_label)
+    if not bool(lab.any()):
+        raise ValueError("validate_on 'labelled' needs labelled validation rows")
+    return validation_loss(model, guide, data.subset(torch.nonzero(lab).squeeze(1)),
+                           mu_label=mu_label[lab], supervised_weight=supervised_weight)
+
+
 def cut_validation_loss(model, guide, data: TireData, mu_label: Tensor,
                         supervised_weight: float = 0.0) -> float:
     """The cut objective on held-out rows, deterministic: the labelled rows' objective
@@ -540,7 +562,8 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     val_kw = {} if val is None or (config.validate_on == "unlabelled" and not config.cut) else {
         "mu_label": label_rows(val.mu, config.labelled_fraction, config.seed + 2),
         "supervised_weight": config.supervised_weight}
-    val_fn = cut_validation_loss if config.cut else validation_loss
+    val_fn = (labelled_validation_loss if config.validate_on == "labelled"
+              else cut_validation_loss if config.cut else validation_loss)
     hidden = torch.full_like(mu_label, float("nan"))  # the cut's guide term: labels hidden
     elbo = make_elbo(config.elbo, config.num_particles)
     opt = torch.optim.Adam(joint_parameters(model, guide), lr=config.lr)

@@ -170,3 +170,28 @@ def test_rfe_train_cut_with_the_exact_guide_fit(small_dataset, tmp_path, capsys)
     assert h["guide_fit"]["val_loss"] and h["guide_fit"]["steps_run"] > 0
     cfg = load_run(out).config["train"]
     assert cfg["cut"] and cfg["guide_fit"] == "exact"
+
+
+def test_validating_on_the_labelled_rows_watches_the_model_only() -> None:
+    from rfe_pyro.inference.svi import (
+        cut_validation_loss,
+        labelled_validation_loss,
+        validation_loss,
+    )
+
+    with pytest.raises(ValueError, match="validate_on 'labelled'"):
+        TrainConfig(cut=True, validate_on="labelled")
+    data = synthetic(1000, runs=4)
+    model, guide = _parts(data)
+    mu_label = torch.where(torch.arange(len(data)) % 2 == 0, data.mu, float("nan"))
+    lab = torch.nonzero(torch.isfinite(mu_label)).squeeze(1)
+    got = labelled_validation_loss(model, guide, data, mu_label)
+    assert got == validation_loss(model, guide, data.subset(lab), mu_label=mu_label[lab])
+    assert got != cut_validation_loss(model, guide, data, mu_label)
+    with pytest.raises(ValueError, match="labelled validation rows"):
+        labelled_validation_loss(model, guide, data, torch.full_like(mu_label, float("nan")))
+    # a cut fit with the exact refit that validates on them learns
+    res = fit(model, guide, data, TrainConfig(steps=200, batch_size=256, lr=3e-3, val_every=50,
+                                              progress=False, cut=True, guide_fit="exact",
+                                              validate_on="labelled", val_fraction=0.25))
+    assert res.val_loss and min(res.val_loss) < res.val_loss0
