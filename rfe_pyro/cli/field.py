@@ -159,20 +159,16 @@ def add_estimate(sub, help_class, force, quiet) -> None:
     es.add_argument("--fusion", type=Path, metavar="FIT.json",
                     help="the filter's settings chosen by rfe fusion-fit for this run (the "
                     "flags below override single settings)")
-    es.add_argument("--drift", type=float,
-                    help=f"random-walk sd of mu per sqrt(second) between samples (default "
-                    f"{d.drift})")
-    es.add_argument("--hazard", type=float,
-                    help=f"friction change points per second (jumps to a fresh prior draw; "
-                    f"default {d.hazard})")
-    es.add_argument("--temper", type=float,
-                    help=f"power on each sample's term, in (0, 1]: below 1 for correlated "
-                    f"samples (default {d.temper})")
-    es.add_argument("--floor", type=float,
-                    help=f"sd of the error a stretch's samples share, added to the fused "
-                    f"posterior (default {d.floor})")
-    es.add_argument("--block", type=int,
-                    help=f"samples per process step of the filter (default {d.block})")
+    for name, kind, text in (
+            ("drift", float, "random-walk sd of mu per sqrt(second) between samples"),
+            ("hazard", float, "friction change points per second (jumps to a fresh prior "
+                              "draw)"),
+            ("temper", float, "power on each sample's term, in (0, 1]: below 1 for "
+                              "correlated samples"),
+            ("floor", float, "sd of the error a stretch's samples share, added to the fused "
+                             "posterior"),
+            ("block", int, "samples per process step of the filter")):
+        es.add_argument(f"--{name}", type=kind, help=f"{text} (default {getattr(d, name)})")
     es.add_argument("--chunk-rows", type=int, default=65536, help="rows per chunk")
     es.add_argument("--alpha-unit", choices=("rad", "deg"), default="rad",
                     help="unit of the slip-angle column")
