@@ -4,18 +4,16 @@ drift x hazard x floor, each scored by the fused posterior's mean log density at
 coverage and MAE beside it.
 
 The rule (``RULES``): "covering" (the default) takes the best log score among the settings
-whose fused 50 % and 90 % intervals cover at least nominal on the fitting rows, and the best
-log score overall only when none does; "log_score" takes the best overall. The fitting rows
-are a few roads (a run's validation runs: 10 runs, 40 wheel sequences at paper scale) and the
-roads it is used on differ; measured on the paper-scale default runs (two seeds), the best
-log score on the validation runs under-covered the held-out test maneuvers' 90 % by 3 and 14
-points, the covering rule by 3 and 1, with a better test log score on the seed where they
-differ.
-
-The per-sample terms of consecutive samples share their errors, so the settings that make
-the fused intervals honest depend on the trained estimator and on the roads; they are fitted
-on runs the estimator was not trained on (by default the run's own validation runs, see
-:func:`validation_log`) and never on the test runs they are then reported on.
+whose fused 50 % and 90 % intervals cover at least nominal on the fitting rows (plus
+``margin`` binomial standard errors over the sequences), and the best log score overall only
+when none does; "log_score" takes the best overall. The fitting rows are a few roads (a
+run's validation runs: 10 runs, 40 wheel sequences at paper scale) and the roads it is used
+on differ. Measured on the held-out test maneuvers of the paper-scale default runs (two
+seeds each, docs/results.md "fusion continuous" / "fusion discrete"), 90 % coverage: best
+log score 86.9 / 76.2 % (continuous), 73.8 / 73.0 % (discrete); covering 86.9 / 88.8 and
+78.2 / 80.1 %; covering with margin 1: 95.7 / 95.3 and 89.1 / 88.4 %; the built-in
+settings, chosen by the covering rule over two runs' validation runs at once: 89.4 / 89.5
+and 89.1 / 89.8 %.
 
 ``run_fusion_fit`` computes; :func:`check_fusion_fit` judges the chosen setting's coverage.
 """
