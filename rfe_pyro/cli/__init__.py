@@ -683,8 +683,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-#: exit code for a user's mistake (as argparse uses), and for an interrupt (128 + SIGINT)
-EXIT_USAGE, EXIT_INTERRUPT = 2, 130
+#: exit code for a user's mistake (as argparse uses), an interrupt (128 + SIGINT) and a
+#: closed output pipe (128 + SIGPIPE)
+EXIT_USAGE, EXIT_INTERRUPT, EXIT_PIPE = 2, 130, 141
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
@@ -729,6 +730,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"error: {exc}; nothing was written", file=sys.stderr)
         return 1
+    except BrokenPipeError:
+        # the reader of stdout left (`rfe ... | head`): the outputs are complete; stop quietly
+        # and keep Python's exit flush from raising on the closed pipe (the docs' recipe)
+        import os
+
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (AttributeError, OSError, ValueError):
+            pass
+        return EXIT_PIPE
     except KeyboardInterrupt:
         if args.debug:
             raise

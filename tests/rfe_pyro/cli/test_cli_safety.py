@@ -267,6 +267,19 @@ def test_ctrl_c_stops_with_one_line(ws: Path, capsys, monkeypatch) -> None:
     assert tree_state(ws) == before
 
 
+def test_a_closed_output_pipe_stops_quietly(tmp_path: Path, capsys, monkeypatch) -> None:
+    import io
+
+    class Closed(io.StringIO):
+        def write(self, text: str) -> int:
+            raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr("sys.stdout", Closed())
+    # `rfe tire --plot F | head`: the figure is written, then its line meets a closed pipe
+    assert main(["tire", "--plot", str(tmp_path / "t.png")]) == 141
+    assert capsys.readouterr().err == "" and (tmp_path / "t.png").is_file()
+
+
 def test_failed_save_leaves_the_old_run_loadable(ws: Path, capsys, monkeypatch) -> None:
     import rfe_pyro.inference.workflow as compose
 
@@ -337,7 +350,7 @@ def test_replaced_dataset_has_no_stale_figures(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("command", ["tire", "simulate", "train", "evaluate", "reference",
-                                     "demo", "estimate", "export"])
+                                     "demo", "estimate", "fusion-fit", "export"])
 def test_help_names_every_flag(command: str, capsys) -> None:
     with pytest.raises(SystemExit):
         main([command, "--help"])
