@@ -15,7 +15,7 @@ sensors' bias), which no product of per-sample terms can average out. Two settin
 is the sd of an error b ~ N(0, floor^2) common to the terms of a stretch: they measure
 mu + b, so the filter tracks mu + b and the reported posterior of mu is the filtered density
 convolved with N(0, floor^2) (the filter's own state is not widened, so b is not counted
-twice). :func:`rfe_pyro.inference.fusion_fit.fit_fusion` chooses both, and the process
+twice). :func:`rfe_pyro.inference.fusion_fit.run_fusion_fit` chooses both, and the process
 settings, by the fused log score on runs the estimator was not trained on.
 
 The process step is applied once per ``block`` samples (at 100 Hz, 8 samples = 80 ms);
