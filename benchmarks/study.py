@@ -1,7 +1,7 @@
 """Ablation study: train a grid of configurations on two seeds per dataset, evaluate each
 against the oracle and its own model's exact posterior, and write a Markdown table.
 
-Run (paper scale, about an hour on 2 cores):
+Run (paper scale, about an hour on 2 cores; any scale works, the page says which):
     .venv/bin/rfe simulate --out runs/study/cont --mu continuous --seed 5 --no-figures
     .venv/bin/rfe simulate --out runs/study/disc --mu discrete --seed 0 --no-figures
     .venv/bin/python benchmarks/study.py --data runs/study/cont \\
@@ -10,9 +10,11 @@ Finished runs under --work are reused, so an interrupted study continues. Each c
 mean over seeds with the spread (max - min) in brackets. Columns: MSLL (mean -log q at the
 truth), its gap to the noisy-input oracle, CRPS, mean KL(q || exact) and median |mean
 difference| / exact sd and median sd ratio on 200 test rows of the run's own model
-(quadrature), the share of rows with PSIS k-hat > 0.7, the SBC p-value (median over seeds),
-mu coverage of central 68/95/99 % intervals, MAE (and the deterministic L2 baseline's), and
-training seconds (two jobs share the 2 cores).
+(quadrature), the share of rows with PSIS k-hat > 0.7, the SBC p-values (median over seeds)
+with mu drawn from the model's whole prior and from it restricted to the training labels'
+range (q restricted alike; rfe reference's default), mu coverage of central 68/95/99 %
+intervals, MAE (and the deterministic L2 baseline's), and training seconds (two jobs share
+the 2 cores).
 """
 
 from __future__ import annotations
@@ -75,7 +77,8 @@ def _job(data: Path, work: Path, name: str, args: list[str], seed: int) -> Path:
     if not (run / "eval" / "metrics.json").is_file():
         subprocess.run([*RFE, "evaluate", str(run), "--quiet"], check=True, env=env,
                        stdout=subprocess.DEVNULL)
-    if not (run / "exact_check.json").is_file():
+    check = run / "exact_check.json"
+    if not check.is_file() or "sbc_pvalue_labels" not in json.loads(check.read_text()):
         subprocess.run([sys.executable, __file__, "--exact-check", str(run)], check=True,
                        env=env)
     return run
@@ -88,12 +91,20 @@ def exact_check(run_dir: Path) -> None:
     from rfe_pyro import load_run
     from rfe_pyro.data.tensors import TireData
     from rfe_pyro.evaluation.workflow import run_data
-    from rfe_pyro.references.compare import run_exact_check
+    from rfe_pyro.references.compare import (
+        ReferenceConfig,
+        label_range,
+        run_exact_check,
+        run_model_sbc,
+    )
 
     torch.set_num_threads(1)
     run = load_run(run_dir)
-    data = TireData.from_frame(run_data(run).test, tuple(run.config["model"]["observe"]))
+    tables = run_data(run)
+    data = TireData.from_frame(tables.test, tuple(run.config["model"]["observe"]))
     res = run_exact_check(run.model, run.guide, data)
+    labels = ReferenceConfig(sbc_range=label_range(tables.train["mu"].to_numpy()))
+    res["sbc_pvalue_labels"] = run_model_sbc(run.model, run.guide, data, labels).chi2_pvalue
     (run_dir / "exact_check.json").write_text(json.dumps(res, indent=1) + "\n")
 
 
@@ -120,14 +131,21 @@ def _row(name: str, runs: list[Path]) -> str:
         _cell([x["mean_diff_over_sd_median"] for x in ex], ".2f"),
         _cell([x["sd_ratio_median"] for x in ex], ".2f"),
         _cell([x["khat_share_above_0_7"] for x in ex], ".0f", pct=True),
-        f"{np.median([x['sbc_pvalue'] for x in ex]):.2g}", cov,
+        f"{np.median([x['sbc_pvalue'] for x in ex]):.2g}",
+        f"{np.median([x['sbc_pvalue_labels'] for x in ex]):.2g}", cov,
         _cell([m["mae"] for m in mu], ".4f"), _cell(det, ".4f") if det else "-",
         _cell([h["seconds"] for h in hist], ".0f")])
 
 
+def _scales(data: list[Path]) -> str:
+    """The datasets' scale(s) as meta.json records them ("paper", "small")."""
+    return " and ".join(sorted({json.loads((d / "meta.json").read_text())["scale"]
+                                for d in data}))
+
+
 HEADER = ("configuration | MSLL | gap to oracle | CRPS | KL(q‖exact) | median abs(Δmean)/sd | "
-          "median sd ratio | k̂ > 0.7 % | SBC p | coverage 68 / 95 / 99 | MAE | L2 MAE | "
-          "train s")
+          "median sd ratio | k̂ > 0.7 % | SBC p | SBC p, labels' range | "
+          "coverage 68 / 95 / 99 | MAE | L2 MAE | train s")
 
 
 def main() -> None:
@@ -152,15 +170,17 @@ def main() -> None:
              + shlex.join(sys.argv[1:]) + "`; see the script's docstring for the columns.", ""]
     for d in args.data:
         meta = json.loads((d / "meta.json").read_text())
-        lines += [f"## {d.name}: {meta.get('mu_mode', 'discrete')} friction, seeds "
-                  f"{', '.join(map(str, args.seeds))}", "", "| " + HEADER + " |",
+        lines += [f"## {d.name}: {meta.get('mu_mode', 'discrete')} friction, tire "
+                  f"{meta['tire_front']['file']}, seeds {', '.join(map(str, args.seeds))}",
+                  "", "| " + HEADER + " |",
                   "|" + "---|" * len(HEADER.split(" | ")),
                   *["| " + _row(n, [runs[(d, n, s)] for s in args.seeds]) + " |"
                     for n in args.configs], ""]
     text = "\n".join(lines)
     if args.results is not None:
         write_section(args.results, args.section, "\n".join(
-            [f"## Ablation study, paper scale: {', '.join(d.name for d in args.data)}", "",
+            [f"## Ablation study, {_scales(args.data)} scale: "
+             f"{', '.join(d.name for d in args.data)}", "",
              *[line.replace("## ", "### ", 1) if line.startswith("## ") else line
                for line in lines[2:]]]))
         print(f"wrote the {args.section} section of {args.results}")

@@ -391,18 +391,21 @@ def _cmd_reference(args: argparse.Namespace) -> None:
 
     _threads(1)  # NUTS and per-row fits are sequential small work
     out = args.out if args.out is not None else args.run / "reference"
-    try:
-        cfg = ReferenceConfig(points=args.points, chains=args.chains, warmup=args.warmup,
-                              draws=args.draws, seed=args.seed, progress=not args.quiet,
-                              nuts=args.nuts, workers=args.workers)
-    except ValueError as exc:
-        raise CLIError(f"rfe reference: {exc}") from None
+    sbc_range = _sbc_range_arg(args.sbc_range)
     run = load_run(args.run)
     check_target(out, "reference", args.force)
     section = f"reference {args.run.absolute().name}"
     if args.results is not None:
         _check_file_target(args.results, "--results", args.force, section=section)
     data = run_data(run, args.data, require_mu=False)
+    if sbc_range == "labels":
+        sbc_range = _training_label_range(data)
+    try:
+        cfg = ReferenceConfig(points=args.points, chains=args.chains, warmup=args.warmup,
+                              draws=args.draws, seed=args.seed, progress=not args.quiet,
+                              nuts=args.nuts, workers=args.workers, sbc_range=sbc_range)
+    except ValueError as exc:
+        raise CLIError(f"rfe reference: {exc}") from None
     m, out = reference_run(args.run, data.test, cfg, out_dir=out, force=args.force,
                            data_files=data.files)
     report = (out / "report.md").read_text()
@@ -413,6 +416,8 @@ def _cmd_reference(args: argparse.Namespace) -> None:
 
         cmd = " ".join(["rfe reference", str(args.run), "--points", str(args.points),
                         "--nuts", args.nuts, *(["--out", str(args.out)] if args.out else []),
+                        *(["--sbc-range", args.sbc_range] if args.sbc_range != "labels"
+                          else []),
                         "--results", str(args.results)])
         links = _copy_figures(out, args.results, section)
         body = report.split("## Data")[0].replace("# VI vs NUTS vs exact",
@@ -421,6 +426,32 @@ def _cmd_reference(args: argparse.Namespace) -> None:
             [body.rstrip(), "", f"Written by `{cmd}`; the full report is `{out}/report.md`.",
              "", *[f"![{f}]({f})" for f in links], ""]))
         print(f"wrote the {section} section of {args.results}")
+
+
+def _sbc_range_arg(text: str) -> str | tuple[float, float] | None:
+    """--sbc-range: 'labels', 'prior' (None) or 'LO,HI'."""
+    if text in ("labels", "prior"):
+        return None if text == "prior" else "labels"
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise CLIError(f"--sbc-range {text!r}: give labels, prior or LOW,HIGH "
+                       "(e.g. 0.1,1.0)") from None
+    if not lo < hi:
+        raise CLIError(f"--sbc-range {text!r}: LOW must be below HIGH")
+    return (lo, hi)
+
+
+def _training_label_range(data) -> tuple[float, float] | None:
+    """The friction range of the run's training rows, or None (the whole prior) with a
+    warning when the training table or its labels are not at hand."""
+    from rfe_pyro.references.compare import label_range
+
+    if data.train is None or "mu" not in data.train:
+        print("rfe reference: no training labels at hand (--data without train rows); SBC "
+              "draws mu from the whole prior", file=sys.stderr)
+        return None
+    return label_range(data.train["mu"].to_numpy())
 
 
 def _threads(n: int) -> None:
@@ -636,6 +667,10 @@ def _add_reference(sub) -> None:
                     help="NUTS on each row's posterior with its own adaptation (spread over "
                     "--workers processes), or one chain over all rows")
     rf.add_argument("--workers", type=int, default=2, help="processes for per-row NUTS")
+    rf.add_argument("--sbc-range", default="labels", metavar="labels|prior|LOW,HIGH",
+                    help="SBC draws mu from the model's prior restricted to the training "
+                         "labels' range (labels), to LOW,HIGH, or from the whole prior, "
+                         "whose tails reach friction never trained on (default: labels)")
     rf.add_argument("--results", type=Path,
                     help="also write this reference's section of a results page "
                          "(docs/results.md; other sections stay)")

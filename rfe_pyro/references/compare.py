@@ -29,7 +29,7 @@ from rfe_pyro.references.nuts import (
 from rfe_pyro.references.oracle import GridPosterior
 
 __all__ = ["ReferenceConfig", "ReferenceComparison", "compare_to_references",
-           "optimize_per_row", "run_exact_check"]
+           "label_range", "optimize_per_row", "run_exact_check", "run_model_sbc"]
 
 
 @dataclass(frozen=True)
@@ -48,6 +48,10 @@ class ReferenceConfig:
     #: over ``workers`` processes; "joint": one chain over all rows (one step size)
     nuts: str = "per-row"
     workers: int = 2
+    #: SBC draws mu from the model's prior restricted to this range (the training labels',
+    #: :func:`label_range`) and ranks it among q's draws restricted alike; None: the whole
+    #: prior, whose tails reach friction the model never saw in training
+    sbc_range: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         if min(self.points, self.chains, self.warmup, self.draws, self.vi_draws,
@@ -55,6 +59,11 @@ class ReferenceConfig:
             raise ValueError("every ReferenceConfig count must be >= 1")
         if self.nuts not in ("per-row", "joint") or self.workers < 1:
             raise ValueError("nuts must be 'per-row' or 'joint', and workers >= 1")
+        if self.sbc_range is not None and not (
+                len(self.sbc_range) == 2 and all(map(math.isfinite, self.sbc_range))
+                and self.sbc_range[0] < self.sbc_range[1]):
+            raise ValueError(f"sbc_range must be (low, high) with low < high, got "
+                             f"{self.sbc_range!r}")
 
 
 def optimize_per_row(model: nn.Module, guide: nn.Module, data: TireData, steps: int = 1500,
@@ -131,11 +140,11 @@ def compare_to_references(model: nn.Module, guide: nn.Module, data: TireData,
                           q.log_prob(draws).double().numpy(), qd)
         lo, hi = (q.icdf(torch.full((len(sub),), t, dtype=sub.inputs.dtype)).double().numpy()
                   for t in (0.025, 0.975))
-    sbc = _sbc(model, guide, data, config)
+    sbc = run_model_sbc(model, guide, data, config)
     res = ReferenceComparison({}, idx, sub.inputs.numpy(), nuts, exact, qd, lo, hi,
                               az.from_dict(posterior={"mu": qd[None]}), agreement, kl, gaps,
                               psis, sbc)
-    res.metrics = _metrics(res, nuts_flat, vi_seconds)
+    res.metrics = _metrics(res, nuts_flat, vi_seconds, config.sbc_range)
     return res
 
 
@@ -186,7 +195,8 @@ def _gaps(model, guide, sub: TireData, q, exact: GridPosterior, make_per_row_gui
                        _elbo_mc(model, sub, qo, config.vi_draws, config.seed))
 
 
-def _metrics(r: ReferenceComparison, nuts_flat: np.ndarray, vi_seconds: float) -> dict:
+def _metrics(r: ReferenceComparison, nuts_flat: np.ndarray, vi_seconds: float,
+             cfg_range: tuple[float, float] | None) -> dict:
     import arviz as az
 
     n = len(r.index)
@@ -225,6 +235,7 @@ def _metrics(r: ReferenceComparison, nuts_flat: np.ndarray, vi_seconds: float) -
         "psis": {"khat_share_above_0_7": r.psis.share_above(0.7),
                  "khat_median": float(np.median(r.psis.khat))},
         "sbc": {"pvalue": r.sbc.chi2_pvalue, "replicates": len(r.sbc.ranks),
+                "mu_range": None if cfg_range is None else list(cfg_range),
                 "z_mean": float(r.sbc.z.mean()), "z_sd": float(r.sbc.z.std()),
                 "contraction_mean": float(r.sbc.contraction.mean()),
                 "expected_coverage_max_error": r.sbc.expected.max_abs_error},
@@ -243,22 +254,68 @@ def _elbo_mc(model: nn.Module, data: TireData, q, draws: int, seed: int) -> np.n
             0).numpy()
 
 
-def _sbc(model: nn.Module, guide: nn.Module, data: TireData, config: ReferenceConfig):
-    """Draw mu from the model's prior and forces from its likelihood at real tire states;
-    rank the truth among the guide's draws."""
+def label_range(mu: np.ndarray) -> tuple[float, float]:
+    """The range of the friction labels a model was trained on (finite values only)."""
+    mu = np.asarray(mu, dtype=float)
+    mu = mu[np.isfinite(mu)]
+    if mu.size == 0 or mu.min() == mu.max():
+        raise ValueError("the training labels need at least two distinct finite values")
+    return float(mu.min()), float(mu.max())
+
+
+def _restricted_prior_draws(prior, mu_range: tuple[float, float], seed: int,
+                            tries: int = 200) -> torch.Tensor:
+    """One draw per row of ``prior`` given that it falls in ``mu_range``, by rejection (any
+    prior family; no cdf needed)."""
+    lo, hi = mu_range
+    out = torch.full(prior.batch_shape, float("nan"))
+    todo = torch.ones(prior.batch_shape, dtype=torch.bool)
+    for _ in range(tries):
+        mu = prior.sample()
+        take = todo & (mu >= lo) & (mu <= hi)
+        out[take] = mu[take]
+        todo &= ~take
+        if not todo.any():
+            return out
+    raise ValueError(f"SBC: the model's prior puts almost no mass on mu in [{lo:g}, {hi:g}] "
+                     f"for {int(todo.sum())} rows (no draw in {tries} tries)")
+
+
+def _restricted_draws(q, mu_range: tuple[float, float], n: int, seed: int) -> torch.Tensor:
+    """``n`` draws per row of q restricted to ``mu_range``, by q's own cdf and icdf."""
+    lo, hi = (torch.full(q.batch_shape, v) for v in mu_range)
+    a, b = q.cdf(lo), q.cdf(hi)
+    g = torch.Generator().manual_seed(seed)
+    u = a + (b - a) * torch.rand((n, *q.batch_shape), generator=g)
+    return q.icdf(u.clamp(1e-6, 1 - 1e-6)).clamp(mu_range[0], mu_range[1])
+
+
+def run_model_sbc(model: nn.Module, guide: nn.Module, data: TireData,
+                  config: ReferenceConfig = ReferenceConfig()) -> D.SbcResult:
+    """Simulation-based calibration through the learned model: mu from its prior (restricted
+    to ``config.sbc_range`` when given) at real tire states, forces from its likelihood, the
+    truth ranked among the guide's draws (restricted alike: if q is the posterior under the
+    whole prior, q restricted is the posterior under the restricted one)."""
+    import pyro
+
     g = torch.Generator().manual_seed(config.seed + 7)
     rows = torch.randint(len(data), (config.sbc_replicates,), generator=g)
     x = data.inputs[rows]
     with torch.no_grad():
-        import pyro
-
         pyro.set_rng_seed(config.seed + 7)
         prior = model.prior_dist(x)
-        mu = prior.sample()
+        if config.sbc_range is None:
+            mu = prior.sample()
+        else:
+            mu = _restricted_prior_draws(prior, config.sbc_range, config.seed + 7)
         f = model.likelihood_dist(mu, x).sample()
         q = guide.posterior(x, f)
-        draws = q.sample((config.sbc_draws,))
-        prior_var = float(prior.variance.mean())
+        if config.sbc_range is None:
+            draws = q.sample((config.sbc_draws,))
+            prior_var = float(prior.variance.mean())
+        else:
+            draws = _restricted_draws(q, config.sbc_range, config.sbc_draws, config.seed + 8)
+            prior_var = float(mu.var())
     return D.run_sbc(mu.double().numpy(), draws.double().numpy(), prior_var)
 
 
@@ -285,10 +342,11 @@ def run_exact_check(model: nn.Module, guide: nn.Module, data: TireData,
     with torch.no_grad():
         psis = D.run_psis(model.log_joint(draws, sub.inputs, sub.obs).double().numpy(),
                           q.log_prob(draws).double().numpy(), draws.double().numpy())
-    sbc = _sbc(model, guide, data, config)
+    sbc = run_model_sbc(model, guide, data, config)
     s = agreement.summary()
     return {"points": len(sub), "kl_mean": float(kl.mean()),
             "mean_diff_over_sd_median": s["mean_diff_over_sd_median"],
             "sd_ratio_median": s["sd_ratio_median"],
             "khat_share_above_0_7": psis.share_above(0.7), "sbc_pvalue": sbc.chi2_pvalue,
+            "sbc_range": None if config.sbc_range is None else list(config.sbc_range),
             "expected_coverage_max_error": sbc.expected.max_abs_error}

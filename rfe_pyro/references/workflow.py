@@ -60,6 +60,13 @@ def reference_run(run_dir: str | Path, data: pd.DataFrame, config=None, *,
     return metrics, out
 
 
+def _sbc_prior(mu_range: list | None) -> str:
+    """How SBC drew mu, for the report."""
+    if mu_range is None:
+        return "mu from the model's whole prior"
+    return f"mu from the model's prior on [{mu_range[0]:.3g}, {mu_range[1]:.3g}]"
+
+
 def _reference_report(m: dict, nuts_summary, vi_summary, figs: list[str]) -> str:
     from rfe_pyro.evaluation.report import data_table
 
@@ -90,7 +97,8 @@ def _reference_report(m: dict, nuts_summary, vi_summary, figs: list[str]) -> str
         f"| amortization gap (mean, nats) | {g['amortization_mean']:.3f} |",
         f"| approximation gap (mean, nats) | {g['approximation_mean']:.3f} |",
         f"| PSIS share k-hat > 0.7 | {m['psis']['khat_share_above_0_7']:.1%} |",
-        f"| SBC chi2 p-value | {m['sbc']['pvalue']:.3g} |",
+        f"| SBC chi2 p-value ({_sbc_prior(m['sbc'].get('mu_range'))}) | "
+        f"{m['sbc']['pvalue']:.3g} |",
         f"| seconds per row: NUTS / VI | {n['seconds_per_row']:.3g} / "
         f"{m['vi']['seconds_per_row']:.2g} |", "",
         "Checks: " + "; ".join(f"{k}: {val}" for k, val in m["checks"].items()), "",

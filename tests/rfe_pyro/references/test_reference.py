@@ -9,6 +9,7 @@ from scipy import stats
 
 from models import NormalPrior, TireModel
 from models.likelihoods import GaussianLikelihood
+from rfe_pyro.data.io import load_table
 from rfe_pyro.nets import Normalizer
 from rfe_pyro.references import diagnostics as D
 from rfe_pyro.references.nuts import quadrature_posterior, run_nuts, select_rows
@@ -209,10 +210,25 @@ def test_cli_reference_writes_metrics_netcdf_figures(small_run, small_dataset,
             v = v[k]
         assert isinstance(v, int | float)
     assert m["gap"]["approximation_mean"] >= -1e-3  # log p(F) bounds every ELBO
+    train_mu = load_table(next(small_dataset.glob("train.*")))["mu"].to_numpy()
+    assert m["sbc"]["mu_range"] == [train_mu.min(), train_mu.max()]  # the labels' range
+    assert "mu from the model's prior on [" in (out / "report.md").read_text()
     nuts, vi = az.from_netcdf(out / "nuts.nc"), az.from_netcdf(out / "vi.nc")
     assert nuts.posterior["mu"].shape[:2] == (2, 120) and vi.posterior["mu"].shape[-1] == 12
     for name in ("intervals.png", "gaps_khat.png", "sbc.png", "report.md"):
         assert (out / name).stat().st_size > 0
+
+
+@pytest.mark.parametrize("bad", ["1,0", "low,high", "0.1"])
+def test_cli_reference_refuses_a_bad_sbc_range(small_run, small_dataset, tmp_path, capsys,
+                                               bad) -> None:
+    from rfe_pyro.cli import main
+
+    out = tmp_path / "ref"
+    assert main(["reference", str(small_run), "--data", str(small_dataset), "--points", "4",
+                 "--sbc-range", bad, "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "--sbc-range" in err and len(err.strip().splitlines()) == 1 and not out.exists()
 
 
 @pytest.mark.parametrize(("shift", "exact_sampler"), [(0.0, True), (0.2, False)])
@@ -229,3 +245,62 @@ def test_w1_noise_floor_tells_monte_carlo_noise_from_error(shift, exact_sampler)
         assert 0.8 < np.median(ratio) < 1.25 and (ratio > 2).mean() < 0.05
     else:
         assert np.median(ratio) > 2.5
+
+
+class LinearDecoder(torch.nn.Module):
+    """F = mu Fz c + N(0, 30^2): with a Normal prior the posterior of mu is Normal."""
+
+    gain = torch.tensor([0.05, 0.03])
+
+    def forward(self, mu, inputs):
+        loc = mu[..., None] * inputs[..., 2:3] * self.gain
+        return loc, torch.full_like(loc, 30.0)
+
+
+class ConjugateGuide(torch.nn.Module):
+    """The exact posterior of LinearDecoder's model, optionally biased (in sds), scaled, or
+    wrong only where the exact mean leaves [-0.3, 1.4] (extrapolation outside training)."""
+
+    def __init__(self, prior: NormalPrior, bias: float = 0.0, sd_factor: float = 1.0,
+                 wrong_outside: bool = False) -> None:
+        super().__init__()
+        self.prior, self.bias, self.sd_factor = prior, bias, sd_factor
+        self.wrong_outside = wrong_outside
+
+    def posterior(self, inputs, obs, *, index=None, mu_label=None):
+        a = inputs[..., 2:3] * LinearDecoder.gain
+        prec = 1 / self.prior.scale**2 + (a**2).sum(-1) / 30.0**2
+        mean = (self.prior.loc / self.prior.scale**2 + (a * obs).sum(-1) / 30.0**2) / prec
+        sd = prec.rsqrt()
+        if self.wrong_outside:
+            mean = torch.where((mean < -0.3) | (mean > 1.4), mean + 3 * sd, mean)
+        return torch.distributions.Normal(mean + self.bias * sd, self.sd_factor * sd)
+
+
+@pytest.mark.parametrize(("guide_args", "full_ok", "range_ok"), [
+    ({}, True, True),
+    ({"wrong_outside": True}, False, True),  # wrong only where training had no friction
+    ({"sd_factor": 0.6}, False, False), ({"bias": 0.5}, False, False)])
+def test_sbc_through_the_model_on_the_training_labels_range(guide_args, full_ok,
+                                                            range_ok) -> None:
+    from rfe_pyro.references.compare import ReferenceConfig, run_model_sbc
+
+    prior = NormalPrior(scale=0.6)
+    model = TireModel(LinearDecoder(), GaussianLikelihood(), prior, Normalizer(2))
+    data = synthetic(300, seed=4)
+    guide = ConjugateGuide(prior, **guide_args)
+    full = run_model_sbc(model, guide, data, ReferenceConfig())
+    ranged = run_model_sbc(model, guide, data, ReferenceConfig(sbc_range=(0.1, 1.0)))
+    assert D.check_sbc(full).passed is full_ok, full.chi2_pvalue
+    assert D.check_sbc(ranged).passed is range_ok, ranged.chi2_pvalue
+
+
+def test_sbc_range_and_label_range_are_validated() -> None:
+    from rfe_pyro.references.compare import ReferenceConfig, label_range
+
+    assert label_range(np.array([0.3, np.nan, 0.1, 0.9])) == (0.1, 0.9)
+    with pytest.raises(ValueError, match="two distinct"):
+        label_range(np.array([0.5, 0.5]))
+    for bad in [(1.0, 0.1), (0.1, float("inf")), (0.5,)]:
+        with pytest.raises(ValueError, match="sbc_range"):
+            ReferenceConfig(sbc_range=bad)
