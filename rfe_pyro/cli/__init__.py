@@ -262,7 +262,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
     from rfe_pyro.evaluation.workflow import evaluate_run, run_data
     from rfe_pyro.inference.workflow import load_run
 
-    _threads(2)  # batched read-outs and quadrature gain from both cores
+    _threads(2)  # batched read-outs and quadrature gain from both cores, if they are free
     out = args.out if args.out is not None else args.run / "eval"
     try:
         cfg = EvalConfig(max_rows=args.max_rows, oracle=not args.no_oracle,
@@ -455,10 +455,11 @@ def _training_label_range(data) -> tuple[float, float] | None:
 
 
 def _threads(n: int) -> None:
-    """Intra-op threads for this command's workload (set at its entry, never at import)."""
-    import torch
+    """Intra-op threads for this command's workload (set at its entry, never at import;
+    more than one only as far as other processes leave cores free)."""
+    from rfe_pyro.cli.threads import set_threads
 
-    torch.set_num_threads(n)
+    set_threads(n)
 
 
 def _counts(items: list[str]) -> str:
