@@ -48,6 +48,11 @@ def write_variant(out: Path) -> Path:
         text, n = re.subn(rf"^({name}\s*=\s*)\S+", rf"\g<1>{value}", text, flags=re.M)
         if n != 1:
             raise RuntimeError(f"{name}: found {n} times in the shipped tire")
+    if out.is_file():  # written by an earlier call; never replace someone else's file
+        if out.read_text() != text:
+            raise SystemExit(f"{out}: exists and is not this script's variant; give --tire "
+                             "or another --work")
+        return out
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp")
     tmp.write_text(text)

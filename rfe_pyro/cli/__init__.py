@@ -398,9 +398,9 @@ def _cmd_reference(args: argparse.Namespace) -> None:
     if args.results is not None:
         _check_file_target(args.results, "--results", args.force, section=section)
     data = run_data(run, args.data, require_mu=False)
-    if sbc_range == "labels":
-        sbc_range = _training_label_range(data)
     try:
+        if sbc_range == "labels":
+            sbc_range = _training_label_range(data)
         cfg = ReferenceConfig(points=args.points, chains=args.chains, warmup=args.warmup,
                               draws=args.draws, seed=args.seed, progress=not args.quiet,
                               nuts=args.nuts, workers=args.workers, sbc_range=sbc_range)

@@ -101,7 +101,8 @@ class FusionFit:
     def from_dict(cls, d: dict) -> FusionFit:
         return cls(FusionConfig(**d["best"]), tuple(FusionScore(**s) for s in d["scores"]),
                    int(d["rows"]), int(d["sequences"]), dict(d.get("per_sample", {})),
-                   str(d["rule"]), bool(d["covered"]), float(d["margin"]))
+                   str(d["rule"]), bool(d["covered"]),
+                   float(d.get("margin", 0.0)))  # fits written before the margin used 0
 
     def best_score(self) -> FusionScore:
         b = self.best

@@ -155,12 +155,17 @@ def _timed_posterior(guide: nn.Module, data: TireData):
         return q, time.perf_counter() - t0
 
 
-def _icdf_draws(q, draws: int, n: int, seed: int) -> torch.Tensor:
-    """(draws, n) reparameterized draws of q through its own icdf (any family)."""
+def _icdf_draws(q, draws: int, n: int, seed: int,
+                mu_range: tuple[float, float] | None = None) -> torch.Tensor:
+    """(draws, n) reparameterized draws of q through its own icdf (any family); restricted
+    to ``mu_range`` when given (uniforms between q's cdf at its ends)."""
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
-        u = torch.rand((draws, n), generator=g)
-        return q.icdf(u.clamp(1e-6, 1 - 1e-6).to(q.mean.dtype))
+        u = torch.rand((draws, n), generator=g).to(q.mean.dtype)
+        if mu_range is None:
+            return q.icdf(u.clamp(1e-6, 1 - 1e-6))
+        a, b = (q.cdf(torch.full((n,), v, dtype=q.mean.dtype)) for v in mu_range)
+        return q.icdf((a + (b - a) * u).clamp(1e-6, 1 - 1e-6)).clamp(*mu_range)
 
 
 def _log_q_grid(q, grid: np.ndarray) -> np.ndarray:
@@ -263,8 +268,8 @@ def label_range(mu: np.ndarray) -> tuple[float, float]:
     return float(mu.min()), float(mu.max())
 
 
-def _restricted_prior_draws(prior, mu_range: tuple[float, float], seed: int,
-                            tries: int = 200) -> torch.Tensor:
+def _restricted_prior_draws(prior, mu_range: tuple[float, float], tries: int = 200,
+                            ) -> torch.Tensor:
     """One draw per row of ``prior`` given that it falls in ``mu_range``, by rejection (any
     prior family; no cdf needed)."""
     lo, hi = mu_range
@@ -279,15 +284,6 @@ def _restricted_prior_draws(prior, mu_range: tuple[float, float], seed: int,
             return out
     raise ValueError(f"SBC: the model's prior puts almost no mass on mu in [{lo:g}, {hi:g}] "
                      f"for {int(todo.sum())} rows (no draw in {tries} tries)")
-
-
-def _restricted_draws(q, mu_range: tuple[float, float], n: int, seed: int) -> torch.Tensor:
-    """``n`` draws per row of q restricted to ``mu_range``, by q's own cdf and icdf."""
-    lo, hi = (torch.full(q.batch_shape, v) for v in mu_range)
-    a, b = q.cdf(lo), q.cdf(hi)
-    g = torch.Generator().manual_seed(seed)
-    u = a + (b - a) * torch.rand((n, *q.batch_shape), generator=g)
-    return q.icdf(u.clamp(1e-6, 1 - 1e-6)).clamp(mu_range[0], mu_range[1])
 
 
 def run_model_sbc(model: nn.Module, guide: nn.Module, data: TireData,
@@ -307,14 +303,15 @@ def run_model_sbc(model: nn.Module, guide: nn.Module, data: TireData,
         if config.sbc_range is None:
             mu = prior.sample()
         else:
-            mu = _restricted_prior_draws(prior, config.sbc_range, config.seed + 7)
+            mu = _restricted_prior_draws(prior, config.sbc_range)
         f = model.likelihood_dist(mu, x).sample()
         q = guide.posterior(x, f)
         if config.sbc_range is None:
             draws = q.sample((config.sbc_draws,))
             prior_var = float(prior.variance.mean())
         else:
-            draws = _restricted_draws(q, config.sbc_range, config.sbc_draws, config.seed + 8)
+            draws = _icdf_draws(q, config.sbc_draws, len(mu), config.seed + 8,
+                                config.sbc_range)
             prior_var = float(mu.var())
     return D.run_sbc(mu.double().numpy(), draws.double().numpy(), prior_var)
 

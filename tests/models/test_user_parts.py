@@ -51,26 +51,20 @@ def test_user_likelihood_and_decoder_train_and_predict() -> None:
 
 
 _RELOAD = r"""
-import hashlib, sys
+import sys
 import numpy as np
 import torch
 torch.set_num_threads(int(sys.argv[3]))
 import rfe_pyro
-from rfe_pyro.data.io import load_table
-from rfe_pyro.data.tensors import TireData
-from rfe_pyro.inference.predict import predict
 run = rfe_pyro.load_run(sys.argv[1])  # imports the user's module from the recorded path
-p = predict(run.model, run.guide, TireData.from_frame(load_table(sys.argv[2], require=())))
-np.save(sys.argv[4], np.concatenate([p.mu_loc, p.mu_scale, p.force_loc.ravel()]))
-h = hashlib.sha256()
-for module in (run.model, run.guide):
-    for k, v in sorted(module.state_dict().items()):
-        h.update(k.encode() + v.detach().cpu().numpy().tobytes())
-print(h.hexdigest())
+# the helpers only after the load: this module does not import the user's parts either
+from tests.models.test_user_parts import _predictions, _weights_hash
+np.save(sys.argv[4], _predictions(run, sys.argv[2]))
+print(_weights_hash(run))
 """
 
 
-def _reloaded(run) -> str:
+def _weights_hash(run) -> str:
     """The hash of a loaded run's weights (model and guide)."""
     import hashlib
 
@@ -103,7 +97,7 @@ def _check_fresh_process(run, run_dir, data_file, tmp) -> None:
                            str(torch.get_num_threads()), str(out)],
                           capture_output=True, text=True, cwd=root, check=False)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert proc.stdout.strip().splitlines()[-1] == _reloaded(run)
+    assert proc.stdout.strip().splitlines()[-1] == _weights_hash(run)
     np.testing.assert_allclose(np.load(out), _predictions(run, data_file), rtol=1e-6,
                                atol=1e-6)
 

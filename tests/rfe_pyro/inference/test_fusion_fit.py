@@ -104,6 +104,8 @@ def test_the_rules_and_their_fallback() -> None:
     with pytest.raises(ValueError, match="rule"):
         run_fusion_fit(_roads(1, 2), LOG_PRIOR, SMALL, BASE, rule="best")
     assert FusionFit.from_dict(fit.to_dict()) == fit
+    older = {k: v for k, v in fit.to_dict().items() if k != "margin"}  # before --margin
+    assert FusionFit.from_dict(older).margin == 0.0
 
 
 @pytest.mark.parametrize("bad", [{"temper": ()}, {"temper": (0.0,)}, {"floor": (-0.1,)}])
