@@ -5,11 +5,14 @@ MAE of the posterior mean of
 
 * the guide q(mu | F) (what the estimator answers),
 * the run's own model's exact posterior p_theta(mu | F) by quadrature (what q should be),
+* the run's model's likelihood under the data's prior (the oracle's uniform one): with the
+  oracle's prior row it splits the model's gap into its likelihood and its prior,
 * the noisy-input oracle under the data's prior and under the run's own prior (the true
   tire with the model's prior: how much of the gap the prior alone explains).
 
 A model row far above the oracle means the decoder's likelihood is the gap; a guide row far
-above its model's means the amortization is. Run (a few minutes per run on one core):
+above its model's means the amortization is; the model under the data's prior against the
+oracle under it is the likelihood alone. Run (a few minutes per run on one core):
 
     .venv/bin/python benchmarks/gap_split.py runs/study/cont/normal-guide--default-s0 ...
 """
@@ -18,10 +21,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
+import sys
 from pathlib import Path
 
 import numpy as np
 import torch
+from _page import add_page_arguments, check_page  # the helper beside this script
 
 _ORACLE: dict = {}
 
@@ -38,8 +44,8 @@ def split(run_dir: Path, rows: int, seed: int) -> dict:
     from rfe_pyro.data.tensors import TireData
     from rfe_pyro.evaluation.workflow import run_data
     from rfe_pyro.physics.tir import read_tir
-    from rfe_pyro.references.nuts import quadrature_posterior
-    from rfe_pyro.references.oracle import exact_posterior, oracle_prior_range
+    from rfe_pyro.references.nuts import log_joint_grid, quadrature_posterior
+    from rfe_pyro.references.oracle import exact_posterior, grid_read_outs, oracle_prior_range
 
     run = load_run(run_dir)
     rd = run_data(run)
@@ -70,9 +76,20 @@ def split(run_dir: Path, rows: int, seed: int) -> dict:
             torch.as_tensor(g, dtype=data.inputs.dtype)[:, None].expand(-1, len(data)))
     own = wide.density * np.exp(lp.double().numpy().T - lp.double().numpy().max())
     flat = wide.density * ((g >= lo) & (g <= hi))[None]
+    # the model's likelihood alone: its log joint less its own prior, on the data's range
+    grid = torch.linspace(lo, hi, 3001, dtype=torch.float64)
+    with torch.no_grad():
+        like = log_joint_grid(run.model, data, grid) - run.model.prior_dist(data.inputs).log_prob(
+            grid[:, None].expand(-1, len(data)).to(data.inputs.dtype)).T.double()
+        tt = data.mu.double().clamp(lo, hi)
+        at = (run.model.log_joint(tt.to(data.inputs.dtype), data.inputs, data.obs)
+              - run.model.prior_dist(data.inputs).log_prob(tt.to(data.inputs.dtype))).double()
+    model_flat = grid_read_outs(grid, torch.cat([like, at[:, None]], 1), tt)
     return {"run": str(run_dir), "rows": len(data),
             "guide": (q_nll, q_mae), "model exact": (float(exact.nll.mean()),
                                                     float(np.abs(exact.mean - mu).mean())),
+            "model, data prior": (float(model_flat["nll"].mean()),
+                                  float(np.abs(model_flat["mean"].numpy() - mu).mean())),
             "oracle, data prior": _nll_mae(g, flat, mu),
             "oracle, run's prior": _nll_mae(g, own, mu)}
 
@@ -83,18 +100,33 @@ def main() -> None:
     ap.add_argument("--rows", type=int, default=3000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, help="also write the figures here")
-    ap.add_argument("--force", action="store_true", help="replace an existing --json file")
+    add_page_arguments(ap, "gap split")  # its --force also replaces an existing --json file
     args = ap.parse_args()
+    check_page(args)
     if args.json is not None and args.json.exists() and not args.force:
         ap.error(f"--json {args.json}: exists; pass --force to replace it, or give a new name")
     torch.set_num_threads(1)  # per-row work on tiny networks: one thread is fastest
     out = [split(r, args.rows, args.seed) for r in args.runs]
-    cols = ("guide", "model exact", "oracle, data prior", "oracle, run's prior")
-    print("| run | " + " | ".join(f"{c} NLL / MAE" for c in cols) + " |")
-    print("|---|" + "---|" * len(cols))
+    cols = ("guide", "model exact", "model, data prior", "oracle, data prior",
+            "oracle, run's prior")
+    lines = ["| run | " + " | ".join(f"{c} NLL / MAE" for c in cols) + " |",
+             "|---|" + "---|" * len(cols)]
     for r in out:
         cells = " | ".join(f"{r[c][0]:.3f} / {r[c][1]:.4f}" for c in cols)
-        print(f"| {Path(r['run']).name} | {cells} |")
+        lines.append(f"| {Path(r['run']).name} | {cells} |")
+    print("\n".join(lines))
+    if args.results is not None:
+        from rfe_pyro.data.validation import write_section
+
+        write_section(args.results, args.section, "\n".join([
+            "## Where the gap to the oracle sits: likelihood, prior or guide", "",
+            "Written by `python benchmarks/gap_split.py " + shlex.join(sys.argv[1:])
+            + f"` on {out[0]['rows']} test rows; mean -log density at the true friction "
+            "and MAE of the posterior mean. The model under the data's prior against the "
+            "oracle under it is the decoder's likelihood alone; the model's exact posterior "
+            "against the model under the data's prior is its prior; the guide against the "
+            "model's exact posterior is the amortization.", "", *lines]))
+        print(f"wrote the {args.section} section of {args.results}")
     if args.json is not None:
         from rfe_pyro.data.validation import atomic_path
 

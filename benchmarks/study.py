@@ -63,6 +63,14 @@ CONFIGS = {
         "--cut", "--labelled-fraction", "1", "--label-sigma", "0.005,0.005",
         "--supervised-weight", "0", "--hidden", "32", "128", "--validate-on", "labelled",
         "--guide", "mixture:components=3", "--guide-fit", "exact"],
+    # gap_split on the row above: its exact posterior is 0.23 nats above the oracle's under
+    # the same prior, all of it in the MLP decoder's likelihood; the tire file's Magic
+    # Formula with the slip noise carried through its slope is what the simulator does
+    "cut, every row labelled exactly, hybrid decoder with slip noise, mixture refitted": [
+        "--cut", "--labelled-fraction", "1", "--label-sigma", "0.005,0.005",
+        "--supervised-weight", "0", "--decoder", "hybrid:slip_noise=0.1",
+        "--validate-on", "labelled", "--guide", "mixture:components=3",
+        "--guide-fit", "exact"],
 }
 
 

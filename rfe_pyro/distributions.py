@@ -219,8 +219,16 @@ class _MonotoneSpline(torch.distributions.Transform):
     def _op(self, x: Tensor, inverse: bool) -> tuple[Tensor, Tensor]:
         from pyro.distributions.transforms.spline import _monotonic_rational_spline
 
-        return _monotonic_rational_spline(x, self.w, self.h, self.d, self.lam,
-                                          inverse=inverse, bound=self.bound)
+        # Pyro evaluates its bin formulas at every input and overwrites those outside the
+        # box afterwards; there a log of zero leaves 0 * inf = NaN in the gradient (seen:
+        # a guide fitted to exact posteriors whose grid nodes lie 4-7 scales out had its
+        # weights turned into NaN). So the spline sees only inputs inside the box, and the
+        # identity outside is applied here.
+        b = self.bound
+        inside = (x >= -b) & (x <= b)
+        y, lad = _monotonic_rational_spline(x.clamp(-b, b), self.w, self.h, self.d, self.lam,
+                                            inverse=inverse, bound=b)
+        return torch.where(inside, y, x), torch.where(inside, lad, torch.zeros_like(lad))
 
     def _call(self, x: Tensor) -> Tensor:
         return self._op(x, False)[0]

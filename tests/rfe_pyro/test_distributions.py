@@ -97,3 +97,21 @@ def test_where_selects_rows() -> None:
                        torch.where(mask, a.icdf(torch.full((4,), 0.9)),
                                    b.icdf(torch.full((4,), 0.9))))
     assert q.expand((3, 4)).sample().shape == (3, 4)
+
+
+
+def test_spline_gradient_is_zero_outside_its_box() -> None:
+    # Pyro's spline evaluates its bin formulas at every input and overwrites those outside
+    # the box; at this input (a row of a guide fitted to exact posteriors, float32) that
+    # left a NaN gradient, which turned the guide's weights into NaN. Outside the box the
+    # spline is the identity, so the log-Jacobian's gradient there is exactly zero.
+    from pathlib import Path
+
+    from rfe_pyro.distributions import _MonotoneSpline
+
+    case = torch.load(Path(__file__).parents[1] / "data" / "spline_nan_case.pt")
+    spline = _MonotoneSpline(case["w"], case["h"], case["d"], case["lam"], bound=3.0)
+    z = case["z"].clone().requires_grad_(True)
+    spline.log_abs_det_jacobian(z, spline(z)).sum().backward()
+    assert spline(z).item() == z.item()
+    assert z.grad.item() == 0.0
