@@ -71,6 +71,23 @@ CONFIGS = {
         "--supervised-weight", "0", "--decoder", "hybrid:slip_noise=0.1",
         "--validate-on", "labelled", "--guide", "mixture:components=3",
         "--guide-fit", "exact"],
+    # the row above's model is the oracle's likelihood (gap_split: within 0.01 nats under
+    # the same prior) and its guide the gap: fitted to the recorded rows' exact posteriors it
+    # learns the training runs' (F, state) and misses the held-out runs'; fitted on fresh
+    # draws from the frozen model (and deeper), it generalizes
+    "cut, every row labelled exactly, hybrid decoder with slip noise, mixture refitted on "
+    "draws from its model, 128-128-128 guide": [
+        "--cut", "--labelled-fraction", "1", "--label-sigma", "0.005,0.005",
+        "--supervised-weight", "0", "--decoder", "hybrid:slip_noise=0.1",
+        "--validate-on", "labelled", "--guide", "mixture:components=3",
+        "--guide-hidden", "128", "128", "128", "--guide-fit", "simulated"],
+    # what the state says about friction goes into a prior p(mu | state) fitted to the
+    # labels, as the default's labelled term puts it into q
+    "the same with a learned prior p(mu | state)": [
+        "--cut", "--labelled-fraction", "1", "--label-sigma", "0.005,0.005",
+        "--supervised-weight", "0", "--decoder", "hybrid:slip_noise=0.1", "--prior", "state",
+        "--validate-on", "labelled", "--guide", "mixture:components=3",
+        "--guide-hidden", "128", "128", "128", "--guide-fit", "simulated"],
 }
 
 

@@ -206,7 +206,8 @@ def _cmd_train(args: argparse.Namespace) -> None:
                           hidden=tuple(args.hidden),
                           label_sigma=_label_sigma(args.label_sigma))
         gspec = GuideSpec(guide=parts["guide"][0], guide_args=parts["guide"][1],
-                          hidden=tuple(args.hidden), label_update=not args.paper_guide)
+                          hidden=tuple(args.guide_hidden or args.hidden),
+                          label_update=not args.paper_guide)
         tcfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                            elbo=args.elbo, num_particles=args.particles,
                            validate_on=args.validate_on,
@@ -241,7 +242,8 @@ def _print_trained(run, out: Path) -> None:
     refit = h.get("guide_fit") or {}
     if refit:
         best_ce = min(refit["val_loss"], default=float("nan"))
-        print(f"then the guide refitted to its model's exact posterior: "
+        how = " on draws from its model" if "draws" in refit.get("objective", "") else ""
+        print(f"then the guide refitted to its model's exact posterior{how}: "
               f"{refit['steps_run']} steps in {refit['seconds']:.0f} s, best validation "
               f"cross-entropy {best_ce:.3f} nats/row at step {refit['best_step']}")
     conv = h.get("convergence", {})
@@ -578,6 +580,9 @@ def _add_train(sub) -> None:
     tr.add_argument("--observe", default="Fx,Fy", help="observed forces: Fx,Fy or Fx,Fy,Mz")
     tr.add_argument("--hidden", type=int, nargs="+", default=[20, 100],
                     help="hidden layer sizes of the encoder and decoder networks")
+    tr.add_argument("--guide-hidden", type=int, nargs="+", metavar="N",
+                    help="hidden layer sizes of the encoder alone (default: --hidden); e.g. "
+                    "128 128 128 for a guide refitted to a physical decoder's sharp posteriors")
     tr.add_argument("--elbo", choices=ELBOS, default="meanfield",
                     help="TraceMeanField_ELBO (analytic KL, paper), Trace_ELBO, iwae "
                     "(the importance-weighted bound per row; use --particles > 1) "
@@ -587,8 +592,9 @@ def _add_train(sub) -> None:
     tr.add_argument("--validate-on", choices=("objective", "unlabelled", "labelled"),
                     default="objective",
                     help="early stopping on the training objective of held-out runs, on "
-                    "their unlabelled -ELBO only, or (--cut --guide-fit exact) on their "
-                    "labelled rows' objective: all the tire model learns from under the cut")
+                    "their unlabelled -ELBO only, or (--cut with --guide-fit exact or "
+                    "simulated) on their labelled rows' objective: all the tire model learns "
+                    "from under the cut")
     tr.add_argument("--steps", type=int, default=20000, help="maximum SVI steps")
     tr.add_argument("--batch-size", type=int, default=1024, help="rows per SVI step")
     tr.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
@@ -612,9 +618,11 @@ def _add_train(sub) -> None:
                     help="cut feedback: the tire model learns from the labelled rows only, the "
                     "guide from every row's ELBO under that model (the latent keeps meaning "
                     "friction; q follows its model's posterior)")
-    tr.add_argument("--guide-fit", choices=("elbo", "exact"), default="elbo",
-                    help="with --cut, the guide's objective: every row's ELBO, or the "
-                    "mass-covering KL to its model's exact posterior (1-D quadrature)")
+    tr.add_argument("--guide-fit", choices=("elbo", "exact", "simulated"), default="elbo",
+                    help="with --cut, the guide's objective: every row's ELBO; or, the model "
+                    "frozen, the mass-covering KL to its exact posterior on the training rows "
+                    "(exact, 1-D quadrature) or on fresh draws from it at their states "
+                    "(simulated: it generalizes to other runs)")
     tr.add_argument("--paper-guide", action="store_true",
                     help="labelled rows use the plain amortized q (the paper) instead of q "
                     "updated in closed form by their informative prior")

@@ -18,7 +18,8 @@ from torch import Tensor
 
 from rfe_pyro.data.schema import MU_LOC, MU_SCALE
 
-__all__ = ["PerRowIWAE", "PerRowRWS", "ExactPosteriorFit", "grid_posterior", "prior_span"]
+__all__ = ["PerRowIWAE", "PerRowRWS", "ExactPosteriorFit", "SimulatedPosteriorFit",
+           "grid_posterior", "prior_span"]
 
 
 def _scale(inputs: Tensor, num_data: int | None) -> float:
@@ -150,3 +151,27 @@ class ExactPosteriorFit:
         # a bounded family gives -inf outside its support: where p has no mass, no loss
         log_q = torch.where(weights > 0, log_q, torch.zeros_like(log_q))
         return -(weights * log_q).sum(0).mean()
+
+
+class SimulatedPosteriorFit:
+    """The guide fitted on draws from its frozen model: at each training row's state, mu from
+    the model's population prior and F from its likelihood, then ``-log q(mu | F, state)``.
+    Its expectation is E_state E_F KL(p_theta(mu | F) || q) plus a constant, so the model's
+    exact posterior is its minimum, as for :class:`ExactPosteriorFit`; but every step draws
+    fresh forces over every friction at every recorded state, where the recorded rows tie
+    each state to its run's friction. Fitted to those rows' exact posteriors, a guide learns
+    the training runs' region of (F, state) and misses the held-out runs' (measured on the
+    hybrid decoder: training cross-entropy -0.58 and falling while the held-out runs' rose
+    from -0.49 to -0.43); on draws, the held-out runs' reached -0.65 and the test log loss
+    came within 0.01 nats of the exact posterior's (-0.940 against -0.949, 1,000 rows). The
+    sleep phase of wake-sleep (Hinton et al. 1995), or neural posterior estimation
+    (Papamakarios & Murray 2016) on the learned model; one decoder pass per row and step,
+    no quadrature."""
+
+    @staticmethod
+    def loss(model, guide, inputs: Tensor) -> Tensor:
+        """Mean ``-log q(mu | F, state)`` (nats per row) over one draw per row of ``inputs``."""
+        with torch.no_grad():
+            mu = model.prior_dist(inputs).sample()
+            obs = model.likelihood_dist(mu, inputs).sample()
+        return -guide.posterior(inputs, obs).log_prob(mu).mean()

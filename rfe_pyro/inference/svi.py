@@ -24,7 +24,12 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from rfe_pyro.data.tensors import TireData
-from rfe_pyro.inference.objectives import ExactPosteriorFit, PerRowIWAE, PerRowRWS
+from rfe_pyro.inference.objectives import (
+    ExactPosteriorFit,
+    PerRowIWAE,
+    PerRowRWS,
+    SimulatedPosteriorFit,
+)
 
 __all__ = ["TrainConfig", "FitResult", "TrainingError", "EarlyStopping", "fit", "fit_guide",
            "make_elbo",
@@ -48,6 +53,8 @@ ELBOS = ("meanfield", "trace", "iwae", "rws")
 #: (measured: a fully labelled cut fit's best step 2,250 of 20,000, its model's exact
 #: posterior log loss -0.61 against -0.80 for the same model fitted to the end)
 VALIDATE_ON = ("objective", "unlabelled", "labelled")
+#: the cut fit's refits of the guide to its frozen model's posterior (see :func:`fit_guide`)
+GUIDE_REFITS = ("exact", "simulated")
 
 
 class TrainingError(RuntimeError):
@@ -91,10 +98,12 @@ class TrainConfig:
     #: (its gradient does not reach the model). Without the cut, unlabelled rows let the
     #: latent absorb what the decoder misfits, and it stops meaning friction
     cut: bool = False
-    #: the guide of a cut fit: "elbo" (trained by every row's unlabelled ELBO) or "exact"
+    #: the guide of a cut fit: "elbo" (trained by every row's unlabelled ELBO), "exact"
     #: (then, the model frozen, refitted to the model's exact 1-D posterior of every
     #: training row by the mass-covering KL on a grid,
-    #: :class:`~rfe_pyro.inference.objectives.ExactPosteriorFit`; see :func:`fit_guide`)
+    #: :class:`~rfe_pyro.inference.objectives.ExactPosteriorFit`) or "simulated" (refitted
+    #: on fresh draws from the frozen model at the training rows' states,
+    #: :class:`~rfe_pyro.inference.objectives.SimulatedPosteriorFit`); see :func:`fit_guide`
     guide_fit: str = "elbo"
 
     def __post_init__(self) -> None:
@@ -108,9 +117,10 @@ class TrainConfig:
             raise ValueError("elbo 'rws' needs num_particles >= 2 (e.g. 8)")
         if self.validate_on not in VALIDATE_ON:
             raise ValueError(f"validate_on must be one of {', '.join(VALIDATE_ON)}")
-        if self.validate_on == "labelled" and self.guide_fit != "exact":
+        if self.validate_on == "labelled" and self.guide_fit not in GUIDE_REFITS:
             raise ValueError("validate_on 'labelled' judges the tire model only: it needs cut "
-                             "and guide_fit 'exact' (the guide is refitted afterwards)")
+                             "and guide_fit 'exact' or 'simulated' (the guide is refitted "
+                             "afterwards)")
         if not 0 < self.lr_factor <= 1 or self.lr_patience < 1:
             raise ValueError("lr_factor must be in (0, 1] and lr_patience >= 1")
         if not 0.0 <= self.labelled_fraction <= 1.0:
@@ -119,11 +129,12 @@ class TrainConfig:
             raise ValueError("val_fraction must be in [0, 1)")
         if self.supervised_weight < 0:
             raise ValueError("supervised_weight must be >= 0")
-        if self.guide_fit not in ("elbo", "exact"):
-            raise ValueError(f"guide_fit must be 'elbo' or 'exact', got {self.guide_fit!r}")
-        if self.guide_fit == "exact" and not self.cut:
-            raise ValueError("guide_fit 'exact' needs cut: fitted to its model's posterior, "
-                             "the guide's term must not train the model")
+        if self.guide_fit not in ("elbo", *GUIDE_REFITS):
+            raise ValueError("guide_fit must be 'elbo', 'exact' or 'simulated', got "
+                             f"{self.guide_fit!r}")
+        if self.guide_fit in GUIDE_REFITS and not self.cut:
+            raise ValueError(f"guide_fit {self.guide_fit!r} needs cut: fitted to its model's "
+                             "posterior, the guide's term must not train the model")
         if self.cut and self.labelled_fraction == 0:
             raise ValueError("cut needs labelled rows (labelled_fraction > 0): with the cut "
                              "the tire model learns from them only")
@@ -147,7 +158,7 @@ class FitResult:
     seconds: float = 0.0
     lr: list[float] = field(default_factory=list)  # learning rate after each validation
     convergence: dict = field(default_factory=dict)
-    guide_fit: dict = field(default_factory=dict)  # the guide's refit (guide_fit="exact")
+    guide_fit: dict = field(default_factory=dict)  # the guide's refit, when guide_fit is one
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -481,14 +492,18 @@ def _check_learned(res: FitResult, stopper: EarlyStopping, config: TrainConfig) 
 
 def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | None,
               config: TrainConfig) -> dict:
-    """Fit ``guide`` to ``model``'s exact posterior, the model frozen: minimize the
-    cross-entropy -E_p[log q(mu | F)] (the mass-covering KL up to a constant) over the
-    training rows, whose grid posteriors are computed once. Adam with the same schedule and
-    early stopping on the validation rows' cross-entropy (deterministic); the best guide is
-    kept. Returns its history; raises :class:`TrainingError` when it does not improve."""
+    """Fit ``guide`` to ``model``'s exact posterior, the model frozen, by the mass-covering
+    KL: ``config.guide_fit`` "exact" minimizes the cross-entropy -E_p[log q(mu | F)] over
+    the training rows, whose grid posteriors are computed once; "simulated" minimizes
+    -log q(mu | F) over fresh draws (mu, F) from the model at the training rows' states
+    (:class:`SimulatedPosteriorFit`). Adam with the same schedule and early stopping on the
+    validation rows' cross-entropy to their exact posteriors (deterministic) either way; the
+    best guide is kept. Returns its history; raises :class:`TrainingError` when it does not
+    improve."""
     exact = ExactPosteriorFit()
+    simulated = config.guide_fit == "simulated"
     t0 = time.perf_counter()
-    nodes, w = exact.targets(model, data.inputs, data.obs)
+    nodes, w = (None, None) if simulated else exact.targets(model, data.inputs, data.obs)
     vt = exact.targets(model, val.inputs, val.obs) if val is not None else None
 
     def val_loss() -> float:
@@ -504,18 +519,25 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
         threshold_mode="abs")
     stopper = EarlyStopping(config.patience)
     batches = Minibatches(len(data), config.batch_size, config.seed + 3)
-    out = {"objective": "cross-entropy to the model's exact posterior (grid, "
-           f"{exact.coarse} + {exact.fine} nodes), nats/row", "val_steps": [], "val_loss": [],
+    out = {"objective": ("-log q on draws from the model (mu from its prior, F from its "
+                         "likelihood, at the training rows' states)" if simulated else
+                         "cross-entropy to the model's exact posterior") + ", nats/row",
+           "validation": "cross-entropy to the held-out rows' exact posteriors (grid, "
+                         f"{exact.coarse} + {exact.fine} nodes), nats/row",
+           "val_steps": [], "val_loss": [],
            "val_loss0": val_loss() if val is not None else None, "stopped_early": False}
     bar = tqdm(range(1, config.steps + 1), desc="guide fit", disable=not config.progress,
                mininterval=0.5)
     step = 0
     for step in bar:
         idx = next(batches)
-        loss = exact.cross_entropy(guide, data.inputs[idx], data.obs[idx], nodes[:, idx],
-                                   w[:, idx], index=idx)
+        if simulated:
+            loss = SimulatedPosteriorFit.loss(model, guide, data.inputs[idx])
+        else:
+            loss = exact.cross_entropy(guide, data.inputs[idx], data.obs[idx], nodes[:, idx],
+                                       w[:, idx], index=idx)
         if not math.isfinite(loss.item()):
-            raise _diverged(step, "the guide's cross-entropy", loss.item(), config.lr)
+            raise _diverged(step, "the guide's refit objective", loss.item(), config.lr)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -632,7 +654,7 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
         res.best_step = res.steps_run
     # the gradients of the last step are still in .grad (zeroed only before a backward)
     res.convergence = convergence_report(res, config, _grad_norm(opt))
-    if config.guide_fit == "exact":
+    if config.guide_fit in GUIDE_REFITS:
         res.guide_fit = fit_guide(model, guide, data, val, config)
     res.seconds = seconds0 + time.perf_counter() - t0
     return res

@@ -121,9 +121,11 @@ def test_the_exact_fit_brings_the_guide_to_its_models_posterior() -> None:
     assert all(p.grad is None for p in model.parameters())  # the model is not trained
 
 
-def test_guide_fit_exact_needs_the_cut() -> None:
+@pytest.mark.parametrize("refit", ["exact", "simulated"])
+def test_a_guide_refit_needs_the_cut(refit: str) -> None:
     with pytest.raises(ValueError, match="needs cut"):
-        TrainConfig(guide_fit="exact")
+        TrainConfig(guide_fit=refit)
+    assert TrainConfig(cut=True, guide_fit=refit, validate_on="labelled").guide_fit == refit
     with pytest.raises(ValueError, match="guide_fit must be"):
         TrainConfig(cut=True, guide_fit="kl")
 
@@ -155,6 +157,15 @@ def test_the_exact_guide_fit_brings_a_cut_fits_guide_nearer_its_models_posterior
     assert gap_exact < 0.8 * gap_elbo
 
 
+def test_the_simulated_guide_fit_brings_a_cut_fits_guide_nearer_its_models_posterior() -> None:
+    history, gap_simulated = _cut_fit_gap("simulated")
+    assert "draws from the model" in history["objective"]
+    assert history["val_loss"] and min(history["val_loss"]) < history["val_loss0"]
+    _, gap_elbo = _cut_fit_gap("elbo")
+    # measured: 0.42 vs 0.60 exact sd after 300 steps
+    assert gap_simulated < 0.8 * gap_elbo
+
+
 def test_rfe_train_cut_with_the_exact_guide_fit(small_dataset, tmp_path, capsys) -> None:
     import json
 
@@ -170,6 +181,26 @@ def test_rfe_train_cut_with_the_exact_guide_fit(small_dataset, tmp_path, capsys)
     assert h["guide_fit"]["val_loss"] and h["guide_fit"]["steps_run"] > 0
     cfg = load_run(out).config["train"]
     assert cfg["cut"] and cfg["guide_fit"] == "exact"
+
+
+def test_rfe_train_with_the_simulated_guide_fit_and_its_own_guide_size(small_dataset, tmp_path,
+                                                                       capsys) -> None:
+    import json
+
+    from rfe_pyro import load_run
+    from rfe_pyro.cli import main
+
+    out = tmp_path / "run"
+    assert main(["train", str(small_dataset), "--out", str(out), "--steps", "200", "--cut",
+                 "--guide-fit", "simulated", "--guide-hidden", "16", "16", "16",
+                 "--label-sigma", "0.005,0.005", "--supervised-weight", "0", "--no-baseline",
+                 "--quiet"]) == 0
+    assert "exact posterior on draws from its model" in capsys.readouterr().out
+    h = json.loads((out / "history.json").read_text())
+    assert h["guide_fit"]["steps_run"] > 0 and "draws" in h["guide_fit"]["objective"]
+    run = load_run(out)
+    assert run.config["guide"]["hidden"] == [16, 16, 16]
+    assert run.config["model"]["hidden"] == [20, 100]
 
 
 def test_validating_on_the_labelled_rows_watches_the_model_only() -> None:
