@@ -81,6 +81,14 @@ CONFIGS = {
         "--supervised-weight", "0", "--decoder", "hybrid:slip_noise=0.1",
         "--validate-on", "labelled", "--guide", "mixture:components=3",
         "--guide-hidden", "128", "128", "128", "--guide-fit", "simulated"],
+    # gap_split: the fixed N(0.55, 0.3) prior costs the oracle 0.08 nats on these roads;
+    # a mixture prior fitted to the training labels (empirical Bayes) gets them back
+    "the same with a mixture prior fitted to the labels": [
+        "--cut", "--labelled-fraction", "1", "--label-sigma", "0.005,0.005",
+        "--supervised-weight", "0", "--decoder", "hybrid:slip_noise=0.1",
+        "--prior", "mixture:components=5", "--paper-guide",
+        "--validate-on", "labelled", "--guide", "mixture:components=3",
+        "--guide-hidden", "128", "128", "128", "--guide-fit", "simulated"],
     # what the state says about friction goes into a prior p(mu | state) fitted to the
     # labels, as the default's labelled term puts it into q
     "the same with a learned prior p(mu | state)": [

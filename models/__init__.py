@@ -5,7 +5,7 @@
 
 from .decoders import BrushDecoder, HybridDecoder, MagicFormulaDecoder, MLPDecoder
 from .likelihoods import GaussianLikelihood, StudentTLikelihood
-from .priors import BetaPrior, LabelSigma, NormalPrior, TruncatedNormalPrior
+from .priors import BetaPrior, LabelSigma, MixturePrior, NormalPrior, TruncatedNormalPrior
 from .protocols import Decoder, Likelihood, Prior
 from .spec import (
     DECODERS,
@@ -21,6 +21,6 @@ from .tire_model import TireModel
 
 __all__ = ["TireModel", "ModelSpec", "build_model", "MLPDecoder", "MagicFormulaDecoder",
            "HybridDecoder", "BrushDecoder", "GaussianLikelihood", "StudentTLikelihood",
-           "NormalPrior", "TruncatedNormalPrior", "BetaPrior", "LabelSigma", "Prior",
-           "Likelihood", "Decoder", "PRIORS", "LIKELIHOODS", "DECODERS", "register_prior",
+           "NormalPrior", "TruncatedNormalPrior", "BetaPrior", "MixturePrior", "LabelSigma",
+           "Prior", "Likelihood", "Decoder", "PRIORS", "LIKELIHOODS", "DECODERS", "register_prior",
            "register_likelihood", "register_decoder"]

@@ -17,10 +17,11 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from rfe_pyro.data.schema import MU_LOC, MU_SCALE, SLIP_REF
-from rfe_pyro.distributions import TruncatedNormal, scaled_beta
+from rfe_pyro.distributions import NormalMixture1D, TruncatedNormal, Where1D, scaled_beta
 from rfe_pyro.nets import MLP, Normalizer
 
-__all__ = ["LabelSigma", "NormalPrior", "TruncatedNormalPrior", "BetaPrior", "StatePrior"]
+__all__ = ["LabelSigma", "NormalPrior", "TruncatedNormalPrior", "BetaPrior", "StatePrior",
+           "MixturePrior"]
 
 
 @dataclass(frozen=True)
@@ -207,3 +208,64 @@ class StatePrior(nn.Module):
         labelled, mu_gt = _labels(mu_label, inputs.shape[0], inputs)
         return dist.Normal(torch.where(labelled, mu_gt, loc),
                            torch.where(labelled, sigma(inputs), scale))
+
+
+class MixturePrior(nn.Module):
+    """mu ~ sum_k w_k Normal(m_k, s_k), learned: the training labels' friction distribution
+    (empirical Bayes), where a fixed Normal puts mass on frictions no road has.
+
+    The weights, locations and scales start as ``components`` equal Normals spread over the
+    population prior's central 90 % and are fitted by maximum likelihood on the labelled
+    rows' mu_GT (:meth:`label_log_prob`, a ``pyro.factor`` of the model: constant in mu, so
+    no posterior changes by it); with ``--cut`` that is all they learn from. Labelled rows
+    keep the informative prior N(mu_GT, sigma(state)^2). It has no Gaussian kernel, so a
+    guide's closed-form label update is refused (CLI: ``--paper-guide``); the guide refits
+    (``--guide-fit exact|simulated``) need none. Measured on the paper-scale continuous data
+    (uniform friction on [0.1, 1]): see docs/results.md, study continuous.
+    """
+
+    name = "mixture"
+    #: no Gaussian kernel: a labelled row cannot be updated in closed form
+    gaussian_params = None
+
+    def __init__(self, components: int = 5, min_scale: float = 0.02) -> None:
+        super().__init__()
+        if components < 1:
+            raise ValueError("MixturePrior.components must be >= 1")
+        if not 0 < min_scale < MU_SCALE:
+            raise ValueError(f"MixturePrior.min_scale must be in (0, {MU_SCALE})")
+        self.min_scale = float(min_scale)
+        k = int(components)
+        spread = torch.linspace(-1.645, 1.645, k) if k > 1 else torch.zeros(1)
+        self.logits = nn.Parameter(torch.zeros(k))
+        self.locs = nn.Parameter(MU_LOC + MU_SCALE * spread)
+        # softplus(raw) + min_scale = the population scale over the components' count
+        start = max(MU_SCALE / k, 2 * self.min_scale) - self.min_scale
+        self.raw_scales = nn.Parameter(torch.full((k,), math.log(math.expm1(start))))
+
+    @property
+    def support(self) -> tuple[float, float]:
+        return (-float("inf"), float("inf"))
+
+    def mixture(self, n: int, like: Tensor) -> NormalMixture1D:
+        """The unlabelled rows' prior, batch shape (n,)."""
+        scale = self.min_scale + F.softplus(self.raw_scales)
+        k = self.locs.shape[0]
+        return NormalMixture1D(self.logits.to(like.dtype).expand(n, k),
+                               self.locs.to(like.dtype).expand(n, k),
+                               scale.to(like.dtype).expand(n, k))
+
+    def label_log_prob(self, inputs: Tensor, mu_label: Tensor) -> Tensor:
+        """log p(mu_GT) on labelled rows, 0 elsewhere: the labels' fit of the prior."""
+        labelled, mu_gt = _labels(mu_label, inputs.shape[0], inputs)
+        lp = self.mixture(inputs.shape[0], inputs).log_prob(mu_gt)
+        return torch.where(labelled, lp, torch.zeros_like(lp))
+
+    def distribution(self, inputs: Tensor, mu_label: Tensor | None = None,
+                     sigma: LabelSigma = LabelSigma()) -> dist.Distribution:
+        n = inputs.shape[0]
+        base = self.mixture(n, inputs)
+        labelled, mu_gt = _labels(mu_label, n, inputs)
+        if not bool(labelled.any()):
+            return base
+        return Where1D(labelled, dist.Normal(mu_gt, sigma(inputs)), base)

@@ -18,7 +18,14 @@ from rfe_pyro.physics.tir import TireParams
 
 from .decoders import BrushDecoder, HybridDecoder, MagicFormulaDecoder, MLPDecoder
 from .likelihoods import GaussianLikelihood, StudentTLikelihood
-from .priors import BetaPrior, LabelSigma, NormalPrior, StatePrior, TruncatedNormalPrior
+from .priors import (
+    BetaPrior,
+    LabelSigma,
+    MixturePrior,
+    NormalPrior,
+    StatePrior,
+    TruncatedNormalPrior,
+)
 from .protocols import Decoder, Likelihood, Prior, check_part
 from .tire_model import TireModel
 
@@ -38,7 +45,7 @@ register_likelihood = LIKELIHOODS.register
 register_decoder = DECODERS.register
 
 for _name, _cls in (("normal", NormalPrior), ("truncnormal", TruncatedNormalPrior),
-                    ("beta", BetaPrior), ("state", StatePrior)):
+                    ("beta", BetaPrior), ("state", StatePrior), ("mixture", MixturePrior)):
     PRIORS.register(_name, _cls, builtin=True)
 LIKELIHOODS.register("gaussian", GaussianLikelihood, builtin=True)
 LIKELIHOODS.register("studentt", StudentTLikelihood, builtin=True)

@@ -95,7 +95,8 @@ def test_model_samples_forces_without_obs(tire) -> None:
 
 
 def test_bad_specs_are_refused(tire) -> None:
-    with pytest.raises(ValueError, match="unknown prior 'laplace'; registered: beta, normal"):
+    with pytest.raises(ValueError,
+                       match="unknown prior 'laplace'; registered: beta, mixture, normal"):
         ModelSpec(prior="laplace")
     with pytest.raises(ValueError, match="has no argument.*hihg.*it takes loc, scale, low, high"):
         ModelSpec(prior="truncnormal", prior_args={"hihg": 1.2})
