@@ -553,9 +553,13 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
     bar.close()
     if stopper.best_state is not None:
         if stopper.best >= out["val_loss0"]:
+            # measured: on the 10 training runs of the small scale neither refit reached
+            # the held-out runs (best -0.25 against -0.39 nats/row before, both refits)
             raise TrainingError("the guide's fit to its model's exact posterior did not "
-                                f"improve ({stopper.best:.6g} vs {out['val_loss0']:.6g} "
-                                "nats/row before it); lower the learning rate")
+                                f"improve the held-out rows' cross-entropy ({stopper.best:.6g} "
+                                f"vs {out['val_loss0']:.6g} nats/row before it); lower the "
+                                "learning rate, raise --patience, or, with few training runs, "
+                                "keep --guide-fit elbo")
         guide.load_state_dict(stopper.best_state)
     out.update(steps_run=step, best_step=stopper.best_step or step,
                seconds=time.perf_counter() - t0)

@@ -226,3 +226,17 @@ def test_validating_on_the_labelled_rows_watches_the_model_only() -> None:
                                               progress=False, cut=True, guide_fit="exact",
                                               validate_on="labelled", val_fraction=0.25))
     assert res.val_loss and min(res.val_loss) < res.val_loss0
+
+
+@pytest.mark.parametrize("refit", ["exact", "simulated"])
+def test_a_refit_that_worsens_the_held_out_rows_is_an_error_not_a_result(refit: str) -> None:
+    from rfe_pyro.inference.svi import TrainingError, fit_guide
+
+    data = synthetic(1200, runs=6)
+    model, guide = _parts(data)
+    train, val = data.split_runs(0.3, seed=0)
+    # a learning rate far too high: one step throws the guide off its start
+    config = TrainConfig(steps=2, batch_size=256, lr=5.0, val_every=1, patience=1,
+                         progress=False, cut=True, guide_fit=refit)
+    with pytest.raises(TrainingError, match="did not improve the held-out rows"):
+        fit_guide(model, guide, train, val, config)
