@@ -89,6 +89,15 @@ CONFIGS = {
         "--prior", "mixture:components=5", "--paper-guide",
         "--validate-on", "labelled", "--guide", "mixture:components=3",
         "--guide-hidden", "128", "128", "128", "--guide-fit", "simulated"],
+    # the five free components follow the lumps of 65 training runs' frictions (seed 1's
+    # 68 % interval covered 63.7 %) and the discrete levels (58 %); components no narrower
+    # than 0.08 cannot
+    "the same with a smooth mixture prior (components sd >= 0.08)": [
+        "--cut", "--labelled-fraction", "1", "--label-sigma", "0.005,0.005",
+        "--supervised-weight", "0", "--decoder", "hybrid:slip_noise=0.1",
+        "--prior", "mixture:components=5,min_scale=0.08", "--paper-guide",
+        "--validate-on", "labelled", "--guide", "mixture:components=3",
+        "--guide-hidden", "128", "128", "128", "--guide-fit", "simulated"],
     # what the state says about friction goes into a prior p(mu | state) fitted to the
     # labels, as the default's labelled term puts it into q
     "the same with a learned prior p(mu | state)": [
