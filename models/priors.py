@@ -220,8 +220,11 @@ class MixturePrior(nn.Module):
     no posterior changes by it); with ``--cut`` that is all they learn from. Labelled rows
     keep the informative prior N(mu_GT, sigma(state)^2). It has no Gaussian kernel, so a
     guide's closed-form label update is refused (CLI: ``--paper-guide``); the guide refits
-    (``--guide-fit exact|simulated``) need none. Measured on the paper-scale continuous data
-    (uniform friction on [0.1, 1]): see docs/results.md, study continuous.
+    (``--guide-fit exact|simulated``) need none. ``min_scale`` floors the components' sd:
+    free components follow the lumps that few training runs' frictions leave (paper-scale
+    continuous data, 65 training runs: one seed's 68 % interval covered 63.7 %), components
+    no narrower than 0.08 do not (67.0 and 70.0 %); docs/results.md, "study continuous,
+    physical decoder and guide fitted on draws".
     """
 
     name = "mixture"
