@@ -116,6 +116,8 @@ class GuideSpec:
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}")
         object.__setattr__(self, "hidden", tuple(self.hidden))
+        if not self.hidden or min(self.hidden) < 1:
+            raise ValueError("the guide's hidden sizes must be >= 1 (--guide-hidden)")
         object.__setattr__(self, "guide_args", dict(self.guide_args))
 
     def to_dict(self) -> dict:

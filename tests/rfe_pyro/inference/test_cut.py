@@ -201,6 +201,10 @@ def test_rfe_train_with_the_simulated_guide_fit_and_its_own_guide_size(small_dat
     run = load_run(out)
     assert run.config["guide"]["hidden"] == [16, 16, 16]
     assert run.config["model"]["hidden"] == [20, 100]
+    assert main(["train", str(small_dataset), "--out", str(tmp_path / "bad"), "--steps", "5",
+                 "--guide-hidden", "0", "--no-baseline", "--quiet"]) == 2
+    assert "--guide-hidden" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
 
 
 def test_validating_on_the_labelled_rows_watches_the_model_only() -> None:
