@@ -35,6 +35,13 @@ from rfe_pyro.data.validation import write_section
 
 RFE = [sys.executable, "-m", "rfe_pyro.cli"]
 
+#: the tire file's physics learned under the cut from every row's exact label, the mixture
+#: guide refitted to it afterwards (how: the rows below)
+_HYBRID_CUT = ["--cut", "--labelled-fraction", "1", "--label-sigma", "0.005,0.005",
+               "--supervised-weight", "0", "--decoder", "hybrid:slip_noise=0.1",
+               "--validate-on", "labelled", "--guide", "mixture:components=3"]
+_ON_DRAWS = ["--guide-hidden", "128", "128", "128", "--guide-fit", "simulated"]
+
 #: configuration name -> extra `rfe train` arguments; the first is the default
 CONFIGS = {
     "normal guide (default)": [],
@@ -67,44 +74,23 @@ CONFIGS = {
     # the same prior, all of it in the MLP decoder's likelihood; the tire file's Magic
     # Formula with the slip noise carried through its slope is what the simulator does
     "cut, every row labelled exactly, hybrid decoder with slip noise, mixture refitted": [
-        "--cut", "--labelled-fraction", "1", "--label-sigma", "0.005,0.005",
-        "--supervised-weight", "0", "--decoder", "hybrid:slip_noise=0.1",
-        "--validate-on", "labelled", "--guide", "mixture:components=3",
-        "--guide-fit", "exact"],
+        *_HYBRID_CUT, "--guide-fit", "exact"],
     # the row above's model is the oracle's likelihood (gap_split: within 0.01 nats under
     # the same prior) and its guide the gap: fitted to the recorded rows' exact posteriors it
     # learns the training runs' (F, state) and misses the held-out runs'; fitted on fresh
     # draws from the frozen model (and deeper), it generalizes
     "cut, every row labelled exactly, hybrid decoder with slip noise, mixture refitted on "
-    "draws from its model, 128-128-128 guide": [
-        "--cut", "--labelled-fraction", "1", "--label-sigma", "0.005,0.005",
-        "--supervised-weight", "0", "--decoder", "hybrid:slip_noise=0.1",
-        "--validate-on", "labelled", "--guide", "mixture:components=3",
-        "--guide-hidden", "128", "128", "128", "--guide-fit", "simulated"],
+    "draws from its model, 128-128-128 guide": [*_HYBRID_CUT, *_ON_DRAWS],
     # gap_split: the fixed N(0.55, 0.3) prior costs the oracle 0.08 nats on these roads;
     # a mixture prior fitted to the training labels (empirical Bayes) gets them back
     "the same with a mixture prior fitted to the labels": [
-        "--cut", "--labelled-fraction", "1", "--label-sigma", "0.005,0.005",
-        "--supervised-weight", "0", "--decoder", "hybrid:slip_noise=0.1",
-        "--prior", "mixture:components=5", "--paper-guide",
-        "--validate-on", "labelled", "--guide", "mixture:components=3",
-        "--guide-hidden", "128", "128", "128", "--guide-fit", "simulated"],
+        *_HYBRID_CUT, *_ON_DRAWS, "--prior", "mixture:components=5", "--paper-guide"],
     # the five free components follow the lumps of 65 training runs' frictions (seed 1's
     # 68 % interval covered 63.7 %) and the discrete levels (58 %); components no narrower
     # than 0.08 cannot
     "the same with a smooth mixture prior (components sd >= 0.08)": [
-        "--cut", "--labelled-fraction", "1", "--label-sigma", "0.005,0.005",
-        "--supervised-weight", "0", "--decoder", "hybrid:slip_noise=0.1",
-        "--prior", "mixture:components=5,min_scale=0.08", "--paper-guide",
-        "--validate-on", "labelled", "--guide", "mixture:components=3",
-        "--guide-hidden", "128", "128", "128", "--guide-fit", "simulated"],
-    # what the state says about friction goes into a prior p(mu | state) fitted to the
-    # labels, as the default's labelled term puts it into q
-    "the same with a learned prior p(mu | state)": [
-        "--cut", "--labelled-fraction", "1", "--label-sigma", "0.005,0.005",
-        "--supervised-weight", "0", "--decoder", "hybrid:slip_noise=0.1", "--prior", "state",
-        "--validate-on", "labelled", "--guide", "mixture:components=3",
-        "--guide-hidden", "128", "128", "128", "--guide-fit", "simulated"],
+        *_HYBRID_CUT, *_ON_DRAWS, "--prior", "mixture:components=5,min_scale=0.08",
+        "--paper-guide"],
 }
 
 
