@@ -44,7 +44,7 @@ def split(run_dir: Path, rows: int, seed: int) -> dict:
     from rfe_pyro.data.tensors import TireData
     from rfe_pyro.evaluation.workflow import run_data
     from rfe_pyro.physics.tir import read_tir
-    from rfe_pyro.references.nuts import log_joint_grid, quadrature_posterior
+    from rfe_pyro.references.nuts import quadrature_posterior
     from rfe_pyro.references.oracle import exact_posterior, grid_read_outs, oracle_prior_range
 
     run = load_run(run_dir)
@@ -76,15 +76,16 @@ def split(run_dir: Path, rows: int, seed: int) -> dict:
             torch.as_tensor(g, dtype=data.inputs.dtype)[:, None].expand(-1, len(data)))
     own = wide.density * np.exp(lp.double().numpy().T - lp.double().numpy().max())
     flat = wide.density * ((g >= lo) & (g <= hi))[None]
-    # the model's likelihood alone: its log joint less its own prior, on the data's range
+    # the model's likelihood alone (its own observation density), on the data's range
     grid = torch.linspace(lo, hi, 3001, dtype=torch.float64)
+    tt = data.mu.double().clamp(lo, hi)
     with torch.no_grad():
-        like = log_joint_grid(run.model, data, grid) - run.model.prior_dist(data.inputs).log_prob(
-            grid[:, None].expand(-1, len(data)).to(data.inputs.dtype)).T.double()
-        tt = data.mu.double().clamp(lo, hi)
-        at = (run.model.log_joint(tt.to(data.inputs.dtype), data.inputs, data.obs)
-              - run.model.prior_dist(data.inputs).log_prob(tt.to(data.inputs.dtype))).double()
-    model_flat = grid_read_outs(grid, torch.cat([like, at[:, None]], 1), tt)
+        like = torch.cat([run.model.likelihood_dist(
+            grid[i: i + 256, None].expand(-1, len(data)).to(data.inputs.dtype),
+            data.inputs).log_prob(data.obs).T.double() for i in range(0, len(grid), 256)]
+            + [run.model.likelihood_dist(tt.to(data.inputs.dtype), data.inputs)
+               .log_prob(data.obs).double()[:, None]], 1)
+    model_flat = grid_read_outs(grid, like, tt)
     return {"run": str(run_dir), "rows": len(data),
             "guide": (q_nll, q_mae), "model exact": (float(exact.nll.mean()),
                                                     float(np.abs(exact.mean - mu).mean())),

@@ -242,7 +242,8 @@ def _print_trained(run, out: Path) -> None:
     refit = h.get("guide_fit") or {}
     if refit:
         best_ce = min(refit["val_loss"], default=float("nan"))
-        how = " on draws from its model" if "draws" in refit.get("objective", "") else ""
+        drawn = run.config["train"].get("guide_fit") == "simulated"
+        how = " on draws from its model" if drawn else ""
         print(f"then the guide refitted to its model's exact posterior{how}: "
               f"{refit['steps_run']} steps in {refit['seconds']:.0f} s, best validation "
               f"cross-entropy {best_ce:.3f} nats/row at step {refit['best_step']}")

@@ -160,13 +160,13 @@ class SimulatedPosteriorFit:
     exact posterior is its minimum, as for :class:`ExactPosteriorFit`; but every step draws
     fresh forces over every friction at every recorded state, where the recorded rows tie
     each state to its run's friction. Fitted to those rows' exact posteriors, a guide learns
-    the training runs' region of (F, state) and misses the held-out runs' (measured on the
-    hybrid decoder: training cross-entropy -0.58 and falling while the held-out runs' rose
-    from -0.49 to -0.43); on draws, the held-out runs' reached -0.65 and the test log loss
-    came within 0.01 nats of the exact posterior's (-0.940 against -0.949, 1,000 rows). The
-    sleep phase of wake-sleep (Hinton et al. 1995), or neural posterior estimation
-    (Papamakarios & Murray 2016) on the learned model; one decoder pass per row and step,
-    no quadrature."""
+    the training runs' region of (F, state) and misses the held-out runs' (exploratory
+    refits on the hybrid decoder: training cross-entropy -0.58 and falling while the
+    held-out runs' rose from -0.49 to -0.43). On draws the guide's test log loss came within
+    0.033 nats of its model's exact posterior's, against 0.135 for the fit to the recorded
+    rows (docs/results.md, "gap split, physical decoder"). The sleep phase of wake-sleep
+    (Hinton et al. 1995), or neural posterior estimation (Papamakarios & Murray 2016) on the
+    learned model; one decoder pass per row and step, no quadrature."""
 
     @staticmethod
     def loss(model, guide, inputs: Tensor) -> Tensor:
