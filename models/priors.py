@@ -164,6 +164,16 @@ class StatePrior(nn.Module):
     likelihood on the labelled rows' mu_GT (:meth:`label_log_prob`, a ``pyro.factor`` of the
     model: constant in mu, so no posterior changes by it) and by the ELBO's prior term on the
     unlabelled rows. Labelled rows keep the informative prior N(mu_GT, sigma(state)^2).
+
+    ``population_mix``: the unlabelled rows' prior becomes
+    ``(1 - w) Normal(m(state), s(state)) + w * population``, with ``w`` fitted by maximum
+    likelihood to the held-out runs' labels once the tire model is fitted
+    (:meth:`calibrate`, called by training before the guide's refit). Fitted on the training
+    runs, p(mu | state) is right there and over-confident on new maneuvers (paper-scale
+    continuous data: z-scores' sd 0.94 on the training runs, 1.42 and 1.25 on the held-out
+    ones, two seeds); the population component carries the runs it does not predict. Not a
+    Gaussian kernel then, so the guide's closed-form label update is refused
+    (``--paper-guide``).
     """
 
     name = "state"
@@ -171,12 +181,19 @@ class StatePrior(nn.Module):
     population = NormalPrior()
 
     def __init__(self, normalizer: Normalizer, hidden: Sequence[int] = (32, 32),
-                 activation: str = "tanh", min_scale: float = 0.02) -> None:
+                 activation: str = "tanh", min_scale: float = 0.02,
+                 population_mix: bool = False) -> None:
         super().__init__()
         if not 0 < min_scale < MU_SCALE:
             raise ValueError(f"StatePrior.min_scale must be in (0, {MU_SCALE})")
+        if not isinstance(population_mix, bool):
+            raise ValueError("StatePrior.population_mix must be true or false, got "
+                             f"{population_mix!r}")
         self.normalizer = normalizer
         self.min_scale = float(min_scale)
+        self.population_mix = population_mix
+        #: the population component's weight w; 0 until :meth:`calibrate` (saved with the model)
+        self.register_buffer("population_weight", torch.zeros(()))
         self.net = MLP(3, tuple(hidden), 2, activation)
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
@@ -187,8 +204,14 @@ class StatePrior(nn.Module):
     def support(self) -> tuple[float, float]:
         return (-float("inf"), float("inf"))
 
-    def gaussian_kernel(self, inputs: Tensor) -> tuple[Tensor, Tensor]:
-        """Per-row (loc, scale) of the unlabelled rows' prior."""
+    @property
+    def gaussian_kernel(self):
+        """Per-row (loc, scale) of the unlabelled rows' prior, a function of the inputs, for
+        a guide's closed-form label update; None with ``population_mix`` (no Gaussian)."""
+        return None if self.population_mix else self.state_kernel
+
+    def state_kernel(self, inputs: Tensor) -> tuple[Tensor, Tensor]:
+        """Per-row (loc, scale) of Normal(m(state), s(state))."""
         out = self.net(self.normalizer.states(inputs))
         loc = MU_LOC + MU_SCALE * out[..., 0]
         scale = self.min_scale + (MU_SCALE - self.min_scale) * F.softplus(out[..., 1]
@@ -198,16 +221,57 @@ class StatePrior(nn.Module):
     def label_log_prob(self, inputs: Tensor, mu_label: Tensor) -> Tensor:
         """log p(mu_GT | state) on labelled rows, 0 elsewhere: the labels' fit of the prior."""
         labelled, mu_gt = _labels(mu_label, inputs.shape[0], inputs)
-        loc, scale = self.gaussian_kernel(inputs)
+        loc, scale = self.state_kernel(inputs)
         return torch.where(labelled, dist.Normal(loc, scale).log_prob(mu_gt),
                            torch.zeros_like(mu_gt))
 
+    def _mixed(self, loc: Tensor, scale: Tensor) -> NormalMixture1D:
+        """(1 - w) Normal(loc, scale) + w * population, per row."""
+        w = self.population_weight.to(loc.dtype)
+        logits = torch.stack([torch.log1p(-w), torch.log(w)]).expand(loc.shape + (2,))
+        pop = self.population
+        return NormalMixture1D(logits, torch.stack([loc, torch.full_like(loc, pop.loc)], -1),
+                               torch.stack([scale, torch.full_like(scale, pop.scale)], -1))
+
+    @torch.no_grad()
+    def calibrate(self, inputs: Tensor, mu: Tensor, iterations: int = 2000) -> dict | None:
+        """With ``population_mix``, fit ``w`` to held-out rows' labels ``mu`` by maximum
+        likelihood (EM over the two fixed components; the log likelihood is concave in w)
+        and return what it did; None otherwise (nothing to calibrate)."""
+        if not self.population_mix:
+            return None
+        keep = torch.isfinite(mu)
+        if not bool(keep.any()):
+            raise ValueError("StatePrior.calibrate needs held-out rows with labels (mu)")
+        y = mu[keep].double()
+        loc, scale = (t.double() for t in self.state_kernel(inputs[keep]))
+        la = dist.Normal(loc, scale).log_prob(y)
+        lb = dist.Normal(self.population.loc, self.population.scale).log_prob(y)
+        w = torch.tensor(0.5, dtype=torch.float64)
+        for _ in range(iterations):
+            a, b = torch.log1p(-w) + la, torch.log(w) + lb
+            new = torch.exp(b - torch.logaddexp(a, b)).mean().clamp(1e-6, 1 - 1e-6)
+            done = abs(float(new - w)) < 1e-9
+            w = new
+            if done:
+                break
+        self.population_weight.fill_(float(w))
+        w = self.population_weight.double()  # what the model holds (its dtype)
+        nll = -torch.logaddexp(torch.log1p(-w) + la, torch.log(w) + lb).mean()
+        return {"population_weight": float(w), "rows": int(keep.sum()),
+                "held_out_nll_state_only": float(-la.mean()), "held_out_nll": float(nll)}
+
     def distribution(self, inputs: Tensor, mu_label: Tensor | None = None,
                      sigma: LabelSigma = LabelSigma()) -> dist.Distribution:
-        loc, scale = self.gaussian_kernel(inputs)
+        loc, scale = self.state_kernel(inputs)
         labelled, mu_gt = _labels(mu_label, inputs.shape[0], inputs)
-        return dist.Normal(torch.where(labelled, mu_gt, loc),
-                           torch.where(labelled, sigma(inputs), scale))
+        if not self.population_mix:
+            return dist.Normal(torch.where(labelled, mu_gt, loc),
+                               torch.where(labelled, sigma(inputs), scale))
+        base = self._mixed(loc, scale)
+        if not bool(labelled.any()):
+            return base
+        return Where1D(labelled, dist.Normal(mu_gt, sigma(inputs)), base)
 
 
 class MixturePrior(nn.Module):

@@ -239,6 +239,11 @@ def _print_trained(run, out: Path) -> None:
           f"{h['steps_run']} steps in {h['seconds']:.0f} s, best validation -ELBO "
           f"{best:.3f} nats/row at step {h['best_step']}"
           f"{' (early stop)' if h['stopped_early'] else ''}")
+    cal = h.get("prior_calibration") or {}
+    if cal:
+        print(f"then the prior's population weight fitted to {cal['rows']:,} held-out rows' "
+              f"labels: w = {cal['population_weight']:.3f} (their -log p(mu) "
+              f"{cal['held_out_nll_state_only']:.3f} -> {cal['held_out_nll']:.3f} nats/row)")
     refit = h.get("guide_fit") or {}
     if refit:
         best_ce = min(refit["val_loss"], default=float("nan"))

@@ -159,6 +159,8 @@ class FitResult:
     lr: list[float] = field(default_factory=list)  # learning rate after each validation
     convergence: dict = field(default_factory=dict)
     guide_fit: dict = field(default_factory=dict)  # the guide's refit, when guide_fit is one
+    #: the prior's fit to the held-out runs' labels, when it has one (``prior.calibrate``)
+    prior_calibration: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -490,6 +492,34 @@ def _check_learned(res: FitResult, stopper: EarlyStopping, config: TrainConfig) 
             f"{config.lr:g}) is likely too high, or train longer")
 
 
+def _calibrates(model: nn.Module) -> bool:
+    return bool(getattr(model.prior, "population_mix", False))
+
+
+def check_prior_calibration(model: nn.Module, config: TrainConfig) -> None:
+    """Refuse, before any training, a prior fitted to the held-out runs (a StatePrior with
+    ``population_mix``) without them or without a guide refitted to it afterwards."""
+    if not _calibrates(model):
+        return
+    if config.guide_fit not in GUIDE_REFITS:
+        raise ValueError("a prior with population_mix is fitted to the held-out runs after "
+                         "the tire model, so the guide must be refitted to it: add --cut "
+                         "--guide-fit simulated (or exact)")
+    if config.val_fraction == 0:
+        raise ValueError("a prior with population_mix is fitted to the held-out runs' "
+                         "labels: it needs val_fraction > 0")
+
+
+def _calibrate_prior(model: nn.Module, val: TireData | None) -> dict:
+    """The prior's own fit to the held-out runs' labels (``prior.calibrate``), once the tire
+    model is fitted and before the guide's refit; {} for a prior with none."""
+    if not _calibrates(model):
+        return {}
+    if val is None:
+        raise ValueError("a prior with population_mix needs held-out runs (val_fraction > 0)")
+    return model.prior.calibrate(val.inputs, val.mu) or {}
+
+
 def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | None,
               config: TrainConfig) -> dict:
     """Fit ``guide`` to ``model``'s exact posterior, the model frozen, by the mass-covering
@@ -580,6 +610,7 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     every step. Raises :class:`TrainingError` when the loss becomes non-finite or the best
     validation loss is no better than before training.
     """
+    check_prior_calibration(model, config)
     torch.manual_seed(config.seed)
     pyro.set_rng_seed(config.seed)
     data, val, mu_label = _split_and_label(data, val, config)
@@ -659,6 +690,7 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     # the gradients of the last step are still in .grad (zeroed only before a backward)
     res.convergence = convergence_report(res, config, _grad_norm(opt))
     if config.guide_fit in GUIDE_REFITS:
+        res.prior_calibration = _calibrate_prior(model, val)
         res.guide_fit = fit_guide(model, guide, data, val, config)
     res.seconds = seconds0 + time.perf_counter() - t0
     return res

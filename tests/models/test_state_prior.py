@@ -105,3 +105,95 @@ def test_state_prior_run_saves_and_reloads(small_dataset, tmp_path) -> None:
         loc, _ = run.model.prior.gaussian_kernel(data.inputs)
         again = rfe_pyro.load_run(out).model.prior.gaussian_kernel(data.inputs)[0]
     assert torch.equal(loc, again) and float(loc.std()) > 0  # trained, not the start
+
+
+def _mixing_prior(n: int = 6000):
+    """A StatePrior with population_mix whose p(mu | state) learned the load's friction."""
+    data = synthetic(n)
+    norm = Normalizer(2).fit(data.inputs, data.obs)
+    prior = build_model(ModelSpec(prior="state", prior_args={"population_mix": True}),
+                        norm).prior
+    mu = 0.1 + 0.9 * (data.inputs[:, 2] - 2500) / 5000 + 0.03 * torch.randn(n)
+    opt = torch.optim.Adam(prior.parameters(), lr=1e-2)
+    for _ in range(400):
+        opt.zero_grad()
+        (-prior.label_log_prob(data.inputs, mu).mean()).backward()
+        opt.step()
+    with torch.no_grad():
+        loc, scale = prior.state_kernel(data.inputs)
+    return prior, data, loc, scale
+
+
+def test_population_weight_is_found_on_held_out_labels_and_is_zero_when_none_is_needed(
+        ) -> None:
+    prior, data, loc, scale = _mixing_prior()
+    g = torch.Generator().manual_seed(3)
+    own = loc + scale * torch.randn(len(loc), generator=g)  # labels the state prior predicts
+    assert prior.calibrate(data.inputs, own)["population_weight"] < 0.02
+    pop = 0.55 + 0.3 * torch.randn(len(loc), generator=g)
+    mixed = torch.where(torch.rand(len(loc), generator=g) < 0.2, pop, own)
+    res = prior.calibrate(data.inputs, mixed)
+    assert abs(res["population_weight"] - 0.2) < 0.03
+    assert res["held_out_nll"] < res["held_out_nll_state_only"]
+    assert float(prior.population_weight) == res["population_weight"]
+
+
+def test_population_mix_is_the_prior_of_unlabelled_rows_and_leaves_labelled_ones() -> None:
+    prior, data, loc, scale = _mixing_prior(200)
+    prior.population_weight.fill_(0.25)
+    mu = torch.linspace(-0.2, 1.3, 200)
+    labels = torch.where(torch.arange(200) % 2 == 0, data.mu, torch.nan)
+    with torch.no_grad():
+        got = prior.distribution(data.inputs, labels).log_prob(mu)
+    want = torch.logaddexp(torch.log(torch.tensor(0.75)) + torch.distributions.Normal(
+        loc, scale).log_prob(mu), torch.log(torch.tensor(0.25)) + torch.distributions.Normal(
+        0.55, 0.3).log_prob(mu))
+    informative = torch.distributions.Normal(data.mu, LabelSigma()(data.inputs)).log_prob(mu)
+    odd = torch.arange(200) % 2 == 1
+    assert torch.allclose(got[odd], want[odd], atol=1e-5)
+    assert torch.allclose(got[~odd], informative[~odd], atol=1e-5)
+
+
+def test_population_mix_refuses_the_closed_form_label_update_and_bad_values() -> None:
+    import pytest
+
+    from guides import GuideSpec, build_guide
+
+    prior, data, _, _ = _mixing_prior(64)
+    assert prior.gaussian_kernel is None
+    with pytest.raises(ValueError, match="--paper-guide"):
+        build_guide(GuideSpec(), prior.normalizer, prior, LabelSigma())
+    build_guide(GuideSpec(label_update=False), prior.normalizer, prior, LabelSigma())
+    with pytest.raises(ValueError, match="population_mix"):
+        build_model(ModelSpec(prior="state", prior_args={"population_mix": "yes"}),
+                    prior.normalizer)
+
+
+def test_population_mix_without_a_guide_refit_is_refused_before_anything_is_written(
+        small_dataset, tmp_path, capsys) -> None:
+    from rfe_pyro.cli import main
+
+    out = tmp_path / "run"
+    assert main(["train", str(small_dataset), "--out", str(out), "--steps", "20",
+                 "--prior", "state:population_mix=true", "--paper-guide", "--no-baseline",
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--guide-fit simulated" in err[0]
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_population_mix_run_fits_the_weight_and_reloads_it(small_dataset, tmp_path) -> None:
+    import json
+
+    import rfe_pyro
+    from rfe_pyro.cli import main
+
+    out = tmp_path / "run"
+    assert main(["train", str(small_dataset), "--out", str(out), "--steps", "40",
+                 "--batch-size", "256", "--cut", "--labelled-fraction", "1",
+                 "--guide-fit", "simulated", "--prior", "state:hidden=[16],population_mix=true",
+                 "--paper-guide", "--no-baseline", "--quiet"]) == 0
+    cal = json.loads((out / "history.json").read_text())["prior_calibration"]
+    w = rfe_pyro.load_run(out).model.prior.population_weight
+    assert cal["rows"] > 0 and 0 < cal["population_weight"] < 1
+    assert float(w) == cal["population_weight"]
