@@ -171,9 +171,9 @@ class StatePrior(nn.Module):
     (:meth:`calibrate`, called by training before the guide's refit). Fitted on the training
     runs, p(mu | state) is right there and over-confident on new maneuvers (paper-scale
     continuous data: z-scores' sd 0.94 on the training runs, 1.42 and 1.25 on the held-out
-    ones, two seeds); the population component carries the runs it does not predict. Not a
-    Gaussian kernel then, so the guide's closed-form label update is refused
-    (``--paper-guide``).
+    ones, two seeds); the population component carries the runs it does not predict. The
+    guide's closed-form label update divides out the Normal, exact while the tire model is
+    fitted (w = 0 until then); the guide refitted afterwards is the unlabelled posterior.
     """
 
     name = "state"
@@ -204,11 +204,20 @@ class StatePrior(nn.Module):
     def support(self) -> tuple[float, float]:
         return (-float("inf"), float("inf"))
 
-    @property
-    def gaussian_kernel(self):
-        """Per-row (loc, scale) of the unlabelled rows' prior, a function of the inputs, for
-        a guide's closed-form label update; None with ``population_mix`` (no Gaussian)."""
-        return None if self.population_mix else self.state_kernel
+    def gaussian_kernel(self, inputs: Tensor) -> tuple[Tensor, Tensor]:
+        """Per-row (loc, scale) of the unlabelled rows' prior, for a guide's closed-form
+        label update. With ``population_mix`` the prior is this Normal until
+        :meth:`calibrate` (so the update is exact while the tire model is fitted) and a
+        mixture after it, when a labelled row's update is refused rather than approximated."""
+        if self._mixing():
+            raise ValueError("the StatePrior is mixed with the population prior "
+                             f"(w = {float(self.population_weight):.3g}): not Gaussian, so a "
+                             "labelled row cannot be updated in closed form; read the "
+                             "refitted guide out without labels")
+        return self.state_kernel(inputs)
+
+    def _mixing(self) -> bool:
+        return self.population_mix and float(self.population_weight) > 0
 
     def state_kernel(self, inputs: Tensor) -> tuple[Tensor, Tensor]:
         """Per-row (loc, scale) of Normal(m(state), s(state))."""
@@ -265,7 +274,7 @@ class StatePrior(nn.Module):
                      sigma: LabelSigma = LabelSigma()) -> dist.Distribution:
         loc, scale = self.state_kernel(inputs)
         labelled, mu_gt = _labels(mu_label, inputs.shape[0], inputs)
-        if not self.population_mix:
+        if not self._mixing():  # before calibrate: the Normal itself
             return dist.Normal(torch.where(labelled, mu_gt, loc),
                                torch.where(labelled, sigma(inputs), scale))
         base = self._mixed(loc, scale)

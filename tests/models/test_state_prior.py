@@ -154,16 +154,24 @@ def test_population_mix_is_the_prior_of_unlabelled_rows_and_leaves_labelled_ones
     assert torch.allclose(got[~odd], informative[~odd], atol=1e-5)
 
 
-def test_population_mix_refuses_the_closed_form_label_update_and_bad_values() -> None:
+def test_population_mix_label_update_is_exact_before_calibration_and_refused_after(
+        ) -> None:
     import pytest
 
     from guides import GuideSpec, build_guide
 
-    prior, data, _, _ = _mixing_prior(64)
-    assert prior.gaussian_kernel is None
-    with pytest.raises(ValueError, match="--paper-guide"):
-        build_guide(GuideSpec(), prior.normalizer, prior, LabelSigma())
-    build_guide(GuideSpec(label_update=False), prior.normalizer, prior, LabelSigma())
+    prior, data, loc, scale = _mixing_prior(64)
+    guide = build_guide(GuideSpec(), prior.normalizer, prior, LabelSigma())
+    assert guide.label_update is not None
+    mu = torch.linspace(0.0, 1.2, 64)
+    with torch.no_grad():  # w = 0: the prior is the Normal the update divides out
+        got = prior.distribution(data.inputs).log_prob(mu)
+        k_loc, k_scale = prior.gaussian_kernel(data.inputs)
+    assert torch.allclose(got, torch.distributions.Normal(loc, scale).log_prob(mu))
+    assert torch.equal(k_loc, loc) and torch.equal(k_scale, scale)
+    prior.population_weight.fill_(0.1)
+    with pytest.raises(ValueError, match="not Gaussian"):
+        prior.gaussian_kernel(data.inputs)
     with pytest.raises(ValueError, match="population_mix"):
         build_model(ModelSpec(prior="state", prior_args={"population_mix": "yes"}),
                     prior.normalizer)
@@ -175,7 +183,7 @@ def test_population_mix_without_a_guide_refit_is_refused_before_anything_is_writ
 
     out = tmp_path / "run"
     assert main(["train", str(small_dataset), "--out", str(out), "--steps", "20",
-                 "--prior", "state:population_mix=true", "--paper-guide", "--no-baseline",
+                 "--prior", "state:population_mix=true", "--no-baseline",
                  "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--guide-fit simulated" in err[0]
@@ -192,7 +200,7 @@ def test_population_mix_run_fits_the_weight_and_reloads_it(small_dataset, tmp_pa
     assert main(["train", str(small_dataset), "--out", str(out), "--steps", "40",
                  "--batch-size", "256", "--cut", "--labelled-fraction", "1",
                  "--guide-fit", "simulated", "--prior", "state:hidden=[16],population_mix=true",
-                 "--paper-guide", "--no-baseline", "--quiet"]) == 0
+                 "--no-baseline", "--quiet"]) == 0
     cal = json.loads((out / "history.json").read_text())["prior_calibration"]
     w = rfe_pyro.load_run(out).model.prior.population_weight
     assert cal["rows"] > 0 and 0 < cal["population_weight"] < 1

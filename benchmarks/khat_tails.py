@@ -1,0 +1,100 @@
+"""Where PSIS k-hat > 0.7 comes from: the share of flagged rows against the number of draws,
+and how much the flagged rows' importance weights actually vary.
+
+k-hat is the shape of the importance weights' upper tail (Vehtari et al. 2024) and does not
+see the tail's mass: a guide whose log density ratio to the exact posterior rises by one nat
+at its 0.1 % quantile is flagged although importance sampling from it barely moves. This
+script measures, on the rows ``rfe reference`` and the study use (same selection, q drawn
+through its own icdf), per run and number of draws S: the share of rows with k-hat > 0.7,
+the flagged rows' median effective sample size over S and median largest normalized weight
+(S * max w / sum w; 1 for a perfect guide) and their mean KL(q || exact), against the other
+rows'. A share that grows with S is a real tail mismatch; a flagged row whose weights stay
+within a few times their mean is one that does not matter for any read-out.
+
+Run:
+    .venv/bin/python benchmarks/khat_tails.py runs/study/cont/<run>-s0 runs/study/cont/<run>-s1
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from _page import add_page_arguments, check_page  # the helper beside this script
+from scipy import special
+
+
+def tails(run_dir: Path, draws: list[int], points: int, seed: int) -> list[dict]:
+    from rfe_pyro import load_run
+    from rfe_pyro.data.tensors import TireData
+    from rfe_pyro.evaluation.workflow import run_data
+    from rfe_pyro.references.compare import _icdf_draws, _log_q_grid
+    from rfe_pyro.references.diagnostics import kl_q_p_grid, run_psis
+    from rfe_pyro.references.nuts import quadrature_posterior, select_rows
+
+    run = load_run(run_dir)
+    run.model.eval()
+    run.guide.eval()
+    data = TireData.from_frame(run_data(run).test, tuple(run.config["model"]["observe"]))
+    sub = data.subset(select_rows(data, min(points, len(data)), seed))
+    exact = quadrature_posterior(run.model, sub)
+    with torch.no_grad():
+        q = run.guide.posterior(sub.inputs, sub.obs)
+    kl = kl_q_p_grid(_log_q_grid(q, exact.grid), exact.grid, exact.density.astype(np.float64))
+    out = []
+    for s in draws:
+        mu = _icdf_draws(q, s, len(sub), seed)
+        with torch.no_grad():
+            lw = (run.model.log_joint(mu, sub.inputs, sub.obs).double()
+                  - q.log_prob(mu).double()).numpy()
+        with np.errstate(over="ignore"):  # arviz's GPD fit overflows harmlessly at large S
+            k = run_psis(lw, np.zeros_like(lw), mu.double().numpy()).khat
+        w = np.exp(lw - special.logsumexp(lw, axis=0, keepdims=True))  # (S, N), columns sum 1
+        ess = 1.0 / (w**2).sum(0) / s
+        flagged = k > 0.7
+        out.append({"run": run_dir.name, "draws": s, "share": float(flagged.mean()),
+                    "ess": float(np.median(ess[flagged])) if flagged.any() else float("nan"),
+                    "max_w": float(np.median(s * w.max(0)[flagged])) if flagged.any()
+                    else float("nan"),
+                    "kl_flagged": float(kl[flagged].mean()) if flagged.any() else float("nan"),
+                    "kl_other": float(kl[~flagged].mean())})
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", type=Path)
+    ap.add_argument("--draws", nargs="+", type=int, default=[2000, 8000, 32000])
+    ap.add_argument("--points", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=0)
+    add_page_arguments(ap, "k-hat tails")
+    args = ap.parse_args()
+    check_page(args)
+    if min(args.draws) < 100 or args.points < 1:
+        ap.error("--draws must be >= 100 (PSIS fits the largest 3 sqrt(S) weights) and "
+                 "--points >= 1")
+    torch.set_num_threads(1)  # per-row work on tiny networks: one thread is fastest
+    rows = [r for run in args.runs for r in tails(run, args.draws, args.points, args.seed)]
+    lines = ["| run | draws S | k̂ > 0.7 % | flagged rows: median ESS / S | median S max w "
+             "| mean KL(q‖exact) | other rows: mean KL |", "|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['run']} | {r['draws']} | {100 * r['share']:.1f} | {r['ess']:.3f} | "
+              f"{r['max_w']:.1f} | {r['kl_flagged']:.3f} | {r['kl_other']:.3f} |" for r in rows]
+    print("\n".join(lines))
+    if args.results is not None:
+        from rfe_pyro.data.validation import write_section
+
+        write_section(args.results, args.section, "\n".join([
+            "## Where k̂ > 0.7 comes from", "",
+            "Written by `python benchmarks/khat_tails.py " + shlex.join(sys.argv[1:])
+            + f"` on {args.points} test rows per run (the reference rows); see the script's "
+            "docstring. k̂ is the shape of the weights' upper tail, not its mass.", "",
+            *lines]))
+        print(f"wrote the {args.section} section of {args.results}")
+
+
+if __name__ == "__main__":
+    main()
