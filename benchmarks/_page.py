@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import shlex
+import sys
 from pathlib import Path
 
 from rfe_pyro.data.validation import has_section
@@ -25,3 +27,17 @@ def check_page(args: argparse.Namespace) -> None:
     if has_section(args.results, args.section) and not args.force:
         raise SystemExit(f"--results {args.results}: holds a {args.section!r} section "
                          "already; pass --force to replace it")
+
+
+def write_page(args: argparse.Namespace, heading: str, about: str, lines: list[str]) -> None:
+    """With --results, write ``lines`` (a table) under ``heading`` into the page's section,
+    after a line naming the command that wrote it and ``about`` it."""
+    if args.results is None:
+        return
+    from rfe_pyro.data.validation import write_section
+
+    script = Path(sys.argv[0]).name
+    write_section(args.results, args.section, "\n".join([
+        f"## {heading}", "", f"Written by `python benchmarks/{script} "
+        + shlex.join(sys.argv[1:]) + f"`{about}", "", *lines]))
+    print(f"wrote the {args.section} section of {args.results}")

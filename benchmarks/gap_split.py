@@ -21,13 +21,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import shlex
-import sys
 from pathlib import Path
 
 import numpy as np
 import torch
-from _page import add_page_arguments, check_page  # the helper beside this script
+from _page import add_page_arguments, check_page, write_page  # the helper beside this script
 
 _ORACLE: dict = {}
 
@@ -116,18 +114,12 @@ def main() -> None:
         cells = " | ".join(f"{r[c][0]:.3f} / {r[c][1]:.4f}" for c in cols)
         lines.append(f"| {Path(r['run']).name} | {cells} |")
     print("\n".join(lines))
-    if args.results is not None:
-        from rfe_pyro.data.validation import write_section
-
-        write_section(args.results, args.section, "\n".join([
-            "## Where the gap to the oracle sits: likelihood, prior or guide", "",
-            "Written by `python benchmarks/gap_split.py " + shlex.join(sys.argv[1:])
-            + f"` on {out[0]['rows']} test rows; mean -log density at the true friction "
-            "and MAE of the posterior mean. The model under the data's prior against the "
-            "oracle under it is the decoder's likelihood alone; the model's exact posterior "
-            "against the model under the data's prior is its prior; the guide against the "
-            "model's exact posterior is the amortization.", "", *lines]))
-        print(f"wrote the {args.section} section of {args.results}")
+    write_page(args, "Where the gap to the oracle sits: likelihood, prior or guide",
+               f" on {out[0]['rows']} test rows; mean -log density at the true friction and "
+               "MAE of the posterior mean. The model under the data's prior against the oracle "
+               "under it is the decoder's likelihood alone; the model's exact posterior against "
+               "the model under the data's prior is its prior; the guide against the model's "
+               "exact posterior is the amortization.", lines)
     if args.json is not None:
         from rfe_pyro.data.validation import atomic_path
 

@@ -18,13 +18,11 @@ Run:
 from __future__ import annotations
 
 import argparse
-import shlex
-import sys
 from pathlib import Path
 
 import numpy as np
 import torch
-from _page import add_page_arguments, check_page  # the helper beside this script
+from _page import add_page_arguments, check_page, write_page  # the helper beside this script
 from scipy import special
 
 
@@ -84,16 +82,9 @@ def main() -> None:
     lines += [f"| {r['run']} | {r['draws']} | {100 * r['share']:.1f} | {r['ess']:.3f} | "
               f"{r['max_w']:.1f} | {r['kl_flagged']:.3f} | {r['kl_other']:.3f} |" for r in rows]
     print("\n".join(lines))
-    if args.results is not None:
-        from rfe_pyro.data.validation import write_section
-
-        write_section(args.results, args.section, "\n".join([
-            "## Where k̂ > 0.7 comes from", "",
-            "Written by `python benchmarks/khat_tails.py " + shlex.join(sys.argv[1:])
-            + f"` on {args.points} test rows per run (the reference rows); see the script's "
-            "docstring. k̂ is the shape of the weights' upper tail, not its mass.", "",
-            *lines]))
-        print(f"wrote the {args.section} section of {args.results}")
+    write_page(args, "Where k̂ > 0.7 comes from", f" on {args.points} test rows per run (the "
+               "reference rows); see the script's docstring. k̂ is the shape of the weights' "
+               "upper tail, not its mass.", lines)
 
 
 if __name__ == "__main__":
