@@ -510,14 +510,15 @@ def check_prior_calibration(model: nn.Module, config: TrainConfig) -> None:
                          "labels: it needs val_fraction > 0")
 
 
-def _calibrate_prior(model: nn.Module, val: TireData | None) -> dict:
-    """The prior's own fit to the held-out runs' labels (``prior.calibrate``), once the tire
-    model is fitted and before the guide's refit; {} for a prior with none."""
+def _calibrate_prior(model: nn.Module, val: TireData | None, labels: Tensor | None) -> dict:
+    """The prior's own fit to the held-out runs' ``labels`` (their labelled rows' mu, NaN
+    elsewhere; ``prior.calibrate``), once the tire model is fitted and before the guide's
+    refit; {} for a prior with none."""
     if not _calibrates(model):
         return {}
-    if val is None:
+    if val is None or labels is None:
         raise ValueError("a prior with population_mix needs held-out runs (val_fraction > 0)")
-    return model.prior.calibrate(val.inputs, val.mu) or {}
+    return model.prior.calibrate(val.inputs, labels) or {}
 
 
 def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | None,
@@ -690,7 +691,7 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     # the gradients of the last step are still in .grad (zeroed only before a backward)
     res.convergence = convergence_report(res, config, _grad_norm(opt))
     if config.guide_fit in GUIDE_REFITS:
-        res.prior_calibration = _calibrate_prior(model, val)
+        res.prior_calibration = _calibrate_prior(model, val, val_kw.get("mu_label"))
         res.guide_fit = fit_guide(model, guide, data, val, config)
     res.seconds = seconds0 + time.perf_counter() - t0
     return res

@@ -136,6 +136,8 @@ def test_population_weight_is_found_on_held_out_labels_and_is_zero_when_none_is_
     assert abs(res["population_weight"] - 0.2) < 0.03
     assert res["held_out_nll"] < res["held_out_nll_state_only"]
     assert float(prior.population_weight) == res["population_weight"]
+    half = torch.where(torch.arange(len(loc)) % 2 == 0, mixed, torch.nan)  # unlabelled: NaN
+    assert prior.calibrate(data.inputs, half)["rows"] == (len(loc) + 1) // 2
 
 
 def test_population_mix_is_the_prior_of_unlabelled_rows_and_leaves_labelled_ones() -> None:
