@@ -47,10 +47,11 @@ def tails(run_dir: Path, draws: list[int], points: int, seed: int) -> list[dict]
     for s in draws:
         mu = _icdf_draws(q, s, len(sub), seed)
         with torch.no_grad():
-            lw = (run.model.log_joint(mu, sub.inputs, sub.obs).double()
-                  - q.log_prob(mu).double()).numpy()
+            lj = run.model.log_joint(mu, sub.inputs, sub.obs).double().numpy()
+            lq = q.log_prob(mu).double().numpy()
         with np.errstate(over="ignore"):  # arviz's GPD fit overflows harmlessly at large S
-            k = run_psis(lw, np.zeros_like(lw), mu.double().numpy()).khat
+            k = run_psis(lj, lq, mu.double().numpy()).khat
+        lw = lj - lq
         w = np.exp(lw - special.logsumexp(lw, axis=0, keepdims=True))  # (S, N), columns sum 1
         ess = 1.0 / (w**2).sum(0) / s
         flagged = k > 0.7

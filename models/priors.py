@@ -57,6 +57,16 @@ def _labels(mu_label: Tensor | None, n: int, like: Tensor) -> tuple[Tensor, Tens
     return labelled, torch.nan_to_num(mu_label, nan=0.5).to(like.dtype)
 
 
+def _with_labels(base: dist.Distribution, inputs: Tensor, mu_label: Tensor | None,
+                 sigma: LabelSigma) -> dist.Distribution:
+    """``base`` on unlabelled rows, the informative N(mu_GT, sigma(state)^2) on labelled ones
+    (for priors whose base is not a Normal that could carry both)."""
+    labelled, mu_gt = _labels(mu_label, inputs.shape[0], inputs)
+    if not bool(labelled.any()):
+        return base
+    return Where1D(labelled, dist.Normal(mu_gt, sigma(inputs)), base)
+
+
 def _mixed_params(inputs: Tensor, mu_label: Tensor | None, sigma: LabelSigma, loc: float,
                   scale: float) -> tuple[Tensor, Tensor]:
     """Per-row (loc, scale): the population prior's, or (mu_GT, sigma(state)) if labelled."""
@@ -242,13 +252,20 @@ class StatePrior(nn.Module):
         return NormalMixture1D(logits, torch.stack([loc, torch.full_like(loc, pop.loc)], -1),
                                torch.stack([scale, torch.full_like(scale, pop.scale)], -1))
 
+    @property
+    def calibrates(self) -> bool:
+        """Whether training must call :meth:`calibrate` on held-out runs (and then refit the
+        guide): the optional calibration contract of :class:`models.protocols.Prior`."""
+        return self.population_mix
+
     @torch.no_grad()
-    def calibrate(self, inputs: Tensor, mu: Tensor, iterations: int = 2000) -> dict | None:
-        """With ``population_mix``, fit ``w`` to held-out rows' labels ``mu`` by maximum
-        likelihood (EM over the two fixed components; the log likelihood is concave in w)
-        and return what it did; None otherwise (nothing to calibrate)."""
+    def calibrate(self, inputs: Tensor, mu: Tensor, iterations: int = 2000) -> dict:
+        """With ``population_mix``, fit ``w`` to held-out rows' labels ``mu`` (NaN:
+        unlabelled) by maximum likelihood (EM over the two fixed components; the log
+        likelihood is concave in w) and return what it did."""
         if not self.population_mix:
-            return None
+            raise ValueError("StatePrior.calibrate: nothing to calibrate without "
+                             "population_mix")
         keep = torch.isfinite(mu)
         if not bool(keep.any()):
             raise ValueError("StatePrior.calibrate needs held-out rows with labels (mu)")
@@ -265,9 +282,8 @@ class StatePrior(nn.Module):
             if done:
                 break
         self.population_weight.fill_(float(w))
-        w = self.population_weight.double()  # what the model holds (its dtype)
-        nll = -torch.logaddexp(torch.log1p(-w) + la, torch.log(w) + lb).mean()
-        return {"population_weight": float(w), "rows": int(keep.sum()),
+        nll = -self._mixed(loc, scale).log_prob(y).mean()  # the prior it now is
+        return {"population_weight": float(self.population_weight), "rows": int(keep.sum()),
                 "held_out_nll_state_only": float(-la.mean()), "held_out_nll": float(nll)}
 
     def distribution(self, inputs: Tensor, mu_label: Tensor | None = None,
@@ -277,10 +293,7 @@ class StatePrior(nn.Module):
         if not self._mixing():  # before calibrate: the Normal itself
             return dist.Normal(torch.where(labelled, mu_gt, loc),
                                torch.where(labelled, sigma(inputs), scale))
-        base = self._mixed(loc, scale)
-        if not bool(labelled.any()):
-            return base
-        return Where1D(labelled, dist.Normal(mu_gt, sigma(inputs)), base)
+        return _with_labels(self._mixed(loc, scale), inputs, mu_label, sigma)
 
 
 class MixturePrior(nn.Module):
@@ -339,9 +352,4 @@ class MixturePrior(nn.Module):
 
     def distribution(self, inputs: Tensor, mu_label: Tensor | None = None,
                      sigma: LabelSigma = LabelSigma()) -> dist.Distribution:
-        n = inputs.shape[0]
-        base = self.mixture(n, inputs)
-        labelled, mu_gt = _labels(mu_label, n, inputs)
-        if not bool(labelled.any()):
-            return base
-        return Where1D(labelled, dist.Normal(mu_gt, sigma(inputs)), base)
+        return _with_labels(self.mixture(inputs.shape[0], inputs), inputs, mu_label, sigma)

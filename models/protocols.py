@@ -16,7 +16,9 @@ class Prior(Protocol):
     """p(mu) per row, with the informative prior N(mu_GT, sigma(state)^2) on labelled rows.
 
     ``gaussian_params``: (loc, scale) of a Gaussian kernel for the guide's closed-form label
-    update, or None when there is none."""
+    update, or None when there is none. A prior fitted to held-out runs after the tire model
+    has ``calibrates`` True and ``calibrate(inputs, mu) -> dict`` (labels NaN where
+    unlabelled), which training calls before refitting the guide."""
 
     @property
     def support(self) -> tuple[float, float]: ...

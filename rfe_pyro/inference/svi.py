@@ -493,20 +493,23 @@ def _check_learned(res: FitResult, stopper: EarlyStopping, config: TrainConfig) 
 
 
 def _calibrates(model: nn.Module) -> bool:
-    return bool(getattr(model.prior, "population_mix", False))
+    """Whether the model's prior is fitted to held-out runs after the tire model (the
+    optional ``calibrates`` / ``calibrate`` contract of a prior)."""
+    return bool(getattr(model.prior, "calibrates", False))
 
 
 def check_prior_calibration(model: nn.Module, config: TrainConfig) -> None:
-    """Refuse, before any training, a prior fitted to the held-out runs (a StatePrior with
-    ``population_mix``) without them or without a guide refitted to it afterwards."""
+    """Refuse, before any training, a prior fitted to the held-out runs (e.g. a StatePrior
+    with ``population_mix``) without them or without a guide refitted to it afterwards."""
     if not _calibrates(model):
         return
+    name = type(model.prior).__name__
     if config.guide_fit not in GUIDE_REFITS:
-        raise ValueError("a prior with population_mix is fitted to the held-out runs after "
+        raise ValueError(f"the {name} (population_mix) is fitted to the held-out runs after "
                          "the tire model, so the guide must be refitted to it: add --cut "
                          "--guide-fit simulated (or exact)")
     if config.val_fraction == 0:
-        raise ValueError("a prior with population_mix is fitted to the held-out runs' "
+        raise ValueError(f"the {name} (population_mix) is fitted to the held-out runs' "
                          "labels: it needs val_fraction > 0")
 
 
@@ -517,8 +520,9 @@ def _calibrate_prior(model: nn.Module, val: TireData | None, labels: Tensor | No
     if not _calibrates(model):
         return {}
     if val is None or labels is None:
-        raise ValueError("a prior with population_mix needs held-out runs (val_fraction > 0)")
-    return model.prior.calibrate(val.inputs, labels) or {}
+        raise ValueError(f"the {type(model.prior).__name__} (population_mix) needs held-out "
+                         "runs (val_fraction > 0)")
+    return model.prior.calibrate(val.inputs, labels)
 
 
 def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | None,
