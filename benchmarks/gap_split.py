@@ -8,7 +8,10 @@ MAE of the posterior mean of
 * the run's model's likelihood under the data's prior (the oracle's uniform one): with the
   oracle's prior row it splits the model's gap into its likelihood and its prior,
 * the noisy-input oracle under the data's prior and under the run's own prior (the true
-  tire with the model's prior: how much of the gap the prior alone explains).
+  tire with the model's prior: how much of the gap the prior alone explains),
+
+and the coverage of the truth by each one's central 68 / 95 / 99 % intervals: a guide that
+matches its model's exact posterior inherits that posterior's coverage.
 
 A model row far above the oracle means the decoder's likelihood is the gap; a guide row far
 above its model's means the amortization is; the model under the data's prior against the
@@ -30,11 +33,26 @@ from _page import add_page_arguments, check_page, write_page  # the helper besid
 _ORACLE: dict = {}
 
 
-def _nll_mae(grid: np.ndarray, dens: np.ndarray, mu: np.ndarray) -> tuple[float, float]:
+LEVELS = (0.68, 0.95, 0.99)
+
+
+def _scores(nll: float, mae: float, pit: np.ndarray) -> tuple[float, ...]:
+    """(NLL, MAE, coverage at each of LEVELS) of one posterior family on the rows."""
+    from rfe_pyro.evaluation.metrics import coverage
+
+    return (nll, mae, *(coverage(np.asarray(pit, dtype=float), lv) for lv in LEVELS))
+
+
+def _grid_scores(grid: np.ndarray, dens: np.ndarray, mu: np.ndarray) -> tuple[float, ...]:
+    from rfe_pyro.references.oracle import grid_cdf
+
     dens = dens / np.trapezoid(dens, grid, axis=1)[:, None]
     at = np.array([np.interp(m, grid, row) for m, row in zip(mu, dens, strict=True)])
+    cdf = grid_cdf(grid, dens)
+    pit = np.array([np.interp(m, grid, row) for m, row in zip(mu, cdf, strict=True)])
     mean = np.trapezoid(dens * grid, grid, axis=1)
-    return float(-np.log(np.maximum(at, 1e-300)).mean()), float(np.abs(mean - mu).mean())
+    return _scores(float(-np.log(np.maximum(at, 1e-300)).mean()),
+                   float(np.abs(mean - mu).mean()), pit)
 
 
 def split(run_dir: Path, rows: int, seed: int) -> dict:
@@ -56,8 +74,9 @@ def split(run_dir: Path, rows: int, seed: int) -> dict:
     exact = quadrature_posterior(run.model, data, grid_size=3001)
     with torch.no_grad():
         q = run.guide.posterior(data.inputs, data.obs)
-        q_nll = float(-q.log_prob(data.mu.to(data.inputs.dtype)).mean())
-        q_mae = float((q.mean - data.mu).abs().mean())
+        mu_t = data.mu.to(data.inputs.dtype)
+        guide = _scores(float(-q.log_prob(mu_t).mean()), float((q.mean - data.mu).abs().mean()),
+                        q.cdf(mu_t).double().numpy())
     noise = rd.meta["noise"]
     tire = read_tir(rd.folder / "tire_front.tir")
     lo, hi = oracle_prior_range(rd.meta["mu_mode"])
@@ -85,12 +104,14 @@ def split(run_dir: Path, rows: int, seed: int) -> dict:
                .log_prob(data.obs).double()[:, None]], 1)
     model_flat = grid_read_outs(grid, like, tt)
     return {"run": str(run_dir), "rows": len(data),
-            "guide": (q_nll, q_mae), "model exact": (float(exact.nll.mean()),
-                                                    float(np.abs(exact.mean - mu).mean())),
-            "model, data prior": (float(model_flat["nll"].mean()),
-                                  float(np.abs(model_flat["mean"].numpy() - mu).mean())),
-            "oracle, data prior": _nll_mae(g, flat, mu),
-            "oracle, run's prior": _nll_mae(g, own, mu)}
+            "guide": guide,
+            "model exact": _scores(float(exact.nll.mean()), float(np.abs(exact.mean - mu).mean()),
+                                   exact.pit),
+            "model, data prior": _scores(float(model_flat["nll"].mean()),
+                                         float(np.abs(model_flat["mean"].numpy() - mu).mean()),
+                                         model_flat["pit"].double().numpy()),
+            "oracle, data prior": _grid_scores(g, flat, mu),
+            "oracle, run's prior": _grid_scores(g, own, mu)}
 
 
 def main() -> None:
@@ -112,6 +133,13 @@ def main() -> None:
              "|---|" + "---|" * len(cols)]
     for r in out:
         cells = " | ".join(f"{r[c][0]:.3f} / {r[c][1]:.4f}" for c in cols)
+        lines.append(f"| {Path(r['run']).name} | {cells} |")
+    # a guide that matches its model inherits the model's coverage: where the model's exact
+    # posterior is over- or under-confident, closing KL(q || exact) moves coverage off nominal
+    lines += ["", "Coverage of the truth by the central 68 / 95 / 99 % intervals of each, %:", "",
+              "| run | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    for r in out:
+        cells = " | ".join(" / ".join(f"{100 * v:.1f}" for v in r[c][2:]) for c in cols)
         lines.append(f"| {Path(r['run']).name} | {cells} |")
     print("\n".join(lines))
     write_page(args, "Where the gap to the oracle sits: likelihood, prior or guide",
