@@ -483,13 +483,33 @@ def _split_and_label(data: TireData, val: TireData | None, config: TrainConfig,
     return data, val, label_rows(data.mu, config.labelled_fraction, config.seed)
 
 
-def _check_learned(res: FitResult, stopper: EarlyStopping, config: TrainConfig) -> None:
-    if res.val_loss0 is not None and stopper.best_state is not None and (
-            stopper.best > res.val_loss0 + DIVERGENCE_TOL * abs(res.val_loss0) + 1.0):
+def _check_learned(res: FitResult, stopper: EarlyStopping, config: TrainConfig,
+                   runs: tuple[int, int] = (0, 0)) -> None:
+    """Refuse a fit whose best held-out loss is worse than before training. ``runs``: the
+    number of training and held-out runs, named in the message."""
+    if res.val_loss0 is None or stopper.best_state is None or (
+            stopper.best <= res.val_loss0 + DIVERGENCE_TOL * abs(res.val_loss0) + 1.0):
+        return
+    first, last = (res.train_loss[0], res.train_loss[-1]) if res.train_loss else (0.0, 0.0)
+    if len(res.train_loss) >= 2 and last < first - 1.0:
+        # the training rows were learned (by more than a nat per row): not a divergence but a model that does not carry
+        # over (measured: `rfe demo --mu continuous --seed 3`, 10 training runs, the MLP
+        # decoder 31.5 against 18.9 nats/row before training; the hybrid decoder 13.2)
         raise TrainingError(
-            f"training diverged: the best validation -ELBO ({stopper.best:.6g} nats/row) is "
-            f"worse than before training ({res.val_loss0:.6g}); the learning rate (now "
-            f"{config.lr:g}) is likely too high, or train longer")
+            f"the fit does not carry over to the held-out runs: the training rows' loss fell "
+            f"from {first:.6g} to {last:.6g} nats/row, but the held-out runs' best validation "
+            f"-ELBO ({stopper.best:.6g}) is worse than before training ({res.val_loss0:.6g}); "
+            f"the {runs[1]} held-out run(s) are not predicted from the {runs[0]} training "
+            "run(s): give more runs or maneuvers, or a decoder with the tire's physics "
+            "(--decoder hybrid or mf, with the data's .tir)")
+    raise TrainingError(
+        f"training diverged: the best validation -ELBO ({stopper.best:.6g} nats/row) is "
+        f"worse than before training ({res.val_loss0:.6g}); the learning rate (now "
+        f"{config.lr:g}) is likely too high, or train longer")
+
+
+def _runs(d: TireData) -> int:
+    return int(torch.unique(d.run_id).numel())
 
 
 def _calibrates(model: nn.Module) -> bool:
@@ -685,7 +705,7 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
             res.stopped_early = True
             break
     bar.close()
-    _check_learned(res, stopper, config)
+    _check_learned(res, stopper, config, (_runs(data), _runs(val) if val is not None else 0))
     best = stopper.best_state
     if best is not None:
         model.load_state_dict(best[0])
