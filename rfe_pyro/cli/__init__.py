@@ -16,6 +16,15 @@ class CLIError(Exception):
     """An error to print as one line, without a traceback."""
 
 
+class StepFailed(Exception):
+    """A command run inside another (``rfe demo``'s steps) failed with exit ``code``, its
+    own message printed already: the outer command exits with the same code."""
+
+    def __init__(self, message: str, code: int) -> None:
+        super().__init__(message)
+        self.code = code
+
+
 def _figure_format(path: Path, flag: str) -> str:
     """The image format a figure path asks for, or a one-line refusal."""
     from matplotlib.figure import Figure
@@ -343,17 +352,17 @@ def _cmd_demo(args: argparse.Namespace) -> None:
             _shown_as(tmp, args.out):
         data, run = tmp / "data", tmp / "run"
         print(f"[1/3] simulating the {args.scale} dataset into {args.out / 'data'}")
-        if main(["simulate", "--out", str(data), "--scale", args.scale, "--seed",
-                 str(args.seed), "--mu", args.mu, *quiet]) != 0:
-            raise CLIError("rfe demo: simulation failed")
+        if (rc := main(["simulate", "--out", str(data), "--scale", args.scale, "--seed",
+                        str(args.seed), "--mu", args.mu, *quiet])) != 0:
+            raise StepFailed("rfe demo: simulation failed", rc)
         print(f"[2/3] training the default model (at most {steps} SVI steps) into "
               f"{args.out / 'run'}")
-        if main(["train", str(data), "--out", str(run), "--steps", str(steps), "--seed",
-                 str(args.seed), *quiet]) != 0:
-            raise CLIError("rfe demo: training failed")
+        if (rc := main(["train", str(data), "--out", str(run), "--steps", str(steps),
+                        "--seed", str(args.seed), *quiet])) != 0:
+            raise StepFailed("rfe demo: training failed", rc)
         print("[3/3] evaluating against the oracle, discrete Bayes and the L2 baseline")
-        if main(["evaluate", str(run), "--max-rows", str(args.max_rows), *quiet]) != 0:
-            raise CLIError("rfe demo: evaluation failed")
+        if (rc := main(["evaluate", str(run), "--max-rows", str(args.max_rows), *quiet])) != 0:
+            raise StepFailed("rfe demo: evaluation failed", rc)
     run = args.out / "run"
     metrics = json.loads((run / "eval" / "metrics.json").read_text())
     if args.results is not None:
@@ -780,6 +789,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"error: {exc}; nothing was written", file=sys.stderr)
         return 1
+    except StepFailed as exc:  # the step printed its own error; the demo left nothing
+        print(f"error: {exc}; nothing was written", file=sys.stderr)
+        return exc.code
     except BrokenPipeError:
         # the reader of stdout left (`rfe ... | head`): the outputs are complete; stop quietly
         # and keep Python's exit flush from raising on the closed pipe (the docs' recipe)

@@ -267,6 +267,24 @@ def test_ctrl_c_stops_with_one_line(ws: Path, capsys, monkeypatch) -> None:
     assert tree_state(ws) == before
 
 
+@pytest.mark.parametrize("error, code", [("training", 1), ("usage", 2)])
+def test_a_failed_demo_step_keeps_its_exit_code(tmp_path: Path, capsys, monkeypatch,
+                                                error: str, code: int) -> None:
+    """rfe demo exits as its failed step did (a refused fit 1, a user's mistake 2) and leaves
+    no folder."""
+    import rfe_pyro.cli as cli
+    from rfe_pyro.inference.svi import TrainingError
+
+    def fail(args):
+        raise TrainingError("refused") if error == "training" else cli.CLIError("bad input")
+
+    monkeypatch.setattr(cli, "_cmd_simulate", fail)
+    assert main(["demo", "--out", str(tmp_path / "d")]) == code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == "error: rfe demo: simulation failed; nothing was written"
+    assert not (tmp_path / "d").exists() and list(tmp_path.iterdir()) == []
+
+
 def test_a_closed_output_pipe_stops_quietly(tmp_path: Path, capsys, monkeypatch) -> None:
     import io
 
