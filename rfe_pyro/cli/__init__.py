@@ -224,6 +224,7 @@ def _cmd_train(args: argparse.Namespace) -> None:
                            seed=args.seed, progress=not args.quiet,
                            supervised_weight=args.supervised_weight, cut=args.cut,
                            patience=args.patience, guide_fit=args.guide_fit,
+                           guide_states=args.guide_states,
                            checkpoint_every=args.checkpoint_every)
     except ValueError as exc:
         raise CLIError(f"rfe train: {exc}") from None
@@ -638,6 +639,10 @@ def _add_train(sub) -> None:
                     "frozen, the mass-covering KL to its exact posterior on the training rows "
                     "(exact, 1-D quadrature) or on fresh draws from it at their states "
                     "(simulated: it generalizes to other runs)")
+    tr.add_argument("--guide-states", choices=("rows", "recombined"), default="rows",
+                    help="with --guide-fit simulated, the states it draws at: the training "
+                    "rows', or half of them recombined from the columns' marginals (states "
+                    "other maneuvers reach; the minimum stays the model's posterior)")
     tr.add_argument("--paper-guide", action="store_true",
                     help="labelled rows use the plain amortized q (the paper) instead of q "
                     "updated in closed form by their informative prior")

@@ -175,3 +175,19 @@ class SimulatedPosteriorFit:
             mu = model.prior_dist(inputs).sample()
             obs = model.likelihood_dist(mu, inputs).sample()
         return -guide.posterior(inputs, obs).log_prob(mu).mean()
+
+    @staticmethod
+    def recombined(inputs: Tensor, share: float = 0.5) -> Tensor:
+        """``inputs`` with the last ``share`` of its rows replaced by states recombined from
+        the batch's columns, each drawn from another row (the product of the columns'
+        marginals: combined slip where the rows had pure slip, loads at other slips).
+        The minimum of the fit is the model's exact posterior at whatever states it is
+        drawn at, so this moves only where the guide's capacity goes: onto states that
+        maneuvers outside the training runs reach (measured at small scale, physical
+        decoder: the model's exact posterior 0.24 nats from the oracle on the test rows, the
+        guide refitted at the rows' states 5.8)."""
+        n = int(round(share * len(inputs)))
+        if n == 0:
+            return inputs
+        cols = [inputs[torch.randint(len(inputs), (n,)), j] for j in range(inputs.shape[1])]
+        return torch.cat([inputs[: len(inputs) - n], torch.stack(cols, 1)])

@@ -55,6 +55,7 @@ ELBOS = ("meanfield", "trace", "iwae", "rws")
 VALIDATE_ON = ("objective", "unlabelled", "labelled")
 #: the cut fit's refits of the guide to its frozen model's posterior (see :func:`fit_guide`)
 GUIDE_REFITS = ("exact", "simulated")
+GUIDE_STATES = ("rows", "recombined")
 
 
 class TrainingError(RuntimeError):
@@ -105,6 +106,10 @@ class TrainConfig:
     #: on fresh draws from the frozen model at the training rows' states,
     #: :class:`~rfe_pyro.inference.objectives.SimulatedPosteriorFit`); see :func:`fit_guide`
     guide_fit: str = "elbo"
+    #: the states a "simulated" refit draws at: "rows" (the training rows') or "recombined"
+    #: (half of each batch at states recombined from the columns' marginals, see
+    #: :meth:`~rfe_pyro.inference.objectives.SimulatedPosteriorFit.recombined`)
+    guide_states: str = "rows"
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 1 or self.num_particles < 1:
@@ -135,6 +140,12 @@ class TrainConfig:
         if self.guide_fit in GUIDE_REFITS and not self.cut:
             raise ValueError(f"guide_fit {self.guide_fit!r} needs cut: fitted to its model's "
                              "posterior, the guide's term must not train the model")
+        if self.guide_states not in GUIDE_STATES:
+            raise ValueError(f"guide_states must be one of {', '.join(GUIDE_STATES)}, got "
+                             f"{self.guide_states!r}")
+        if self.guide_states != "rows" and self.guide_fit != "simulated":
+            raise ValueError(f"guide_states {self.guide_states!r} needs guide_fit 'simulated' "
+                             "(only a refit on draws from the model chooses its states)")
         if self.cut and self.labelled_fraction == 0:
             raise ValueError("cut needs labelled rows (labelled_fraction > 0): with the cut "
                              "the tire model learns from them only")
@@ -492,9 +503,10 @@ def _check_learned(res: FitResult, stopper: EarlyStopping, config: TrainConfig,
         return
     first, last = (res.train_loss[0], res.train_loss[-1]) if res.train_loss else (0.0, 0.0)
     if len(res.train_loss) >= 2 and last < first - 1.0:
-        # the training rows were learned (by more than a nat per row): not a divergence but a model that does not carry
-        # over (measured: `rfe demo --mu continuous --seed 3`, 10 training runs, the MLP
-        # decoder 31.5 against 18.9 nats/row before training; the hybrid decoder 13.2)
+        # the training rows were learned (by more than a nat per row): not a divergence but
+        # a model that does not carry over (measured: `rfe demo --mu continuous --seed 3`, 8
+        # training runs, the MLP decoder 31.5 against 18.9 nats/row before training; the
+        # hybrid decoder 13.2)
         raise TrainingError(
             f"the fit does not carry over to the held-out runs: the training rows' loss fell "
             f"from {first:.6g} to {last:.6g} nats/row, but the held-out runs' best validation "
@@ -587,7 +599,10 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
     for step in bar:
         idx = next(batches)
         if simulated:
-            loss = SimulatedPosteriorFit.loss(model, guide, data.inputs[idx])
+            states = data.inputs[idx]
+            if config.guide_states == "recombined":
+                states = SimulatedPosteriorFit.recombined(states)
+            loss = SimulatedPosteriorFit.loss(model, guide, states)
         else:
             loss = exact.cross_entropy(guide, data.inputs[idx], data.obs[idx], nodes[:, idx],
                                        w[:, idx], index=idx)

@@ -244,3 +244,69 @@ def test_a_refit_that_worsens_the_held_out_rows_is_an_error_not_a_result(refit: 
                          progress=False, cut=True, guide_fit=refit)
     with pytest.raises(TrainingError, match="did not improve the held-out rows"):
         fit_guide(model, guide, train, val, config)
+
+
+def test_guide_states_need_the_simulated_refit() -> None:
+    base = dict(cut=True, validate_on="labelled")
+    assert TrainConfig(**base, guide_fit="simulated", guide_states="recombined")
+    with pytest.raises(ValueError, match="needs guide_fit 'simulated'"):
+        TrainConfig(**base, guide_fit="exact", guide_states="recombined")
+    with pytest.raises(ValueError, match="guide_states must be one of rows, recombined"):
+        TrainConfig(**base, guide_fit="simulated", guide_states="box")
+
+
+def test_recombined_states_mix_the_columns_of_the_batch() -> None:
+    from rfe_pyro.inference.objectives import SimulatedPosteriorFit
+
+    torch.manual_seed(0)
+    x = torch.zeros(400, 3)
+    x[:200, 0] = torch.rand(200) + 0.1  # pure longitudinal slip
+    x[200:, 1] = torch.rand(200) + 0.1  # pure lateral slip
+    x[:, 2] = torch.arange(400.0)
+    y = SimulatedPosteriorFit.recombined(x)
+    assert y.shape == x.shape and torch.equal(y[:200], x[:200])
+    for j in range(3):  # every value comes from the same column of the batch
+        assert torch.isin(y[200:, j], x[:, j]).all()
+    both = (y[200:, 0] != 0) & (y[200:, 1] != 0)
+    assert 0.15 < both.float().mean() < 0.35  # combined slip, about a quarter of the draws
+    assert torch.equal(SimulatedPosteriorFit.recombined(x, share=0.0), x)
+
+
+def _pure_slip(data):
+    """``data`` with pure slip only (kappa or alpha zero, alternately), forces recomputed."""
+    from rfe_pyro.data.tensors import TireData
+    from rfe_pyro.physics.brush import brush_forces
+
+    x = data.inputs.clone()
+    even = torch.arange(len(data)) % 2 == 0
+    x[even, 1] = 0.0
+    x[~even, 0] = 0.0
+    fx, fy = brush_forces(x[:, 2], x[:, 0], x[:, 1], data.mu)
+    g = torch.Generator().manual_seed(0)
+    obs = torch.stack([fx, fy], -1) + 100 * torch.randn(len(data), 2, generator=g)
+    return TireData(x, obs, data.mu, data.run_id, data.observe)
+
+
+def _combined_slip_gap(states: str) -> float:
+    """Median |mean - exact mean| / exact sd at combined-slip rows of a guide refitted on draws
+    at the pure-slip training rows' states (or recombined ones) of a brush model."""
+    from rfe_pyro.inference.objectives import grid_posterior
+
+    torch.manual_seed(0)
+    train = _pure_slip(synthetic(3000, runs=10))
+    model, guide = _parts(train, "brush")
+    fit(model, guide, train, TrainConfig(steps=800, batch_size=256, lr=3e-3, val_every=50,
+                                         progress=False, cut=True, guide_fit="simulated",
+                                         guide_states=states))
+    test = synthetic(1000, seed=7)
+    nodes, w = grid_posterior(model, test.inputs, test.obs)
+    with torch.no_grad():
+        q = guide.posterior(test.inputs, test.obs)
+    mean = (w * nodes).sum(0)
+    sd = (w * (nodes - mean) ** 2).sum(0).sqrt()
+    return float(((q.mean - mean).abs() / sd).median())
+
+
+def test_recombined_states_carry_the_refit_to_states_the_rows_lack() -> None:
+    # measured on three seeds of this setup: 0.72 / 0.67 / 0.70 sd against 2.27 / 0.87 / 0.94
+    assert _combined_slip_gap("recombined") < 0.8 * _combined_slip_gap("rows")
