@@ -114,6 +114,12 @@ def split(run_dir: Path, rows: int, seed: int) -> dict:
             "oracle, run's prior": _grid_scores(g, own, mu)}
 
 
+def _name(run: str) -> str:
+    """A run's name in the tables: its folder, or the folder above a demo's ``run``."""
+    p = Path(run)
+    return f"{p.parent.name}/{p.name}" if p.name == "run" else p.name
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", type=Path)
@@ -133,14 +139,14 @@ def main() -> None:
              "|---|" + "---|" * len(cols)]
     for r in out:
         cells = " | ".join(f"{r[c][0]:.3f} / {r[c][1]:.4f}" for c in cols)
-        lines.append(f"| {Path(r['run']).name} | {cells} |")
+        lines.append(f"| {_name(r['run'])} | {cells} |")
     # a guide that matches its model inherits the model's coverage: where the model's exact
     # posterior is over- or under-confident, closing KL(q || exact) moves coverage off nominal
     lines += ["", "Coverage of the truth by the central 68 / 95 / 99 % intervals of each, %:", "",
               "| run | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
     for r in out:
         cells = " | ".join(" / ".join(f"{100 * v:.1f}" for v in r[c][2:]) for c in cols)
-        lines.append(f"| {Path(r['run']).name} | {cells} |")
+        lines.append(f"| {_name(r['run'])} | {cells} |")
     print("\n".join(lines))
     write_page(args, "Where the gap to the oracle sits: likelihood, prior or guide",
                f" on {out[0]['rows']} test rows; mean -log density at the true friction and "
