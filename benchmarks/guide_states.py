@@ -1,0 +1,115 @@
+"""The guide's refit at the training rows' states against recombined ones, the model frozen.
+
+For each run (a cut fit with `--guide-fit simulated`), the guide is re-initialized under a
+fixed seed and refitted on draws from the run's frozen model twice: at the training rows'
+states (`--guide-states rows`, what the run did) and at half recombined states
+(`--guide-states recombined`), with the run's own schedule and early stopping. Both refits
+start from the same initial guide and meet the same model, so the state distribution is the
+only difference. Each is scored on the test rows (maneuvers the training runs do not
+have): MSLL and coverage against the truth, the guide's log loss above its model's exact
+posterior on 3,000 of them (the amortization gap), and the reference check on 200 rows
+(mean KL, median |Δmean| / sd, sd ratio, k̂ > 0.7). Run (a few minutes per run and refit
+on one core):
+
+    R=runs/study/cont/p-mu---state--mixed-with-the-population-prior-on-held-out-runs
+    .venv/bin/python benchmarks/guide_states.py $R-s0 $R-s1 --results docs/results.md \\
+        --section 'guide states, continuous'
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+from pathlib import Path
+
+import numpy as np
+import torch
+from _page import add_page_arguments, check_page, write_page  # the helper beside this script
+
+STATES = ("rows", "recombined")
+
+
+def _score(run, test, sub, exact_nll: float) -> dict:
+    from rfe_pyro.evaluation.metrics import coverage
+    from rfe_pyro.references.compare import run_exact_check
+
+    run.model.eval()
+    run.guide.eval()
+    check = run_exact_check(run.model, run.guide, test)
+    with torch.no_grad():
+        q = run.guide.posterior(test.inputs, test.obs)
+        msll = float(-q.log_prob(test.mu).mean())
+        pit = q.cdf(test.mu).double().numpy()
+        gap = float(-run.guide.posterior(sub.inputs, sub.obs).log_prob(sub.mu).mean()) - exact_nll
+    return {"msll": msll, "cov": [coverage(pit, lv) for lv in (0.68, 0.95, 0.99)],
+            "gap": gap, **{k: check[k] for k in ("kl_mean", "mean_diff_over_sd_median",
+                                                 "sd_ratio_median", "khat_share_above_0_7")}}
+
+
+def compare(run_dir: Path, rows: int) -> list[dict]:
+    from rfe_pyro import load_run
+    from rfe_pyro.data.tensors import TireData
+    from rfe_pyro.evaluation.workflow import run_data
+    from rfe_pyro.inference.svi import TrainConfig, _split_and_label, fit_guide
+    from rfe_pyro.references.nuts import quadrature_posterior
+
+    run = load_run(run_dir)
+    if run.config["train"].get("guide_fit") != "simulated":
+        raise SystemExit(f"{run_dir}: not a run with --guide-fit simulated")
+    tables = run_data(run)
+    observe = tuple(run.config["model"]["observe"])
+    train = TireData.from_frame(tables.train, observe)
+    test = TireData.from_frame(tables.test, observe)
+    g = torch.Generator().manual_seed(0)
+    sub = test.subset(torch.randperm(len(test), generator=g)[:rows])
+    exact_nll = float(quadrature_posterior(run.model, sub, grid_size=3001).nll.mean())
+    torch.manual_seed(123)
+    for m in run.guide.modules():  # one initial guide for both refits
+        if isinstance(m, torch.nn.Linear):
+            m.reset_parameters()
+    initial = copy.deepcopy(run.guide.state_dict())
+    out = []
+    for states in STATES:
+        cfg = TrainConfig(**{**run.config["train"], "guide_states": states, "progress": False})
+        data, val, _ = _split_and_label(train, None, cfg)
+        run.guide.load_state_dict(initial)
+        run.guide.train()
+        torch.manual_seed(cfg.seed + 3)
+        hist = fit_guide(run.model, run.guide, data, val, cfg)
+        out.append({"run": run_dir.name, "states": states, "seconds": hist["seconds"],
+                    "steps": hist["steps_run"], "val": min(hist["val_loss"]),
+                    **_score(run, test, sub, exact_nll)})
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", type=Path)
+    ap.add_argument("--rows", type=int, default=3000,
+                    help="test rows for the gap to the model's exact posterior")
+    add_page_arguments(ap, "guide states")
+    args = ap.parse_args()
+    check_page(args)
+    torch.set_num_threads(1)  # tiny networks, one process per core
+    res = [r for run in args.runs for r in compare(run, args.rows)]
+    lines = ["| run | states | test MSLL | coverage 68 / 95 / 99 | guide − exact, nats | "
+             "KL(q‖exact) | median abs(Δmean)/sd | median sd ratio | k̂ > 0.7 % | "
+             "held-out cross-entropy | refit steps / s |", "|---|" + "---|" * 10]
+    for r in res:
+        cov = " / ".join(f"{100 * c:.1f}" for c in r["cov"])
+        lines.append(f"| {r['run']} | {r['states']} | {r['msll']:.3f} | {cov} | {r['gap']:.3f} "
+                     f"| {r['kl_mean']:.3f} | {r['mean_diff_over_sd_median']:.3f} | "
+                     f"{r['sd_ratio_median']:.3f} | {100 * r['khat_share_above_0_7']:.1f} | "
+                     f"{r['val']:.3f} | {r['steps']} / {r['seconds']:.0f} |")
+    print("\n".join(lines))
+    for states in STATES:
+        v = np.array([[r["msll"], r["gap"]] for r in res if r["states"] == states])
+        print(f"{states}: mean test MSLL {v[:, 0].mean():.3f}, guide - exact {v[:, 1].mean():.3f}")
+    write_page(args, "The guide's refit at the rows' states or at recombined ones",
+               f"; the model frozen, one initial guide for both refits; the gap to the "
+               f"model's exact posterior on {args.rows} test rows, the KL and k̂ on the "
+               "reference check's 200.", lines)
+
+
+if __name__ == "__main__":
+    main()
