@@ -106,6 +106,9 @@ CONFIGS = {
     # (gap_split: its model under the data's prior -0.973 / -1.014 against -1.042 above)
     "p(mu | state) mixed with the population prior on held-out runs": [
         *_HYBRID_CUT, *_ON_DRAWS, "--prior", "state:min_scale=0.08,population_mix=true"],
+    "the same, the guide refitted at half recombined states": [
+        *_HYBRID_CUT, *_ON_DRAWS, "--prior", "state:min_scale=0.08,population_mix=true",
+        "--guide-states", "recombined"],
 }
 
 
