@@ -1,4 +1,5 @@
-"""The results-page options the benchmark scripts share: --results PAGE, --section, --force."""
+"""What the benchmark scripts share: the results-page options (--results PAGE, --section,
+--force), writing their section, and the folder name of a configuration's runs."""
 
 from __future__ import annotations
 
@@ -41,3 +42,8 @@ def write_page(args: argparse.Namespace, heading: str, about: str, lines: list[s
         f"## {heading}", "", f"Written by `python benchmarks/{script} "
         + shlex.join(sys.argv[1:]) + f"`{about}", "", *lines]))
     print(f"wrote the {args.section} section of {args.results}")
+
+
+def slug(text: str) -> str:
+    """A folder name for a configuration: its letters and digits, the rest as "-"."""
+    return "".join(c if c.isalnum() else "-" for c in text).strip("-")

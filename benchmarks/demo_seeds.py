@@ -31,7 +31,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from _page import add_page_arguments, check_page, write_page  # the helper beside this script
+from _page import add_page_arguments, check_page, slug, write_page  # the helper beside this script
 
 RFE = [sys.executable, "-m", "rfe_pyro.cli"]
 LEVELS = ("68", "95", "99")
@@ -54,7 +54,8 @@ def demo(work: Path, mu: str, seed: int, train_args: list[str] | None = None) ->
     demo's data with those `rfe train` arguments (the demo's step limit) and its evaluation;
     return its figures."""
     base = work / f"{mu}-s{seed}"
-    out = base if train_args is None else work / _slug(train_args) / f"{mu}-s{seed}"
+    recipe = None if train_args is None else slug(" ".join(train_args))[:80]
+    out = base if recipe is None else work / recipe / f"{mu}-s{seed}"
     run = out / "run"
     metrics = run / "eval" / "metrics.json"
     failed = out.parent / f"{out.name}.failed"
@@ -100,10 +101,6 @@ def seed_data(work: Path, mu: str, seed: int) -> Path:
         subprocess.run([*RFE, "simulate", "--out", str(data), "--scale", "small", "--seed",
                         str(seed), "--mu", mu, "--quiet"], check=True, stdout=subprocess.DEVNULL)
     return data
-
-
-def _slug(train_args: list[str]) -> str:
-    return "".join(c if c.isalnum() else "-" for c in " ".join(train_args)).strip("-")[:80]
 
 
 def _cov(c: list[float]) -> str:

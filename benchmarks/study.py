@@ -29,7 +29,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from _page import add_page_arguments, check_page  # the helper beside this script
+from _page import add_page_arguments, check_page, slug  # the helper beside this script
 
 from rfe_pyro.data.validation import write_section
 
@@ -113,8 +113,7 @@ CONFIGS = {
 
 
 def _job(data: Path, work: Path, name: str, args: list[str], seed: int) -> Path:
-    slug = "".join(c if c.isalnum() else "-" for c in name).strip("-")
-    run = work / data.name / f"{slug}-s{seed}"
+    run = work / data.name / f"{slug(name)}-s{seed}"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     if not (run / "history.json").is_file():
         subprocess.run([*RFE, "train", str(data), "--out", str(run), "--seed", str(seed),

@@ -502,7 +502,7 @@ def _check_learned(res: FitResult, stopper: EarlyStopping, config: TrainConfig,
             stopper.best <= res.val_loss0 + DIVERGENCE_TOL * abs(res.val_loss0) + 1.0):
         return
     first, last = (res.train_loss[0], res.train_loss[-1]) if res.train_loss else (0.0, 0.0)
-    if len(res.train_loss) >= 2 and last < first - 1.0:
+    if last < first - 1.0:
         # the training rows were learned (by more than a nat per row): not a divergence but
         # a model that does not carry over (measured: `rfe demo --mu continuous --seed 3`, 8
         # training runs, the MLP decoder 31.5 against 18.9 nats/row before training; the

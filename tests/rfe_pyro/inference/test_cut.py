@@ -272,28 +272,13 @@ def test_recombined_states_mix_the_columns_of_the_batch() -> None:
     assert torch.equal(SimulatedPosteriorFit.recombined(x, share=0.0), x)
 
 
-def _pure_slip(data):
-    """``data`` with pure slip only (kappa or alpha zero, alternately), forces recomputed."""
-    from rfe_pyro.data.tensors import TireData
-    from rfe_pyro.physics.brush import brush_forces
-
-    x = data.inputs.clone()
-    even = torch.arange(len(data)) % 2 == 0
-    x[even, 1] = 0.0
-    x[~even, 0] = 0.0
-    fx, fy = brush_forces(x[:, 2], x[:, 0], x[:, 1], data.mu)
-    g = torch.Generator().manual_seed(0)
-    obs = torch.stack([fx, fy], -1) + 100 * torch.randn(len(data), 2, generator=g)
-    return TireData(x, obs, data.mu, data.run_id, data.observe)
-
-
 def _combined_slip_gap(states: str) -> float:
     """Median |mean - exact mean| / exact sd at combined-slip rows of a guide refitted on draws
     at the pure-slip training rows' states (or recombined ones) of a brush model."""
     from rfe_pyro.inference.objectives import grid_posterior
 
     torch.manual_seed(0)
-    train = _pure_slip(synthetic(3000, runs=10))
+    train = synthetic(3000, runs=10, pure_slip=True)
     model, guide = _parts(train, "brush")
     fit(model, guide, train, TrainConfig(steps=800, batch_size=256, lr=3e-3, val_every=50,
                                          progress=False, cut=True, guide_fit="simulated",
@@ -308,5 +293,6 @@ def _combined_slip_gap(states: str) -> float:
 
 
 def test_recombined_states_carry_the_refit_to_states_the_rows_lack() -> None:
-    # measured on three seeds of this setup: 0.72 / 0.67 / 0.70 sd against 2.27 / 0.87 / 0.94
+    # measured: 0.70 sd against 2.41 here; on three seeds of the first version of this setup
+    # (the pure-slip forces' noise drawn apart): 0.72 / 0.67 / 0.70 against 2.27 / 0.87 / 0.94
     assert _combined_slip_gap("recombined") < 0.8 * _combined_slip_gap("rows")

@@ -95,44 +95,41 @@ def test_resume_equals_uninterrupted(small_dataset: Path, tmp_path: Path, monkey
     assert not (tmp_path / ".cut.checkpoint").exists()
 
 
-def test_diverged_fit_raises() -> None:
+def _default_parts(data):
+    """The default model and guide for ``data``."""
     from guides import GuideSpec, build_guide
     from models import ModelSpec, build_model
-    from rfe_pyro.inference.svi import TrainConfig, TrainingError, fit
     from rfe_pyro.nets import Normalizer
+
+    norm = Normalizer(2).fit(data.inputs, data.obs)
+    model = build_model(ModelSpec(), norm)
+    return model, build_guide(GuideSpec(), norm, model.prior, model.label_sigma)
+
+
+def test_diverged_fit_raises() -> None:
+    from rfe_pyro.inference.svi import TrainConfig, TrainingError, fit
     from tests.helpers import synthetic
 
     data = synthetic(2048, runs=8)
-    norm = Normalizer(2).fit(data.inputs, data.obs)
-    model = build_model(ModelSpec(), norm)
-    guide = build_guide(GuideSpec(), norm, model.prior, model.label_sigma)
     with pytest.raises(TrainingError, match=r"diverged.*1e\+06"):
-        fit(model, guide, data, TrainConfig(steps=100, lr=1e6, val_every=20, progress=False))
+        fit(*_default_parts(data), data, TrainConfig(steps=100, lr=1e6, val_every=20,
+                                                     progress=False))
 
 
 def test_fit_that_does_not_carry_over_is_named() -> None:
     """Held-out runs the training runs do not predict (their forces point the other way) are
     refused with their own message, not called a divergence; held-out runs from the
     training distribution pass."""
-    from guides import GuideSpec, build_guide
-    from models import ModelSpec, build_model
     from rfe_pyro.data.tensors import TireData
     from rfe_pyro.inference.svi import TrainConfig, TrainingError, fit
-    from rfe_pyro.nets import Normalizer
     from tests.helpers import synthetic
 
     data = synthetic(2048, runs=8)
     held = synthetic(512, seed=1, runs=2)
     far = TireData(held.inputs, -held.obs, held.mu, held.run_id + 100, held.observe)
     config = TrainConfig(steps=400, val_every=100, progress=False)
-
-    def build():
-        norm = Normalizer(2).fit(data.inputs, data.obs)
-        model = build_model(ModelSpec(), norm)
-        return model, build_guide(GuideSpec(), norm, model.prior, model.label_sigma)
-
     with pytest.raises(TrainingError, match=r"does not carry over.*the 2 held-out run\(s\) "
                                             r"are not predicted from the 8 training run"):
-        fit(*build(), data, config, val=far)
-    res = fit(*build(), data, config, val=held)
+        fit(*_default_parts(data), data, config, val=far)
+    res = fit(*_default_parts(data), data, config, val=held)
     assert res.val_loss[-1] < res.val_loss0
