@@ -1,10 +1,11 @@
-"""The guide's refit at the training rows' states against recombined ones, the model frozen.
+"""The guide's refit at the training rows' states against other states, the model frozen.
 
 For each run (a cut fit with `--guide-fit simulated`), the guide's linear layers are
 re-initialized under a fixed seed and it is refitted on draws from the run's frozen model
-twice: at the training rows' states (`--guide-states rows`, what the run did) and at half
-recombined states (`--guide-states recombined`), with the run's own schedule and early
-stopping. Both refits start from the same initial guide and meet the same model, so the
+once per state distribution: by default at the training rows' states (`--guide-states
+rows`, what the run did) and at half recombined states (`--guide-states recombined`);
+`--states` names others (mirrored, envelope). Each with the run's own schedule and early
+stopping. All refits start from the same initial guide and meet the same model, so the
 state distribution is the only difference. Each is scored on the test rows (maneuvers the
 training runs do not have): MSLL and coverage against the truth, the guide's log loss above
 its model's exact posterior on 3,000 of them (the amortization gap), and the reference check
@@ -26,7 +27,7 @@ import numpy as np
 import torch
 from _page import add_page_arguments, check_page, write_page  # the helper beside this script
 
-STATES = ("rows", "recombined")
+STATES = ("rows", "recombined")  # the default comparison; --states names others
 
 
 def _score(run, test, sub, exact_nll: float) -> dict:
@@ -46,7 +47,7 @@ def _score(run, test, sub, exact_nll: float) -> dict:
                                                  "sd_ratio_median", "khat_share_above_0_7")}}
 
 
-def compare(run_dir: Path, rows: int) -> list[dict]:
+def compare(run_dir: Path, rows: int, states_list: tuple[str, ...] = STATES) -> list[dict]:
     from rfe_pyro import load_run
     from rfe_pyro.data.tensors import TireData
     from rfe_pyro.evaluation.workflow import run_data
@@ -69,7 +70,7 @@ def compare(run_dir: Path, rows: int) -> list[dict]:
             m.reset_parameters()
     initial = copy.deepcopy(run.guide.state_dict())
     out = []
-    for states in STATES:
+    for states in states_list:
         cfg = TrainConfig(**{**run.config["train"], "guide_states": states, "progress": False})
         data, val, _ = _split_and_label(train, None, cfg)
         run.guide.load_state_dict(initial)
@@ -83,15 +84,20 @@ def compare(run_dir: Path, rows: int) -> list[dict]:
 
 
 def main() -> None:
+    from rfe_pyro.inference.svi import GUIDE_STATES
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", type=Path)
     ap.add_argument("--rows", type=int, default=3000,
                     help="test rows for the gap to the model's exact posterior")
+    ap.add_argument("--states", nargs="+", choices=GUIDE_STATES, default=list(STATES),
+                    help="the refits' state distributions (--guide-states), each from the "
+                    "same initial guide")
     add_page_arguments(ap, "guide states")
     args = ap.parse_args()
     check_page(args)
     torch.set_num_threads(1)  # tiny networks, one process per core
-    res = [r for run in args.runs for r in compare(run, args.rows)]
+    res = [r for run in args.runs for r in compare(run, args.rows, tuple(args.states))]
     lines = ["| run | states | test MSLL | coverage 68 / 95 / 99 | guide − exact, nats | "
              "KL(q‖exact) | median abs(Δmean)/sd | median sd ratio | k̂ > 0.7 % | "
              "held-out cross-entropy | refit steps / s |", "|---|" + "---|" * 10]
@@ -102,11 +108,11 @@ def main() -> None:
                      f"{r['sd_ratio_median']:.3f} | {100 * r['khat_share_above_0_7']:.1f} | "
                      f"{r['val']:.3f} | {r['steps']} / {r['seconds']:.0f} |")
     print("\n".join(lines))
-    for states in STATES:
+    for states in args.states:
         v = np.array([[r["msll"], r["gap"]] for r in res if r["states"] == states])
         print(f"{states}: mean test MSLL {v[:, 0].mean():.3f}, guide - exact {v[:, 1].mean():.3f}")
-    write_page(args, "The guide's refit at the rows' states or at recombined ones",
-               f"; the model frozen, one initial guide for both refits; the gap to the "
+    write_page(args, "The guide's refit at states " + " / ".join(args.states),
+               f"; the model frozen, one initial guide for every refit; the gap to the "
                f"model's exact posterior on {args.rows} test rows, the KL and k̂ on the "
                "reference check's 200.", lines)
 

@@ -109,6 +109,14 @@ CONFIGS = {
     "the same, the guide refitted at half recombined states": [
         *_HYBRID_CUT, *_ON_DRAWS, "--prior", "state:min_scale=0.08,population_mix=true",
         "--guide-states", "recombined"],
+    # at the small scale the recombined slips keep the training runs' signs, and the test
+    # maneuvers turn and brake the other way (guide_states.py, "guide states, small scale")
+    "the same, the guide refitted at half mirrored states": [
+        *_HYBRID_CUT, *_ON_DRAWS, "--prior", "state:min_scale=0.08,population_mix=true",
+        "--guide-states", "mirrored"],
+    "the same, the guide refitted at half its envelope's states": [
+        *_HYBRID_CUT, *_ON_DRAWS, "--prior", "state:min_scale=0.08,population_mix=true",
+        "--guide-states", "envelope"],
 }
 
 

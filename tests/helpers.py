@@ -9,15 +9,18 @@ from rfe_pyro.physics.brush import brush_forces
 
 
 def synthetic(n: int = 512, seed: int = 0, observe: tuple[str, ...] = ("Fx", "Fy"),
-              runs: int = 8, pure_slip: bool = False) -> TireData:
+              runs: int = 8, pure_slip: bool = False, one_sided: bool = False) -> TireData:
     """``n`` rows of brush forces with 100 N noise; ``pure_slip``: alternate rows with
-    alpha = 0 and kappa = 0, so that no row has combined slip."""
+    alpha = 0 and kappa = 0, so that no row has combined slip; ``one_sided``: every slip
+    positive (driving and turning one way only)."""
     g = torch.Generator().manual_seed(seed)
     mu = 0.1 + 0.9 * torch.rand(n, generator=g)
     # log-uniform slips: most rows at low excitation, as in driving data
     kappa = torch.sign(torch.randn(n, generator=g)) * 10 ** (-4 + 3.3 * torch.rand(n, generator=g))
     alpha = torch.sign(torch.randn(n, generator=g)) * 10 ** (-4 + 3.3 * torch.rand(n, generator=g))
     fz = 2500 + 5000 * torch.rand(n, generator=g)
+    if one_sided:
+        kappa, alpha = kappa.abs(), alpha.abs()
     if pure_slip:
         even = torch.arange(n) % 2 == 0
         alpha, kappa = torch.where(even, 0.0, alpha), torch.where(even, kappa, 0.0)

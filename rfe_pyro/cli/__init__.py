@@ -562,7 +562,7 @@ def _add_simulate(sub) -> None:
 def _add_train(sub) -> None:
     from guides import GUIDES
     from models import DECODERS, LIKELIHOODS, PRIORS
-    from rfe_pyro.inference.svi import ELBOS
+    from rfe_pyro.inference.svi import ELBOS, GUIDE_STATES
     from rfe_pyro.physics.tir import default_tire_path
 
     tr = sub.add_parser(
@@ -639,10 +639,11 @@ def _add_train(sub) -> None:
                     "frozen, the mass-covering KL to its exact posterior on the training rows "
                     "(exact, 1-D quadrature) or on fresh draws from it at their states "
                     "(simulated: it generalizes to other runs)")
-    tr.add_argument("--guide-states", choices=("rows", "recombined"), default="rows",
+    tr.add_argument("--guide-states", choices=GUIDE_STATES, default="rows",
                     help="with --guide-fit simulated, the states it draws at: the training "
                     "rows', or half of them recombined from the columns' marginals (states "
-                    "other maneuvers reach; the minimum stays the model's posterior)")
+                    "other maneuvers reach; the minimum stays the model's posterior), or "
+                    "mirrored: recombined with random slip signs")
     tr.add_argument("--paper-guide", action="store_true",
                     help="labelled rows use the plain amortized q (the paper) instead of q "
                     "updated in closed form by their informative prior")

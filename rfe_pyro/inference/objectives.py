@@ -19,7 +19,7 @@ from torch import Tensor
 from rfe_pyro.data.schema import MU_LOC, MU_SCALE
 
 __all__ = ["PerRowIWAE", "PerRowRWS", "ExactPosteriorFit", "SimulatedPosteriorFit",
-           "grid_posterior", "prior_span"]
+           "StateEnvelope", "grid_posterior", "prior_span"]
 
 
 def _scale(inputs: Tensor, num_data: int | None) -> float:
@@ -177,7 +177,7 @@ class SimulatedPosteriorFit:
         return -guide.posterior(inputs, obs).log_prob(mu).mean()
 
     @staticmethod
-    def recombined(inputs: Tensor, share: float = 0.5) -> Tensor:
+    def recombined(inputs: Tensor, share: float = 0.5, mirror: bool = False) -> Tensor:
         """``inputs`` with the last ``share`` of its rows replaced by states recombined from
         the batch's columns, each drawn from another row (the product of the columns'
         marginals: combined slip where the rows had pure slip, loads at other slips).
@@ -185,9 +185,46 @@ class SimulatedPosteriorFit:
         drawn at, so this moves only where the guide's capacity goes: onto states that
         maneuvers outside the training runs reach (measured at small scale, physical
         decoder: the model's exact posterior 0.24 nats from the oracle on the test rows, the
-        guide refitted at the rows' states 5.8)."""
+        guide refitted at the rows' states 5.8). With ``mirror`` the recombined slips
+        (columns 0 and 1: kappa, alpha) also take a random sign each, the columns'
+        marginals made symmetric: braking where the runs drove, left turns where they
+        turned right (measured at small scale, seed 2: the training rows' alpha spans
+        -0.05 to 0.19 rad at its 0.5 and 99.5 % quantiles, the test rows' -0.35 to 0.37)."""
         n = int(round(share * len(inputs)))
         if n == 0:
             return inputs
         cols = [inputs[torch.randint(len(inputs), (n,)), j] for j in range(inputs.shape[1])]
+        if mirror:
+            for j in (0, 1):
+                cols[j] = cols[j] * (2 * torch.randint(2, (n,), dtype=cols[j].dtype) - 1)
         return torch.cat([inputs[: len(inputs) - n], torch.stack(cols, 1)])
+
+
+class StateEnvelope:
+    """States drawn evenly over the training rows' envelope, for a simulated refit: each
+    slip uniform in ``asinh(x / s)`` (``s`` its median magnitude, the scale the networks
+    see) between minus and plus its largest magnitude, so that every decade of slip, both
+    signs and every combination of the two slips are drawn alike; the load uniform over
+    its range. The rows themselves are mostly near zero slip, and their maneuvers tie large
+    longitudinal to small lateral slip and back; test maneuvers (braking in a turn) reach
+    both at once (measured at small scale, seed 2: 23 % of the test rows at combined slip
+    against 2 % of the training rows, and 77 % of the guide's gap to its model there)."""
+
+    def __init__(self, inputs: Tensor) -> None:
+        slips = inputs[:, :2].abs()
+        self.scale = slips.median(0).values.clamp(min=1e-5)
+        self.t_max = torch.asinh(slips.max(0).values / self.scale)
+        self.fz = (float(inputs[:, 2].min()), float(inputs[:, 2].max()))
+
+    def sample(self, n: int) -> Tensor:
+        """``n`` states (n, 3): kappa, alpha, Fz."""
+        t = (2 * torch.rand(n, 2) - 1) * self.t_max
+        fz = self.fz[0] + (self.fz[1] - self.fz[0]) * torch.rand(n, 1)
+        return torch.cat([self.scale * torch.sinh(t), fz], 1)
+
+    def replace(self, inputs: Tensor, share: float = 0.5) -> Tensor:
+        """``inputs`` with the last ``share`` of its rows replaced by draws."""
+        n = int(round(share * len(inputs)))
+        if n == 0:
+            return inputs
+        return torch.cat([inputs[: len(inputs) - n], self.sample(n).to(inputs.dtype)])

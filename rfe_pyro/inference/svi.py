@@ -29,6 +29,7 @@ from rfe_pyro.inference.objectives import (
     PerRowIWAE,
     PerRowRWS,
     SimulatedPosteriorFit,
+    StateEnvelope,
 )
 
 __all__ = ["TrainConfig", "FitResult", "TrainingError", "EarlyStopping", "fit", "fit_guide",
@@ -55,7 +56,7 @@ ELBOS = ("meanfield", "trace", "iwae", "rws")
 VALIDATE_ON = ("objective", "unlabelled", "labelled")
 #: the cut fit's refits of the guide to its frozen model's posterior (see :func:`fit_guide`)
 GUIDE_REFITS = ("exact", "simulated")
-GUIDE_STATES = ("rows", "recombined")
+GUIDE_STATES = ("rows", "recombined", "mirrored", "envelope")
 
 
 class TrainingError(RuntimeError):
@@ -106,9 +107,12 @@ class TrainConfig:
     #: on fresh draws from the frozen model at the training rows' states,
     #: :class:`~rfe_pyro.inference.objectives.SimulatedPosteriorFit`); see :func:`fit_guide`
     guide_fit: str = "elbo"
-    #: the states a "simulated" refit draws at: "rows" (the training rows') or "recombined"
-    #: (half of each batch at states recombined from the columns' marginals, see
-    #: :meth:`~rfe_pyro.inference.objectives.SimulatedPosteriorFit.recombined`)
+    #: the states a "simulated" refit draws at: "rows" (the training rows'), "recombined"
+    #: (half of each batch at states recombined from the columns' marginals) or "mirrored"
+    #: (recombined, the slips with random signs), see
+    #: :meth:`~rfe_pyro.inference.objectives.SimulatedPosteriorFit.recombined`, or
+    #: "envelope" (half drawn evenly over the rows' envelope,
+    #: :class:`~rfe_pyro.inference.objectives.StateEnvelope`)
     guide_states: str = "rows"
 
     def __post_init__(self) -> None:
@@ -586,8 +590,12 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
         threshold_mode="abs")
     stopper = EarlyStopping(config.patience)
     batches = Minibatches(len(data), config.batch_size, config.seed + 3)
+    envelope = StateEnvelope(data.inputs) if config.guide_states == "envelope" else None
     out = {"objective": ("-log q on draws from the model (mu from its prior, F from its "
-                         "likelihood, at the training rows' states)" if simulated else
+                         "likelihood, at the training rows' states"
+                         + ("" if config.guide_states == "rows" else
+                            f", half of each batch {config.guide_states}") + ")"
+                         if simulated else
                          "cross-entropy to the model's exact posterior") + ", nats/row",
            "validation": "cross-entropy to the held-out rows' exact posteriors (grid, "
                          f"{exact.coarse} + {exact.fine} nodes), nats/row",
@@ -600,8 +608,11 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
         idx = next(batches)
         if simulated:
             states = data.inputs[idx]
-            if config.guide_states == "recombined":
-                states = SimulatedPosteriorFit.recombined(states)
+            if config.guide_states == "envelope":
+                states = envelope.replace(states)
+            elif config.guide_states != "rows":
+                states = SimulatedPosteriorFit.recombined(
+                    states, mirror=config.guide_states == "mirrored")
             loss = SimulatedPosteriorFit.loss(model, guide, states)
         else:
             loss = exact.cross_entropy(guide, data.inputs[idx], data.obs[idx], nodes[:, idx],

@@ -253,6 +253,8 @@ def test_guide_states_need_the_simulated_refit() -> None:
         TrainConfig(**base, guide_fit="exact", guide_states="recombined")
     with pytest.raises(ValueError, match="guide_states must be one of rows, recombined"):
         TrainConfig(**base, guide_fit="simulated", guide_states="box")
+    with pytest.raises(ValueError, match="guide_states 'mirrored' needs guide_fit"):
+        TrainConfig(**base, guide_fit="exact", guide_states="mirrored")
 
 
 def test_recombined_states_mix_the_columns_of_the_batch() -> None:
@@ -270,15 +272,32 @@ def test_recombined_states_mix_the_columns_of_the_batch() -> None:
     both = (y[200:, 0] != 0) & (y[200:, 1] != 0)
     assert 0.15 < both.float().mean() < 0.35  # combined slip, about a quarter of the draws
     assert torch.equal(SimulatedPosteriorFit.recombined(x, share=0.0), x)
+    assert (y[200:, :2] >= 0).all()  # without mirror the signs stay the rows'
 
 
-def _combined_slip_gap(states: str) -> float:
+def test_mirrored_states_give_the_recombined_slips_both_signs() -> None:
+    from rfe_pyro.inference.objectives import SimulatedPosteriorFit
+
+    torch.manual_seed(0)
+    x = torch.rand(2000, 3) + 0.1  # every slip positive
+    y = SimulatedPosteriorFit.recombined(x, mirror=True)
+    assert torch.equal(y[:1000], x[:1000])
+    for j in (0, 1):
+        assert torch.isin(y[1000:, j].abs(), x[:, j]).all()  # the column's magnitudes
+        assert 0.4 < (y[1000:, j] < 0).float().mean() < 0.6  # each sign about half
+    assert torch.isin(y[1000:, 2], x[:, 2]).all() and (y[:, 2] > 0).all()  # loads keep theirs
+
+
+def _combined_slip_gap(states: str, one_sided: bool = False, pure_slip: bool = True,
+                       other_sign: bool = False) -> float:
     """Median |mean - exact mean| / exact sd at combined-slip rows of a guide refitted on draws
-    at the pure-slip training rows' states (or recombined ones) of a brush model."""
+    at the pure-slip training rows' states (or recombined, mirrored or envelope ones) of a
+    brush model; ``one_sided``: the training slips all positive; ``other_sign``: scored only
+    at the test rows with a slip below -0.02."""
     from rfe_pyro.inference.objectives import grid_posterior
 
     torch.manual_seed(0)
-    train = synthetic(3000, runs=10, pure_slip=True)
+    train = synthetic(3000, runs=10, pure_slip=pure_slip, one_sided=one_sided)
     model, guide = _parts(train, "brush")
     fit(model, guide, train, TrainConfig(steps=800, batch_size=256, lr=3e-3, val_every=50,
                                          progress=False, cut=True, guide_fit="simulated",
@@ -289,10 +308,42 @@ def _combined_slip_gap(states: str) -> float:
         q = guide.posterior(test.inputs, test.obs)
     mean = (w * nodes).sum(0)
     sd = (w * (nodes - mean) ** 2).sum(0).sqrt()
-    return float(((q.mean - mean).abs() / sd).median())
+    err = (q.mean - mean).abs() / sd
+    return float((err[(test.inputs[:, :2] < -0.02).any(1)] if other_sign else err).median())
 
 
 def test_recombined_states_carry_the_refit_to_states_the_rows_lack() -> None:
     # measured: 0.70 sd against 2.41 here; on three seeds of the first version of this setup
     # (the pure-slip forces' noise drawn apart): 0.72 / 0.67 / 0.70 against 2.27 / 0.87 / 0.94
     assert _combined_slip_gap("recombined") < 0.8 * _combined_slip_gap("rows")
+
+
+
+def test_mirrored_states_carry_the_refit_to_slips_of_the_other_sign() -> None:
+    # measured: 1.94 sd against 5.72 (recombined) and 5.70 (the rows' states) on the 293 test
+    # rows with a slip below -0.02; on every test row 0.44 / 0.45 / 0.45
+    one_way = dict(one_sided=True, pure_slip=False, other_sign=True)
+    assert _combined_slip_gap("mirrored", **one_way) < 0.5 * _combined_slip_gap("recombined",
+                                                                               **one_way)
+
+
+def test_the_envelope_draws_every_slip_combination_within_the_rows_range() -> None:
+    from rfe_pyro.inference.objectives import StateEnvelope
+
+    torch.manual_seed(0)
+    rows = synthetic(3000, pure_slip=True, one_sided=True).inputs
+    env = StateEnvelope(rows)
+    x = env.sample(20000)
+    for j in (0, 1):
+        assert x[:, j].abs().max() <= rows[:, j].abs().max() * (1 + 1e-5)
+        assert 0.45 < (x[:, j] < 0).float().mean() < 0.55  # both signs, where the rows had one
+    assert rows[:, 2].min() <= x[:, 2].min() and x[:, 2].max() <= rows[:, 2].max()
+    big = (x[:, :2].abs() > 0.02).all(1)  # combined slip: no row has it, 4.7 % of the draws
+    assert not (rows[:, :2].abs() > 0.02).all(1).any() and big.float().mean() > 0.03
+    y = env.replace(rows[:1000])
+    assert torch.equal(y[:500], rows[:500]) and not torch.isin(y[500:, 2], rows[:, 2]).any()
+
+
+def test_envelope_states_carry_the_refit_to_states_the_rows_lack() -> None:
+    # measured: 0.73 sd against 2.41 here (recombined: 0.70)
+    assert _combined_slip_gap("envelope") < 0.8 * _combined_slip_gap("rows")
