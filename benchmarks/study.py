@@ -114,6 +114,7 @@ CONFIGS = {
     "the same, the guide refitted at half mirrored states": [
         *_HYBRID_CUT, *_ON_DRAWS, "--prior", "state:min_scale=0.08,population_mix=true",
         "--guide-states", "mirrored"],
+    # and rarely combine large slips of both kinds; the envelope draws every combination
     "the same, the guide refitted at half its envelope's states": [
         *_HYBRID_CUT, *_ON_DRAWS, "--prior", "state:min_scale=0.08,population_mix=true",
         "--guide-states", "envelope"],

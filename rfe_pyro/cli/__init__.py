@@ -642,8 +642,9 @@ def _add_train(sub) -> None:
     tr.add_argument("--guide-states", choices=GUIDE_STATES, default="rows",
                     help="with --guide-fit simulated, the states it draws at: the training "
                     "rows', or half of them recombined from the columns' marginals (states "
-                    "other maneuvers reach; the minimum stays the model's posterior), or "
-                    "mirrored: recombined with random slip signs")
+                    "other maneuvers reach; the minimum stays the model's posterior), mirrored "
+                    "(recombined with random slip signs) or envelope (half drawn evenly over "
+                    "the rows' range of slips and loads)")
     tr.add_argument("--paper-guide", action="store_true",
                     help="labelled rows use the plain amortized q (the paper) instead of q "
                     "updated in closed form by their informative prior")

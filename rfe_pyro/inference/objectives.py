@@ -190,14 +190,14 @@ class SimulatedPosteriorFit:
         marginals made symmetric: braking where the runs drove, left turns where they
         turned right (measured at small scale, seed 2: the training rows' alpha spans
         -0.05 to 0.19 rad at its 0.5 and 99.5 % quantiles, the test rows' -0.35 to 0.37)."""
-        n = int(round(share * len(inputs)))
-        if n == 0:
-            return inputs
-        cols = [inputs[torch.randint(len(inputs), (n,)), j] for j in range(inputs.shape[1])]
-        if mirror:
-            for j in (0, 1):
-                cols[j] = cols[j] * (2 * torch.randint(2, (n,), dtype=cols[j].dtype) - 1)
-        return torch.cat([inputs[: len(inputs) - n], torch.stack(cols, 1)])
+        def draw(n: int) -> Tensor:
+            cols = [inputs[torch.randint(len(inputs), (n,)), j] for j in range(inputs.shape[1])]
+            if mirror:
+                for j in (0, 1):
+                    cols[j] = cols[j] * (2 * torch.randint(2, (n,), dtype=cols[j].dtype) - 1)
+            return torch.stack(cols, 1)
+
+        return _with_tail(inputs, share, draw)
 
 
 class StateEnvelope:
@@ -224,7 +224,10 @@ class StateEnvelope:
 
     def replace(self, inputs: Tensor, share: float = 0.5) -> Tensor:
         """``inputs`` with the last ``share`` of its rows replaced by draws."""
-        n = int(round(share * len(inputs)))
-        if n == 0:
-            return inputs
-        return torch.cat([inputs[: len(inputs) - n], self.sample(n).to(inputs.dtype)])
+        return _with_tail(inputs, share, lambda n: self.sample(n).to(inputs.dtype))
+
+
+def _with_tail(inputs: Tensor, share: float, draw) -> Tensor:
+    """``inputs`` with its last ``share`` of rows replaced by ``draw(n)`` (n, columns)."""
+    n = int(round(share * len(inputs)))
+    return inputs if n == 0 else torch.cat([inputs[: len(inputs) - n], draw(n)])

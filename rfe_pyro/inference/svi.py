@@ -594,7 +594,7 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
     out = {"objective": ("-log q on draws from the model (mu from its prior, F from its "
                          "likelihood, at the training rows' states"
                          + ("" if config.guide_states == "rows" else
-                            f", half of each batch {config.guide_states}") + ")"
+                            f", half of each batch at {config.guide_states} states") + ")"
                          if simulated else
                          "cross-entropy to the model's exact posterior") + ", nats/row",
            "validation": "cross-entropy to the held-out rows' exact posteriors (grid, "

@@ -318,7 +318,6 @@ def test_recombined_states_carry_the_refit_to_states_the_rows_lack() -> None:
     assert _combined_slip_gap("recombined") < 0.8 * _combined_slip_gap("rows")
 
 
-
 def test_mirrored_states_carry_the_refit_to_slips_of_the_other_sign() -> None:
     # measured: 1.94 sd against 5.72 (recombined) and 5.70 (the rows' states) on the 293 test
     # rows with a slip below -0.02; on every test row 0.44 / 0.45 / 0.45
