@@ -44,6 +44,13 @@ def write_page(args: argparse.Namespace, heading: str, about: str, lines: list[s
     print(f"wrote the {args.section} section of {args.results}")
 
 
-def slug(text: str) -> str:
-    """A folder name for a configuration: its letters and digits, the rest as "-"."""
-    return "".join(c if c.isalnum() else "-" for c in text).strip("-")
+def slug(text: str, limit: int | None = None) -> str:
+    """A folder name for a configuration: its letters and digits, the rest as "-". A text
+    longer than ``limit`` (if given) keeps its first characters and a digest of the whole,
+    so that two configurations sharing a long prefix never share a folder."""
+    import hashlib
+
+    name = "".join(c if c.isalnum() else "-" for c in text).strip("-")
+    if limit is None or len(name) <= limit:
+        return name
+    return f"{name[:limit - 9]}-{hashlib.sha1(text.encode()).hexdigest()[:8]}"

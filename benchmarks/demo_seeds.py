@@ -54,7 +54,7 @@ def demo(work: Path, mu: str, seed: int, train_args: list[str] | None = None) ->
     demo's data with those `rfe train` arguments (the demo's step limit) and its evaluation;
     return its figures."""
     base = work / f"{mu}-s{seed}"
-    recipe = None if train_args is None else slug(" ".join(train_args))[:80]
+    recipe = None if train_args is None else slug(" ".join(train_args), limit=80)
     out = base if recipe is None else work / recipe / f"{mu}-s{seed}"
     run = out / "run"
     metrics = run / "eval" / "metrics.json"
