@@ -10,6 +10,7 @@ param store, so several fitted models coexist and a saved run reloads exactly.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import time
@@ -322,6 +323,23 @@ def _diverged(step: int, what: str, value: float, lr: float) -> TrainingError:
         f"({lr:g}) is likely too high, try --lr {lr / 10:g} (or check the data for outliers)")
 
 
+@contextlib.contextmanager
+def _support_kept(step: Callable[[], int], lr: float):
+    """A distribution's parameter outside its support once training has begun (torch's
+    argument validation: a scale that underflowed to 0, a NaN location) is a divergence:
+    raised as :class:`TrainingError` (exit 1, nothing written), not as a user's mistake.
+    At step 1, before any update, it is a part's own error and passes through."""
+    try:
+        yield
+    except ValueError as exc:
+        if step() <= 1 or "to satisfy the constraint" not in str(exc):
+            raise
+        first = str(exc).splitlines()[0]
+        raise TrainingError(
+            f"training diverged: at step {step()} {first[:160]}; the learning rate ({lr:g}) "
+            f"is likely too high, try --lr {lr / 10:g}") from exc
+
+
 @dataclass
 class EarlyStopping:
     """The one early-stopping rule (SVI and the L2 baseline): keep the best validation
@@ -604,33 +622,34 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
     bar = tqdm(range(1, config.steps + 1), desc="guide fit", disable=not config.progress,
                mininterval=0.5)
     step = 0
-    for step in bar:
-        idx = next(batches)
-        if simulated:
-            states = data.inputs[idx]
-            if config.guide_states == "envelope":
-                states = envelope.replace(states)
-            elif config.guide_states != "rows":
-                states = SimulatedPosteriorFit.recombined(
-                    states, mirror=config.guide_states == "mirrored")
-            loss = SimulatedPosteriorFit.loss(model, guide, states)
-        else:
-            loss = exact.cross_entropy(guide, data.inputs[idx], data.obs[idx], nodes[:, idx],
-                                       w[:, idx], index=idx)
-        if not math.isfinite(loss.item()):
-            raise _diverged(step, "the guide's refit objective", loss.item(), config.lr)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        if val is not None and (step % config.val_every == 0 or step == config.steps):
-            v = val_loss()
-            out["val_steps"].append(step)
-            out["val_loss"].append(v)
-            sched.step(v)
-            bar.set_postfix(val=f"{v:.4f}")
-            if stopper.update(v, step, lambda: copy.deepcopy(guide.state_dict())):
-                out["stopped_early"] = True
-                break
+    with _support_kept(lambda: step, config.lr):
+        for step in bar:
+            idx = next(batches)
+            if simulated:
+                states = data.inputs[idx]
+                if config.guide_states == "envelope":
+                    states = envelope.replace(states)
+                elif config.guide_states != "rows":
+                    states = SimulatedPosteriorFit.recombined(
+                        states, mirror=config.guide_states == "mirrored")
+                loss = SimulatedPosteriorFit.loss(model, guide, states)
+            else:
+                loss = exact.cross_entropy(guide, data.inputs[idx], data.obs[idx], nodes[:, idx],
+                                           w[:, idx], index=idx)
+            if not math.isfinite(loss.item()):
+                raise _diverged(step, "the guide's refit objective", loss.item(), config.lr)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            if val is not None and (step % config.val_every == 0 or step == config.steps):
+                v = val_loss()
+                out["val_steps"].append(step)
+                out["val_loss"].append(v)
+                sched.step(v)
+                bar.set_postfix(val=f"{v:.4f}")
+                if stopper.update(v, step, lambda: copy.deepcopy(guide.state_dict())):
+                    out["stopped_early"] = True
+                    break
     bar.close()
     if stopper.best_state is not None:
         if stopper.best >= out["val_loss0"]:
@@ -695,41 +714,42 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     bar = tqdm(range(st.step + 1, config.steps + 1), desc="SVI", disable=not config.progress,
                mininterval=0.5, initial=st.step, total=config.steps)
     stop = False
-    for step in bar:
-        opt.zero_grad()
-        if config.cut:
-            value = _cut_step(elbo, model, guide, data, mu_label, hidden, next(batches),
-                              config.supervised_weight).item()
-        else:
-            loss = _svi_loss(elbo, model, guide, data, mu_label, next(batches),
-                             config.supervised_weight)
-            value = loss.item()
-            if math.isfinite(value):
-                loss.backward()
-        if not math.isfinite(value):
-            raise _diverged(step, "the training loss", value, config.lr)
-        opt.step()
-        st.step = res.steps_run = step
-        st.running = value if st.running is None else 0.98 * st.running + 0.02 * value
-        if step % 50 == 0 or step == 1:
-            res.steps.append(step)
-            res.train_loss.append(st.running)
-            bar.set_postfix(loss=f"{st.running:.3f}")
-        if val is not None and (step % config.val_every == 0 or step == config.steps):
-            stop = _check_val(st, val_fn(model, guide, val, **val_kw), step, config,
-                              model, guide)
-            sched.step(res.val_loss[-1])
-            res.lr.append(opt.param_groups[0]["lr"])
-            bar.set_postfix(loss=f"{st.running:.3f}", val=f"{res.val_loss[-1]:.3f}")
-        if checkpoint is not None and step % config.checkpoint_every == 0 and not stop:
-            res.seconds = seconds0 + time.perf_counter() - t0
-            _save_checkpoint(Path(checkpoint), st, model, guide, opt, batches,
-                             {"seed": config.seed}, sched)
-        if on_step is not None:
-            on_step(step, value)
-        if stop:
-            res.stopped_early = True
-            break
+    with _support_kept(lambda: step, config.lr):
+        for step in bar:
+            opt.zero_grad()
+            if config.cut:
+                value = _cut_step(elbo, model, guide, data, mu_label, hidden, next(batches),
+                                  config.supervised_weight).item()
+            else:
+                loss = _svi_loss(elbo, model, guide, data, mu_label, next(batches),
+                                 config.supervised_weight)
+                value = loss.item()
+                if math.isfinite(value):
+                    loss.backward()
+            if not math.isfinite(value):
+                raise _diverged(step, "the training loss", value, config.lr)
+            opt.step()
+            st.step = res.steps_run = step
+            st.running = value if st.running is None else 0.98 * st.running + 0.02 * value
+            if step % 50 == 0 or step == 1:
+                res.steps.append(step)
+                res.train_loss.append(st.running)
+                bar.set_postfix(loss=f"{st.running:.3f}")
+            if val is not None and (step % config.val_every == 0 or step == config.steps):
+                stop = _check_val(st, val_fn(model, guide, val, **val_kw), step, config,
+                                  model, guide)
+                sched.step(res.val_loss[-1])
+                res.lr.append(opt.param_groups[0]["lr"])
+                bar.set_postfix(loss=f"{st.running:.3f}", val=f"{res.val_loss[-1]:.3f}")
+            if checkpoint is not None and step % config.checkpoint_every == 0 and not stop:
+                res.seconds = seconds0 + time.perf_counter() - t0
+                _save_checkpoint(Path(checkpoint), st, model, guide, opt, batches,
+                                 {"seed": config.seed}, sched)
+            if on_step is not None:
+                on_step(step, value)
+            if stop:
+                res.stopped_early = True
+                break
     bar.close()
     _check_learned(res, stopper, config, (_runs(data), _runs(val) if val is not None else 0))
     best = stopper.best_state

@@ -136,9 +136,9 @@ def test_train_config_validation() -> None:
 
 
 def test_cli_train_errors(small_dataset: Path, tmp_path: Path, capsys) -> None:
-    assert main(["train", str(tmp_path), "--out", str(tmp_path / "r")]) == 2
+    assert main(["train", "--recipe", "paper", str(tmp_path), "--out", str(tmp_path / "r")]) == 2
     assert "no train.parquet" in capsys.readouterr().err
-    assert main(["train", str(small_dataset), "--out", str(tmp_path / "r"),
+    assert main(["train", "--recipe", "paper", str(small_dataset), "--out", str(tmp_path / "r"),
                  "--prior", "truncnormal", "--steps", "1"]) == 2
     assert "use guide 'bounded'" in capsys.readouterr().err
 
@@ -195,3 +195,21 @@ def test_per_row_rws_weights_each_row_and_fits_the_mass_covering_kl() -> None:
     assert grads["narrow"] < -0.3  # gradient descent widens the narrow guide
     with pytest.raises(ValueError, match="num_particles"):
         PerRowRWS(1)
+
+
+def test_a_parameter_out_of_its_support_after_an_update_is_a_divergence() -> None:
+    from rfe_pyro.inference.svi import TrainingError, _support_kept
+
+    def bad_scale() -> None:
+        torch.distributions.Normal(torch.zeros(2), torch.zeros(2), validate_args=True)
+
+    with pytest.raises(TrainingError, match=r"diverged: at step 5 .*try --lr 0.1"):
+        with _support_kept(lambda: 5, 1.0):
+            bad_scale()
+    # before any update it is the part's own error, and other errors are never renamed
+    with pytest.raises(ValueError, match="to satisfy the constraint"):
+        with _support_kept(lambda: 1, 1.0):
+            bad_scale()
+    with pytest.raises(ValueError, match="shape"):
+        with _support_kept(lambda: 5, 1.0):
+            raise ValueError("shape mismatch")
