@@ -1,5 +1,6 @@
-"""The default configuration on a second tire at small scale: does what was tuned on the
-shipped tire carry over?
+"""rfe train's default recipe on a second tire at small scale: does what was tuned on the
+shipped tire carry over? Its hybrid decoder starts from the dataset's own tire file, as a
+user's would from theirs (`--tire`).
 
 Run: .venv/bin/python benchmarks/second_tire.py [--tire MY.tir] [--seeds 0 1]
         [--work runs/second_tire] [--results docs/results.md --section "second tire"]
@@ -66,7 +67,8 @@ def main() -> None:
     ap.add_argument("--tire", type=Path, help="a .tir file (default: the variant)")
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     ap.add_argument("--work", type=Path, default=Path("runs/second_tire"))
-    ap.add_argument("--configs", nargs="+", default=["normal guide (default)"])
+    ap.add_argument("--configs", nargs="+", default=["the posterior recipe, the data's own "
+                                                     "tire file"])
     add_page_arguments(ap, "second tire")
     args = ap.parse_args()
     check_page(args)

@@ -42,9 +42,11 @@ _HYBRID_CUT = ["--cut", "--labelled-fraction", "1", "--label-sigma", "0.005,0.00
                "--validate-on", "labelled", "--guide", "mixture:components=3"]
 _ON_DRAWS = ["--guide-hidden", "128", "128", "128", "--guide-fit", "simulated"]
 
-#: configuration name -> extra `rfe train` arguments; the first is the default
+#: configuration name -> `rfe train` arguments over `--recipe paper` (so that each row keeps
+#: what it measured when it was written; "{data}" stands for the dataset's folder); the
+#: envelope row is `rfe train`'s default recipe, `posterior`
 CONFIGS = {
-    "normal guide (default)": [],
+    "normal guide (the paper's recipe)": [],
     "paper guide (no label update)": ["--paper-guide"],
     "mixture guide, 3 components": ["--guide", "mixture:components=3"],
     "flow guide, 8 bins": ["--guide", "flow:bins=8"],
@@ -118,15 +120,20 @@ CONFIGS = {
     "the same, the guide refitted at half its envelope's states": [
         *_HYBRID_CUT, *_ON_DRAWS, "--prior", "state:min_scale=0.08,population_mix=true",
         "--guide-states", "envelope"],
+    # the row above is rfe train's default; its hybrid decoder starts from the shipped tire
+    # file unless --tire names another: a user with a tire of their own gives its file
+    "the posterior recipe, the data's own tire file": [
+        "--recipe", "posterior", "--tire", "{data}/tire_front.tir"],
 }
 
 
 def _job(data: Path, work: Path, name: str, args: list[str], seed: int) -> Path:
     run = work / data.name / f"{slug(name)}-s{seed}"
+    args = [a.replace("{data}", str(data)) for a in args]  # a row may name the data's files
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     if not (run / "history.json").is_file():
         subprocess.run([*RFE, "train", str(data), "--out", str(run), "--seed", str(seed),
-                        "--quiet", "--force", *args], check=True, env=env,
+                        "--quiet", "--force", "--recipe", "paper", *args], check=True, env=env,
                        stdout=subprocess.DEVNULL)
     if not (run / "eval" / "metrics.json").is_file():
         subprocess.run([*RFE, "evaluate", str(run), "--quiet"], check=True, env=env,

@@ -53,6 +53,7 @@ def small_run(small_dataset: Path, tmp_path_factory) -> Path:
     from rfe_pyro.cli import main
 
     out = tmp_path_factory.mktemp("runs") / "small"
-    assert main(["train", str(small_dataset), "--out", str(out), "--steps", "2500",
+    assert main(["train", "--recipe", "paper",
+                 str(small_dataset), "--out", str(out), "--steps", "2500",
                  "--quiet"]) == 0
     return out

@@ -181,14 +181,41 @@ def _label_sigma(text: str | None):
     return LabelSigma(high_excitation=high, low_excitation=low)
 
 
+def _given_settings(args: argparse.Namespace) -> tuple[dict, dict, dict]:
+    """The model, guide and training fields the user's flags set: those a recipe may set
+    only where the flag was given (its default is None), the budget always."""
+    from rfe_pyro.parts import parse_part
+
+    model: dict = {"observe": tuple(s.strip() for s in args.observe.split(","))}
+    guide: dict = {}
+    for kind, spec in (("prior", model), ("likelihood", model), ("decoder", model),
+                       ("guide", guide)):
+        if getattr(args, kind) is not None:
+            spec[kind], spec[f"{kind}_args"] = parse_part(getattr(args, kind))
+    if args.hidden is not None:
+        model["hidden"] = tuple(args.hidden)
+    if args.guide_hidden is not None or args.hidden is not None:
+        # --hidden sizes both networks unless --guide-hidden sizes the encoder
+        guide["hidden"] = tuple(args.guide_hidden or args.hidden)
+    if args.label_sigma is not None:
+        model["label_sigma"] = _label_sigma(args.label_sigma)
+    if args.paper_guide:
+        guide["label_update"] = False
+    train = {k: getattr(args, k) for k in ("labelled_fraction", "supervised_weight", "cut",
+                                           "validate_on", "guide_fit", "guide_states")
+             if getattr(args, k) is not None}
+    train.update(steps=args.steps, batch_size=args.batch_size, lr=args.lr, elbo=args.elbo,
+                 num_particles=args.particles, seed=args.seed, progress=not args.quiet,
+                 patience=args.patience, checkpoint_every=args.checkpoint_every)
+    return model, guide, train
+
+
 def _cmd_train(args: argparse.Namespace) -> None:
-    from guides import GuideSpec
-    from models import DECODERS, ModelSpec
+    from models import DECODERS
     from rfe_pyro.data.io import load_table, parse_column_map
     from rfe_pyro.data.outputs import check_target
-    from rfe_pyro.inference.svi import TrainConfig
+    from rfe_pyro.inference.recipes import RECIPES
     from rfe_pyro.inference.workflow import resume_run, train_run
-    from rfe_pyro.parts import parse_part
     from rfe_pyro.physics.tir import default_tire_path, read_tir
 
     _threads(1)  # tiny networks: one intra-op thread is fastest, also on a busy machine
@@ -204,31 +231,14 @@ def _cmd_train(args: argparse.Namespace) -> None:
     check_target(args.out, "run", args.force)
     src = _data_file(args.data)
     columns = parse_column_map(args.columns)
-    observe = tuple(s.strip() for s in args.observe.split(","))
+    recipe = RECIPES[args.recipe]
     try:
-        parts = {k: parse_part(getattr(args, k))
-                 for k in ("prior", "likelihood", "decoder", "guide")}
-        mspec = ModelSpec(prior=parts["prior"][0], prior_args=parts["prior"][1],
-                          likelihood=parts["likelihood"][0],
-                          likelihood_args=parts["likelihood"][1], decoder=parts["decoder"][0],
-                          decoder_args=parts["decoder"][1], observe=observe,
-                          hidden=tuple(args.hidden),
-                          label_sigma=_label_sigma(args.label_sigma))
-        gspec = GuideSpec(guide=parts["guide"][0], guide_args=parts["guide"][1],
-                          hidden=tuple(args.guide_hidden or args.hidden),
-                          label_update=not args.paper_guide)
-        tcfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                           elbo=args.elbo, num_particles=args.particles,
-                           validate_on=args.validate_on,
-                           labelled_fraction=args.labelled_fraction,
-                           seed=args.seed, progress=not args.quiet,
-                           supervised_weight=args.supervised_weight, cut=args.cut,
-                           patience=args.patience, guide_fit=args.guide_fit,
-                           guide_states=args.guide_states,
-                           checkpoint_every=args.checkpoint_every)
+        mspec, gspec, tcfg = recipe.specs(*_given_settings(args))
     except ValueError as exc:
-        raise CLIError(f"rfe train: {exc}") from None
-    require = ("kappa", "alpha", "Fz", *observe, "mu")
+        hint = (f" (--recipe {args.recipe} set the others: give a flag to change one, or "
+                "start from --recipe paper)" if args.recipe != "paper" else "")
+        raise CLIError(f"rfe train: {exc}{hint}") from None
+    require = ("kappa", "alpha", "Fz", *mspec.observe, "mu")
     df = load_table(src, columns=columns, require=require, alpha_unit=args.alpha_unit)
     needs_tire = "tire" in DECODERS.entry(mspec.decoder).parameters()
     tire = read_tir(args.tire or default_tire_path()) if needs_tire else None
@@ -342,6 +352,7 @@ def _cmd_demo(args: argparse.Namespace) -> None:
     import time
 
     from rfe_pyro.data.outputs import building, check_target
+    from rfe_pyro.inference.recipes import DEFAULT_RECIPE
 
     t0 = time.perf_counter()
     check_target(args.out, "demo", args.force)
@@ -356,8 +367,8 @@ def _cmd_demo(args: argparse.Namespace) -> None:
         if (rc := main(["simulate", "--out", str(data), "--scale", args.scale, "--seed",
                         str(args.seed), "--mu", args.mu, *quiet])) != 0:
             raise StepFailed("rfe demo: simulation failed", rc)
-        print(f"[2/3] training the default model (at most {steps} SVI steps) into "
-              f"{args.out / 'run'}")
+        print(f"[2/3] training rfe train's default recipe ({DEFAULT_RECIPE}; at most {steps} "
+              f"SVI steps) into {args.out / 'run'}")
         if (rc := main(["train", str(data), "--out", str(run), "--steps", str(steps),
                         "--seed", str(args.seed), *quiet])) != 0:
             raise StepFailed("rfe demo: training failed", rc)
@@ -559,10 +570,19 @@ def _add_simulate(sub) -> None:
     s.set_defaults(func=_cmd_simulate)
 
 
+def _recipes_say(get) -> str:
+    """What each recipe sets for one flag, for its help: " (posterior: X; paper: Y)"."""
+    from rfe_pyro.inference.recipes import RECIPES
+
+    return " (" + "; ".join(f"{name}: {get(*r.specs())}" for name, r in RECIPES.items()) + ")"
+
+
 def _add_train(sub) -> None:
     from guides import GUIDES
     from models import DECODERS, LIKELIHOODS, PRIORS
+    from rfe_pyro.inference.recipes import DEFAULT_RECIPE, RECIPES
     from rfe_pyro.inference.svi import ELBOS, GUIDE_STATES
+    from rfe_pyro.parts import format_part
     from rfe_pyro.physics.tir import default_tire_path
 
     tr = sub.add_parser(
@@ -578,27 +598,37 @@ def _add_train(sub) -> None:
                     "run with --force)")
     tr.add_argument("--resume", type=Path, metavar="RUN", help="continue the interrupted "
                     "training of RUN from its last checkpoint (same result as uninterrupted)")
-    tr.add_argument("--prior", default="normal", metavar="NAME[:ARGS]",
-                    help=f"prior on mu (normal is the paper's); registered: {PRIORS.describe()}")
-    tr.add_argument("--likelihood", default="gaussian", metavar="NAME[:ARGS]",
-                    help=f"force likelihood (gaussian is the paper's); registered: "
-                    f"{LIKELIHOODS.describe()}")
-    tr.add_argument("--decoder", default="mlp", metavar="NAME[:ARGS]",
+    tr.add_argument("--recipe", choices=tuple(RECIPES), default=DEFAULT_RECIPE,
+                    help="the model, guide and use of the labels to start from; each flag "
+                    "below replaces one of its values. " + "; ".join(
+                        f"{k}: {r.summary}" for k, r in RECIPES.items()))
+    tr.add_argument("--prior", metavar="NAME[:ARGS]",
+                    help=f"prior on mu; registered: {PRIORS.describe()}" + _recipes_say(
+                        lambda m, g, t: format_part(m.prior, m.prior_args)))
+    tr.add_argument("--likelihood", metavar="NAME[:ARGS]",
+                    help=f"force likelihood; registered: {LIKELIHOODS.describe()}" + _recipes_say(
+                        lambda m, g, t: format_part(m.likelihood, m.likelihood_args)))
+    tr.add_argument("--decoder", metavar="NAME[:ARGS]",
                     help=f"tire model: mlp (paper), mf (Magic Formula, learnable), hybrid (MF + "
-                    f"MLP), brush (learnable brush model); registered: {DECODERS.describe()}")
-    tr.add_argument("--guide", default="amortized", metavar="NAME[:ARGS]",
+                    f"MLP), brush (learnable brush model); registered: {DECODERS.describe()}"
+                    + _recipes_say(lambda m, g, t: format_part(m.decoder, m.decoder_args)))
+    tr.add_argument("--guide", metavar="NAME[:ARGS]",
                     help="amortized Normal (paper), bounded (TruncatedNormal; needs a bounded "
-                    f"prior), per-row (non-amortized); registered: {GUIDES.describe()}")
+                    f"prior), per-row (non-amortized); registered: {GUIDES.describe()}"
+                    + _recipes_say(lambda m, g, t: format_part(g.guide, g.guide_args)))
     tr.add_argument("--tire", type=Path, help="initial .tir for the mf and hybrid decoders "
                     f"(default: the shipped sample tire, {default_tire_path().name})")
-    tr.add_argument("--labelled-fraction", type=float, default=0.5,
-                    help="share of training rows with the informative prior N(mu_GT, sigma^2)")
+    tr.add_argument("--labelled-fraction", type=float,
+                    help="share of training rows with the informative prior N(mu_GT, sigma^2)"
+                    + _recipes_say(lambda m, g, t: t.labelled_fraction))
     tr.add_argument("--observe", default="Fx,Fy", help="observed forces: Fx,Fy or Fx,Fy,Mz")
-    tr.add_argument("--hidden", type=int, nargs="+", default=[20, 100],
-                    help="hidden layer sizes of the encoder and decoder networks")
+    tr.add_argument("--hidden", type=int, nargs="+", metavar="N",
+                    help="hidden layer sizes of the decoder and, unless --guide-hidden is "
+                    "given, the encoder" + _recipes_say(
+                        lambda m, g, t: " ".join(map(str, m.hidden))))
     tr.add_argument("--guide-hidden", type=int, nargs="+", metavar="N",
-                    help="hidden layer sizes of the encoder alone (default: --hidden); e.g. "
-                    "128 128 128 for a guide refitted to a physical decoder's sharp posteriors")
+                    help="hidden layer sizes of the encoder alone (else --hidden's)"
+                    + _recipes_say(lambda m, g, t: " ".join(map(str, g.hidden))))
     tr.add_argument("--elbo", choices=ELBOS, default="meanfield",
                     help="TraceMeanField_ELBO (analytic KL, paper), Trace_ELBO, iwae "
                     "(the importance-weighted bound per row; use --particles > 1) "
@@ -606,11 +636,10 @@ def _add_train(sub) -> None:
                     "mass-covering KL; needs --particles > 1)")
     tr.add_argument("--particles", type=int, default=1, help="samples per row and step")
     tr.add_argument("--validate-on", choices=("objective", "unlabelled", "labelled"),
-                    default="objective",
                     help="early stopping on the training objective of held-out runs, on "
                     "their unlabelled -ELBO only, or (--cut with --guide-fit exact or "
                     "simulated) on their labelled rows' objective: all the tire model learns "
-                    "from under the cut")
+                    "from under the cut" + _recipes_say(lambda m, g, t: t.validate_on))
     tr.add_argument("--steps", type=int, default=20000, help="maximum SVI steps")
     tr.add_argument("--batch-size", type=int, default=1024, help="rows per SVI step")
     tr.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
@@ -621,30 +650,36 @@ def _add_train(sub) -> None:
     tr.add_argument("--columns", help="column mapping for other names, e.g. kappa=SR,alpha=SA")
     tr.add_argument("--alpha-unit", choices=("rad", "deg"), default="rad",
                     help="unit of the slip-angle column")
-    tr.add_argument("--label-sigma", metavar="HIGH,LOW", default=None,
+    tr.add_argument("--label-sigma", metavar="HIGH,LOW",
                     help="sd of the informative prior N(mu_GT, sigma^2) at high and at low "
-                    "excitation (default: 0.03,0.3, wide where the forces say little; "
-                    "exact labels, as from the simulator, allow e.g. 0.005,0.005)")
-    tr.add_argument("--supervised-weight", type=float, default=1.0,
-                    help="weight of the labelled term -log q(mu_GT | F) (Kingma et al. 2014)")
+                    "excitation (wide where the forces say little; exact labels, as from "
+                    "the simulator, allow 0.005,0.005)" + _recipes_say(
+                        lambda m, g, t: f"{m.label_sigma.high_excitation:g},"
+                        f"{m.label_sigma.low_excitation:g}"))
+    tr.add_argument("--supervised-weight", type=float,
+                    help="weight of the labelled term -log q(mu_GT | F) (Kingma et al. 2014)"
+                    + _recipes_say(lambda m, g, t: f"{t.supervised_weight:g}"))
     tr.add_argument("--patience", type=int, default=8,
                     help="validation checks (every 250 steps) without improvement before "
                     "early stopping")
-    tr.add_argument("--cut", action="store_true",
+    tr.add_argument("--cut", action=argparse.BooleanOptionalAction,
                     help="cut feedback: the tire model learns from the labelled rows only, the "
                     "guide from every row's ELBO under that model (the latent keeps meaning "
-                    "friction; q follows its model's posterior)")
-    tr.add_argument("--guide-fit", choices=("elbo", "exact", "simulated"), default="elbo",
+                    "friction; q follows its model's posterior)"
+                    + _recipes_say(lambda m, g, t: "--cut" if t.cut else "--no-cut"))
+    tr.add_argument("--guide-fit", choices=("elbo", "exact", "simulated"),
                     help="with --cut, the guide's objective: every row's ELBO; or, the model "
                     "frozen, the mass-covering KL to its exact posterior on the training rows "
                     "(exact, 1-D quadrature) or on fresh draws from it at their states "
-                    "(simulated: it generalizes to other runs)")
-    tr.add_argument("--guide-states", choices=GUIDE_STATES, default="rows",
+                    "(simulated: it generalizes to other runs)"
+                    + _recipes_say(lambda m, g, t: t.guide_fit))
+    tr.add_argument("--guide-states", choices=GUIDE_STATES,
                     help="with --guide-fit simulated, the states it draws at: the training "
                     "rows', or half of them recombined from the columns' marginals (states "
                     "other maneuvers reach; the minimum stays the model's posterior), mirrored "
                     "(recombined with random slip signs) or envelope (half drawn evenly over "
-                    "the rows' range of slips and loads)")
+                    "the rows' range of slips and loads)"
+                    + _recipes_say(lambda m, g, t: t.guide_states))
     tr.add_argument("--paper-guide", action="store_true",
                     help="labelled rows use the plain amortized q (the paper) instead of q "
                     "updated in closed form by their informative prior")

@@ -74,7 +74,8 @@ def test_a_cut_run_with_the_mixture_prior_saves_reloads_and_refuses_the_label_up
     from rfe_pyro.cli import main
 
     out = tmp_path / "run"
-    assert main(["train", str(small_dataset), "--out", str(out), "--steps", "120", "--cut",
+    assert main(["train", "--recipe", "paper",
+                 str(small_dataset), "--out", str(out), "--steps", "120", "--cut",
                  "--labelled-fraction", "1", "--label-sigma", "0.005,0.005",
                  "--supervised-weight", "0", "--prior", "mixture:components=3",
                  "--paper-guide", "--guide", "mixture", "--guide-fit", "simulated",
@@ -86,7 +87,8 @@ def test_a_cut_run_with_the_mixture_prior_saves_reloads_and_refuses_the_label_up
     again = rfe_pyro.load_run(out)
     assert torch.equal(again.model.prior.locs, run.model.prior.locs)
     capsys.readouterr()
-    assert main(["train", str(small_dataset), "--out", str(tmp_path / "no"), "--steps", "10",
+    assert main(["train", "--recipe", "paper",
+                 str(small_dataset), "--out", str(tmp_path / "no"), "--steps", "10",
                  "--prior", "mixture", "--no-baseline", "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "--paper-guide" in err and len(err.strip().splitlines()) == 1

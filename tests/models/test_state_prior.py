@@ -95,7 +95,8 @@ def test_state_prior_run_saves_and_reloads(small_dataset, tmp_path) -> None:
     from rfe_pyro.data.tensors import TireData
 
     out = tmp_path / "run"
-    assert main(["train", str(small_dataset), "--out", str(out), "--steps", "60",
+    assert main(["train", "--recipe", "paper",
+                 str(small_dataset), "--out", str(out), "--steps", "60",
                  "--batch-size", "256", "--prior", "state:hidden=[16]", "--no-baseline",
                  "--quiet"]) == 0
     run = rfe_pyro.load_run(out)
@@ -184,7 +185,8 @@ def test_population_mix_without_a_guide_refit_is_refused_before_anything_is_writ
     from rfe_pyro.cli import main
 
     out = tmp_path / "run"
-    assert main(["train", str(small_dataset), "--out", str(out), "--steps", "20",
+    assert main(["train", "--recipe", "paper",
+                 str(small_dataset), "--out", str(out), "--steps", "20",
                  "--prior", "state:population_mix=true", "--no-baseline",
                  "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -199,7 +201,8 @@ def test_population_mix_run_fits_the_weight_and_reloads_it(small_dataset, tmp_pa
     from rfe_pyro.cli import main
 
     out = tmp_path / "run"
-    assert main(["train", str(small_dataset), "--out", str(out), "--steps", "40",
+    assert main(["train", "--recipe", "paper",
+                 str(small_dataset), "--out", str(out), "--steps", "40",
                  "--batch-size", "256", "--cut", "--labelled-fraction", "1",
                  "--guide-fit", "simulated", "--prior", "state:hidden=[16],population_mix=true",
                  "--no-baseline", "--quiet"]) == 0

@@ -134,7 +134,8 @@ def test_cli_part_arguments_save_and_reload(small_dataset, tmp_path) -> None:
     from rfe_pyro.cli import main
 
     out = tmp_path / "run"
-    assert main(["train", str(small_dataset), "--out", str(out), "--steps", "60",
+    assert main(["train", "--recipe", "paper",
+                 str(small_dataset), "--out", str(out), "--steps", "60",
                  "--prior", "truncnormal:low=0,high=1.2", "--guide", "bounded", "--quiet",
                  "--no-baseline"]) == 0
     cfg = json.loads((out / "config.json").read_text())

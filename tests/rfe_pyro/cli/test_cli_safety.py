@@ -118,6 +118,8 @@ CASES = [
     # diverged training
     Case("train --lr 10", [*T, "--out", "new", "--lr", "10", "--steps", "60"], 1,
          "learning rate"),
+    Case("train --lr 10, the paper's recipe", [*T, "--out", "new", "--lr", "10", "--steps",
+                                               "60", "--recipe", "paper"], 1, "learning rate"),
     # rfe tire
     Case("tire --out a folder", ["tire", "--inputs", "x.csv", "--out", "u"], 2, "is a folder",
          lambda ws: _tire_csv(ws, "x.csv", _TIRE_HEAD + "4000,0,0,0,10\n")),

@@ -173,7 +173,8 @@ def test_rfe_train_cut_with_the_exact_guide_fit(small_dataset, tmp_path, capsys)
     from rfe_pyro.cli import main
 
     out = tmp_path / "run"
-    assert main(["train", str(small_dataset), "--out", str(out), "--steps", "200", "--cut",
+    assert main(["train", "--recipe", "paper",
+                 str(small_dataset), "--out", str(out), "--steps", "200", "--cut",
                  "--guide-fit", "exact", "--label-sigma", "0.005,0.005",
                  "--supervised-weight", "0", "--no-baseline", "--quiet"]) == 0
     assert "refitted to its model's exact posterior" in capsys.readouterr().out
@@ -191,7 +192,8 @@ def test_rfe_train_with_the_simulated_guide_fit_and_its_own_guide_size(small_dat
     from rfe_pyro.cli import main
 
     out = tmp_path / "run"
-    assert main(["train", str(small_dataset), "--out", str(out), "--steps", "200", "--cut",
+    assert main(["train", "--recipe", "paper",
+                 str(small_dataset), "--out", str(out), "--steps", "200", "--cut",
                  "--guide-fit", "simulated", "--guide-hidden", "16", "16", "16",
                  "--label-sigma", "0.005,0.005", "--supervised-weight", "0", "--no-baseline",
                  "--quiet"]) == 0
@@ -201,7 +203,8 @@ def test_rfe_train_with_the_simulated_guide_fit_and_its_own_guide_size(small_dat
     run = load_run(out)
     assert run.config["guide"]["hidden"] == [16, 16, 16]
     assert run.config["model"]["hidden"] == [20, 100]
-    assert main(["train", str(small_dataset), "--out", str(tmp_path / "bad"), "--steps", "5",
+    assert main(["train", "--recipe", "paper",
+                 str(small_dataset), "--out", str(tmp_path / "bad"), "--steps", "5",
                  "--guide-hidden", "0", "--no-baseline", "--quiet"]) == 2
     assert "--guide-hidden" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()

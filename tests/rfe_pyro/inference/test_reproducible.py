@@ -69,7 +69,8 @@ def test_resume_equals_uninterrupted(small_dataset: Path, tmp_path: Path, monkey
                                      capsys) -> None:
     import rfe_pyro.inference.svi as train
 
-    argv = ["train", str(small_dataset), "--steps", "300", "--checkpoint-every", "100",
+    argv = ["train", "--recipe", "paper",
+            str(small_dataset), "--steps", "300", "--checkpoint-every", "100",
             "--quiet", "--seed", "3"]
     assert main([*argv, "--out", str(tmp_path / "full")]) == 0
     real, calls = train._svi_loss, {"n": 0}

@@ -1,0 +1,93 @@
+"""Recipes: `rfe train`'s default is the study's best row, each flag replaces one of its
+values, and a recipe that cannot train is refused where it is defined."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from rfe_pyro.cli import build_parser, main
+from rfe_pyro.inference.recipes import DEFAULT_RECIPE, RECIPES, Recipe
+
+#: the study's row "the same, the guide refitted at half its envelope's states" (benchmarks/
+#: study.py) spelled out over the paper's recipe, as docs/results.md measured it
+_STUDY_ROW = ["--recipe", "paper", "--cut", "--labelled-fraction", "1", "--label-sigma",
+              "0.005,0.005", "--supervised-weight", "0", "--decoder", "hybrid:slip_noise=0.1",
+              "--validate-on", "labelled", "--guide", "mixture:components=3",
+              "--guide-hidden", "128", "128", "128", "--guide-fit", "simulated",
+              "--prior", "state:min_scale=0.08,population_mix=true",
+              "--guide-states", "envelope"]
+
+
+def test_the_default_recipe_is_the_posterior_one_and_the_paper_keeps_the_dataclasses() -> None:
+    from guides import GuideSpec
+    from models import ModelSpec
+    from rfe_pyro.inference.svi import TrainConfig
+
+    assert DEFAULT_RECIPE == "posterior"
+    model, guide, train = RECIPES["posterior"].specs()
+    assert (model.decoder, model.prior, guide.guide) == ("hybrid", "state", "mixture")
+    assert train.cut and train.guide_fit == "simulated" and train.guide_states == "envelope"
+    assert RECIPES["paper"].specs() == (ModelSpec(), GuideSpec(), TrainConfig())
+
+
+def test_a_replaced_part_drops_the_recipes_arguments_for_it_and_keeps_the_rest() -> None:
+    model, guide, train = RECIPES["posterior"].specs(model={"decoder": "mlp"},
+                                                     train={"steps": 7})
+    assert model.decoder == "mlp" and model.decoder_args == {}
+    assert model.prior_args == {"min_scale": 0.08, "population_mix": True}
+    assert guide.hidden == (128, 128, 128) and train.steps == 7 and train.cut
+    model, _, _ = RECIPES["posterior"].specs(model={"decoder": "hybrid",
+                                                    "decoder_args": {"slip_noise": 0.2}})
+    assert model.decoder_args == {"slip_noise": 0.2}
+
+
+def test_a_recipe_that_cannot_train_is_refused_where_it_is_defined() -> None:
+    with pytest.raises(ValueError, match="needs cut"):
+        Recipe("bad", train={"guide_fit": "simulated"})
+    with pytest.raises(ValueError, match="not steps"):
+        Recipe("budget", train={"steps": 10})
+    Recipe("fine", train={"cut": True, "guide_fit": "exact"})
+
+
+def test_flags_set_only_what_the_user_gave(tmp_path: Path) -> None:
+    from rfe_pyro.cli import _given_settings
+
+    parse = build_parser().parse_args
+    model, guide, train = _given_settings(parse(["train", "d", "--out", "r"]))
+    assert set(model) == {"observe"} and guide == {}
+    assert not {"cut", "labelled_fraction", "guide_fit", "guide_states"} & set(train)
+    _, _, train = _given_settings(parse(["train", "d", "--out", "r", "--no-cut"]))
+    assert train["cut"] is False
+    model, guide, _ = _given_settings(parse(["train", "d", "--out", "r", "--hidden", "8"]))
+    assert model["hidden"] == guide["hidden"] == (8,)
+    model, guide, _ = _given_settings(parse(["train", "d", "--out", "r", "--hidden", "8",
+                                             "--guide-hidden", "9", "9"]))
+    assert model["hidden"] == (8,) and guide["hidden"] == (9, 9)
+
+
+def test_a_flag_at_odds_with_the_recipe_gets_one_line_that_names_the_way_out(
+        small_dataset: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "run"
+    assert main(["train", str(small_dataset), "--out", str(out), "--no-cut", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "needs cut" in err[0] and "--recipe paper" in err[0]
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_rfe_train_without_flags_is_the_study_row_byte_for_byte(
+        small_dataset: Path, tmp_path: Path) -> None:
+    budget = ["--steps", "30", "--batch-size", "256", "--no-baseline", "--quiet"]
+    assert main(["train", str(small_dataset), "--out", str(tmp_path / "a"), *budget]) == 0
+    assert main(["train", str(small_dataset), "--out", str(tmp_path / "b"), *budget,
+                 *_STUDY_ROW]) == 0
+    for name in ("model.pt", "guide.pt", "config.json"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+    config = json.loads((tmp_path / "a" / "config.json").read_text())
+    assert config["train"]["guide_states"] == "envelope"
+    # and the paper's recipe is another run
+    assert main(["train", str(small_dataset), "--out", str(tmp_path / "c"), *budget,
+                 "--recipe", "paper"]) == 0
+    assert (tmp_path / "c" / "guide.pt").read_bytes() != (tmp_path / "a" / "guide.pt").read_bytes()
