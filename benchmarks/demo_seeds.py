@@ -9,7 +9,11 @@ the noisy-input oracle (the true tire's posterior; on `--mu continuous` data its
 data's, so it is the exact posterior and any distance of its coverage from nominal is the
 split's noise), the gap between them and the training time. A refused fit (nothing
 written) is listed with its message. With ``--train-args`` each seed's demo data is trained
-with other `rfe train` arguments instead of the default, so a recipe meets the same seeds.
+with other `rfe train` arguments instead of the default, so a recipe meets the same seeds
+(the arguments start from `rfe train`'s default recipe, `posterior`; sections written
+before it started from the paper's and reproduce with `--recipe paper` in front). A seed's
+finished demo is reused: after a change of the default, give the default's arguments as
+``--train-args`` (or a fresh ``--work``) to measure it anew.
 Run (about a minute per seed and process on 2 cores for the default):
 
     .venv/bin/python benchmarks/demo_seeds.py --work runs/demo_seeds --seeds 0 1 2 3 4 5 6 7 \\

@@ -4,8 +4,9 @@ For each run (a cut fit with `--guide-fit simulated`), the guide's linear layers
 re-initialized under a fixed seed and it is refitted on draws from the run's frozen model
 once per state distribution: by default at the training rows' states (`--guide-states
 rows`, what the run did) and at half recombined states (`--guide-states recombined`);
-`--states` names others (mirrored, envelope). Each with the run's own schedule and early
-stopping. All refits start from the same initial guide and meet the same model, so the
+`--states` names others (mirrored, envelope); `--guide NAME[:ARGS]` (and `--guide-hidden`)
+refits a new guide of another family or size instead of the run's. Each with the run's own
+schedule and early stopping. All refits start from the same initial guide and meet the same model, so the
 state distribution is the only difference. Each is scored on the test rows (maneuvers the
 training runs do not have): MSLL and coverage against the truth, the guide's log loss above
 its model's exact posterior on 3,000 of them (the amortization gap), and the reference check
@@ -47,7 +48,25 @@ def _score(run, test, sub, exact_nll: float) -> dict:
                                                  "sd_ratio_median", "khat_share_above_0_7")}}
 
 
-def compare(run_dir: Path, rows: int, states_list: tuple[str, ...] = STATES) -> list[dict]:
+def _fresh_guide(run, part: str, hidden: tuple[int, ...] | None):
+    """A new guide of family ``part`` (NAME[:ARGS]) for the run's frozen model, sharing its
+    normalizer, built under a fixed seed: the refit then compares guide families too."""
+    import dataclasses
+
+    from guides import build_guide, guide_spec_from_dict
+    from rfe_pyro.parts import parse_part
+
+    name, args = parse_part(part)
+    spec = dataclasses.replace(guide_spec_from_dict(run.config["guide"]), guide=name,
+                               guide_args=args, imports={},
+                               **({"hidden": hidden} if hidden else {}))
+    torch.manual_seed(123)
+    return build_guide(spec, run.model.normalizer, run.model.prior, run.model.label_sigma,
+                       num_rows=run.config["data"]["rows"])
+
+
+def compare(run_dir: Path, rows: int, states_list: tuple[str, ...] = STATES,
+            guide: str | None = None, hidden: tuple[int, ...] | None = None) -> list[dict]:
     from rfe_pyro import load_run
     from rfe_pyro.data.tensors import TireData
     from rfe_pyro.evaluation.workflow import run_data
@@ -64,11 +83,14 @@ def compare(run_dir: Path, rows: int, states_list: tuple[str, ...] = STATES) -> 
     g = torch.Generator().manual_seed(0)
     sub = test.subset(torch.randperm(len(test), generator=g)[:rows])
     exact_nll = float(quadrature_posterior(run.model, sub, grid_size=3001).nll.mean())
+    if guide is not None or hidden is not None:
+        run.guide = _fresh_guide(run, guide or run.config["guide"]["guide"], hidden)
     torch.manual_seed(123)
-    for m in run.guide.modules():  # one initial guide for both refits
+    for m in run.guide.modules():  # one initial guide for every refit
         if isinstance(m, torch.nn.Linear):
             m.reset_parameters()
     initial = copy.deepcopy(run.guide.state_dict())
+    label = " ".join(filter(None, [guide or "the run's", "x".join(map(str, hidden or ()))]))
     out = []
     for states in states_list:
         cfg = TrainConfig(**{**run.config["train"], "guide_states": states, "progress": False})
@@ -77,7 +99,8 @@ def compare(run_dir: Path, rows: int, states_list: tuple[str, ...] = STATES) -> 
         run.guide.train()
         torch.manual_seed(cfg.seed + 3)
         hist = fit_guide(run.model, run.guide, data, val, cfg)
-        out.append({"run": run_dir.name, "states": states, "seconds": hist["seconds"],
+        out.append({"run": run_dir.name, "states": states, "guide": label,
+                    "seconds": hist["seconds"],
                     "steps": hist["steps_run"], "val": min(hist["val_loss"]),
                     **_score(run, test, sub, exact_nll)})
     return out
@@ -93,17 +116,24 @@ def main() -> None:
     ap.add_argument("--states", nargs="+", choices=GUIDE_STATES, default=list(STATES),
                     help="the refits' state distributions (--guide-states), each from the "
                     "same initial guide")
+    ap.add_argument("--guide", metavar="NAME[:ARGS]", help="refit a new guide of this "
+                    "family (e.g. flow:bins=16) instead of the run's")
+    ap.add_argument("--guide-hidden", type=int, nargs="+", metavar="N",
+                    help="the new guide's hidden sizes (default: the run's)")
     add_page_arguments(ap, "guide states")
     args = ap.parse_args()
     check_page(args)
     torch.set_num_threads(1)  # tiny networks, one process per core
-    res = [r for run in args.runs for r in compare(run, args.rows, tuple(args.states))]
-    lines = ["| run | states | test MSLL | coverage 68 / 95 / 99 | guide − exact, nats | "
+    hidden = tuple(args.guide_hidden) if args.guide_hidden else None
+    res = [r for run in args.runs
+           for r in compare(run, args.rows, tuple(args.states), args.guide, hidden)]
+    lines = ["| run | guide | states | test MSLL | coverage 68 / 95 / 99 | guide − exact, nats | "
              "KL(q‖exact) | median abs(Δmean)/sd | median sd ratio | k̂ > 0.7 % | "
-             "held-out cross-entropy | refit steps / s |", "|---|" + "---|" * 10]
+             "held-out cross-entropy | refit steps / s |", "|---|" + "---|" * 11]
     for r in res:
         cov = " / ".join(f"{100 * c:.1f}" for c in r["cov"])
-        lines.append(f"| {r['run']} | {r['states']} | {r['msll']:.3f} | {cov} | {r['gap']:.3f} "
+        lines.append(f"| {r['run']} | {r['guide']} | {r['states']} | {r['msll']:.3f} | {cov} "
+                     f"| {r['gap']:.3f} "
                      f"| {r['kl_mean']:.3f} | {r['mean_diff_over_sd_median']:.3f} | "
                      f"{r['sd_ratio_median']:.3f} | {100 * r['khat_share_above_0_7']:.1f} | "
                      f"{r['val']:.3f} | {r['steps']} / {r['seconds']:.0f} |")
