@@ -37,9 +37,11 @@ from pathlib import Path
 import numpy as np
 from _page import add_page_arguments, check_page, slug, write_page  # the helper beside this script
 
+from rfe_pyro.cli import DEMO_STEPS
+
 RFE = [sys.executable, "-m", "rfe_pyro.cli"]
 LEVELS = ("68", "95", "99")
-SMALL_STEPS = 4000  # rfe demo's step limit at the small scale
+SMALL_STEPS = DEMO_STEPS["small"]  # rfe demo's step limits at the small scale
 
 
 def _run(cmd: list[str], failed: Path) -> float | None:
@@ -70,8 +72,8 @@ def demo(work: Path, mu: str, seed: int, train_args: list[str] | None = None) ->
         else:
             out.mkdir(parents=True, exist_ok=True)
             wall = _run([*RFE, "train", str(seed_data(work, mu, seed)), "--out", str(run),
-                         "--steps", str(SMALL_STEPS), "--seed", str(seed), "--quiet",
-                         *train_args], failed)
+                         "--steps", str(SMALL_STEPS[0]), "--guide-steps", str(SMALL_STEPS[1]),
+                         "--seed", str(seed), "--quiet", *train_args], failed)
             if wall is not None:
                 more = _run([*RFE, "evaluate", str(run), "--max-rows", "20000", "--quiet"],
                             failed)

@@ -1,17 +1,17 @@
 """The guide's refit at the training rows' states against other states, the model frozen.
 
 For each run (a cut fit with `--guide-fit simulated`), the guide's linear layers are
-re-initialized under a fixed seed and it is refitted on draws from the run's frozen model
-once per state distribution: by default at the training rows' states (`--guide-states
-rows`, what the run did) and at half recombined states (`--guide-states recombined`);
-`--states` names others (mirrored, envelope); `--guide NAME[:ARGS]` (and `--guide-hidden`)
-refits a new guide of another family or size instead of the run's. Each with the run's own
-schedule and early stopping. All refits start from the same initial guide and meet the same model, so the
-state distribution is the only difference. Each is scored on the test rows (maneuvers the
-training runs do not have): MSLL and coverage against the truth, the guide's log loss above
-its model's exact posterior on 3,000 of them (the amortization gap), and the reference check
-on 200 rows (mean KL, median |Δmean| / sd, sd ratio, k̂ > 0.7). Run (a few minutes per run
-and refit on one core):
+re-initialized under a fixed seed and it is refitted on draws from the run's frozen model once
+per state distribution: by default at the training rows' states (`--guide-states rows`, what
+the run did) and at half recombined states (`--guide-states recombined`); `--states` names
+others (mirrored, envelope); `--guide NAME[:ARGS]` (and `--guide-hidden`) refits a new guide
+of another family or size instead of the run's. Each with the run's own schedule and early
+stopping. All refits start from the same initial guide and meet the same model, so the state
+distribution (or the guide) is the only difference. Each is scored on the test rows
+(maneuvers the training runs do not have): MSLL and coverage against the truth, the guide's
+log loss above its model's exact posterior on 3,000 of them (the amortization gap), and the
+reference check on 200 rows (mean KL, median |Δmean| / sd, sd ratio, k̂ > 0.7). Run (a few
+minutes per run and refit on one core):
 
     R=runs/study/cont/p-mu---state--mixed-with-the-population-prior-on-held-out-runs
     .venv/bin/python benchmarks/guide_states.py $R-s0 $R-s1 --results docs/results.md \\

@@ -204,6 +204,8 @@ def _given_settings(args: argparse.Namespace) -> tuple[dict, dict, dict]:
     train = {k: getattr(args, k) for k in ("labelled_fraction", "supervised_weight", "cut",
                                            "validate_on", "guide_fit", "guide_states")
              if getattr(args, k) is not None}
+    if args.guide_steps is not None:
+        train["guide_steps"] = args.guide_steps
     train.update(steps=args.steps, batch_size=args.batch_size, lr=args.lr, elbo=args.elbo,
                  num_particles=args.particles, seed=args.seed, progress=not args.quiet,
                  patience=args.patience, checkpoint_every=args.checkpoint_every)
@@ -358,7 +360,8 @@ def _cmd_demo(args: argparse.Namespace) -> None:
     check_target(args.out, "demo", args.force)
     if args.results is not None:
         _check_file_target(args.results, "--results", args.force, section="demo")
-    steps = args.steps or (4000 if args.scale == "small" else 20000)
+    steps = args.steps or DEMO_STEPS[args.scale][0]
+    guide_steps = args.guide_steps or DEMO_STEPS[args.scale][1]
     quiet = ["--quiet"] if args.quiet else []
     with building(args.out, "demo", args.force, command="rfe demo") as tmp, \
             _shown_as(tmp, args.out):
@@ -368,9 +371,10 @@ def _cmd_demo(args: argparse.Namespace) -> None:
                         str(args.seed), "--mu", args.mu, *quiet])) != 0:
             raise StepFailed("rfe demo: simulation failed", rc)
         print(f"[2/3] training rfe train's default recipe ({DEFAULT_RECIPE}; at most {steps} "
-              f"SVI steps) into {args.out / 'run'}")
+              f"SVI steps, {guide_steps} for the guide's refit) into {args.out / 'run'}")
         if (rc := main(["train", str(data), "--out", str(run), "--steps", str(steps),
-                        "--seed", str(args.seed), *quiet])) != 0:
+                        "--guide-steps", str(guide_steps), "--seed", str(args.seed),
+                        *quiet])) != 0:
             raise StepFailed("rfe demo: training failed", rc)
         print("[3/3] evaluating against the oracle, discrete Bayes and the L2 baseline")
         if (rc := main(["evaluate", str(run), "--max-rows", str(args.max_rows), *quiet])) != 0:
@@ -404,8 +408,11 @@ def _write_results(args: argparse.Namespace, run: Path, metrics: dict) -> None:
     from rfe_pyro.data.validation import write_section
     from rfe_pyro.evaluation.report import render_results
 
+    budget = [f"--{k.replace('_', '-')} {v}" for k in ("steps", "guide_steps")
+              if (v := getattr(args, k)) is not None]
     cmd = " ".join(["rfe demo", "--scale", args.scale, "--mu", args.mu, "--seed",
-                    str(args.seed), "--out", str(args.out), "--results", str(args.results)])
+                    str(args.seed), *budget, "--out", str(args.out), "--results",
+                    str(args.results)])
     links = _copy_figures(run / "eval", args.results, "demo")
     write_section(args.results, "demo", render_results(metrics, cmd, run / "eval", links))
     print(f"wrote the demo section of {args.results}")
@@ -641,6 +648,9 @@ def _add_train(sub) -> None:
                     "simulated) on their labelled rows' objective: all the tire model learns "
                     "from under the cut" + _recipes_say(lambda m, g, t: t.validate_on))
     tr.add_argument("--steps", type=int, default=20000, help="maximum SVI steps")
+    tr.add_argument("--guide-steps", type=int, metavar="N",
+                    help="maximum steps of the guide's refit (--guide-fit exact or simulated; "
+                    "default: --steps; unused without a refit)")
     tr.add_argument("--batch-size", type=int, default=1024, help="rows per SVI step")
     tr.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
     tr.add_argument("--seed", type=int, default=0, help="random seed; one seed gives "
@@ -745,6 +755,12 @@ def _add_reference(sub) -> None:
     rf.set_defaults(func=_cmd_reference)
 
 
+#: rfe demo's step limits per scale: (the tire model's fit, the guide's refit). At the
+#: small scale the model's held-out objective is flat after 1,500-2,250 steps (six seeds,
+#: within 0.005 nats/row of its best) while the refit improves to 4,000
+DEMO_STEPS = {"small": (2000, 4000), "paper": (20000, 20000)}
+
+
 def _add_demo(sub) -> None:
     de = sub.add_parser("demo", help="simulate, train and evaluate in one go",
                         description="The main job on the built-in default: simulate a dataset, "
@@ -757,8 +773,11 @@ def _add_demo(sub) -> None:
     de.add_argument("--mu", choices=("discrete", "continuous"), default="discrete",
                     help="road friction levels (see rfe simulate)")
     de.add_argument("--seed", type=int, default=0, help="random seed")
-    de.add_argument("--steps", type=int, help="maximum SVI steps (default 4000 small, "
-                    "20000 paper)")
+    de.add_argument("--steps", type=int, help="maximum SVI steps of the tire model's fit "
+                    f"(default {DEMO_STEPS['small'][0]} small, {DEMO_STEPS['paper'][0]} paper)")
+    de.add_argument("--guide-steps", type=int, metavar="N", help="maximum steps of the "
+                    f"guide's refit (default {DEMO_STEPS['small'][1]} small, "
+                    f"{DEMO_STEPS['paper'][1]} paper)")
     de.add_argument("--max-rows", type=int, default=20000, help="rows scored per split")
     de.add_argument("--results", type=Path,
                     help="also write the demo section of a results page (docs/results.md; "

@@ -115,6 +115,11 @@ class TrainConfig:
     #: "envelope" (half drawn evenly over the rows' envelope,
     #: :class:`~rfe_pyro.inference.objectives.StateEnvelope`)
     guide_states: str = "rows"
+    #: the step limit of the guide's refit (``guide_fit`` "exact" or "simulated"; a fit
+    #: without a refit has no use for it); None: ``steps``. The tire model's fit and the
+    #: refit need different budgets: at the small scale the model's held-out objective is
+    #: flat after 1,500-2,250 steps and the refit still improves at 4,000
+    guide_steps: int | None = None
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 1 or self.num_particles < 1:
@@ -151,6 +156,8 @@ class TrainConfig:
         if self.guide_states != "rows" and self.guide_fit != "simulated":
             raise ValueError(f"guide_states {self.guide_states!r} needs guide_fit 'simulated' "
                              "(only a refit on draws from the model chooses its states)")
+        if self.guide_steps is not None and self.guide_steps < 1:
+            raise ValueError("guide_steps must be >= 1 (or None: steps)")
         if self.cut and self.labelled_fraction == 0:
             raise ValueError("cut needs labelled rows (labelled_fraction > 0): with the cut "
                              "the tire model learns from them only")
@@ -619,7 +626,8 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
                          f"{exact.coarse} + {exact.fine} nodes), nats/row",
            "val_steps": [], "val_loss": [],
            "val_loss0": val_loss() if val is not None else None, "stopped_early": False}
-    bar = tqdm(range(1, config.steps + 1), desc="guide fit", disable=not config.progress,
+    limit = config.guide_steps or config.steps
+    bar = tqdm(range(1, limit + 1), desc="guide fit", disable=not config.progress,
                mininterval=0.5)
     step = 0
     with _support_kept(lambda: step, config.lr):
@@ -641,7 +649,7 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
             opt.zero_grad()
             loss.backward()
             opt.step()
-            if val is not None and (step % config.val_every == 0 or step == config.steps):
+            if val is not None and (step % config.val_every == 0 or step == limit):
                 v = val_loss()
                 out["val_steps"].append(step)
                 out["val_loss"].append(v)

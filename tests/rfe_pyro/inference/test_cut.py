@@ -196,10 +196,12 @@ def test_rfe_train_with_the_simulated_guide_fit_and_its_own_guide_size(small_dat
                  str(small_dataset), "--out", str(out), "--steps", "200", "--cut",
                  "--guide-fit", "simulated", "--guide-hidden", "16", "16", "16",
                  "--label-sigma", "0.005,0.005", "--supervised-weight", "0", "--no-baseline",
-                 "--quiet"]) == 0
+                 "--guide-steps", "120", "--quiet"]) == 0
     assert "exact posterior on draws from its model" in capsys.readouterr().out
     h = json.loads((out / "history.json").read_text())
-    assert h["guide_fit"]["steps_run"] > 0 and "draws" in h["guide_fit"]["objective"]
+    # the refit's own budget: 120 steps, validated at its end; the model's 200 apart
+    assert h["guide_fit"]["steps_run"] == 120 and h["guide_fit"]["val_steps"] == [120]
+    assert h["steps_run"] == 200 and "draws" in h["guide_fit"]["objective"]
     run = load_run(out)
     assert run.config["guide"]["hidden"] == [16, 16, 16]
     assert run.config["model"]["hidden"] == [20, 100]
@@ -247,6 +249,13 @@ def test_a_refit_that_worsens_the_held_out_rows_is_an_error_not_a_result(refit: 
                          progress=False, cut=True, guide_fit=refit)
     with pytest.raises(TrainingError, match="did not improve the held-out rows"):
         fit_guide(model, guide, train, val, config)
+
+
+def test_the_refits_budget_is_its_own_or_the_models() -> None:
+    assert TrainConfig(cut=True, guide_fit="simulated", guide_steps=7).guide_steps == 7
+    assert TrainConfig().guide_steps is None  # steps
+    with pytest.raises(ValueError, match="guide_steps must be >= 1"):
+        TrainConfig(cut=True, guide_fit="simulated", guide_steps=0)
 
 
 def test_guide_states_need_the_simulated_refit() -> None:
