@@ -209,6 +209,27 @@ def write_section(path: str | Path, name: str, body: str, title: str = "# Result
     path = Path(path)
     begin, end = _section_markers(name)
     block = f"{begin}\n{body.strip()}\n{end}"
+    with _page_lock(path):
+        _replace_section(path, name, block, title)
+
+
+@contextmanager
+def _page_lock(path: Path) -> Iterator[None]:
+    """Serialize the read-modify-write of a page between processes (two benchmarks that end
+    together would otherwise each write the page they read, and one section would be lost):
+    an exclusive lock on the page's folder, so no lock file is left beside it."""
+    import fcntl
+
+    fd = os.open(path.parent if str(path.parent) else ".", os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _replace_section(path: Path, name: str, block: str, title: str) -> None:
+    begin, end = _section_markers(name)
     old = path.read_text() if path.is_file() else f"{title}\n"
     i = old.find(begin)
     if i >= 0:

@@ -63,3 +63,27 @@ def test_figures_the_section_did_not_write_need_force(tmp_path) -> None:
         _check_file_target(page, "--results", False, section="trailer")
     _check_file_target(page, "--results", False, section="demo")  # its folder is empty
     _check_file_target(page, "--results", True, section="trailer")
+
+
+def _write_many(page: str, tag: str, n: int, start) -> None:
+    start.wait()  # both writers begin together
+    for i in range(n):
+        write_section(page, f"{tag}{i}", f"## {tag} {i}")
+
+
+def test_commands_that_write_one_page_at_once_lose_no_section(tmp_path) -> None:
+    import multiprocessing
+
+    page = tmp_path / "results.md"
+    ctx = multiprocessing.get_context("spawn")
+    start = ctx.Barrier(2)
+    procs = [ctx.Process(target=_write_many, args=(str(page), tag, 150, start))
+             for tag in "ab"]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(120)
+        assert p.exitcode == 0
+    missing = [f"{t}{i}" for t in "ab" for i in range(150) if not has_section(page, f"{t}{i}")]
+    assert missing == []  # without the lock, measured: 59-139 of the 300 lost
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["results.md"]
