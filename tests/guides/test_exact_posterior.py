@@ -101,7 +101,7 @@ def _trained_errors(spec: GuideSpec, config: TrainConfig) -> dict[str, float]:
                             test.mu.numpy())
 
 
-@pytest.mark.xfail(strict=True, reason="issue 12 target missed: the default guide's median "
+@pytest.mark.xfail(strict=True, reason="issue 12 target missed: the paper recipe's guide's median "
                    "mean error is 0.11 exact sd (target 0.05); sd and coverage are met. "
                    "Strict: remove this mark when training reaches the target")
 @pytest.mark.parametrize("guide", ["amortized"])
