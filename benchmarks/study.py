@@ -124,6 +124,12 @@ CONFIGS = {
     # file unless --tire names another: a user with a tire of their own gives its file
     "the posterior recipe, the data's own tire file": [
         "--recipe", "posterior", "--tire", "{data}/tire_front.tir"],
+    # a fresh, larger guide refitted on the row above's frozen models (guide_states.py
+    # --guide, sections "guide size, cont/disc") halved KL(q || exact): here trained in full,
+    # the tire model's fit without the guide's ELBO (the refit starts afresh, as there)
+    "the posterior recipe, no warm start, a 6-component guide, 256-256-256": [
+        "--recipe", "posterior", "--no-warm-start", "--guide", "mixture:components=6",
+        "--guide-hidden", "256", "256", "256"],
 }
 
 

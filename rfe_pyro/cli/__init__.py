@@ -202,7 +202,7 @@ def _given_settings(args: argparse.Namespace) -> tuple[dict, dict, dict]:
     if args.paper_guide:
         guide["label_update"] = False
     train = {k: getattr(args, k) for k in ("labelled_fraction", "supervised_weight", "cut",
-                                           "validate_on", "guide_fit", "guide_states")
+                                           "validate_on", "guide_fit", "guide_states", "warm_start")
              if getattr(args, k) is not None}
     if args.guide_steps is not None:
         train["guide_steps"] = args.guide_steps
@@ -690,6 +690,12 @@ def _add_train(sub) -> None:
                     "(recombined with random slip signs) or envelope (half drawn evenly over "
                     "the rows' range of slips and loads)"
                     + _recipes_say(lambda m, g, t: t.guide_states))
+    tr.add_argument("--warm-start", action=argparse.BooleanOptionalAction,
+                    help="with --guide-fit exact or simulated, whether the tire model's fit "
+                    "also trains the guide by every row's ELBO before its refit (a warm "
+                    "start; without it that fit takes about half the time)"
+                    + _recipes_say(lambda m, g, t: "--warm-start" if t.warm_start
+                                   else "--no-warm-start"))
     tr.add_argument("--paper-guide", action="store_true",
                     help="labelled rows use the plain amortized q (the paper) instead of q "
                     "updated in closed form by their informative prior")

@@ -31,7 +31,7 @@ __all__ = ["Recipe", "RECIPES", "DEFAULT_RECIPE", "TRAIN_FIELDS"]
 
 #: the training settings a recipe may set
 TRAIN_FIELDS = ("cut", "labelled_fraction", "supervised_weight", "validate_on", "guide_fit",
-                "guide_states")
+                "guide_states", "warm_start")
 
 
 @dataclass(frozen=True)

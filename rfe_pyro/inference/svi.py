@@ -120,6 +120,12 @@ class TrainConfig:
     #: refit need different budgets: at the small scale the model's held-out objective is
     #: flat after 1,500-2,250 steps and the refit still improves at 4,000
     guide_steps: int | None = None
+    #: under the cut with a refit, whether the first phase also trains the guide by every
+    #: row's unlabelled ELBO, a warm start for the refit. False: the guide learns only
+    #: through the labelled rows' objective until its refit, and the first phase takes about
+    #: half the time (that ELBO runs the decoder once more per step); needs validate_on
+    #: "labelled" (so a refit), which judges the tire model only
+    warm_start: bool = True
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 1 or self.num_particles < 1:
@@ -156,6 +162,10 @@ class TrainConfig:
         if self.guide_states != "rows" and self.guide_fit != "simulated":
             raise ValueError(f"guide_states {self.guide_states!r} needs guide_fit 'simulated' "
                              "(only a refit on draws from the model chooses its states)")
+        if not self.warm_start and self.validate_on != "labelled":
+            raise ValueError("warm_start False leaves the guide untrained until its refit: "
+                             "it needs validate_on 'labelled' (and so cut and guide_fit "
+                             "'exact' or 'simulated')")
         if self.guide_steps is not None and self.guide_steps < 1:
             raise ValueError("guide_steps must be >= 1 (or None: steps)")
         if self.cut and self.labelled_fraction == 0:
@@ -449,19 +459,22 @@ def _svi_loss(elbo, model, guide, data: TireData, mu_label: Tensor, idx: Tensor,
 
 
 def _cut_step(elbo, model, guide, data: TireData, mu_label: Tensor, hidden: Tensor,
-              idx: Tensor, supervised_weight: float) -> Tensor:
+              idx: Tensor, supervised_weight: float, guide_term: bool = True) -> Tensor:
     """One backward pass of the cut objective; returns its value (per row, as the joint).
 
     The model's term is the labelled rows' objective (their share of the minibatch); the
     guide's term is the unlabelled ELBO of every row of the minibatch, its labels hidden
     (``hidden``: all NaN, like ``mu_label``), whose gradient goes to the guide's parameters
-    only."""
+    only. ``guide_term`` False leaves that term out (a refit follows: ``warm_start``)."""
     lab = torch.isfinite(mu_label[idx])
     share = float(lab.float().mean())
     guide_params = [p for p in guide.parameters() if p.requires_grad]
-    guide_loss = _svi_loss(elbo, model, guide, data, hidden, idx, 0.0)
-    grads = torch.autograd.grad(guide_loss, guide_params, allow_unused=True)
-    loss = guide_loss.detach()
+    loss = torch.zeros(())
+    grads: tuple = (None,) * len(guide_params)
+    if guide_term:
+        guide_loss = _svi_loss(elbo, model, guide, data, hidden, idx, 0.0)
+        grads = torch.autograd.grad(guide_loss, guide_params, allow_unused=True)
+        loss = guide_loss.detach()
     if share > 0:
         lab_idx = idx[lab]
         model_loss = share * _svi_loss(elbo, model, guide, data, mu_label, lab_idx,
@@ -727,7 +740,7 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
             opt.zero_grad()
             if config.cut:
                 value = _cut_step(elbo, model, guide, data, mu_label, hidden, next(batches),
-                                  config.supervised_weight).item()
+                                  config.supervised_weight, config.warm_start).item()
             else:
                 loss = _svi_loss(elbo, model, guide, data, mu_label, next(batches),
                                  config.supervised_weight)

@@ -258,6 +258,51 @@ def test_the_refits_budget_is_its_own_or_the_models() -> None:
         TrainConfig(cut=True, guide_fit="simulated", guide_steps=0)
 
 
+def test_without_the_warm_start_the_guide_learns_from_the_labelled_rows_only() -> None:
+    data = synthetic(512)
+    model, guide = _parts(data)
+    mu_label = torch.where(torch.arange(len(data)) % 2 == 0, data.mu, float("nan"))
+    hidden = torch.full_like(mu_label, float("nan"))
+    idx = torch.arange(256)
+    elbo = make_elbo("meanfield")
+    pyro.set_rng_seed(3)
+    value = _cut_step(elbo, model, guide, data, mu_label, hidden, idx, 0.0, guide_term=False)
+    cold = _grads(guide), _grads(model)
+    model.zero_grad(set_to_none=True)
+    guide.zero_grad(set_to_none=True)
+    pyro.set_rng_seed(3)
+    lab = idx[torch.isfinite(mu_label[idx])]
+    alone = 0.5 * _svi_loss(elbo, model, guide, data, mu_label, lab, 0.0)
+    alone.backward()
+    # the value and every gradient are the labelled rows' objective's, on the same draws
+    assert torch.allclose(value, alone.detach())
+    for a, b in zip([*cold[0], *cold[1]], [*_grads(guide), *_grads(model)], strict=True):
+        assert (a is None) == (b is None) and (a is None or torch.allclose(a, b, atol=1e-6))
+    # with the guide's term the guide's gradients differ (it adds every row's ELBO)
+    model.zero_grad(set_to_none=True)
+    guide.zero_grad(set_to_none=True)
+    _cut_step(elbo, model, guide, data, mu_label, hidden, idx, 0.0)
+    assert any(a is not None and not torch.allclose(a, b, atol=1e-6)
+               for a, b in zip(_grads(guide), cold[0], strict=True))
+
+
+def test_no_warm_start_needs_the_labelled_validation() -> None:
+    with pytest.raises(ValueError, match="warm_start False .* validate_on 'labelled'"):
+        TrainConfig(cut=True, guide_fit="simulated", warm_start=False)
+    assert not TrainConfig(cut=True, guide_fit="simulated", validate_on="labelled",
+                           warm_start=False).warm_start
+
+
+def test_a_fit_without_the_warm_start_learns_and_its_refit_improves() -> None:
+    data = synthetic(1000, runs=4)
+    model, guide = _parts(data)
+    res = fit(model, guide, data, TrainConfig(
+        steps=200, batch_size=256, lr=3e-3, val_every=50, progress=False, cut=True,
+        guide_fit="simulated", validate_on="labelled", val_fraction=0.25, warm_start=False))
+    assert res.val_loss and min(res.val_loss) < res.val_loss0
+    assert min(res.guide_fit["val_loss"]) < res.guide_fit["val_loss0"]
+
+
 def test_guide_states_need_the_simulated_refit() -> None:
     base = dict(cut=True, validate_on="labelled")
     assert TrainConfig(**base, guide_fit="simulated", guide_states="recombined")

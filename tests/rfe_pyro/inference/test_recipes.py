@@ -60,7 +60,9 @@ def test_flags_set_only_what_the_user_gave(tmp_path: Path) -> None:
     assert set(model) == {"observe"} and guide == {}
     assert not {"cut", "labelled_fraction", "guide_fit", "guide_states"} & set(train)
     _, _, train = _given_settings(parse(["train", "d", "--out", "r", "--no-cut"]))
-    assert train["cut"] is False
+    assert train["cut"] is False and "warm_start" not in train
+    _, _, train = _given_settings(parse(["train", "d", "--out", "r", "--no-warm-start"]))
+    assert train["warm_start"] is False
     model, guide, _ = _given_settings(parse(["train", "d", "--out", "r", "--hidden", "8"]))
     assert model["hidden"] == guide["hidden"] == (8,)
     model, guide, _ = _given_settings(parse(["train", "d", "--out", "r", "--hidden", "8",
@@ -74,6 +76,16 @@ def test_a_flag_at_odds_with_the_recipe_gets_one_line_that_names_the_way_out(
     assert main(["train", str(small_dataset), "--out", str(out), "--no-cut", "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "needs cut" in err[0] and "--recipe paper" in err[0]
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_no_warm_start_under_the_papers_recipe_is_refused_in_one_line(
+        small_dataset: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "run"
+    assert main(["train", str(small_dataset), "--out", str(out), "--recipe", "paper",
+                 "--no-warm-start", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "validate_on 'labelled'" in err[0]
     assert list(tmp_path.iterdir()) == []
 
 
