@@ -172,7 +172,6 @@ def main() -> None:
     jobs = [(mu, s) for mu in args.mu for s in sorted(args.seeds)]
     if train_args is not None:  # the seeds' data first, so that two jobs never make one
         for mu, s in jobs:
-            demo(args.work, mu, s)
             seed_data(args.work, mu, s)
     with ThreadPoolExecutor(args.jobs) as pool:
         rows = list(pool.map(lambda j: demo(args.work, *j, train_args), jobs))
@@ -181,7 +180,8 @@ def main() -> None:
         lines += [*table(rows, mu), ""]
     print("\n".join(lines))
     what = ("trains the default" if train_args is None else
-            f"is trained with `rfe train DATA --steps {SMALL_STEPS} --seed SEED "
+            f"is trained with `rfe train DATA --steps {SMALL_STEPS[0]} --guide-steps "
+            f"{SMALL_STEPS[1]} --seed SEED "
             f"{shlex.join(train_args)}`")
     write_page(args, "How `rfe demo`'s figures move with the seed",
                f" with {args.jobs} job(s) at once on this machine. Each seed simulates its own "
