@@ -41,10 +41,14 @@ _HYBRID_CUT = ["--cut", "--labelled-fraction", "1", "--label-sigma", "0.005,0.00
                "--supervised-weight", "0", "--decoder", "hybrid:slip_noise=0.1",
                "--validate-on", "labelled", "--guide", "mixture:components=3"]
 _ON_DRAWS = ["--guide-hidden", "128", "128", "128", "--guide-fit", "simulated"]
+#: `rfe train`'s default recipe, `posterior`, spelled out (the last flags replace the first)
+_POSTERIOR = [*_HYBRID_CUT, *_ON_DRAWS, "--prior", "state:min_scale=0.08,population_mix=true",
+              "--guide-states", "envelope", "--no-warm-start", "--guide",
+              "mixture:components=6", "--guide-hidden", "256", "256", "256"]
 
 #: configuration name -> `rfe train` arguments over `--recipe paper` (so that each row keeps
 #: what it measured when it was written; "{data}" stands for the dataset's folder); the
-#: envelope row is `rfe train`'s default recipe, `posterior`
+#: last row is `rfe train`'s default recipe, `posterior` (the envelope row was until it)
 CONFIGS = {
     "normal guide (the paper's recipe)": [],
     "paper guide (no label update)": ["--paper-guide"],
@@ -120,16 +124,16 @@ CONFIGS = {
     "the same, the guide refitted at half its envelope's states": [
         *_HYBRID_CUT, *_ON_DRAWS, "--prior", "state:min_scale=0.08,population_mix=true",
         "--guide-states", "envelope"],
-    # the row above is rfe train's default; its hybrid decoder starts from the shipped tire
-    # file unless --tire names another: a user with a tire of their own gives its file
-    "the posterior recipe, the data's own tire file": [
-        "--recipe", "posterior", "--tire", "{data}/tire_front.tir"],
     # a fresh, larger guide refitted on the row above's frozen models (guide_states.py
     # --guide, sections "guide size, cont/disc") halved KL(q || exact): here trained in full,
     # the tire model's fit without the guide's ELBO (the refit starts afresh, as there)
-    "the posterior recipe, no warm start, a 6-component guide, 256-256-256": [
-        "--recipe", "posterior", "--no-warm-start", "--guide", "mixture:components=6",
-        "--guide-hidden", "256", "256", "256"],
+    "the posterior recipe, no warm start, a 6-component guide, 256-256-256": _POSTERIOR,
+    # the default recipe's hybrid decoder starts from the shipped tire file unless --tire
+    # names another: a user with a tire of their own gives its file (until the row above
+    # became the default, this row was the envelope row's: section "second tire, the
+    # posterior recipe")
+    "the posterior recipe, the data's own tire file": [
+        *_POSTERIOR, "--tire", "{data}/tire_front.tir"],
 }
 
 

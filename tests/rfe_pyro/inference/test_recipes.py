@@ -11,14 +11,14 @@ import pytest
 from rfe_pyro.cli import build_parser, main
 from rfe_pyro.inference.recipes import DEFAULT_RECIPE, RECIPES, Recipe
 
-#: the study's row "the same, the guide refitted at half its envelope's states" (benchmarks/
-#: study.py) spelled out over the paper's recipe, as docs/results.md measured it
+#: the study's row "the posterior recipe, no warm start, a 6-component guide, 256-256-256"
+#: (benchmarks/study.py) spelled out over the paper's recipe, as docs/results.md measured it
 _STUDY_ROW = ["--recipe", "paper", "--cut", "--labelled-fraction", "1", "--label-sigma",
               "0.005,0.005", "--supervised-weight", "0", "--decoder", "hybrid:slip_noise=0.1",
-              "--validate-on", "labelled", "--guide", "mixture:components=3",
-              "--guide-hidden", "128", "128", "128", "--guide-fit", "simulated",
+              "--validate-on", "labelled", "--guide", "mixture:components=6",
+              "--guide-hidden", "256", "256", "256", "--guide-fit", "simulated",
               "--prior", "state:min_scale=0.08,population_mix=true",
-              "--guide-states", "envelope"]
+              "--guide-states", "envelope", "--no-warm-start"]
 
 
 def test_the_default_recipe_is_the_posterior_one_and_the_paper_keeps_the_dataclasses() -> None:
@@ -38,7 +38,7 @@ def test_a_replaced_part_drops_the_recipes_arguments_for_it_and_keeps_the_rest()
                                                      train={"steps": 7})
     assert model.decoder == "mlp" and model.decoder_args == {}
     assert model.prior_args == {"min_scale": 0.08, "population_mix": True}
-    assert guide.hidden == (128, 128, 128) and train.steps == 7 and train.cut
+    assert guide.hidden == (256, 256, 256) and train.steps == 7 and train.cut
     model, _, _ = RECIPES["posterior"].specs(model={"decoder": "hybrid",
                                                     "decoder_args": {"slip_noise": 0.2}})
     assert model.decoder_args == {"slip_noise": 0.2}
@@ -98,7 +98,7 @@ def test_rfe_train_without_flags_is_the_study_row_byte_for_byte(
     for name in ("model.pt", "guide.pt", "config.json"):
         assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
     config = json.loads((tmp_path / "a" / "config.json").read_text())
-    assert config["train"]["guide_states"] == "envelope"
+    assert config["train"]["guide_states"] == "envelope" and not config["train"]["warm_start"]
     # and the paper's recipe is another run
     assert main(["train", str(small_dataset), "--out", str(tmp_path / "c"), *budget,
                  "--recipe", "paper"]) == 0
