@@ -12,8 +12,9 @@ the larger guide"): the tire model learned under the cut from every row's exact 
 Magic Formula with an MLP residual and slip-dependent noise, a prior p(mu | state) mixed
 with the population prior), then the guide (a six-component mixture with a 256-256-256
 encoder) fitted afresh to that model's exact posterior on fresh draws from it, half of them
-over the rows' envelope of states. ``paper`` is the paper's set-up, rfe_pyro's default before: one joint ELBO, half the
-rows labelled, the MLP decoder and an amortized Normal guide.
+over the rows' envelope of states. ``paper`` is the paper's set-up, rfe_pyro's default
+before: one joint ELBO, half the rows labelled, the MLP decoder and an amortized Normal
+guide.
 """
 
 from __future__ import annotations
