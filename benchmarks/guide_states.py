@@ -66,7 +66,8 @@ def _fresh_guide(run, part: str, hidden: tuple[int, ...] | None):
 
 
 def compare(run_dir: Path, rows: int, states_list: tuple[str, ...] = STATES,
-            guide: str | None = None, hidden: tuple[int, ...] | None = None) -> list[dict]:
+            guide: str | None = None, hidden: tuple[int, ...] | None = None,
+            patience: int | None = None) -> list[dict]:
     from rfe_pyro import load_run
     from rfe_pyro.data.tensors import TireData
     from rfe_pyro.evaluation.workflow import run_data
@@ -90,10 +91,12 @@ def compare(run_dir: Path, rows: int, states_list: tuple[str, ...] = STATES,
         if isinstance(m, torch.nn.Linear):
             m.reset_parameters()
     initial = copy.deepcopy(run.guide.state_dict())
-    label = " ".join(filter(None, [guide or "the run's", "x".join(map(str, hidden or ()))]))
+    label = " ".join(filter(None, [guide or "the run's", "x".join(map(str, hidden or ())),
+                                   f"patience {patience}" if patience else ""]))
     out = []
     for states in states_list:
-        cfg = TrainConfig(**{**run.config["train"], "guide_states": states, "progress": False})
+        cfg = TrainConfig(**{**run.config["train"], "guide_states": states, "progress": False,
+                             **({"patience": patience} if patience else {})})
         data, val, _ = _split_and_label(train, None, cfg)
         run.guide.load_state_dict(initial)
         run.guide.train()
@@ -120,13 +123,17 @@ def main() -> None:
                     "family (e.g. flow:bins=16) instead of the run's")
     ap.add_argument("--guide-hidden", type=int, nargs="+", metavar="N",
                     help="the new guide's hidden sizes (default: the run's)")
+    ap.add_argument("--patience", type=int, metavar="N",
+                    help="the refits' early stopping: checks without improvement (default: "
+                    "the run's)")
     add_page_arguments(ap, "guide states")
     args = ap.parse_args()
     check_page(args)
     torch.set_num_threads(1)  # tiny networks, one process per core
     hidden = tuple(args.guide_hidden) if args.guide_hidden else None
     res = [r for run in args.runs
-           for r in compare(run, args.rows, tuple(args.states), args.guide, hidden)]
+           for r in compare(run, args.rows, tuple(args.states), args.guide, hidden,
+                            args.patience)]
     lines = ["| run | guide | states | test MSLL | coverage 68 / 95 / 99 | guide − exact, nats | "
              "KL(q‖exact) | median abs(Δmean)/sd | median sd ratio | k̂ > 0.7 % | "
              "held-out cross-entropy | refit steps / s |", "|---|" + "---|" * 11]
