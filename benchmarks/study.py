@@ -41,10 +41,12 @@ _HYBRID_CUT = ["--cut", "--labelled-fraction", "1", "--label-sigma", "0.005,0.00
                "--supervised-weight", "0", "--decoder", "hybrid:slip_noise=0.1",
                "--validate-on", "labelled", "--guide", "mixture:components=3"]
 _ON_DRAWS = ["--guide-hidden", "128", "128", "128", "--guide-fit", "simulated"]
+#: R5e: the state prior mixed with the population's, the guide refitted at half envelope states
+_R5E = [*_HYBRID_CUT, *_ON_DRAWS, "--prior", "state:min_scale=0.08,population_mix=true",
+        "--guide-states", "envelope"]
 #: `rfe train`'s default recipe, `posterior`, spelled out (the last flags replace the first)
-_POSTERIOR = [*_HYBRID_CUT, *_ON_DRAWS, "--prior", "state:min_scale=0.08,population_mix=true",
-              "--guide-states", "envelope", "--no-warm-start", "--guide",
-              "mixture:components=6", "--guide-hidden", "256", "256", "256"]
+_POSTERIOR = [*_R5E, "--no-warm-start", "--guide", "mixture:components=6", "--guide-hidden",
+              "256", "256", "256"]
 
 #: configuration name -> `rfe train` arguments over `--recipe paper` (so that each row keeps
 #: what it measured when it was written; "{data}" stands for the dataset's folder); the
@@ -121,9 +123,7 @@ CONFIGS = {
         *_HYBRID_CUT, *_ON_DRAWS, "--prior", "state:min_scale=0.08,population_mix=true",
         "--guide-states", "mirrored"],
     # and rarely combine large slips of both kinds; the envelope draws every combination
-    "the same, the guide refitted at half its envelope's states": [
-        *_HYBRID_CUT, *_ON_DRAWS, "--prior", "state:min_scale=0.08,population_mix=true",
-        "--guide-states", "envelope"],
+    "the same, the guide refitted at half its envelope's states": _R5E,
     # a fresh, larger guide refitted on the row above's frozen models (guide_states.py
     # --guide, sections "guide size, cont/disc") halved KL(q || exact): here trained in full,
     # the tire model's fit without the guide's ELBO (the refit starts afresh, as there)

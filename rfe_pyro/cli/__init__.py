@@ -693,7 +693,7 @@ def _add_train(sub) -> None:
     tr.add_argument("--warm-start", action=argparse.BooleanOptionalAction,
                     help="with --guide-fit exact or simulated, whether the tire model's fit "
                     "also trains the guide by every row's ELBO before its refit (a warm "
-                    "start; without it that fit takes about half the time)"
+                    "start; without it each of that fit's steps takes about 30 %% less time)"
                     + _recipes_say(lambda m, g, t: "--warm-start" if t.warm_start
                                    else "--no-warm-start"))
     tr.add_argument("--paper-guide", action="store_true",

@@ -122,9 +122,10 @@ class TrainConfig:
     guide_steps: int | None = None
     #: under the cut with a refit, whether the first phase also trains the guide by every
     #: row's unlabelled ELBO, a warm start for the refit. False: the guide learns only
-    #: through the labelled rows' objective until its refit, and the first phase takes about
-    #: half the time (that ELBO runs the decoder once more per step); needs validate_on
-    #: "labelled" (so a refit), which judges the tire model only
+    #: through the labelled rows' objective until its refit, and a first-phase step takes
+    #: about 30 % less time (that ELBO runs the decoder once more per step; measured 57 -> 40
+    #: ms at the small scale); needs validate_on "labelled" (so a refit), which judges the
+    #: tire model only
     warm_start: bool = True
 
     def __post_init__(self) -> None:
