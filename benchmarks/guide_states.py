@@ -67,7 +67,7 @@ def _fresh_guide(run, part: str, hidden: tuple[int, ...] | None):
 
 def compare(run_dir: Path, rows: int, states_list: tuple[str, ...] = STATES,
             guide: str | None = None, hidden: tuple[int, ...] | None = None,
-            patience: int | None = None) -> list[dict]:
+            patience: int | None = None, reverse_kl: float | None = None) -> list[dict]:
     from rfe_pyro import load_run
     from rfe_pyro.data.tensors import TireData
     from rfe_pyro.evaluation.workflow import run_data
@@ -92,11 +92,13 @@ def compare(run_dir: Path, rows: int, states_list: tuple[str, ...] = STATES,
             m.reset_parameters()
     initial = copy.deepcopy(run.guide.state_dict())
     label = " ".join(filter(None, [guide or "the run's", "x".join(map(str, hidden or ())),
-                                   f"patience {patience}" if patience else ""]))
+                                   f"patience {patience}" if patience else "",
+                                   f"reverse KL {reverse_kl:g}" if reverse_kl else ""]))
     out = []
     for states in states_list:
         cfg = TrainConfig(**{**run.config["train"], "guide_states": states, "progress": False,
-                             **({"patience": patience} if patience else {})})
+                             **({"patience": patience} if patience else {}),
+                             **({"reverse_kl": reverse_kl} if reverse_kl is not None else {})})
         data, val, _ = _split_and_label(train, None, cfg)
         run.guide.load_state_dict(initial)
         run.guide.train()
@@ -126,6 +128,8 @@ def main() -> None:
     ap.add_argument("--patience", type=int, metavar="N",
                     help="the refits' early stopping: checks without improvement (default: "
                     "the run's)")
+    ap.add_argument("--reverse-kl", type=float, metavar="W",
+                    help="the refits' weight on the mode-seeking KL (default: the run's)")
     add_page_arguments(ap, "guide states")
     args = ap.parse_args()
     check_page(args)
@@ -133,7 +137,7 @@ def main() -> None:
     hidden = tuple(args.guide_hidden) if args.guide_hidden else None
     res = [r for run in args.runs
            for r in compare(run, args.rows, tuple(args.states), args.guide, hidden,
-                            args.patience)]
+                            args.patience, args.reverse_kl)]
     lines = ["| run | guide | states | test MSLL | coverage 68 / 95 / 99 | guide − exact, nats | "
              "KL(q‖exact) | median abs(Δmean)/sd | median sd ratio | k̂ > 0.7 % | "
              "held-out cross-entropy | refit steps / s |", "|---|" + "---|" * 11]

@@ -134,6 +134,10 @@ CONFIGS = {
     # posterior recipe")
     "the posterior recipe, the data's own tire file": [
         *_POSTERIOR, "--tire", "{data}/tire_front.tir"],
+    # the refit's mixture guide leaves mass below the exact posterior's steep lower edge
+    # (the friction the force needs), which the mass-covering KL barely charges; the
+    # mode-seeking KL at weight 1 (the two summed: Jeffreys' divergence) charges it
+    "the posterior recipe, the refit by the KL both ways": [*_POSTERIOR, "--reverse-kl", "1"],
 }
 
 

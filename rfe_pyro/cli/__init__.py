@@ -202,7 +202,8 @@ def _given_settings(args: argparse.Namespace) -> tuple[dict, dict, dict]:
     if args.paper_guide:
         guide["label_update"] = False
     train = {k: getattr(args, k) for k in ("labelled_fraction", "supervised_weight", "cut",
-                                           "validate_on", "guide_fit", "guide_states", "warm_start")
+                                           "validate_on", "guide_fit", "guide_states", "warm_start",
+                                           "reverse_kl")
              if getattr(args, k) is not None}
     if args.guide_steps is not None:
         train["guide_steps"] = args.guide_steps
@@ -696,6 +697,11 @@ def _add_train(sub) -> None:
                     "start; without it each of that fit's steps takes about 30 %% less time)"
                     + _recipes_say(lambda m, g, t: "--warm-start" if t.warm_start
                                    else "--no-warm-start"))
+    tr.add_argument("--reverse-kl", type=float, metavar="W",
+                    help="with --guide-fit simulated, the weight of the mode-seeking KL(q || p) "
+                    "beside the mass-covering KL in the refit (one draw from q per row; 0: off): "
+                    "it charges q for mass where the exact posterior has none"
+                    + _recipes_say(lambda m, g, t: f"{t.reverse_kl:g}"))
     tr.add_argument("--paper-guide", action="store_true",
                     help="labelled rows use the plain amortized q (the paper) instead of q "
                     "updated in closed form by their informative prior")

@@ -169,12 +169,32 @@ class SimulatedPosteriorFit:
     learned model; one decoder pass per row and step, no quadrature."""
 
     @staticmethod
-    def loss(model, guide, inputs: Tensor) -> Tensor:
-        """Mean ``-log q(mu | F, state)`` (nats per row) over one draw per row of ``inputs``."""
+    def loss(model, guide, inputs: Tensor, reverse_kl: float = 0.0) -> Tensor:
+        """Mean ``-log q(mu | F, state)`` (nats per row) over one draw per row of ``inputs``;
+        with ``reverse_kl`` > 0 plus that weight times the mode-seeking
+        ``E_q[log q(mu' | F) - log p(F, mu' | state)]`` (KL(q || p_theta(mu | F)) up to
+        ``log p(F)``, one reparameterized draw mu' ~ q per row, the model's one
+        ``log_joint``) at the same forces. The two KLs share their minimum, the exact
+        posterior; a guide short of it trades differently: the mass-covering KL barely
+        charges q for mass where p has none, which the mode-seeking one charges by
+        ``-log p``. The model's parameters get no gradient either way (freeze them)."""
         with torch.no_grad():
             mu = model.prior_dist(inputs).sample()
             obs = model.likelihood_dist(mu, inputs).sample()
-        return -guide.posterior(inputs, obs).log_prob(mu).mean()
+        q = guide.posterior(inputs, obs)
+        loss = -q.log_prob(mu).mean()
+        if reverse_kl > 0:
+            loss = loss + reverse_kl * SimulatedPosteriorFit.mode_seeking(
+                model, q, inputs, obs).mean()
+        return loss
+
+    @staticmethod
+    def mode_seeking(model, q, inputs: Tensor, obs: Tensor, draws: int = 1) -> Tensor:
+        """Per row, ``log q(mu') - log p(F = obs, mu' | state)`` averaged over ``draws``
+        reparameterized draws mu' ~ q: an unbiased estimate of KL(q || p_theta(mu | F))
+        - log p_theta(F), the negative ELBO of the frozen model, differentiable in q."""
+        draw = q.rsample((draws,))
+        return (q.log_prob(draw) - model.log_joint(draw, inputs, obs)).mean(0)
 
     @staticmethod
     def recombined(inputs: Tensor, share: float = 0.5, mirror: bool = False) -> Tensor:

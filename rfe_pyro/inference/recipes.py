@@ -32,7 +32,7 @@ __all__ = ["Recipe", "RECIPES", "DEFAULT_RECIPE", "TRAIN_FIELDS"]
 
 #: the training settings a recipe may set
 TRAIN_FIELDS = ("cut", "labelled_fraction", "supervised_weight", "validate_on", "guide_fit",
-                "guide_states", "warm_start")
+                "guide_states", "warm_start", "reverse_kl")
 
 
 @dataclass(frozen=True)

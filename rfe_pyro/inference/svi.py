@@ -127,6 +127,11 @@ class TrainConfig:
     #: ms at the small scale); needs validate_on "labelled" (so a refit), which judges the
     #: tire model only
     warm_start: bool = True
+    #: a "simulated" refit's weight on the mode-seeking KL(q || p) beside its mass-covering
+    #: KL (:meth:`~rfe_pyro.inference.objectives.SimulatedPosteriorFit.loss`); 0: off. The
+    #: exact posterior's edge where the force needs a friction at least so high is steep,
+    #: and a mixture fitted by the mass-covering KL alone leaves mass below it
+    reverse_kl: float = 0.0
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 1 or self.num_particles < 1:
@@ -167,6 +172,11 @@ class TrainConfig:
             raise ValueError("warm_start False leaves the guide untrained until its refit: "
                              "it needs validate_on 'labelled' (and so cut and guide_fit "
                              "'exact' or 'simulated')")
+        if not (math.isfinite(self.reverse_kl) and self.reverse_kl >= 0):
+            raise ValueError(f"reverse_kl must be a finite weight >= 0, got {self.reverse_kl}")
+        if self.reverse_kl > 0 and self.guide_fit != "simulated":
+            raise ValueError("reverse_kl weighs a term of the simulated refit: it needs "
+                             "guide_fit 'simulated'")
         if self.guide_steps is not None and self.guide_steps < 1:
             raise ValueError("guide_steps must be >= 1 (or None: steps)")
         if self.cut and self.labelled_fraction == 0:
@@ -339,6 +349,20 @@ def _diverged(step: int, what: str, value: float, lr: float) -> TrainingError:
     return TrainingError(
         f"training diverged: {what} is {value:.6g} at step {step}; the learning rate "
         f"({lr:g}) is likely too high, try --lr {lr / 10:g} (or check the data for outliers)")
+
+
+@contextlib.contextmanager
+def _frozen(module: nn.Module):
+    """``module``'s parameters without gradients inside the block (a refit's frozen model:
+    its log density still passes gradients to mu), restored after."""
+    params = [p for p in module.parameters() if p.requires_grad]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p in params:
+            p.requires_grad_(True)
 
 
 @contextlib.contextmanager
@@ -634,6 +658,8 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
                          "likelihood, at the training rows' states"
                          + ("" if config.guide_states == "rows" else
                             f", half of each batch at {config.guide_states} states") + ")"
+                         + (f" + {config.reverse_kl:g} x KL(q || p) by one draw from q"
+                            if config.reverse_kl else "")
                          if simulated else
                          "cross-entropy to the model's exact posterior") + ", nats/row",
            "validation": "cross-entropy to the held-out rows' exact posteriors (grid, "
@@ -644,7 +670,7 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
     bar = tqdm(range(1, limit + 1), desc="guide fit", disable=not config.progress,
                mininterval=0.5)
     step = 0
-    with _support_kept(lambda: step, config.lr):
+    with _support_kept(lambda: step, config.lr), _frozen(model):
         for step in bar:
             idx = next(batches)
             if simulated:
@@ -654,7 +680,7 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
                 elif config.guide_states != "rows":
                     states = SimulatedPosteriorFit.recombined(
                         states, mirror=config.guide_states == "mirrored")
-                loss = SimulatedPosteriorFit.loss(model, guide, states)
+                loss = SimulatedPosteriorFit.loss(model, guide, states, config.reverse_kl)
             else:
                 loss = exact.cross_entropy(guide, data.inputs[idx], data.obs[idx], nodes[:, idx],
                                            w[:, idx], index=idx)

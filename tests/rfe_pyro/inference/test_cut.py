@@ -403,3 +403,91 @@ def test_the_envelope_draws_every_slip_combination_within_the_rows_range() -> No
 def test_envelope_states_carry_the_refit_to_states_the_rows_lack() -> None:
     # measured: 0.73 sd against 2.41 here (recombined: 0.70)
     assert _combined_slip_gap("envelope") < 0.8 * _combined_slip_gap("rows")
+
+
+def test_the_reverse_kl_needs_the_simulated_refit() -> None:
+    base = dict(cut=True, validate_on="labelled")
+    assert TrainConfig(**base, guide_fit="simulated", reverse_kl=1.0).reverse_kl == 1.0
+    with pytest.raises(ValueError, match="reverse_kl .* needs guide_fit 'simulated'"):
+        TrainConfig(**base, guide_fit="exact", reverse_kl=1.0)
+    for bad in (-0.5, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="reverse_kl must be a finite weight >= 0"):
+            TrainConfig(**base, guide_fit="simulated", reverse_kl=bad)
+
+
+def test_the_mode_seeking_term_is_the_kl_to_the_exact_posterior_less_the_evidence() -> None:
+    import numpy as np
+
+    from rfe_pyro.inference.objectives import SimulatedPosteriorFit, prior_span
+    from rfe_pyro.references import diagnostics as D
+
+    data = synthetic(12)
+    norm = Normalizer(2).fit(data.inputs, data.obs)
+    model = build_model(ModelSpec(), norm)  # smooth posteriors the grid resolves
+    # any q with rsample: Normals across the friction range, some far from p
+    q = pyro.distributions.Normal(torch.linspace(0.2, 1.2, len(data)), 0.1)
+    with torch.no_grad():
+        term = SimulatedPosteriorFit.mode_seeking(model, q, data.inputs, data.obs, 40000)
+        lo, hi = prior_span(model.prior, 9.0)
+        grid = torch.linspace(lo, hi, 8001, dtype=data.inputs.dtype)[:, None]
+        lj = model.log_joint(grid.expand(-1, len(data)), data.inputs, data.obs)
+        log_z = torch.logsumexp(lj + np.log((hi - lo) / 8000), 0)  # log p(F) per row
+        density = torch.exp(lj - log_z).T.double().numpy()
+        log_q = q.log_prob(grid.expand(-1, len(data))).T.double().numpy()
+    kl = D.kl_q_p_grid(log_q, grid[:, 0].double().numpy(), density)
+    assert kl.max() > 1.0  # an untrained q: the KL is not trivially 0
+    np.testing.assert_allclose((term + log_z).double().numpy(), kl, rtol=0.05, atol=0.02)
+    # the other sign, or q's entropy left out, is far off: the comparison can fail
+    assert np.abs((-term + log_z).double().numpy() - kl).max() > 1.0
+
+
+def test_the_reverse_term_trains_the_guide_and_not_the_frozen_model() -> None:
+    from rfe_pyro.inference.objectives import SimulatedPosteriorFit
+    from rfe_pyro.inference.svi import _frozen
+
+    data = synthetic(256)
+    model, guide = _parts(data)
+    grads = []
+    for weight in (0.0, 1.0):
+        guide.zero_grad()
+        torch.manual_seed(0)
+        with _frozen(model):
+            SimulatedPosteriorFit.loss(model, guide, data.inputs, weight).backward()
+        grads.append(_grads(guide))
+        assert all(p.grad is None for p in model.parameters())
+    assert all(p.requires_grad for p in model.parameters())  # restored after the block
+    assert any(not torch.allclose(a, b) for a, b in zip(*grads, strict=True))
+
+
+def _refit_kl(reverse_kl: float) -> float:
+    """Mean KL(q || exact) on 400 test rows of a mixture guide refitted on draws from a brush
+    model (whose full sliding puts a steep edge in the exact posterior)."""
+    import numpy as np
+
+    from rfe_pyro.references import diagnostics as D
+    from rfe_pyro.references.compare import _log_q_grid
+    from rfe_pyro.references.nuts import quadrature_posterior
+
+    torch.manual_seed(1)
+    train = synthetic(3000, runs=10)
+    norm = Normalizer(2).fit(train.inputs, train.obs)
+    model = build_model(ModelSpec(decoder="brush"), norm)
+    guide = build_guide(GuideSpec(guide="mixture", hidden=(64, 64)), norm, model.prior,
+                        model.label_sigma)
+    res = fit(model, guide, train, TrainConfig(
+        steps=500, batch_size=256, lr=3e-3, val_every=50, progress=False, cut=True,
+        labelled_fraction=1.0, supervised_weight=0.0, validate_on="labelled",
+        guide_fit="simulated", warm_start=False, reverse_kl=reverse_kl))
+    assert ("KL(q || p)" in res.guide_fit["objective"]) == (reverse_kl > 0)
+    test = synthetic(400, seed=7)
+    exact = quadrature_posterior(model, test)
+    with torch.no_grad():
+        q = guide.posterior(test.inputs, test.obs)
+    return float(D.kl_q_p_grid(_log_q_grid(q, exact.grid), exact.grid,
+                               exact.density.astype(np.float64)).mean())
+
+
+def test_the_refit_by_the_kl_both_ways_leaves_less_mass_where_the_posterior_has_none() -> None:
+    # measured: 0.84 against 2.85 nats here; seeds 0 and 2: 0.43 / 1.66 (800 steps), 0.75 /
+    # 2.73, while the median |mean - exact mean| / sd rose 0.26-0.34 -> 0.32-0.48
+    assert _refit_kl(1.0) < 0.5 * _refit_kl(0.0)

@@ -89,6 +89,16 @@ def test_no_warm_start_under_the_papers_recipe_is_refused_in_one_line(
     assert list(tmp_path.iterdir()) == []
 
 
+def test_the_reverse_kl_without_the_simulated_refit_is_refused_in_one_line(
+        small_dataset: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "run"
+    assert main(["train", str(small_dataset), "--out", str(out), "--recipe", "paper",
+                 "--reverse-kl", "1", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "needs guide_fit 'simulated'" in err[0]
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_rfe_train_without_flags_is_the_study_row_byte_for_byte(
         small_dataset: Path, tmp_path: Path) -> None:
     budget = ["--steps", "30", "--batch-size", "256", "--no-baseline", "--quiet"]
