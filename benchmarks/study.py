@@ -44,9 +44,11 @@ _ON_DRAWS = ["--guide-hidden", "128", "128", "128", "--guide-fit", "simulated"]
 #: R5e: the state prior mixed with the population's, the guide refitted at half envelope states
 _R5E = [*_HYBRID_CUT, *_ON_DRAWS, "--prior", "state:min_scale=0.08,population_mix=true",
         "--guide-states", "envelope"]
-#: `rfe train`'s default recipe, `posterior`, spelled out (the last flags replace the first)
-_POSTERIOR = [*_R5E, "--no-warm-start", "--guide", "mixture:components=6", "--guide-hidden",
-              "256", "256", "256"]
+#: R6: R5e with a larger guide fitted afresh (the last flags replace the first)
+_R6 = [*_R5E, "--no-warm-start", "--guide", "mixture:components=6", "--guide-hidden",
+       "256", "256", "256"]
+#: `rfe train`'s default recipe, `posterior`, spelled out: R6 refitted by the KL both ways
+_POSTERIOR = [*_R6, "--reverse-kl", "1"]
 
 #: configuration name -> `rfe train` arguments over `--recipe paper` (so that each row keeps
 #: what it measured when it was written; "{data}" stands for the dataset's folder); the
@@ -127,17 +129,18 @@ CONFIGS = {
     # a fresh, larger guide refitted on the row above's frozen models (guide_states.py
     # --guide, sections "guide size, cont/disc") halved KL(q || exact): here trained in full,
     # the tire model's fit without the guide's ELBO (the refit starts afresh, as there)
-    "the posterior recipe, no warm start, a 6-component guide, 256-256-256": _POSTERIOR,
+    "the posterior recipe, no warm start, a 6-component guide, 256-256-256": _R6,
     # the default recipe's hybrid decoder starts from the shipped tire file unless --tire
     # names another: a user with a tire of their own gives its file (until the row above
     # became the default, this row was the envelope row's: section "second tire, the
     # posterior recipe")
-    "the posterior recipe, the data's own tire file": [
-        *_POSTERIOR, "--tire", "{data}/tire_front.tir"],
+    "the posterior recipe, the data's own tire file": [*_R6, "--tire", "{data}/tire_front.tir"],
     # the refit's mixture guide leaves mass below the exact posterior's steep lower edge
     # (the friction the force needs), which the mass-covering KL barely charges; the
     # mode-seeking KL at weight 1 (the two summed: Jeffreys' divergence) charges it
-    "the posterior recipe, the refit by the KL both ways": [*_POSTERIOR, "--reverse-kl", "1"],
+    "the posterior recipe, the refit by the KL both ways": _POSTERIOR,
+    "the posterior recipe by the KL both ways, the data's own tire file": [
+        *_POSTERIOR, "--tire", "{data}/tire_front.tir"],
 }
 
 

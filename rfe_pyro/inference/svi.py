@@ -630,9 +630,10 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
     KL: ``config.guide_fit`` "exact" minimizes the cross-entropy -E_p[log q(mu | F)] over
     the training rows, whose grid posteriors are computed once; "simulated" minimizes
     -log q(mu | F) over fresh draws (mu, F) from the model at the training rows' states
-    (:class:`SimulatedPosteriorFit`). Adam with the same schedule and early stopping on the
-    validation rows' cross-entropy to their exact posteriors (deterministic) either way; the
-    best guide is kept. Returns its history; raises :class:`TrainingError` when it does not
+    (:class:`SimulatedPosteriorFit`), plus ``config.reverse_kl`` times the mode-seeking
+    KL. Adam with the same schedule and early stopping on the validation rows' cross-entropy
+    to their exact posteriors (deterministic) either way, plus the same weight times their
+    -ELBO (:func:`validation_loss`); the best guide is kept. Returns its history; raises :class:`TrainingError` when it does not
     improve."""
     exact = ExactPosteriorFit()
     simulated = config.guide_fit == "simulated"
@@ -642,10 +643,14 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
 
     def val_loss() -> float:
         with torch.no_grad():
-            return float(sum(float(exact.cross_entropy(
+            v = float(sum(float(exact.cross_entropy(
                 guide, val.inputs[i: i + 4096], val.obs[i: i + 4096], vt[0][:, i: i + 4096],
                 vt[1][:, i: i + 4096])) * min(4096, len(val) - i)
                 for i in range(0, len(val), 4096)) / len(val))
+        # the stopping watches what is trained: with the mode-seeking term, early steps that
+        # move q's mass off where p has none raise the cross-entropy while the sum falls
+        return v + (config.reverse_kl * validation_loss(model, guide, val)
+                    if simulated and config.reverse_kl else 0.0)
 
     opt = torch.optim.Adam([p for p in guide.parameters() if p.requires_grad], lr=config.lr)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
@@ -663,7 +668,10 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
                          if simulated else
                          "cross-entropy to the model's exact posterior") + ", nats/row",
            "validation": "cross-entropy to the held-out rows' exact posteriors (grid, "
-                         f"{exact.coarse} + {exact.fine} nodes), nats/row",
+                         f"{exact.coarse} + {exact.fine} nodes)"
+                         + (f" + {config.reverse_kl:g} x their -ELBO (KL(q || p) - log p(F), "
+                            f"{VAL_NODES} quantile nodes of q)"
+                            if simulated and config.reverse_kl else "") + ", nats/row",
            "val_steps": [], "val_loss": [],
            "val_loss0": val_loss() if val is not None else None, "stopped_early": False}
     limit = config.guide_steps or config.steps
