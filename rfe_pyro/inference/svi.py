@@ -633,8 +633,8 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
     (:class:`SimulatedPosteriorFit`), plus ``config.reverse_kl`` times the mode-seeking
     KL. Adam with the same schedule and early stopping on the validation rows' cross-entropy
     to their exact posteriors (deterministic) either way, plus the same weight times their
-    -ELBO (:func:`validation_loss`); the best guide is kept. Returns its history; raises :class:`TrainingError` when it does not
-    improve."""
+    -ELBO (:func:`validation_loss`); the best guide is kept. Returns its history; raises
+    :class:`TrainingError` when it does not improve."""
     exact = ExactPosteriorFit()
     simulated = config.guide_fit == "simulated"
     t0 = time.perf_counter()
