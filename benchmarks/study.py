@@ -131,9 +131,9 @@ CONFIGS = {
     # the tire model's fit without the guide's ELBO (the refit starts afresh, as there)
     "the posterior recipe, no warm start, a 6-component guide, 256-256-256": _R6,
     # the default recipe's hybrid decoder starts from the shipped tire file unless --tire
-    # names another: a user with a tire of their own gives its file (until the row above
-    # became the default, this row was the envelope row's: section "second tire, the
-    # posterior recipe")
+    # names another: a user with a tire of their own gives its file (R6 with it: section
+    # "second tire, the posterior recipe with the larger guide"; the envelope row's before
+    # it: "second tire, the posterior recipe"); the default's own is the last row
     "the posterior recipe, the data's own tire file": [*_R6, "--tire", "{data}/tire_front.tir"],
     # the refit's mixture guide leaves mass below the exact posterior's steep lower edge
     # (the friction the force needs), which the mass-covering KL barely charges; the

@@ -272,10 +272,10 @@ def _print_trained(run, out: Path) -> None:
         best_ce = min(refit["val_loss"], default=float("nan"))
         drawn = run.config["train"].get("guide_fit") == "simulated"
         how = " on draws from its model" if drawn else ""
-        both = run.config["train"].get("reverse_kl", 0.0)
-        watched = (f"cross-entropy + {both:g} x -ELBO" if drawn and both else "cross-entropy")
+        both = run.config["train"].get("reverse_kl", 0.0)  # > 0 only on draws
+        watched = f"cross-entropy + {both:g} x -ELBO" if both else "cross-entropy"
         print(f"then the guide refitted to its model's exact posterior{how}"
-              f"{' by the KL both ways' if drawn and both else ''}: "
+              f"{' by the KL both ways' if both else ''}: "
               f"{refit['steps_run']} steps in {refit['seconds']:.0f} s, best validation "
               f"{watched} {best_ce:.3f} nats/row at step {refit['best_step']}")
     conv = h.get("convergence", {})

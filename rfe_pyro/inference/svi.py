@@ -34,7 +34,7 @@ from rfe_pyro.inference.objectives import (
 )
 
 __all__ = ["TrainConfig", "FitResult", "TrainingError", "EarlyStopping", "fit", "fit_guide",
-           "make_elbo",
+           "make_elbo", "frozen",
            "label_rows", "Minibatches", "joint_parameters", "load_checkpoint"]
 
 
@@ -352,9 +352,10 @@ def _diverged(step: int, what: str, value: float, lr: float) -> TrainingError:
 
 
 @contextlib.contextmanager
-def _frozen(module: nn.Module):
-    """``module``'s parameters without gradients inside the block (a refit's frozen model:
-    its log density still passes gradients to mu), restored after."""
+def frozen(module: nn.Module):
+    """``module``'s parameters without gradients inside the block (a model held fixed while
+    a guide is fitted to it: its log density still passes gradients to mu), the ones that
+    wanted gradients restored after."""
     params = [p for p in module.parameters() if p.requires_grad]
     for p in params:
         p.requires_grad_(False)
@@ -650,7 +651,7 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
         # the stopping watches what is trained: with the mode-seeking term, early steps that
         # move q's mass off where p has none raise the cross-entropy while the sum falls
         return v + (config.reverse_kl * validation_loss(model, guide, val)
-                    if simulated and config.reverse_kl else 0.0)
+                    if config.reverse_kl else 0.0)  # > 0 only with the simulated refit
 
     opt = torch.optim.Adam([p for p in guide.parameters() if p.requires_grad], lr=config.lr)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
@@ -671,14 +672,14 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
                          f"{exact.coarse} + {exact.fine} nodes)"
                          + (f" + {config.reverse_kl:g} x their -ELBO (KL(q || p) - log p(F), "
                             f"{VAL_NODES} quantile nodes of q)"
-                            if simulated and config.reverse_kl else "") + ", nats/row",
+                            if config.reverse_kl else "") + ", nats/row",
            "val_steps": [], "val_loss": [],
            "val_loss0": val_loss() if val is not None else None, "stopped_early": False}
     limit = config.guide_steps or config.steps
     bar = tqdm(range(1, limit + 1), desc="guide fit", disable=not config.progress,
                mininterval=0.5)
     step = 0
-    with _support_kept(lambda: step, config.lr), _frozen(model):
+    with _support_kept(lambda: step, config.lr), frozen(model):
         for step in bar:
             idx = next(batches)
             if simulated:

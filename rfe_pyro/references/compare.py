@@ -17,7 +17,7 @@ import torch
 from torch import nn
 
 from rfe_pyro.data.tensors import TireData
-from rfe_pyro.inference.svi import make_elbo
+from rfe_pyro.inference.svi import frozen, make_elbo
 from rfe_pyro.references import diagnostics as D
 from rfe_pyro.references.nuts import (
     NutsResult,
@@ -72,19 +72,14 @@ def optimize_per_row(model: nn.Module, guide: nn.Module, data: TireData, steps: 
     import pyro
 
     pyro.set_rng_seed(seed)
-    for p in model.parameters():
-        p.requires_grad_(False)
     opt = torch.optim.Adam(guide.parameters(), lr=lr)
     elbo = make_elbo("trace", particles)
-    try:
+    with frozen(model):
         for _ in range(steps):
             loss = elbo.differentiable_loss(model, guide, data.inputs, data.obs)
             opt.zero_grad()
             loss.backward()
             opt.step()
-    finally:
-        for p in model.parameters():
-            p.requires_grad_(True)
     return guide
 
 

@@ -443,7 +443,7 @@ def test_the_mode_seeking_term_is_the_kl_to_the_exact_posterior_less_the_evidenc
 
 def test_the_reverse_term_trains_the_guide_and_not_the_frozen_model() -> None:
     from rfe_pyro.inference.objectives import SimulatedPosteriorFit
-    from rfe_pyro.inference.svi import _frozen
+    from rfe_pyro.inference.svi import frozen
 
     data = synthetic(256)
     model, guide = _parts(data)
@@ -451,7 +451,7 @@ def test_the_reverse_term_trains_the_guide_and_not_the_frozen_model() -> None:
     for weight in (0.0, 1.0):
         guide.zero_grad()
         torch.manual_seed(0)
-        with _frozen(model):
+        with frozen(model):
             SimulatedPosteriorFit.loss(model, guide, data.inputs, weight).backward()
         grads.append(_grads(guide))
         assert all(p.grad is None for p in model.parameters())
