@@ -133,7 +133,8 @@ class NormalMixture1D(dist.TorchDistribution):
     """A mixture of K Normals per row: ``logits``, ``loc``, ``scale`` of shape batch + (K,).
 
     Exact cdf, log_prob and moments; icdf by bisection inside the bracket of the components'
-    quantiles (the mixture's p-quantile lies between their smallest and largest); rsample by
+    quantiles (the mixture's p-quantile lies between their smallest and largest), at most
+    60 steps, fewer where the bracket stops moving; rsample by
     implicit reparameterization, so the mixture weights get pathwise gradients too.
     """
 
@@ -180,7 +181,12 @@ class NormalMixture1D(dist.TorchDistribution):
             for _ in range(self._BISECTIONS):
                 mid = 0.5 * (lo + hi)
                 below = self.cdf(mid) < p
-                lo, hi = torch.where(below, mid, lo), torch.where(below, hi, mid)
+                new_lo, new_hi = torch.where(below, mid, lo), torch.where(below, hi, mid)
+                # a step that moves no end is a fixed point: every later step would repeat
+                # it, so stopping gives the same bits (float32 gets there in ~40 steps)
+                if torch.equal(new_lo, lo) and torch.equal(new_hi, hi):
+                    break
+                lo, hi = new_lo, new_hi
         return 0.5 * (lo + hi)
 
     def rsample(self, sample_shape: torch.Size = torch.Size()) -> Tensor:

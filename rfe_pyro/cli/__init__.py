@@ -770,10 +770,12 @@ def _add_reference(sub) -> None:
     rf.set_defaults(func=_cmd_reference)
 
 
-#: rfe demo's step limits per scale: (the tire model's fit, the guide's refit). At the
-#: small scale the model's held-out objective is flat after 1,500-2,250 steps (six seeds,
-#: within 0.005 nats/row of its best) while the refit improves to 4,000
-DEMO_STEPS = {"small": (2000, 4000), "paper": (20000, 20000)}
+#: rfe demo's step limits per scale: (the tire model's fit, the guide's refit), chosen for
+#: the 5 minutes. At the small scale, without the warm start, the model's held-out
+#: objective at step 1,000 is within 0.003 nats/row of its best over 2,000 steps (seven
+#: runs: the six demo seeds with R6 and the demo with R7); the refit's best over 3,000
+#: steps is within 0.006-0.033 nats/row of its best over 4,000 (the same seven runs)
+DEMO_STEPS = {"small": (1000, 3000), "paper": (20000, 20000)}
 
 
 def _add_demo(sub) -> None:

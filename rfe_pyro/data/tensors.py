@@ -12,7 +12,21 @@ from torch import Tensor
 
 from rfe_pyro.data.schema import STATE_COLUMNS
 
-__all__ = ["TireData"]
+__all__ = ["TireData", "CHUNK_BYTES", "rows_per_chunk"]
+
+#: the largest temporary a chunked read-out builds, in bytes. Temporaries that fit a core's
+#: cache stay in the allocator's heap and the cache; larger ones are mapped and unmapped by
+#: the kernel on every operation (measured on the demo's guide, one thread: 99 quantiles on
+#: 20,000 rows 10.5 s in chunks of 65,536 rows, 5.7 s of it in the kernel, against 2.7 s in
+#: chunks of 256; the oracle's 3,000 rows 7.5 s in chunks of 48 rows, 5.5 s in chunks of 4)
+CHUNK_BYTES = 1 << 19
+
+
+def rows_per_chunk(per_row: int, itemsize: int = 4) -> int:
+    """Rows per chunk when each row's largest temporary holds ``per_row`` values of
+    ``itemsize`` bytes: as many as fit :data:`CHUNK_BYTES`, at least one. Read-outs are per
+    row, so the chunking changes no value."""
+    return max(1, CHUNK_BYTES // (per_row * itemsize))
 
 
 @dataclass(frozen=True)

@@ -82,24 +82,25 @@ def _score_split(model: nn.Module, guide: nn.Module, baseline: nn.Module | None,
                  df: pd.DataFrame, observe: Sequence[str], train_mu: np.ndarray) -> tuple[dict,
                                                                                     pd.DataFrame]:
     data = TireData.from_frame(df, observe)
-    pred = predict(model, guide, data)
+    # the forces' predictive at the true friction (Table II's force columns), with q's mean
+    # and sd; q's own force predictive would need its quantiles and is not reported
+    pred = predict(model, guide, data, mu=data.mu)
     s = posterior_at_truth(guide, data, TAUS)
     y = df["mu"].to_numpy(np.float64)
     res = {"rows": len(df), "mu": mu_metrics(y, pred.mu_loc, s["nll"], s["pit"],
                                               s["quantiles"], train_mu)}
-    at_truth = predict(model, guide, data, mu=data.mu)
     fp = force_pit(model, data.mu, data)
     table = df.copy()
     table["mu_loc"], table["mu_scale"] = pred.mu_loc, pred.mu_scale
     table["mu_nll"], table["mu_pit"] = s["nll"], s["pit"]
     for j, f in enumerate(observe):
         truth = df[f"{f}_true"] if f"{f}_true" in df else df[f]
-        err = np.abs(at_truth.force_loc[:, j] - truth.to_numpy())
+        err = np.abs(pred.force_loc[:, j] - truth.to_numpy())
         cal = M.run_calibration(np.clip(fp[:, j], 0, 1))
         res[f] = {"coverage": {f"{round(lv * 100)}": c for lv, c in cal.coverage.items()},
-                  "mae": float(err.mean()), "mean_sd": float(at_truth.force_scale[:, j].mean())}
-        table[f"{f}_loc"] = at_truth.force_loc[:, j]
-        table[f"{f}_scale"] = at_truth.force_scale[:, j]
+                  "mae": float(err.mean()), "mean_sd": float(pred.force_scale[:, j].mean())}
+        table[f"{f}_loc"] = pred.force_loc[:, j]
+        table[f"{f}_scale"] = pred.force_scale[:, j]
     if baseline is not None:
         with torch.no_grad():
             det = baseline(data.inputs, data.obs).double().numpy()

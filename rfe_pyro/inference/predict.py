@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from rfe_pyro.data.tensors import TireData
+from rfe_pyro.data.tensors import TireData, rows_per_chunk
 
 __all__ = ["Prediction", "predict", "force_predictive", "force_pit", "posterior_at_truth",
            "posterior_summary", "SUMMARY_COLUMNS"]
@@ -18,6 +18,9 @@ SUMMARY_COLUMNS = ("mu_mean", "mu_sd", "mu_q05", "mu_q50", "mu_q95")
 #: standard Normal quantiles at 5, 50 and 95 %: a Normal q's quantiles without erfinv, which
 #: ONNX lacks (equal to its icdf to float precision)
 _Z = (-1.6448536269514722, 0.0, 1.6448536269514722)
+#: values a guide family works on per quantile it inverts (a mixture's components, a
+#: spline's bins), for chunks that fit :data:`~rfe_pyro.data.tensors.CHUNK_BYTES`
+_FAMILY_WIDTH = 8
 
 
 def posterior_summary(q) -> Tensor:
@@ -65,7 +68,7 @@ def force_predictive(model: nn.Module, mu: Tensor, inputs: Tensor) -> tuple[Tens
 
 @torch.no_grad()
 def predict(model: nn.Module, guide: nn.Module, data: TireData, *, mu: Tensor | None = None,
-            nodes: int = 32, chunk: int = 32768) -> Prediction:
+            nodes: int = 32, chunk: int | None = None) -> Prediction:
     """Posterior of mu from the guide, and the forces' predictive.
 
     The force predictive integrates the likelihood over q(mu | F) at ``nodes`` equal-mass
@@ -73,6 +76,7 @@ def predict(model: nn.Module, guide: nn.Module, data: TireData, *, mu: Tensor | 
     (e.g. the ground truth) it is the tire model p(F | mu, state) itself.
     """
     p = (torch.arange(nodes, dtype=data.inputs.dtype) + 0.5) / nodes
+    chunk = chunk or rows_per_chunk(nodes * _FAMILY_WIDTH)
     out = {k: [] for k in ("mu_loc", "mu_scale", "f_loc", "f_scale")}
     for i in range(0, len(data), chunk):
         sl = slice(i, i + chunk)
@@ -113,9 +117,10 @@ def force_pit(model: nn.Module, mu: Tensor, data: TireData, chunk: int = 65536) 
 
 @torch.no_grad()
 def posterior_at_truth(guide: nn.Module, data: TireData, taus: np.ndarray,
-                       chunk: int = 65536) -> dict[str, np.ndarray]:
+                       chunk: int | None = None) -> dict[str, np.ndarray]:
     """-log q(mu_true), q's CDF at mu_true and q's quantiles at ``taus`` (N, T) per row."""
     t = torch.as_tensor(taus, dtype=data.inputs.dtype)
+    chunk = chunk or rows_per_chunk(len(t) * _FAMILY_WIDTH)
     nll, pit, qs = [], [], []
     for i in range(0, len(data), chunk):
         sl = slice(i, i + chunk)

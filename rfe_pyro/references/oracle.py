@@ -23,12 +23,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
 import torch
 from numpy.polynomial.hermite_e import hermegauss
 from tqdm.auto import tqdm
 
+from rfe_pyro.data.tensors import rows_per_chunk
 from rfe_pyro.physics.magic_formula import magic_formula
 from rfe_pyro.physics.tir import TireParams
 
@@ -78,6 +80,7 @@ def grid_quantiles(grid: np.ndarray, density: np.ndarray, taus: np.ndarray) -> n
     return np.stack([np.interp(taus, c, grid) for c in cdf])
 
 
+@cache  # computed once per size, not once per chunk of rows
 def _nodes(n: int) -> tuple[np.ndarray, np.ndarray]:
     x, w = hermegauss(n)
     return x, w / w.sum()
@@ -129,11 +132,12 @@ def exact_posterior(tire: TireParams, inputs: np.ndarray, obs: np.ndarray,
                     slip_rel_std: float, mu_range: tuple[float, float] = (0.05, 1.05),
                     grid_size: int = 201, noisy_inputs: bool = True,
                     nodes: tuple[int, int, int] = (5, 5, 3), mu_true: np.ndarray | None = None,
-                    chunk: int = 48, progress: bool = False) -> GridPosterior:
+                    chunk: int | None = None, progress: bool = False) -> GridPosterior:
     """Grid posterior of mu per row under the true tire and noise (see module docstring).
 
     ``inputs`` (N, 3) = [kappa, alpha, Fz]: measured (noisy_inputs=True) or noise-free;
-    ``obs`` (N, k) measured forces in the order of ``observe``.
+    ``obs`` (N, k) measured forces in the order of ``observe``; ``chunk`` rows at a time
+    (default: as many as fit :data:`~rfe_pyro.data.tensors.CHUNK_BYTES`).
     """
     lo, hi = mu_range
     if not 0 < lo < hi:
@@ -151,6 +155,8 @@ def exact_posterior(tire: TireParams, inputs: np.ndarray, obs: np.ndarray,
     out = {"density": np.empty((n, grid_size), np.float32),
            **{k: np.empty(n) for k in ("mean", "sd", "nll", "pit")}}
     truth = None if mu_true is None else torch.tensor(np.asarray(mu_true, dtype=np.float64))
+    state_nodes = int(np.prod(nodes)) if noisy_inputs else 1
+    chunk = chunk or rows_per_chunk(state_nodes * (grid_size + 1), 8)
     it = range(0, len(x), chunk)
     with torch.no_grad():
         for i in tqdm(it, desc="oracle", disable=not progress, mininterval=1.0):
