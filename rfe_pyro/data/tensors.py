@@ -25,7 +25,8 @@ CHUNK_BYTES = 1 << 19
 def rows_per_chunk(per_row: int, itemsize: int = 4) -> int:
     """Rows per chunk when each row's largest temporary holds ``per_row`` values of
     ``itemsize`` bytes: as many as fit :data:`CHUNK_BYTES`, at least one. Read-outs are per
-    row, so the chunking changes no value."""
+    row, so the chunking changes no value beyond the last bit (where torch's vectorized and
+    scalar kernels meet; the demo's metrics came out byte for byte the same)."""
     return max(1, CHUNK_BYTES // (per_row * itemsize))
 
 

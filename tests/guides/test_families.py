@@ -89,3 +89,17 @@ def test_multi_particle_objectives_train_every_family(guide: str, args: dict, el
     grads = [p.grad for p in joint_parameters(model, g) if p.grad is not None]
     assert torch.isfinite(loss) and grads and all(torch.isfinite(x).all() for x in grads)
     assert any(float(x.abs().max()) > 0 for x in grads)
+
+
+@pytest.mark.parametrize(("guide", "args"), FAMILIES, ids=[f[0] for f in FAMILIES])
+def test_read_outs_in_chunks_equal_one_pass(guide: str, args: dict) -> None:
+    # chunks that fit the cache (the default) against all rows at once: the same values to
+    # the last bit (vectorized and scalar float kernels may differ there)
+    data, model, g = _parts(guide, args, n=700)
+    taus = (np.arange(99) + 0.5) / 99
+    a, b = posterior_at_truth(g, data, taus), posterior_at_truth(g, data, taus, chunk=700)
+    for k in a:
+        np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-6, err_msg=k)
+    pa, pb = predict(model, g, data), predict(model, g, data, chunk=700)
+    np.testing.assert_allclose(pa.force_loc, pb.force_loc, rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(pa.force_scale, pb.force_scale, rtol=1e-5, atol=1e-3)

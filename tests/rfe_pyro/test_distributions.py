@@ -115,3 +115,21 @@ def test_spline_gradient_is_zero_outside_its_box() -> None:
     spline.log_abs_det_jacobian(z, spline(z)).sum().backward()
     assert spline(z).item() == z.item()
     assert z.grad.item() == 0.0
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_mixture_icdf_stops_at_the_bisection_s_fixed_point(dtype) -> None:
+    # the early exit must give the bits of all 60 steps (here done by hand, no exit)
+    g = torch.Generator().manual_seed(3)
+    n, k = 500, 6
+    q = NormalMixture1D(2 * torch.randn(n, k, generator=g).to(dtype),
+                        torch.rand(n, k, generator=g).to(dtype),
+                        (0.005 + 0.1 * torch.rand(n, k, generator=g)).to(dtype))
+    p = torch.rand(7, n, generator=g).to(dtype)
+    comp = q.loc + q.scale * torch.special.ndtri(p[..., None].clamp(1e-12, 1 - 1e-12))
+    lo, hi = comp.min(-1).values, comp.max(-1).values
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        below = q.cdf(mid) < p
+        lo, hi = torch.where(below, mid, lo), torch.where(below, hi, mid)
+    assert torch.equal(q.icdf(p), 0.5 * (lo + hi))

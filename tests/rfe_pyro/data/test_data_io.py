@@ -133,3 +133,11 @@ def test_unit_check_says_nothing_without_evidence() -> None:
     df = pd.DataFrame({"kappa": [0.0] * 50 + [2.0] * 10, "alpha": 0.0, "Fz": 4000.0,
                        "Fx": 10.0, "Fy": 0.0, "mu": 0.5})
     check_units(df, "quiet")
+
+
+def test_rows_per_chunk_fits_the_budget_and_gives_at_least_one_row() -> None:
+    from rfe_pyro.data.tensors import CHUNK_BYTES, rows_per_chunk
+
+    assert rows_per_chunk(99 * 8) * 99 * 8 * 4 <= CHUNK_BYTES
+    assert (rows_per_chunk(99 * 8) + 1) * 99 * 8 * 4 > CHUNK_BYTES
+    assert rows_per_chunk(10 * CHUNK_BYTES) == 1

@@ -122,3 +122,18 @@ def test_noisy_input_oracle_is_wider_and_discrete_bayes_normalized(tire) -> None
     d = discrete_bayes(tire, x, f, ("Fx", "Fy"), 100.0, 10.0, mu_true=mu)
     np.testing.assert_allclose(d.probs.sum(1), 1.0, atol=1e-9)
     assert np.all(np.isfinite(d.nll)) and np.all((d.pit >= 0) & (d.pit <= 1))
+
+
+@pytest.mark.parametrize("noisy", [True, False], ids=["noisy", "clean"])
+def test_oracle_chunking_changes_no_value(tire, noisy: bool) -> None:
+    # the default chunk (rows that fit the cache) against one chunk of every row: each
+    # row's posterior is its own, so the values agree (to the last bit, where vectorized
+    # and scalar float kernels may differ)
+    mu = np.random.default_rng(2).uniform(0.1, 1.0, 37)
+    x, f = _rows(tire, mu, n=37)
+    kw = dict(observe=("Fx", "Fy"), force_std=100.0, mz_std=10.0, slip_rel_std=0.1,
+              noisy_inputs=noisy, mu_true=mu, grid_size=101)
+    a, b = exact_posterior(tire, x, f, **kw), exact_posterior(tire, x, f, chunk=37, **kw)
+    for k in ("density", "mean", "sd", "nll", "pit"):
+        np.testing.assert_allclose(getattr(a, k), getattr(b, k), rtol=1e-6, atol=1e-9,
+                                   err_msg=k)
