@@ -55,7 +55,8 @@ def tails(run_dir: Path, draws: list[int], points: int, seed: int) -> list[dict]
         w = np.exp(lw - special.logsumexp(lw, axis=0, keepdims=True))  # (S, N), columns sum 1
         ess = 1.0 / (w**2).sum(0) / s
         flagged = k > 0.7
-        out.append({"run": run_dir.name, "draws": s, "share": float(flagged.mean()),
+        out.append({"run": f"{run_dir.parent.name}/{run_dir.name}", "draws": s,
+                    "share": float(flagged.mean()),
                     "ess": float(np.median(ess[flagged])) if flagged.any() else float("nan"),
                     "max_w": float(np.median(s * w.max(0)[flagged])) if flagged.any()
                     else float("nan"),

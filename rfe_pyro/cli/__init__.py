@@ -285,6 +285,13 @@ def _print_trained(run, out: Path) -> None:
                   f"validation -ELBO changing by {slope:.3g} nats/row per 1000 steps")
         print(f"warning: NOT converged ({conv['reason']}; {change}); train longer (--steps) "
               "before trusting the estimates", file=sys.stderr)
+    rc = refit.get("convergence", {})
+    if rc and not rc["converged"]:
+        slope = rc.get("val_slope_per_1000_steps")
+        change = ("too few validation checks to tell" if slope is None else
+                  f"its validation changing by {slope:.3g} nats/row per 1000 steps")
+        print(f"warning: the guide's refit NOT converged ({rc['reason']}; {change}); give it "
+              "more steps (--guide-steps) before trusting the estimates", file=sys.stderr)
     print(f"wrote {out}")
 
 

@@ -76,11 +76,19 @@ def data_table(files: Mapping) -> list[str]:
               for role, e in files.items()], ""]
 
 
+def convergence_warnings(m: Mapping) -> list[str]:
+    """One bold line per fit of the run (the training, the guide's refit) that its
+    validation curve judged unconverged: figures of an unfinished fit never pose as results."""
+    return [f"**Warning: {what} did not converge ({conv.get('reason')}); these figures are "
+            "not those of a finished fit.**"
+            for what, conv in (("the training", m.get("training")),
+                               ("the guide's refit", m.get("guide_refit")))
+            if conv and not conv.get("converged")]
+
+
 def render_report(m: Mapping, title: str, figures: list[str]) -> str:
-    conv = m.get("training") or {}
-    warn = ([f"**Warning: the training did not converge ({conv.get('reason')}); these figures "
-             "are not those of a finished fit.**", ""] if conv and not conv.get("converged")
-            else [])
+    warn = convergence_warnings(m)
+    warn = [*warn, ""] if warn else []
     parts = [f"# {title}", "", *warn, "## Coverage (the paper's Table II layout)", "",
              "Share of ground truth inside the central interval: mu under the amortized "
              "posterior q(mu | F, state); each force (measured) under the tire model "

@@ -116,6 +116,8 @@ def evaluate_run(run_dir: str | Path, data: RunData, config=None,
                   cfg)
     ev.metrics["data"] = data.files
     ev.metrics["training"] = run.history.get("convergence", {})
+    if refit := (run.history.get("guide_fit") or {}).get("convergence"):
+        ev.metrics["guide_refit"] = refit
     if note is not None:
         ev.metrics["oracle_note"] = note
     t = ev.rows["test"]

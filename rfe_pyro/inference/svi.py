@@ -321,25 +321,34 @@ def _grad_norm(opt) -> float:
     return math.sqrt(sum(sq))
 
 
-def convergence_report(res: FitResult, config: TrainConfig, grad_norm: float) -> dict:
-    """How training ended, for history.json and the CLI: early stopped (the deterministic
-    validation loss stopped improving), or still improving at the step limit (by how much
-    per 1000 steps over the last quarter of the checks)."""
-    v, s = res.val_loss, res.val_steps
+def judge_curve(val_loss: list[float], val_steps: list[int], stopped_early: bool,
+                best_step: int, tolerance: float) -> dict:
+    """How a fit's deterministic validation curve ended: early stopped, past its best at the
+    step limit (the best parameters are kept), flat (the slope over the last quarter of the
+    checks below ``tolerance`` nats/row per 1000 steps) or still improving (not converged).
+    """
+    v, s = val_loss, val_steps
     k = max(2, len(v) // 4)
     slope = ((v[-1] - v[-k]) / (s[-1] - s[-k]) * 1000) if len(v) >= 2 else float("nan")
-    flat = len(v) >= 2 and abs(slope) < config.converged_slope
-    past_best = len(v) >= 2 and slope > 0 and res.best_step < s[-1]
-    converged = res.stopped_early or flat or past_best
-    if res.stopped_early:
+    flat = len(v) >= 2 and abs(slope) < tolerance
+    past_best = len(v) >= 2 and slope > 0 and best_step < s[-1]
+    if stopped_early:
         reason = "early stop: no improvement in the last checks"
     elif past_best:
         reason = (f"step limit reached; the validation loss rose after its best at step "
-                  f"{res.best_step} (those parameters are kept)")
+                  f"{best_step} (those parameters are kept)")
     else:
         reason = "step limit reached" + ("" if flat else ", still improving")
-    return {"converged": bool(converged), "reason": reason,
-            "val_slope_per_1000_steps": slope, "final_grad_norm": grad_norm,
+    return {"converged": bool(stopped_early or flat or past_best), "reason": reason,
+            "val_slope_per_1000_steps": slope}
+
+
+def convergence_report(res: FitResult, config: TrainConfig, grad_norm: float) -> dict:
+    """How training ended, for history.json and the CLI (:func:`judge_curve`), with the final
+    gradient norm and learning rate."""
+    return {**judge_curve(res.val_loss, res.val_steps, res.stopped_early, res.best_step,
+                          config.converged_slope),
+            "final_grad_norm": grad_norm,
             "final_lr": res.lr[-1] if res.lr else config.lr,
             "validation": f"{config.validate_on} on held-out runs by {VAL_NODES} quantile "
             "nodes of q, deterministic"}
@@ -720,6 +729,10 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
         guide.load_state_dict(stopper.best_state)
     out.update(steps_run=step, best_step=stopper.best_step or step,
                seconds=time.perf_counter() - t0)
+    if out["val_loss"]:  # judged like the model's fit: a refit cut short is not a result
+        out["convergence"] = judge_curve(out["val_loss"], out["val_steps"],
+                                         out["stopped_early"], out["best_step"],
+                                         config.converged_slope)
     return out
 
 

@@ -213,3 +213,28 @@ def test_a_parameter_out_of_its_support_after_an_update_is_a_divergence() -> Non
     with pytest.raises(ValueError, match="shape"):
         with _support_kept(lambda: 5, 1.0):
             raise ValueError("shape mismatch")
+
+
+@pytest.mark.parametrize(("curve", "stopped", "best", "converged", "word"), [
+    ([1.0, 0.9, 0.8, 0.7], False, 400, False, "still improving"),
+    ([1.0, 0.9, 0.9, 0.9], False, 400, True, "step limit reached"),
+    ([1.0, 0.8, 0.9, 0.95], False, 200, True, "rose after its best"),
+    ([1.0, 0.8, 0.8, 0.8], True, 200, True, "early stop"),
+])
+def test_a_validation_curve_is_judged_both_ways(curve, stopped, best, converged,
+                                                word) -> None:
+    from rfe_pyro.inference.svi import judge_curve
+
+    j = judge_curve(curve, [100, 200, 300, 400], stopped, best, tolerance=0.002)
+    assert j["converged"] is converged and word in j["reason"]
+
+
+def test_the_report_warns_of_a_refit_cut_short_and_only_then() -> None:
+    from rfe_pyro.evaluation.report import convergence_warnings
+
+    done = {"converged": True, "reason": "early stop"}
+    short = {"converged": False, "reason": "step limit reached, still improving"}
+    (line,) = convergence_warnings({"training": done, "guide_refit": short})
+    assert "the guide's refit did not converge" in line and "still improving" in line
+    assert convergence_warnings({"training": done, "guide_refit": done}) == []
+    assert len(convergence_warnings({"training": short})) == 1  # runs without a refit
