@@ -254,6 +254,19 @@ def _cmd_train(args: argparse.Namespace) -> None:
     _print_trained(run, args.out)
 
 
+def _warn_unconverged(what: str, watched: str, fix: str, conv: dict) -> None:
+    """One stderr line when a fit's convergence report (from
+    ``rfe_pyro.inference.svi.judge_curve``) says it was cut short: its figures are not those
+    of a finished fit."""
+    if not conv or conv["converged"]:
+        return
+    slope = conv.get("val_slope_per_1000_steps")
+    change = ("too few validation checks to tell" if slope is None else
+              f"{watched} changing by {slope:.3g} nats/row per 1000 steps")
+    print(f"warning: {what}NOT converged ({conv['reason']}; {change}); {fix} before trusting "
+          "the estimates", file=sys.stderr)
+
+
 def _print_trained(run, out: Path) -> None:
     h, m, g = run.history, run.config["model"], run.config["guide"]
     best = min((v for v in h["val_loss"]), default=float("nan"))
@@ -278,20 +291,10 @@ def _print_trained(run, out: Path) -> None:
               f"{' by the KL both ways' if both else ''}: "
               f"{refit['steps_run']} steps in {refit['seconds']:.0f} s, best validation "
               f"{watched} {best_ce:.3f} nats/row at step {refit['best_step']}")
-    conv = h.get("convergence", {})
-    if conv and not conv["converged"]:
-        slope = conv.get("val_slope_per_1000_steps")
-        change = ("too few validation checks to tell" if slope is None else
-                  f"validation -ELBO changing by {slope:.3g} nats/row per 1000 steps")
-        print(f"warning: NOT converged ({conv['reason']}; {change}); train longer (--steps) "
-              "before trusting the estimates", file=sys.stderr)
-    rc = refit.get("convergence", {})
-    if rc and not rc["converged"]:
-        slope = rc.get("val_slope_per_1000_steps")
-        change = ("too few validation checks to tell" if slope is None else
-                  f"its validation changing by {slope:.3g} nats/row per 1000 steps")
-        print(f"warning: the guide's refit NOT converged ({rc['reason']}; {change}); give it "
-              "more steps (--guide-steps) before trusting the estimates", file=sys.stderr)
+    _warn_unconverged("", "validation -ELBO", "train longer (--steps)",
+                      h.get("convergence", {}))
+    _warn_unconverged("the guide's refit ", "its validation", "give it more steps "
+                      "(--guide-steps)", refit.get("convergence", {}))
     print(f"wrote {out}")
 
 
