@@ -466,6 +466,12 @@ def _cmd_reference(args: argparse.Namespace) -> None:
 
         cmd = " ".join(["rfe reference", str(args.run), "--points", str(args.points),
                         "--nuts", args.nuts, *(["--out", str(args.out)] if args.out else []),
+                        *(f"--{k} {v}" for k, v in (("chains", args.chains),
+                                                     ("draws", args.draws))
+                          if v is not None),
+                        *(f"--{k} {v}" for k, v, d in (
+                            ("warmup", args.warmup, ReferenceConfig.warmup),
+                            ("seed", args.seed, 0)) if v != d),
                         *(["--sbc-range", args.sbc_range] if args.sbc_range != "labels"
                           else []),
                         "--results", str(args.results)])
@@ -751,6 +757,9 @@ def _add_evaluate(sub) -> None:
 
 
 def _add_reference(sub) -> None:
+    from rfe_pyro.references.compare import NUTS_DEFAULTS, NUTS_KINDS, ReferenceConfig
+
+    per_row, other = NUTS_DEFAULTS["per-row"], NUTS_DEFAULTS["joint"]
     rf = sub.add_parser("reference", help="NUTS and exact posteriors vs the amortized VI",
                         description="Reference posteriors on a subset of rows under the trained "
                         "model (NUTS, quadrature), compared with VI: agreement, gaps, PSIS, SBC; "
@@ -760,18 +769,24 @@ def _add_reference(sub) -> None:
                     "recorded test data)")
     rf.add_argument("--out", type=Path, help="reference folder (default: RUN/reference)")
     rf.add_argument("--points", type=int, default=200, help="rows to compare")
-    rf.add_argument("--chains", type=int, default=2, help="NUTS chains")
-    rf.add_argument("--warmup", type=int, default=300, help="NUTS warm-up steps per chain")
-    rf.add_argument("--draws", type=int, default=500, help="NUTS draws per chain")
+    rf.add_argument("--chains", type=int, help=f"NUTS chains per row (default: {per_row[0]} "
+                    f"for per-row, {other[0]} for per-row-pyro and joint)")
+    rf.add_argument("--warmup", type=int, default=ReferenceConfig.warmup,
+                    help="NUTS warm-up steps per chain")
+    rf.add_argument("--draws", type=int, help=f"NUTS draws per chain (default: {per_row[1]} "
+                    f"for per-row, {other[1]} for per-row-pyro and joint)")
     rf.add_argument("--seed", type=int, default=0, help="random seed")
-    rf.add_argument("--nuts", choices=("per-row", "joint"), default="per-row",
-                    help="NUTS on each row's posterior with its own adaptation (spread over "
-                    "--workers processes), or one chain over all rows")
+    rf.add_argument("--nuts", choices=NUTS_KINDS, default="per-row",
+                    help="NUTS on each row's posterior with its own adaptation: batched, "
+                    "every chain of a block of rows side by side, blocks spread over "
+                    "--workers processes (per-row), or Pyro's NUTS one row and chain at a "
+                    "time (per-row-pyro, its cross-check, about 100 times slower); or Pyro's "
+                    "NUTS, one chain over all rows (joint)")
     rf.add_argument("--workers", type=int, default=2, help="processes for per-row NUTS")
     rf.add_argument("--sbc-range", default="labels", metavar="labels|prior|LOW,HIGH",
                     help="SBC draws mu from the model's prior restricted to the training "
                          "labels' range (labels), to LOW,HIGH, or from the whole prior, "
-                         "whose tails reach friction never trained on (default: labels)")
+                         "whose tails reach friction never trained on")
     rf.add_argument("--results", type=Path,
                     help="also write this reference's section of a results page "
                          "(docs/results.md; other sections stay)")

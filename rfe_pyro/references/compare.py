@@ -24,28 +24,42 @@ from rfe_pyro.references.nuts import (
     quadrature_posterior,
     run_nuts,
     run_nuts_per_row,
+    run_nuts_per_row_pyro,
     select_rows,
 )
 from rfe_pyro.references.oracle import GridPosterior
 
 __all__ = ["ReferenceConfig", "ReferenceComparison", "compare_to_references",
-           "label_range", "optimize_per_row", "run_exact_check", "run_model_sbc"]
+           "label_range", "NUTS_DEFAULTS", "NUTS_KINDS", "optimize_per_row",
+           "run_exact_check", "run_model_sbc"]
+
+
+#: the NUTS runs :class:`ReferenceConfig` knows, each with its default (chains, draws):
+#: the batched per-row sampler runs 16 chains side by side at little more than the cost of
+#: one (measured, the default recipe's model, 200 rows: W1 to the exact posterior at most
+#: 0.042 sd on every row, 123 s on 2 cores; 4 chains: 0.10 sd, 250 s with lockstep trees);
+#: Pyro's samplers pay for every chain
+NUTS_DEFAULTS = {"per-row": (16, 1000), "per-row-pyro": (2, 500), "joint": (2, 500)}
+NUTS_KINDS = tuple(NUTS_DEFAULTS)
 
 
 @dataclass(frozen=True)
 class ReferenceConfig:
     points: int = 200
-    chains: int = 2
+    chains: int | None = None  # None: the NUTS kind's default (NUTS_DEFAULTS)
     warmup: int = 300
-    draws: int = 500
+    draws: int | None = None  # None: the NUTS kind's default (NUTS_DEFAULTS)
     seed: int = 0
     vi_draws: int = 2000
     per_row_steps: int = 1500
     sbc_replicates: int = 1000
     sbc_draws: int = 99
     progress: bool = False
-    #: "per-row": NUTS on each row's 1-D posterior with its own adaptation, rows spread
-    #: over ``workers`` processes; "joint": one chain over all rows (one step size)
+    #: "per-row": NUTS on each row's 1-D posterior with its own adaptation, the chains of a
+    #: block of rows side by side, blocks spread over ``workers`` processes;
+    #: "per-row-pyro": the same posteriors under Pyro's NUTS, one row and chain at a time
+    #: (its cross-check, about 100 times slower); "joint": Pyro's NUTS, one chain over all
+    #: rows (one step size)
     nuts: str = "per-row"
     workers: int = 2
     #: SBC draws mu from the model's prior restricted to this range (the training labels',
@@ -54,11 +68,16 @@ class ReferenceConfig:
     sbc_range: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
+        if self.nuts not in NUTS_KINDS or self.workers < 1:
+            raise ValueError(f"nuts must be one of {NUTS_KINDS}, and workers >= 1")
+        chains, draws = NUTS_DEFAULTS[self.nuts]
+        if self.chains is None:
+            object.__setattr__(self, "chains", chains)
+        if self.draws is None:
+            object.__setattr__(self, "draws", draws)
         if min(self.points, self.chains, self.warmup, self.draws, self.vi_draws,
                self.per_row_steps, self.sbc_replicates, self.sbc_draws) < 1:
             raise ValueError("every ReferenceConfig count must be >= 1")
-        if self.nuts not in ("per-row", "joint") or self.workers < 1:
-            raise ValueError("nuts must be 'per-row' or 'joint', and workers >= 1")
         if self.sbc_range is not None and not (
                 len(self.sbc_range) == 2 and all(map(math.isfinite, self.sbc_range))
                 and self.sbc_range[0] < self.sbc_range[1]):
@@ -116,9 +135,10 @@ def compare_to_references(model: nn.Module, guide: nn.Module, data: TireData,
     guide.eval()
     idx = select_rows(data, min(config.points, len(data)), config.seed)
     sub = data.subset(idx)
-    if config.nuts == "per-row":
-        nuts = run_nuts_per_row(model, sub, config.chains, config.warmup, config.draws,
-                                config.seed, config.workers, config.progress)
+    if config.nuts in ("per-row", "per-row-pyro"):
+        run = run_nuts_per_row if config.nuts == "per-row" else run_nuts_per_row_pyro
+        nuts = run(model, sub, config.chains, config.warmup, config.draws, config.seed,
+                   config.workers, config.progress)
     else:
         nuts = run_nuts(model, sub, config.chains, config.warmup, config.draws, config.seed,
                         config.progress)

@@ -20,10 +20,18 @@ from torch import nn
 from rfe_pyro.data.schema import excitation
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.inference.objectives import prior_span
+from rfe_pyro.references.batched_nuts import nuts_1d
 from rfe_pyro.references.oracle import GridPosterior, grid_read_outs
 
-__all__ = ["select_rows", "NutsResult", "run_nuts", "run_nuts_per_row", "quadrature_posterior",
-           "log_joint_grid"]
+__all__ = ["select_rows", "NutsResult", "run_nuts", "run_nuts_per_row", "run_nuts_per_row_pyro",
+           "chain_starts", "quadrature_posterior", "log_joint_grid", "ROWS_PER_BLOCK",
+           "MAX_TREE_DEPTH"]
+
+#: rows whose chains run side by side in one batched NUTS (a block per worker at a time);
+#: the seeds follow the blocks, so the draws do not depend on the number of workers
+ROWS_PER_BLOCK = 100
+#: the deepest NUTS tree (2^8 - 1 leapfrog steps), as Pyro's per-row runs used
+MAX_TREE_DEPTH = 8
 
 
 def select_rows(data: TireData, n: int = 200, seed: int = 0) -> np.ndarray:
@@ -55,6 +63,7 @@ class NutsResult:
     seconds: float
     divergences: int
     step_sizes: list[float]
+    max_tree_depth: int = -1  # the deepest tree of any chain (-1: not recorded)
 
 
 def run_nuts(model: nn.Module, data: TireData, chains: int = 2, warmup: int = 300,
@@ -88,14 +97,33 @@ def run_nuts(model: nn.Module, data: TireData, chains: int = 2, warmup: int = 30
     return NutsResult(np.stack(samples), idata, seconds, div, steps)
 
 
-def _nuts_rows(task: tuple) -> tuple[np.ndarray, int, list[float]]:
-    """One worker's share: NUTS on each row's 1-D posterior, its own adaptation per chain.
-    Returns samples (chains, draws, rows), divergences and the per-chain step sizes."""
+def _nuts_block(task: tuple) -> tuple[np.ndarray, int, list[float], int]:
+    """One block of rows: batched NUTS (:func:`nuts_1d`) on every (chain, row) at once,
+    each with its own tree and adaptation. Returns samples (chains, draws, rows), the
+    divergences, the per-chain step sizes and the largest tree depth."""
+    from rfe_pyro.inference.svi import frozen
+
+    model, inputs, obs, starts, seed, chains, warmup, draws = task
+    torch.set_num_threads(1)
+    model = _unpickle(model) if isinstance(model, bytes) else model
+    x, f = inputs.repeat(chains, 1), obs.repeat(chains, 1)  # chain-major copies
+    with frozen(model):
+        r = nuts_1d(lambda mu: -model.log_joint(mu, x, f), starts.T.reshape(-1), warmup,
+                    draws, seed=seed, max_tree_depth=MAX_TREE_DEPTH)
+    n = len(inputs)
+    samples = r.samples.reshape(draws, chains, n).permute(1, 0, 2).double().numpy()
+    return (samples, int(r.divergences.sum()), r.step_size.tolist(),
+            int(r.tree_depth.max()))
+
+
+def _nuts_rows(task: tuple) -> tuple[np.ndarray, int, list[float], int]:
+    """One block of rows under Pyro's NUTS, one row and chain at a time, each with its own
+    adaptation. Returns as :func:`_nuts_block` (the tree depth not recorded: -1)."""
     import pyro
 
-    model_bytes, inputs, obs, starts, seeds, chains, warmup, draws = task
+    model, inputs, obs, starts, seed, chains, warmup, draws = task
     torch.set_num_threads(1)
-    model = _unpickle(model_bytes)
+    model = _unpickle(model) if isinstance(model, bytes) else model
     out = np.empty((chains, draws, len(inputs)))
     div, steps = 0, []
     for j in range(len(inputs)):
@@ -105,17 +133,17 @@ def _nuts_rows(task: tuple) -> tuple[np.ndarray, int, list[float]]:
             return -model.log_joint(params["mu"], x, f).sum()
 
         for c in range(chains):
-            pyro.set_rng_seed(int(seeds[j]) + c)
+            pyro.set_rng_seed(seed + j * chains + c)
             kernel = NUTS(potential_fn=potential, adapt_step_size=True,
-                          adapt_mass_matrix=True, max_tree_depth=8)
+                          adapt_mass_matrix=True, max_tree_depth=MAX_TREE_DEPTH)
             mcmc = MCMC(kernel, num_samples=draws, warmup_steps=warmup, num_chains=1,
-                        initial_params={"mu": starts[j: j + 1].clone()},
+                        initial_params={"mu": starts[j: j + 1, c].clone()},
                         disable_progbar=True)
             mcmc.run()
             out[c, :, j] = mcmc.get_samples()["mu"][:, 0].double().numpy()
             div += sum(len(v) for v in mcmc.diagnostics().get("divergences", {}).values())
             steps.append(float(kernel.step_size))
-    return out, div, steps
+    return out, div, steps, -1
 
 
 def _pickle(model: nn.Module) -> bytes:
@@ -133,15 +161,61 @@ def _unpickle(raw: bytes) -> nn.Module:
     return torch.load(io.BytesIO(raw), weights_only=False)
 
 
-def run_nuts_per_row(model: nn.Module, data: TireData, chains: int = 2, warmup: int = 300,
-                     draws: int = 500, seed: int = 0, workers: int = 2,
+def run_nuts_per_row(model: nn.Module, data: TireData, chains: int = 4, warmup: int = 300,
+                     draws: int = 1000, seed: int = 0, workers: int = 2,
                      progress: bool = False) -> NutsResult:
-    """NUTS on each row's posterior of mu separately (the decoder fixed): every row gets its
-    own step size and mass adaptation, which a joint chain over all rows cannot give rows
-    whose posteriors differ by orders of magnitude in width. Rows are spread over
-    ``workers`` processes (spawned, one intra-op thread each); a model that cannot be
-    pickled (defined in a notebook's ``__main__``) runs in this process. Chains start at
-    the prior's median."""
+    """NUTS on each row's posterior of mu separately (the decoder fixed): every row and
+    chain gets its own trees, step size and mass adaptation, which a joint chain over all
+    rows cannot give rows whose posteriors differ by orders of magnitude in width. The
+    chains of a block of :data:`ROWS_PER_BLOCK` rows run side by side
+    (:func:`~rfe_pyro.references.batched_nuts.nuts_1d`: one call of the model's log density
+    per leapfrog step for all of them); blocks are spread over ``workers`` processes
+    (spawned, one intra-op thread each) and seeded by their place, so the draws do not
+    depend on ``workers``. A model that cannot be pickled (defined in a notebook's
+    ``__main__``) runs in this process. Chains start around the top mode
+    (:func:`chain_starts`)."""
+    return _run_blocks(_nuts_block, model, data, chains, warmup, draws, seed, workers,
+                       progress, ROWS_PER_BLOCK)
+
+
+def run_nuts_per_row_pyro(model: nn.Module, data: TireData, chains: int = 2,
+                          warmup: int = 300, draws: int = 500, seed: int = 0,
+                          workers: int = 2, progress: bool = False) -> NutsResult:
+    """Pyro's own NUTS on each row's posterior, one row and chain at a time: the
+    cross-check of :func:`run_nuts_per_row`'s batched sampler (about 100 times slower:
+    Pyro and autograd overhead on every leapfrog step of every row)."""
+    n = max(1, -(-len(data) // (8 * workers)))
+    return _run_blocks(_nuts_rows, model, data, chains, warmup, draws, seed, workers,
+                       progress, n)
+
+
+#: the coarse grid of prior quantiles on which :func:`chain_starts` looks for the top mode
+_START_LEVELS = torch.linspace(0.01, 0.99, 65)
+
+
+def chain_starts(model: nn.Module, data: TireData, chains: int) -> torch.Tensor:
+    """(N, chains) starting points: spread evenly over the two grid cells around the
+    highest log joint on a coarse grid of the prior's quantiles 0.01-0.99 (65 points).
+
+    A learned decoder can have spurious local modes where it extrapolates (measured: a
+    mode at mu = 1.9, e^-54 below the posterior's, holding a chain started at the prior's
+    0.9 quantile for all its draws), so chains start in the basin of the top mode, as an
+    optimization-based initialization would; NUTS then has to find the posterior's shape
+    on its own, and the comparison with quadrature judges it."""
+    n, dt = len(data), data.inputs.dtype
+    with torch.no_grad():
+        grid = model.prior_dist(data.inputs).icdf(
+            _START_LEVELS[:, None].expand(-1, n).to(dt))  # (G, N)
+        top = model.log_joint(grid, data.inputs, data.obs).argmax(0)
+    k = top.clamp(1, len(_START_LEVELS) - 2)[None]
+    lo, hi = grid.gather(0, k - 1)[0], grid.gather(0, k + 1)[0]
+    frac = ((torch.arange(chains) + 0.5) / chains).to(dt)
+    return lo[:, None] + (hi - lo)[:, None] * frac[None, :]
+
+
+def _run_blocks(work, model: nn.Module, data: TireData, chains: int, warmup: int,
+                draws: int, seed: int, workers: int, progress: bool,
+                rows_per_block: int) -> NutsResult:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
@@ -151,26 +225,25 @@ def run_nuts_per_row(model: nn.Module, data: TireData, chains: int = 2, warmup: 
     if chains < 1 or warmup < 1 or draws < 1:
         raise ValueError("chains, warmup and draws must be >= 1")
     n = len(data)
-    with torch.no_grad():
-        start = model.prior_dist(data.inputs).icdf(torch.full((n,), 0.5,
-                                                               dtype=data.inputs.dtype))
-    seeds = seed * 100003 + np.arange(n) * chains
-    model_bytes = _pickle(model)
-    parts = np.array_split(np.arange(n), max(1, min(n, 8 * workers)))
-    tasks = [(model_bytes, data.inputs[i], data.obs[i], start[i], seeds[i], chains, warmup,
-              draws) for i in parts if len(i)]
+    start = chain_starts(model, data, chains)
+    pool_ok = workers > 1 and _picklable(model)
+    sent = _pickle(model) if pool_ok else model
+    blocks = [np.arange(i, min(i + rows_per_block, n)) for i in range(0, n, rows_per_block)]
+    tasks = [(sent, data.inputs[i], data.obs[i], start[i], seed * 100003 + 7919 * b, chains,
+              warmup, draws) for b, i in enumerate(blocks)]
     t0 = time.perf_counter()
-    if workers > 1 and _picklable(model):
+    if pool_ok:
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            results = list(tqdm(pool.map(_nuts_rows, tasks), total=len(tasks), desc="NUTS",
+            results = list(tqdm(pool.map(work, tasks), total=len(tasks), desc="NUTS",
                                 disable=not progress))
     else:  # one worker, or a user's module from a notebook's __main__: run here
-        results = [_nuts_rows(t) for t in tqdm(tasks, desc="NUTS", disable=not progress)]
+        results = [work(t) for t in tqdm(tasks, desc="NUTS", disable=not progress)]
     samples = np.concatenate([r[0] for r in results], axis=2)
     seconds = time.perf_counter() - t0
     idata = az.from_dict(posterior={"mu": samples})
     return NutsResult(samples, idata, seconds, sum(r[1] for r in results),
-                      [float(np.median([s for r in results for s in r[2]]))])
+                      [float(np.median([s for r in results for s in r[2]]))],
+                      max(r[3] for r in results))
 
 
 def _picklable(model: nn.Module) -> bool:

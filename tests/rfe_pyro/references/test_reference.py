@@ -43,13 +43,16 @@ def test_nuts_reproduces_quadrature_posterior() -> None:
     assert summ["r_hat"].max() < 1.02 and summ["ess_bulk"].min() > 400
 
 
-def test_per_row_nuts_reproduces_quadrature_in_worker_processes() -> None:
-    from rfe_pyro.references.nuts import run_nuts_per_row
+@pytest.mark.parametrize("sampler", ["batched", "pyro"])
+def test_per_row_nuts_reproduces_quadrature_in_worker_processes(sampler: str) -> None:
+    from rfe_pyro.references.nuts import run_nuts_per_row, run_nuts_per_row_pyro
 
     model, data = _toy()
     data = data.subset(np.arange(4))
-    nuts = run_nuts_per_row(model, data, chains=2, warmup=200, draws=700, seed=2, workers=2)
+    run = run_nuts_per_row if sampler == "batched" else run_nuts_per_row_pyro
+    nuts = run(model, data, chains=2, warmup=200, draws=700, seed=2, workers=2)
     exact = quadrature_posterior(model, data, grid_size=2001)
+
     def w1_over_floor(samples: np.ndarray) -> np.ndarray:
         """Each row's W1 / sd to the exact posterior over the Monte Carlo floor that the
         chains' own effective sample size sets (about 1 for a sampler without error)."""
@@ -58,12 +61,27 @@ def test_per_row_nuts_reproduces_quadrature_in_worker_processes() -> None:
         ess = __import__("arviz").ess(__import__("arviz").convert_to_dataset(samples))
         return w1 / D.w1_noise_floor(ess["x"].values)
 
-    # measured: 0.60 / 0.52 / 0.94 / 1.47 (W1 0.036-0.081 sd at 433-604 effective draws); a
-    # fixed 0.08 sd bound failed on the last row, at 1.5 times its noise floor
+    # measured (Pyro's): 0.60 / 0.52 / 0.94 / 1.47 (W1 0.036-0.081 sd at 433-604 effective
+    # draws); a fixed 0.08 sd bound failed on the last row, at 1.5 times its noise floor
     assert nuts.samples.shape == (2, 700, 4) and nuts.divergences == 0
     assert np.max(w1_over_floor(nuts.samples)) <= 2.0
     # the check cuts both ways: the same chains a quarter sd off are far above their floor
     assert np.min(w1_over_floor(nuts.samples + 0.25 * exact.sd)) > 2.0
+
+
+def test_per_row_draws_follow_the_blocks_not_the_workers(monkeypatch) -> None:
+    from rfe_pyro.references import nuts as N
+
+    model, data = _toy()
+    monkeypatch.setattr(N, "ROWS_PER_BLOCK", 3)  # 8 rows: three blocks
+    one = N.run_nuts_per_row(model, data, chains=3, warmup=50, draws=40, seed=1, workers=1)
+    two = N.run_nuts_per_row(model, data, chains=3, warmup=50, draws=40, seed=1, workers=2)
+    assert one.samples.shape == (3, 40, 8)
+    assert np.array_equal(one.samples, two.samples)
+    assert one.max_tree_depth >= 1
+    # the chains of a row start apart, around its top mode, and inside the prior's bulk
+    starts = N.chain_starts(model, data, 3)
+    assert starts.shape == (8, 3) and (starts[:, 1:] > starts[:, :-1]).all()
 
 
 def _posterior_pair(n=300, S=4000, bias=0.0, sd_factor=1.0, seed=0):
@@ -223,7 +241,8 @@ def test_cli_reference_writes_metrics_netcdf_figures(small_run, small_dataset,
     assert m["sbc"]["mu_range"] == [train_mu.min(), train_mu.max()]  # the labels' range
     assert "mu from the model's prior on [" in (out / "report.md").read_text()
     nuts, vi = az.from_netcdf(out / "nuts.nc"), az.from_netcdf(out / "vi.nc")
-    assert nuts.posterior["mu"].shape[:2] == (2, 120) and vi.posterior["mu"].shape[-1] == 12
+    # the batched per-row sampler's default: 16 chains per row
+    assert nuts.posterior["mu"].shape[:2] == (16, 120) and vi.posterior["mu"].shape[-1] == 12
     for name in ("intervals.png", "gaps_khat.png", "sbc.png", "report.md"):
         assert (out / name).stat().st_size > 0
 

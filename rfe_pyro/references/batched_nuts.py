@@ -1,0 +1,371 @@
+"""NUTS on many independent 1-D posteriors at once: one chain per (row, chain), in lockstep.
+
+Every chain has its own tree, step size (dual averaging) and inverse mass (Stan's windowed
+variance adaptation), exactly as if it ran alone: the trees of one iteration are built
+side by side, one leapfrog step of every chain per call of the potential. A tiny decoder
+costs about the same for one row as for a few hundred (Python and autograd overhead), so
+batching is what makes per-row NUTS affordable: Pyro's NUTS per row spends that overhead
+on every leapfrog step of every row.
+
+The transition is Stan's multinomial NUTS (Betancourt 2017): the subtree doubles in a
+random direction, its sample is drawn in proportion to exp(-H) over its leaves, the tree's
+sample moves to it with probability min(1, W_subtree / W_tree) (biased progressive
+sampling), and the tree stops at a divergence (H - H0 > 1000) or when the generalized
+U-turn criterion (rho · p#) fails for the whole tree or for any block of any subtree. A
+subtree's leaves are all built and then checked, which samples the same distribution as
+stopping at its first failing block (the subtree is rejected either way); the statistics
+that adaptation reads count only the leaves Stan would have built.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+__all__ = ["BatchedNutsResult", "nuts_1d", "warmup_windows"]
+
+#: a leaf whose energy exceeds the start's by this much is a divergence (Stan's 1000)
+DIVERGENCE = 1000.0
+_LOG_08 = math.log(0.8)  # the step-size heuristic's acceptance threshold (Stan, Pyro)
+
+
+@dataclass(frozen=True)
+class BatchedNutsResult:
+    samples: Tensor  # (draws, C)
+    step_size: Tensor  # (C,) after warmup
+    inv_mass: Tensor  # (C,) the adapted posterior variance
+    divergences: Tensor  # (C,) during sampling
+    tree_depth: Tensor  # (draws, C)
+    accept: Tensor  # (C,) mean acceptance statistic during sampling
+    leapfrog_calls: int  # lockstep potential-and-gradient calls, warmup included
+
+
+def warmup_windows(warmup: int, init: int = 75, term: int = 50,
+                   base: int = 25) -> list[tuple[int, int]]:
+    """The slow adaptation windows (first, last iteration, 0-based) in which the inverse
+    mass is estimated: Stan's windows of 25, 50, 100, ... iterations between an initial
+    and a final fast buffer, the last window stretched to the final buffer; for a warmup
+    too short for those buffers they shrink to 15 % and 10 % as in Stan."""
+    if warmup < 20:
+        return []
+    if init + term + base > warmup:
+        init, term = int(0.15 * warmup), int(0.1 * warmup)
+        base = warmup - init - term
+    last = warmup - term - 1
+    windows, start, size = [], init, base
+    end = start + size - 1
+    while True:
+        windows.append((start, end))
+        if end >= last:
+            return windows
+        size *= 2
+        start, end = end + 1, end + size
+        if end + 2 * size > last:  # no room for one more doubled window: take the rest
+            end = last
+
+
+class _Potential:
+    """U(q) and dU/dq for a batch of independent 1-D positions; a non-finite U is +inf with
+    zero gradient, which makes that leaf a divergence."""
+
+    def __init__(self, fn: Callable[[Tensor], Tensor]) -> None:
+        self.fn = fn
+        self.calls = 0
+
+    def __call__(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        self.calls += 1
+        with torch.enable_grad():
+            x = q.detach().requires_grad_(True)
+            u = self.fn(x)
+            (g,) = torch.autograd.grad(u.sum(), x)
+        u, g = u.detach(), g.detach()
+        bad = ~(torch.isfinite(u) & torch.isfinite(g))
+        return torch.where(bad, torch.inf, u), torch.where(bad, 0.0, g)
+
+
+def _leapfrog(pot: _Potential, q: Tensor, p: Tensor, g: Tensor, eps: Tensor,
+              inv_mass: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    p = p - 0.5 * eps * g
+    q = q + eps * inv_mass * p
+    u, g = pot(q)
+    return q, p - 0.5 * eps * g, u, g
+
+
+def _find_step_size(pot: _Potential, q: Tensor, u: Tensor, g: Tensor, inv_mass: Tensor,
+                    gen: torch.Generator, eps: Tensor) -> Tensor:
+    """Stan's heuristic per chain: double or halve until one leapfrog step's acceptance
+    crosses 0.8 (at most 40 changes); the first trial past the crossing is kept."""
+    p = torch.randn(q.shape, generator=gen, dtype=q.dtype) / inv_mass.sqrt()
+    h0 = u + 0.5 * inv_mass * p**2
+
+    def log_accept(e: Tensor) -> Tensor:
+        _, p1, u1, _ = _leapfrog(pot, q, p, g, e, inv_mass)
+        return torch.nan_to_num(h0 - (u1 + 0.5 * inv_mass * p1**2), nan=-torch.inf)
+
+    direction = torch.where(log_accept(eps) > _LOG_08, 1.0, -1.0).to(q.dtype)
+    moving = torch.ones_like(q, dtype=torch.bool)
+    for _ in range(40):
+        trial = eps * 2.0**direction
+        cont = moving & (direction * (log_accept(trial) - _LOG_08) > 0)
+        eps = torch.where(moving, trial, eps)
+        moving = cont
+        if not moving.any():
+            break
+    return eps
+
+
+class _DualAveraging:
+    """Hoffman & Gelman's dual averaging of log step size with Stan's constants, per chain:
+    each chain updates (``mask``) when its own iteration ends and restarts on its own."""
+
+    def __init__(self, eps: Tensor, target: float) -> None:
+        self.target = target
+        self.mu = torch.log(10 * eps)
+        self.h_bar, self.x_bar, self.t = (torch.zeros_like(eps) for _ in range(3))
+
+    def update(self, mask: Tensor, accept: Tensor, eps: Tensor) -> Tensor:
+        t = torch.where(mask, self.t + 1, self.t)
+        w = 1.0 / (t + 10.0)
+        h_bar = (1 - w) * self.h_bar + w * (self.target - accept)
+        x = self.mu - t.sqrt() / 0.05 * h_bar
+        eta = t.clamp_min(1.0) ** -0.75
+        x_bar = eta * x + (1 - eta) * self.x_bar
+        self.t = t
+        self.h_bar = torch.where(mask, h_bar, self.h_bar)
+        self.x_bar = torch.where(mask, x_bar, self.x_bar)
+        return torch.where(mask, torch.exp(x), eps)
+
+    def restart(self, mask: Tensor, eps: Tensor) -> None:
+        self.mu = torch.where(mask, torch.log(10 * eps), self.mu)
+        for name in ("h_bar", "x_bar", "t"):
+            setattr(self, name, torch.where(mask, 0.0, getattr(self, name)))
+
+    def final(self) -> Tensor:
+        return torch.exp(self.x_bar)
+
+
+class _Chains:
+    """Every chain's NUTS iteration as a state machine advanced one leapfrog step per tick.
+
+    Chains whose trees are shallow start their next iteration while others still build
+    deep ones, so a tick costs one call of the potential for all chains and the run takes
+    about the largest chain's own number of leapfrog steps (not the sum over iterations of
+    the deepest tree among all chains, as lockstep iterations would). Each chain reads its
+    own column of every tick's random numbers, so its draws do not depend on the others.
+    """
+
+    def __init__(self, pot: _Potential, q: Tensor, u: Tensor, g: Tensor, eps: Tensor,
+                 gen: torch.Generator, warmup: int, draws: int, max_depth: int,
+                 target: float) -> None:
+        c, dt = q.numel(), q.dtype
+        self.pot, self.gen, self.dt = pot, gen, dt
+        self.warmup, self.draws, self.max_depth = warmup, draws, max_depth
+        self.q, self.u, self.g = q, u, g  # each chain's current state
+        self.eps, self.inv_mass = eps, torch.ones_like(q)
+        self.da = _DualAveraging(eps, target)
+        windows = warmup_windows(warmup)
+        self.slow = (windows[0][0], windows[-1][1]) if windows else (warmup, -1)
+        self.window_ends = torch.tensor([e for _, e in windows], dtype=torch.long)
+        self.w_n, self.w_mean, self.w_m2 = (torch.zeros_like(q) for _ in range(3))
+        self.it = torch.zeros(c, dtype=torch.long)  # iterations each chain has finished
+        self.out = torch.empty(draws, c, dtype=dt)
+        self.depths = torch.empty(draws, c, dtype=torch.long)
+        self.divergences = torch.zeros(c, dtype=torch.long)
+        self.accept_sum = torch.zeros_like(q)
+        self.width = 2 ** (max_depth - 1)  # the largest subtree's leaves
+        self.P = torch.zeros(c, self.width, dtype=dt)  # the subtree's momenta so far
+        self.S = torch.zeros(c, self.width + 1, dtype=dt)  # their running sums
+        self.tree = {}
+        self._begin(torch.ones(c, dtype=torch.bool))
+
+    # -- iterations --------------------------------------------------------------------
+    def _begin(self, m: Tensor) -> None:
+        """Start a new iteration (fresh momentum, a one-point tree) for the chains ``m``."""
+        p0 = torch.randn(self.q.shape, generator=self.gen, dtype=self.dt)
+        p0 = p0 / self.inv_mass.sqrt()
+        new = {"h0": self.u + 0.5 * self.inv_mass * p0**2,
+               "lq": self.q, "lp": p0, "lg": self.g, "rq": self.q, "rp": p0, "rg": self.g,
+               "sq": self.q, "su": self.u, "sg": self.g, "rho": p0,
+               "acc": torch.zeros_like(p0), "n": torch.zeros_like(p0)}
+        new["log_w"] = -new["h0"]
+        t = self.tree
+        for k, v in new.items():
+            t[k] = torch.where(m, v, t[k]) if k in t else v
+        self._double(m, torch.zeros_like(self.it) if "j" not in t
+                     else torch.where(m, 0, t["j"]), start=True)
+
+    def _double(self, m: Tensor, j: Tensor, start: bool = False) -> None:
+        """Begin doubling ``j`` for the chains ``m``: a direction, an empty subtree, the
+        integrator at the tree's end on that side."""
+        t = self.tree
+        fwd = torch.rand(self.q.shape, generator=self.gen) < 0.5
+        t["fwd"] = fwd if start and "fwd" not in t else torch.where(m, fwd, t["fwd"])
+        t["j"] = j
+        zero_i = torch.zeros_like(self.it)
+        t["i"] = zero_i if "i" not in t else torch.where(m, zero_i, t["i"])
+        inf = torch.full_like(self.q, -torch.inf)
+        t["sub_log_w"] = inf if "sub_log_w" not in t else torch.where(m, inf, t["sub_log_w"])
+        for k in ("q", "u", "g"):
+            t["b" + k] = t["s" + k] if "b" + k not in t else torch.where(m, t["s" + k],
+                                                                        t["b" + k])
+        f = t["fwd"]
+        for k in ("q", "p", "g"):
+            edge = torch.where(f, t["r" + k], t["l" + k])
+            t["x" + k] = edge if "x" + k not in t else torch.where(m, edge, t["x" + k])
+        self.S[m, 0] = 0.0
+
+    def done(self) -> bool:
+        return bool((self.it >= self.warmup + self.draws).all())
+
+    def tick(self) -> None:
+        """One leapfrog step of every chain's current subtree, and what follows from it."""
+        t, gen, dt = self.tree, self.gen, self.dt
+        running = self.it < self.warmup + self.draws
+        v = torch.where(t["fwd"], 1.0, -1.0).to(dt)
+        q, p, u, g = _leapfrog(self.pot, t["xq"], t["xp"], t["xg"], v * self.eps,
+                               self.inv_mass)
+        t["xq"], t["xp"], t["xg"] = q, p, g
+        h = u + 0.5 * self.inv_mass * p**2
+        bad = ~torch.isfinite(h) | (h - t["h0"] > DIVERGENCE)
+        t["acc"] = t["acc"] + torch.exp(torch.clamp(t["h0"] - h, max=0.0)).nan_to_num(0.0)
+        t["n"] = t["n"] + 1
+        i = t["i"]
+        self.P.scatter_(1, i[:, None], p[:, None])
+        s_next = self.S.gather(1, i[:, None])[:, 0] + p
+        self.S.scatter_(1, (i + 1)[:, None], s_next[:, None])
+        # the subtree's sample: each new leaf replaces it with probability w_leaf / w_sub
+        # (uniform progressive sampling: a draw in proportion to exp(-H) over the leaves)
+        neg_h = torch.nan_to_num(-h, nan=-torch.inf)
+        sub_log_w = torch.logaddexp(t["sub_log_w"], neg_h)
+        take = torch.log(torch.rand(q.shape, generator=gen, dtype=dt)) < neg_h - sub_log_w
+        t["sub_log_w"] = sub_log_w
+        for k, val in (("q", q), ("u", u), ("g", g)):
+            t["b" + k] = torch.where(take, val, t["b" + k])
+        turned = self._block_turns(i, p, s_next, t["j"])
+        invalid = running & (bad | turned)
+        complete = running & ~invalid & (i + 1 == 2 ** t["j"])
+        # merge a complete subtree (biased progressive sampling, Stan)
+        move = complete & (torch.log(torch.rand(q.shape, generator=gen, dtype=dt))
+                           < t["sub_log_w"] - t["log_w"])
+        for k in ("q", "u", "g"):
+            t["s" + k] = torch.where(move, t["b" + k], t["s" + k])
+        t["log_w"] = torch.where(complete, torch.logaddexp(t["log_w"], t["sub_log_w"]),
+                                 t["log_w"])
+        t["rho"] = torch.where(complete, t["rho"] + s_next, t["rho"])
+        for k, val in (("q", q), ("p", p), ("g", g)):
+            t["r" + k] = torch.where(complete & t["fwd"], val, t["r" + k])
+            t["l" + k] = torch.where(complete & ~t["fwd"], val, t["l" + k])
+        u_turn = ((self.inv_mass * t["lp"] * t["rho"] <= 0)
+                  | (self.inv_mass * t["rp"] * t["rho"] <= 0))
+        stop = complete & (u_turn | (t["j"] + 1 >= self.max_depth))
+        t["i"] = torch.where(running & ~invalid & ~complete, i + 1, i)
+        grow = complete & ~stop
+        if grow.any():
+            self._double(grow, torch.where(grow, t["j"] + 1, t["j"]))
+        ended = invalid | stop
+        if ended.any():
+            # Stan's depth: the doublings merged into the tree
+            self._end(ended, torch.where(stop, t["j"] + 1, t["j"]), invalid & bad)
+
+    def _block_turns(self, i: Tensor, p: Tensor, s_next: Tensor, j: Tensor) -> Tensor:
+        """Whether a block of 2, 4, ... leaves that the new leaf ``i`` completes (the whole
+        subtree included) fails the U-turn criterion (signs only: the inverse mass > 0)."""
+        turned = torch.zeros_like(i, dtype=torch.bool)
+        size = 2
+        while size <= self.width:
+            ends = ((i + 1) % size == 0) & (size <= 2**j)
+            if ends.any():
+                a = (i + 1 - size).clamp_min(0)[:, None]
+                rho = s_next - self.S.gather(1, a)[:, 0]
+                first = self.P.gather(1, a)[:, 0]
+                turned |= ends & ((first * rho <= 0) | (p * rho <= 0))
+            size *= 2
+        return turned
+
+    def _end(self, m: Tensor, depth: Tensor, diverged: Tensor) -> None:
+        """Finish the iteration of the chains ``m``: their new state, adaptation or the
+        draw's record, then the next iteration."""
+        t = self.tree
+        self.q = torch.where(m, t["sq"], self.q)
+        self.u = torch.where(m, t["su"], self.u)
+        self.g = torch.where(m, t["sg"], self.g)
+        acc = t["acc"] / t["n"].clamp_min(1.0)
+        it = self.it
+        warm = m & (it < self.warmup)
+        if warm.any():
+            self._adapt(warm, acc)
+        keep = m & (it >= self.warmup)
+        if keep.any():
+            k = (it - self.warmup).clamp(0, self.draws - 1)
+            cols = torch.nonzero(keep)[:, 0]
+            self.out[k[cols], cols] = self.q[cols]
+            self.depths[k[cols], cols] = depth[cols]
+            self.divergences += (keep & diverged).long()
+            self.accept_sum += torch.where(keep, acc, 0.0)
+        self.it = torch.where(m, it + 1, it)
+        again = m & (self.it < self.warmup + self.draws)
+        if again.any():
+            self._begin(again)
+
+    def _adapt(self, m: Tensor, acc: Tensor) -> None:
+        it = self.it
+        self.eps = self.da.update(m, acc, self.eps)
+        inside = m & (it >= self.slow[0]) & (it <= self.slow[1])
+        # Welford's running variance of the window's states
+        n = torch.where(inside, self.w_n + 1, self.w_n)
+        d = self.q - self.w_mean
+        mean = torch.where(inside, self.w_mean + d / n.clamp_min(1.0), self.w_mean)
+        self.w_m2 = torch.where(inside, self.w_m2 + d * (self.q - mean), self.w_m2)
+        self.w_n, self.w_mean = n, mean
+        ends = m & torch.isin(it, self.window_ends)
+        if ends.any():
+            var = self.w_m2 / (self.w_n - 1).clamp_min(1.0)
+            new = (self.w_n * var + 5.0 * self.inv_mass) / (self.w_n + 5.0)
+            # keep each chain's step in position units: eps sqrt(inverse mass) unchanged
+            self.eps = torch.where(ends, self.eps * (self.inv_mass / new).sqrt(), self.eps)
+            self.inv_mass = torch.where(ends, new, self.inv_mass)
+            self.da.restart(ends, self.eps)
+            for name in ("w_n", "w_mean", "w_m2"):
+                setattr(self, name, torch.where(ends, 0.0, getattr(self, name)))
+        last = m & (it == self.warmup - 1)
+        self.eps = torch.where(last, self.da.final(), self.eps)
+
+
+def nuts_1d(potential: Callable[[Tensor], Tensor], init: Tensor, warmup: int, draws: int,
+            seed: int = 0, max_tree_depth: int = 8, target_accept: float = 0.8,
+            progress: bool = False, desc: str = "NUTS") -> BatchedNutsResult:
+    """Run ``init.numel()`` independent NUTS chains, one per entry of ``init``.
+
+    ``potential`` maps positions (C,) to energies (C,) = -log density per chain, each
+    entry depending only on its own position (so the gradient of the sum is every chain's
+    own). Warmup adapts each chain's step size (dual averaging towards ``target_accept``)
+    and inverse mass (Stan's windows; each estimate shrunk towards the previous one by
+    5 / (n + 5), relative because a posterior of mu can be 100 times narrower than 1;
+    after each window the step is rescaled to keep its length in position units, where
+    Stan searches afresh). The same seed gives the same draws.
+    """
+    from tqdm.auto import tqdm
+
+    if warmup < 1 or draws < 1 or max_tree_depth < 1 or not 0 < target_accept < 1:
+        raise ValueError("warmup, draws, max_tree_depth >= 1 and 0 < target_accept < 1")
+    gen = torch.Generator().manual_seed(int(seed))
+    pot = _Potential(potential)
+    q = init.detach().clone().reshape(-1)
+    u, g = pot(q)
+    if not torch.isfinite(u).all():
+        raise ValueError("the potential is not finite at some chains' starts")
+    eps = _find_step_size(pot, q, u, g, torch.ones_like(q), gen, torch.ones_like(q))
+    chains = _Chains(pot, q, u, g, eps, gen, warmup, draws, max_tree_depth, target_accept)
+    total = warmup + draws
+    with tqdm(total=total, desc=desc, disable=not progress) as bar:
+        while not chains.done():
+            chains.tick()
+            low = int(chains.it.min())
+            if low > bar.n:
+                bar.update(low - bar.n)
+    return BatchedNutsResult(chains.out, chains.eps, chains.inv_mass, chains.divergences,
+                             chains.depths, chains.accept_sum / draws, pot.calls)
