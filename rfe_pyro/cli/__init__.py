@@ -444,7 +444,9 @@ def _cmd_reference(args: argparse.Namespace) -> None:
     sbc_range = _sbc_range_arg(args.sbc_range)
     run = load_run(args.run)
     check_target(out, "reference", args.force)
-    section = f"reference {args.run.absolute().name}"
+    # the run's folder and its parent: a study names its runs alike in every data folder
+    here = args.run.absolute()
+    section = f"reference {here.parent.name}/{here.name}"
     if args.results is not None:
         _check_file_target(args.results, "--results", args.force, section=section)
     data = run_data(run, args.data, require_mu=False)

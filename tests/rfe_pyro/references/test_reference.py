@@ -221,14 +221,18 @@ def test_cli_reference_writes_metrics_netcdf_figures(small_run, small_dataset,
 
     import arviz as az
 
-    from rfe_pyro.cli import main
+    from rfe_pyro.cli import _figure_folder, main
 
     page = tmp_path / "results.md"
     assert main(["reference", str(small_run), "--data", str(small_dataset), "--points", "12",
                  "--warmup", "60", "--draws", "120", "--quiet", "--results", str(page)]) == 0
     text = page.read_text()
     assert "## VI vs NUTS vs exact" in text and "over its Monte Carlo floor" in text
-    assert (tmp_path / "img" / f"reference-{small_run.name}" / "sbc.png").is_file()
+    # the section names the run's parent too: a study's runs share names across data folders
+    folder = _figure_folder(f"reference {small_run.absolute().parent.name}/{small_run.name}")
+    assert f"## VI vs NUTS vs exact: run `{small_run}`" in text
+    assert "--draws 120" in text and "--warmup 60" in text  # the command as it ran
+    assert (tmp_path / "img" / folder / "sbc.png").is_file()
     out = small_run / "reference"
     m = json.loads((out / "metrics.json").read_text())
     for key in REF_KEYS:
