@@ -1,20 +1,18 @@
-"""NUTS on many independent 1-D posteriors at once: one chain per (row, chain), in lockstep.
+"""NUTS on many independent 1-D posteriors at once: one chain per (row, chain), side by side.
 
 Every chain has its own tree, step size (dual averaging) and inverse mass (Stan's windowed
-variance adaptation), exactly as if it ran alone: the trees of one iteration are built
-side by side, one leapfrog step of every chain per call of the potential. A tiny decoder
-costs about the same for one row as for a few hundred (Python and autograd overhead), so
+variance adaptation), exactly as if it ran alone: each call of the potential advances
+every chain's own iteration by one leapfrog step (:class:`_Chains`). A tiny decoder costs
+about the same for one row as for a few hundred (Python and autograd overhead), so
 batching is what makes per-row NUTS affordable: Pyro's NUTS per row spends that overhead
 on every leapfrog step of every row.
 
 The transition is Stan's multinomial NUTS (Betancourt 2017): the subtree doubles in a
-random direction, its sample is drawn in proportion to exp(-H) over its leaves, the tree's
-sample moves to it with probability min(1, W_subtree / W_tree) (biased progressive
-sampling), and the tree stops at a divergence (H - H0 > 1000) or when the generalized
-U-turn criterion (rho · p#) fails for the whole tree or for any block of any subtree. A
-subtree's leaves are all built and then checked, which samples the same distribution as
-stopping at its first failing block (the subtree is rejected either way); the statistics
-that adaptation reads count only the leaves Stan would have built.
+random direction, its sample is drawn in proportion to exp(-H) over its leaves (uniform
+progressive sampling, leaf by leaf), the tree's sample moves to it with probability
+min(1, W_subtree / W_tree) (biased progressive sampling), and the iteration ends at a
+divergence (H - H0 > 1000), when the generalized U-turn criterion (rho · p#) fails for a
+block of the subtree as its last leaf is built, or when it fails for the whole tree.
 """
 
 from __future__ import annotations
@@ -154,8 +152,10 @@ class _Chains:
     Chains whose trees are shallow start their next iteration while others still build
     deep ones, so a tick costs one call of the potential for all chains and the run takes
     about the largest chain's own number of leapfrog steps (not the sum over iterations of
-    the deepest tree among all chains, as lockstep iterations would). Each chain reads its
-    own column of every tick's random numbers, so its draws do not depend on the others.
+    the deepest tree among all chains, as lockstep iterations would). No chain's arithmetic
+    reads another's state; they share one random stream, whose position depends on which
+    chains end an iteration at a tick, so the same seed and the same set of chains give the
+    same draws (the per-row runs fix their blocks of rows for that).
     """
 
     def __init__(self, pot: _Potential, q: Tensor, u: Tensor, g: Tensor, eps: Tensor,
