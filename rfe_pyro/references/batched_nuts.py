@@ -36,7 +36,7 @@ class BatchedNutsResult:
     samples: Tensor  # (draws, C)
     step_size: Tensor  # (C,) after warmup
     inv_mass: Tensor  # (C,) the adapted posterior variance
-    divergences: Tensor  # (C,) during sampling (every iteration, kept or thinned)
+    divergences: Tensor  # (C,) during sampling
     tree_depth: Tensor  # (draws, C)
     accept: Tensor  # (C,) mean acceptance statistic during sampling
     leapfrog_calls: int  # lockstep potential-and-gradient calls, warmup included
@@ -160,14 +160,12 @@ class _Chains:
 
     def __init__(self, pot: _Potential, q: Tensor, u: Tensor, g: Tensor, eps: Tensor,
                  gen: torch.Generator, warmup: int, draws: int, max_depth: int,
-                 target: float, thin: int = 1, inv_mass: Tensor | None = None) -> None:
+                 target: float) -> None:
         c, dt = q.numel(), q.dtype
         self.pot, self.gen, self.dt = pot, gen, dt
         self.warmup, self.draws, self.max_depth = warmup, draws, max_depth
         self.q, self.u, self.g = q, u, g  # each chain's current state
-        self.eps = eps
-        self.inv_mass = torch.ones_like(q) if inv_mass is None else inv_mass.clone()
-        self.thin, self.total = thin, warmup + draws * thin
+        self.eps, self.inv_mass = eps, torch.ones_like(q)
         self.da = _DualAveraging(eps, target)
         windows = warmup_windows(warmup)
         self.slow = (windows[0][0], windows[-1][1]) if windows else (warmup, -1)
@@ -221,12 +219,12 @@ class _Chains:
         self.S[m, 0] = 0.0
 
     def done(self) -> bool:
-        return bool((self.it >= self.total).all())
+        return bool((self.it >= self.warmup + self.draws).all())
 
     def tick(self) -> None:
         """One leapfrog step of every chain's current subtree, and what follows from it."""
         t, gen, dt = self.tree, self.gen, self.dt
-        running = self.it < self.total
+        running = self.it < self.warmup + self.draws
         v = torch.where(t["fwd"], 1.0, -1.0).to(dt)
         q, p, u, g = _leapfrog(self.pot, t["xq"], t["xp"], t["xg"], v * self.eps,
                                self.inv_mass)
@@ -300,17 +298,16 @@ class _Chains:
         warm = m & (it < self.warmup)
         if warm.any():
             self._adapt(warm, acc)
-        sampling = m & (it >= self.warmup)
-        keep = sampling & ((it - self.warmup + 1) % self.thin == 0)
-        self.divergences += (sampling & diverged).long()
-        self.accept_sum += torch.where(sampling, acc, 0.0)
+        keep = m & (it >= self.warmup)
         if keep.any():
-            k = ((it - self.warmup) // self.thin).clamp(0, self.draws - 1)
+            k = (it - self.warmup).clamp(0, self.draws - 1)
             cols = torch.nonzero(keep)[:, 0]
             self.out[k[cols], cols] = self.q[cols]
             self.depths[k[cols], cols] = depth[cols]
+            self.divergences += (keep & diverged).long()
+            self.accept_sum += torch.where(keep, acc, 0.0)
         self.it = torch.where(m, it + 1, it)
-        again = m & (self.it < self.total)
+        again = m & (self.it < self.warmup + self.draws)
         if again.any():
             self._begin(again)
 
@@ -340,9 +337,7 @@ class _Chains:
 
 def nuts_1d(potential: Callable[[Tensor], Tensor], init: Tensor, warmup: int, draws: int,
             seed: int = 0, max_tree_depth: int = 8, target_accept: float = 0.8,
-            progress: bool = False, desc: str = "NUTS", thin: int = 1,
-            step_size: Tensor | None = None,
-            inv_mass: Tensor | None = None) -> BatchedNutsResult:
+            progress: bool = False, desc: str = "NUTS") -> BatchedNutsResult:
     """Run ``init.numel()`` independent NUTS chains, one per entry of ``init``.
 
     ``potential`` maps positions (C,) to energies (C,) = -log density per chain, each
@@ -352,27 +347,19 @@ def nuts_1d(potential: Callable[[Tensor], Tensor], init: Tensor, warmup: int, dr
     5 / (n + 5), relative because a posterior of mu can be 100 times narrower than 1;
     after each window the step is rescaled to keep its length in position units, where
     Stan searches afresh). The same seed gives the same draws.
-
-    ``thin`` > 1 keeps every ``thin``-th of ``draws * thin`` iterations. A chain continued
-    from an earlier run passes its last draw as ``init`` with that run's ``step_size`` and
-    ``inv_mass`` and ``warmup=0``: no adaptation, the same Markov chain carried on.
     """
     from tqdm.auto import tqdm
 
-    if warmup < 0 or draws < 1 or thin < 1 or max_tree_depth < 1 or not 0 < target_accept < 1:
-        raise ValueError("warmup >= 0; draws, thin, max_tree_depth >= 1; 0 < target_accept < 1")
-    if warmup == 0 and (step_size is None or inv_mass is None):
-        raise ValueError("warmup=0 continues a chain: pass its step_size and inv_mass")
+    if warmup < 1 or draws < 1 or max_tree_depth < 1 or not 0 < target_accept < 1:
+        raise ValueError("warmup, draws, max_tree_depth >= 1 and 0 < target_accept < 1")
     gen = torch.Generator().manual_seed(int(seed))
     pot = _Potential(potential)
     q = init.detach().clone().reshape(-1)
     u, g = pot(q)
     if not torch.isfinite(u).all():
         raise ValueError("the potential is not finite at some chains' starts")
-    eps = (_find_step_size(pot, q, u, g, torch.ones_like(q), gen, torch.ones_like(q))
-           if step_size is None else step_size.clone())
-    chains = _Chains(pot, q, u, g, eps, gen, warmup, draws, max_tree_depth, target_accept,
-                     thin, inv_mass)
+    eps = _find_step_size(pot, q, u, g, torch.ones_like(q), gen, torch.ones_like(q))
+    chains = _Chains(pot, q, u, g, eps, gen, warmup, draws, max_tree_depth, target_accept)
     total = warmup + draws
     with tqdm(total=total, desc=desc, disable=not progress) as bar:
         while not chains.done():
@@ -381,4 +368,4 @@ def nuts_1d(potential: Callable[[Tensor], Tensor], init: Tensor, warmup: int, dr
             if low > bar.n:
                 bar.update(low - bar.n)
     return BatchedNutsResult(chains.out, chains.eps, chains.inv_mass, chains.divergences,
-                             chains.depths, chains.accept_sum / (draws * thin), pot.calls)
+                             chains.depths, chains.accept_sum / draws, pot.calls)

@@ -25,18 +25,13 @@ from rfe_pyro.references.oracle import GridPosterior, grid_read_outs
 
 __all__ = ["select_rows", "NutsResult", "run_nuts", "run_nuts_per_row", "run_nuts_per_row_pyro",
            "chain_starts", "quadrature_posterior", "log_joint_grid", "ROWS_PER_BLOCK",
-           "MAX_TREE_DEPTH", "MIN_ESS", "CONTINUE_THIN"]
+           "MAX_TREE_DEPTH"]
 
 #: rows whose chains run side by side in one batched NUTS (a block per worker at a time);
 #: the seeds follow the blocks, so the draws do not depend on the number of workers
 ROWS_PER_BLOCK = 100
 #: the deepest NUTS tree (2^8 - 1 leapfrog steps), as Pyro's per-row runs used
 MAX_TREE_DEPTH = 8
-#: a row whose chains' ESS (bulk or tail) is under this after the first draws is carried
-#: on, thinned by CONTINUE_THIN: at 3,000 the W1 Monte Carlo floor is 1.28 / sqrt(3000) =
-#: 0.023 sd, under half the 0.05 sd that the comparison with quadrature asks for
-MIN_ESS = 3000
-CONTINUE_THIN = 2
 
 
 def select_rows(data: TireData, n: int = 200, seed: int = 0) -> np.ndarray:
@@ -104,8 +99,7 @@ def run_nuts(model: nn.Module, data: TireData, chains: int = 2, warmup: int = 30
 
 def _nuts_block(task: tuple) -> tuple[np.ndarray, int, list[float], int]:
     """One block of rows: batched NUTS (:func:`nuts_1d`) on every (chain, row) at once,
-    each with its own tree and adaptation; then the rows whose chains mixed slowest carried
-    on (:func:`_continue_slow_rows`). Returns samples (chains, draws, rows), the
+    each with its own tree and adaptation. Returns samples (chains, draws, rows), the
     divergences, the per-chain step sizes and the largest tree depth."""
     from rfe_pyro.inference.svi import frozen
 
@@ -116,40 +110,10 @@ def _nuts_block(task: tuple) -> tuple[np.ndarray, int, list[float], int]:
     with frozen(model):
         r = nuts_1d(lambda mu: -model.log_joint(mu, x, f), starts.T.reshape(-1), warmup,
                     draws, seed=seed, max_tree_depth=MAX_TREE_DEPTH)
-        n = len(inputs)
-        samples = r.samples.reshape(draws, chains, n).permute(1, 0, 2).double().numpy()
-        div = int(r.divergences.sum()) + _continue_slow_rows(model, inputs, obs, r, samples,
-                                                             seed)
-    return samples, div, r.step_size.tolist(), int(r.tree_depth.max())
-
-
-def _continue_slow_rows(model: nn.Module, inputs: torch.Tensor, obs: torch.Tensor, first,
-                        samples: np.ndarray, seed: int) -> int:
-    """Carry on the chains of the rows whose effective sample size (the smaller of bulk and
-    tail ESS) is under :data:`MIN_ESS`: from their last draw, with their adapted step size
-    and mass, for ``CONTINUE_THIN`` times as many iterations, every ``CONTINUE_THIN``-th
-    kept; those draws replace the first ones in ``samples`` (the same chains run longer, so
-    the draws stay theirs and the array stays rectangular). Returns the divergences.
-
-    Measured (the default recipe's discrete seed-1 run, 100 rows): 4 rows under 3,000, the
-    worst at W1 0.088 sd from the quadrature; carried on at a thinning of 2, their ESS rose
-    from 2,836 to 5,563 (median) and the worst W1 fell to 0.020, in 58 s."""
-    import arviz as az
-
-    chains, draws, n = samples.shape
-    ess = np.array([min(az.ess(samples[:, :, i], method="bulk"),
-                        az.ess(samples[:, :, i], method="tail")) for i in range(n)])
-    slow = np.flatnonzero(ess < MIN_ESS)
-    if not len(slow):
-        return 0
-    cols = torch.as_tensor((np.arange(chains)[:, None] * n + slow[None, :]).reshape(-1))
-    x, f = inputs[slow].repeat(chains, 1), obs[slow].repeat(chains, 1)
-    r = nuts_1d(lambda mu: -model.log_joint(mu, x, f), first.samples[-1, cols], 0, draws,
-                seed=seed + 1, max_tree_depth=MAX_TREE_DEPTH, thin=CONTINUE_THIN,
-                step_size=first.step_size[cols], inv_mass=first.inv_mass[cols])
-    samples[:, :, slow] = r.samples.reshape(draws, chains, len(slow)).permute(
-        1, 0, 2).double().numpy()
-    return int(r.divergences.sum())
+    n = len(inputs)
+    samples = r.samples.reshape(draws, chains, n).permute(1, 0, 2).double().numpy()
+    return (samples, int(r.divergences.sum()), r.step_size.tolist(),
+            int(r.tree_depth.max()))
 
 
 def _nuts_rows(task: tuple) -> tuple[np.ndarray, int, list[float], int]:

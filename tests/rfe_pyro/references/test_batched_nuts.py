@@ -94,24 +94,3 @@ def test_a_start_outside_the_support_is_refused() -> None:
                 warmup=10, draws=10)
     with pytest.raises(ValueError, match="target_accept"):
         nuts_1d(lambda q: q**2, torch.zeros(2), warmup=10, draws=10, target_accept=1.0)
-
-
-def test_a_chain_carried_on_samples_its_target_and_thins() -> None:
-    c = 30
-    s = torch.logspace(-3, 0, c, dtype=torch.float64)
-    pot = lambda q: 0.5 * (q / s) ** 2  # noqa: E731
-    first = nuts_1d(pot, torch.zeros(c, dtype=torch.float64), warmup=300, draws=100, seed=0)
-    more = nuts_1d(pot, first.samples[-1], warmup=0, draws=1000, seed=1, thin=3,
-                   step_size=first.step_size, inv_mass=first.inv_mass)
-    assert more.samples.shape == (1000, c)
-    assert torch.equal(more.step_size, first.step_size)  # no adaptation
-    z = (more.samples / s).numpy()
-    assert abs(z.std() - 1) < 0.05 and abs(z.mean()) < 0.05, (z.std(), z.mean())
-    # thinning by 3 keeps draws farther apart: their lag-1 autocorrelation is smaller
-    plain = nuts_1d(pot, first.samples[-1], warmup=0, draws=1000, seed=1,
-                    step_size=first.step_size, inv_mass=first.inv_mass)
-    ess_thin = np.median([az.ess(z[:, i]) for i in range(c)])
-    ess_plain = np.median([az.ess((plain.samples / s).numpy()[:, i]) for i in range(c)])
-    assert ess_thin > 1.5 * ess_plain, (ess_thin, ess_plain)
-    with pytest.raises(ValueError, match="step_size and inv_mass"):
-        nuts_1d(pot, first.samples[-1], warmup=0, draws=10)

@@ -43,21 +43,14 @@ def test_nuts_reproduces_quadrature_posterior() -> None:
     assert summ["r_hat"].max() < 1.02 and summ["ess_bulk"].min() > 400
 
 
-@pytest.mark.parametrize("sampler", ["batched", "first draws only", "pyro"])
-def test_per_row_nuts_reproduces_quadrature_in_worker_processes(sampler: str,
-                                                                monkeypatch) -> None:
+@pytest.mark.parametrize("sampler", ["batched", "pyro"])
+def test_per_row_nuts_reproduces_quadrature_in_worker_processes(sampler: str) -> None:
     from rfe_pyro.references.nuts import run_nuts_per_row, run_nuts_per_row_pyro
 
     model, data = _toy()
     data = data.subset(np.arange(4))
-    workers = 2
-    if sampler == "first draws only":  # no row carried on (at 2 x 700 draws every row is)
-        from rfe_pyro.references import nuts as N
-
-        monkeypatch.setattr(N, "MIN_ESS", 0)
-        workers = 1  # a spawned worker would not see the patch
-    run = run_nuts_per_row if sampler != "pyro" else run_nuts_per_row_pyro
-    nuts = run(model, data, chains=2, warmup=200, draws=700, seed=2, workers=workers)
+    run = run_nuts_per_row if sampler == "batched" else run_nuts_per_row_pyro
+    nuts = run(model, data, chains=2, warmup=200, draws=700, seed=2, workers=2)
     exact = quadrature_posterior(model, data, grid_size=2001)
 
     def w1_over_floor(samples: np.ndarray) -> np.ndarray:
@@ -86,13 +79,6 @@ def test_per_row_draws_follow_the_blocks_not_the_workers(monkeypatch) -> None:
     assert one.samples.shape == (3, 40, 8)
     assert np.array_equal(one.samples, two.samples)
     assert one.max_tree_depth >= 1
-    # at 3 x 40 draws every row's ESS is under MIN_ESS, so every row was carried on: with
-    # no bar, the first draws stay, in the same layout
-    monkeypatch.setattr(N, "MIN_ESS", 0)
-    first = N.run_nuts_per_row(model, data, chains=3, warmup=50, draws=40, seed=1,
-                               workers=1)
-    assert first.samples.shape == one.samples.shape
-    assert not np.isclose(first.samples, one.samples).all(axis=(0, 1)).any()
     # the chains of a row start apart, around its top mode, and inside the prior's bulk
     starts = N.chain_starts(model, data, 3)
     assert starts.shape == (8, 3) and (starts[:, 1:] > starts[:, :-1]).all()
