@@ -782,7 +782,7 @@ def _add_reference(sub) -> None:
                     help="NUTS on each row's posterior with its own adaptation: batched, "
                     "every chain of a block of rows side by side, blocks spread over "
                     "--workers processes (per-row), or Pyro's NUTS one row and chain at a "
-                    "time (per-row-pyro, its cross-check, about 100 times slower); or Pyro's "
+                    "time (per-row-pyro, its cross-check, 30 times slower per row); or Pyro's "
                     "NUTS, one chain over all rows (joint)")
     rf.add_argument("--workers", type=int, default=2, help="processes for per-row NUTS")
     rf.add_argument("--sbc-range", default="labels", metavar="labels|prior|LOW,HIGH",

@@ -179,7 +179,12 @@ class _Chains:
         self.width = 2 ** (max_depth - 1)  # the largest subtree's leaves
         self.P = torch.zeros(c, self.width, dtype=dt)  # the subtree's momenta so far
         self.S = torch.zeros(c, self.width + 1, dtype=dt)  # their running sums
-        self.tree = {}
+        # every chain's tree state, filled in by its first iteration's start
+        self.tree = {k: torch.zeros_like(q) for k in (
+            "h0", "log_w", "rho", "acc", "n", "sub_log_w", *(a + b for a in "lrsbx"
+                                                              for b in "qpug"))}
+        self.tree.update(fwd=torch.zeros(c, dtype=torch.bool), j=torch.zeros_like(self.it),
+                         i=torch.zeros_like(self.it))
         self._begin(torch.ones(c, dtype=torch.bool))
 
     # -- iterations --------------------------------------------------------------------
@@ -194,28 +199,23 @@ class _Chains:
         new["log_w"] = -new["h0"]
         t = self.tree
         for k, v in new.items():
-            t[k] = torch.where(m, v, t[k]) if k in t else v
-        self._double(m, torch.zeros_like(self.it) if "j" not in t
-                     else torch.where(m, 0, t["j"]), start=True)
+            t[k] = torch.where(m, v, t[k])
+        self._double(m, torch.where(m, 0, t["j"]))
 
-    def _double(self, m: Tensor, j: Tensor, start: bool = False) -> None:
+    def _double(self, m: Tensor, j: Tensor) -> None:
         """Begin doubling ``j`` for the chains ``m``: a direction, an empty subtree, the
         integrator at the tree's end on that side."""
         t = self.tree
         fwd = torch.rand(self.q.shape, generator=self.gen) < 0.5
-        t["fwd"] = fwd if start and "fwd" not in t else torch.where(m, fwd, t["fwd"])
+        t["fwd"] = torch.where(m, fwd, t["fwd"])
         t["j"] = j
-        zero_i = torch.zeros_like(self.it)
-        t["i"] = zero_i if "i" not in t else torch.where(m, zero_i, t["i"])
-        inf = torch.full_like(self.q, -torch.inf)
-        t["sub_log_w"] = inf if "sub_log_w" not in t else torch.where(m, inf, t["sub_log_w"])
+        t["i"] = torch.where(m, 0, t["i"])
+        t["sub_log_w"] = torch.where(m, -torch.inf, t["sub_log_w"])
         for k in ("q", "u", "g"):
-            t["b" + k] = t["s" + k] if "b" + k not in t else torch.where(m, t["s" + k],
-                                                                        t["b" + k])
-        f = t["fwd"]
+            t["b" + k] = torch.where(m, t["s" + k], t["b" + k])
         for k in ("q", "p", "g"):
-            edge = torch.where(f, t["r" + k], t["l" + k])
-            t["x" + k] = edge if "x" + k not in t else torch.where(m, edge, t["x" + k])
+            edge = torch.where(t["fwd"], t["r" + k], t["l" + k])
+            t["x" + k] = torch.where(m, edge, t["x" + k])
         self.S[m, 0] = 0.0
 
     def done(self) -> bool:

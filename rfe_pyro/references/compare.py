@@ -20,6 +20,7 @@ from rfe_pyro.data.tensors import TireData
 from rfe_pyro.inference.svi import frozen, make_elbo
 from rfe_pyro.references import diagnostics as D
 from rfe_pyro.references.nuts import (
+    NUTS_DEFAULTS,
     NutsResult,
     quadrature_posterior,
     run_nuts,
@@ -34,12 +35,7 @@ __all__ = ["ReferenceConfig", "ReferenceComparison", "compare_to_references",
            "run_exact_check", "run_model_sbc"]
 
 
-#: the NUTS runs :class:`ReferenceConfig` knows, each with its default (chains, draws):
-#: the batched per-row sampler runs 16 chains side by side at little more than the cost of
-#: one (measured, the default recipe's model, 200 rows: W1 to the exact posterior at most
-#: 0.042 sd on every row, 123 s on 2 cores; 4 chains: 0.10 sd, 250 s with lockstep trees);
-#: Pyro's samplers pay for every chain
-NUTS_DEFAULTS = {"per-row": (16, 1000), "per-row-pyro": (2, 500), "joint": (2, 500)}
+#: the NUTS runs :class:`ReferenceConfig` knows (their defaults: ``NUTS_DEFAULTS``)
 NUTS_KINDS = tuple(NUTS_DEFAULTS)
 
 
@@ -58,7 +54,7 @@ class ReferenceConfig:
     #: "per-row": NUTS on each row's 1-D posterior with its own adaptation, the chains of a
     #: block of rows side by side, blocks spread over ``workers`` processes;
     #: "per-row-pyro": the same posteriors under Pyro's NUTS, one row and chain at a time
-    #: (its cross-check, about 100 times slower); "joint": Pyro's NUTS, one chain over all
+    #: (its cross-check, 30 times slower per row); "joint": Pyro's NUTS, one chain over all
     #: rows (one step size)
     nuts: str = "per-row"
     workers: int = 2

@@ -20,18 +20,24 @@ from torch import nn
 from rfe_pyro.data.schema import excitation
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.inference.objectives import prior_span
+from rfe_pyro.inference.svi import frozen
 from rfe_pyro.references.batched_nuts import nuts_1d
 from rfe_pyro.references.oracle import GridPosterior, grid_read_outs
 
 __all__ = ["select_rows", "NutsResult", "run_nuts", "run_nuts_per_row", "run_nuts_per_row_pyro",
            "chain_starts", "quadrature_posterior", "log_joint_grid", "ROWS_PER_BLOCK",
-           "MAX_TREE_DEPTH"]
+           "MAX_TREE_DEPTH", "NUTS_DEFAULTS"]
 
 #: rows whose chains run side by side in one batched NUTS (a block per worker at a time);
 #: the seeds follow the blocks, so the draws do not depend on the number of workers
 ROWS_PER_BLOCK = 100
 #: the deepest NUTS tree (2^8 - 1 leapfrog steps), as Pyro's per-row runs used
 MAX_TREE_DEPTH = 8
+#: each NUTS run's default (chains, draws per chain): the batched per-row sampler runs 16
+#: chains side by side at little more than the cost of one (measured, the default recipe's
+#: model, 200 rows: W1 to the exact posterior at most 0.042 sd on every row, 123 s on 2
+#: cores; 4 chains: 0.10 sd, 250 s with lockstep trees); Pyro's samplers pay for every chain
+NUTS_DEFAULTS = {"per-row": (16, 1000), "per-row-pyro": (2, 500), "joint": (2, 500)}
 
 
 def select_rows(data: TireData, n: int = 200, seed: int = 0) -> np.ndarray:
@@ -66,8 +72,9 @@ class NutsResult:
     max_tree_depth: int = -1  # the deepest tree of any chain (-1: not recorded)
 
 
-def run_nuts(model: nn.Module, data: TireData, chains: int = 2, warmup: int = 300,
-             draws: int = 500, seed: int = 0, progress: bool = False) -> NutsResult:
+def run_nuts(model: nn.Module, data: TireData, chains: int = NUTS_DEFAULTS["joint"][0],
+             warmup: int = 300, draws: int = NUTS_DEFAULTS["joint"][1], seed: int = 0,
+             progress: bool = False) -> NutsResult:
     """NUTS over the rows' mu with the model's decoder fixed. Chains run one after another
     in this process (seeds seed, seed+1, ...), each an ``MCMC`` turned into InferenceData by
     ``az.from_pyro`` and concatenated along ``chain``."""
@@ -101,8 +108,6 @@ def _nuts_block(task: tuple) -> tuple[np.ndarray, int, list[float], int]:
     """One block of rows: batched NUTS (:func:`nuts_1d`) on every (chain, row) at once,
     each with its own tree and adaptation. Returns samples (chains, draws, rows), the
     divergences, the per-chain step sizes and the largest tree depth."""
-    from rfe_pyro.inference.svi import frozen
-
     model, inputs, obs, starts, seed, chains, warmup, draws = task
     torch.set_num_threads(1)
     model = _unpickle(model) if isinstance(model, bytes) else model
@@ -161,8 +166,9 @@ def _unpickle(raw: bytes) -> nn.Module:
     return torch.load(io.BytesIO(raw), weights_only=False)
 
 
-def run_nuts_per_row(model: nn.Module, data: TireData, chains: int = 4, warmup: int = 300,
-                     draws: int = 1000, seed: int = 0, workers: int = 2,
+def run_nuts_per_row(model: nn.Module, data: TireData,
+                     chains: int = NUTS_DEFAULTS["per-row"][0], warmup: int = 300,
+                     draws: int = NUTS_DEFAULTS["per-row"][1], seed: int = 0, workers: int = 2,
                      progress: bool = False) -> NutsResult:
     """NUTS on each row's posterior of mu separately (the decoder fixed): every row and
     chain gets its own trees, step size and mass adaptation, which a joint chain over all
@@ -178,12 +184,14 @@ def run_nuts_per_row(model: nn.Module, data: TireData, chains: int = 4, warmup: 
                        progress, ROWS_PER_BLOCK)
 
 
-def run_nuts_per_row_pyro(model: nn.Module, data: TireData, chains: int = 2,
-                          warmup: int = 300, draws: int = 500, seed: int = 0,
+def run_nuts_per_row_pyro(model: nn.Module, data: TireData,
+                          chains: int = NUTS_DEFAULTS["per-row-pyro"][0], warmup: int = 300,
+                          draws: int = NUTS_DEFAULTS["per-row-pyro"][1], seed: int = 0,
                           workers: int = 2, progress: bool = False) -> NutsResult:
     """Pyro's own NUTS on each row's posterior, one row and chain at a time: the
-    cross-check of :func:`run_nuts_per_row`'s batched sampler (about 100 times slower:
-    Pyro and autograd overhead on every leapfrog step of every row)."""
+    cross-check of :func:`run_nuts_per_row`'s batched sampler (measured by
+    benchmarks/bench_reference.py: 30 times slower per row with a sixteenth of the draws,
+    Pyro and autograd overhead on every leapfrog step of every row and chain)."""
     n = max(1, -(-len(data) // (8 * workers)))
     return _run_blocks(_nuts_rows, model, data, chains, warmup, draws, seed, workers,
                        progress, n)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -27,23 +28,30 @@ def page(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def evaluated(small_run: Path, small_dataset: Path, page: Path) -> dict:
-    assert main(["evaluate", str(small_run), "--data", str(small_dataset), "--max-rows",
+def run_dir(small_run: Path, tmp_path_factory) -> Path:
+    """This module's own copy of the session's run: its evaluation is written there, not
+    into the run that other tests (in other workers, in any order) copy."""
+    return Path(shutil.copytree(small_run, tmp_path_factory.mktemp("runs") / small_run.name))
+
+
+@pytest.fixture(scope="module")
+def evaluated(run_dir: Path, small_dataset: Path, page: Path) -> dict:
+    assert main(["evaluate", str(run_dir), "--data", str(small_dataset), "--max-rows",
                  "1500", "--quiet", "--results", str(page)]) == 0
-    return json.loads((small_run / "eval" / "metrics.json").read_text())
+    return json.loads((run_dir / "eval" / "metrics.json").read_text())
 
 
-def test_results_section_beside_the_others(evaluated: dict, page: Path, small_run: Path,
+def test_results_section_beside_the_others(evaluated: dict, page: Path, run_dir: Path,
                                            small_dataset: Path) -> None:
     import re
 
     text = page.read_text()
-    assert "the study's table" in text and f"## Evaluation: evaluation {small_run.name}" in text
+    assert "the study's table" in text and f"## Evaluation: evaluation {run_dir.name}" in text
     links = re.findall(r"!\[[^]]*\]\(([^)]+)\)", text)
     assert len(links) >= 5 and all((page.parent / link).is_file() for link in links)
     # a second write of the same section needs --force (nothing is written without it)
     before = text
-    assert main(["evaluate", str(small_run), "--data", str(small_dataset), "--max-rows",
+    assert main(["evaluate", str(run_dir), "--data", str(small_dataset), "--max-rows",
                  "200", "--quiet", "--out", str(page.parent / "e2"), "--results",
                  str(page)]) == 2
     assert page.read_text() == before and not (page.parent / "e2").exists()
@@ -70,8 +78,8 @@ def test_references_are_ordered_sensibly(evaluated: dict) -> None:
     assert "gap_to_oracle" in evaluated
 
 
-def test_report_and_figures(small_run: Path, evaluated: dict) -> None:
-    ev = small_run / "eval"
+def test_report_and_figures(run_dir: Path, evaluated: dict) -> None:
+    ev = run_dir / "eval"
     report = (ev / "report.md").read_text()
     assert "| 68 % |" in report and "paper 68 %" in report and "oracle, noisy inputs" in report
     for name in ("fig4_slip_bins.png", "fig5_force_bins.png", "fig6_error_hist.png",
@@ -80,7 +88,6 @@ def test_report_and_figures(small_run: Path, evaluated: dict) -> None:
 
 
 def test_evaluate_refuses_a_tampered_run(small_run: Path, tmp_path: Path, capsys) -> None:
-    import shutil
 
     run = tmp_path / "r"
     shutil.copytree(small_run, run)

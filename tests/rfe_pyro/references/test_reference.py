@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import shutil
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -223,6 +226,9 @@ def test_cli_reference_writes_metrics_netcdf_figures(small_run, small_dataset,
 
     from rfe_pyro.cli import _figure_folder, main
 
+    # a copy of the session's run: the reference is written into it, not into the run
+    # that other tests (in other workers, in any order) copy
+    small_run = Path(shutil.copytree(small_run, tmp_path / "runs" / small_run.name))
     page = tmp_path / "results.md"
     assert main(["reference", str(small_run), "--data", str(small_dataset), "--points", "12",
                  "--warmup", "60", "--draws", "120", "--quiet", "--results", str(page)]) == 0
