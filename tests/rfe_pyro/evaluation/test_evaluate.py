@@ -88,7 +88,6 @@ def test_report_and_figures(run_dir: Path, evaluated: dict) -> None:
 
 
 def test_evaluate_refuses_a_tampered_run(small_run: Path, tmp_path: Path, capsys) -> None:
-
     run = tmp_path / "r"
     shutil.copytree(small_run, run)
     (run / "model.pt").write_bytes(b"junk")
