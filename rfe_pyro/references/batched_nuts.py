@@ -40,6 +40,7 @@ class BatchedNutsResult:
     tree_depth: Tensor  # (draws, C)
     accept: Tensor  # (C,) mean acceptance statistic during sampling
     leapfrog_calls: int  # lockstep potential-and-gradient calls, warmup included
+    iterations: Tensor  # (C,) sampling iterations run: ``draws``, more where extended
 
 
 def warmup_windows(warmup: int, init: int = 75, term: int = 50,
@@ -160,10 +161,11 @@ class _Chains:
 
     def __init__(self, pot: _Potential, q: Tensor, u: Tensor, g: Tensor, eps: Tensor,
                  gen: torch.Generator, warmup: int, draws: int, max_depth: int,
-                 target: float) -> None:
+                 target: float, extend: bool = False) -> None:
         c, dt = q.numel(), q.dtype
         self.pot, self.gen, self.dt = pot, gen, dt
         self.warmup, self.draws, self.max_depth = warmup, draws, max_depth
+        self.extend = extend
         self.q, self.u, self.g = q, u, g  # each chain's current state
         self.eps, self.inv_mass = eps, torch.ones_like(q)
         self.da = _DualAveraging(eps, target)
@@ -221,10 +223,17 @@ class _Chains:
     def done(self) -> bool:
         return bool((self.it >= self.warmup + self.draws).all())
 
+    def _running(self) -> Tensor:
+        # extended: every chain iterates until the slowest has its draws (the calls are
+        # paid for the slowest anyway); otherwise a chain stops at its own last draw
+        if self.extend:
+            return torch.ones_like(self.it, dtype=torch.bool)
+        return self.it < self.warmup + self.draws
+
     def tick(self) -> None:
         """One leapfrog step of every chain's current subtree, and what follows from it."""
         t, gen, dt = self.tree, self.gen, self.dt
-        running = self.it < self.warmup + self.draws
+        running = self._running()
         v = torch.where(t["fwd"], 1.0, -1.0).to(dt)
         q, p, u, g = _leapfrog(self.pot, t["xq"], t["xp"], t["xg"], v * self.eps,
                                self.inv_mass)
@@ -300,16 +309,28 @@ class _Chains:
             self._adapt(warm, acc)
         keep = m & (it >= self.warmup)
         if keep.any():
-            k = (it - self.warmup).clamp(0, self.draws - 1)
+            k = (it - self.warmup).clamp_min(0)
             cols = torch.nonzero(keep)[:, 0]
+            if int(k[cols].max()) >= len(self.out):  # an extended chain: room for more
+                self.out = torch.cat([self.out, torch.empty_like(self.out)])
+                self.depths = torch.cat([self.depths, torch.empty_like(self.depths)])
             self.out[k[cols], cols] = self.q[cols]
             self.depths[k[cols], cols] = depth[cols]
             self.divergences += (keep & diverged).long()
             self.accept_sum += torch.where(keep, acc, 0.0)
         self.it = torch.where(m, it + 1, it)
-        again = m & (self.it < self.warmup + self.draws)
+        again = m & self._running()
         if again.any():
             self._begin(again)
+
+    def kept(self) -> tuple[Tensor, Tensor, Tensor]:
+        """``draws`` draws per chain and their tree depths, evenly spaced over each chain's
+        sampling iterations (all of them where a chain ran only ``draws``), and the number
+        of those iterations."""
+        n = (self.it - self.warmup).clamp_max(len(self.out))
+        k = torch.arange(self.draws)[:, None]
+        idx = (k * n[None, :]) // self.draws  # (draws, C): 0 .. n - 1, the spacing n / draws
+        return self.out.gather(0, idx), self.depths.gather(0, idx), n
 
     def _adapt(self, m: Tensor, acc: Tensor) -> None:
         it = self.it
@@ -337,7 +358,8 @@ class _Chains:
 
 def nuts_1d(potential: Callable[[Tensor], Tensor], init: Tensor, warmup: int, draws: int,
             seed: int = 0, max_tree_depth: int = 8, target_accept: float = 0.8,
-            progress: bool = False, desc: str = "NUTS") -> BatchedNutsResult:
+            extend: bool = False, progress: bool = False,
+            desc: str = "NUTS") -> BatchedNutsResult:
     """Run ``init.numel()`` independent NUTS chains, one per entry of ``init``.
 
     ``potential`` maps positions (C,) to energies (C,) = -log density per chain, each
@@ -347,6 +369,12 @@ def nuts_1d(potential: Callable[[Tensor], Tensor], init: Tensor, warmup: int, dr
     5 / (n + 5), relative because a posterior of mu can be 100 times narrower than 1;
     after each window the step is rescaled to keep its length in position units, where
     Stan searches afresh). The same seed gives the same draws.
+
+    ``extend``: every chain keeps drawing until the slowest chain has its ``draws``, and
+    ``draws`` of its draws, evenly spaced over all of them, are kept. The run costs the
+    same calls (they go by the slowest chain), and a chain with cheap trees gets up to
+    several times the iterations: thinned, most of their effective sample size. A chain's
+    last iteration depends on the other chains' trees, which do not depend on its states.
     """
     from tqdm.auto import tqdm
 
@@ -359,7 +387,8 @@ def nuts_1d(potential: Callable[[Tensor], Tensor], init: Tensor, warmup: int, dr
     if not torch.isfinite(u).all():
         raise ValueError("the potential is not finite at some chains' starts")
     eps = _find_step_size(pot, q, u, g, torch.ones_like(q), gen, torch.ones_like(q))
-    chains = _Chains(pot, q, u, g, eps, gen, warmup, draws, max_tree_depth, target_accept)
+    chains = _Chains(pot, q, u, g, eps, gen, warmup, draws, max_tree_depth, target_accept,
+                     extend)
     total = warmup + draws
     with tqdm(total=total, desc=desc, disable=not progress) as bar:
         while not chains.done():
@@ -367,5 +396,6 @@ def nuts_1d(potential: Callable[[Tensor], Tensor], init: Tensor, warmup: int, dr
             low = int(chains.it.min())
             if low > bar.n:
                 bar.update(low - bar.n)
-    return BatchedNutsResult(chains.out, chains.eps, chains.inv_mass, chains.divergences,
-                             chains.depths, chains.accept_sum / draws, pot.calls)
+    samples, depths, n = chains.kept()
+    return BatchedNutsResult(samples, chains.eps, chains.inv_mass, chains.divergences,
+                             depths, chains.accept_sum / n.to(q.dtype), pot.calls, n)

@@ -106,15 +106,19 @@ def run_nuts(model: nn.Module, data: TireData, chains: int = NUTS_DEFAULTS["join
 
 def _nuts_block(task: tuple) -> tuple[np.ndarray, int, list[float], int]:
     """One block of rows: batched NUTS (:func:`nuts_1d`) on every (chain, row) at once,
-    each with its own tree and adaptation. Returns samples (chains, draws, rows), the
-    divergences, the per-chain step sizes and the largest tree depth."""
+    each with its own tree and adaptation, every chain drawing until the block's slowest
+    has its draws (``extend``: measured on the discrete seed-1 run's second block, the
+    same 6,889 calls, a median chain's iterations 2.3 times its draws, the lowest ESS of
+    a row 1,046 -> 2,558 and its W1 to the exact posterior 0.088 -> 0.047 sd). Returns
+    samples (chains, draws, rows), the divergences, the per-chain step sizes and the
+    largest tree depth."""
     model, inputs, obs, starts, seed, chains, warmup, draws = task
     torch.set_num_threads(1)
     model = _unpickle(model) if isinstance(model, bytes) else model
     x, f = inputs.repeat(chains, 1), obs.repeat(chains, 1)  # chain-major copies
     with frozen(model):
         r = nuts_1d(lambda mu: -model.log_joint(mu, x, f), starts.T.reshape(-1), warmup,
-                    draws, seed=seed, max_tree_depth=MAX_TREE_DEPTH)
+                    draws, seed=seed, max_tree_depth=MAX_TREE_DEPTH, extend=True)
     n = len(inputs)
     samples = r.samples.reshape(draws, chains, n).permute(1, 0, 2).double().numpy()
     return (samples, int(r.divergences.sum()), r.step_size.tolist(),

@@ -94,3 +94,32 @@ def test_a_start_outside_the_support_is_refused() -> None:
                 warmup=10, draws=10)
     with pytest.raises(ValueError, match="target_accept"):
         nuts_1d(lambda q: q**2, torch.zeros(2), warmup=10, draws=10, target_accept=1.0)
+
+
+def test_extended_chains_draw_until_the_slowest_is_done() -> None:
+    # eleven Gaussians of three decades of width beside one Student-t(1.5), whose tails
+    # need deeper trees: extended, the Gaussians keep drawing while it finishes, and the
+    # draws kept, evenly spaced over all of theirs, carry more effective samples
+    c, draws = 12, 1000
+    s = torch.logspace(-2, 0, c, dtype=torch.float64)
+    heavy = torch.arange(c) == c - 1
+
+    def pot(q: torch.Tensor) -> torch.Tensor:
+        z = q / s
+        return torch.where(heavy, 1.25 * torch.log1p(z**2 / 1.5), 0.5 * z**2)
+
+    runs = {ext: nuts_1d(pot, torch.zeros(c, dtype=torch.float64), warmup=300, draws=draws,
+                         seed=0, extend=ext) for ext in (False, True)}
+    assert (runs[False].iterations == draws).all()
+    r = runs[True]
+    assert r.samples.shape == (draws, c) and int(r.iterations.min()) == draws
+    gauss = ~heavy
+    assert float(r.iterations[gauss].double().median()) > 1.3 * draws, r.iterations
+    ess = {k: np.array([az.ess(v.samples[:, i].numpy()) for i in range(c)])[gauss.numpy()]
+           for k, v in runs.items()}
+    assert np.median(ess[True] / ess[False]) > 1.2, ess
+    z = _standardized_errors(r.samples[:, gauss].numpy(), np.zeros(c - 1),
+                             s[gauss].numpy())
+    assert abs(z.mean()) < 0.8 and np.abs(z).max() < 4.0, z
+    sd = r.samples[:, gauss].std(0) / s[gauss]
+    assert (abs(sd - 1) < 0.15).all(), sd
