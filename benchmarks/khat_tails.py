@@ -11,8 +11,15 @@ the flagged rows' median effective sample size over S and median largest normali
 rows'. A share that grows with S is a real tail mismatch; a flagged row whose weights stay
 within a few times their mean is one that does not matter for any read-out.
 
+``--calibration`` scores k-hat itself on importance weights of known shape instead, 200
+replicates of S = 2,000 each (the rows and draws of a run): bounded weights (whose true
+tail shape is below 0, so that importance sampling has finite variance), bounded weights
+with a dent (a small share of draws where p is a few times q: the pattern of the flagged
+rows' largest weights, measured in stop 28) and Pareto tails of known shape.
+
 Run:
     .venv/bin/python benchmarks/khat_tails.py runs/study/cont/<run>-s0 runs/study/cont/<run>-s1
+    .venv/bin/python benchmarks/khat_tails.py --calibration
 """
 
 from __future__ import annotations
@@ -60,29 +67,84 @@ def tails(run_dir: Path, draws: list[int], points: int, seed: int) -> list[dict]
                     "ess": float(np.median(ess[flagged])) if flagged.any() else float("nan"),
                     "max_w": float(np.median(s * w.max(0)[flagged])) if flagged.any()
                     else float("nan"),
+                    "peak": float(np.median((lw.max(0) - np.median(lw, 0))[flagged]))
+                    if flagged.any() else float("nan"),
                     "kl_flagged": float(kl[flagged].mean()) if flagged.any() else float("nan"),
                     "kl_other": float(kl[~flagged].mean())})
     return out
 
 
+#: (case, true tail shape, log weights (replicates, S) from a generator): the true shape
+#: of bounded weights is below 0 (finite moments of every order)
+def _cases(rng: np.random.Generator, reps: int, s: int) -> list[tuple[str, str, np.ndarray]]:
+    def dent(share: float, height: float) -> np.ndarray:
+        lw = 0.05 * rng.standard_normal((reps, s))
+        lw[:, : int(share * s)] += height
+        return lw
+
+    return [
+        ("smooth, nearly flat: log w ~ N(0, 0.05²)", "0 (log-normal)",
+         0.05 * rng.standard_normal((reps, s))),
+        ("bounded: log w ~ U(0, 0.3)", "< 0", 0.3 * rng.random((reps, s))),
+        ("a dent: 1 % of draws 1.2 nats up, the rest as the first", "< 0 (bounded)",
+         dent(0.01, 1.2)),
+        ("a dent: 3 % of draws 0.5 nats up", "< 0 (bounded)", dent(0.03, 0.5)),
+        ("a dent: 0.5 % of draws 0.7 nats up", "< 0 (bounded)", dent(0.005, 0.7)),
+        ("Pareto tail: w = U^-0.5", "0.5", -0.5 * np.log(rng.random((reps, s)))),
+        ("Pareto tail: w = U^-0.9", "0.9", -0.9 * np.log(rng.random((reps, s)))),
+    ]
+
+
+def calibration(reps: int = 200, s: int = 2000, seed: int = 0) -> list[str]:
+    """k-hat on weights of known shape: its median, the share above 0.7, and the ESS / S and
+    S max w that say how much the weights vary."""
+    import arviz as az
+
+    lines = ["| weights (S = 2,000, 200 replicates) | true tail shape | median k̂ | "
+             "k̂ > 0.7 % | median ESS / S | median S max w |", "|---|---|---|---|---|---|"]
+    for name, true, lw in _cases(np.random.default_rng(seed), reps, s):
+        with np.errstate(over="ignore"):
+            _, k = az.psislw(lw.copy())
+        w = np.exp(lw - special.logsumexp(lw, axis=1, keepdims=True))
+        ess = 1.0 / (w**2).sum(1) / s
+        lines.append(f"| {name} | {true} | {np.median(k):.2f} | {100 * np.mean(k > 0.7):.1f} "
+                     f"| {np.median(ess):.3f} | {np.median(s * w.max(1)):.1f} |")
+    return lines
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("runs", nargs="+", type=Path)
+    ap.add_argument("runs", nargs="*", type=Path)
+    ap.add_argument("--calibration", action="store_true",
+                    help="score k-hat on weights of known shape instead of runs")
     ap.add_argument("--draws", nargs="+", type=int, default=[2000, 8000, 32000])
     ap.add_argument("--points", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
     add_page_arguments(ap, "k-hat tails")
     args = ap.parse_args()
+    if args.calibration == bool(args.runs):
+        ap.error("give run folders, or --calibration alone")
+    if args.calibration and args.section == "k-hat tails":
+        args.section = "k-hat calibration"
     check_page(args)
+    if args.calibration:
+        lines = calibration(seed=args.seed)
+        print("\n".join(lines))
+        write_page(args, "What k̂ > 0.7 means on weights of known shape", "; see the "
+                   "script's docstring. Bounded weights have finite variance for every S.",
+                   lines)
+        return
     if min(args.draws) < 100 or args.points < 1:
         ap.error("--draws must be >= 100 (PSIS fits the largest 3 sqrt(S) weights) and "
                  "--points >= 1")
     torch.set_num_threads(1)  # per-row work on tiny networks: one thread is fastest
     rows = [r for run in args.runs for r in tails(run, args.draws, args.points, args.seed)]
     lines = ["| run | draws S | k̂ > 0.7 % | flagged rows: median ESS / S | median S max w "
-             "| mean KL(q‖exact) | other rows: mean KL |", "|---|---|---|---|---|---|---|"]
+             "| median log(max w / median w) | mean KL(q‖exact) | other rows: mean KL |",
+             "|---|---|---|---|---|---|---|---|"]
     lines += [f"| {r['run']} | {r['draws']} | {100 * r['share']:.1f} | {r['ess']:.3f} | "
-              f"{r['max_w']:.1f} | {r['kl_flagged']:.3f} | {r['kl_other']:.3f} |" for r in rows]
+              f"{r['max_w']:.1f} | {r['peak']:.2f} | {r['kl_flagged']:.3f} | "
+              f"{r['kl_other']:.3f} |" for r in rows]
     print("\n".join(lines))
     write_page(args, "Where k̂ > 0.7 comes from", f" on {args.points} test rows per run (the "
                "reference rows); see the script's docstring. k̂ is the shape of the weights' "
