@@ -35,8 +35,9 @@ ROWS_PER_BLOCK = 100
 MAX_TREE_DEPTH = 8
 #: each NUTS run's default (chains, draws per chain): the batched per-row sampler runs 16
 #: chains side by side at little more than the cost of one (measured, the default recipe's
-#: model, 200 rows: W1 to the exact posterior at most 0.042 sd on every row, 123 s on 2
-#: cores; 4 chains: 0.10 sd, 250 s with lockstep trees); Pyro's samplers pay for every chain
+#: four paper-scale runs, 200 rows each: W1 to the exact posterior at most 0.028-0.047 sd on
+#: every row, 117-172 s on 2 cores; 4 chains: 0.10 sd, 250 s with lockstep trees); Pyro's
+#: samplers pay for every chain
 NUTS_DEFAULTS = {"per-row": (16, 1000), "per-row-pyro": (2, 500), "joint": (2, 500)}
 
 
