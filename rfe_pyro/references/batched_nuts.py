@@ -36,9 +36,9 @@ class BatchedNutsResult:
     samples: Tensor  # (draws, C)
     step_size: Tensor  # (C,) after warmup
     inv_mass: Tensor  # (C,) the adapted posterior variance
-    divergences: Tensor  # (C,) during sampling
+    divergences: Tensor  # (C,) during sampling (every iteration of an extended chain)
     tree_depth: Tensor  # (draws, C)
-    accept: Tensor  # (C,) mean acceptance statistic during sampling
+    accept: Tensor  # (C,) mean acceptance statistic during sampling (likewise)
     leapfrog_calls: int  # lockstep potential-and-gradient calls, warmup included
     iterations: Tensor  # (C,) sampling iterations run: ``draws``, more where extended
 
@@ -327,7 +327,7 @@ class _Chains:
         """``draws`` draws per chain and their tree depths, evenly spaced over each chain's
         sampling iterations (all of them where a chain ran only ``draws``), and the number
         of those iterations."""
-        n = (self.it - self.warmup).clamp_max(len(self.out))
+        n = self.it - self.warmup
         k = torch.arange(self.draws)[:, None]
         idx = (k * n[None, :]) // self.draws  # (draws, C): 0 .. n - 1, the spacing n / draws
         return self.out.gather(0, idx), self.depths.gather(0, idx), n
@@ -373,8 +373,9 @@ def nuts_1d(potential: Callable[[Tensor], Tensor], init: Tensor, warmup: int, dr
     ``extend``: every chain keeps drawing until the slowest chain has its ``draws``, and
     ``draws`` of its draws, evenly spaced over all of them, are kept. The run costs the
     same calls (they go by the slowest chain), and a chain with cheap trees gets up to
-    several times the iterations: thinned, most of their effective sample size. A chain's
-    last iteration depends on the other chains' trees, which do not depend on its states.
+    several times the iterations: thinned, most of their effective sample size. When a
+    chain stops depends on the slowest chain's trees, not on its own states (the slowest
+    itself stops at ``draws``, as without ``extend``).
     """
     from tqdm.auto import tqdm
 
