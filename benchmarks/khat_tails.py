@@ -11,6 +11,11 @@ the flagged rows' median effective sample size over S and median largest normali
 rows'. A share that grows with S is a real tail mismatch; a flagged row whose weights stay
 within a few times their mean is one that does not matter for any read-out.
 
+``--optimum-steps N`` also scores the guide's own family fitted to each row's exact
+posterior alone (its raw outputs per row, N Adam steps of the refit's objective from the
+amortized guide's): a q with no amortization error, whose k-hat share says whether fitting
+better clears the flags.
+
 ``--calibration`` scores k-hat itself on importance weights of known shape instead, 200
 replicates of S = 2,000 each (the rows and draws of a run): bounded weights (whose true
 tail shape is below 0, so that importance sampling has finite variance), bounded weights
@@ -19,6 +24,7 @@ rows' largest weights, measured in stop 28) and Pareto tails of known shape.
 
 Run:
     .venv/bin/python benchmarks/khat_tails.py runs/study/cont/<run>-s0 runs/study/cont/<run>-s1
+    .venv/bin/python benchmarks/khat_tails.py RUN --draws 2000 --optimum-steps 1000
     .venv/bin/python benchmarks/khat_tails.py --calibration
 """
 
@@ -33,12 +39,39 @@ from _page import add_page_arguments, check_page, write_page  # the helper besid
 from scipy import special
 
 
-def tails(run_dir: Path, draws: list[int], points: int, seed: int) -> list[dict]:
+def per_row_optimum(guide, sub, exact, steps: int, lr: float = 0.01):
+    """The guide's own family fitted to each row's exact posterior separately: its raw
+    outputs per row, started at the amortized guide's, by the refit's objective (the KL both
+    ways), on every 4th point of the quadrature grid. What k-hat gives a q of that family
+    with no amortization error."""
+    if not (hasattr(guide, "raw") and hasattr(guide, "family")):
+        raise SystemExit("--optimum-steps: the run's guide has no raw outputs and family "
+                         "(an amortized encoder guide has)")
+    grid = torch.as_tensor(exact.grid[::4])
+    dx = float(grid[1] - grid[0])
+    p = torch.as_tensor(exact.density[:, ::4], dtype=torch.float64)
+    p = p / (p.sum(1, keepdim=True) * dx)
+    log_p = torch.log(p.clamp_min(1e-300))
+    with torch.no_grad():
+        out = torch.nn.Parameter(guide.raw(sub.inputs, sub.obs).double())
+    opt = torch.optim.Adam([out], lr=lr)
+    at = grid[:, None].expand(-1, len(sub))
+    for _ in range(steps):
+        log_q = guide.family(out).log_prob(at).T  # (N, G)
+        forward = (p * (log_p - log_q)).sum(1) * dx
+        reverse = (torch.exp(log_q) * (log_q - log_p)).sum(1) * dx
+        opt.zero_grad()
+        (forward + reverse).sum().backward()
+        opt.step()
+    with torch.no_grad():
+        return guide.family(out.detach().to(sub.inputs.dtype))
+
+
+def tails(run_dir: Path, draws: list[int], points: int, seed: int,
+          optimum_steps: int = 0) -> list[dict]:
     from rfe_pyro import load_run
     from rfe_pyro.data.tensors import TireData
     from rfe_pyro.evaluation.workflow import run_data
-    from rfe_pyro.references.compare import _icdf_draws, _log_q_grid
-    from rfe_pyro.references.diagnostics import kl_q_p_grid, run_psis
     from rfe_pyro.references.nuts import quadrature_posterior, select_rows
 
     run = load_run(run_dir)
@@ -48,13 +81,25 @@ def tails(run_dir: Path, draws: list[int], points: int, seed: int) -> list[dict]
     sub = data.subset(select_rows(data, min(points, len(data)), seed))
     exact = quadrature_posterior(run.model, sub)
     with torch.no_grad():
-        q = run.guide.posterior(sub.inputs, sub.obs)
+        qs = {"amortized": run.guide.posterior(sub.inputs, sub.obs)}
+    if optimum_steps:
+        qs["per-row optimum"] = per_row_optimum(run.guide, sub, exact, optimum_steps)
+    name = f"{run_dir.parent.name}/{run_dir.name}"
+    return [r for label, q in qs.items()
+            for r in _scores(run.model, q, sub, exact, draws, seed, name, label)]
+
+
+def _scores(model, q, sub, exact, draws: list[int], seed: int, name: str,
+            label: str) -> list[dict]:
+    from rfe_pyro.references.compare import _icdf_draws, _log_q_grid
+    from rfe_pyro.references.diagnostics import kl_q_p_grid, run_psis
+
     kl = kl_q_p_grid(_log_q_grid(q, exact.grid), exact.grid, exact.density.astype(np.float64))
     out = []
     for s in draws:
         mu = _icdf_draws(q, s, len(sub), seed)
         with torch.no_grad():
-            lj = run.model.log_joint(mu, sub.inputs, sub.obs).double().numpy()
+            lj = model.log_joint(mu, sub.inputs, sub.obs).double().numpy()
             lq = q.log_prob(mu).double().numpy()
         with np.errstate(over="ignore"):  # arviz's GPD fit overflows harmlessly at large S
             k = run_psis(lj, lq, mu.double().numpy()).khat
@@ -62,7 +107,7 @@ def tails(run_dir: Path, draws: list[int], points: int, seed: int) -> list[dict]
         w = np.exp(lw - special.logsumexp(lw, axis=0, keepdims=True))  # (S, N), columns sum 1
         ess = 1.0 / (w**2).sum(0) / s
         flagged = k > 0.7
-        out.append({"run": f"{run_dir.parent.name}/{run_dir.name}", "draws": s,
+        out.append({"run": name, "q": label, "draws": s, "kl": float(kl.mean()),
                     "share": float(flagged.mean()),
                     "ess": float(np.median(ess[flagged])) if flagged.any() else float("nan"),
                     "max_w": float(np.median(s * w.max(0)[flagged])) if flagged.any()
@@ -115,6 +160,9 @@ def calibration(reps: int = 200, s: int = 2000, seed: int = 0) -> list[str]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="*", type=Path)
+    ap.add_argument("--optimum-steps", type=int, default=0, metavar="N",
+                    help="also score the guide's family fitted to each row's exact "
+                         "posterior alone (N Adam steps; 0: not)")
     ap.add_argument("--calibration", action="store_true",
                     help="score k-hat on weights of known shape instead of runs")
     ap.add_argument("--draws", nargs="+", type=int, default=[2000, 8000, 32000])
@@ -134,17 +182,18 @@ def main() -> None:
                    "script's docstring. Bounded weights have finite variance for every S.",
                    lines)
         return
-    if min(args.draws) < 100 or args.points < 1:
-        ap.error("--draws must be >= 100 (PSIS fits the largest 3 sqrt(S) weights) and "
-                 "--points >= 1")
+    if min(args.draws) < 100 or args.points < 1 or args.optimum_steps < 0:
+        ap.error("--draws must be >= 100 (PSIS fits the largest 3 sqrt(S) weights), "
+                 "--points >= 1 and --optimum-steps >= 0")
     torch.set_num_threads(1)  # per-row work on tiny networks: one thread is fastest
-    rows = [r for run in args.runs for r in tails(run, args.draws, args.points, args.seed)]
-    lines = ["| run | draws S | k̂ > 0.7 % | flagged rows: median ESS / S | median S max w "
-             "| median log(max w / median w) | mean KL(q‖exact) | other rows: mean KL |",
-             "|---|---|---|---|---|---|---|---|"]
-    lines += [f"| {r['run']} | {r['draws']} | {100 * r['share']:.1f} | {r['ess']:.3f} | "
-              f"{r['max_w']:.1f} | {r['peak']:.2f} | {r['kl_flagged']:.3f} | "
-              f"{r['kl_other']:.3f} |" for r in rows]
+    rows = [r for run in args.runs
+            for r in tails(run, args.draws, args.points, args.seed, args.optimum_steps)]
+    lines = ["| run | q | draws S | mean KL(q‖exact) | k̂ > 0.7 % | flagged rows: median "
+             "ESS / S | median S max w | median log(max w / median w) | mean KL(q‖exact) | "
+             "other rows: mean KL |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['run']} | {r['q']} | {r['draws']} | {r['kl']:.4f} | "
+              f"{100 * r['share']:.1f} | {r['ess']:.3f} | {r['max_w']:.1f} | {r['peak']:.2f} "
+              f"| {r['kl_flagged']:.4f} | {r['kl_other']:.4f} |" for r in rows]
     print("\n".join(lines))
     write_page(args, "Where k̂ > 0.7 comes from", f" on {args.points} test rows per run (the "
                "reference rows); see the script's docstring. k̂ is the shape of the weights' "
