@@ -16,6 +16,10 @@ posterior alone (its raw outputs per row, N Adam steps of the refit's objective 
 amortized guide's): a q with no amortization error, whose k-hat share says whether fitting
 better clears the flags.
 
+``--student-t EPS,NU,SCALE`` (repeatable) also scores each q mixed with a heavier tail,
+(1 - EPS) q + EPS Student-t(NU) at q's mean with SCALE times q's sd: how far a defensive
+component lowers the k-hat share, and what it costs in KL(q || exact).
+
 ``--calibration`` scores k-hat itself on importance weights of known shape instead, 200
 replicates of S = 2,000 each (the rows and draws of a run): bounded weights (whose true
 tail shape is below 0, so that importance sampling has finite variance), bounded weights
@@ -31,6 +35,7 @@ Run:
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 import numpy as np
@@ -68,7 +73,8 @@ def per_row_optimum(guide, sub, exact, steps: int, lr: float = 0.01):
 
 
 def tails(run_dir: Path, draws: list[int], points: int, seed: int,
-          optimum_steps: int = 0) -> list[dict]:
+          optimum_steps: int = 0, student_t: list[tuple[float, float, float]] = ()
+          ) -> list[dict]:
     from rfe_pyro import load_run
     from rfe_pyro.data.tensors import TireData
     from rfe_pyro.evaluation.workflow import run_data
@@ -85,22 +91,61 @@ def tails(run_dir: Path, draws: list[int], points: int, seed: int,
     if optimum_steps:
         qs["per-row optimum"] = per_row_optimum(run.guide, sub, exact, optimum_steps)
     name = f"{run_dir.parent.name}/{run_dir.name}"
-    return [r for label, q in qs.items()
-            for r in _scores(run.model, q, sub, exact, draws, seed, name, label)]
-
-
-def _scores(model, q, sub, exact, draws: list[int], seed: int, name: str,
-            label: str) -> list[dict]:
     from rfe_pyro.references.compare import _icdf_draws, _log_q_grid
+
+    out = []
+    for label, q in qs.items():
+        out += _scores(run.model, lambda n, q=q: _icdf_draws(q, n, len(sub), seed),
+                       q.log_prob, _log_q_grid(q, exact.grid), sub, exact, draws, name, label)
+        for eps, nu, scale in student_t:
+            t = _StudentTMix(q, eps, nu, scale, seed)
+            out += _scores(run.model, lambda n, t=t: t.draw(n, len(sub)), t.log_prob,
+                           t.log_prob(torch.as_tensor(exact.grid)[:, None].expand(
+                               -1, len(sub))).T.double().numpy(), sub, exact, draws, name,
+                           f"{label} + {eps:g} x Student-t({nu:g}), {scale:g} x its sd")
+    return out
+
+
+class _StudentTMix:
+    """q' = (1 - eps) q + eps t_nu(q's mean, scale x q's sd): q with a heavier tail mixed in,
+    the way a defensive component would be (draws of q through its icdf, as elsewhere)."""
+
+    def __init__(self, q, eps: float, nu: float, scale: float, seed: int) -> None:
+        import torch.distributions as dist
+
+        self.q, self.eps, self.seed = q, eps, seed
+        with torch.no_grad():  # the t's own scale for an sd of scale x q's sd (nu > 2)
+            self.t = dist.StudentT(nu, q.mean, scale * q.stddev * math.sqrt((nu - 2) / nu))
+
+    def draw(self, n: int, rows: int) -> torch.Tensor:
+        from rfe_pyro.references.compare import _icdf_draws
+
+        gen = torch.Generator().manual_seed(self.seed + 1)
+        with torch.no_grad():
+            pick = torch.rand((n, rows), generator=gen) < self.eps
+            return torch.where(pick, self.t.sample((n,)), _icdf_draws(self.q, n, rows,
+                                                                     self.seed))
+
+    def log_prob(self, x: torch.Tensor) -> torch.Tensor:
+        x = x.to(self.q.mean.dtype)
+        with torch.no_grad():
+            return torch.logaddexp(self.q.log_prob(x) + math.log1p(-self.eps),
+                                   self.t.log_prob(x) + math.log(self.eps))
+
+
+def _scores(model, draw, log_prob, log_q_grid: np.ndarray, sub, exact, draws: list[int],
+            name: str, label: str) -> list[dict]:
+    """k-hat and the weights' figures for draws of one q (``draw(S)`` (S, N), its
+    ``log_prob`` and its log density on the quadrature grid)."""
     from rfe_pyro.references.diagnostics import kl_q_p_grid, run_psis
 
-    kl = kl_q_p_grid(_log_q_grid(q, exact.grid), exact.grid, exact.density.astype(np.float64))
+    kl = kl_q_p_grid(log_q_grid, exact.grid, exact.density.astype(np.float64))
     out = []
     for s in draws:
-        mu = _icdf_draws(q, s, len(sub), seed)
+        mu = draw(s)
         with torch.no_grad():
             lj = model.log_joint(mu, sub.inputs, sub.obs).double().numpy()
-            lq = q.log_prob(mu).double().numpy()
+            lq = log_prob(mu).double().numpy()
         with np.errstate(over="ignore"):  # arviz's GPD fit overflows harmlessly at large S
             k = run_psis(lj, lq, mu.double().numpy()).khat
         lw = lj - lq
@@ -157,12 +202,28 @@ def calibration(reps: int = 200, s: int = 2000, seed: int = 0) -> list[str]:
     return lines
 
 
+def _t_spec(text: str) -> tuple[float, float, float]:
+    try:
+        eps, nu, scale = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: give EPS,NU,SCALE, e.g. 0.05,5,2") from None
+    if not (0 < eps < 1 and nu > 2 and scale > 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: needs 0 < EPS < 1, NU > 2, SCALE > 0")
+    return eps, nu, scale
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="*", type=Path)
     ap.add_argument("--optimum-steps", type=int, default=0, metavar="N",
                     help="also score the guide's family fitted to each row's exact "
                          "posterior alone (N Adam steps; 0: not)")
+    ap.add_argument("--student-t", action="append", default=[], type=_t_spec,
+                    metavar="EPS,NU,SCALE",
+                    help="also score each q mixed with a Student-t component: weight EPS "
+                         "in (0, 1), NU > 2 degrees of freedom, SCALE times q's sd "
+                         "(repeatable)")
     ap.add_argument("--calibration", action="store_true",
                     help="score k-hat on weights of known shape instead of runs")
     ap.add_argument("--draws", nargs="+", type=int, default=[2000, 8000, 32000])
@@ -187,7 +248,8 @@ def main() -> None:
                  "--points >= 1 and --optimum-steps >= 0")
     torch.set_num_threads(1)  # per-row work on tiny networks: one thread is fastest
     rows = [r for run in args.runs
-            for r in tails(run, args.draws, args.points, args.seed, args.optimum_steps)]
+            for r in tails(run, args.draws, args.points, args.seed, args.optimum_steps,
+                           args.student_t)]
     lines = ["| run | q | draws S | mean KL(q‖exact) | k̂ > 0.7 % | flagged rows: median "
              "ESS / S | median S max w | median log(max w / median w) | mean KL(q‖exact) | "
              "other rows: mean KL |", "|---|---|---|---|---|---|---|---|---|---|"]
