@@ -37,7 +37,7 @@ class BatchedNutsResult:
     step_size: Tensor  # (C,) after warmup
     inv_mass: Tensor  # (C,) the adapted posterior variance
     divergences: Tensor  # (C,) during sampling (every iteration of an extended chain)
-    tree_depth: Tensor  # (draws, C)
+    tree_depth: Tensor  # (draws, C), uint8
     accept: Tensor  # (C,) mean acceptance statistic during sampling (likewise)
     leapfrog_calls: int  # lockstep potential-and-gradient calls, warmup included
     iterations: Tensor  # (C,) sampling iterations run: ``draws``, more where extended
@@ -175,7 +175,8 @@ class _Chains:
         self.w_n, self.w_mean, self.w_m2 = (torch.zeros_like(q) for _ in range(3))
         self.it = torch.zeros(c, dtype=torch.long)  # iterations each chain has finished
         self.out = torch.empty(draws, c, dtype=dt)
-        self.depths = torch.empty(draws, c, dtype=torch.long)
+        # a byte per draw: an extended chain may keep many times its draws until kept()
+        self.depths = torch.empty(draws, c, dtype=torch.uint8)
         self.divergences = torch.zeros(c, dtype=torch.long)
         self.accept_sum = torch.zeros_like(q)
         self.width = 2 ** (max_depth - 1)  # the largest subtree's leaves
@@ -315,7 +316,7 @@ class _Chains:
                 self.out = torch.cat([self.out, torch.empty_like(self.out)])
                 self.depths = torch.cat([self.depths, torch.empty_like(self.depths)])
             self.out[k[cols], cols] = self.q[cols]
-            self.depths[k[cols], cols] = depth[cols]
+            self.depths[k[cols], cols] = depth[cols].to(torch.uint8)
             self.divergences += (keep & diverged).long()
             self.accept_sum += torch.where(keep, acc, 0.0)
         self.it = torch.where(m, it + 1, it)
