@@ -25,8 +25,8 @@ from rfe_pyro.cli.threads import set_threads
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.evaluation.workflow import run_data
 from rfe_pyro.references import diagnostics as D
-from rfe_pyro.references.compare import NUTS_DEFAULTS
 from rfe_pyro.references.nuts import (
+    NUTS_DEFAULTS,
     quadrature_posterior,
     run_nuts_per_row,
     run_nuts_per_row_pyro,
@@ -60,9 +60,9 @@ def main() -> None:
     sub = test.subset(select_rows(test, args.points))
     few = sub.subset(np.arange(min(args.pyro_points, len(sub))))
     rows = []
-    for name, fn, data in (("NUTS per row, batched", run_nuts_per_row, sub),
-                           ("NUTS per row, Pyro", run_nuts_per_row_pyro, few)):
-        kind = "per-row" if fn is run_nuts_per_row else "per-row-pyro"
+    for name, fn, kind, data in (
+            ("NUTS per row, batched", run_nuts_per_row, "per-row", sub),
+            ("NUTS per row, Pyro", run_nuts_per_row_pyro, "per-row-pyro", few)):
         chains, draws = NUTS_DEFAULTS[kind]
         res = fn(model, data, chains=chains, draws=draws, workers=args.workers)
         w1 = _w1(res.samples, model, data)

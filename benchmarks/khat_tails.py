@@ -24,7 +24,7 @@ component lowers the k-hat share, and what it costs in KL(q || exact).
 replicates of S = 2,000 each (the rows and draws of a run): bounded weights (whose true
 tail shape is below 0, so that importance sampling has finite variance), bounded weights
 with a dent (a small share of draws where p is a few times q: the pattern of the flagged
-rows' largest weights, measured in stop 28) and Pareto tails of known shape.
+rows' largest weights) and Pareto tails of known shape.
 
 Run:
     .venv/bin/python benchmarks/khat_tails.py runs/study/cont/<run>-s0 runs/study/cont/<run>-s1
@@ -78,6 +78,7 @@ def tails(run_dir: Path, draws: list[int], points: int, seed: int,
     from rfe_pyro import load_run
     from rfe_pyro.data.tensors import TireData
     from rfe_pyro.evaluation.workflow import run_data
+    from rfe_pyro.references.compare import _icdf_draws, _log_q_grid
     from rfe_pyro.references.nuts import quadrature_posterior, select_rows
 
     run = load_run(run_dir)
@@ -91,8 +92,6 @@ def tails(run_dir: Path, draws: list[int], points: int, seed: int,
     if optimum_steps:
         qs["per-row optimum"] = per_row_optimum(run.guide, sub, exact, optimum_steps)
     name = f"{run_dir.parent.name}/{run_dir.name}"
-    from rfe_pyro.references.compare import _icdf_draws, _log_q_grid
-
     out = []
     for label, q in qs.items():
         out += _scores(run.model, lambda n, q=q: _icdf_draws(q, n, len(sub), seed),
@@ -121,10 +120,12 @@ class _StudentTMix:
         from rfe_pyro.references.compare import _icdf_draws
 
         gen = torch.Generator().manual_seed(self.seed + 1)
-        with torch.no_grad():
+        # torch's Student-t takes no generator: seed its draws without touching the caller's
+        with torch.no_grad(), torch.random.fork_rng():
+            torch.manual_seed(self.seed + 2)
+            heavy = self.t.sample((n,))
             pick = torch.rand((n, rows), generator=gen) < self.eps
-            return torch.where(pick, self.t.sample((n,)), _icdf_draws(self.q, n, rows,
-                                                                     self.seed))
+            return torch.where(pick, heavy, _icdf_draws(self.q, n, rows, self.seed))
 
     def log_prob(self, x: torch.Tensor) -> torch.Tensor:
         x = x.to(self.q.mean.dtype)
@@ -164,9 +165,9 @@ def _scores(model, draw, log_prob, log_q_grid: np.ndarray, sub, exact, draws: li
     return out
 
 
-#: (case, true tail shape, log weights (replicates, S) from a generator): the true shape
-#: of bounded weights is below 0 (finite moments of every order)
 def _cases(rng: np.random.Generator, reps: int, s: int) -> list[tuple[str, str, np.ndarray]]:
+    """(case, true tail shape, log weights (reps, s)): the true shape of bounded weights
+    is below 0 (finite moments of every order)."""
     def dent(share: float, height: float) -> np.ndarray:
         lw = 0.05 * rng.standard_normal((reps, s))
         lw[:, : int(share * s)] += height
