@@ -161,13 +161,15 @@ class _Chains:
 
     def __init__(self, pot: _Potential, q: Tensor, u: Tensor, g: Tensor, eps: Tensor,
                  gen: torch.Generator, warmup: int, draws: int, max_depth: int,
-                 target: float, extend: bool = False) -> None:
+                 target: float, extend: bool = False, jitter: float = 0.0) -> None:
         c, dt = q.numel(), q.dtype
         self.pot, self.gen, self.dt = pot, gen, dt
         self.warmup, self.draws, self.max_depth = warmup, draws, max_depth
-        self.extend = extend
+        self.extend, self.jitter = extend, jitter
         self.q, self.u, self.g = q, u, g  # each chain's current state
+        # eps: each chain's adapted (nominal) step; step: the one its current iteration uses
         self.eps, self.inv_mass = eps, torch.ones_like(q)
+        self.step = eps
         self.da = _DualAveraging(eps, target)
         windows = warmup_windows(warmup)
         self.slow = (windows[0][0], windows[-1][1]) if windows else (warmup, -1)
@@ -195,6 +197,11 @@ class _Chains:
         """Start a new iteration (fresh momentum, a one-point tree) for the chains ``m``."""
         p0 = torch.randn(self.q.shape, generator=self.gen, dtype=self.dt)
         p0 = p0 / self.inv_mass.sqrt()
+        step = self.eps
+        if self.jitter > 0:  # Stan's jitter: no draw without it, so the bytes stay
+            u = torch.rand(self.q.shape, generator=self.gen, dtype=self.dt)
+            step = self.eps * (1.0 + self.jitter * (2.0 * u - 1.0))
+        self.step = torch.where(m, step, self.step)
         new = {"h0": self.u + 0.5 * self.inv_mass * p0**2,
                "lq": self.q, "lp": p0, "lg": self.g, "rq": self.q, "rp": p0, "rg": self.g,
                "sq": self.q, "su": self.u, "sg": self.g, "rho": p0,
@@ -236,7 +243,7 @@ class _Chains:
         t, gen, dt = self.tree, self.gen, self.dt
         running = self._running()
         v = torch.where(t["fwd"], 1.0, -1.0).to(dt)
-        q, p, u, g = _leapfrog(self.pot, t["xq"], t["xp"], t["xg"], v * self.eps,
+        q, p, u, g = _leapfrog(self.pot, t["xq"], t["xp"], t["xg"], v * self.step,
                                self.inv_mass)
         t["xq"], t["xp"], t["xg"] = q, p, g
         h = u + 0.5 * self.inv_mass * p**2
@@ -359,7 +366,7 @@ class _Chains:
 
 def nuts_1d(potential: Callable[[Tensor], Tensor], init: Tensor, warmup: int, draws: int,
             seed: int = 0, max_tree_depth: int = 8, target_accept: float = 0.8,
-            extend: bool = False, progress: bool = False,
+            extend: bool = False, jitter: float = 0.0, progress: bool = False,
             desc: str = "NUTS") -> BatchedNutsResult:
     """Run ``init.numel()`` independent NUTS chains, one per entry of ``init``.
 
@@ -377,11 +384,22 @@ def nuts_1d(potential: Callable[[Tensor], Tensor], init: Tensor, warmup: int, dr
     several times the iterations: thinned, most of their effective sample size. When a
     chain stops depends on the slowest chain's trees, not on its own states (the slowest
     itself stops at ``draws``, as without ``extend``).
+
+    ``jitter``: Stan's step-size jitter, each iteration's step the adapted one times a
+    uniform factor in [1 - jitter, 1 + jitter] (0: none, and no random draw for it, so the
+    draws are those without the option). Off by default, since it was not a reliable cure
+    for a chain stuck at a steep tail: on the reference block holding such a chain (a
+    continuous-friction run, 1 of 1,600 chains stuck for 224 iterations) 0.5 freed it (tail
+    ESS 298 -> 4,835) at 2 % more calls, but on a Gaussian with a soft wall 20 times
+    narrower than it, 1,600 chains, one chain was stuck for more than 100 iterations without
+    jitter, three with 0.5, one with 0.75 and none with 0.9 (at 1.7 times the calls).
     """
     from tqdm.auto import tqdm
 
     if warmup < 1 or draws < 1 or max_tree_depth < 1 or not 0 < target_accept < 1:
         raise ValueError("warmup, draws, max_tree_depth >= 1 and 0 < target_accept < 1")
+    if not 0 <= jitter < 1:
+        raise ValueError(f"jitter must be in [0, 1), got {jitter}")
     gen = torch.Generator().manual_seed(int(seed))
     pot = _Potential(potential)
     q = init.detach().clone().reshape(-1)
@@ -390,7 +408,7 @@ def nuts_1d(potential: Callable[[Tensor], Tensor], init: Tensor, warmup: int, dr
         raise ValueError("the potential is not finite at some chains' starts")
     eps = _find_step_size(pot, q, u, g, torch.ones_like(q), gen, torch.ones_like(q))
     chains = _Chains(pot, q, u, g, eps, gen, warmup, draws, max_tree_depth, target_accept,
-                     extend)
+                     extend, jitter)
     total = warmup + draws
     with tqdm(total=total, desc=desc, disable=not progress) as bar:
         while not chains.done():

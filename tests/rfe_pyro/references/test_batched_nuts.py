@@ -123,3 +123,27 @@ def test_extended_chains_draw_until_the_slowest_is_done() -> None:
     assert abs(z.mean()) < 0.8 and np.abs(z).max() < 4.0, z
     sd = r.samples[:, gauss].std(0) / s[gauss]
     assert (abs(sd - 1) < 0.15).all(), sd
+
+
+def test_jitter_varies_each_iterations_step_and_keeps_the_posterior() -> None:
+    # Stan's step-size jitter: each iteration's step is the adapted one times a uniform
+    # factor in [1 - jitter, 1 + jitter]; the draws still sample the skewed target, and the
+    # shorter steps show as deeper trees (measured: 0 % of depth >= 4 without, 4.5 % with 0.9)
+    c = 30
+    s = torch.logspace(-3, 0, c, dtype=torch.float64)
+    m = torch.linspace(-1.0, 1.0, c, dtype=torch.float64)
+    pot = lambda q: (q - m) / s + torch.exp(-(q - m) / s)  # noqa: E731  # a Gumbel
+    runs = {j: nuts_1d(pot, torch.zeros(c, dtype=torch.float64), warmup=300, draws=2500,
+                       seed=0, jitter=j) for j in (0.0, 0.9)}
+    deep = {j: float((r.tree_depth >= 4).double().mean()) for j, r in runs.items()}
+    assert deep[0.0] < 0.002 and deep[0.9] > 0.01, deep
+    x = runs[0.9].samples.numpy()
+    mean, sd = (m + 0.5772156649 * s).numpy(), (math.pi / math.sqrt(6) * s).numpy()
+    z = _standardized_errors(x, mean, sd)
+    assert abs(z.mean()) < 0.5 and 0.7 < z.std() < 1.4 and np.abs(z).max() < 4.0, z
+    assert abs(((x - mean) / sd).std() - 1) < 0.05
+    again = nuts_1d(pot, torch.zeros(c, dtype=torch.float64), warmup=300, draws=2500, seed=0,
+                    jitter=0.9)
+    assert torch.equal(again.samples, runs[0.9].samples)
+    with pytest.raises(ValueError, match="jitter"):
+        nuts_1d(pot, torch.zeros(c, dtype=torch.float64), warmup=10, draws=10, jitter=1.0)
