@@ -92,8 +92,9 @@ def _reference_report(m: dict, nuts_summary, vi_summary, figs: list[str]) -> str
         f"{m['exact']['rows_with_mass_outside_0_1p5_above_1pct']:.1%} |",
         f"| VI vs NUTS: median mean diff / sd | {v['mean_diff_over_sd_median']:.3f} |",
         f"| VI vs NUTS: median sd ratio | {v['sd_ratio_median']:.3f} |",
-        f"| VI vs exact: median W1 / sd, mean KL(q\\|\\|p) | "
-        f"{m['vi_vs_exact']['w1_over_sd_median']:.3f}, {m['vi_vs_exact']['kl_mean']:.3f} |",
+        f"| VI vs exact: median W1 / sd, mean KL(q\\|\\|p) (its standard error over rows) | "
+        f"{m['vi_vs_exact']['w1_over_sd_median']:.3f}, {m['vi_vs_exact']['kl_mean']:.3f} "
+        f"({m['vi_vs_exact']['kl_se']:.3f}) |",
         f"| amortization gap (mean, nats) | {g['amortization_mean']:.3f} |",
         f"| approximation gap (mean, nats) | {g['approximation_mean']:.3f} |",
         f"| PSIS share k-hat > 0.7 | {m['psis']['khat_share_above_0_7']:.1%} |",

@@ -150,3 +150,30 @@ def test_exact_check_judges_a_guide_against_the_quadrature(shift, widen, good) -
     ok = (r["kl_mean"] < 0.02 and r["mean_diff_over_sd_median"] < 0.1
           and 0.9 < r["sd_ratio_median"] < 1.1 and r["sbc_pvalue"] > 0.01)
     assert ok is good, r
+
+
+class _HalfShiftedGuide(_ExactGuide):
+    """The exact posterior, shifted by one sd on the rows with kappa > 0 (KL 0.5 there)."""
+
+    def posterior(self, inputs, obs, *, index=None, mu_label=None):
+        import pyro.distributions as dist
+
+        q = super().posterior(inputs, obs)
+        return dist.Normal(q.loc + (inputs[:, 0] > 0).float() * q.scale, q.scale)
+
+
+def test_exact_check_gives_the_mean_kl_with_its_standard_error_over_rows() -> None:
+    from rfe_pyro.references.compare import ReferenceConfig, run_exact_check
+    from rfe_pyro.references.nuts import select_rows
+
+    data = _draw(3000, seed=12)
+    norm = Normalizer(2).fit(data.inputs, data.obs)
+    model = build_model(ModelSpec(decoder="test-linear-in-mu"), norm)
+    cfg = ReferenceConfig(points=100, sbc_replicates=50, vi_draws=200)
+    flags = (data.inputs[select_rows(data, 100, 0), 0] > 0).double().numpy()
+    assert 0.2 < flags.mean() < 0.8
+    r = run_exact_check(model, _HalfShiftedGuide(), data, cfg)
+    assert r["kl_mean"] == pytest.approx(0.5 * flags.mean(), abs=0.005)
+    assert r["kl_se"] == pytest.approx(0.5 * flags.std(ddof=1) / np.sqrt(100), rel=0.05)
+    exact = run_exact_check(model, _ExactGuide(), data, cfg)
+    assert exact["kl_mean"] < 0.005 and exact["kl_se"] < 0.001, exact
