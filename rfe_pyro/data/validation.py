@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
@@ -204,8 +205,9 @@ def write_section(path: str | Path, name: str, body: str, title: str = "# Result
     A page such as docs/results.md is shared by several commands; each owns the part between
     its markers and replaces only that, so one command never overwrites what another wrote
     (text outside every section stays as it is). A missing section is appended; a missing
-    page starts with ``title``. Callers decide whether replacing their earlier section needs
-    ``--force`` (:func:`has_section`)."""
+    page starts with ``title``. Every write also rebuilds the page's table of contents
+    (:func:`with_contents`), since many sections share a heading. Callers decide whether
+    replacing their earlier section needs ``--force`` (:func:`has_section`)."""
     path = Path(path)
     begin, end = _section_markers(name)
     block = f"{begin}\n{body.strip()}\n{end}"
@@ -241,4 +243,42 @@ def _replace_section(path: Path, name: str, block: str, title: str) -> None:
     else:
         new = old.rstrip("\n") + "\n\n" + block + "\n"
     with atomic_path(path) as tmp:
-        tmp.write_text(new)
+        tmp.write_text(with_contents(new))
+
+
+#: the markers of a page's table of contents, which every section write rebuilds
+CONTENTS_MARKERS = ("<!-- rfe contents: written by a command, do not edit -->",
+                    "<!-- rfe end contents -->")
+_SECTION_BEGIN = re.compile(r"<!-- rfe section (.+?): written by a command, do not edit -->")
+
+
+def with_contents(page: str) -> str:
+    """``page`` with its table of contents (one row per section, in page order: its name,
+    which tells apart sections of the same heading, and its first ``## `` heading) rebuilt
+    after the page's title line, or put there if the page has none yet."""
+    rows = []
+    for k, m in enumerate(_SECTION_BEGIN.finditer(page), 1):
+        name = m.group(1)
+        stop = page.find(_section_markers(name)[1], m.end())
+        body = page[m.end(): stop if stop >= 0 else len(page)]
+        head = next((ln[3:].strip() for ln in body.splitlines() if ln.startswith("## ")), "")
+        rows.append(f"| {k} | {_cell(name)} | {_cell(head)} |")
+    begin, end = CONTENTS_MARKERS
+    block = "\n".join([begin, "## Contents", "",
+                       "Every section below, in page order, by the name its command gives it.",
+                       "", "| # | section | heading |", "|---|---|---|", *rows, end])
+    i = page.find(begin)
+    if i >= 0:
+        j = page.find(end, i)
+        if j < 0:
+            raise ValueError(f"the page's contents have no end marker {end!r}; remove "
+                             "the contents block by hand")
+        return page[:i] + block + page[j + len(end):]
+    first, _, rest = page.partition("\n")
+    if first.startswith("# "):
+        return f"{first}\n\n{block}\n\n{rest.lstrip(chr(10))}"
+    return f"{block}\n\n{page}"
+
+
+def _cell(text: str) -> str:
+    return text.replace("|", "\\|")

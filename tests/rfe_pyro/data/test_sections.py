@@ -87,3 +87,28 @@ def test_commands_that_write_one_page_at_once_lose_no_section(tmp_path) -> None:
     missing = [f"{t}{i}" for t in "ab" for i in range(150) if not has_section(page, f"{t}{i}")]
     assert missing == []  # without the lock, measured: 59-139 of the 300 lost
     assert sorted(p.name for p in tmp_path.iterdir()) == ["results.md"]
+
+
+def test_the_contents_list_every_section_in_page_order(tmp_path) -> None:
+    from rfe_pyro.data.validation import CONTENTS_MARKERS
+
+    page = tmp_path / "results.md"
+    write_section(page, "k-hat, cont", "## Where k-hat comes from\n\nA")
+    write_section(page, "k-hat, disc", "## Where k-hat comes from\n\n### sub\n\nB")
+    write_section(page, "a | b", "no heading")
+    text = page.read_text()
+    assert text.startswith("# Results\n\n" + CONTENTS_MARKERS[0])
+    rows = [ln for ln in text.splitlines() if ln.startswith("| ") and ln[2].isdigit()]
+    assert rows == ["| 1 | k-hat, cont | Where k-hat comes from |",
+                    "| 2 | k-hat, disc | Where k-hat comes from |", "| 3 | a \\| b |  |"]
+    # rebuilt, not added again, when a section is rewritten; text outside kept
+    page.write_text(text + "\na note someone added\n")
+    write_section(page, "k-hat, cont", "## Renamed\n\nC")
+    text = page.read_text()
+    assert text.count(CONTENTS_MARKERS[0]) == 1 and "| 1 | k-hat, cont | Renamed |" in text
+    assert "a note someone added" in text and "\nA\n" not in text
+    # a page without a title line gets its contents on top; the sections are not touched
+    bare = tmp_path / "bare.md"
+    bare.write_text("intro\n")
+    write_section(bare, "one", "## One")
+    assert bare.read_text().startswith(CONTENTS_MARKERS[0]) and "intro\n" in bare.read_text()
