@@ -67,6 +67,14 @@ def _sbc_prior(mu_range: list | None) -> str:
     return f"mu from the model's prior on [{mu_range[0]:.3g}, {mu_range[1]:.3g}]"
 
 
+def _kl_by_shape_row(w: dict) -> str:
+    """The report's line on where the mean KL sits (:func:`run_kl_by_shape`)."""
+    return (f"| VI vs exact: share of the KL on the {w['top']:.0%} of rows with the most; "
+            f"mean KL on rows whose exact posterior has abs(skewness) > "
+            f"{w['skewed_threshold']:g} ({w['skewed_rows']:.0%} of rows) vs the rest | "
+            f"{w['top_share']:.0%}; {w['skewed_mean']:.3f} vs {w['other_mean']:.3f} |")
+
+
 def _reference_report(m: dict, nuts_summary, vi_summary, figs: list[str]) -> str:
     from rfe_pyro.evaluation.report import data_table
 
@@ -95,6 +103,7 @@ def _reference_report(m: dict, nuts_summary, vi_summary, figs: list[str]) -> str
         f"| VI vs exact: median W1 / sd, mean KL(q\\|\\|p) (its standard error over rows) | "
         f"{m['vi_vs_exact']['w1_over_sd_median']:.3f}, {m['vi_vs_exact']['kl_mean']:.3f} "
         f"({m['vi_vs_exact']['kl_se']:.3f}) |",
+        _kl_by_shape_row(m["vi_vs_exact"]["kl_by_shape"]),
         f"| amortization gap (mean, nats) | {g['amortization_mean']:.3f} |",
         f"| approximation gap (mean, nats) | {g['approximation_mean']:.3f} |",
         f"| PSIS share k-hat > 0.7 | {m['psis']['khat_share_above_0_7']:.1%} |",
