@@ -91,8 +91,9 @@ class KlByShapeResult:
 
 def run_kl_by_shape(kl: np.ndarray, grid: np.ndarray, density: np.ndarray) -> KlByShapeResult:
     """Each row's KL beside its exact posterior's skewness, from the density (N, G) on
-    ``grid`` (measured on R7's four paper-scale runs: the 8-12 % of rows with |skewness| > 1
-    have 1.5-6 times the others' mean KL)."""
+    ``grid`` (measured on R7's four paper-scale runs: the 15-20 % of rows with |skewness| > 1
+    have 1.8-4.5 times the others' mean KL on three; on the fourth the same, its KL carried
+    by one row of 1.6 nats)."""
     d = density / np.maximum(np.trapezoid(density, grid, axis=1), 1e-300)[:, None]
     mean = np.trapezoid(d * grid, grid, axis=1)
     var = np.trapezoid(d * (grid - mean[:, None]) ** 2, grid, axis=1)
