@@ -231,19 +231,27 @@ def _page_lock(path: Path) -> Iterator[None]:
 
 
 def _replace_section(path: Path, name: str, block: str, title: str) -> None:
-    begin, end = _section_markers(name)
     old = path.read_text() if path.is_file() else f"{title}\n"
-    i = old.find(begin)
-    if i >= 0:
-        j = old.find(end, i)
-        if j < 0:
-            raise ValueError(f"{path}: section {name!r} has no end marker {end!r}; repair "
-                             "or remove the section by hand")
-        new = old[:i] + block + old[j + len(end):]
-    else:
+    new = _swap_block(old, _section_markers(name), block,
+                      f"{path}: section {name!r}; repair or remove the section by hand")
+    if new is None:
         new = old.rstrip("\n") + "\n\n" + block + "\n"
     with atomic_path(path) as tmp:
         tmp.write_text(with_contents(new))
+
+
+def _swap_block(page: str, markers: tuple[str, str], block: str, what: str) -> str | None:
+    """``page`` with the text from ``markers``' begin to its end replaced by ``block``, or
+    None where the begin marker is absent; a begin without its end is refused (``what``
+    names the block and the fix)."""
+    begin, end = markers
+    i = page.find(begin)
+    if i < 0:
+        return None
+    j = page.find(end, i)
+    if j < 0:
+        raise ValueError(f"{what}: no end marker {end!r}")
+    return page[:i] + block + page[j + len(end):]
 
 
 #: the markers of a page's table of contents, which every section write rebuilds
@@ -267,13 +275,10 @@ def with_contents(page: str) -> str:
     block = "\n".join([begin, "## Contents", "",
                        "Every section below, in page order, by the name its command gives it.",
                        "", "| # | section | heading |", "|---|---|---|", *rows, end])
-    i = page.find(begin)
-    if i >= 0:
-        j = page.find(end, i)
-        if j < 0:
-            raise ValueError(f"the page's contents have no end marker {end!r}; remove "
-                             "the contents block by hand")
-        return page[:i] + block + page[j + len(end):]
+    new = _swap_block(page, CONTENTS_MARKERS, block,
+                      "the page's contents; remove the contents block by hand")
+    if new is not None:
+        return new
     first, _, rest = page.partition("\n")
     if first.startswith("# "):
         return f"{first}\n\n{block}\n\n{rest.lstrip(chr(10))}"
