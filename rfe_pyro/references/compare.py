@@ -32,7 +32,7 @@ from rfe_pyro.references.oracle import GridPosterior
 
 __all__ = ["ReferenceConfig", "ReferenceComparison", "compare_to_references",
            "label_range", "NUTS_DEFAULTS", "NUTS_KINDS", "optimize_per_row",
-           "run_exact_check", "run_model_sbc", "kl_standard_error"]
+           "run_exact_check", "run_model_sbc"]
 
 
 #: the NUTS runs :class:`ReferenceConfig` knows (their defaults: ``NUTS_DEFAULTS``)
@@ -244,7 +244,7 @@ def _metrics(r: ReferenceComparison, nuts_flat: np.ndarray, vi_seconds: float,
                           "share_above_2x_noise_floor": float((over_floor > 2).mean())},
         "vi_vs_nuts": r.agreement.summary(),
         "vi_vs_exact": {"w1_over_sd_median": float(np.median(vi_exact_w1)),
-                        "kl_mean": float(r.kl.mean()), "kl_se": kl_standard_error(r.kl),
+                        "kl_mean": float(r.kl.mean()), "kl_se": D.kl_standard_error(r.kl),
                         "kl_median": float(np.median(r.kl)),
                         "kl_by_shape": D.run_kl_by_shape(
                             r.kl, r.exact.grid, r.exact.density.astype(np.float64)).summary()},
@@ -330,14 +330,6 @@ def run_model_sbc(model: nn.Module, guide: nn.Module, data: TireData,
     return D.run_sbc(mu.double().numpy(), draws.double().numpy(), prior_var)
 
 
-def kl_standard_error(kl: np.ndarray) -> float:
-    """The standard error of the mean KL over the rows (sd / sqrt(n)): the mean of a few
-    hundred rows moves by about this much with the rows drawn (measured: R7's discrete seed-1
-    run 0.054 +- 0.007 on the reference rows, 0.048 +- 0.005 on 200 others), and a few rows
-    with KL above a nat can carry it."""
-    return float(kl.std(ddof=1) / np.sqrt(len(kl))) if len(kl) > 1 else float("nan")
-
-
 def run_exact_check(model: nn.Module, guide: nn.Module, data: TireData,
                     config: ReferenceConfig = ReferenceConfig()) -> dict:
     """VI against its own model's exact posterior (quadrature, no NUTS) on ``config.points``
@@ -363,7 +355,7 @@ def run_exact_check(model: nn.Module, guide: nn.Module, data: TireData,
                           q.log_prob(draws).double().numpy(), draws.double().numpy())
     sbc = run_model_sbc(model, guide, data, config)
     s = agreement.summary()
-    return {"points": len(sub), "kl_mean": float(kl.mean()), "kl_se": kl_standard_error(kl),
+    return {"points": len(sub), "kl_mean": float(kl.mean()), "kl_se": D.kl_standard_error(kl),
             "mean_diff_over_sd_median": s["mean_diff_over_sd_median"],
             "sd_ratio_median": s["sd_ratio_median"],
             "khat_share_above_0_7": psis.share_above(0.7), "sbc_pvalue": sbc.chi2_pvalue,

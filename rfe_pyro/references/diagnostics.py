@@ -18,7 +18,8 @@ from rfe_pyro.references.oracle import grid_quantiles
 __all__ = [
     "AgreementResult", "run_agreement", "check_agreement", "wasserstein1_samples_grid",
     "GapResult", "run_gaps", "log_evidence_grid", "PsisResult", "run_psis", "check_psis",
-    "SbcResult", "run_sbc", "check_sbc", "kl_q_p_grid", "KlByShapeResult", "run_kl_by_shape",
+    "SbcResult", "run_sbc", "check_sbc", "kl_q_p_grid", "kl_standard_error",
+    "KlByShapeResult", "run_kl_by_shape",
     "ExpectedCoverageResult",
     "run_expected_coverage", "check_expected_coverage", "w1_noise_floor",
 ]
@@ -62,6 +63,14 @@ def kl_q_p_grid(logq: np.ndarray, grid: np.ndarray, density: np.ndarray) -> np.n
     q_mass = np.maximum(np.trapezoid(np.exp(logq), grid, axis=1), 1e-12)
     integrand = _q_times(logq, logq - np.log(np.maximum(density, 1e-300)))
     return np.trapezoid(integrand, grid, axis=1) / q_mass
+
+
+def kl_standard_error(kl: np.ndarray) -> float:
+    """The standard error of the mean KL over the rows (sd / sqrt(n)): the mean of a few
+    hundred rows moves by about this much with the rows drawn (measured: R7's discrete seed-1
+    run 0.054 +- 0.007 on the reference rows, 0.048 +- 0.005 on 200 others), and a few rows
+    with KL above a nat can carry it."""
+    return float(kl.std(ddof=1) / np.sqrt(len(kl))) if len(kl) > 1 else float("nan")
 
 
 @dataclass(frozen=True)
