@@ -1,17 +1,17 @@
 """The guide's refit at the training rows' states against other states, the model frozen.
 
 For each run (a cut fit with `--guide-fit simulated`), the guide's linear layers are
-re-initialized under a fixed seed and it is refitted on draws from the run's frozen model once
-per state distribution: by default at the training rows' states (`--guide-states rows`, what
-the run did) and at half recombined states (`--guide-states recombined`); `--states` names
-others (mirrored, envelope); `--guide NAME[:ARGS]` (and `--guide-hidden`) refits a new guide
-of another family or size instead of the run's. Each with the run's own schedule and early
-stopping. All refits start from the same initial guide and meet the same model, so the state
-distribution (or the guide) is the only difference. Each is scored on the test rows
-(maneuvers the training runs do not have): MSLL and coverage against the truth, the guide's
-log loss above its model's exact posterior on 3,000 of them (the amortization gap), and the
-reference check on 200 rows (mean KL, median |Δmean| / sd, sd ratio, k̂ > 0.7). Run (a few
-minutes per run and refit on one core):
+re-initialized under a fixed seed (`--init-seed`, 123) and it is refitted on draws from the
+run's frozen model once per state distribution: by default at the training rows' states
+(`--guide-states rows`, what the run did) and at half recombined states (`--guide-states
+recombined`); `--states` names others (mirrored, envelope); `--guide NAME[:ARGS]` (and
+`--guide-hidden`) refits a new guide of another family or size instead of the run's. Each
+with the run's own schedule and early stopping. All refits start from the same initial guide
+and meet the same model, so the state distribution (or the guide) is the only difference.
+Each is scored on the test rows (maneuvers the training runs do not have): MSLL and coverage
+against the truth, the guide's log loss above its model's exact posterior on 3,000 of them
+(the amortization gap), and the reference check on 200 rows (mean KL, median |Δmean| / sd,
+sd ratio, k̂ > 0.7). Run (a few minutes per run and refit on one core):
 
     R=runs/study/cont/p-mu---state--mixed-with-the-population-prior-on-held-out-runs
     .venv/bin/python benchmarks/guide_states.py $R-s0 $R-s1 --results docs/results.md \\
@@ -29,6 +29,7 @@ import torch
 from _page import add_page_arguments, check_page, write_page  # the helper beside this script
 
 STATES = ("rows", "recombined")  # the default comparison; --states names others
+INIT_SEED = 123  # the initial guide's seed (--init-seed: another start of the same refit)
 
 
 def _score(run, test, sub, exact_nll: float) -> dict:
@@ -48,7 +49,7 @@ def _score(run, test, sub, exact_nll: float) -> dict:
                                                  "sd_ratio_median", "khat_share_above_0_7")}}
 
 
-def _fresh_guide(run, part: str, hidden: tuple[int, ...] | None):
+def _fresh_guide(run, part: str, hidden: tuple[int, ...] | None, init_seed: int = INIT_SEED):
     """A new guide of family ``part`` (NAME[:ARGS]) for the run's frozen model, sharing its
     normalizer, built under a fixed seed: the refit then compares guide families too."""
     import dataclasses
@@ -60,14 +61,15 @@ def _fresh_guide(run, part: str, hidden: tuple[int, ...] | None):
     spec = dataclasses.replace(guide_spec_from_dict(run.config["guide"]), guide=name,
                                guide_args=args, imports={},
                                **({"hidden": hidden} if hidden else {}))
-    torch.manual_seed(123)
+    torch.manual_seed(init_seed)
     return build_guide(spec, run.model.normalizer, run.model.prior, run.model.label_sigma,
                        num_rows=run.config["data"]["rows"])
 
 
 def compare(run_dir: Path, rows: int, states_list: tuple[str, ...] = STATES,
             guide: str | None = None, hidden: tuple[int, ...] | None = None,
-            patience: int | None = None, reverse_kl: float | None = None) -> list[dict]:
+            patience: int | None = None, reverse_kl: float | None = None,
+            init_seed: int = INIT_SEED) -> list[dict]:
     from rfe_pyro import load_run
     from rfe_pyro.data.tensors import TireData
     from rfe_pyro.evaluation.workflow import run_data
@@ -85,15 +87,16 @@ def compare(run_dir: Path, rows: int, states_list: tuple[str, ...] = STATES,
     sub = test.subset(torch.randperm(len(test), generator=g)[:rows])
     exact_nll = float(quadrature_posterior(run.model, sub, grid_size=3001).nll.mean())
     if guide is not None or hidden is not None:
-        run.guide = _fresh_guide(run, guide or run.config["guide"]["guide"], hidden)
-    torch.manual_seed(123)
+        run.guide = _fresh_guide(run, guide or run.config["guide"]["guide"], hidden, init_seed)
+    torch.manual_seed(init_seed)
     for m in run.guide.modules():  # one initial guide for every refit
         if isinstance(m, torch.nn.Linear):
             m.reset_parameters()
     initial = copy.deepcopy(run.guide.state_dict())
     label = " ".join(filter(None, [guide or "the run's", "x".join(map(str, hidden or ())),
                                    f"patience {patience}" if patience else "",
-                                   f"reverse KL {reverse_kl:g}" if reverse_kl else ""]))
+                                   f"reverse KL {reverse_kl:g}" if reverse_kl else "",
+                                   f"init seed {init_seed}" if init_seed != INIT_SEED else ""]))
     out = []
     for states in states_list:
         cfg = TrainConfig(**{**run.config["train"], "guide_states": states, "progress": False,
@@ -130,6 +133,8 @@ def main() -> None:
                     "the run's)")
     ap.add_argument("--reverse-kl", type=float, metavar="W",
                     help="the refits' weight on the mode-seeking KL (default: the run's)")
+    ap.add_argument("--init-seed", type=int, default=INIT_SEED,
+                    help="the seed of the one initial guide: another start of the same refits")
     add_page_arguments(ap, "guide states")
     args = ap.parse_args()
     check_page(args)
@@ -137,10 +142,11 @@ def main() -> None:
     hidden = tuple(args.guide_hidden) if args.guide_hidden else None
     res = [r for run in args.runs
            for r in compare(run, args.rows, tuple(args.states), args.guide, hidden,
-                            args.patience, args.reverse_kl)]
+                            args.patience, args.reverse_kl, args.init_seed)]
     lines = ["| run | guide | states | test MSLL | coverage 68 / 95 / 99 | guide − exact, nats | "
              "KL(q‖exact) | median abs(Δmean)/sd | median sd ratio | k̂ > 0.7 % | "
-             "held-out cross-entropy | refit steps / s |", "|---|" + "---|" * 11]
+             "held-out objective (the refit's validation) | refit steps / s |",
+             "|---|" + "---|" * 11]
     for r in res:
         cov = " / ".join(f"{100 * c:.1f}" for c in r["cov"])
         lines.append(f"| {r['run']} | {r['guide']} | {r['states']} | {r['msll']:.3f} | {cov} "
