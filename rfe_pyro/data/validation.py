@@ -257,7 +257,8 @@ def _swap_block(page: str, markers: tuple[str, str], block: str, what: str) -> s
 #: the markers of a page's table of contents, which every section write rebuilds
 CONTENTS_MARKERS = ("<!-- rfe contents: written by a command, do not edit -->",
                     "<!-- rfe end contents -->")
-_SECTION_BEGIN = re.compile(r"<!-- rfe section (.+?): written by a command, do not edit -->")
+# any section's begin marker, from the one place that spells it
+_SECTION_BEGIN = re.compile("(.+?)".join(map(re.escape, _section_markers("\0")[0].split("\0"))))
 
 
 def with_contents(page: str) -> str:

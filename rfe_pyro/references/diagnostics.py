@@ -13,7 +13,7 @@ import numpy as np
 from scipy import special, stats
 
 from rfe_pyro.evaluation.metrics import CheckResult
-from rfe_pyro.references.oracle import grid_quantiles
+from rfe_pyro.references.oracle import GridPosterior, grid_quantiles
 
 __all__ = [
     "AgreementResult", "run_agreement", "check_agreement", "wasserstein1_samples_grid",
@@ -98,16 +98,16 @@ class KlByShapeResult:
                 "other_mean": mean(~sk)}
 
 
-def run_kl_by_shape(kl: np.ndarray, grid: np.ndarray, density: np.ndarray) -> KlByShapeResult:
-    """Each row's KL beside its exact posterior's skewness, from the density (N, G) on
-    ``grid`` (measured on R7's four paper-scale runs: the 15-20 % of rows with |skewness| > 1
-    have 1.8-4.5 times the others' mean KL on three; on the fourth the same, its KL carried
-    by one row of 1.6 nats)."""
-    d = density / np.maximum(np.trapezoid(density, grid, axis=1), 1e-300)[:, None]
-    mean = np.trapezoid(d * grid, grid, axis=1)
-    var = np.trapezoid(d * (grid - mean[:, None]) ** 2, grid, axis=1)
-    third = np.trapezoid(d * (grid - mean[:, None]) ** 3, grid, axis=1)
-    return KlByShapeResult(np.asarray(kl, dtype=float), third / np.maximum(var, 1e-300) ** 1.5)
+def run_kl_by_shape(kl: np.ndarray, exact: GridPosterior) -> KlByShapeResult:
+    """Each row's KL beside its exact posterior's skewness: the third central moment of
+    ``exact``'s normalized density over the cube of the sd it already holds (measured on R7's
+    four paper-scale runs: the 15-20 % of rows with |skewness| > 1 have 1.8-4.5 times the
+    others' mean KL on three; on the fourth the same, its KL carried by one row of 1.6
+    nats)."""
+    g, dens = exact.grid, exact.density.astype(np.float64)
+    third = np.trapezoid(dens * (g - exact.mean[:, None]) ** 3, g, axis=1)
+    return KlByShapeResult(np.asarray(kl, dtype=float),
+                           third / np.maximum(exact.sd, 1e-300) ** 3)
 
 
 @dataclass(frozen=True)

@@ -128,20 +128,30 @@ def test_kl_and_gaps_by_quadrature() -> None:
 
 def test_kl_by_shape_finds_the_rows_that_carry_the_kl() -> None:
     # 20 Gaussian rows and 5 Gamma(2) rows (skewness 2 / sqrt(2) = 1.41) on one grid
+    from rfe_pyro.references.oracle import GridPosterior
+
     grid = np.linspace(-6.0, 30.0, 40001)
-    dens = np.stack([stats.norm.pdf(grid)] * 20 + [stats.gamma.pdf(grid, 2.0)] * 5)
-    r = D.run_kl_by_shape(np.zeros(25), grid, dens)
+
+    def exact(n_normal: int, n_gamma: int) -> GridPosterior:
+        return GridPosterior(
+            grid, np.stack([stats.norm.pdf(grid)] * n_normal
+                           + [stats.gamma.pdf(grid, 2.0)] * n_gamma),
+            np.r_[np.zeros(n_normal), np.full(n_gamma, 2.0)],
+            np.r_[np.ones(n_normal), np.full(n_gamma, np.sqrt(2.0))], None, None)
+
+    both = exact(20, 5)
+    r = D.run_kl_by_shape(np.zeros(25), both)
     assert np.allclose(r.skewness[:20], 0.0, atol=1e-6)
     assert np.allclose(r.skewness[20:], 2 / np.sqrt(2), atol=1e-3)
     kl = np.r_[np.full(20, 0.01), np.full(5, 0.2)]  # the skewed rows carry the KL
-    w = D.run_kl_by_shape(kl, grid, dens).summary(top=0.2)
+    w = D.run_kl_by_shape(kl, both).summary(top=0.2)
     assert w["skewed_rows"] == pytest.approx(0.2) and w["top_share"] == pytest.approx(1 / 1.2)
     assert w["skewed_mean"] == pytest.approx(0.2) and w["other_mean"] == pytest.approx(0.01)
     # the other way: the KL on the symmetric rows
-    w = D.run_kl_by_shape(kl[::-1], grid, dens).summary(top=0.2)
+    w = D.run_kl_by_shape(kl[::-1], both).summary(top=0.2)
     assert w["skewed_mean"] == pytest.approx(0.01)
     assert w["other_mean"] == pytest.approx((5 * 0.2 + 15 * 0.01) / 20)
-    assert np.isnan(D.run_kl_by_shape(kl[:20], grid, dens[:20]).summary()["skewed_mean"])
+    assert np.isnan(D.run_kl_by_shape(kl[:20], exact(20, 0)).summary()["skewed_mean"])
 
 
 def test_bounded_guide_read_outs_match_quadrature() -> None:
