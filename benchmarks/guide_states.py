@@ -73,7 +73,7 @@ def compare(run_dir: Path, rows: int, states_list: tuple[str, ...] = STATES,
     from rfe_pyro import load_run
     from rfe_pyro.data.tensors import TireData
     from rfe_pyro.evaluation.workflow import run_data
-    from rfe_pyro.inference.svi import TrainConfig, _split_and_label, fit_guide
+    from rfe_pyro.inference.svi import TrainConfig, _split_and_label, fit_guide, reinitialized
     from rfe_pyro.references.nuts import quadrature_posterior
 
     run = load_run(run_dir)
@@ -88,10 +88,7 @@ def compare(run_dir: Path, rows: int, states_list: tuple[str, ...] = STATES,
     exact_nll = float(quadrature_posterior(run.model, sub, grid_size=3001).nll.mean())
     if guide is not None or hidden is not None:
         run.guide = _fresh_guide(run, guide or run.config["guide"]["guide"], hidden, init_seed)
-    torch.manual_seed(init_seed)
-    for m in run.guide.modules():  # one initial guide for every refit
-        if isinstance(m, torch.nn.Linear):
-            m.reset_parameters()
+    reinitialized(run.guide, init_seed)  # one initial guide for every refit
     initial = copy.deepcopy(run.guide.state_dict())
     label = " ".join(filter(None, [guide or "the run's", "x".join(map(str, hidden or ())),
                                    f"patience {patience}" if patience else "",

@@ -141,6 +141,12 @@ CONFIGS = {
     "the posterior recipe, the refit by the KL both ways": _POSTERIOR,
     "the posterior recipe by the KL both ways, the data's own tire file": [
         *_POSTERIOR, "--tire", "{data}/tire_front.tir"],
+    # without the warm start the tire model's fit still moves the guide (through the labelled
+    # rows' ELBO), to a start 1.2-3 times worse by the refit's held-out objective than the
+    # guide as built, and fresh refits on the frozen models (guide_states.py) reached about
+    # half the discrete seed 1's KL: here the refit starts from the guide as built
+    "the posterior recipe, the refit from the guide as built": [
+        *_POSTERIOR, "--guide-start", "built"],
 }
 
 

@@ -203,7 +203,7 @@ def _given_settings(args: argparse.Namespace) -> tuple[dict, dict, dict]:
         guide["label_update"] = False
     train = {k: getattr(args, k) for k in ("labelled_fraction", "supervised_weight", "cut",
                                            "validate_on", "guide_fit", "guide_states", "warm_start",
-                                           "reverse_kl")
+                                           "reverse_kl", "guide_start", "guide_restarts")
              if getattr(args, k) is not None}
     if args.guide_steps is not None:
         train["guide_steps"] = args.guide_steps
@@ -291,6 +291,10 @@ def _print_trained(run, out: Path) -> None:
               f"{' by the KL both ways' if both else ''}: "
               f"{refit['steps_run']} steps in {refit['seconds']:.0f} s, best validation "
               f"{watched} {best_ce:.3f} nats/row at step {refit['best_step']}")
+        if refit.get("starts"):
+            print(f"  of {len(refit['starts'])} starts, kept start {refit['chosen'] + 1}: "
+                  "their best " + ", ".join(f"{st['best_val']:.3f}" for st in refit["starts"])
+                  + f" in {refit['seconds']:.0f} s in all")
     _warn_unconverged("", "validation -ELBO", "train longer (--steps)",
                       h.get("convergence", {}))
     _warn_unconverged("the guide's refit ", "its validation", "give it more steps "
@@ -610,7 +614,7 @@ def _add_train(sub) -> None:
     from guides import GUIDES
     from models import DECODERS, LIKELIHOODS, PRIORS
     from rfe_pyro.inference.recipes import DEFAULT_RECIPE, RECIPES
-    from rfe_pyro.inference.svi import ELBOS, GUIDE_STATES
+    from rfe_pyro.inference.svi import ELBOS, GUIDE_STARTS, GUIDE_STATES
     from rfe_pyro.parts import format_part
     from rfe_pyro.physics.tir import default_tire_path
 
@@ -723,6 +727,17 @@ def _add_train(sub) -> None:
                     "beside the mass-covering KL in the refit (one draw from q per row; 0: off): "
                     "it charges q for mass where the exact posterior has none"
                     + _recipes_say(lambda m, g, t: f"{t.reverse_kl:g}"))
+    tr.add_argument("--guide-start", choices=GUIDE_STARTS,
+                    help="with --no-warm-start, where the guide's refit starts: the guide as "
+                    "the tire model's fit left it (trained: the labelled rows' ELBO moves it) "
+                    "or as it was built (built)"
+                    + _recipes_say(lambda m, g, t: t.guide_start))
+    tr.add_argument("--guide-restarts", type=int, metavar="K",
+                    help="with --guide-fit exact or simulated, refit the guide from K starts "
+                    "(the guide --guide-start names, then K - 1 re-initializations of it "
+                    "under the seed) and "
+                    "keep the one with the lowest held-out objective; each start costs one "
+                    "refit" + _recipes_say(lambda m, g, t: str(t.guide_restarts)))
     tr.add_argument("--paper-guide", action="store_true",
                     help="labelled rows use the plain amortized q (the paper) instead of q "
                     "updated in closed form by their informative prior")

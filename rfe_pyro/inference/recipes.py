@@ -32,7 +32,8 @@ __all__ = ["Recipe", "RECIPES", "DEFAULT_RECIPE", "TRAIN_FIELDS"]
 
 #: the training settings a recipe may set
 TRAIN_FIELDS = ("cut", "labelled_fraction", "supervised_weight", "validate_on", "guide_fit",
-                "guide_states", "warm_start", "reverse_kl")
+                "guide_states", "warm_start", "reverse_kl", "guide_start",
+                "guide_restarts")
 
 
 @dataclass(frozen=True)

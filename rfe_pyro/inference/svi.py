@@ -55,9 +55,14 @@ ELBOS = ("meanfield", "trace", "iwae", "rws")
 #: (measured: a fully labelled cut fit's best step 2,250 of 20,000, its model's exact
 #: posterior log loss -0.61 against -0.80 for the same model fitted to the end)
 VALIDATE_ON = ("objective", "unlabelled", "labelled")
+#: the seed offset of the guide refit's k-th start (``config.seed + RESTART_SEED * k``):
+#: far from the other streams drawn from ``config.seed`` (+1, +2, +3)
+RESTART_SEED = 1000
 #: the cut fit's refits of the guide to its frozen model's posterior (see :func:`fit_guide`)
 GUIDE_REFITS = ("exact", "simulated")
 GUIDE_STATES = ("rows", "recombined", "mirrored", "envelope")
+#: where the guide's refit starts (see ``TrainConfig.guide_start``)
+GUIDE_STARTS = ("trained", "built")
 
 
 class TrainingError(RuntimeError):
@@ -132,6 +137,20 @@ class TrainConfig:
     #: exact posterior's edge where the force needs a friction at least so high is steep,
     #: and a mixture fitted by the mass-covering KL alone leaves mass below it
     reverse_kl: float = 0.0
+    #: where the guide's refit starts: "trained" (the guide as the tire model's fit left it)
+    #: or "built" (as :func:`fit` received it, the first phase undone). Without the warm
+    #: start the first phase still moves the guide, through the labelled rows' ELBO (their q
+    #: folded with the informative prior, :class:`~guides.amortized.LabelUpdate`), and away
+    #: from the unlabelled rows' posterior: measured on the discrete seed-1 study run, the
+    #: refit's held-out objective at its start 134 nats/row against 45 for the guide as built
+    guide_start: str = "trained"
+    #: starts of the guide's refit (``guide_fit`` "exact" or "simulated"): the first from the
+    #: guide as it is, each other from the same guide with its linear layers re-initialized
+    #: under ``seed`` and the start's number; the start with the lowest validation objective
+    #: is kept. The refit lands in optima whose KL to the exact posterior differs by up to a
+    #: factor of two between starts, and that objective ranks the starts as the KL does
+    #: (benchmarks/guide_states.py --init-seed, docs/results.md); each start costs one refit
+    guide_restarts: int = 1
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 1 or self.num_particles < 1:
@@ -169,7 +188,8 @@ class TrainConfig:
             raise ValueError(f"guide_states {self.guide_states!r} needs guide_fit 'simulated' "
                              "(only a refit on draws from the model chooses its states)")
         if not self.warm_start and self.validate_on != "labelled":
-            raise ValueError("warm_start False leaves the guide untrained until its refit: "
+            raise ValueError("warm_start False leaves the guide to the labelled rows' "
+                             "objective until its refit: "
                              "it needs validate_on 'labelled' (and so cut and guide_fit "
                              "'exact' or 'simulated')")
         if not (math.isfinite(self.reverse_kl) and self.reverse_kl >= 0):
@@ -177,6 +197,19 @@ class TrainConfig:
         if self.reverse_kl > 0 and self.guide_fit != "simulated":
             raise ValueError("reverse_kl weighs a term of the simulated refit: it needs "
                              "guide_fit 'simulated'")
+        if self.guide_start not in GUIDE_STARTS:
+            raise ValueError(f"guide_start must be one of {', '.join(GUIDE_STARTS)}, got "
+                             f"{self.guide_start!r}")
+        if self.guide_start == "built" and self.warm_start:
+            raise ValueError("guide_start 'built' undoes the first phase's training of the "
+                             "guide: it needs warm_start False (the warm start would be lost)")
+        if self.guide_restarts < 1:
+            raise ValueError(f"guide_restarts must be >= 1, got {self.guide_restarts}")
+        if self.guide_restarts > 1 and (self.guide_fit not in GUIDE_REFITS
+                                        or self.val_fraction == 0):
+            raise ValueError("guide_restarts > 1 chooses among refits of the guide by their "
+                             "held-out objective: it needs guide_fit 'exact' or 'simulated' "
+                             "and val_fraction > 0")
         if self.guide_steps is not None and self.guide_steps < 1:
             raise ValueError("guide_steps must be >= 1 (or None: steps)")
         if self.cut and self.labelled_fraction == 0:
@@ -451,14 +484,15 @@ def _set_rng_state(st: dict) -> None:
 
 
 def _save_checkpoint(path: Path, state: _State, model, guide, opt, batches: Minibatches,
-                     meta: dict, sched) -> None:
+                     meta: dict, sched, guide_built: dict | None = None) -> None:
     from rfe_pyro.data.validation import atomic_path
 
     blob = {"meta": meta, "step": state.step, "running": state.running,
             "stopper": state.stopper.state_dict(), "res": state.res.to_dict(),
             "model": model.state_dict(), "guide": guide.state_dict(),
             "opt": opt.state_dict(), "batches": batches.state_dict(), "rng": _rng_state(),
-            "sched": sched.state_dict()}
+            "sched": sched.state_dict(),
+            **({"guide_built": guide_built} if guide_built is not None else {})}
     with atomic_path(path) as tmp:
         torch.save(blob, tmp)
 
@@ -643,8 +677,45 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
     (:class:`SimulatedPosteriorFit`), plus ``config.reverse_kl`` times the mode-seeking
     KL. Adam with the same schedule and early stopping on the validation rows' cross-entropy
     to their exact posteriors (deterministic) either way, plus the same weight times their
-    -ELBO (:func:`validation_loss`); the best guide is kept. Returns its history; raises
-    :class:`TrainingError` when it does not improve."""
+    -ELBO (:func:`validation_loss`); the best guide is kept. With ``config.guide_restarts``
+    > 1 the refit runs once more from each re-initialized start (:func:`reinitialized`) and
+    the start with the lowest validation objective is kept; its history gains ``starts``
+    (each start's best validation objective, steps and seconds) and ``chosen`` (its index).
+    Returns the kept refit's history; raises :class:`TrainingError` when a start does not
+    improve."""
+    if config.guide_restarts == 1:
+        return _refit(model, guide, data, val, config)
+    initial = copy.deepcopy(guide.state_dict())
+    starts, kept = [], None
+    for k in range(config.guide_restarts):
+        if k:
+            guide.load_state_dict(initial)
+            reinitialized(guide, config.seed + RESTART_SEED * k)
+        out = _refit(model, guide, data, val, config)
+        starts.append({"best_val": min(out["val_loss"]), "steps_run": out["steps_run"],
+                       "best_step": out["best_step"], "seconds": out["seconds"]})
+        if kept is None or starts[-1]["best_val"] < starts[kept[0]]["best_val"]:
+            kept = (k, out, copy.deepcopy(guide.state_dict()))
+    guide.load_state_dict(kept[2])
+    return {**kept[1], "starts": starts, "chosen": kept[0],
+            "seconds": sum(st["seconds"] for st in starts)}
+
+
+def reinitialized(module: nn.Module, seed: int) -> nn.Module:
+    """``module`` with every linear layer's weights drawn afresh (PyTorch's default
+    initialization) under ``seed``, the global random stream left as it was: another start
+    of the same network. Other parameters and buffers are kept."""
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        for m in module.modules():
+            if isinstance(m, nn.Linear):
+                m.reset_parameters()
+    return module
+
+
+def _refit(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | None,
+           config: TrainConfig) -> dict:
+    """One start of :func:`fit_guide`."""
     exact = ExactPosteriorFit()
     simulated = config.guide_fit == "simulated"
     t0 = time.perf_counter()
@@ -775,7 +846,13 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     if resume is not None:
         st = _restore(resume, model, guide, opt, batches, stopper)
         sched.load_state_dict(resume["sched"])
+        built = resume.get("guide_built")
+        if config.guide_start == "built" and built is None:
+            raise ValueError("this checkpoint does not hold the guide as built, which "
+                             "guide_start 'built' refits from: train again without resuming")
     else:
+        # the refit's start, when it is the guide as given (the first phase moves it)
+        built = copy.deepcopy(guide.state_dict()) if config.guide_start == "built" else None
         st = _State(stopper)
         if val is not None:
             st.res.val_loss0 = val_fn(model, guide, val, **val_kw)
@@ -814,7 +891,7 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
             if checkpoint is not None and step % config.checkpoint_every == 0 and not stop:
                 res.seconds = seconds0 + time.perf_counter() - t0
                 _save_checkpoint(Path(checkpoint), st, model, guide, opt, batches,
-                                 {"seed": config.seed}, sched)
+                                 {"seed": config.seed}, sched, built)
             if on_step is not None:
                 on_step(step, value)
             if stop:
@@ -832,6 +909,8 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     res.convergence = convergence_report(res, config, _grad_norm(opt))
     if config.guide_fit in GUIDE_REFITS:
         res.prior_calibration = _calibrate_prior(model, val, val_kw.get("mu_label"))
+        if built is not None:
+            guide.load_state_dict(built)
         res.guide_fit = fit_guide(model, guide, data, val, config)
     res.seconds = seconds0 + time.perf_counter() - t0
     return res

@@ -1,0 +1,147 @@
+"""Where the guide's refit starts: the guide as built or as trained, and the best of K starts."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+
+from guides import GuideSpec, build_guide
+from models import ModelSpec, build_model
+from rfe_pyro.inference import svi
+from rfe_pyro.inference.svi import TrainConfig, _split_and_label, fit, fit_guide, reinitialized
+from rfe_pyro.nets import Normalizer
+from tests.helpers import synthetic
+
+#: a cut fit without the warm start whose refit runs on draws from its model
+_COLD = {"steps": 150, "batch_size": 256, "lr": 3e-3, "val_every": 50, "progress": False,
+         "cut": True, "guide_fit": "simulated", "validate_on": "labelled",
+         "val_fraction": 0.25, "warm_start": False, "guide_steps": 50}
+
+
+def _parts(data):
+    norm = Normalizer(2).fit(data.inputs, data.obs)
+    model = build_model(ModelSpec(), norm)
+    guide = build_guide(GuideSpec(guide="mixture", guide_args={"components": 2}), norm,
+                        model.prior, model.label_sigma)
+    return model, guide
+
+
+def _first_weight(module: torch.nn.Module) -> torch.Tensor:
+    return next(m for m in module.modules() if isinstance(m, torch.nn.Linear)).weight
+
+
+@pytest.mark.parametrize("start", ["trained", "built"])
+def test_the_refit_starts_from_the_guide_its_config_names(start: str) -> None:
+    data = synthetic(1600, runs=6)
+    model, guide = _parts(data)
+    as_built = copy.deepcopy(guide)
+    config = TrainConfig(**_COLD, guide_start=start)
+    res = fit(model, guide, data, config)
+    train, val, _ = _split_and_label(data, None, config)
+    # the refit's objective at its start, for the guide as built, against the frozen model
+    again = fit_guide(model, as_built, train, val, TrainConfig(**{**_COLD, "guide_steps": 1}))
+    if start == "built":
+        assert res.guide_fit["val_loss0"] == pytest.approx(again["val_loss0"], rel=1e-6)
+    else:  # the first phase moved the guide (the labelled rows' objective trains it)
+        assert res.guide_fit["val_loss0"] != pytest.approx(again["val_loss0"], rel=1e-3)
+
+
+def test_a_start_from_the_guide_as_built_needs_no_warm_start_and_a_known_name() -> None:
+    with pytest.raises(ValueError, match="guide_start 'built' .* warm_start False"):
+        TrainConfig(cut=True, guide_fit="simulated", validate_on="labelled", guide_start="built")
+    with pytest.raises(ValueError, match="guide_start must be one of trained, built"):
+        TrainConfig(guide_start="fresh")
+
+
+def test_restarts_need_a_refit_and_held_out_runs() -> None:
+    with pytest.raises(ValueError, match="guide_restarts must be >= 1"):
+        TrainConfig(guide_restarts=0)
+    with pytest.raises(ValueError, match="guide_restarts > 1 .* guide_fit 'exact' or"):
+        TrainConfig(guide_restarts=2)
+    with pytest.raises(ValueError, match="val_fraction > 0"):
+        TrainConfig(cut=True, guide_fit="exact", val_fraction=0.0, guide_restarts=2)
+    assert TrainConfig(cut=True, guide_fit="exact", guide_restarts=3).guide_restarts == 3
+
+
+def test_reinitialized_draws_new_linear_weights_under_its_seed_and_keeps_the_stream() -> None:
+    data = synthetic(200)
+    _, guide = _parts(data)
+    before = copy.deepcopy(guide.state_dict())
+    torch.manual_seed(5)
+    expected = torch.rand(3)
+    torch.manual_seed(5)
+    a = reinitialized(copy.deepcopy(guide), 7)
+    assert torch.equal(torch.rand(3), expected)  # the global stream is where it was
+    b = reinitialized(copy.deepcopy(guide), 7)
+    c = reinitialized(copy.deepcopy(guide), 8)
+    assert torch.equal(_first_weight(a), _first_weight(b))
+    assert not torch.equal(_first_weight(a), _first_weight(c))
+    assert not torch.equal(_first_weight(a), before[next(k for k in before
+                                                         if k.endswith("weight"))])
+    # what is not a linear layer (the mixture's component offsets, the normalizer) is kept
+    for name, value in before.items():
+        if "offsets" in name or "normalizer" in name:
+            assert torch.equal(a.state_dict()[name], value)
+
+
+def test_restarts_keep_the_start_with_the_lowest_held_out_objective(monkeypatch) -> None:
+    data = synthetic(400, runs=4)
+    model, guide = _parts(data)
+    train, val = data.split_runs(0.25, seed=0)
+    initial = copy.deepcopy(guide.state_dict())
+    bests = [3.0, 1.0, 2.0]  # start 1 is the best: neither the first nor the last
+    entry: list[torch.Tensor] = []
+
+    def fake_refit(model, guide, data, val, config) -> dict:
+        k = len(entry)
+        entry.append(_first_weight(guide).detach().clone())
+        with torch.no_grad():
+            _first_weight(guide).fill_(float(k))  # marks the guide this start leaves
+        return {"val_loss": [bests[k] + 1.0, bests[k]], "steps_run": 10 * (k + 1),
+                "best_step": 5, "seconds": 1.5, "val_loss0": 9.0}
+
+    monkeypatch.setattr(svi, "_refit", fake_refit)
+    config = TrainConfig(cut=True, guide_fit="simulated", guide_restarts=3, seed=4)
+    out = fit_guide(model, guide, train, val, config)
+    assert out["chosen"] == 1 and out["steps_run"] == 20
+    assert [st["best_val"] for st in out["starts"]] == bests
+    assert out["seconds"] == pytest.approx(4.5)  # every start's time
+    assert bool((_first_weight(guide) == 1.0).all())  # the kept start's guide
+    # start 0 from the guide as given; start k from it re-initialized under seed + 1000 k
+    assert torch.equal(entry[0], initial[next(k for k in initial if k.endswith("weight"))])
+    for k in (1, 2):
+        ref = copy.deepcopy(guide)
+        ref.load_state_dict(initial)
+        assert torch.equal(entry[k], _first_weight(reinitialized(ref, 4 + svi.RESTART_SEED * k)))
+    assert not torch.equal(entry[1], entry[2])
+
+
+def test_one_start_is_the_refit_itself(monkeypatch) -> None:
+    calls = []
+    monkeypatch.setattr(svi, "_refit", lambda *a: calls.append(a) or {"val_loss": [1.0]})
+    data = synthetic(200, runs=4)
+    model, guide = _parts(data)
+    out = fit_guide(model, guide, data, data, TrainConfig(cut=True, guide_fit="exact"))
+    assert out == {"val_loss": [1.0]} and len(calls) == 1  # no starts recorded, no copies
+
+
+def test_rfe_train_with_two_refit_starts_says_which_it_kept(small_dataset, tmp_path,
+                                                            capsys) -> None:
+    import json
+
+    from rfe_pyro.cli import main
+
+    out = tmp_path / "run"
+    assert main(["train", "--recipe", "paper", str(small_dataset), "--out", str(out),
+                 "--steps", "100", "--cut", "--guide-fit", "simulated", "--guide-hidden",
+                 "16", "16", "--label-sigma", "0.005,0.005", "--supervised-weight", "0",
+                 "--validate-on", "labelled", "--no-warm-start", "--guide-start", "built",
+                 "--guide-restarts", "2", "--guide-steps", "60", "--no-baseline",
+                 "--quiet"]) == 0
+    assert "of 2 starts, kept start" in capsys.readouterr().out
+    h = json.loads((out / "history.json").read_text())
+    starts = h["guide_fit"]["starts"]
+    assert len(starts) == 2 and h["guide_fit"]["chosen"] in (0, 1)
+    assert min(h["guide_fit"]["val_loss"]) == min(st["best_val"] for st in starts)
