@@ -47,12 +47,17 @@ _R5E = [*_HYBRID_CUT, *_ON_DRAWS, "--prior", "state:min_scale=0.08,population_mi
 #: R6: R5e with a larger guide fitted afresh (the last flags replace the first)
 _R6 = [*_R5E, "--no-warm-start", "--guide", "mixture:components=6", "--guide-hidden",
        "256", "256", "256"]
-#: `rfe train`'s default recipe, `posterior`, spelled out: R6 refitted by the KL both ways
+#: R7, `rfe train`'s default recipe until stop 30: R6 refitted by the KL both ways
 _POSTERIOR = [*_R6, "--reverse-kl", "1"]
+#: R8, `rfe train`'s default recipe, `posterior`, spelled out: R7 refitted from the guide as
+#: built
+_R8 = [*_POSTERIOR, "--guide-start", "built"]
 
 #: configuration name -> `rfe train` arguments over `--recipe paper` (so that each row keeps
 #: what it measured when it was written; "{data}" stands for the dataset's folder); the
-#: last row is `rfe train`'s default recipe, `posterior` (the envelope row was until it)
+#: row "the posterior recipe, the refit from the guide as built" is `rfe train`'s default
+#: recipe, `posterior` (the rows "... the refit by the KL both ways" and "... the envelope's
+#: states" were before it)
 CONFIGS = {
     "normal guide (the paper's recipe)": [],
     "paper guide (no label update)": ["--paper-guide"],
@@ -145,8 +150,9 @@ CONFIGS = {
     # rows' ELBO), to a start 1.2-3 times worse by the refit's held-out objective than the
     # guide as built, and fresh refits on the frozen models (guide_states.py) reached about
     # half the discrete seed 1's KL: here the refit starts from the guide as built
-    "the posterior recipe, the refit from the guide as built": [
-        *_POSTERIOR, "--guide-start", "built"],
+    "the posterior recipe, the refit from the guide as built": _R8,
+    "the posterior recipe from the guide as built, the data's own tire file": [
+        *_R8, "--tire", "{data}/tire_front.tir"],
 }
 
 
