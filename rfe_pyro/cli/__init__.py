@@ -287,13 +287,15 @@ def _print_trained(run, out: Path) -> None:
         how = " on draws from its model" if drawn else ""
         both = run.config["train"].get("reverse_kl", 0.0)  # > 0 only on draws
         watched = f"cross-entropy + {both:g} x -ELBO" if both else "cross-entropy"
+        starts = refit.get("starts") or []
+        own_s = starts[refit["chosen"]]["seconds"] if starts else refit["seconds"]
         print(f"then the guide refitted to its model's exact posterior{how}"
               f"{' by the KL both ways' if both else ''}: "
-              f"{refit['steps_run']} steps in {refit['seconds']:.0f} s, best validation "
+              f"{refit['steps_run']} steps in {own_s:.0f} s, best validation "
               f"{watched} {best_ce:.3f} nats/row at step {refit['best_step']}")
-        if refit.get("starts"):
-            print(f"  of {len(refit['starts'])} starts, kept start {refit['chosen'] + 1}: "
-                  "their best " + ", ".join(f"{st['best_val']:.3f}" for st in refit["starts"])
+        if starts:
+            print(f"  of {len(starts)} starts, kept start {refit['chosen'] + 1}: "
+                  "their best " + ", ".join(f"{st['best_val']:.3f}" for st in starts)
                   + f" in {refit['seconds']:.0f} s in all")
     _warn_unconverged("", "validation -ELBO", "train longer (--steps)",
                       h.get("convergence", {}))

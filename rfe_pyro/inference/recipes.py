@@ -13,9 +13,8 @@ Formula with an MLP residual and slip-dependent noise, a prior p(mu | state) mix
 population prior), then the guide (a six-component mixture with a 256-256-256 encoder)
 fitted afresh, from its initial weights, to that model's exact posterior on fresh draws from
 it, half of them over the rows' envelope of states, by the mass-covering and the mode-seeking
-KL summed. ``paper``
-is the paper's set-up, rfe_pyro's default before: one joint ELBO, half the rows labelled,
-the MLP decoder and an amortized Normal guide.
+KL summed. ``paper`` is the paper's set-up, rfe_pyro's default before: one joint ELBO, half
+the rows labelled, the MLP decoder and an amortized Normal guide.
 """
 
 from __future__ import annotations

@@ -148,8 +148,9 @@ class TrainConfig:
     #: guide as it is, each other from the same guide with its linear layers re-initialized
     #: under ``seed`` and the start's number; the start with the lowest validation objective
     #: is kept. The refit lands in optima whose KL to the exact posterior differs by up to a
-    #: factor of two between starts, and that objective ranks the starts as the KL does
-    #: (benchmarks/guide_states.py --init-seed, docs/results.md); each start costs one refit
+    #: factor of two between starts, and that objective ordered 13 of 17 pairs of starts as
+    #: the KL did (benchmarks/guide_states.py --init-seed, docs/results.md); each start costs
+    #: one refit
     guide_restarts: int = 1
 
     def __post_init__(self) -> None:
@@ -685,6 +686,8 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
     improve."""
     if config.guide_restarts == 1:
         return _refit(model, guide, data, val, config)
+    if val is None:  # the starts are told apart by their held-out objective
+        raise ValueError("guide_restarts > 1 needs held-out rows (val) to choose a start")
     initial = copy.deepcopy(guide.state_dict())
     starts, kept = [], None
     for k in range(config.guide_restarts):

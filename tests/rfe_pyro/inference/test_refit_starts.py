@@ -145,3 +145,14 @@ def test_rfe_train_with_two_refit_starts_says_which_it_kept(small_dataset, tmp_p
     starts = h["guide_fit"]["starts"]
     assert len(starts) == 2 and h["guide_fit"]["chosen"] in (0, 1)
     assert min(h["guide_fit"]["val_loss"]) == min(st["best_val"] for st in starts)
+
+
+def test_restarts_without_held_out_rows_are_refused_before_any_refit(monkeypatch) -> None:
+    calls = []
+    monkeypatch.setattr(svi, "_refit", lambda *a: calls.append(a) or {"val_loss": [1.0]})
+    data = synthetic(200, runs=4)
+    model, guide = _parts(data)
+    with pytest.raises(ValueError, match="needs held-out rows"):
+        fit_guide(model, guide, data, None,
+                  TrainConfig(cut=True, guide_fit="exact", guide_restarts=2))
+    assert calls == []
