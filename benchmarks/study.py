@@ -52,6 +52,8 @@ _POSTERIOR = [*_R6, "--reverse-kl", "1"]
 #: R8, `rfe train`'s default recipe, `posterior`, spelled out: R7 refitted from the guide as
 #: built
 _R8 = [*_POSTERIOR, "--guide-start", "built"]
+#: R9: the refit from both starts (R7's and R8's), keeping the lower held-out objective
+_R9 = [*_POSTERIOR, "--guide-start", "both"]
 
 #: configuration name -> `rfe train` arguments over `--recipe paper` (so that each row keeps
 #: what it measured when it was written; "{data}" stands for the dataset's folder); the
@@ -153,6 +155,11 @@ CONFIGS = {
     "the posterior recipe, the refit from the guide as built": _R8,
     "the posterior recipe from the guide as built, the data's own tire file": [
         *_R8, "--tire", "{data}/tire_front.tir"],
+    # which start ends better differs with the scale (R8 better on 2 of 4 paper-scale runs,
+    # R7 on 4 of 4 small-scale ones): refit from both and keep the lower held-out objective
+    "the posterior recipe, the refit from both starts": _R9,
+    "the posterior recipe from both starts, the data's own tire file": [
+        *_R9, "--tire", "{data}/tire_front.tir"],
 }
 
 

@@ -294,8 +294,10 @@ def _print_trained(run, out: Path) -> None:
               f"{refit['steps_run']} steps in {own_s:.0f} s, best validation "
               f"{watched} {best_ce:.3f} nats/row at step {refit['best_step']}")
         if starts:
-            print(f"  of {len(starts)} starts, kept start {refit['chosen'] + 1}: "
-                  "their best " + ", ".join(f"{st['best_val']:.3f}" for st in starts)
+            print(f"  of {len(starts)} starts, kept start {refit['chosen'] + 1} "
+                  f"({starts[refit['chosen']].get('start', 'unnamed')}): their best "
+                  + ", ".join(f"{st.get('start', i + 1)} {st['best_val']:.3f}"
+                              for i, st in enumerate(starts))
                   + f" in {refit['seconds']:.0f} s in all")
     _warn_unconverged("", "validation -ELBO", "train longer (--steps)",
                       h.get("convergence", {}))
@@ -730,9 +732,10 @@ def _add_train(sub) -> None:
                     "it charges q for mass where the exact posterior has none"
                     + _recipes_say(lambda m, g, t: f"{t.reverse_kl:g}"))
     tr.add_argument("--guide-start", choices=GUIDE_STARTS,
-                    help="with --no-warm-start, where the guide's refit starts: the guide as "
-                    "the tire model's fit left it (trained: the labelled rows' ELBO moves it) "
-                    "or as it was built (built)"
+                    help="where the guide's refit starts: the guide as the tire model's fit "
+                    "left it (trained: the labelled rows' ELBO moves it), as it was built "
+                    "(built, with --no-warm-start), or both, keeping the refit with the lower "
+                    "held-out objective (one more refit)"
                     + _recipes_say(lambda m, g, t: t.guide_start))
     tr.add_argument("--guide-restarts", type=int, metavar="K",
                     help="with --guide-fit exact or simulated, refit the guide from K starts "

@@ -14,7 +14,7 @@ import contextlib
 import copy
 import math
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -61,8 +61,8 @@ RESTART_SEED = 1000
 #: the cut fit's refits of the guide to its frozen model's posterior (see :func:`fit_guide`)
 GUIDE_REFITS = ("exact", "simulated")
 GUIDE_STATES = ("rows", "recombined", "mirrored", "envelope")
-#: where the guide's refit starts (see ``TrainConfig.guide_start``)
-GUIDE_STARTS = ("trained", "built")
+#: where the guide's refit starts (see ``TrainConfig.guide_start``); "both" refits from each
+GUIDE_STARTS = ("trained", "built", "both")
 
 
 class TrainingError(RuntimeError):
@@ -142,7 +142,10 @@ class TrainConfig:
     #: start the first phase still moves the guide, through the labelled rows' ELBO (their q
     #: folded with the informative prior, :class:`~guides.amortized.LabelUpdate`), and away
     #: from the unlabelled rows' posterior: measured on the discrete seed-1 study run, the
-    #: refit's held-out objective at its start 134 nats/row against 45 for the guide as built
+    #: refit's held-out objective at its start 134 nats/row against 45 for the guide as built.
+    #: "both" refits from each and keeps the one with the lower held-out objective: which
+    #: start ends better differs with the scale (at paper scale the guide as built on two
+    #: runs of four, at the small scale the guide as trained on four of four)
     guide_start: str = "trained"
     #: starts of the guide's refit (``guide_fit`` "exact" or "simulated"): the first from the
     #: guide as it is, each other from the same guide with its linear layers re-initialized
@@ -204,6 +207,11 @@ class TrainConfig:
         if self.guide_start == "built" and self.warm_start:
             raise ValueError("guide_start 'built' undoes the first phase's training of the "
                              "guide: it needs warm_start False (the warm start would be lost)")
+        if self.guide_start == "both" and (self.guide_fit not in GUIDE_REFITS
+                                           or self.val_fraction == 0):
+            raise ValueError("guide_start 'both' chooses between two refits of the guide by "
+                             "their held-out objective: it needs guide_fit 'exact' or "
+                             "'simulated' and val_fraction > 0")
         if self.guide_restarts < 1:
             raise ValueError(f"guide_restarts must be >= 1, got {self.guide_restarts}")
         if self.guide_restarts > 1 and (self.guide_fit not in GUIDE_REFITS
@@ -670,7 +678,7 @@ def _calibrate_prior(model: nn.Module, val: TireData | None, labels: Tensor | No
 
 
 def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | None,
-              config: TrainConfig) -> dict:
+              config: TrainConfig, starts: Sequence[tuple[str, dict]] | None = None) -> dict:
     """Fit ``guide`` to ``model``'s exact posterior, the model frozen, by the mass-covering
     KL: ``config.guide_fit`` "exact" minimizes the cross-entropy -E_p[log q(mu | F)] over
     the training rows, whose grid posteriors are computed once; "simulated" minimizes
@@ -679,29 +687,50 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
     KL. Adam with the same schedule and early stopping on the validation rows' cross-entropy
     to their exact posteriors (deterministic) either way, plus the same weight times their
     -ELBO (:func:`validation_loss`); the best guide is kept. With ``config.guide_restarts``
-    > 1 the refit runs once more from each re-initialized start (:func:`reinitialized`) and
-    the start with the lowest validation objective is kept; its history gains ``starts``
-    (each start's best validation objective, steps and seconds) and ``chosen`` (its index).
-    Returns the kept refit's history; raises :class:`TrainingError` when a start does not
-    improve."""
-    if config.guide_restarts == 1:
+    > 1 the refit runs once more from each re-initialized start (:func:`reinitialized`).
+
+    ``starts``: the named guides (name, state dict) to refit from, in order (by default
+    the guide as it is); the re-initialized starts follow, each of the first named guide.
+    With more than one start the one with the lowest validation objective is kept, and its
+    history gains ``starts`` (each start's name, best validation objective, steps and
+    seconds) and ``chosen`` (its index). Every start draws the same random stream, so
+    the starts differ only where they start and the kept one is, byte for byte, the refit
+    that start alone gives; the stream is left where the kept start left it. Returns the
+    kept refit's history; raises :class:`TrainingError` when a start does not improve."""
+    named = list(starts) if starts is not None else [("given", guide.state_dict())]
+    if not named:
+        raise ValueError("starts must name at least one guide to refit from")
+    plan = [*named, *((f"re-initialized {k}", k) for k in range(1, config.guide_restarts))]
+    if len(plan) == 1:
+        guide.load_state_dict(named[0][1])
         return _refit(model, guide, data, val, config)
     if val is None:  # the starts are told apart by their held-out objective
-        raise ValueError("guide_restarts > 1 needs held-out rows (val) to choose a start")
-    initial = copy.deepcopy(guide.state_dict())
-    starts, kept = [], None
-    for k in range(config.guide_restarts):
-        if k:
-            guide.load_state_dict(initial)
-            reinitialized(guide, config.seed + RESTART_SEED * k)
+        raise ValueError("more than one refit start needs held-out rows (val) to choose one")
+    initial = copy.deepcopy(named[0][1])
+    stream = torch.get_rng_state()
+    done, kept = [], None
+    for i, (name, state) in enumerate(plan):
+        guide.load_state_dict(initial if isinstance(state, int) else state)
+        if isinstance(state, int):
+            reinitialized(guide, config.seed + RESTART_SEED * state)
+        torch.set_rng_state(stream)
         out = _refit(model, guide, data, val, config)
-        starts.append({"best_val": min(out["val_loss"]), "steps_run": out["steps_run"],
-                       "best_step": out["best_step"], "seconds": out["seconds"]})
-        if kept is None or starts[-1]["best_val"] < starts[kept[0]]["best_val"]:
-            kept = (k, out, copy.deepcopy(guide.state_dict()))
+        done.append({"start": name, "best_val": min(out["val_loss"]),
+                     "steps_run": out["steps_run"], "best_step": out["best_step"],
+                     "seconds": out["seconds"]})
+        if kept is None or done[-1]["best_val"] < done[kept[0]]["best_val"]:
+            kept = (i, out, copy.deepcopy(guide.state_dict()), torch.get_rng_state())
     guide.load_state_dict(kept[2])
-    return {**kept[1], "starts": starts, "chosen": kept[0],
-            "seconds": sum(st["seconds"] for st in starts)}
+    torch.set_rng_state(kept[3])
+    return {**kept[1], "starts": done, "chosen": kept[0],
+            "seconds": sum(st["seconds"] for st in done)}
+
+
+def _refit_starts(start: str, trained: dict, built: dict | None) -> list[tuple[str, dict]]:
+    """The named starts of the guide's refit that ``start`` (``TrainConfig.guide_start``)
+    asks for, from the guide as the first phase left it and as it was built."""
+    return {"trained": [("trained", trained)], "built": [("built", built)],
+            "both": [("trained", trained), ("built", built)]}[start]
 
 
 def reinitialized(module: nn.Module, seed: int) -> nn.Module:
@@ -850,12 +879,13 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
         st = _restore(resume, model, guide, opt, batches, stopper)
         sched.load_state_dict(resume["sched"])
         built = resume.get("guide_built")
-        if config.guide_start == "built" and built is None:
+        if config.guide_start != "trained" and built is None:
             raise ValueError("this checkpoint does not hold the guide as built, which "
-                             "guide_start 'built' refits from: train again without resuming")
+                             f"guide_start {config.guide_start!r} refits from: train again "
+                             "without resuming")
     else:
         # the refit's start, when it is the guide as given (the first phase moves it)
-        built = copy.deepcopy(guide.state_dict()) if config.guide_start == "built" else None
+        built = copy.deepcopy(guide.state_dict()) if config.guide_start != "trained" else None
         st = _State(stopper)
         if val is not None:
             st.res.val_loss0 = val_fn(model, guide, val, **val_kw)
@@ -912,8 +942,7 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     res.convergence = convergence_report(res, config, _grad_norm(opt))
     if config.guide_fit in GUIDE_REFITS:
         res.prior_calibration = _calibrate_prior(model, val, val_kw.get("mu_label"))
-        if built is not None:
-            guide.load_state_dict(built)
-        res.guide_fit = fit_guide(model, guide, data, val, config)
+        res.guide_fit = fit_guide(model, guide, data, val, config, _refit_starts(
+            config.guide_start, copy.deepcopy(guide.state_dict()), built))
     res.seconds = seconds0 + time.perf_counter() - t0
     return res

@@ -55,6 +55,35 @@ def test_a_start_from_the_guide_as_built_needs_no_warm_start_and_a_known_name() 
         TrainConfig(guide_start="fresh")
 
 
+def test_refits_from_both_starts_keep_the_better_byte_for_byte() -> None:
+    data = synthetic(1600, runs=6)
+    guides, fits = {}, {}
+    for start in ("trained", "built", "both"):
+        torch.manual_seed(0)  # the same parts each time
+        model, guide = _parts(data)
+        fits[start] = fit(model, guide, data, TrainConfig(**_COLD, guide_start=start))
+        guides[start] = guide.state_dict()
+    both = fits["both"].guide_fit
+    assert [st["start"] for st in both["starts"]] == ["trained", "built"]
+    best = {k: min(fits[k].guide_fit["val_loss"]) for k in ("trained", "built")}
+    assert best["trained"] != best["built"]  # else this test could not tell them apart
+    assert [st["best_val"] for st in both["starts"]] == [best["trained"], best["built"]]
+    kept = min(best, key=best.get)
+    assert both["starts"][both["chosen"]]["start"] == kept
+    for name, value in guides[kept].items():  # each start alone, byte for byte
+        assert torch.equal(guides["both"][name], value), name
+    assert both["val_loss"] == fits[kept].guide_fit["val_loss"]
+
+
+def test_both_starts_need_a_refit_and_held_out_runs() -> None:
+    with pytest.raises(ValueError, match="guide_start 'both' .* guide_fit 'exact' or"):
+        TrainConfig(guide_start="both")
+    with pytest.raises(ValueError, match="guide_start 'both' .* val_fraction > 0"):
+        TrainConfig(cut=True, guide_fit="exact", val_fraction=0.0, guide_start="both")
+    # the warm start is kept for the trained start: comparing it with a fresh one is allowed
+    assert TrainConfig(cut=True, guide_fit="exact", guide_start="both").warm_start
+
+
 def test_restarts_need_a_refit_and_held_out_runs() -> None:
     with pytest.raises(ValueError, match="guide_restarts must be >= 1"):
         TrainConfig(guide_restarts=0)
@@ -94,9 +123,12 @@ def test_restarts_keep_the_start_with_the_lowest_held_out_objective(monkeypatch)
     bests = [3.0, 1.0, 2.0]  # start 1 is the best: neither the first nor the last
     entry: list[torch.Tensor] = []
 
+    draws: list[torch.Tensor] = []
+
     def fake_refit(model, guide, data, val, config) -> dict:
         k = len(entry)
         entry.append(_first_weight(guide).detach().clone())
+        draws.append(torch.rand(2))  # what this start's refit would draw
         with torch.no_grad():
             _first_weight(guide).fill_(float(k))  # marks the guide this start leaves
         return {"val_loss": [bests[k] + 1.0, bests[k]], "steps_run": 10 * (k + 1),
@@ -104,6 +136,7 @@ def test_restarts_keep_the_start_with_the_lowest_held_out_objective(monkeypatch)
 
     monkeypatch.setattr(svi, "_refit", fake_refit)
     config = TrainConfig(cut=True, guide_fit="simulated", guide_restarts=3, seed=4)
+    stream = torch.get_rng_state()
     out = fit_guide(model, guide, train, val, config)
     assert out["chosen"] == 1 and out["steps_run"] == 20
     assert [st["best_val"] for st in out["starts"]] == bests
@@ -116,6 +149,14 @@ def test_restarts_keep_the_start_with_the_lowest_held_out_objective(monkeypatch)
         ref.load_state_dict(initial)
         assert torch.equal(entry[k], _first_weight(reinitialized(ref, 4 + svi.RESTART_SEED * k)))
     assert not torch.equal(entry[1], entry[2])
+    # every start draws the same stream, and the kept start's stream goes on
+    assert torch.equal(draws[0], draws[1]) and torch.equal(draws[0], draws[2])
+    after = torch.rand(1)
+    torch.set_rng_state(stream)
+    torch.rand(2)
+    assert torch.equal(torch.rand(1), after)
+    assert [st["start"] for st in out["starts"]] == ["given", "re-initialized 1",
+                                                     "re-initialized 2"]
 
 
 def test_one_start_is_the_refit_itself(monkeypatch) -> None:
@@ -140,7 +181,7 @@ def test_rfe_train_with_two_refit_starts_says_which_it_kept(small_dataset, tmp_p
                  "--validate-on", "labelled", "--no-warm-start", "--guide-start", "built",
                  "--guide-restarts", "2", "--guide-steps", "60", "--no-baseline",
                  "--quiet"]) == 0
-    assert "of 2 starts, kept start" in capsys.readouterr().out
+    assert "of 2 starts, kept start" in capsys.readouterr().out  # and names it
     h = json.loads((out / "history.json").read_text())
     starts = h["guide_fit"]["starts"]
     assert len(starts) == 2 and h["guide_fit"]["chosen"] in (0, 1)
