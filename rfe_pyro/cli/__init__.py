@@ -393,10 +393,11 @@ def _cmd_demo(args: argparse.Namespace) -> None:
                         str(args.seed), "--mu", args.mu, *quiet])) != 0:
             raise StepFailed("rfe demo: simulation failed", rc)
         print(f"[2/3] training rfe train's default recipe ({DEFAULT_RECIPE}; at most {steps} "
-              f"SVI steps, {guide_steps} for the guide's refit) into {args.out / 'run'}")
+              f"SVI steps, {guide_steps} for the guide's refit, from one start: "
+              f"--guide-start {DEMO_GUIDE_START}) into {args.out / 'run'}")
         if (rc := main(["train", str(data), "--out", str(run), "--steps", str(steps),
                         "--guide-steps", str(guide_steps), "--seed", str(args.seed),
-                        *quiet])) != 0:
+                        "--guide-start", DEMO_GUIDE_START, *quiet])) != 0:
             raise StepFailed("rfe demo: training failed", rc)
         print("[3/3] evaluating against the oracle, discrete Bayes and the L2 baseline")
         if (rc := main(["evaluate", str(run), "--max-rows", str(args.max_rows), *quiet])) != 0:
@@ -823,6 +824,11 @@ def _add_reference(sub) -> None:
 #: runs: the six demo seeds with R6 and the demo with R7); the refit's best over 3,000
 #: steps is within 0.006-0.033 nats/row of its best over 4,000 (the same seven runs)
 DEMO_STEPS = {"small": (1000, 3000), "paper": (20000, 20000)}
+#: rfe demo's one start of the guide's refit: a second (the default recipe's
+#: ``--guide-start both``) costs one more refit, about two minutes at the small scale, which
+#: would take the demo past its 5 minutes; the guide as built was measured over six demo
+#: seeds level with the guide as trained (gap 0.253 against 0.254, benchmarks/demo_seeds.py)
+DEMO_GUIDE_START = "built"
 
 
 def _add_demo(sub) -> None:

@@ -287,6 +287,20 @@ def test_a_failed_demo_step_keeps_its_exit_code(tmp_path: Path, capsys, monkeypa
     assert not (tmp_path / "d").exists() and list(tmp_path.iterdir()) == []
 
 
+def test_the_demo_refits_the_guide_from_one_start(tmp_path: Path, monkeypatch) -> None:
+    """rfe demo keeps to its 5 minutes: one start of the refit, not the default's two."""
+    import rfe_pyro.cli as cli
+
+    real, calls = cli.main, []
+    # the steps stand in: simulate succeeds, train fails, so nothing runs and nothing stays
+    monkeypatch.setattr(cli, "main", lambda argv: calls.append(argv) or (
+        1 if argv[0] == "train" else 0))
+    assert real(["demo", "--out", str(tmp_path / "d")]) == 1
+    train = next(c for c in calls if c[0] == "train")
+    assert train[train.index("--guide-start") + 1] == cli.DEMO_GUIDE_START == "built"
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_a_closed_output_pipe_stops_quietly(tmp_path: Path, capsys, monkeypatch) -> None:
     import io
 
