@@ -181,10 +181,13 @@ def test_rfe_train_with_two_refit_starts_says_which_it_kept(small_dataset, tmp_p
                  "--validate-on", "labelled", "--no-warm-start", "--guide-start", "built",
                  "--guide-restarts", "2", "--guide-steps", "60", "--no-baseline",
                  "--quiet"]) == 0
-    assert "of 2 starts, kept start" in capsys.readouterr().out  # and names it
     h = json.loads((out / "history.json").read_text())
     starts = h["guide_fit"]["starts"]
     assert len(starts) == 2 and h["guide_fit"]["chosen"] in (0, 1)
+    kept = starts[h["guide_fit"]["chosen"]]["start"]
+    assert kept in ("built", "re-initialized 1")
+    assert f"of 2 starts, kept start {h['guide_fit']['chosen'] + 1} ({kept})" in (
+        capsys.readouterr().out)
     assert min(h["guide_fit"]["val_loss"]) == min(st["best_val"] for st in starts)
 
 
