@@ -740,8 +740,8 @@ def _add_train(sub) -> None:
                     + _recipes_say(lambda m, g, t: t.guide_start))
     tr.add_argument("--guide-restarts", type=int, metavar="K",
                     help="with --guide-fit exact or simulated, refit the guide from K starts "
-                    "(the guide --guide-start names, then K - 1 re-initializations of it "
-                    "under the seed) and "
+                    "(the guide --guide-start names, both with 'both', then K - 1 "
+                    "re-initializations of the first under the seed) and "
                     "keep the one with the lowest held-out objective; each start costs one "
                     "refit" + _recipes_say(lambda m, g, t: str(t.guide_restarts)))
     tr.add_argument("--paper-guide", action="store_true",
