@@ -7,13 +7,14 @@ flag the user gives replaces one of its values; a notebook does the same with
     model_spec, guide_spec, config = RECIPES["posterior"].specs(train={"steps": 4000})
     rfe_pyro.train_run(frame, "runs/mine", model_spec, guide_spec, config)
 
-``posterior`` is the study's best row (docs/results.md, section "study, the refit from the
-guide as built"): the tire model learned under the cut from every row's exact label (a Magic
+``posterior`` is the study's best row (docs/results.md, section "study, the refit from both
+starts"): the tire model learned under the cut from every row's exact label (a Magic
 Formula with an MLP residual and slip-dependent noise, a prior p(mu | state) mixed with the
 population prior), then the guide (a six-component mixture with a 256-256-256 encoder)
-fitted afresh, from its initial weights, to that model's exact posterior on fresh draws from
-it, half of them over the rows' envelope of states, by the mass-covering and the mode-seeking
-KL summed. ``paper`` is the paper's set-up, rfe_pyro's default before: one joint ELBO, half
+fitted to that model's exact posterior on fresh draws from it, half of them over the rows'
+envelope of states, by the mass-covering and the mode-seeking KL summed, twice: from the
+guide as the tire model's fit left it and as built, the refit with the lower held-out
+objective kept. ``paper`` is the paper's set-up, rfe_pyro's default before: one joint ELBO, half
 the rows labelled, the MLP decoder and an amortized Normal guide.
 """
 
@@ -80,8 +81,9 @@ RECIPES: dict[str, Recipe] = {
         summary="the study's best row: the tire model learned under the cut from exact "
                 "labels on every row (hybrid decoder with slip noise, state prior mixed with "
                 "the population's), then a six-component mixture guide fitted on draws "
-                "from it from its initial weights, half over the rows' envelope of states, "
-                "by the KL both ways",
+                "from it, half over the rows' envelope of states, by the KL both ways, from "
+                "the guide as the tire model's fit left it and as built, keeping the refit "
+                "with the lower held-out objective",
         model={"prior": "state", "prior_args": {"min_scale": 0.08, "population_mix": True},
                "decoder": "hybrid", "decoder_args": {"slip_noise": 0.1},
                "label_sigma": LabelSigma(high_excitation=0.005, low_excitation=0.005)},
@@ -90,7 +92,7 @@ RECIPES: dict[str, Recipe] = {
         train={"cut": True, "labelled_fraction": 1.0, "supervised_weight": 0.0,
                "validate_on": "labelled", "guide_fit": "simulated",
                "guide_states": "envelope", "warm_start": False, "reverse_kl": 1.0,
-               "guide_start": "built"}),
+               "guide_start": "both"}),
     "paper": Recipe(
         summary="the paper's set-up: one joint ELBO, half the rows labelled with "
                 "N(mu_GT, sigma(state)^2), the MLP decoder, the amortized Normal guide"),

@@ -11,7 +11,7 @@ import pytest
 from rfe_pyro.cli import build_parser, main
 from rfe_pyro.inference.recipes import DEFAULT_RECIPE, RECIPES, Recipe
 
-#: the study's row "the posterior recipe, the refit from the guide as built"
+#: the study's row "the posterior recipe, the refit from both starts"
 #: (benchmarks/study.py) spelled out over the paper's recipe, as docs/results.md measured it
 _STUDY_ROW = ["--recipe", "paper", "--cut", "--labelled-fraction", "1", "--label-sigma",
               "0.005,0.005", "--supervised-weight", "0", "--decoder", "hybrid:slip_noise=0.1",
@@ -19,7 +19,7 @@ _STUDY_ROW = ["--recipe", "paper", "--cut", "--labelled-fraction", "1", "--label
               "--guide-hidden", "256", "256", "256", "--guide-fit", "simulated",
               "--prior", "state:min_scale=0.08,population_mix=true",
               "--guide-states", "envelope", "--no-warm-start", "--reverse-kl", "1",
-              "--guide-start", "built"]
+              "--guide-start", "both"]
 
 
 def test_the_default_recipe_is_the_posterior_one_and_the_paper_keeps_the_dataclasses() -> None:
@@ -31,7 +31,7 @@ def test_the_default_recipe_is_the_posterior_one_and_the_paper_keeps_the_datacla
     model, guide, train = RECIPES["posterior"].specs()
     assert (model.decoder, model.prior, guide.guide) == ("hybrid", "state", "mixture")
     assert train.cut and train.guide_fit == "simulated" and train.guide_states == "envelope"
-    assert train.reverse_kl == 1.0 and not train.warm_start and train.guide_start == "built"
+    assert train.reverse_kl == 1.0 and not train.warm_start and train.guide_start == "both"
     assert RECIPES["paper"].specs() == (ModelSpec(), GuideSpec(), TrainConfig())
 
 
@@ -111,7 +111,7 @@ def test_rfe_train_without_flags_is_the_study_row_byte_for_byte(
         assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
     config = json.loads((tmp_path / "a" / "config.json").read_text())
     assert config["train"]["guide_states"] == "envelope" and not config["train"]["warm_start"]
-    assert config["train"]["reverse_kl"] == 1.0 and config["train"]["guide_start"] == "built"
+    assert config["train"]["reverse_kl"] == 1.0 and config["train"]["guide_start"] == "both"
     # and the paper's recipe is another run
     assert main(["train", str(small_dataset), "--out", str(tmp_path / "c"), *budget,
                  "--recipe", "paper"]) == 0
