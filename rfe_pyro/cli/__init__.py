@@ -295,9 +295,8 @@ def _print_trained(run, out: Path) -> None:
               f"{watched} {best_ce:.3f} nats/row at step {refit['best_step']}")
         if starts:
             print(f"  of {len(starts)} starts, kept start {refit['chosen'] + 1} "
-                  f"({starts[refit['chosen']].get('start', 'unnamed')}): their best "
-                  + ", ".join(f"{st.get('start', i + 1)} {st['best_val']:.3f}"
-                              for i, st in enumerate(starts))
+                  f"({starts[refit['chosen']]['start']}): their best "
+                  + ", ".join(f"{st['start']} {st['best_val']:.3f}" for st in starts)
                   + f" in {refit['seconds']:.0f} s in all")
     _warn_unconverged("", "validation -ELBO", "train longer (--steps)",
                       h.get("convergence", {}))

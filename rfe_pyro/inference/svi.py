@@ -700,19 +700,23 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
     named = list(starts) if starts is not None else [("given", guide.state_dict())]
     if not named:
         raise ValueError("starts must name at least one guide to refit from")
-    plan = [*named, *((f"re-initialized {k}", k) for k in range(1, config.guide_restarts))]
-    if len(plan) == 1:
+    if len(named) == 1 and config.guide_restarts == 1:
         guide.load_state_dict(named[0][1])
         return _refit(model, guide, data, val, config)
     if val is None:  # the starts are told apart by their held-out objective
         raise ValueError("more than one refit start needs held-out rows (val) to choose one")
+    # (name, state, seed of its re-initialization or None); the first named state is copied
+    # because the guide's own state dict, which it may be, changes as the first start trains
     initial = copy.deepcopy(named[0][1])
+    plan = [(name, state, None) for name, state in named] + [
+        (f"re-initialized {k}", initial, config.seed + RESTART_SEED * k)
+        for k in range(1, config.guide_restarts)]
     stream = torch.get_rng_state()
     done, kept = [], None
-    for i, (name, state) in enumerate(plan):
-        guide.load_state_dict(initial if isinstance(state, int) else state)
-        if isinstance(state, int):
-            reinitialized(guide, config.seed + RESTART_SEED * state)
+    for i, (name, state, seed) in enumerate(plan):
+        guide.load_state_dict(state)
+        if seed is not None:
+            reinitialized(guide, seed)
         torch.set_rng_state(stream)
         out = _refit(model, guide, data, val, config)
         done.append({"start": name, "best_val": min(out["val_loss"]),
@@ -943,6 +947,6 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     if config.guide_fit in GUIDE_REFITS:
         res.prior_calibration = _calibrate_prior(model, val, val_kw.get("mu_label"))
         res.guide_fit = fit_guide(model, guide, data, val, config, _refit_starts(
-            config.guide_start, copy.deepcopy(guide.state_dict()), built))
+            config.guide_start, guide.state_dict(), built))
     res.seconds = seconds0 + time.perf_counter() - t0
     return res
