@@ -38,6 +38,7 @@ import numpy as np
 from _page import add_page_arguments, check_page, slug, write_page  # the helper beside this script
 
 from rfe_pyro.cli import DEMO_STEPS
+from rfe_pyro.inference.envelope_check import ENVELOPE_KL_LIMIT
 
 RFE = [sys.executable, "-m", "rfe_pyro.cli"]
 LEVELS = ("68", "95", "99")
@@ -93,6 +94,8 @@ def demo(work: Path, mu: str, seed: int, train_args: list[str] | None = None) ->
             "vi_msll": m["test"]["mu"]["msll"], "oracle_msll": m["oracle"]["mu"]["msll"],
             "gap": m["gap_to_oracle"]["vi"]["msll"], "train_s": hist["seconds"],
             "converged": bool(hist["convergence"]["converged"]),
+            "envelope_kl": ((hist.get("guide_fit") or {}).get("envelope_check") or {}).get(
+                "envelope_kl_mean"),
             "wall_s": float(wall_file.read_text()) if wall_file.is_file() else float("nan")}
 
 
@@ -124,12 +127,13 @@ def table(rows: list[dict], mu: str) -> list[str]:
     seeds = sorted(r["seed"] for r in rs + bad)
     lines = [f"### `--mu {mu}`, seeds {', '.join(map(str, seeds))}", "",
              "| seed | VI coverage 68 / 95 / 99 | oracle coverage 68 / 95 / 99 | VI MSLL | "
-             "oracle MSLL | gap | converged | train s | demo s |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "oracle MSLL | gap | converged | envelope KL | train s | demo s |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rs:
+        env = "-" if r.get("envelope_kl") is None else f"{r['envelope_kl']:.3f}"
         lines.append(f"| {r['seed']} | {_cov(r['vi'])} | {_cov(r['oracle'])} | "
                      f"{r['vi_msll']:.3f} | {r['oracle_msll']:.3f} | {r['gap']:.3f} | "
-                     f"{'yes' if r['converged'] else 'no'} | {r['train_s']:.0f} | "
+                     f"{'yes' if r['converged'] else 'no'} | {env} | {r['train_s']:.0f} | "
                      f"{r['wall_s']:.0f} |")
     lines += ["", "| over the seeds: mean (sd) [min, max] | 68 % | 95 % | 99 % |",
               "|---|---|---|---|"]
@@ -143,11 +147,28 @@ def table(rows: list[dict], mu: str) -> list[str]:
     g = np.array([r["gap"] for r in rs])
     lines.append(f"| VI gap to the oracle, nats | {_spread(g, '.3f')} | share ≤ 0.3: "
                  f"{np.mean(g <= 0.3) * 100:.0f} % | |")
+    lines += _envelope_lines(rs)
     if bad:
         lines += ["", f"Refused (nothing written; not in the figures above), "
                   f"{len(bad)} of {len(bad) + len(rs)} seeds:", ""]
         lines += [f"- seed {r['seed']}: `{r['failed']}`" for r in bad]
     return lines
+
+
+def _envelope_lines(rs: list[dict]) -> list[str]:
+    """How the envelope check (no test rows) foretold the test coverage: seeds within 4
+    points at every level among those it passed and those it flagged."""
+    checked = [r for r in rs if r.get("envelope_kl") is not None]
+    if not checked:
+        return []
+    ok = np.array([r["envelope_kl"] <= ENVELOPE_KL_LIMIT for r in checked])
+    within = np.array([np.all(np.abs(np.array(r["vi"]) * 100 - [68, 95, 99]) <= 4)
+                       for r in checked])
+    return ["", f"The envelope check (`rfe train`'s, on draws from the trained model over the "
+            f"training rows' envelope of states, no test rows; flagged above "
+            f"{ENVELOPE_KL_LIMIT:g} nats): passed {ok.sum()} of {len(checked)} seeds, "
+            f"{(ok & within).sum()} of them within 4 points at every level; flagged "
+            f"{(~ok).sum()}, {(~ok & within).sum()} of them within 4 points."]
 
 
 def main() -> None:

@@ -298,6 +298,12 @@ def _print_trained(run, out: Path) -> None:
                   f"({starts[refit['chosen']]['start']}): their best "
                   + ", ".join(f"{st['start']} {st['best_val']:.3f}" for st in starts)
                   + f" in {refit['seconds']:.0f} s in all")
+    if refit.get("envelope_check"):
+        from rfe_pyro.inference.envelope_check import check_envelope
+
+        passed, message = check_envelope(refit["envelope_check"])
+        print(f"  {message}" if passed else f"warning: {message}",
+              file=sys.stdout if passed else sys.stderr)
     _warn_unconverged("", "validation -ELBO", "train longer (--steps)",
                       h.get("convergence", {}))
     _warn_unconverged("the guide's refit ", "its validation", "give it more steps "

@@ -25,6 +25,7 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from rfe_pyro.data.tensors import TireData
+from rfe_pyro.inference.envelope_check import run_envelope_check
 from rfe_pyro.inference.objectives import (
     ExactPosteriorFit,
     PerRowIWAE,
@@ -692,11 +693,14 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
     ``starts``: the named guides (name, state dict) to refit from, in order (by default
     the guide as it is); the re-initialized starts follow, each of the first named guide.
     With more than one start the one with the lowest validation objective is kept, and its
-    history gains ``starts`` (each start's name, best validation objective, steps and
-    seconds) and ``chosen`` (its index). Every start draws the same random stream, so
-    the starts differ only where they start and the kept one is, byte for byte, the refit
-    that start alone gives; the stream is left where the kept start left it. Returns the
-    kept refit's history; raises :class:`TrainingError` when a start does not improve."""
+    history gains ``starts`` (each start's name, best validation objective, steps,
+    seconds and envelope KL) and ``chosen`` (its index). Every start draws the same random
+    stream, so the starts differ only where they start and the kept one is, byte for byte,
+    the refit that start alone gives; the stream is left where the kept start left it.
+    Returns the kept refit's history, with its ``envelope_check``
+    (:func:`~rfe_pyro.inference.envelope_check.run_envelope_check`: the guide against its
+    model's exact posterior over the training rows' envelope of states, the stream
+    untouched); raises :class:`TrainingError` when a start does not improve."""
     named = list(starts) if starts is not None else [("given", guide.state_dict())]
     if not named:
         raise ValueError("starts must name at least one guide to refit from")
@@ -721,7 +725,8 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
         out = _refit(model, guide, data, val, config)
         done.append({"start": name, "best_val": min(out["val_loss"]),
                      "steps_run": out["steps_run"], "best_step": out["best_step"],
-                     "seconds": out["seconds"]})
+                     "seconds": out["seconds"],
+                     "envelope_kl": out["envelope_check"]["envelope_kl_mean"]})
         if kept is None or done[-1]["best_val"] < done[kept[0]]["best_val"]:
             kept = (i, out, copy.deepcopy(guide.state_dict()), torch.get_rng_state())
     guide.load_state_dict(kept[2])
@@ -836,6 +841,9 @@ def _refit(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | N
         guide.load_state_dict(stopper.best_state)
     out.update(steps_run=step, best_step=stopper.best_step or step,
                seconds=time.perf_counter() - t0)
+    # beyond the held-out runs' states, which the validation sees: over the training rows'
+    # envelope (its own random stream; about a second, not counted in the refit's seconds)
+    out["envelope_check"] = run_envelope_check(model, guide, data.inputs).to_dict()
     if out["val_loss"]:  # judged like the model's fit: a refit cut short is not a result
         out["convergence"] = judge_curve(out["val_loss"], out["val_steps"],
                                          out["stopped_early"], out["best_step"],

@@ -1,0 +1,109 @@
+"""Does the amortized guide carry beyond the training rows' states? A check without test rows.
+
+A refitted guide is validated on held-out runs of the training maneuvers, so its held-out
+objective sees only the states those maneuvers reach. Test maneuvers reach others (braking
+in a turn: large slip angle and high utilization at once), where the guide has seen only
+draws over the rows' envelope of states (:class:`~rfe_pyro.inference.objectives.StateEnvelope`).
+This check draws fixed (mu, F) from the frozen model at states spread over that envelope
+and at the training rows' own states, and measures the mass-covering KL(p_theta(mu | F) ||
+q(mu | F)) per draw against the model's exact posterior by quadrature
+(:func:`~rfe_pyro.inference.objectives.grid_posterior`): no test row is used, and the
+result says where the guide is not yet its model's posterior.
+
+Measured (docs/results.md, "demo seeds, the envelope check"): at small scale, seed 2, the
+guide's KL over the envelope was 2.3 nats per draw (34 % of draws over 1 nat) against 0.14
+on the training rows' states, and its test coverage 62 / 84 / 89 %, while its own model's
+exact posterior covered 74 / 96 / 99 %; at paper scale 0.03-0.04 nats on all four study runs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import Tensor
+
+from rfe_pyro.inference.objectives import StateEnvelope, grid_posterior
+
+__all__ = ["EnvelopeCheck", "run_envelope_check", "check_envelope", "mass_covering_kl",
+           "ENVELOPE_DRAWS", "ENVELOPE_SEED", "ENVELOPE_KL_LIMIT"]
+
+#: draws at the envelope's states and as many at the training rows' (each costs one
+#: quadrature: about a second for both sets on one core at the small scale)
+ENVELOPE_DRAWS = 4000
+#: the check's own random stream, so that it neither depends on nor moves the training's
+ENVELOPE_SEED = 20261220
+#: mean KL over the envelope (nats per draw) above which the guide is not trusted beyond the
+#: training maneuvers: the demo's seeds that covered within 4 points stayed below it, the
+#: paper-scale study runs at 0.03-0.04 (docs/results.md, "demo seeds, the envelope check")
+ENVELOPE_KL_LIMIT = 0.3
+
+
+@dataclass(frozen=True)
+class EnvelopeCheck:
+    """KL(p_theta(mu | F) || q) of draws from the model, nats per draw: over the envelope of
+    the training rows' states and at those rows' own states (mean, median, share > 1 nat)."""
+
+    envelope_kl_mean: float
+    envelope_kl_median: float
+    envelope_share_over_1: float
+    rows_kl_mean: float
+    rows_kl_median: float
+    rows_share_over_1: float
+    draws: int
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@torch.no_grad()
+def mass_covering_kl(model, guide, inputs: Tensor, obs: Tensor) -> Tensor:
+    """Per row, KL(p_theta(mu | F) || q(mu | F)) on the exact posterior's quadrature nodes
+    (the trapezoid rule; the posterior's density from its normalized weights)."""
+    nodes, w = grid_posterior(model, inputs, obs)
+    h = torch.diff(nodes, dim=0)
+    trap = torch.cat([h[:1], h[1:] + h[:-1], h[-1:]]) / 2
+    log_p = torch.log((w / trap).clamp_min(1e-300))
+    log_q = guide.posterior(inputs, obs).log_prob(nodes)
+    # where p has no mass no term, whatever q says (a bounded q is -inf outside its support)
+    return torch.where(w > 0, w * (log_p - log_q), torch.zeros_like(w)).sum(0)
+
+
+def _summary(kl: Tensor) -> tuple[float, float, float]:
+    return float(kl.mean()), float(kl.median()), float((kl > 1.0).float().mean())
+
+
+def run_envelope_check(model, guide, inputs: Tensor, draws: int = ENVELOPE_DRAWS,
+                       seed: int = ENVELOPE_SEED) -> EnvelopeCheck:
+    """The check on the training rows' states ``inputs`` (N, 3): ``draws`` states over their
+    envelope and ``draws`` of the rows (with replacement when there are fewer), at each mu
+    from the model's prior and F from its likelihood, all under ``seed`` (the global
+    random stream is left as it was)."""
+    if draws < 1:
+        raise ValueError(f"draws must be >= 1, got {draws}")
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        env = StateEnvelope(inputs).sample(draws).to(inputs.dtype)
+        rows = inputs[torch.randint(len(inputs), (draws,))]
+        sims = []
+        with torch.no_grad():
+            for x in (env, rows):
+                mu = model.prior_dist(x).sample()
+                sims.append((x, model.likelihood_dist(mu, x).sample()))
+    kl_env, kl_rows = (mass_covering_kl(model, guide, x, f) for x, f in sims)
+    return EnvelopeCheck(*_summary(kl_env), *_summary(kl_rows), draws=draws)
+
+
+def check_envelope(result: EnvelopeCheck | dict, limit: float = ENVELOPE_KL_LIMIT,
+                   ) -> tuple[bool, str]:
+    """(passed, message): whether the guide's mean KL over the envelope is within ``limit``."""
+    r = result if isinstance(result, dict) else result.to_dict()
+    kl, share, rows = r["envelope_kl_mean"], r["envelope_share_over_1"], r["rows_kl_mean"]
+    if kl <= limit:
+        return True, (f"the guide is its model's posterior over the training rows' envelope of "
+                      f"states (KL {kl:.3f} nats per draw, {rows:.3f} at the rows' own states)")
+    return False, (f"the guide is {kl:.2f} nats per draw from its model's exact posterior "
+                   f"over the training rows' envelope of states ({100 * share:.0f} % of draws "
+                   f"over 1 nat; {rows:.3f} at the rows' own states): estimates at states the "
+                   "training maneuvers do not reach (e.g. braking in a turn) may be wrong; "
+                   "give the refit more steps (--guide-steps) or more training maneuvers")
