@@ -132,7 +132,8 @@ def test_restarts_keep_the_start_with_the_lowest_held_out_objective(monkeypatch)
         with torch.no_grad():
             _first_weight(guide).fill_(float(k))  # marks the guide this start leaves
         return {"val_loss": [bests[k] + 1.0, bests[k]], "steps_run": 10 * (k + 1),
-                "best_step": 5, "seconds": 1.5, "val_loss0": 9.0}
+                "best_step": 5, "seconds": 1.5, "val_loss0": 9.0,
+                "envelope_check": {"envelope_kl_mean": 0.1 * k}}
 
     monkeypatch.setattr(svi, "_refit", fake_refit)
     config = TrainConfig(cut=True, guide_fit="simulated", guide_restarts=3, seed=4)
@@ -140,6 +141,8 @@ def test_restarts_keep_the_start_with_the_lowest_held_out_objective(monkeypatch)
     out = fit_guide(model, guide, train, val, config)
     assert out["chosen"] == 1 and out["steps_run"] == 20
     assert [st["best_val"] for st in out["starts"]] == bests
+    assert [st["envelope_kl"] for st in out["starts"]] == [0.0, 0.1, 0.2]  # each start's
+    assert out["envelope_check"] == {"envelope_kl_mean": 0.1}  # the kept start's
     assert out["seconds"] == pytest.approx(4.5)  # every start's time
     assert bool((_first_weight(guide) == 1.0).all())  # the kept start's guide
     # start 0 from the guide as given; start k from it re-initialized under seed + 1000 k
@@ -186,8 +189,13 @@ def test_rfe_train_with_two_refit_starts_says_which_it_kept(small_dataset, tmp_p
     assert len(starts) == 2 and h["guide_fit"]["chosen"] in (0, 1)
     kept = starts[h["guide_fit"]["chosen"]]["start"]
     assert kept in ("built", "re-initialized 1")
-    assert f"of 2 starts, kept start {h['guide_fit']['chosen'] + 1} ({kept})" in (
-        capsys.readouterr().out)
+    said = capsys.readouterr()
+    assert f"of 2 starts, kept start {h['guide_fit']['chosen'] + 1} ({kept})" in said.out
+    env = h["guide_fit"]["envelope_check"]  # the kept guide over the rows' envelope
+    assert env["draws"] == 4000 and env["envelope_kl_mean"] == pytest.approx(
+        starts[h["guide_fit"]["chosen"]]["envelope_kl"])
+    # said either way: passed on stdout, a warning on stderr
+    assert "training rows' envelope of states" in said.out + said.err
     assert min(h["guide_fit"]["val_loss"]) == min(st["best_val"] for st in starts)
 
 
