@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
+from rfe_pyro.inference.envelope_check import check_envelope
+
 __all__ = ["table_ii", "methods_table", "render_report", "render_results",
            "render_evaluation_section", "PAPER_TABLE_II",
            "trailer_bins", "trailer_section", "PAPER_TRAILER_ERROR"]
@@ -78,12 +80,19 @@ def data_table(files: Mapping) -> list[str]:
 
 def convergence_warnings(m: Mapping) -> list[str]:
     """One bold line per fit of the run (the training, the guide's refit) that its
-    validation curve judged unconverged: figures of an unfinished fit never pose as results."""
-    return [f"**Warning: {what} did not converge ({conv.get('reason')}); these figures are "
-            "not those of a finished fit.**"
-            for what, conv in (("the training", m.get("training")),
-                               ("the guide's refit", m.get("guide_refit")))
-            if conv and not conv.get("converged")]
+    validation curve judged unconverged, and one when the training's envelope check failed
+    (:func:`~rfe_pyro.inference.envelope_check.check_envelope`): figures of an unfinished
+    fit never pose as results."""
+    out = [f"**Warning: {what} did not converge ({conv.get('reason')}); these figures are "
+           "not those of a finished fit.**"
+           for what, conv in (("the training", m.get("training")),
+                              ("the guide's refit", m.get("guide_refit")))
+           if conv and not conv.get("converged")]
+    if m.get("envelope_check"):
+        passed, message = check_envelope(m["envelope_check"])
+        if not passed:
+            out.append(f"**Warning: {message}.**")
+    return out
 
 
 def render_report(m: Mapping, title: str, figures: list[str]) -> str:

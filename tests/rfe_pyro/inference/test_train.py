@@ -238,3 +238,20 @@ def test_the_report_warns_of_a_refit_cut_short_and_only_then() -> None:
     assert "the guide's refit did not converge" in line and "still improving" in line
     assert convergence_warnings({"training": done, "guide_refit": done}) == []
     assert len(convergence_warnings({"training": short})) == 1  # runs without a refit
+
+
+def test_the_report_warns_of_a_guide_off_its_posterior_over_the_envelope_and_only_then(
+        ) -> None:
+    from rfe_pyro.evaluation.report import convergence_warnings
+    from rfe_pyro.inference.envelope_check import ENVELOPE_KL_LIMIT
+
+    done = {"converged": True, "reason": "early stop"}
+
+    def check(kl: float) -> dict:
+        return {"envelope_kl_mean": kl, "envelope_kl_median": kl / 2,
+                "envelope_share_over_1": 0.34, "rows_kl_mean": 0.137}
+
+    (line,) = convergence_warnings({"training": done, "envelope_check": check(2.276)})
+    assert "2.28 nats per draw" in line and "34 % of draws" in line and "0.137" in line
+    assert convergence_warnings({"training": done,
+                                 "envelope_check": check(ENVELOPE_KL_LIMIT)}) == []
