@@ -74,16 +74,18 @@ def _summary(kl: Tensor) -> tuple[float, float, float]:
 
 
 def run_envelope_check(model, guide, inputs: Tensor, draws: int = ENVELOPE_DRAWS,
-                       seed: int = ENVELOPE_SEED) -> EnvelopeCheck:
+                       seed: int = ENVELOPE_SEED, held_out: Tensor | None = None,
+                       ) -> EnvelopeCheck:
     """The check on the training rows' states ``inputs`` (N, 3): ``draws`` states over their
-    envelope and ``draws`` of the rows (with replacement when there are fewer), at each mu
-    from the model's prior and F from its likelihood, all under ``seed`` (the global
-    random stream is left as it was)."""
+    envelope (widened to ``held_out``'s extremes, as the refit's:
+    :class:`~rfe_pyro.inference.objectives.StateEnvelope`) and ``draws`` of the rows (with
+    replacement when there are fewer), at each mu from the model's prior and F from its
+    likelihood, all under ``seed`` (the global random stream is left as it was)."""
     if draws < 1:
         raise ValueError(f"draws must be >= 1, got {draws}")
     with torch.random.fork_rng():
         torch.manual_seed(seed)
-        env = StateEnvelope(inputs).sample(draws).to(inputs.dtype)
+        env = StateEnvelope(inputs, held_out).sample(draws).to(inputs.dtype)
         rows = inputs[torch.randint(len(inputs), (draws,))]
         sims = []
         with torch.no_grad():

@@ -228,13 +228,21 @@ class StateEnvelope:
     its range. The rows themselves are mostly near zero slip, and their maneuvers tie large
     longitudinal to small lateral slip and back; test maneuvers (braking in a turn) reach
     both at once (measured at small scale, seed 2: 23 % of the test rows at combined slip
-    against 2 % of the training rows, and 77 % of the guide's gap to its model there)."""
+    against 2 % of the training rows, and 77 % of the guide's gap to its model there).
 
-    def __init__(self, inputs: Tensor) -> None:
+    ``held_out``: more states (the held-out runs') whose extremes widen the envelope; the
+    scales stay the rows'. A refit validated on held-out runs gets their states' extent:
+    measured at small scale, seed 2, the one run at large slip angle (up to 0.46 rad) was
+    held out, the rows' envelope stopped at 0.04 rad, and the guide missed its model's
+    posterior at the test maneuvers' slip angles (test coverage 62 / 84 / 89 % where the
+    model's exact posterior covered 74 / 96 / 99 %)."""
+
+    def __init__(self, inputs: Tensor, held_out: Tensor | None = None) -> None:
         slips = inputs[:, :2].abs()
         self.scale = slips.median(0).values.clamp(min=1e-5)
-        self.t_max = torch.asinh(slips.max(0).values / self.scale)
-        self.fz = (float(inputs[:, 2].min()), float(inputs[:, 2].max()))
+        every = inputs if held_out is None else torch.cat([inputs, held_out.to(inputs.dtype)])
+        self.t_max = torch.asinh(every[:, :2].abs().max(0).values / self.scale)
+        self.fz = (float(every[:, 2].min()), float(every[:, 2].max()))
 
     def sample(self, n: int) -> Tensor:
         """``n`` states (n, 3): kappa, alpha, Fz."""

@@ -780,7 +780,9 @@ def _refit(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | N
         threshold_mode="abs")
     stopper = EarlyStopping(config.patience)
     batches = Minibatches(len(data), config.batch_size, config.seed + 3)
-    envelope = StateEnvelope(data.inputs) if config.guide_states == "envelope" else None
+    held_out = val.inputs if val is not None else None  # their states, not their labels
+    envelope = (StateEnvelope(data.inputs, held_out) if config.guide_states == "envelope"
+                else None)
     out = {"objective": ("-log q on draws from the model (mu from its prior, F from its "
                          "likelihood, at the training rows' states"
                          + ("" if config.guide_states == "rows" else
@@ -843,7 +845,8 @@ def _refit(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | N
                seconds=time.perf_counter() - t0)
     # beyond the held-out runs' states, which the validation sees: over the training rows'
     # envelope (its own random stream; about a second, not counted in the refit's seconds)
-    out["envelope_check"] = run_envelope_check(model, guide, data.inputs).to_dict()
+    out["envelope_check"] = run_envelope_check(model, guide, data.inputs,
+                                               held_out=held_out).to_dict()
     if out["val_loss"]:  # judged like the model's fit: a refit cut short is not a result
         out["convergence"] = judge_curve(out["val_loss"], out["val_steps"],
                                          out["stopped_early"], out["best_step"],

@@ -491,3 +491,47 @@ def test_the_refit_by_the_kl_both_ways_leaves_less_mass_where_the_posterior_has_
     # measured: 0.84 against 2.85 nats here; seeds 0 and 2: 0.43 / 1.66 (800 steps), 0.75 /
     # 2.73, while the median |mean - exact mean| / sd rose 0.26-0.34 -> 0.32-0.48
     assert _refit_kl(1.0) < 0.5 * _refit_kl(0.0)
+
+
+def test_the_envelope_reaches_the_held_out_runs_states_on_the_rows_scales() -> None:
+    from rfe_pyro.inference.objectives import StateEnvelope
+
+    torch.manual_seed(0)
+    rows = synthetic(3000, pure_slip=True).inputs
+    wide = rows[:50].clone()
+    wide[:, 1] = 0.45  # a held-out run at a slip angle no training row reaches
+    wide[0, 2] = rows[:, 2].max() + 500.0
+    alone, both = StateEnvelope(rows), StateEnvelope(rows, wide)
+    assert torch.equal(both.scale, alone.scale)  # the networks' scales: the rows'
+    assert both.t_max[0] == alone.t_max[0] and both.t_max[1] > alone.t_max[1]
+    assert both.fz == (alone.fz[0], float(wide[0, 2]))
+    x = both.sample(20000)
+    assert x[:, 1].abs().max() > rows[:, 1].abs().max() and x[:, 1].abs().max() <= 0.45 + 1e-5
+    assert torch.equal(StateEnvelope(rows, rows[:10]).t_max, alone.t_max)  # inside: the same
+
+
+def test_the_refit_and_its_check_draw_over_the_held_out_runs_states_too(monkeypatch) -> None:
+    from rfe_pyro.inference import envelope_check, svi
+    from rfe_pyro.inference.objectives import StateEnvelope
+    from rfe_pyro.inference.svi import fit_guide
+
+    made: list[tuple[torch.Tensor, torch.Tensor | None]] = []
+
+    class Recorded(StateEnvelope):
+        def __init__(self, inputs, held_out=None) -> None:
+            made.append((inputs, held_out))
+            super().__init__(inputs, held_out)
+
+    monkeypatch.setattr(svi, "StateEnvelope", Recorded)
+    monkeypatch.setattr(envelope_check, "StateEnvelope", Recorded)
+    torch.manual_seed(0)
+    data = synthetic(600, runs=6)
+    train, val = data.split_runs(0.34, seed=0)
+    model, guide = _parts(train, "brush")
+    out = fit_guide(model, guide, train, val, TrainConfig(
+        steps=20, val_every=10, batch_size=64, progress=False, cut=True,
+        guide_fit="simulated", guide_states="envelope"))
+    assert len(made) == 2  # the refit's draws, then the check's
+    for inputs, held_out in made:
+        assert torch.equal(inputs, train.inputs) and torch.equal(held_out, val.inputs)
+    assert out["envelope_check"]["draws"] > 0
