@@ -165,7 +165,7 @@ def _envelope_lines(rs: list[dict]) -> list[str]:
     within = np.array([np.all(np.abs(np.array(r["vi"]) * 100 - [68, 95, 99]) <= 4)
                        for r in checked])
     return ["", f"The envelope check (`rfe train`'s, on draws from the trained model over the "
-            f"training rows' envelope of states, no test rows; flagged above "
+            f"envelope of the training and held-out rows' states, no test rows; flagged above "
             f"{ENVELOPE_KL_LIMIT:g} nats): passed {ok.sum()} of {len(checked)} seeds, "
             f"{(ok & within).sum()} of them within 4 points at every level; flagged "
             f"{(~ok).sum()}, {(~ok & within).sum()} of them within 4 points."]

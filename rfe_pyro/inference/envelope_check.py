@@ -10,10 +10,13 @@ q(mu | F)) per draw against the model's exact posterior by quadrature
 (:func:`~rfe_pyro.inference.objectives.grid_posterior`): no test row is used, and the
 result says where the guide is not yet its model's posterior.
 
-Measured (docs/results.md, "demo seeds, the envelope check"): at small scale, seed 2, the
-guide's KL over the envelope was 2.3 nats per draw (34 % of draws over 1 nat) against 0.14
-on the training rows' states, and its test coverage 62 / 84 / 89 %, while its own model's
-exact posterior covered 74 / 96 / 99 %; at paper scale 0.03-0.04 nats on all four study runs.
+The envelope spans the held-out runs' states too (their extremes), as the refit's draws do.
+Measured at small scale, seed 2, before the refit's envelope reached them (its one run at a
+large slip angle was held out): the guide's KL over this envelope 2.3 nats per draw (34 % of
+draws over 1 nat) against 0.14 at the training rows' states, its test coverage 62 / 84 / 89 %
+where its own model's exact posterior covered 74 / 96 / 99 %; refitted over it, 0.16 nats
+and 69.0 / 95.5 / 98.8 % (docs/results.md, "demo seeds, the envelope to the held-out runs":
+0.14-0.20 nats on the six demo seeds). At paper scale 0.03-0.04 nats on the four study runs.
 """
 
 from __future__ import annotations
@@ -34,8 +37,8 @@ ENVELOPE_DRAWS = 4000
 #: the check's own random stream, so that it neither depends on nor moves the training's
 ENVELOPE_SEED = 20261220
 #: mean KL over the envelope (nats per draw) above which the guide is not trusted beyond the
-#: training maneuvers: the demo's seeds that covered within 4 points stayed below it, the
-#: paper-scale study runs at 0.03-0.04 (docs/results.md, "demo seeds, the envelope check")
+#: training maneuvers: above the six demo seeds' 0.14-0.20 and the paper-scale study runs'
+#: 0.03-0.04, a seventh of the 2.3 of the one guide measured to miss (see above)
 ENVELOPE_KL_LIMIT = 0.3
 
 
