@@ -38,14 +38,15 @@ ENVELOPE_DRAWS = 4000
 ENVELOPE_SEED = 20261220
 #: mean KL over the envelope (nats per draw) above which the guide is not trusted beyond the
 #: training maneuvers: above the six demo seeds' 0.14-0.20 and the paper-scale study runs'
-#: 0.03-0.04, a seventh of the 2.3 of the one guide measured to miss (see above)
+#: 0.03-0.04, an eighth of the 2.3 of the one guide measured to miss (see above)
 ENVELOPE_KL_LIMIT = 0.3
 
 
 @dataclass(frozen=True)
 class EnvelopeCheck:
     """KL(p_theta(mu | F) || q) of draws from the model, nats per draw: over the envelope of
-    the training rows' states and at those rows' own states (mean, median, share > 1 nat)."""
+    the training and held-out rows' states and at the training rows' own states (mean,
+    median, share > 1 nat)."""
 
     envelope_kl_mean: float
     envelope_kl_median: float
@@ -66,7 +67,7 @@ def mass_covering_kl(model, guide, inputs: Tensor, obs: Tensor) -> Tensor:
     nodes, w = grid_posterior(model, inputs, obs)
     h = torch.diff(nodes, dim=0)
     trap = torch.cat([h[:1], h[1:] + h[:-1], h[-1:]]) / 2
-    log_p = torch.log((w / trap).clamp_min(1e-300))
+    log_p = torch.log((w / trap).clamp_min(torch.finfo(w.dtype).tiny))  # float32's floor
     log_q = guide.posterior(inputs, obs).log_prob(nodes)
     # where p has no mass no term, whatever q says (a bounded q is -inf outside its support)
     return torch.where(w > 0, w * (log_p - log_q), torch.zeros_like(w)).sum(0)
@@ -99,16 +100,19 @@ def run_envelope_check(model, guide, inputs: Tensor, draws: int = ENVELOPE_DRAWS
     return EnvelopeCheck(*_summary(kl_env), *_summary(kl_rows), draws=draws)
 
 
+_WHERE = "envelope of the training and held-out rows' states"
+
+
 def check_envelope(result: EnvelopeCheck | dict, limit: float = ENVELOPE_KL_LIMIT,
                    ) -> tuple[bool, str]:
     """(passed, message): whether the guide's mean KL over the envelope is within ``limit``."""
     r = result if isinstance(result, dict) else result.to_dict()
     kl, share, rows = r["envelope_kl_mean"], r["envelope_share_over_1"], r["rows_kl_mean"]
     if kl <= limit:
-        return True, (f"the guide is its model's posterior over the training rows' envelope of "
-                      f"states (KL {kl:.3f} nats per draw, {rows:.3f} at the rows' own states)")
+        return True, (f"the guide is within {kl:.3f} nats per draw of its model's exact "
+                      f"posterior over the {_WHERE} ({rows:.3f} at the training rows' own)")
     return False, (f"the guide is {kl:.2f} nats per draw from its model's exact posterior "
-                   f"over the training rows' envelope of states ({100 * share:.0f} % of draws "
-                   f"over 1 nat; {rows:.3f} at the rows' own states): estimates at states the "
+                   f"over the {_WHERE} ({100 * share:.0f} % of draws "
+                   f"over 1 nat; {rows:.3f} at the training rows' own): estimates at states the "
                    "training maneuvers do not reach (e.g. braking in a turn) may be wrong; "
                    "give the refit more steps (--guide-steps) or more training maneuvers")

@@ -221,7 +221,7 @@ class SimulatedPosteriorFit:
 
 
 class StateEnvelope:
-    """States drawn evenly over the training rows' envelope, for a simulated refit: each
+    """States drawn evenly over the rows' envelope, for a simulated refit: each
     slip uniform in ``asinh(x / s)`` (``s`` its median magnitude, the scale the networks
     see) between minus and plus its largest magnitude, so that every decade of slip, both
     signs and every combination of the two slips are drawn alike; the load uniform over

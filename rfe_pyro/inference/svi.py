@@ -699,8 +699,8 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
     the refit that start alone gives; the stream is left where the kept start left it.
     Returns the kept refit's history, with its ``envelope_check``
     (:func:`~rfe_pyro.inference.envelope_check.run_envelope_check`: the guide against its
-    model's exact posterior over the training rows' envelope of states, the stream
-    untouched); raises :class:`TrainingError` when a start does not improve."""
+    model's exact posterior over the envelope of the training and held-out rows' states,
+    the stream untouched); raises :class:`TrainingError` when a start does not improve."""
     named = list(starts) if starts is not None else [("given", guide.state_dict())]
     if not named:
         raise ValueError("starts must name at least one guide to refit from")

@@ -195,7 +195,7 @@ def test_rfe_train_with_two_refit_starts_says_which_it_kept(small_dataset, tmp_p
     assert env["draws"] == 4000 and env["envelope_kl_mean"] == pytest.approx(
         starts[h["guide_fit"]["chosen"]]["envelope_kl"])
     # said either way: passed on stdout, a warning on stderr
-    assert "training rows' envelope of states" in said.out + said.err
+    assert "envelope of the training and held-out rows' states" in said.out + said.err
     assert min(h["guide_fit"]["val_loss"]) == min(st["best_val"] for st in starts)
 
 
