@@ -38,7 +38,7 @@ import numpy as np
 from _page import add_page_arguments, check_page, slug, write_page  # the helper beside this script
 
 from rfe_pyro.cli import DEMO_STEPS
-from rfe_pyro.inference.envelope_check import ENVELOPE_KL_LIMIT
+from rfe_pyro.inference.envelope_check import ENVELOPE_KL_LIMIT, check_envelope
 
 RFE = [sys.executable, "-m", "rfe_pyro.cli"]
 LEVELS = ("68", "95", "99")
@@ -94,8 +94,7 @@ def demo(work: Path, mu: str, seed: int, train_args: list[str] | None = None) ->
             "vi_msll": m["test"]["mu"]["msll"], "oracle_msll": m["oracle"]["mu"]["msll"],
             "gap": m["gap_to_oracle"]["vi"]["msll"], "train_s": hist["seconds"],
             "converged": bool(hist["convergence"]["converged"]),
-            "envelope_kl": ((hist.get("guide_fit") or {}).get("envelope_check") or {}).get(
-                "envelope_kl_mean"),
+            "envelope": (hist.get("guide_fit") or {}).get("envelope_check"),
             "wall_s": float(wall_file.read_text()) if wall_file.is_file() else float("nan")}
 
 
@@ -130,7 +129,7 @@ def table(rows: list[dict], mu: str) -> list[str]:
              "oracle MSLL | gap | converged | envelope KL | train s | demo s |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rs:
-        env = "-" if r.get("envelope_kl") is None else f"{r['envelope_kl']:.3f}"
+        env = "-" if not r.get("envelope") else f"{r['envelope']['envelope_kl_mean']:.3f}"
         lines.append(f"| {r['seed']} | {_cov(r['vi'])} | {_cov(r['oracle'])} | "
                      f"{r['vi_msll']:.3f} | {r['oracle_msll']:.3f} | {r['gap']:.3f} | "
                      f"{'yes' if r['converged'] else 'no'} | {env} | {r['train_s']:.0f} | "
@@ -141,7 +140,7 @@ def table(rows: list[dict], mu: str) -> list[str]:
         c = np.array([r[who] for r in rs]) * 100
         lines.append(f"| {'VI' if who == 'vi' else 'oracle'} coverage | "
                      + " | ".join(_spread(c[:, j], ".1f") for j in range(3)) + " |")
-        within = np.mean(np.all(np.abs(c - np.array([68, 95, 99])) <= 4, axis=1)) * 100
+        within = np.mean(_within_4(c)) * 100
         lines.append(f"| {'VI' if who == 'vi' else 'oracle'}: share of seeds within 4 points "
                      f"at every level | {within:.0f} % | | |")
     g = np.array([r["gap"] for r in rs])
@@ -155,15 +154,19 @@ def table(rows: list[dict], mu: str) -> list[str]:
     return lines
 
 
+def _within_4(cov_pct: np.ndarray) -> np.ndarray:
+    """Per row of coverages in % at 68 / 95 / 99: within 4 points at every level."""
+    return np.all(np.abs(cov_pct - np.array([68, 95, 99])) <= 4, axis=1)
+
+
 def _envelope_lines(rs: list[dict]) -> list[str]:
     """How the envelope check (no test rows) foretold the test coverage: seeds within 4
     points at every level among those it passed and those it flagged."""
-    checked = [r for r in rs if r.get("envelope_kl") is not None]
+    checked = [r for r in rs if r.get("envelope")]
     if not checked:
         return []
-    ok = np.array([r["envelope_kl"] <= ENVELOPE_KL_LIMIT for r in checked])
-    within = np.array([np.all(np.abs(np.array(r["vi"]) * 100 - [68, 95, 99]) <= 4)
-                       for r in checked])
+    ok = np.array([check_envelope(r["envelope"])[0] for r in checked])
+    within = _within_4(np.array([r["vi"] for r in checked]) * 100)
     return ["", f"The envelope check (`rfe train`'s, on draws from the trained model over the "
             f"envelope of the training and held-out rows' states, no test rows; flagged above "
             f"{ENVELOPE_KL_LIMIT:g} nats): passed {ok.sum()} of {len(checked)} seeds, "

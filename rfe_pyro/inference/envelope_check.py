@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor
 
-from rfe_pyro.inference.objectives import StateEnvelope, grid_posterior
+from rfe_pyro.inference.objectives import StateEnvelope, grid_posterior, trapezoid_widths
 
 __all__ = ["EnvelopeCheck", "run_envelope_check", "check_envelope", "mass_covering_kl",
            "ENVELOPE_DRAWS", "ENVELOPE_SEED", "ENVELOPE_KL_LIMIT"]
@@ -65,9 +65,8 @@ def mass_covering_kl(model, guide, inputs: Tensor, obs: Tensor) -> Tensor:
     """Per row, KL(p_theta(mu | F) || q(mu | F)) on the exact posterior's quadrature nodes
     (the trapezoid rule; the posterior's density from its normalized weights)."""
     nodes, w = grid_posterior(model, inputs, obs)
-    h = torch.diff(nodes, dim=0)
-    trap = torch.cat([h[:1], h[1:] + h[:-1], h[-1:]]) / 2
-    log_p = torch.log((w / trap).clamp_min(torch.finfo(w.dtype).tiny))  # float32's floor
+    density = w / trapezoid_widths(nodes)  # the normalized exp(log_joint) at the nodes
+    log_p = torch.log(density.clamp_min(torch.finfo(w.dtype).tiny))  # float32's floor
     log_q = guide.posterior(inputs, obs).log_prob(nodes)
     # where p has no mass no term, whatever q says (a bounded q is -inf outside its support)
     return torch.where(w > 0, w * (log_p - log_q), torch.zeros_like(w)).sum(0)

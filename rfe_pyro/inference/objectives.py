@@ -19,7 +19,7 @@ from torch import Tensor
 from rfe_pyro.data.schema import MU_LOC, MU_SCALE
 
 __all__ = ["PerRowIWAE", "PerRowRWS", "ExactPosteriorFit", "SimulatedPosteriorFit",
-           "StateEnvelope", "grid_posterior", "prior_span"]
+           "StateEnvelope", "grid_posterior", "prior_span", "trapezoid_widths"]
 
 
 def _scale(inputs: Tensor, num_data: int | None) -> float:
@@ -89,12 +89,16 @@ def prior_span(prior, scales: float) -> tuple[float, float]:
     return float(lo), float(hi)
 
 
+def trapezoid_widths(nodes: Tensor) -> Tensor:
+    """The trapezoid rule's width of each of the sorted ``nodes`` (G, N), per row."""
+    h = torch.diff(nodes, dim=0)
+    return torch.cat([h[:1], h[1:] + h[:-1], h[-1:]]) / 2
+
+
 def _normalized(nodes: Tensor, lp: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Trapezoid weights (G, N) of the posterior ``exp(lp)`` on sorted ``nodes`` (G, N)
     (normalized per row), with its mean and sd per row."""
-    h = torch.diff(nodes, dim=0)
-    trap = torch.cat([h[:1], h[1:] + h[:-1], h[-1:]]) / 2
-    w = torch.softmax(lp + torch.log(trap), dim=0)
+    w = torch.softmax(lp + torch.log(trapezoid_widths(nodes)), dim=0)
     mean = (w * nodes).sum(0)
     sd = (w * (nodes - mean) ** 2).sum(0).clamp(min=0).sqrt()
     return w, mean, sd

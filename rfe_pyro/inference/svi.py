@@ -843,8 +843,8 @@ def _refit(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | N
         guide.load_state_dict(stopper.best_state)
     out.update(steps_run=step, best_step=stopper.best_step or step,
                seconds=time.perf_counter() - t0)
-    # beyond the held-out runs' states, which the validation sees: over the training rows'
-    # envelope (its own random stream; about a second, not counted in the refit's seconds)
+    # beyond the held-out rows, which the validation sees: over the envelope of the training
+    # and held-out rows' states (its own random stream; about a second, not in the seconds)
     out["envelope_check"] = run_envelope_check(model, guide, data.inputs,
                                                held_out=held_out).to_dict()
     if out["val_loss"]:  # judged like the model's fit: a refit cut short is not a result
