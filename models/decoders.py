@@ -32,25 +32,33 @@ def _features(mu: Tensor, inputs: Tensor, norm: Normalizer) -> Tensor:
     return torch.cat([((mu - _MU_LOC) / _MU_SCALE).unsqueeze(-1), s], dim=-1)
 
 
-def _slip_spread(mean: Callable[[Tensor, Tensor], Tensor], mu: Tensor, inputs: Tensor,
-                 base: Tensor, log_rel: Tensor) -> Tensor:
-    """Variance (..., N, k) that slip-sensor noise puts on the forces, through the slope.
+def _mean_and_slip_spread(mean: Callable[[Tensor, Tensor], Tensor], mu: Tensor,
+                          inputs: Tensor, log_rel: Tensor) -> tuple[Tensor, Tensor]:
+    """The mean (..., N, k) and the variance that slip-sensor noise puts on the forces
+    through the slope, from one call of ``mean``.
 
     A slip measured with relative noise (kappa_meas = kappa (1 + r eps)) moves the force by
     about dF/dkappa * r |kappa| (likewise alpha), so the spread grows with slip and with the
     tire's slope: largest in the linear range at moderate slip, small where the force
-    saturates. Slopes by forward differences from ``base`` = mean(mu, inputs) (one step per
-    slip, 1e-3 relative)."""
+    saturates. Slopes by forward differences (one step per slip, 1e-3 relative)."""
     rel = torch.exp(log_rel)
+    h = 1e-3 * (inputs[..., :2].abs() + 1e-4)
+    shifted = []
+    for j in (1, 0):
+        step = torch.zeros_like(inputs)
+        step[..., j] = h[..., j]
+        shifted.append(inputs + step)
+    # one call on the states stacked (alpha stepped, kappa stepped, as measured) costs half
+    # of three calls (the Magic Formula is hundreds of small ops). The stacking order and a
+    # view of the mean per use make autograd sum mu's gradient in the order that three
+    # calls did, so that a run keeps its bytes (tested against the three calls)
+    out = mean(torch.stack([mu, mu, mu], dim=-2), torch.stack([*shifted, inputs], dim=-3))
+    base = out[..., 2, :, :]
     var = torch.zeros_like(base)
     for j in (0, 1):
-        x = inputs[..., j]
-        h = 1e-3 * (x.abs() + 1e-4)
-        step = torch.zeros_like(inputs)
-        step[..., j] = h
-        slope = (mean(mu, inputs + step) - base) / h.unsqueeze(-1)
-        var = var + (slope * rel[j] * x.abs().unsqueeze(-1)) ** 2
-    return var
+        slope = (out[..., 1 - j, :, :] - out[..., 2, :, :]) / h[..., j].unsqueeze(-1)
+        var = var + (slope * rel[j] * inputs[..., j].abs().unsqueeze(-1)) ** 2
+    return base, var
 
 
 def _slip_noise_param(slip_noise: float) -> nn.Parameter | None:
@@ -74,10 +82,13 @@ class _PhysicalDecoder(nn.Module):
         raise NotImplementedError
 
     def forward(self, mu: Tensor, inputs: Tensor) -> tuple[Tensor, Tensor]:
-        loc = self.mean(mu, inputs)
+        if self.log_slip_noise is None:
+            loc, spread = self.mean(mu, inputs), None
+        else:
+            loc, spread = _mean_and_slip_spread(self.mean, mu, inputs, self.log_slip_noise)
         var = torch.exp(2 * self.log_s0) + (torch.exp(self.log_r) * loc) ** 2
-        if self.log_slip_noise is not None:
-            var = var + _slip_spread(self.mean, mu, inputs, loc, self.log_slip_noise)
+        if spread is not None:
+            var = var + spread
         return loc, torch.sqrt(var)
 
 
@@ -159,12 +170,14 @@ class HybridDecoder(nn.Module):
         out = self.net(_features(mu, inputs, self.normalizer))
         res, z_scale = out.chunk(2, dim=-1)
         fz = inputs[..., 2:3]
-        physical = self.physics.mean(mu, inputs)
+        if self.log_slip_noise is None:
+            physical, spread = self.physics.mean(mu, inputs), None
+        else:
+            physical, spread = _mean_and_slip_spread(self.physics.mean, mu, inputs,
+                                                     self.log_slip_noise)
         loc = physical + fz * self.normalizer.f_std * res
         scale = fz * self.normalizer.f_std * F.softplus(z_scale - 2.0) + 1.0
-        if self.log_slip_noise is not None:
-            spread = _slip_spread(self.physics.mean, mu, inputs, physical,
-                                  self.log_slip_noise)
+        if spread is not None:
             scale = torch.sqrt(scale**2 + spread)
         return loc, scale
 

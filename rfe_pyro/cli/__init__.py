@@ -270,9 +270,12 @@ def _warn_unconverged(what: str, watched: str, fix: str, conv: dict) -> None:
 def _print_trained(run, out: Path) -> None:
     h, m, g = run.history, run.config["model"], run.config["guide"]
     best = min((v for v in h["val_loss"]), default=float("nan"))
+    refit = h.get("guide_fit") or {}
+    # history's seconds count the whole fit; the first phase's are what the refit leaves
+    first_s = h["seconds"] - refit.get("seconds", 0.0)
     print(f"trained {m['decoder']} decoder, {m['prior']} prior, {m['likelihood']} "
           f"likelihood, {g['guide']} guide on {run.config['data']['rows']:,} rows: "
-          f"{h['steps_run']} steps in {h['seconds']:.0f} s, best validation -ELBO "
+          f"{h['steps_run']} steps in {first_s:.0f} s, best validation -ELBO "
           f"{best:.3f} nats/row at step {h['best_step']}"
           f"{' (early stop)' if h['stopped_early'] else ''}")
     cal = h.get("prior_calibration") or {}
@@ -280,7 +283,6 @@ def _print_trained(run, out: Path) -> None:
         print(f"then the prior's population weight fitted to {cal['rows']:,} held-out rows' "
               f"labels: w = {cal['population_weight']:.3f} (their -log p(mu) "
               f"{cal['held_out_nll_state_only']:.3f} -> {cal['held_out_nll']:.3f} nats/row)")
-    refit = h.get("guide_fit") or {}
     if refit:
         best_ce = min(refit["val_loss"], default=float("nan"))
         drawn = run.config["train"].get("guide_fit") == "simulated"

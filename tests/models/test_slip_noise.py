@@ -72,3 +72,60 @@ def test_slip_noise_trains_its_own_level(tire, decoder) -> None:
     assert grad is not None and torch.isfinite(grad).all() and float(grad.abs().sum()) > 0
     assert all(torch.isfinite(p.grad).all() for p in joint_parameters(model, guide)
                if p.grad is not None)
+
+
+def _three_calls(decoder, mu: torch.Tensor, inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The hybrid decoder's (loc, scale) with the slip spread from three calls of the Magic
+    Formula (as computed before the one stacked call), its reference."""
+    import torch.nn.functional as F
+
+    from models.decoders import _features
+
+    out = decoder.net(_features(mu, inputs, decoder.normalizer))
+    res, z_scale = out.chunk(2, dim=-1)
+    fz, f_std = inputs[..., 2:3], decoder.normalizer.f_std
+    physical = decoder.physics.mean(mu, inputs)
+    loc = physical + fz * f_std * res
+    scale = fz * f_std * F.softplus(z_scale - 2.0) + 1.0
+    rel, var = torch.exp(decoder.log_slip_noise), torch.zeros_like(physical)
+    for j in (0, 1):
+        x = inputs[..., j]
+        h = 1e-3 * (x.abs() + 1e-4)
+        step = torch.zeros_like(inputs)
+        step[..., j] = h
+        slope = (decoder.physics.mean(mu, inputs + step) - physical) / h.unsqueeze(-1)
+        var = var + (slope * rel[j] * x.abs().unsqueeze(-1)) ** 2
+    return loc, torch.sqrt(scale**2 + var)
+
+
+def _stacked_and_three_calls(tire, shape):
+    from models.decoders import HybridDecoder
+    from rfe_pyro.nets import Normalizer
+
+    g = torch.Generator().manual_seed(3)
+    n = shape[-1]
+    inputs = torch.stack([0.05 * torch.randn(n, generator=g), 0.05 * torch.randn(n, generator=g),
+                          3000 + 2000 * torch.rand(n, generator=g)], dim=-1)
+    obs = 2000 * torch.randn(n, 2, generator=g)
+    dec = HybridDecoder(tire, Normalizer(2).fit(inputs, obs), slip_noise=0.1)
+    torch.nn.init.normal_(dec.net[-1].weight, std=0.1, generator=g)  # a residual, not zeros
+    got = []
+    for forward in (dec, lambda m, x: _three_calls(dec, m, x)):
+        dec.zero_grad()
+        src = torch.linspace(0.0, 1.0, n).expand(shape).clone().requires_grad_(True)
+        loc, scale = forward(0.1 + src, inputs)
+        torch.distributions.Normal(loc, scale).log_prob(obs).sum().backward()
+        got.append([loc, scale, src.grad] + [p.grad.clone() for p in dec.parameters()
+                                              if p.grad is not None])
+    assert len(got[0]) == len(got[1]) > 3
+    return got
+
+
+@pytest.mark.parametrize("shape", [(1500,), (4, 1500)])
+def test_one_stacked_call_gives_the_three_calls_bytes(tire, shape) -> None:
+    """The default decoder's forces, scales and every gradient (mu's included, whose sum of
+    three parts depends on autograd's order) equal three separate calls' bit for bit, so
+    that runs trained before the stacked call keep their bytes."""
+    stacked, three = _stacked_and_three_calls(tire, shape)
+    assert all(torch.equal(a, b) for a, b in zip(stacked, three, strict=True))
+
