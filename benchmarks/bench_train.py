@@ -1,0 +1,111 @@
+"""`rfe train`'s two phases (the tire model's fit, the guide's refit) timed on one dataset, for
+this checkout and, with ``--against REV``, for another commit on the same data, and whether
+the two trained the same bytes (model, guide, baseline and history.json but its seconds).
+
+A speed-up that keeps a run's bytes keeps every figure measured with it; one that does not
+needs them measured anew. Run it on an idle machine (one thread per phase, as `rfe train`):
+
+    .venv/bin/python benchmarks/bench_train.py --data runs/demo/data --against HEAD~1
+    .venv/bin/python benchmarks/bench_train.py --data runs/study/cont --steps 300 \\
+        --guide-steps 300 --guide-start both --against 8a1199a
+
+(the small-scale demo data are simulated into --data first when absent, not timed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import filecmp
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from rfe_pyro.cli import DEMO_GUIDE_START, DEMO_STEPS
+
+ROOT = Path(__file__).resolve().parent.parent
+COMPARED = ("model.pt", "guide.pt", "baseline.pt")
+
+
+def train(code: Path, data: Path, out: Path, args: list[str]) -> dict:
+    """`rfe train` with the code in ``code`` (its own checkout first on the path); returns
+    the history."""
+    p = subprocess.run([sys.executable, "-m", "rfe_pyro.cli", "train", str(data), "--out",
+                        str(out), "--quiet", *args], cwd=code, stdout=subprocess.DEVNULL,
+                       stderr=subprocess.PIPE, text=True)
+    if p.returncode != 0:  # its warnings (short budgets) are not the figures; its errors are
+        raise SystemExit(f"rfe train with {code} failed ({p.returncode}):\n{p.stderr}")
+    return json.loads((out / "history.json").read_text())
+
+
+def phases(h: dict) -> tuple[float, float, int, int]:
+    """(first-phase s, refit s, first-phase steps, refit steps) from a history."""
+    refit = h.get("guide_fit") or {}
+    starts = refit.get("starts") or [refit]
+    refit_steps = sum(st.get("steps_run", 0) for st in starts) if refit else 0
+    return (h["seconds"] - refit.get("seconds", 0.0), refit.get("seconds", 0.0),
+            h["steps_run"], refit_steps)
+
+
+def _without_seconds(obj):
+    if isinstance(obj, dict):
+        return {k: _without_seconds(v) for k, v in obj.items() if k != "seconds"}
+    if isinstance(obj, list):
+        return [_without_seconds(v) for v in obj]
+    return obj
+
+
+def same_bytes(a: Path, b: Path) -> list[str]:
+    """The compared files that differ between two runs (history.json without its seconds)."""
+    differ = [f for f in COMPARED if (a / f).is_file() != (b / f).is_file()
+              or ((a / f).is_file() and not filecmp.cmp(a / f, b / f, shallow=False))]
+    ha, hb = (_without_seconds(json.loads((r / "history.json").read_text())) for r in (a, b))
+    return differ + ([] if ha == hb else ["history.json"])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, default=Path("runs/demo/data"))
+    ap.add_argument("--steps", type=int, default=DEMO_STEPS["small"][0],
+                    help="first phase (default rfe demo's)")
+    ap.add_argument("--guide-steps", type=int, default=DEMO_STEPS["small"][1],
+                    help="refit (default rfe demo's)")
+    ap.add_argument("--guide-start", default=DEMO_GUIDE_START, help="(default rfe demo's)")
+    ap.add_argument("--against", metavar="REV", help="also train with this commit's code")
+    args = ap.parse_args()
+    if not (args.data / "meta.json").is_file():
+        subprocess.run([sys.executable, "-m", "rfe_pyro.cli", "simulate", "--out",
+                        str(args.data), "--scale", "small", "--seed", "0", "--quiet"],
+                       check=True, stdout=subprocess.DEVNULL)
+    targs = ["--steps", str(args.steps), "--guide-steps", str(args.guide_steps),
+             "--guide-start", args.guide_start, "--seed", "0"]
+    data = args.data.resolve()
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        codes = {"this checkout": ROOT}
+        if args.against:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q",
+                            str(tmp / "code"), args.against], check=True)
+            codes[args.against] = tmp / "code"
+        try:
+            runs = {}
+            print(f"rfe train {data} {' '.join(targs)}")
+            print(f"{'code':>14} {'fit s':>7} {'steps/s':>8} {'refit s':>8} {'steps/s':>8}")
+            for name, code in codes.items():
+                runs[name] = tmp / f"run-{len(runs)}"
+                fs, rs, fn, rn = phases(train(code, data, runs[name], targs))
+                print(f"{name:>14} {fs:7.1f} {fn / fs:8.1f} {rs:8.1f} "
+                      f"{(rn / rs if rs else float('nan')):8.1f}")
+            if args.against:
+                differ = same_bytes(*runs.values())
+                print("the same bytes" if not differ else f"bytes differ: {', '.join(differ)}")
+        finally:
+            if args.against:
+                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force",
+                                str(tmp / "code")], check=False)
+
+
+if __name__ == "__main__":
+    main()
