@@ -30,11 +30,14 @@ from contextlib import contextmanager
 from pathlib import Path
 
 __all__ = ["OutputError", "MANIFEST", "KINDS", "output_kind", "check_target", "building",
-           "write_manifest", "file_record", "sha256_file", "lock", "fix_modes"]
+           "final_path", "write_manifest", "file_record", "sha256_file", "lock", "fix_modes"]
 
 MANIFEST = "manifest.json"
 MANIFEST_VERSION = 2
 KINDS = ("dataset", "run", "evaluation", "reference", "demo")
+
+#: the folders being built in this process and where each goes when complete, innermost last
+_BUILDING: list[tuple[Path, Path]] = []
 
 
 class OutputError(ValueError):
@@ -195,13 +198,27 @@ def building(path: str | Path, kind: str, force: bool = False, *,
         check_target(path, kind, force)  # again, now that no one else is writing
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.building-", dir=path.parent))
+        _BUILDING.append((tmp, path))
         try:
             yield tmp
             write_manifest(tmp, kind)
             fix_modes(tmp)
             _swap(tmp, path)
         finally:
+            _BUILDING.remove((tmp, path))
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def final_path(path: str | Path) -> Path:
+    """Where ``path`` will be once the folders being built around it are complete: a record
+    written inside an output under construction (e.g. the data path in the run that
+    ``rfe demo`` trains in its own folder) names the place that will exist, not the hidden
+    one that goes away. Paths outside every such folder come back absolute, as they are."""
+    path = _absolute(path)
+    for tmp, final in reversed(_BUILDING):
+        if path == tmp or tmp in path.parents:
+            path = final / path.relative_to(tmp)
+    return path
 
 
 def _swap(new: Path, target: Path) -> None:

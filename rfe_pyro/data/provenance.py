@@ -1,5 +1,9 @@
 """Where a run's data came from: absolute path, path relative to the run, SHA-256.
 
+The absolute path is the data's final place: data built in the same command's output (as
+``rfe demo`` builds data and run in one folder) are named where they will be, not in the
+hidden folder being built.
+
 A run records each data file it was trained beside (train, test, meta.json of a simulated
 dataset) so that ``rfe evaluate`` and ``rfe reference`` find them from any working directory
 (also after the run and its data were moved together), and refuse a file that changed.
@@ -10,7 +14,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from rfe_pyro.data.outputs import file_record, sha256_file
+from rfe_pyro.data.outputs import file_record, final_path, sha256_file
 from rfe_pyro.data.validation import DataError
 
 __all__ = ["record_data", "resolve_data", "DATASET_FILES"]
@@ -22,8 +26,8 @@ DATASET_FILES = {"train": ("train.parquet", "train.csv"), "test": ("test.parquet
 
 def _entry(path: Path, run_dir: Path) -> dict:
     path = path.absolute()
-    return {"path": str(path), "relative": os.path.relpath(path, run_dir.absolute()),
-            **file_record(path)}
+    return {"path": str(final_path(path)),
+            "relative": os.path.relpath(path, run_dir.absolute()), **file_record(path)}
 
 
 def record_data(train_file: str | Path, run_dir: str | Path) -> dict:
@@ -38,7 +42,7 @@ def record_data(train_file: str | Path, run_dir: str | Path) -> dict:
                 if cand.is_file():
                     files[role] = _entry(cand, run_dir)
                     break
-    return {"dir": str(train_file.absolute().parent), "files": files}
+    return {"dir": str(final_path(train_file.absolute().parent)), "files": files}
 
 
 def resolve_data(data: dict, run_dir: str | Path, role: str) -> Path | None:

@@ -35,7 +35,7 @@ def run_data(run: LoadedRun, data: str | Path | None = None, columns: dict | Non
     import json
 
     from rfe_pyro.data.io import load_table
-    from rfe_pyro.data.outputs import file_record
+    from rfe_pyro.data.outputs import file_record, final_path
     from rfe_pyro.data.provenance import DATASET_FILES, resolve_data
     from rfe_pyro.data.validation import DataError
 
@@ -70,7 +70,7 @@ def run_data(run: LoadedRun, data: str | Path | None = None, columns: dict | Non
         entry = recorded.get("files", {}).get(role) if data is None else None
         rec = ({"sha256": entry["sha256"], "bytes": entry["bytes"]} if entry
                else file_record(p))
-        return {"path": str(p.absolute()),
+        return {"path": str(final_path(p)),  # where it will be, once rfe demo completes
                 "relative_to_run": os.path.relpath(p.absolute(), run.run_dir.absolute()),
                 **rec}
 
