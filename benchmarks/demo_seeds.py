@@ -94,6 +94,8 @@ def demo(work: Path, mu: str, seed: int, train_args: list[str] | None = None) ->
             "vi_msll": m["test"]["mu"]["msll"], "oracle_msll": m["oracle"]["mu"]["msll"],
             "gap": m["gap_to_oracle"]["vi"]["msll"], "train_s": hist["seconds"],
             "converged": bool(hist["convergence"]["converged"]),
+            "refit_converged": ((hist.get("guide_fit") or {}).get("convergence") or {}
+                                ).get("converged"),
             "envelope": (hist.get("guide_fit") or {}).get("envelope_check"),
             "wall_s": float(wall_file.read_text()) if wall_file.is_file() else float("nan")}
 
@@ -126,13 +128,14 @@ def table(rows: list[dict], mu: str) -> list[str]:
     seeds = sorted(r["seed"] for r in rs + bad)
     lines = [f"### `--mu {mu}`, seeds {', '.join(map(str, seeds))}", "",
              "| seed | VI coverage 68 / 95 / 99 | oracle coverage 68 / 95 / 99 | VI MSLL | "
-             "oracle MSLL | gap | converged | envelope KL | train s | demo s |",
+             "oracle MSLL | gap | converged: fit / refit | envelope KL | train s | demo s |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rs:
         env = "-" if not r.get("envelope") else f"{r['envelope']['envelope_kl_mean']:.3f}"
         lines.append(f"| {r['seed']} | {_cov(r['vi'])} | {_cov(r['oracle'])} | "
                      f"{r['vi_msll']:.3f} | {r['oracle_msll']:.3f} | {r['gap']:.3f} | "
-                     f"{'yes' if r['converged'] else 'no'} | {env} | {r['train_s']:.0f} | "
+                     f"{_yes(r['converged'])} / {_yes(r['refit_converged'])} | {env} | "
+                     f"{r['train_s']:.0f} | "
                      f"{r['wall_s']:.0f} |")
     lines += ["", "| over the seeds: mean (sd) [min, max] | 68 % | 95 % | 99 % |",
               "|---|---|---|---|"]
@@ -152,6 +155,11 @@ def table(rows: list[dict], mu: str) -> list[str]:
                   f"{len(bad)} of {len(bad) + len(rs)} seeds:", ""]
         lines += [f"- seed {r['seed']}: `{r['failed']}`" for r in bad]
     return lines
+
+
+def _yes(converged: bool | None) -> str:
+    """A convergence report's verdict; '-' where the run has none (no refit, or older)."""
+    return "-" if converged is None else "yes" if converged else "no"
 
 
 def _within_4(cov_pct: np.ndarray) -> np.ndarray:
