@@ -834,9 +834,10 @@ def _add_reference(sub) -> None:
 #: 3,000) and the envelope check's KL from 0.163 to 0.135 nats on average (no test rows)
 DEMO_STEPS = {"small": (1000, 4000), "paper": (20000, 20000)}
 #: rfe demo's one start of the guide's refit: a second (the default recipe's
-#: ``--guide-start both``) costs one more refit, about two minutes at the small scale, which
-#: would take the demo past its 5 minutes; the guide as built was measured over six demo
-#: seeds level with the guide as trained (gap 0.253 against 0.254, benchmarks/demo_seeds.py)
+#: ``--guide-start both``) costs one more refit, about 90 s at the small scale (4,000
+#: steps, idle), which would take the demo past its 5 minutes; the guide as built was
+#: measured over six demo seeds level with the guide as trained (gap 0.253 against 0.254,
+#: benchmarks/demo_seeds.py)
 DEMO_GUIDE_START = "built"
 
 
