@@ -725,8 +725,10 @@ def _add_train(sub) -> None:
                     help="with --guide-fit simulated, the states it draws at: the training "
                     "rows', or half of them recombined from the columns' marginals (states "
                     "other maneuvers reach; the minimum stays the model's posterior), mirrored "
-                    "(recombined with random slip signs) or envelope (half drawn evenly over "
-                    "the rows' range of slips and loads)"
+                    "(recombined with random slip signs), envelope (half drawn evenly over "
+                    "the rows' range of slips and loads) or adaptive (that half drawn where "
+                    "the guide's KL to its model's posterior was largest, redrawn every 250 "
+                    "steps; not the default: neutral on six demo seeds' held-out objective)"
                     + _recipes_say(lambda m, g, t: t.guide_states))
     tr.add_argument("--warm-start", action=argparse.BooleanOptionalAction,
                     help="with --guide-fit exact or simulated, whether the tire model's fit "

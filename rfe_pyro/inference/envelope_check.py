@@ -26,10 +26,15 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor
 
-from rfe_pyro.inference.objectives import StateEnvelope, grid_posterior, trapezoid_widths
+from rfe_pyro.inference.objectives import (
+    StateEnvelope,
+    _with_tail,
+    grid_posterior,
+    trapezoid_widths,
+)
 
 __all__ = ["EnvelopeCheck", "run_envelope_check", "check_envelope", "mass_covering_kl",
-           "ENVELOPE_DRAWS", "ENVELOPE_SEED", "ENVELOPE_KL_LIMIT"]
+           "AdaptiveEnvelope", "ENVELOPE_DRAWS", "ENVELOPE_SEED", "ENVELOPE_KL_LIMIT"]
 
 #: draws at the envelope's states and as many at the training rows' (each costs one
 #: quadrature: about a second for both sets on one core at the small scale)
@@ -115,3 +120,51 @@ def check_envelope(result: EnvelopeCheck | dict, limit: float = ENVELOPE_KL_LIMI
                    f"over 1 nat; {rows:.3f} at the training rows' own): estimates at states the "
                    "training maneuvers do not reach (e.g. braking in a turn) may be wrong; "
                    "give the refit more steps (--guide-steps) or more training maneuvers")
+
+
+class AdaptiveEnvelope(StateEnvelope):
+    """The refit's envelope drawn where the guide is worst (``guide_states`` "adaptive").
+
+    :meth:`refresh` draws ``pool`` states evenly over the envelope, (mu, F) at each from the
+    frozen model, and scores each by the check's per-draw KL(p_theta(mu | F) || q); until
+    the next refresh :meth:`replace` draws the envelope's share of a batch from that pool,
+    each state with probability half uniform, half in proportion to its KL. The minimum
+    of the refit stays the model's exact posterior at every state (the state distribution
+    keeps full support); only where the guide's capacity goes moves. A mean KL below
+    ``kl_floor`` counts as that floor, so that an exact guide is drawn at evenly, not by
+    its rounding noise.
+
+    Measured (a scratch version with the same draws, six demo seeds, 4,000 refit steps,
+    stop 33): the refit's held-out objective better on 2 seeds and worse on 4 (mean
+    -0.005 nats/row), the envelope KL 0.128 against 0.135; so not the default."""
+
+    def __init__(self, inputs: Tensor, held_out: Tensor | None = None, pool: int = 4000,
+                 kl_floor: float = 0.01) -> None:
+        super().__init__(inputs, held_out)
+        if pool < 1 or kl_floor <= 0:
+            raise ValueError(f"AdaptiveEnvelope needs pool >= 1 and kl_floor > 0, got {pool} "
+                             f"and {kl_floor}")
+        self.pool, self.kl_floor = pool, kl_floor
+        self.states: Tensor | None = None
+        self.weights: Tensor | None = None
+
+    def refresh(self, model, guide, seed: int) -> None:
+        """Draw the pool and its weights under ``seed`` (the global stream is left as it
+        was)."""
+        with torch.random.fork_rng():
+            torch.manual_seed(seed)
+            x = self.sample(self.pool)
+            with torch.no_grad():
+                mu = model.prior_dist(x).sample()
+                f = model.likelihood_dist(mu, x).sample()
+                kl = mass_covering_kl(model, guide, x, f).clamp(min=0).double()
+        n = len(x)
+        self.states = x
+        self.weights = 0.5 / n + 0.5 * kl / kl.sum().clamp(min=n * self.kl_floor)
+
+    def replace(self, inputs: Tensor, share: float = 0.5) -> Tensor:
+        """``inputs`` with the last ``share`` of its rows drawn from the pool by weight."""
+        if self.states is None:
+            raise RuntimeError("AdaptiveEnvelope.replace before refresh: nothing drawn yet")
+        return _with_tail(inputs, share, lambda k: self.states[
+            torch.multinomial(self.weights, k, replacement=True)].to(inputs.dtype))

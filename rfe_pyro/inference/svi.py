@@ -25,7 +25,7 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from rfe_pyro.data.tensors import TireData
-from rfe_pyro.inference.envelope_check import run_envelope_check
+from rfe_pyro.inference.envelope_check import AdaptiveEnvelope, run_envelope_check
 from rfe_pyro.inference.objectives import (
     ExactPosteriorFit,
     PerRowIWAE,
@@ -61,7 +61,11 @@ VALIDATE_ON = ("objective", "unlabelled", "labelled")
 RESTART_SEED = 1000
 #: the cut fit's refits of the guide to its frozen model's posterior (see :func:`fit_guide`)
 GUIDE_REFITS = ("exact", "simulated")
-GUIDE_STATES = ("rows", "recombined", "mirrored", "envelope")
+GUIDE_STATES = ("rows", "recombined", "mirrored", "envelope", "adaptive")
+#: how often (steps) the "adaptive" refit redraws its pool of envelope states, and the seed
+#: its pools are drawn under (plus the step)
+ADAPTIVE_EVERY = 250
+ADAPTIVE_SEED = 1000
 #: where the guide's refit starts (see ``TrainConfig.guide_start``); "both" refits from each
 GUIDE_STARTS = ("trained", "built", "both")
 
@@ -119,7 +123,9 @@ class TrainConfig:
     #: (recombined, the slips with random signs), see
     #: :meth:`~rfe_pyro.inference.objectives.SimulatedPosteriorFit.recombined`, or
     #: "envelope" (half drawn evenly over the rows' envelope,
-    #: :class:`~rfe_pyro.inference.objectives.StateEnvelope`)
+    #: :class:`~rfe_pyro.inference.objectives.StateEnvelope`) or "adaptive" (half drawn over
+    #: the envelope where the guide's per-draw KL was largest, redrawn every
+    #: ``ADAPTIVE_EVERY`` steps, :class:`~rfe_pyro.inference.envelope_check.AdaptiveEnvelope`)
     guide_states: str = "rows"
     #: the step limit of the guide's refit (``guide_fit`` "exact" or "simulated"; a fit
     #: without a refit has no use for it); None: ``steps``. The tire model's fit and the
@@ -782,11 +788,14 @@ def _refit(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | N
     batches = Minibatches(len(data), config.batch_size, config.seed + 3)
     held_out = val.inputs if val is not None else None  # their states, not their labels
     envelope = (StateEnvelope(data.inputs, held_out) if config.guide_states == "envelope"
-                else None)
+                else AdaptiveEnvelope(data.inputs, held_out)
+                if config.guide_states == "adaptive" else None)
     out = {"objective": ("-log q on draws from the model (mu from its prior, F from its "
                          "likelihood, at the training rows' states"
                          + ("" if config.guide_states == "rows" else
-                            f", half of each batch at {config.guide_states} states") + ")"
+                            ", half of each batch over the envelope, drawn half evenly and "
+                            "half by the guide's KL there" if config.guide_states == "adaptive"
+                            else f", half of each batch at {config.guide_states} states") + ")"
                          + (f" + {config.reverse_kl:g} x KL(q || p) by one draw from q"
                             if config.reverse_kl else "")
                          if simulated else
@@ -807,7 +816,11 @@ def _refit(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | N
             idx = next(batches)
             if simulated:
                 states = data.inputs[idx]
-                if config.guide_states == "envelope":
+                if config.guide_states == "adaptive":
+                    if step == 1 or step % ADAPTIVE_EVERY == 0:
+                        envelope.refresh(model, guide, ADAPTIVE_SEED + step)
+                    states = envelope.replace(states)
+                elif config.guide_states == "envelope":
                     states = envelope.replace(states)
                 elif config.guide_states != "rows":
                     states = SimulatedPosteriorFit.recombined(

@@ -405,6 +405,11 @@ def test_envelope_states_carry_the_refit_to_states_the_rows_lack() -> None:
     assert _combined_slip_gap("envelope") < 0.8 * _combined_slip_gap("rows")
 
 
+def test_adaptive_envelope_states_carry_the_refit_to_states_the_rows_lack() -> None:
+    # the envelope drawn half where the guide's KL is largest still reaches combined slip
+    assert _combined_slip_gap("adaptive") < 0.8 * _combined_slip_gap("rows")
+
+
 def test_the_reverse_kl_needs_the_simulated_refit() -> None:
     base = dict(cut=True, validate_on="labelled")
     assert TrainConfig(**base, guide_fit="simulated", reverse_kl=1.0).reverse_kl == 1.0

@@ -67,3 +67,46 @@ def test_the_check_keeps_the_global_random_stream_and_repeats(model_and_rows) ->
     assert torch.equal(torch.rand(1), after)  # the stream as if the check had not run
     with pytest.raises(ValueError, match="draws must be >= 1"):
         run_envelope_check(model, _ExactGuide(), rows, draws=0)
+
+
+def test_the_adaptive_envelope_draws_where_the_guide_is_off(model_and_rows) -> None:
+    """Both ways: for a guide off at combined slip the pool's weight there is about its
+    uniform share plus half (KL 2 nats there, 0 elsewhere); for the exact posterior the
+    draws stay even (its KL under the floor)."""
+    from rfe_pyro.inference.envelope_check import AdaptiveEnvelope
+
+    model, rows = model_and_rows
+    for guide, off in ((_OffBeyondTheRows(), True), (_ExactGuide(), False)):
+        env = AdaptiveEnvelope(rows, pool=2000)
+        env.refresh(model, guide, seed=7)
+        w = env.weights / env.weights.sum()
+        uniform = float(_combined(env.states).double().mean())  # its even share
+        at_combined = float(w[_combined(env.states)].sum())
+        if off:
+            assert at_combined == pytest.approx(0.5 * uniform + 0.5, abs=1e-6)
+        else:
+            assert at_combined == pytest.approx(uniform, abs=0.01)
+        drawn = env.replace(torch.zeros(4000, 3), share=0.5)
+        assert torch.equal(drawn[:2000], torch.zeros(2000, 3))  # the rows' half is kept
+        share = float(_combined(drawn[2000:]).double().mean())
+        assert share == pytest.approx(at_combined, abs=0.04)
+
+
+def test_the_adaptive_envelope_keeps_the_stream_and_refuses_to_draw_unrefreshed(
+        model_and_rows) -> None:
+    from rfe_pyro.inference.envelope_check import AdaptiveEnvelope
+
+    model, rows = model_and_rows
+    env = AdaptiveEnvelope(rows, pool=500)
+    with pytest.raises(RuntimeError, match="before refresh"):
+        env.replace(rows)
+    torch.manual_seed(3)
+    env.refresh(model, _OffBeyondTheRows(), seed=11)
+    after = torch.rand(3)
+    torch.manual_seed(3)
+    assert torch.equal(after, torch.rand(3))  # the refresh did not move the global stream
+    first = env.states.clone()
+    env.refresh(model, _OffBeyondTheRows(), seed=11)
+    assert torch.equal(first, env.states)  # the same seed, the same pool
+    with pytest.raises(ValueError, match="pool >= 1"):
+        AdaptiveEnvelope(rows, pool=0)
