@@ -626,7 +626,7 @@ def _add_train(sub) -> None:
     from guides import GUIDES
     from models import DECODERS, LIKELIHOODS, PRIORS
     from rfe_pyro.inference.recipes import DEFAULT_RECIPE, RECIPES
-    from rfe_pyro.inference.svi import ELBOS, GUIDE_STARTS, GUIDE_STATES
+    from rfe_pyro.inference.svi import ADAPTIVE_EVERY, ELBOS, GUIDE_STARTS, GUIDE_STATES
     from rfe_pyro.parts import format_part
     from rfe_pyro.physics.tir import default_tire_path
 
@@ -727,8 +727,9 @@ def _add_train(sub) -> None:
                     "other maneuvers reach; the minimum stays the model's posterior), mirrored "
                     "(recombined with random slip signs), envelope (half drawn evenly over "
                     "the rows' range of slips and loads) or adaptive (that half drawn where "
-                    "the guide's KL to its model's posterior was largest, redrawn every 250 "
-                    "steps; not the default: neutral on six demo seeds' held-out objective)"
+                    "the guide's KL to its model's posterior was largest, redrawn every "
+                    f"{ADAPTIVE_EVERY} steps; not the default: neutral on six demo seeds' "
+                    "held-out objective)"
                     + _recipes_say(lambda m, g, t: t.guide_states))
     tr.add_argument("--warm-start", action=argparse.BooleanOptionalAction,
                     help="with --guide-fit exact or simulated, whether the tire model's fit "

@@ -26,15 +26,11 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor
 
-from rfe_pyro.inference.objectives import (
-    StateEnvelope,
-    _with_tail,
-    grid_posterior,
-    trapezoid_widths,
-)
+from rfe_pyro.inference.objectives import StateEnvelope, grid_posterior, trapezoid_widths
 
 __all__ = ["EnvelopeCheck", "run_envelope_check", "check_envelope", "mass_covering_kl",
-           "AdaptiveEnvelope", "ENVELOPE_DRAWS", "ENVELOPE_SEED", "ENVELOPE_KL_LIMIT"]
+           "simulated_kl", "AdaptiveEnvelope", "ENVELOPE_DRAWS", "ENVELOPE_SEED",
+           "ENVELOPE_KL_LIMIT"]
 
 #: draws at the envelope's states and as many at the training rows' (each costs one
 #: quadrature: about a second for both sets on one core at the small scale)
@@ -77,6 +73,15 @@ def mass_covering_kl(model, guide, inputs: Tensor, obs: Tensor) -> Tensor:
     return torch.where(w > 0, w * (log_p - log_q), torch.zeros_like(w)).sum(0)
 
 
+def simulated_kl(model, guide, states: Tensor) -> Tensor:
+    """Per state, mu from the model's prior and F from its likelihood there, scored by
+    :func:`mass_covering_kl`: how far the guide is from its model's posterior at states that
+    need no data (the check's and the adaptive envelope's score; the global stream draws)."""
+    with torch.no_grad():
+        mu = model.prior_dist(states).sample()
+        return mass_covering_kl(model, guide, states, model.likelihood_dist(mu, states).sample())
+
+
 def _summary(kl: Tensor) -> tuple[float, float, float]:
     return float(kl.mean()), float(kl.median()), float((kl > 1.0).float().mean())
 
@@ -95,12 +100,7 @@ def run_envelope_check(model, guide, inputs: Tensor, draws: int = ENVELOPE_DRAWS
         torch.manual_seed(seed)
         env = StateEnvelope(inputs, held_out).sample(draws).to(inputs.dtype)
         rows = inputs[torch.randint(len(inputs), (draws,))]
-        sims = []
-        with torch.no_grad():
-            for x in (env, rows):
-                mu = model.prior_dist(x).sample()
-                sims.append((x, model.likelihood_dist(mu, x).sample()))
-    kl_env, kl_rows = (mass_covering_kl(model, guide, x, f) for x, f in sims)
+        kl_env, kl_rows = simulated_kl(model, guide, env), simulated_kl(model, guide, rows)
     return EnvelopeCheck(*_summary(kl_env), *_summary(kl_rows), draws=draws)
 
 
@@ -154,17 +154,13 @@ class AdaptiveEnvelope(StateEnvelope):
         with torch.random.fork_rng():
             torch.manual_seed(seed)
             x = self.sample(self.pool)
-            with torch.no_grad():
-                mu = model.prior_dist(x).sample()
-                f = model.likelihood_dist(mu, x).sample()
-                kl = mass_covering_kl(model, guide, x, f).clamp(min=0).double()
+            kl = simulated_kl(model, guide, x).clamp(min=0).double()
         n = len(x)
         self.states = x
         self.weights = 0.5 / n + 0.5 * kl / kl.sum().clamp(min=n * self.kl_floor)
 
-    def replace(self, inputs: Tensor, share: float = 0.5) -> Tensor:
-        """``inputs`` with the last ``share`` of its rows drawn from the pool by weight."""
+    def draw(self, n: int) -> Tensor:
+        """``n`` states from the pool by weight (what :meth:`replace` puts in a batch)."""
         if self.states is None:
             raise RuntimeError("AdaptiveEnvelope.replace before refresh: nothing drawn yet")
-        return _with_tail(inputs, share, lambda k: self.states[
-            torch.multinomial(self.weights, k, replacement=True)].to(inputs.dtype))
+        return self.states[torch.multinomial(self.weights, n, replacement=True)]

@@ -254,9 +254,13 @@ class StateEnvelope:
         fz = self.fz[0] + (self.fz[1] - self.fz[0]) * torch.rand(n, 1)
         return torch.cat([self.scale * torch.sinh(t), fz], 1)
 
+    def draw(self, n: int) -> Tensor:
+        """``n`` states for a batch's envelope share: evenly (a subclass may draw otherwise)."""
+        return self.sample(n)
+
     def replace(self, inputs: Tensor, share: float = 0.5) -> Tensor:
-        """``inputs`` with the last ``share`` of its rows replaced by draws."""
-        return _with_tail(inputs, share, lambda n: self.sample(n).to(inputs.dtype))
+        """``inputs`` with the last ``share`` of its rows replaced by :meth:`draw`'s."""
+        return _with_tail(inputs, share, lambda n: self.draw(n).to(inputs.dtype))
 
 
 def _with_tail(inputs: Tensor, share: float, draw) -> Tensor:

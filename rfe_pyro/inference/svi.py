@@ -816,11 +816,10 @@ def _refit(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | N
             idx = next(batches)
             if simulated:
                 states = data.inputs[idx]
-                if config.guide_states == "adaptive":
-                    if step == 1 or step % ADAPTIVE_EVERY == 0:
+                if envelope is not None:
+                    if config.guide_states == "adaptive" and (step == 1
+                                                              or step % ADAPTIVE_EVERY == 0):
                         envelope.refresh(model, guide, ADAPTIVE_SEED + step)
-                    states = envelope.replace(states)
-                elif config.guide_states == "envelope":
                     states = envelope.replace(states)
                 elif config.guide_states != "rows":
                     states = SimulatedPosteriorFit.recombined(
