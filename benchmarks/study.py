@@ -160,6 +160,11 @@ CONFIGS = {
     "the posterior recipe, the refit from both starts": _R9,
     "the posterior recipe from both starts, the data's own tire file": [
         *_R9, "--tire", "{data}/tire_front.tir"],
+    # at small scale the adaptive envelope was neutral on the refit's held-out objective
+    # (better on 2 of 6 demo seeds) and lowered the envelope KL a little (0.135 -> 0.128):
+    # measured here at paper scale before it could become the default
+    "the posterior recipe from both starts, the envelope drawn where the guide is worst": [
+        *_R9, "--guide-states", "adaptive"],
 }
 
 
