@@ -13,8 +13,11 @@ difference| / exact sd and median sd ratio on 200 test rows of the run's own mod
 (quadrature), the share of rows with PSIS k-hat > 0.7, the SBC p-values (median over seeds)
 with mu drawn from the model's whole prior and from it restricted to the training labels'
 range (q restricted alike; rfe reference's default), mu coverage of central 68/95/99 %
-intervals, MAE (and the deterministic L2 baseline's), and training seconds (two jobs share
-the 2 cores).
+intervals, MAE (and the deterministic L2 baseline's), the refit's held-out objective (its
+validation, no test rows; comparable only between rows that refit by the same objective),
+`rfe train`'s envelope check (mean KL per draw over the envelope of the training and held-out
+rows' states; computed afterwards, with the same split, states and seed, for runs trained
+before the check existed), and training seconds (two jobs share the 2 cores).
 """
 
 from __future__ import annotations
@@ -183,6 +186,11 @@ def _job(data: Path, work: Path, name: str, args: list[str], seed: int) -> Path:
     if not check.is_file() or "sbc_pvalue_labels" not in json.loads(check.read_text()):
         subprocess.run([sys.executable, __file__, "--exact-check", str(run)], check=True,
                        env=env)
+    fit = json.loads((run / "history.json").read_text()).get("guide_fit") or {}
+    if (fit.get("val_loss") and "envelope_check" not in fit
+            and not (run / "envelope_check.json").is_file()):
+        subprocess.run([sys.executable, __file__, "--envelope-check", str(run)], check=True,
+                       env=env)
     return run
 
 
@@ -210,6 +218,39 @@ def exact_check(run_dir: Path) -> None:
     (run_dir / "exact_check.json").write_text(json.dumps(res, indent=1) + "\n")
 
 
+def envelope_check(run_dir: Path) -> None:
+    """Write RUN/envelope_check.json: `rfe train`'s envelope check of a run whose history
+    lacks it (trained before the check existed; the same split, states and seed give the
+    figure `rfe train` would have written, which a run with it in its history reproduces)."""
+    import torch
+
+    from rfe_pyro import load_run
+    from rfe_pyro.data.tensors import TireData
+    from rfe_pyro.evaluation.workflow import run_data
+    from rfe_pyro.inference.envelope_check import run_envelope_check
+    from rfe_pyro.inference.svi import TrainConfig, _split_and_label
+
+    torch.set_num_threads(1)
+    run = load_run(run_dir)
+    train = TireData.from_frame(run_data(run).train, tuple(run.config["model"]["observe"]))
+    data, val, _ = _split_and_label(train, None, TrainConfig(**{**run.config["train"],
+                                                                "progress": False}))
+    res = run_envelope_check(run.model, run.guide, data.inputs, held_out=val.inputs)
+    (run_dir / "envelope_check.json").write_text(json.dumps(res.to_dict(), indent=1) + "\n")
+
+
+def _refit(run: Path) -> tuple[float, float] | None:
+    """(the kept refit's best held-out objective, its envelope KL), or None without a
+    refit on draws from the model."""
+    fit = json.loads((run / "history.json").read_text()).get("guide_fit")
+    if not fit or not fit.get("val_loss"):
+        return None
+    check = fit.get("envelope_check")
+    if check is None and (run / "envelope_check.json").is_file():
+        check = json.loads((run / "envelope_check.json").read_text())
+    return min(fit["val_loss"]), (check or {}).get("envelope_kl_mean", float("nan"))
+
+
 def _cell(values: list[float], fmt: str, pct: bool = False) -> str:
     v = np.asarray(values, dtype=float) * (100 if pct else 1)
     if len(v) == 1:
@@ -226,6 +267,7 @@ def _row(name: str, runs: list[Path]) -> str:
     cov = " / ".join(_cell([m["coverage"][k] for m in mu], ".1f", pct=True)
                      for k in ("68", "95", "99"))
     det = [e["deterministic"]["mu"]["mae"] for e in ev if "deterministic" in e]
+    refit = [r for r in map(_refit, runs) if r is not None]
     return " | ".join([
         name.replace("|", "\\|"), _cell([m["msll"] for m in mu], ".3f"),
         _cell(gap, ".3f") if gap else "-",
@@ -236,6 +278,8 @@ def _row(name: str, runs: list[Path]) -> str:
         f"{np.median([x['sbc_pvalue'] for x in ex]):.2g}",
         f"{np.median([x['sbc_pvalue_labels'] for x in ex]):.2g}", cov,
         _cell([m["mae"] for m in mu], ".4f"), _cell(det, ".4f") if det else "-",
+        _cell([r[0] for r in refit], ".3f") if refit else "-",
+        _cell([r[1] for r in refit], ".3f") if refit else "-",
         _cell([h["seconds"] for h in hist], ".0f")])
 
 
@@ -247,7 +291,8 @@ def _scales(data: list[Path]) -> str:
 
 HEADER = ("configuration | MSLL | gap to oracle | CRPS | KL(q‖exact) | median abs(Δmean)/sd | "
           "median sd ratio | k̂ > 0.7 % | SBC p | SBC p, labels' range | "
-          "coverage 68 / 95 / 99 | MAE | L2 MAE | train s")
+          "coverage 68 / 95 / 99 | MAE | L2 MAE | refit's held-out objective | envelope KL | "
+          "train s")
 
 
 def main() -> None:
@@ -260,9 +305,12 @@ def main() -> None:
     ap.add_argument("--out", type=Path, help="Markdown file to write (default: print)")
     add_page_arguments(ap, "study")
     ap.add_argument("--exact-check", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--envelope-check", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.exact_check is not None:
         return exact_check(args.exact_check)
+    if args.envelope_check is not None:
+        return envelope_check(args.envelope_check)
     check_page(args)
     jobs = [(d, name, seed) for d in args.data for name in args.configs for seed in args.seeds]
     with ThreadPoolExecutor(args.jobs) as pool:
