@@ -168,6 +168,10 @@ CONFIGS = {
     # measured here at paper scale before it could become the default
     "the posterior recipe from both starts, the envelope drawn where the guide is worst": [
         *_R9, "--guide-states", "adaptive"],
+    # a refit lands in optima whose KL differs up to twofold between starts (stop 30): a
+    # third start, the first re-initialized under the seed, as a hedge on where it lands
+    "the posterior recipe from both starts and one re-initialization": [
+        *_R9, "--guide-restarts", "2"],
 }
 
 
