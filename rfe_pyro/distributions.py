@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from statistics import NormalDist
 
 import pyro.distributions as dist
 import torch
@@ -176,6 +177,23 @@ class NormalMixture1D(dist.TorchDistribution):
 
     def icdf(self, p: Tensor) -> Tensor:
         comp = self.loc + self.scale * torch.special.ndtri(p[..., None].clamp(1e-12, 1 - 1e-12))
+        return self._bisect(p, comp, early_exit=True)
+
+    def quantile(self, level: float) -> Tensor:
+        """The icdf at one level for every row, as a traced graph (an export) can run it:
+        the bracket from the level's standard Normal quantile as a number, not an op (ONNX
+        has no ndtri), and every bisection step run (a graph cannot stop when the bracket
+        stops moving; past that fixed point each step repeats it). Equal to
+        ``icdf(full(level))`` to within the last bits of the bracket's end points."""
+        if not 0.0 < level < 1.0:
+            raise ValueError(f"level must lie in (0, 1), got {level}")
+        p = torch.full_like(self.loc[..., 0], level)
+        return self._bisect(p, self.loc + self.scale * NormalDist().inv_cdf(level),
+                            early_exit=False)
+
+    def _bisect(self, p: Tensor, comp: Tensor, early_exit: bool) -> Tensor:
+        """Bisection for cdf(x) = p between the smallest and largest of the components'
+        p-quantiles ``comp`` (batch + (K,))."""
         lo, hi = comp.min(-1).values, comp.max(-1).values
         with torch.no_grad():
             for _ in range(self._BISECTIONS):
@@ -184,7 +202,7 @@ class NormalMixture1D(dist.TorchDistribution):
                 new_lo, new_hi = torch.where(below, mid, lo), torch.where(below, hi, mid)
                 # a step that moves no end is a fixed point: every later step would repeat
                 # it, so stopping gives the same bits (float32 gets there in ~40 steps)
-                if torch.equal(new_lo, lo) and torch.equal(new_hi, hi):
+                if early_exit and torch.equal(new_lo, lo) and torch.equal(new_hi, hi):
                     break
                 lo, hi = new_lo, new_hi
         return 0.5 * (lo + hi)

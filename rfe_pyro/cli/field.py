@@ -182,8 +182,11 @@ def add_estimate(sub, help_class, force, quiet) -> None:
 
 #: test rows on which an export is checked against the PyroModule it came from
 _CHECK_ROWS = 20_000
-#: the agreement an export must reach (absolute, on mu's mean, sd and quantiles)
-EXPORT_TOLERANCE = 1e-6
+#: the agreement an export must reach per format (absolute, on mu's mean, sd and quantiles):
+#: TorchScript runs torch's own kernels (measured: 0); onnxruntime's round otherwise, and a
+#: mixture's sd, its second moment less its squared mean in float32, carries that rounding
+#: (measured: up to 1.4e-5 on the default's runs, 6e-7 on a Normal guide)
+EXPORT_TOLERANCE = {"torchscript": 1e-6, "onnx": 5e-5}
 
 
 def _cmd_export(args: argparse.Namespace) -> None:
@@ -197,12 +200,8 @@ def _cmd_export(args: argparse.Namespace) -> None:
     from rfe_pyro.data.tensors import TireData
     from rfe_pyro.data.validation import atomic_path
     from rfe_pyro.evaluation.workflow import run_data
-    from rfe_pyro.inference.export import (
-        OUTPUTS,
-        PosteriorSummary,
-        export_onnx,
-        export_torchscript,
-    )
+    from rfe_pyro.inference.export import OUTPUTS, export_onnx, export_torchscript
+    from rfe_pyro.inference.predict import posterior_summary
     from rfe_pyro.inference.workflow import load_run
 
     _threads(1)
@@ -236,12 +235,12 @@ def _cmd_export(args: argparse.Namespace) -> None:
         except ValueError as exc:
             raise CLIError(f"rfe export: {exc}") from None
         got = _run_export(tmp, fmt, data)
-        with torch.no_grad():
-            want = PosteriorSummary(run.guide).eval()(data.inputs, data.obs).double().numpy()
-        diff = float(abs(got - want).max())
-        if not diff <= EXPORT_TOLERANCE:
+        with torch.no_grad():  # the run's read-out as rfe estimate gives it
+            want = posterior_summary(run.guide.posterior(data.inputs, data.obs))
+        diff = float(abs(got - want.double().numpy()).max())
+        if not diff <= EXPORT_TOLERANCE[fmt]:
             raise RuntimeError(f"the exported estimator differs from the run's by {diff:.3g} "
-                               f"(more than {EXPORT_TOLERANCE:g}) on its test rows")
+                               f"(more than {EXPORT_TOLERANCE[fmt]:g}) on its test rows")
     print(f"wrote {args.out} ({fmt}; {args.out.stat().st_size / 1024:.0f} KiB): largest "
           f"difference to the run's posterior on {len(data):,} test rows {diff:.2g}")
 

@@ -3,8 +3,9 @@
 The exported module maps physical inputs to the posterior summary in one forward pass,
 normalizer included: ``forward(inputs (N, 3) [kappa, alpha rad, Fz N], forces (N, F) [N])
 -> (N, 5) [mean, sd, q05, q50, q95] of mu``, computed by the guide's own distribution
-(any family). The file carries its metadata (``rfe_meta.json``: columns, guide, source
-run and the SHA-256 of its weights), and loading it needs only torch::
+(any family; a mixture's quantiles by every bisection step, which a traced graph needs).
+The file carries its metadata (``rfe_meta.json``: columns, guide, source run and the
+SHA-256 of its weights), and loading it needs only torch::
 
     import json, torch
     extra = {"rfe_meta.json": ""}
@@ -16,12 +17,14 @@ run and the SHA-256 of its weights), and loading it needs only torch::
 from __future__ import annotations
 
 import json
+import math
 import warnings
 from pathlib import Path
 
 import torch
 from torch import Tensor, nn
 
+from rfe_pyro.distributions import NormalMixture1D
 from rfe_pyro.inference.predict import SUMMARY_COLUMNS, posterior_summary
 
 __all__ = ["PosteriorSummary", "export_torchscript", "export_onnx", "load_exported",
@@ -31,15 +34,31 @@ OUTPUTS = SUMMARY_COLUMNS
 META_NAME = "rfe_meta.json"
 
 
+#: the families whose summary ONNX can run: a Normal's quantiles in closed form, a Normal
+#: mixture's by bisection on its cdf (erf); the others' need erfinv or ndtri
+ONNX_FAMILIES = (torch.distributions.Normal, NormalMixture1D)
+
+
 class PosteriorSummary(nn.Module):
-    """The guide's q(mu | F, state) read out by :func:`posterior_summary` per row."""
+    """The guide's q(mu | F, state) read out by :func:`posterior_summary` per row, as a
+    traced graph runs it (``traced=True``: a mixture's quantiles at constant levels, every
+    bisection step)."""
 
     def __init__(self, guide: nn.Module) -> None:
         super().__init__()
         self.guide = guide
 
     def forward(self, inputs: Tensor, forces: Tensor) -> Tensor:
-        return posterior_summary(self.guide.posterior(inputs, forces))
+        return posterior_summary(self.guide.posterior(inputs, forces), traced=True)
+
+
+def _ndtr_symbolic(g, x):
+    """ONNX for torch.special.ndtr, which it lacks: (1 + erf(x / sqrt 2)) / 2."""
+    def const(v: float):
+        return g.op("Constant", value_t=torch.tensor(v, dtype=torch.float32))
+
+    return g.op("Mul", g.op("Add", g.op("Erf", g.op("Div", x, const(math.sqrt(2.0)))),
+                            const(1.0)), const(0.5))
 
 
 class _NoValidation:
@@ -76,18 +95,20 @@ def export_torchscript(guide: nn.Module, path: str | Path, example_inputs: Tenso
 def export_onnx(guide: nn.Module, path: str | Path, example_inputs: Tensor,
                 example_forces: Tensor, meta: dict) -> None:
     """The same summary as ONNX (run by onnxruntime), ``meta`` in the model's metadata.
-    Families whose quantiles need erfinv or ndtri (all but the Normal) are refused: ONNX has
-    neither; export them with TorchScript."""
+    Families other than :data:`ONNX_FAMILIES` are refused (their quantiles need erfinv or
+    ndtri, which ONNX lacks); export them with TorchScript."""
     import onnx
 
     with torch.no_grad():
         q = guide.posterior(example_inputs[:2], example_forces[:2])
-    if not isinstance(q, torch.distributions.Normal):
-        raise ValueError(f"ONNX export supports the Normal guide only (this one is "
-                         f"{type(q).__name__}: its quantiles need erfinv or ndtri, which ONNX "
-                         "lacks); use a .pt file for TorchScript")
-    # torch's ONNX exporter has no symbolic for asinh (the slip features); ONNX has Asinh
+    if not isinstance(q, ONNX_FAMILIES):
+        raise ValueError(f"ONNX export supports the Normal and Normal-mixture guides only "
+                         f"(this one is {type(q).__name__}: its quantiles need erfinv or "
+                         "ndtri, which ONNX lacks); use a .pt file for TorchScript")
+    # torch's ONNX exporter has no symbolic for asinh (the slip features) or ndtr (the
+    # mixture's cdf); ONNX has Asinh and Erf
     torch.onnx.register_custom_op_symbolic("aten::asinh", lambda g, x: g.op("Asinh", x), 9)
+    torch.onnx.register_custom_op_symbolic("aten::special_ndtr", _ndtr_symbolic, 9)
     module = PosteriorSummary(guide).eval()
     with _NoValidation(), torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")

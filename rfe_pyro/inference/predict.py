@@ -15,6 +15,8 @@ __all__ = ["Prediction", "predict", "force_predictive", "force_pit", "posterior_
 
 #: the columns of :func:`posterior_summary`
 SUMMARY_COLUMNS = ("mu_mean", "mu_sd", "mu_q05", "mu_q50", "mu_q95")
+#: the levels of :func:`posterior_summary`'s quantiles
+_LEVELS = (0.05, 0.5, 0.95)
 #: standard Normal quantiles at 5, 50 and 95 %: a Normal q's quantiles without erfinv, which
 #: ONNX lacks (equal to its icdf to float precision)
 _Z = (-1.6448536269514722, 0.0, 1.6448536269514722)
@@ -23,16 +25,19 @@ _Z = (-1.6448536269514722, 0.0, 1.6448536269514722)
 _FAMILY_WIDTH = 8
 
 
-def posterior_summary(q) -> Tensor:
+def posterior_summary(q, traced: bool = False) -> Tensor:
     """(N, 5) [mean, sd, 5 %, 50 %, 95 % quantiles] of each row's q, from the distribution
     itself (any family; a Normal's quantiles by its closed form, so exports need no
-    erfinv)."""
+    erfinv). ``traced``: for a graph that is traced for export, a family's ``quantile``
+    where it has one (a constant level, no data-dependent stop), else its icdf."""
     mean = q.mean
     cols = [mean, q.stddev]
     if isinstance(q, torch.distributions.Normal):
         cols += [q.loc + z * q.scale for z in _Z]
+    elif traced and hasattr(q, "quantile"):
+        cols += [q.quantile(tau) for tau in _LEVELS]
     else:
-        cols += [q.icdf(torch.full_like(mean, tau)) for tau in (0.05, 0.5, 0.95)]
+        cols += [q.icdf(torch.full_like(mean, tau)) for tau in _LEVELS]
     return torch.stack(cols, -1)
 
 

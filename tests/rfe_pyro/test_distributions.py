@@ -133,3 +133,24 @@ def test_mixture_icdf_stops_at_the_bisection_s_fixed_point(dtype) -> None:
         below = q.cdf(mid) < p
         lo, hi = torch.where(below, mid, lo), torch.where(below, hi, mid)
     assert torch.equal(q.icdf(p), 0.5 * (lo + hi))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_mixture_quantile_at_a_constant_level_is_its_icdf(dtype) -> None:
+    # the export's path (a number for the bracket, every step run) gives icdf's bits in
+    # float32, the runs' dtype; in float64 the bracket's z may differ from ndtri's in its
+    # last bit, and so the result
+    g = torch.Generator().manual_seed(4)
+    n, k = 500, 6
+    q = NormalMixture1D(2 * torch.randn(n, k, generator=g).to(dtype),
+                        torch.rand(n, k, generator=g).to(dtype),
+                        (0.005 + 0.3 * torch.rand(n, k, generator=g)).to(dtype))
+    for level in (0.01, 0.05, 0.5, 0.95, 0.99):
+        got, want = q.quantile(level), q.icdf(torch.full((n,), level, dtype=dtype))
+        if dtype == torch.float32:
+            assert torch.equal(got, want)
+        else:
+            assert (got - want).abs().max() <= 1e-13
+    for level in (0.0, 1.0):
+        with pytest.raises(ValueError, match="level"):
+            q.quantile(level)
