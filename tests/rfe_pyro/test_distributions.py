@@ -117,14 +117,19 @@ def test_spline_gradient_is_zero_outside_its_box() -> None:
     assert z.grad.item() == 0.0
 
 
+def _spread_mixture(g: torch.Generator, n: int, width: float, dtype) -> NormalMixture1D:
+    """n rows of 6 components spread over about 4 units, scales up to ``width``."""
+    return NormalMixture1D(2 * torch.randn(n, 6, generator=g).to(dtype),
+                           torch.rand(n, 6, generator=g).to(dtype),
+                           (0.005 + width * torch.rand(n, 6, generator=g)).to(dtype))
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_mixture_icdf_stops_at_the_bisection_s_fixed_point(dtype) -> None:
     # the early exit must give the bits of all 60 steps (here done by hand, no exit)
     g = torch.Generator().manual_seed(3)
-    n, k = 500, 6
-    q = NormalMixture1D(2 * torch.randn(n, k, generator=g).to(dtype),
-                        torch.rand(n, k, generator=g).to(dtype),
-                        (0.005 + 0.1 * torch.rand(n, k, generator=g)).to(dtype))
+    n = 500
+    q = _spread_mixture(g, n, 0.1, dtype)
     p = torch.rand(7, n, generator=g).to(dtype)
     comp = q.loc + q.scale * torch.special.ndtri(p[..., None].clamp(1e-12, 1 - 1e-12))
     lo, hi = comp.min(-1).values, comp.max(-1).values
@@ -140,11 +145,8 @@ def test_mixture_quantile_at_a_constant_level_is_its_icdf(dtype) -> None:
     # the export's path (a number for the bracket, every step run) gives icdf's bits in
     # float32, the runs' dtype; in float64 the bracket's z may differ from ndtri's in its
     # last bit, and so the result
-    g = torch.Generator().manual_seed(4)
-    n, k = 500, 6
-    q = NormalMixture1D(2 * torch.randn(n, k, generator=g).to(dtype),
-                        torch.rand(n, k, generator=g).to(dtype),
-                        (0.005 + 0.3 * torch.rand(n, k, generator=g)).to(dtype))
+    n = 500
+    q = _spread_mixture(torch.Generator().manual_seed(4), n, 0.3, dtype)
     for level in (0.01, 0.05, 0.5, 0.95, 0.99):
         got, want = q.quantile(level), q.icdf(torch.full((n,), level, dtype=dtype))
         if dtype == torch.float32:
