@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from statistics import NormalDist
 
 import pyro.distributions as dist
@@ -179,16 +180,20 @@ class NormalMixture1D(dist.TorchDistribution):
         comp = self.loc + self.scale * torch.special.ndtri(p[..., None].clamp(1e-12, 1 - 1e-12))
         return self._bisect(p, comp, early_exit=True)
 
-    def quantile(self, level: float) -> Tensor:
-        """The icdf at one level for every row, as a traced graph (an export) can run it:
-        the bracket from the level's standard Normal quantile as a number, not an op (ONNX
-        has no ndtri), and every bisection step run (a graph cannot stop when the bracket
-        stops moving; past that fixed point each step repeats it). Equal to
-        ``icdf(full(level))`` to within the last bits of the bracket's end points."""
-        if not 0.0 < level < 1.0:
-            raise ValueError(f"level must lie in (0, 1), got {level}")
-        p = torch.full_like(self.loc[..., 0], level)
-        return self._bisect(p, self.loc + self.scale * NormalDist().inv_cdf(level),
+    def quantiles(self, levels: Sequence[float]) -> Tensor:
+        """(len(levels),) + batch: the icdf at constant levels for every row, as a traced
+        graph (an export) can run it: the bracket from each level's standard Normal quantile
+        as a number, not an op (ONNX has no ndtri), and every bisection step run (a graph
+        cannot stop when the bracket stops moving; past that fixed point each step repeats
+        it), all levels in one bisection (elementwise, so each level's bits are its own).
+        Equal to ``icdf(full(level))`` to within the last bits of the bracket's end points."""
+        if not levels or not all(0.0 < t < 1.0 for t in levels):
+            raise ValueError(f"levels must be one or more numbers in (0, 1), got {levels}")
+        shape = (len(levels),) + (1,) * self.loc.dim()
+        z = torch.tensor([NormalDist().inv_cdf(t) for t in levels], dtype=torch.float64)
+        p = torch.tensor(levels, dtype=self.loc.dtype).reshape(shape[:-1])
+        return self._bisect(p.expand((len(levels),) + self.batch_shape),
+                            self.loc + self.scale * z.to(self.loc.dtype).reshape(shape),
                             early_exit=False)
 
     def _bisect(self, p: Tensor, comp: Tensor, early_exit: bool) -> Tensor:

@@ -28,14 +28,14 @@ _FAMILY_WIDTH = 8
 def posterior_summary(q, traced: bool = False) -> Tensor:
     """(N, 5) [mean, sd, 5 %, 50 %, 95 % quantiles] of each row's q, from the distribution
     itself (any family; a Normal's quantiles by its closed form, so exports need no
-    erfinv). ``traced``: for a graph that is traced for export, a family's ``quantile``
-    where it has one (a constant level, no data-dependent stop), else its icdf."""
+    erfinv). ``traced``: for a graph that is traced for export, a family's ``quantiles``
+    where it has them (a constant level, no data-dependent stop), else its icdf."""
     mean = q.mean
     cols = [mean, q.stddev]
     if isinstance(q, torch.distributions.Normal):
         cols += [q.loc + z * q.scale for z in _Z]
-    elif traced and hasattr(q, "quantile"):
-        cols += [q.quantile(tau) for tau in _LEVELS]
+    elif traced and hasattr(q, "quantiles"):
+        cols += list(q.quantiles(_LEVELS).unbind(0))
     else:
         cols += [q.icdf(torch.full_like(mean, tau)) for tau in _LEVELS]
     return torch.stack(cols, -1)

@@ -147,12 +147,15 @@ def test_mixture_quantile_at_a_constant_level_is_its_icdf(dtype) -> None:
     # last bit, and so the result
     n = 500
     q = _spread_mixture(torch.Generator().manual_seed(4), n, 0.3, dtype)
-    for level in (0.01, 0.05, 0.5, 0.95, 0.99):
-        got, want = q.quantile(level), q.icdf(torch.full((n,), level, dtype=dtype))
+    levels = (0.01, 0.05, 0.5, 0.95, 0.99)
+    got = q.quantiles(levels)
+    assert got.shape == (len(levels), n)
+    for level, row in zip(levels, got, strict=True):
+        want = q.icdf(torch.full((n,), level, dtype=dtype))
         if dtype == torch.float32:
-            assert torch.equal(got, want)
+            assert torch.equal(row, want)
         else:
-            assert (got - want).abs().max() <= 1e-13
-    for level in (0.0, 1.0):
-        with pytest.raises(ValueError, match="level"):
-            q.quantile(level)
+            assert (row - want).abs().max() <= 1e-13
+    for bad in ((0.0,), (0.5, 1.0), ()):
+        with pytest.raises(ValueError, match="levels"):
+            q.quantiles(bad)
