@@ -243,10 +243,10 @@ def envelope_check(run_dir: Path) -> None:
     (run_dir / "envelope_check.json").write_text(json.dumps(res.to_dict(), indent=1) + "\n")
 
 
-def _refit(run: Path) -> tuple[float, float] | None:
-    """(the kept refit's best held-out objective, its envelope KL), or None without a
-    refit on draws from the model."""
-    fit = json.loads((run / "history.json").read_text()).get("guide_fit")
+def _refit(run: Path, hist: dict) -> tuple[float, float] | None:
+    """(the kept refit's best held-out objective, its envelope KL) from the run's history,
+    or None without a refit on draws from the model."""
+    fit = hist.get("guide_fit")
     if not fit or not fit.get("val_loss"):
         return None
     check = fit.get("envelope_check")
@@ -271,7 +271,7 @@ def _row(name: str, runs: list[Path]) -> str:
     cov = " / ".join(_cell([m["coverage"][k] for m in mu], ".1f", pct=True)
                      for k in ("68", "95", "99"))
     det = [e["deterministic"]["mu"]["mae"] for e in ev if "deterministic" in e]
-    refit = [r for r in map(_refit, runs) if r is not None]
+    refit = [r for r in map(_refit, runs, hist) if r is not None]
     return " | ".join([
         name.replace("|", "\\|"), _cell([m["msll"] for m in mu], ".3f"),
         _cell(gap, ".3f") if gap else "-",
