@@ -32,7 +32,7 @@ from rfe_pyro.references.oracle import GridPosterior
 
 __all__ = ["ReferenceConfig", "ReferenceComparison", "compare_to_references",
            "label_range", "NUTS_DEFAULTS", "NUTS_KINDS", "optimize_per_row",
-           "run_exact_check", "run_model_sbc"]
+           "run_exact_check", "run_exact_sbc", "run_model_sbc", "sbc_replicates"]
 
 
 #: the NUTS runs :class:`ReferenceConfig` knows (their defaults: ``NUTS_DEFAULTS``)
@@ -299,12 +299,12 @@ def _restricted_prior_draws(prior, mu_range: tuple[float, float], tries: int = 2
                      f"for {int(todo.sum())} rows (no draw in {tries} tries)")
 
 
-def run_model_sbc(model: nn.Module, guide: nn.Module, data: TireData,
-                  config: ReferenceConfig = ReferenceConfig()) -> D.SbcResult:
-    """Simulation-based calibration through the learned model: mu from its prior (restricted
-    to ``config.sbc_range`` when given) at real tire states, forces from its likelihood, the
-    truth ranked among the guide's draws (restricted alike: if q is the posterior under the
-    whole prior, q restricted is the posterior under the restricted one)."""
+def sbc_replicates(model: nn.Module, data: TireData,
+                   config: ReferenceConfig = ReferenceConfig()) -> TireData:
+    """The replicates that SBC ranks: ``config.sbc_replicates`` real tire states drawn from
+    ``data``, mu from the model's prior there (restricted to ``config.sbc_range`` when
+    given), forces from its likelihood; ``mu`` of the result is the truth. Leaves the global
+    RNG where :func:`run_model_sbc` continues from it."""
     import pyro
 
     g = torch.Generator().manual_seed(config.seed + 7)
@@ -318,15 +318,54 @@ def run_model_sbc(model: nn.Module, guide: nn.Module, data: TireData,
         else:
             mu = _restricted_prior_draws(prior, config.sbc_range)
         f = model.likelihood_dist(mu, x).sample()
-        q = guide.posterior(x, f)
+    return TireData(x, f, mu, torch.full_like(mu, -1, dtype=torch.long), data.observe)
+
+
+def _sbc_prior_var(model: nn.Module, reps: TireData, config: ReferenceConfig) -> float:
+    """The prior variance SBC's contraction divides by: the model's (mean over the
+    replicates' states) or, restricted, that of the truths drawn."""
+    if config.sbc_range is not None:
+        return float(reps.mu.var())
+    with torch.no_grad():
+        return float(model.prior_dist(reps.inputs).variance.mean())
+
+
+def run_model_sbc(model: nn.Module, guide: nn.Module, data: TireData,
+                  config: ReferenceConfig = ReferenceConfig()) -> D.SbcResult:
+    """Simulation-based calibration through the learned model: mu from its prior (restricted
+    to ``config.sbc_range`` when given) at real tire states, forces from its likelihood, the
+    truth ranked among the guide's draws (restricted alike: if q is the posterior under the
+    whole prior, q restricted is the posterior under the restricted one)."""
+    reps = sbc_replicates(model, data, config)
+    with torch.no_grad():
+        q = guide.posterior(reps.inputs, reps.obs)
         if config.sbc_range is None:
             draws = q.sample((config.sbc_draws,))
-            prior_var = float(prior.variance.mean())
         else:
-            draws = _icdf_draws(q, config.sbc_draws, len(mu), config.seed + 8,
+            draws = _icdf_draws(q, config.sbc_draws, len(reps), config.seed + 8,
                                 config.sbc_range)
-            prior_var = float(mu.var())
-    return D.run_sbc(mu.double().numpy(), draws.double().numpy(), prior_var)
+    return D.run_sbc(reps.mu.double().numpy(), draws.double().numpy(),
+                     _sbc_prior_var(model, reps, config))
+
+
+def run_exact_sbc(model: nn.Module, data: TireData,
+                  config: ReferenceConfig = ReferenceConfig()) -> D.SbcResult:
+    """SBC of the model's exact posterior (quadrature) on :func:`run_model_sbc`'s replicates
+    (the same states, truths and forces), drawn through its grid cdf and restricted alike:
+    the test's own null. Its p-values are uniform when the test is right at these sizes, so
+    their share below a level measures how often SBC rejects a posterior that is exact."""
+    reps = sbc_replicates(model, data, config)
+    exact = quadrature_posterior(model, reps)
+    cdf = exact.cdf()
+    cdf /= cdf[:, -1:]
+    u = np.random.default_rng(config.seed + 8).random((config.sbc_draws, len(reps)))
+    if config.sbc_range is not None:
+        a, b = (np.array([np.interp(v, exact.grid, c) for c in cdf]) for v in config.sbc_range)
+        u = a + (b - a) * u
+    draws = np.stack([np.interp(u[:, i], c, exact.grid) for i, c in enumerate(cdf)], 1)
+    if config.sbc_range is not None:
+        draws = draws.clip(*config.sbc_range)
+    return D.run_sbc(reps.mu.double().numpy(), draws, _sbc_prior_var(model, reps, config))
 
 
 def run_exact_check(model: nn.Module, guide: nn.Module, data: TireData,

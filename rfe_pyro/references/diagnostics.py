@@ -18,7 +18,7 @@ from rfe_pyro.references.oracle import GridPosterior, grid_quantiles
 __all__ = [
     "AgreementResult", "run_agreement", "check_agreement", "wasserstein1_samples_grid",
     "GapResult", "run_gaps", "log_evidence_grid", "PsisResult", "run_psis", "check_psis",
-    "SbcResult", "run_sbc", "check_sbc", "kl_q_p_grid", "kl_standard_error",
+    "SbcResult", "run_sbc", "check_sbc", "rank_chi2_pvalue", "kl_q_p_grid", "kl_standard_error",
     "KlByShapeResult", "run_kl_by_shape",
     "ExpectedCoverageResult",
     "run_expected_coverage", "check_expected_coverage", "w1_noise_floor",
@@ -279,16 +279,22 @@ class SbcResult:
     expected: ExpectedCoverageResult | None = None
 
 
+def rank_chi2_pvalue(ranks: np.ndarray, num_draws: int, bins: int = 20) -> float:
+    """The chi-square test of uniform ranks in 0..``num_draws`` on ``bins`` equal bins (of
+    equal width in ranks when ``bins`` divides num_draws + 1, as for SBC's 99 draws)."""
+    counts = np.histogram(ranks, bins=bins, range=(0, num_draws + 1))[0]
+    return float(stats.chisquare(counts).pvalue)
+
+
 def run_sbc(truth: np.ndarray, posterior_draws: np.ndarray, prior_var: float,
             bins: int = 20) -> SbcResult:
     """Simulation-based calibration (Talts et al. 2018): ``truth`` (R,) drawn from the prior,
     data from the model, ``posterior_draws`` (L, R) from the posterior given those data."""
     L = posterior_draws.shape[0]
     ranks = np.sum(posterior_draws < truth[None, :], axis=0)
-    counts = np.histogram(ranks, bins=bins, range=(0, L + 1))[0]
-    p = stats.chisquare(counts).pvalue
     m, s = posterior_draws.mean(0), posterior_draws.std(0)
-    return SbcResult(ranks, L, float(p), (m - truth) / np.maximum(s, 1e-12),
+    return SbcResult(ranks, L, rank_chi2_pvalue(ranks, L, bins),
+                     (m - truth) / np.maximum(s, 1e-12),
                      1 - s**2 / prior_var, run_expected_coverage(truth, posterior_draws))
 
 

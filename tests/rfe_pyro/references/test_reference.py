@@ -361,6 +361,28 @@ def test_sbc_through_the_model_on_the_training_labels_range(guide_args, full_ok,
     assert D.check_sbc(ranged).passed is range_ok, ranged.chi2_pvalue
 
 
+@pytest.mark.parametrize("sbc_range", [None, (0.1, 1.0)])
+def test_exact_sbc_is_the_null_on_the_same_replicates(sbc_range) -> None:
+    """The quadrature posterior ranked on run_model_sbc's replicates: the same truths, a
+    uniform rank histogram, z-scores of mean 0 and sd 1, and ranks that agree with those of
+    the analytic posterior (both are the exact one); a biased guide on the same replicates
+    fails."""
+    from rfe_pyro.references.compare import ReferenceConfig, run_exact_sbc, run_model_sbc
+
+    prior = NormalPrior(scale=0.6)
+    model = TireModel(LinearDecoder(), GaussianLikelihood(), prior, Normalizer(2))
+    data = synthetic(300, seed=4)
+    config = ReferenceConfig(sbc_range=sbc_range, sbc_replicates=2000)
+    exact = run_exact_sbc(model, data, config)
+    analytic = run_model_sbc(model, ConjugateGuide(prior), data, config)
+    biased = run_model_sbc(model, ConjugateGuide(prior, bias=0.3), data, config)
+    assert D.check_sbc(exact).passed, exact.chi2_pvalue
+    assert abs(exact.z.mean()) < 0.06 and abs(exact.z.std() - 1) < 0.06
+    assert abs(exact.ranks.mean() - analytic.ranks.mean()) < 1.5
+    assert abs(np.median(exact.contraction) - np.median(analytic.contraction)) < 0.01
+    assert not D.check_sbc(biased).passed, biased.chi2_pvalue
+
+
 def test_sbc_range_and_label_range_are_validated() -> None:
     from rfe_pyro.references.compare import ReferenceConfig, label_range
 

@@ -1,0 +1,122 @@
+"""How often SBC rejects: `rfe reference`'s SBC p-value over many SBC seeds, for the guide
+and for its own model's exact posterior ranked on the same replicates.
+
+One SBC (`run_model_sbc`, what the study's "SBC p" column shows) draws 1,000 replicates
+(real tire states, mu from the model's prior, forces from its likelihood) and ranks each
+truth among 99 draws of q; its chi-square p-value is uniform when q is the posterior. This
+script repeats it over ``--seeds`` SBC seeds per run (new replicates each time) and, on the
+first ``--exact-seeds`` of them, ranks the same truths among draws of the exact posterior
+(quadrature, `run_exact_sbc`). Columns per run: q's median p and the share of seeds below
+0.05 and 0.01; the p-value of all seeds' ranks pooled (seeds x 1,000 replicates: a test
+that sees far smaller miscalibration than one SBC does); the pooled z-scores' mean and sd
+((q's mean - truth) / q's sd); and the same for the exact posterior. The exact
+posterior's share below 0.05 says whether the test itself over-rejects at these sizes
+(about 5 % if not); q's, beside it, whether one SBC's low p on a run is that run's q or
+chance.
+
+Run:
+    .venv/bin/python benchmarks/sbc_repeat.py RUN [RUN ...] --seeds 40 --exact-seeds 10
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+from _page import add_page_arguments, check_page, write_page  # the helper beside this script
+from scipy import stats
+
+
+def repeat(run_dir: Path, seeds: int, exact_seeds: int, labels: bool) -> dict:
+    """The SBC p-values of one run over SBC seeds 0..seeds-1 (q) and 0..exact_seeds-1 (the
+    exact posterior), with the pooled ranks' p-value and z-scores."""
+    from rfe_pyro import load_run
+    from rfe_pyro.data.tensors import TireData
+    from rfe_pyro.evaluation.workflow import run_data
+    from rfe_pyro.references import diagnostics as D
+    from rfe_pyro.references.compare import (
+        ReferenceConfig,
+        label_range,
+        run_exact_sbc,
+        run_model_sbc,
+    )
+
+    run = load_run(run_dir)
+    run.model.eval()
+    run.guide.eval()
+    tables = run_data(run)
+    data = TireData.from_frame(tables.test, tuple(run.config["model"]["observe"]))
+    span = label_range(tables.train["mu"].to_numpy()) if labels else None
+    out = {"run": f"{run_dir.parent.name}/{run_dir.name}"}
+    for name, n, sbc in [("q", seeds, lambda c: run_model_sbc(run.model, run.guide, data, c)),
+                         ("exact", exact_seeds, lambda c: run_exact_sbc(run.model, data, c))]:
+        res = [sbc(ReferenceConfig(seed=s, sbc_range=span)) for s in range(n)]
+        if not res:
+            continue
+        p = np.array([r.chi2_pvalue for r in res])
+        z = np.concatenate([r.z for r in res])
+        out[name] = {"p": p, "pooled": D.rank_chi2_pvalue(np.concatenate(
+            [r.ranks for r in res]), res[0].num_draws), "z_mean": float(z.mean()),
+            "z_sd": float(z.std())}
+        print(f"{out['run']} {name}: median p {np.median(p):.3g}, below 0.05 "
+              f"{np.mean(p < 0.05):.0%}, pooled p {out[name]['pooled']:.3g}", flush=True)
+    return out
+
+
+def _cells(r: dict | None) -> str:
+    if r is None:
+        return "| | | | | "
+    p = r["p"]
+    return (f"| {np.median(p):.3g} | {np.mean(p < 0.05):.0%} / {np.mean(p < 0.01):.0%} "
+            f"({len(p)}) | {r['pooled']:.2g} | {r['z_mean']:+.3f} / {r['z_sd']:.3f} ")
+
+
+def _share_interval(k: int, n: int) -> str:
+    """k of n with its exact (Clopper-Pearson) 95 % interval, in percent."""
+    lo = stats.beta.ppf(0.025, k, n - k + 1) if k else 0.0
+    hi = stats.beta.ppf(0.975, k + 1, n - k) if k < n else 1.0
+    return f"{k} of {n} ({100 * k / n:.1f} %; 95 % interval {100 * lo:.1f}-{100 * hi:.1f} %)"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", type=Path)
+    ap.add_argument("--seeds", type=int, default=40, help="SBC seeds for q per run")
+    ap.add_argument("--exact-seeds", type=int, default=10,
+                    help="of those, the first N also for the exact posterior (quadrature "
+                         "on 1,000 replicates: about 20 s each)")
+    ap.add_argument("--labels", action="store_true",
+                    help="mu from the prior restricted to the training labels' range "
+                         "(rfe reference's default) instead of the whole prior")
+    add_page_arguments(ap, "SBC repeated")
+    args = ap.parse_args()
+    if args.seeds < 1 or not 0 <= args.exact_seeds <= args.seeds:
+        ap.error("--seeds must be >= 1 and --exact-seeds between 0 and --seeds")
+    check_page(args)
+    import torch
+
+    torch.set_num_threads(1)  # per-row work on tiny networks: one thread is fastest
+    rows = [repeat(r, args.seeds, args.exact_seeds, args.labels) for r in args.runs]
+    prior = "the training labels' range" if args.labels else "the model's whole prior"
+    lines = [f"mu from {prior}; 1,000 replicates and 99 draws per SBC; p: the chi-square "
+             "test of 20 rank bins; pooled: all seeds' ranks in one test; z: (mean - truth) "
+             "/ sd of the posterior's draws.", "",
+             "| run | q: median p | q: p < 0.05 / < 0.01 (seeds) | q: pooled p | q: z mean / "
+             "sd | exact: median p | exact: p < 0.05 / < 0.01 (seeds) | exact: pooled p | "
+             "exact: z mean / sd |", "|---|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['run']} {_cells(r.get('q'))}{_cells(r.get('exact'))}|" for r in rows]
+    for name in ["q", "exact"]:
+        p = np.concatenate([r[name]["p"] for r in rows if name in r] or [np.zeros(0)])
+        if len(p):
+            below = [_share_interval(int((p < a).sum()), len(p)) for a in (0.05, 0.01)]
+            lines += ["", f"{name}, all runs: p < 0.05 on {below[0]}; p < 0.01 on "
+                      f"{below[1]}; the p-values against uniform, Kolmogorov-Smirnov p "
+                      f"{stats.kstest(p, 'uniform').pvalue:.2g}."]
+    print("\n".join(lines))
+    write_page(args, "SBC repeated over seeds: the guide and the exact posterior",
+               "; see the script's docstring.", lines)
+
+
+if __name__ == "__main__":
+    main()
