@@ -136,7 +136,8 @@ class NormalMixture1D(dist.TorchDistribution):
 
     Exact cdf, log_prob and moments; icdf by bisection inside the bracket of the components'
     quantiles (the mixture's p-quantile lies between their smallest and largest), at most
-    60 steps, fewer where the bracket stops moving; rsample by
+    60 steps, fewer where the bracket stops moving (``quantiles``: 32 steps at constant
+    levels, for read-outs and exports); rsample by
     implicit reparameterization, so the mixture weights get pathwise gradients too.
     """
 
@@ -145,6 +146,8 @@ class NormalMixture1D(dist.TorchDistribution):
     support = constraints.real
     has_rsample = True
     _BISECTIONS = 60
+    #: :meth:`quantiles`' steps: within 2**-33 of the bracket of icdf's fixed point
+    _QUANTILE_STEPS = 32
 
     def __init__(self, logits: Tensor, loc: Tensor, scale: Tensor,
                  validate_args: bool | None = None) -> None:
@@ -178,15 +181,18 @@ class NormalMixture1D(dist.TorchDistribution):
 
     def icdf(self, p: Tensor) -> Tensor:
         comp = self.loc + self.scale * torch.special.ndtri(p[..., None].clamp(1e-12, 1 - 1e-12))
-        return self._bisect(p, comp, early_exit=True)
+        return self._bisect(p, comp)
 
     def quantiles(self, levels: Sequence[float]) -> Tensor:
-        """(len(levels),) + batch: the icdf at constant levels for every row, as a traced
-        graph (an export) can run it: the bracket from each level's standard Normal quantile
-        as a number, not an op (ONNX has no ndtri), and every bisection step run (a graph
-        cannot stop when the bracket stops moving; past that fixed point each step repeats
-        it), all levels in one bisection (elementwise, so each level's bits are its own).
-        Equal to ``icdf(full(level))`` to within the last bits of the bracket's end points."""
+        """(len(levels),) + batch: the quantiles at constant levels for every row, in a fixed
+        number of ops, so that a traced graph (an export) runs them on any row: icdf's
+        bisection from the same bracket (each level's standard Normal quantile a number, not
+        an op: ONNX has no ndtri), :attr:`_QUANTILE_STEPS` steps and no early stop. Both
+        make the same choices step by step, so icdf's end lies in this bracket: the two
+        differ by at most half its width, ``(hi - lo) / 2**33`` of the first bracket (1e-9
+        for a bracket of 8, a hundredth of float32's spacing at 1), and the rounding of the
+        midpoints (an ulp), on every row. All levels in one bisection (elementwise, so each
+        level's bits are its own)."""
         if not levels or not all(0.0 < t < 1.0 for t in levels):
             raise ValueError(f"levels must be one or more numbers in (0, 1), got {levels}")
         shape = (len(levels),) + (1,) * self.loc.dim()
@@ -194,20 +200,21 @@ class NormalMixture1D(dist.TorchDistribution):
         p = torch.tensor(levels, dtype=self.loc.dtype).reshape(shape[:-1])
         return self._bisect(p.expand((len(levels),) + self.batch_shape),
                             self.loc + self.scale * z.to(self.loc.dtype).reshape(shape),
-                            early_exit=False)
+                            steps=self._QUANTILE_STEPS)
 
-    def _bisect(self, p: Tensor, comp: Tensor, early_exit: bool) -> Tensor:
+    def _bisect(self, p: Tensor, comp: Tensor, steps: int | None = None) -> Tensor:
         """Bisection for cdf(x) = p between the smallest and largest of the components'
-        p-quantiles ``comp`` (batch + (K,))."""
+        p-quantiles ``comp`` (batch + (K,)): ``steps`` steps, or (None) until the bracket
+        stops moving, at most :attr:`_BISECTIONS`."""
         lo, hi = comp.min(-1).values, comp.max(-1).values
         with torch.no_grad():
-            for _ in range(self._BISECTIONS):
+            for _ in range(self._BISECTIONS if steps is None else steps):
                 mid = 0.5 * (lo + hi)
                 below = self.cdf(mid) < p
                 new_lo, new_hi = torch.where(below, mid, lo), torch.where(below, hi, mid)
                 # a step that moves no end is a fixed point: every later step would repeat
                 # it, so stopping gives the same bits (float32 gets there in ~40 steps)
-                if early_exit and torch.equal(new_lo, lo) and torch.equal(new_hi, hi):
+                if steps is None and torch.equal(new_lo, lo) and torch.equal(new_hi, hi):
                     break
                 lo, hi = new_lo, new_hi
         return 0.5 * (lo + hi)

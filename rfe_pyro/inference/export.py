@@ -3,7 +3,8 @@
 The exported module maps physical inputs to the posterior summary in one forward pass,
 normalizer included: ``forward(inputs (N, 3) [kappa, alpha rad, Fz N], forces (N, F) [N])
 -> (N, 5) [mean, sd, q05, q50, q95] of mu``, computed by the guide's own distribution
-(any family; a mixture's quantiles by every bisection step, which a traced graph needs).
+(any family; a mixture's quantiles in a fixed number of steps, which a traced graph
+needs).
 The file carries its metadata (``rfe_meta.json``: columns, guide, source run and the
 SHA-256 of its weights), and loading it needs only torch::
 
@@ -40,16 +41,15 @@ ONNX_FAMILIES = (torch.distributions.Normal, NormalMixture1D)
 
 
 class PosteriorSummary(nn.Module):
-    """The guide's q(mu | F, state) read out by :func:`posterior_summary` per row, as a
-    traced graph runs it (``traced=True``: a mixture's quantiles at constant levels, every
-    bisection step)."""
+    """The guide's q(mu | F, state) read out by :func:`posterior_summary` per row (a
+    mixture's quantiles in a fixed number of ops, which a traced graph runs on any row)."""
 
     def __init__(self, guide: nn.Module) -> None:
         super().__init__()
         self.guide = guide
 
     def forward(self, inputs: Tensor, forces: Tensor) -> Tensor:
-        return posterior_summary(self.guide.posterior(inputs, forces), traced=True)
+        return posterior_summary(self.guide.posterior(inputs, forces))
 
 
 def _ndtr_symbolic(g, x):

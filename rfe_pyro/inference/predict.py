@@ -25,16 +25,16 @@ _Z = (-1.6448536269514722, 0.0, 1.6448536269514722)
 _FAMILY_WIDTH = 8
 
 
-def posterior_summary(q, traced: bool = False) -> Tensor:
+def posterior_summary(q) -> Tensor:
     """(N, 5) [mean, sd, 5 %, 50 %, 95 % quantiles] of each row's q, from the distribution
-    itself (any family; a Normal's quantiles by its closed form, so exports need no
-    erfinv). ``traced``: for a graph that is traced for export, a family's ``quantiles``
-    where it has them (a constant level, no data-dependent stop), else its icdf."""
+    itself (any family): a Normal's quantiles by its closed form (so exports need no
+    erfinv), a family's own ``quantiles`` where it has them (a fixed number of ops, which a
+    traced export runs on any row: the same bits eager and exported), else its icdf."""
     mean = q.mean
     cols = [mean, q.stddev]
     if isinstance(q, torch.distributions.Normal):
         cols += [q.loc + z * q.scale for z in _Z]
-    elif traced and hasattr(q, "quantiles"):
+    elif hasattr(q, "quantiles"):
         cols += list(q.quantiles(_LEVELS).unbind(0))
     else:
         cols += [q.icdf(torch.full_like(mean, tau)) for tau in _LEVELS]

@@ -140,22 +140,45 @@ def test_mixture_icdf_stops_at_the_bisection_s_fixed_point(dtype) -> None:
     assert torch.equal(q.icdf(p), 0.5 * (lo + hi))
 
 
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_mixture_quantile_at_a_constant_level_is_its_icdf(dtype) -> None:
-    # the export's path (a number for the bracket, every step run) gives icdf's bits in
-    # float32, the runs' dtype; in float64 the bracket's z may differ from ndtri's in its
-    # last bit, and so the result
+@pytest.mark.parametrize(("dtype", "width", "spread"), [
+    (torch.float32, 0.3, 1.0), (torch.float32, 0.01, 1.0), (torch.float32, 0.001, 3.0),
+    (torch.float64, 0.3, 1.0), (torch.float64, 0.001, 3.0)])
+def test_mixture_quantiles_at_constant_levels_are_its_icdf_to_the_bracket_s_bound(
+        dtype, width, spread) -> None:
+    # the export's path (a number for the bracket, 32 steps, no early stop) on smooth and
+    # on spiky mixtures: within (hi - lo) / 2**33 of icdf's fixed point on every row (the
+    # same choices step by step) but for the rounding of the midpoints; in float64 the
+    # bracket's z may differ from ndtri's in its last bit, so an ulp of the bracket beside
     n = 500
-    q = _spread_mixture(torch.Generator().manual_seed(4), n, 0.3, dtype)
+    g = torch.Generator().manual_seed(4)
+    q = NormalMixture1D(2 * torch.randn(n, 6, generator=g).to(dtype),
+                        spread * torch.randn(n, 6, generator=g).to(dtype),
+                        (width * (0.1 + torch.rand(n, 6, generator=g))).to(dtype))
     levels = (0.01, 0.05, 0.5, 0.95, 0.99)
     got = q.quantiles(levels)
-    assert got.shape == (len(levels), n)
+    assert got.shape == (len(levels), n) and got.dtype == dtype
     for level, row in zip(levels, got, strict=True):
-        want = q.icdf(torch.full((n,), level, dtype=dtype))
-        if dtype == torch.float32:
-            assert torch.equal(row, want)
-        else:
-            assert (row - want).abs().max() <= 1e-13
+        p = torch.full((n,), level, dtype=dtype)
+        comp = q.loc + q.scale * torch.special.ndtri(p[:, None])
+        want = q.icdf(p)
+        bound = (comp.max(-1).values - comp.min(-1).values) * 2.0**-33
+        # the midpoints round to the dtype's spacing at the quantile: two ulps beside
+        ulps = 2 * torch.finfo(dtype).eps * want.abs()
+        if dtype == torch.float64:
+            ulps = ulps + 4 * torch.finfo(dtype).eps * comp.abs().max(-1).values
+        assert ((row - want).abs() <= bound + ulps).all()
     for bad in ((0.0,), (0.5, 1.0), ()):
         with pytest.raises(ValueError, match="levels"):
             q.quantiles(bad)
+
+
+def test_mixture_quantiles_with_fewer_steps_miss_the_bound(monkeypatch) -> None:
+    # the check above can fail: 20 steps leave 2**-21 of the bracket
+    monkeypatch.setattr(NormalMixture1D, "_QUANTILE_STEPS", 20)
+    q = _spread_mixture(torch.Generator().manual_seed(4), 500, 0.3, torch.float32)
+    p = torch.full((500,), 0.95)
+    comp = q.loc + q.scale * torch.special.ndtri(p[:, None])
+    want = q.icdf(p)
+    bound = (comp.max(-1).values - comp.min(-1).values) * 2.0**-33
+    ulps = 2 * torch.finfo(torch.float32).eps * want.abs()
+    assert ((q.quantiles((0.95,))[0] - want).abs() > bound + ulps).any()

@@ -1,6 +1,6 @@
-"""Exports of a mixture guide, the default's family: the traced graph runs every bisection
-step, so it gives the guide's own quantiles on rows it was not traced on, in TorchScript and
-in ONNX; a graph traced through the early-stopping icdf does not."""
+"""Exports of a mixture guide, the default's family: its quantiles take a fixed number of
+steps, so the traced graph gives the guide's own read-out on rows it was not traced on, in
+TorchScript and in ONNX; a graph traced through the early-stopping icdf does not."""
 
 from __future__ import annotations
 
@@ -19,15 +19,19 @@ from tests.helpers import synthetic
 
 
 class _Summary(nn.Module):
-    """A mixture's summary from its raw parameters, traced like the export's module."""
+    """A mixture's summary from its raw parameters, traced like the export's module; or,
+    ``by_icdf``, its quantiles by the icdf's bisection, which stops when its bracket does."""
 
-    def __init__(self, traced: bool) -> None:
+    def __init__(self, by_icdf: bool) -> None:
         super().__init__()
-        self.traced = traced
+        self.by_icdf = by_icdf
 
     def forward(self, logits, loc, scale):
         q = NormalMixture1D(logits, loc, scale, validate_args=False)  # a trace cannot branch
-        return posterior_summary(q, traced=self.traced)
+        if not self.by_icdf:
+            return posterior_summary(q)
+        return torch.stack([q.mean, q.stddev, *(q.icdf(torch.full_like(q.mean, t))
+                                                for t in (0.05, 0.5, 0.95))], -1)
 
 
 def _spread_rows(n: int = 400, k: int = 6):
@@ -36,12 +40,12 @@ def _spread_rows(n: int = 400, k: int = 6):
             0.01 + 0.2 * torch.rand(n, k, generator=g))
 
 
-def _trace(traced: bool):
+def _trace(by_icdf: bool):
     # traced on rows whose components coincide: the bracket is a point, and the
     # early-stopping icdf stops after its first step
     example = (torch.zeros(8, 6), torch.full((8, 6), 0.5), torch.full((8, 6), 0.1))
     with torch.no_grad():
-        return torch.jit.trace(_Summary(traced).eval(), example, check_trace=False)
+        return torch.jit.trace(_Summary(by_icdf).eval(), example, check_trace=False)
 
 
 # the early-stopping icdf's data-dependent stop is what a trace warns of (and freezes)
@@ -50,9 +54,9 @@ def test_a_traced_summary_runs_every_step_on_rows_it_was_not_traced_on() -> None
     rows = _spread_rows()
     with torch.no_grad():
         want = posterior_summary(NormalMixture1D(*rows))
-        assert torch.equal(_trace(traced=True)(*rows), want)
+        assert torch.equal(_trace(by_icdf=False)(*rows), want)
         # the failure it prevents: the early stop of the traced rows, frozen into the graph
-        assert (_trace(traced=False)(*rows) - want).abs().max() > 1e-3
+        assert (_trace(by_icdf=True)(*rows) - want).abs().max() > 1e-3
 
 
 def _mixture_guide(n: int = 2000):
