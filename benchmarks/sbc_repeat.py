@@ -12,15 +12,17 @@ that sees far smaller miscalibration than one SBC does); the pooled z-scores' me
 ((q's mean - truth) / q's sd); and the same for the exact posterior. The exact
 posterior's share below 0.05 says whether the test itself over-rejects at these sizes
 (about 5 % if not); q's, beside it, whether one SBC's low p on a run is that run's q or
-chance.
+chance. The exact posterior depends on the tire model alone: runs that share one (the same
+model.pt) share its row, computed once.
 
 Run:
-    .venv/bin/python benchmarks/sbc_repeat.py RUN [RUN ...] --seeds 40 --exact-seeds 10
+    .venv/bin/python benchmarks/sbc_repeat.py RUN [RUN ...] --seeds 40 --exact-seeds 10 --jobs 2
 """
 
 from __future__ import annotations
 
 import argparse
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -28,9 +30,11 @@ from _page import add_page_arguments, check_page, write_page  # the helper besid
 from scipy import stats
 
 
-def repeat(run_dir: Path, seeds: int, exact_seeds: int, labels: bool) -> dict:
-    """The SBC p-values of one run over SBC seeds 0..seeds-1 (q) and 0..exact_seeds-1 (the
-    exact posterior), with the pooled ranks' p-value and z-scores."""
+def repeat(run_dir: Path, which: str, seeds: int, labels: bool) -> dict:
+    """The SBC p-values of one run over SBC seeds 0..seeds-1 for ``which`` ("q": the guide,
+    "exact": the model's exact posterior), with the pooled ranks' p-value and z-scores."""
+    import torch
+
     from rfe_pyro import load_run
     from rfe_pyro.data.tensors import TireData
     from rfe_pyro.evaluation.workflow import run_data
@@ -42,26 +46,37 @@ def repeat(run_dir: Path, seeds: int, exact_seeds: int, labels: bool) -> dict:
         run_model_sbc,
     )
 
+    torch.set_num_threads(1)  # per-row work on tiny networks: one thread is fastest
     run = load_run(run_dir)
     run.model.eval()
     run.guide.eval()
     tables = run_data(run)
     data = TireData.from_frame(tables.test, tuple(run.config["model"]["observe"]))
     span = label_range(tables.train["mu"].to_numpy()) if labels else None
-    out = {"run": f"{run_dir.parent.name}/{run_dir.name}"}
-    for name, n, sbc in [("q", seeds, lambda c: run_model_sbc(run.model, run.guide, data, c)),
-                         ("exact", exact_seeds, lambda c: run_exact_sbc(run.model, data, c))]:
-        res = [sbc(ReferenceConfig(seed=s, sbc_range=span)) for s in range(n)]
-        if not res:
-            continue
-        p = np.array([r.chi2_pvalue for r in res])
-        z = np.concatenate([r.z for r in res])
-        out[name] = {"p": p, "pooled": D.rank_chi2_pvalue(np.concatenate(
-            [r.ranks for r in res]), res[0].num_draws), "z_mean": float(z.mean()),
-            "z_sd": float(z.std())}
-        print(f"{out['run']} {name}: median p {np.median(p):.3g}, below 0.05 "
-              f"{np.mean(p < 0.05):.0%}, pooled p {out[name]['pooled']:.3g}", flush=True)
+    res = []
+    for s in range(seeds):
+        config = ReferenceConfig(seed=s, sbc_range=span)
+        res.append(run_model_sbc(run.model, run.guide, data, config) if which == "q"
+                   else run_exact_sbc(run.model, data, config))
+    p = np.array([r.chi2_pvalue for r in res])
+    z = np.concatenate([r.z for r in res])
+    out = {"p": p, "pooled": D.rank_chi2_pvalue(np.concatenate([r.ranks for r in res]),
+                                                res[0].num_draws),
+           "z_mean": float(z.mean()), "z_sd": float(z.std())}
+    print(f"{_name(run_dir)} {which}: median p {np.median(p):.3g}, below 0.05 "
+          f"{np.mean(p < 0.05):.0%}, pooled p {out['pooled']:.3g}", flush=True)
     return out
+
+
+def _name(run_dir: Path) -> str:
+    return f"{run_dir.parent.name}/{run_dir.name}"
+
+
+def _model_digest(run_dir: Path) -> str:
+    """The tire model's identity: the exact posterior depends on it alone."""
+    import hashlib
+
+    return hashlib.sha256((run_dir / "model.pt").read_bytes()).hexdigest()
 
 
 def _cells(r: dict | None) -> str:
@@ -89,15 +104,26 @@ def main() -> None:
     ap.add_argument("--labels", action="store_true",
                     help="mu from the prior restricted to the training labels' range "
                          "(rfe reference's default) instead of the whole prior")
+    ap.add_argument("--jobs", type=int, default=2, help="processes (one thread each)")
     add_page_arguments(ap, "SBC repeated")
     args = ap.parse_args()
-    if args.seeds < 1 or not 0 <= args.exact_seeds <= args.seeds:
-        ap.error("--seeds must be >= 1 and --exact-seeds between 0 and --seeds")
+    if args.seeds < 1 or not 0 <= args.exact_seeds <= args.seeds or args.jobs < 1:
+        ap.error("--seeds and --jobs must be >= 1 and --exact-seeds between 0 and --seeds")
     check_page(args)
-    import torch
-
-    torch.set_num_threads(1)  # per-row work on tiny networks: one thread is fastest
-    rows = [repeat(r, args.seeds, args.exact_seeds, args.labels) for r in args.runs]
+    for r in args.runs:
+        if not (r / "model.pt").is_file():
+            ap.error(f"{r}: not a run folder (no model.pt)")
+    digests = [_model_digest(r) for r in args.runs]
+    first = {d: r for d, r in reversed(list(zip(digests, args.runs, strict=True)))}
+    tasks = [(r, "q", args.seeds) for r in args.runs]
+    tasks += [(first[d], "exact", args.exact_seeds) for d in dict.fromkeys(digests)
+              if args.exact_seeds]
+    with ProcessPoolExecutor(args.jobs) as pool:
+        done = dict(zip([(t[0], t[1]) for t in tasks], pool.map(
+            repeat, *zip(*tasks, strict=True), [args.labels] * len(tasks)), strict=True))
+    rows = [{"run": _name(r), "q": done[(r, "q")], "exact": done.get((first[d], "exact")),
+             "shares": None if first[d] == r else _name(first[d])}
+            for r, d in zip(args.runs, digests, strict=True)]
     prior = "the training labels' range" if args.labels else "the model's whole prior"
     lines = [f"mu from {prior}; 1,000 replicates and 99 draws per SBC; p: the chi-square "
              "test of 20 rank bins; pooled: all seeds' ranks in one test; z: (mean - truth) "
@@ -105,9 +131,13 @@ def main() -> None:
              "| run | q: median p | q: p < 0.05 / < 0.01 (seeds) | q: pooled p | q: z mean / "
              "sd | exact: median p | exact: p < 0.05 / < 0.01 (seeds) | exact: pooled p | "
              "exact: z mean / sd |", "|---|---|---|---|---|---|---|---|---|"]
-    lines += [f"| {r['run']} {_cells(r.get('q'))}{_cells(r.get('exact'))}|" for r in rows]
+    lines += [f"| {r['run']}" + (f" (the tire model of {r['shares']}: the same exact "
+                                   "posterior)" if r["shares"] and r["exact"] else "")
+              + f" {_cells(r['q'])}{_cells(r['exact'])}|" for r in rows]
     for name in ["q", "exact"]:
-        p = np.concatenate([r[name]["p"] for r in rows if name in r] or [np.zeros(0)])
+        # each tire model's exact posterior counted once
+        p = np.concatenate([r[name]["p"] for r in rows if r[name] is not None
+                            and not (name == "exact" and r["shares"])] or [np.zeros(0)])
         if len(p):
             below = [_share_interval(int((p < a).sum()), len(p)) for a in (0.05, 0.01)]
             lines += ["", f"{name}, all runs: p < 0.05 on {below[0]}; p < 0.01 on "
