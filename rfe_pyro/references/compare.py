@@ -117,6 +117,9 @@ class ReferenceComparison:
     gaps: D.GapResult
     psis: D.PsisResult
     sbc: D.SbcResult
+    #: the model's exact posterior ranked on the same replicates: SBC's own null, which tells
+    #: a low p of the guide's from one of the test's
+    exact_sbc: D.SbcResult | None = None
 
 
 def compare_to_references(model: nn.Module, guide: nn.Module, data: TireData,
@@ -154,7 +157,7 @@ def compare_to_references(model: nn.Module, guide: nn.Module, data: TireData,
     sbc = run_model_sbc(model, guide, data, config)
     res = ReferenceComparison({}, idx, sub.inputs.numpy(), nuts, exact, qd, lo, hi,
                               az.from_dict(posterior={"mu": qd[None]}), agreement, kl, gaps,
-                              psis, sbc)
+                              psis, sbc, run_exact_sbc(model, data, config))
     res.metrics = _metrics(res, nuts_flat, vi_seconds, config.sbc_range)
     return res
 
@@ -256,7 +259,10 @@ def _metrics(r: ReferenceComparison, nuts_flat: np.ndarray, vi_seconds: float,
                 "mu_range": None if cfg_range is None else list(cfg_range),
                 "z_mean": float(r.sbc.z.mean()), "z_sd": float(r.sbc.z.std()),
                 "contraction_mean": float(r.sbc.contraction.mean()),
-                "expected_coverage_max_error": r.sbc.expected.max_abs_error},
+                "expected_coverage_max_error": r.sbc.expected.max_abs_error,
+                **({} if r.exact_sbc is None else {
+                    "exact_pvalue": r.exact_sbc.chi2_pvalue,
+                    "exact_z_sd": float(r.exact_sbc.z.std())})},
         "vi": {"seconds_per_row": vi_seconds / n},
         "checks": {"vi_vs_nuts": D.check_agreement(r.agreement).message,
                    "psis": D.check_psis(r.psis).message, "sbc": D.check_sbc(r.sbc).message,

@@ -243,7 +243,7 @@ def test_select_rows_spans_excitation() -> None:
 REF_KEYS = ["nuts.rhat_max", "nuts.divergences", "nuts.ess_bulk_min",
             "nuts_vs_exact.w1_over_sd_max", "vi_vs_nuts.mean_diff_over_sd_median",
             "vi_vs_nuts.sd_ratio_median", "gap.amortization_mean", "gap.approximation_mean",
-            "psis.khat_share_above_0_7", "sbc.pvalue"]
+            "psis.khat_share_above_0_7", "sbc.pvalue", "sbc.exact_pvalue"]
 
 
 def test_cli_reference_writes_metrics_netcdf_figures(small_run, small_dataset,
@@ -278,6 +278,9 @@ def test_cli_reference_writes_metrics_netcdf_figures(small_run, small_dataset,
     train_mu = load_table(next(small_dataset.glob("train.*")))["mu"].to_numpy()
     assert m["sbc"]["mu_range"] == [train_mu.min(), train_mu.max()]  # the labels' range
     assert "mu from the model's prior on [" in (out / "report.md").read_text()
+    # the exact posterior on the guide's replicates passes SBC: the test's own null
+    assert m["sbc"]["exact_pvalue"] > 0.01
+    assert f"{m['sbc']['exact_pvalue']:.3g} |" in (out / "report.md").read_text()
     nuts, vi = az.from_netcdf(out / "nuts.nc"), az.from_netcdf(out / "vi.nc")
     # the batched per-row sampler's default: 16 chains per row
     assert nuts.posterior["mu"].shape[:2] == (16, 120) and vi.posterior["mu"].shape[-1] == 12
