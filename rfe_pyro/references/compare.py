@@ -119,7 +119,7 @@ class ReferenceComparison:
     sbc: D.SbcResult
     #: the model's exact posterior ranked on the same replicates: SBC's own null, which tells
     #: a low p of the guide's from one of the test's
-    exact_sbc: D.SbcResult | None = None
+    exact_sbc: D.SbcResult
 
 
 def compare_to_references(model: nn.Module, guide: nn.Module, data: TireData,
@@ -260,9 +260,8 @@ def _metrics(r: ReferenceComparison, nuts_flat: np.ndarray, vi_seconds: float,
                 "z_mean": float(r.sbc.z.mean()), "z_sd": float(r.sbc.z.std()),
                 "contraction_mean": float(r.sbc.contraction.mean()),
                 "expected_coverage_max_error": r.sbc.expected.max_abs_error,
-                **({} if r.exact_sbc is None else {
-                    "exact_pvalue": r.exact_sbc.chi2_pvalue,
-                    "exact_z_sd": float(r.exact_sbc.z.std())})},
+                "exact_pvalue": r.exact_sbc.chi2_pvalue,
+                "exact_z_sd": float(r.exact_sbc.z.std())},
         "vi": {"seconds_per_row": vi_seconds / n},
         "checks": {"vi_vs_nuts": D.check_agreement(r.agreement).message,
                    "psis": D.check_psis(r.psis).message, "sbc": D.check_sbc(r.sbc).message,
@@ -363,15 +362,19 @@ def run_exact_sbc(model: nn.Module, data: TireData,
     reps = sbc_replicates(model, data, config)
     exact = quadrature_posterior(model, reps)
     cdf = exact.cdf()
-    cdf /= cdf[:, -1:]
     u = np.random.default_rng(config.seed + 8).random((config.sbc_draws, len(reps)))
     if config.sbc_range is not None:
         a, b = (np.array([np.interp(v, exact.grid, c) for c in cdf]) for v in config.sbc_range)
         u = a + (b - a) * u
-    draws = np.stack([np.interp(u[:, i], c, exact.grid) for i, c in enumerate(cdf)], 1)
+    draws = _grid_draws(exact.grid, cdf, u)
     if config.sbc_range is not None:
         draws = draws.clip(*config.sbc_range)
     return D.run_sbc(reps.mu.double().numpy(), draws, _sbc_prior_var(model, reps, config))
+
+
+def _grid_draws(grid: np.ndarray, cdf: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """(S, N) draws of grid posteriors by their cdfs (N, G) at uniforms ``u`` (S, N)."""
+    return np.stack([np.interp(u[:, i], c, grid) for i, c in enumerate(cdf)], 1)
 
 
 def run_exact_check(model: nn.Module, guide: nn.Module, data: TireData,
@@ -390,8 +393,7 @@ def run_exact_check(model: nn.Module, guide: nn.Module, data: TireData,
     draws = _icdf_draws(q, config.vi_draws, len(sub), config.seed)
     g = np.random.default_rng(config.seed)
     u = g.random((config.vi_draws, len(sub)))
-    exact_draws = np.stack([np.interp(u[:, i], c, exact.grid)
-                            for i, c in enumerate(exact.cdf())], 1)
+    exact_draws = _grid_draws(exact.grid, exact.cdf(), u)
     agreement = D.run_agreement(draws.double().numpy(), exact_draws)
     kl = D.kl_q_p_grid(_log_q_grid(q, exact.grid), exact.grid, exact.density.astype(np.float64))
     with torch.no_grad():

@@ -109,7 +109,7 @@ def _reference_report(m: dict, nuts_summary, vi_summary, figs: list[str]) -> str
         f"| PSIS share k-hat > 0.7 | {m['psis']['khat_share_above_0_7']:.1%} |",
         f"| SBC chi2 p-value ({_sbc_prior(m['sbc'].get('mu_range'))}): VI; the exact "
         f"posterior on the same replicates | {m['sbc']['pvalue']:.3g}; "
-        + (f"{m['sbc']['exact_pvalue']:.3g} |" if "exact_pvalue" in m["sbc"] else "- |"),
+        f"{m['sbc']['exact_pvalue']:.3g} |",
         f"| seconds per row: NUTS / VI | {n['seconds_per_row']:.3g} / "
         f"{m['vi']['seconds_per_row']:.2g} |", "",
         "Checks: " + "; ".join(f"{k}: {val}" for k, val in m["checks"].items()), "",
