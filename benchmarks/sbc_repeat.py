@@ -124,8 +124,12 @@ def main() -> None:
     rows = [{"run": _name(r), "q": done[(r, "q")], "exact": done.get((first[d], "exact")),
              "shares": None if first[d] == r else _name(first[d])}
             for r, d in zip(args.runs, digests, strict=True)]
+    from rfe_pyro.references.compare import ReferenceConfig
+
     prior = "the training labels' range" if args.labels else "the model's whole prior"
-    lines = [f"mu from {prior}; 1,000 replicates and 99 draws per SBC; p: the chi-square "
+    size = ReferenceConfig()
+    lines = [f"mu from {prior}; {size.sbc_replicates:,} replicates and {size.sbc_draws} "
+             "draws per SBC; p: the chi-square "
              "test of 20 rank bins; pooled: all seeds' ranks in one test; z: (mean - truth) "
              "/ sd of the posterior's draws.", "",
              "| run | q: median p | q: p < 0.05 / < 0.01 (seeds) | q: pooled p | q: z mean / "
