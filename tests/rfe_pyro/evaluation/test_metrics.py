@@ -111,6 +111,35 @@ def test_clean_oracle_is_calibrated_on_its_own_model(tire) -> None:
     assert M.coverage(bad.pit, 0.68) < 0.55
 
 
+def test_noisy_input_oracle_is_calibrated_on_its_own_model(tire) -> None:
+    # mu from the oracle's prior, the slips and load measured through the simulator's noise
+    # model: the noisy-input oracle (its flat prior on the true states the one approximation)
+    # is nominal, and the clean oracle given the same measured states is far too sure
+    from rfe_pyro.physics.magic_formula import magic_formula
+    from rfe_pyro.simulation.dataset import NoiseModel
+
+    g = np.random.default_rng(3)
+    n = 800
+    mu = g.uniform(0.1, 1.0, n)
+    true_x, _ = _rows(tire, mu, n=n, seed=4)
+
+    o = magic_formula(tire, torch.tensor(true_x[:, 2]), torch.tensor(true_x[:, 0]),
+                      torch.tensor(true_x[:, 1]), LMUX=torch.tensor(mu), LMUY=torch.tensor(mu))
+    true = {"kappa": true_x[:, 0], "alpha": true_x[:, 1], "Fz": true_x[:, 2],
+            "Fx": o.Fx.numpy(), "Fy": o.Fy.numpy(), "Mz": o.Mz.numpy()}
+    meas = NoiseModel().measure(true, g)
+    x = np.stack([meas["kappa"], meas["alpha"], meas["Fz"]], 1)
+    f = np.stack([meas["Fx"], meas["Fy"]], 1)
+    kw = dict(observe=("Fx", "Fy"), force_std=100.0, mz_std=10.0, slip_rel_std=0.1,
+              mu_range=(0.1, 1.0), mu_true=mu)
+    noisy = exact_posterior(tire, x, f, noisy_inputs=True, **kw)
+    # 800 rows: the coverage's sd is 1.6 points at 68 %, 0.8 at 95 %
+    assert abs(M.coverage(noisy.pit, 0.68) - 0.68) < 0.05
+    assert abs(M.coverage(noisy.pit, 0.95) - 0.95) < 0.025
+    naive = exact_posterior(tire, x, f, noisy_inputs=False, **kw)
+    assert M.coverage(naive.pit, 0.95) < 0.90  # measured 0.84-0.86 over five seeds
+
+
 def test_noisy_input_oracle_is_wider_and_discrete_bayes_normalized(tire) -> None:
     mu = np.full(60, 0.5)
     x, f = _rows(tire, mu)
