@@ -608,6 +608,17 @@ def _check_val(st: _State, v: float, step: int, config: TrainConfig, model, guid
     return stop
 
 
+def plateau_schedule(opt: torch.optim.Optimizer, config: TrainConfig,
+                     ) -> torch.optim.lr_scheduler.ReduceLROnPlateau:
+    """The learning-rate schedule of both phases, stepped once per validation check: the
+    rate falls by ``lr_factor`` after ``lr_patience`` checks without a gain of 1e-4
+    nats/row (the early stopping's ``min_delta``), so the last checks before early stopping
+    refine instead of bouncing."""
+    return torch.optim.lr_scheduler.ReduceLROnPlateau(
+        opt, factor=config.lr_factor, patience=config.lr_patience,
+        threshold=EarlyStopping.min_delta, threshold_mode="abs")
+
+
 def _split_and_label(data: TireData, val: TireData | None, config: TrainConfig,
                      ) -> tuple[TireData, TireData | None, Tensor]:
     """Hold out validation runs (at most ``val_rows`` rows) and label a fraction of the rest."""
@@ -781,9 +792,7 @@ def _refit(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | N
                     if config.reverse_kl else 0.0)  # > 0 only with the simulated refit
 
     opt = torch.optim.Adam([p for p in guide.parameters() if p.requires_grad], lr=config.lr)
-    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
-        opt, factor=config.lr_factor, patience=config.lr_patience, threshold=1e-4,
-        threshold_mode="abs")
+    sched = plateau_schedule(opt, config)
     stopper = EarlyStopping(config.patience)
     batches = Minibatches(len(data), config.batch_size, config.seed + 3)
     held_out = val.inputs if val is not None else None  # their states, not their labels
@@ -894,11 +903,7 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     hidden = torch.full_like(mu_label, float("nan"))  # the cut's guide term: labels hidden
     elbo = make_elbo(config.elbo, config.num_particles)
     opt = torch.optim.Adam(joint_parameters(model, guide), lr=config.lr)
-    # the learning rate falls by lr_factor after lr_patience checks without improvement, so
-    # the last checks before early stopping refine instead of bouncing
-    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
-        opt, factor=config.lr_factor, patience=config.lr_patience, threshold=1e-4,
-        threshold_mode="abs")
+    sched = plateau_schedule(opt, config)
     batches = Minibatches(len(data), config.batch_size, config.seed)
     t0 = time.perf_counter()
     stopper = EarlyStopping(config.patience)
