@@ -13,7 +13,7 @@ itself is only read. Printed per run: the held-out objective before and after, t
 and the continuation's envelope check. Run (about 15 minutes per 20,000 steps on one core
 at paper scale):
 
-    .venv/bin/python benchmarks/refit_longer.py RUN [RUN ...] --steps 20000 --out DIR --jobs 2
+    .venv/bin/python benchmarks/refit_longer.py RUN [RUN ...] --lr ended 3e-5 --out DIR --jobs 2
 """
 
 from __future__ import annotations
@@ -22,6 +22,8 @@ import argparse
 import json
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+
+from _page import add_page_arguments, check_page, write_page  # the helper beside this script
 
 CONTINUE_SEED = 11  # the continuation's stream: config.seed + this (the refit drew others)
 
@@ -94,6 +96,35 @@ def continue_refit(run_dir: Path, out: Path, steps: int, lr: float | None = None
             "seconds": cont["seconds"], "out": str(out)}
 
 
+def _lr(text: str) -> float | None:
+    """``--lr`` values: "ended" (the rate the refit ended at) or a positive number."""
+    if text == "ended":
+        return None
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"{text}: a learning rate must be > 0 (or 'ended')")
+    return value
+
+
+def _lr_name(lr: float | None) -> str:
+    return "ended" if lr is None else f"{lr:g}"
+
+
+def table_lines(res: list[dict]) -> list[str]:
+    lines = ["| run | continued at lr | the refit ended at lr | held-out objective: the run "
+             "/ continued | steps run (best) | why it stopped | envelope KL afterwards |",
+             "|---|---|---|---|---|---|---|"]
+    for r in res:
+        if "error" in r:
+            lines.append(f"| {r['run']} | {r['lr']:.2g} | {r['lr_ended']:.2g} | "
+                         f"{r['before']:.5f} / no gain | | {r['error'][:80]} | |")
+            continue
+        lines.append(f"| {r['run']} | {r['lr']:.2g} | {r['lr_ended']:.2g} | {r['before']:.5f} "
+                     f"/ {r['after']:.5f} | {r['steps_run']:,} ({r['best_step']:,}) | "
+                     f"{r['reason']} | {r['envelope_kl']:.4f} |")
+    return lines
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", type=Path)
@@ -101,23 +132,33 @@ def main() -> None:
                     "run's early stopping applies)")
     ap.add_argument("--out", type=Path, required=True, help="a folder for the continued "
                     "runs (one sub-folder per run, named after its parent and itself)")
-    ap.add_argument("--lr", type=float, help="the continuation's learning rate (default: "
-                    "the one the refit ended at)")
+    ap.add_argument("--lr", type=_lr, nargs="+", default=[None], metavar="LR",
+                    help="the continuations' learning rates, each a continuation of every "
+                    "run: 'ended' (the default: the rate the refit ended at) or a number")
     ap.add_argument("--jobs", type=int, default=1, help="processes (one thread each)")
+    add_page_arguments(ap, "refit continued")
     args = ap.parse_args()
-    if args.steps < 1 or args.jobs < 1 or (args.lr is not None and not args.lr > 0):
-        ap.error("--steps and --jobs must be >= 1 and --lr > 0")
-    targets = [args.out / f"{r.parent.name}-{r.name}" for r in args.runs]
-    for r, t in zip(args.runs, targets, strict=True):
+    if args.steps < 1 or args.jobs < 1:
+        ap.error("--steps and --jobs must be >= 1")
+    check_page(args)
+    tasks = [(r, args.out / f"{r.parent.name}-{r.name}-lr-{_lr_name(lr)}", lr)
+             for lr in args.lr for r in args.runs]
+    for r, t, _ in tasks:
         if not (r / "model.pt").is_file():
             ap.error(f"{r}: not a run folder (no model.pt)")
         if t.exists():
             ap.error(f"{t}: exists already; pass another --out")
     with ProcessPoolExecutor(args.jobs) as pool:
-        res = list(pool.map(continue_refit, args.runs, targets, [args.steps] * len(targets),
-                              [args.lr] * len(targets)))
+        res = list(pool.map(continue_refit, *zip(*[(r, t, args.steps, lr) for r, t, lr in tasks],
+                                                 strict=True)))
     for r in res:
         print(json.dumps(r))
+    lines = table_lines(res)
+    print("\n".join(lines))
+    write_page(args, "A longer refit: a run's refit continued", f", {args.steps:,} steps at "
+               "most, on another stream; the continued runs are in --out, scored by "
+               "benchmarks/sbc_repeat.py (section \"SBC repeated, the refit continued\"). "
+               "See the script's docstring.", lines)
 
 
 if __name__ == "__main__":
