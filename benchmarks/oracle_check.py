@@ -103,15 +103,6 @@ def _case_rows(case: str, seed: int, table, meta: dict, tire):
     return out
 
 
-def _bootstrap(hit: np.ndarray, runs: np.ndarray, draws: int, seed: int) -> np.ndarray:
-    """Coverage over ``draws`` resamples of the test runs (with replacement)."""
-    ids, inv = np.unique(runs, return_inverse=True)
-    hits = np.bincount(inv, weights=hit.astype(float))
-    sizes = np.bincount(inv).astype(float)
-    pick = np.random.default_rng(seed).integers(0, len(ids), size=(draws, len(ids)))
-    return hits[pick].sum(1) / sizes[pick].sum(1)
-
-
 def weighted_coverage(pit: np.ndarray, mu: np.ndarray, target: np.ndarray,
                       mu_range: tuple[float, float], bins: int = BINS) -> list[float]:
     """Coverage (%) at LEVELS of rows whose friction ``mu`` was drawn uniformly, each row
@@ -130,7 +121,7 @@ def score(run_dir: Path, case: str, seed: int, rows: int, boot: int) -> dict:
     """The oracle's scores in one case and seed."""
     import torch
 
-    from rfe_pyro.evaluation.metrics import coverage
+    from rfe_pyro.evaluation.metrics import coverage, run_coverage_spread
     from rfe_pyro.references.oracle import exact_posterior, oracle_prior_range
 
     torch.set_num_threads(1)  # one process per case: one thread each
@@ -148,13 +139,12 @@ def score(run_dir: Path, case: str, seed: int, rows: int, boot: int) -> dict:
                                 ("clean", ["kappa_true", "alpha_true", "Fz_true"], False)):
         post = exact_posterior(tire, t[states].to_numpy(), obs, noisy_inputs=noisy, **kw)
         pit = np.asarray(post.pit)
-        boots = _bootstrap(np.abs(pit - 0.5) <= LEVELS[0] / 2, t["run_id"].to_numpy(), boot,
-                           seed)
+        spread = run_coverage_spread(pit, t["run_id"].to_numpy(), LEVELS[:1], boot, seed)
         out[name] = {"coverage": [100 * coverage(pit, lv) for lv in LEVELS],
                      "ks_p": float(stats.kstest(pit, "uniform").pvalue),
                      "msll": float(np.mean(post.nll)),
-                     "boot_sd": 100 * float(boots.std()),
-                     "boot_95": [100 * float(q) for q in np.quantile(boots, [0.025, 0.975])]}
+                     "boot_sd": 100 * spread.sd[LEVELS[0]],
+                     "boot_95": [100 * q for q in spread.interval[LEVELS[0]]]}
         if case == "its own null":  # the null's rows weighted to the test rows' friction
             out[name]["weighted"] = weighted_coverage(pit, y, table["mu"].to_numpy(),
                                                       kw["mu_range"])

@@ -56,7 +56,10 @@ class Evaluation:
 
 
 def mu_metrics(y: np.ndarray, est: np.ndarray, nll: np.ndarray | None, pit: np.ndarray | None,
-                quantiles: np.ndarray | None, train_mu: np.ndarray) -> dict:
+                quantiles: np.ndarray | None, train_mu: np.ndarray,
+                groups: np.ndarray | None = None) -> dict:
+    """The scores of one method's friction estimates on the rows; with ``groups`` (the rows'
+    run ids) also the coverage's spread over the runs (``coverage_spread``, in points)."""
     out: dict = {"mae": M.mae(y, est), "rmse": M.rmse(y, est)}
     if nll is not None:
         out["msll"] = M.mean_nll(nll)
@@ -67,9 +70,21 @@ def mu_metrics(y: np.ndarray, est: np.ndarray, nll: np.ndarray | None, pit: np.n
         out["calibration_max_error"] = cal.max_abs_error
         out["calibration_curve"] = {"nominal": cal.nominal.tolist(),
                                     "empirical": cal.empirical.tolist()}
+        if groups is not None and len(np.unique(groups)) > 1:
+            sp = M.run_coverage_spread(pit, groups)
+            out["coverage_spread"] = {
+                "runs": sp.groups, "draws": sp.draws,
+                **{f"{round(lv * 100)}": {"sd": 100 * sp.sd[lv],
+                                          "interval": [100 * v for v in sp.interval[lv]]}
+                   for lv in sp.sd}}
     if quantiles is not None:
         out["crps"] = float(M.crps_quantiles(y, quantiles, TAUS).mean())
     return out
+
+
+def _runs(df: pd.DataFrame) -> np.ndarray | None:
+    """The rows' run ids, the coverage spread's groups (None for a table without them)."""
+    return df["run_id"].to_numpy() if "run_id" in df else None
 
 
 def subset_rows(df: pd.DataFrame, n: int, seed: int) -> pd.DataFrame:
@@ -88,7 +103,7 @@ def _score_split(model: nn.Module, guide: nn.Module, baseline: nn.Module | None,
     s = posterior_at_truth(guide, data, TAUS)
     y = df["mu"].to_numpy(np.float64)
     res = {"rows": len(df), "mu": mu_metrics(y, pred.mu_loc, s["nll"], s["pit"],
-                                              s["quantiles"], train_mu)}
+                                              s["quantiles"], train_mu, _runs(df))}
     fp = force_pit(model, data.mu, data)
     table = df.copy()
     table["mu_loc"], table["mu_scale"] = pred.mu_loc, pred.mu_scale
@@ -166,7 +181,7 @@ def _references(table: pd.DataFrame, observe: Sequence[str], tire: TireParams, n
     res = {}
     for name, post in (("oracle", noisy), ("oracle_clean", clean)):
         res[name] = {"mu": mu_metrics(y, post.mean, post.nll, post.pit,
-                                         post.quantiles(TAUS), train_mu)}
+                                         post.quantiles(TAUS), train_mu, _runs(table))}
     res["grid"] = {"mu": mu_metrics(y, disc.mean, disc.nll, disc.pit, None, train_mu),
                    "levels": disc.levels.tolist()}
     return res

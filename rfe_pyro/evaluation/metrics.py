@@ -19,7 +19,7 @@ from scipy import special, stats
 __all__ = [
     "gaussian_nll", "gaussian_pit", "mean_nll", "standardized_nll", "mae", "rmse",
     "crps_gaussian", "crps_quantiles", "coverage", "CalibrationResult", "run_calibration",
-    "check_calibration",
+    "check_calibration", "CoverageSpread", "run_coverage_spread",
     "CheckResult", "LEVELS",
 ]
 
@@ -107,6 +107,48 @@ def run_calibration(pit: np.ndarray, levels: np.ndarray | None = None) -> Calibr
         nominal=nominal, empirical=emp, max_abs_error=float(np.max(np.abs(emp - nominal))),
         coverage={lv: coverage(pit, lv) for lv in LEVELS}, ks_statistic=float(ks.statistic),
         ks_pvalue=float(ks.pvalue), n=len(pit))
+
+
+#: bootstrap resamples of the groups (test runs) behind a coverage's spread
+SPREAD_DRAWS = 2000
+
+
+@dataclass(frozen=True)
+class CoverageSpread:
+    """How much a coverage moves with the groups (test runs) its rows came from: rows of
+    one run share their friction and manoeuvre, so the runs, not the rows, are the
+    independent units. ``sd`` and the 95 % ``interval`` per level, over bootstrap
+    resamples of the groups."""
+
+    sd: dict[float, float]
+    interval: dict[float, tuple[float, float]]
+    groups: int
+    draws: int
+
+
+def run_coverage_spread(pit: np.ndarray, groups: np.ndarray, levels=LEVELS,
+                        draws: int = SPREAD_DRAWS, seed: int = 0) -> CoverageSpread:
+    """Coverage at ``levels`` over ``draws`` resamples (with replacement) of the ``groups``
+    (one label per row), each resample's coverage its rows' share inside the interval."""
+    pit = np.asarray(pit, dtype=float)
+    groups = np.asarray(groups)
+    if pit.shape != groups.shape or pit.ndim != 1 or len(pit) == 0:
+        raise ValueError("pit and groups must be 1-D arrays of the same, non-zero length")
+    if draws < 2:
+        raise ValueError("draws must be >= 2")
+    _, inv = np.unique(groups, return_inverse=True)
+    k = int(inv.max()) + 1
+    sizes = np.bincount(inv, minlength=k).astype(float)
+    pick = np.random.default_rng(seed).integers(0, k, size=(draws, k))
+    sd, interval = {}, {}
+    for lv in levels:
+        hits = np.bincount(inv, weights=(np.abs(pit - 0.5) <= lv / 2).astype(float),
+                           minlength=k)
+        boots = hits[pick].sum(1) / sizes[pick].sum(1)
+        sd[lv] = float(boots.std())
+        lo, hi = np.quantile(boots, [0.025, 0.975])
+        interval[lv] = (float(lo), float(hi))
+    return CoverageSpread(sd, interval, k, draws)
 
 
 @dataclass(frozen=True)

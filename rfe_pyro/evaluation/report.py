@@ -67,6 +67,25 @@ def methods_table(m: Mapping) -> str:
     return "\n".join(lines)
 
 
+def spread_lines(m: Mapping) -> list[str]:
+    """A sentence giving each method's test coverage spread over the test runs (run
+    bootstrap), so that a coverage's distance from nominal can be read against it."""
+    cells, runs = [], None
+    for key, name in (("test", "amortized VI"), ("oracle", "noisy-input oracle")):
+        sp = m.get(key, {}).get("mu", {}).get("coverage_spread")
+        if sp:
+            runs = sp["runs"]
+            cells.append(f"{name} sd " + " / ".join(f"{sp[lv]['sd']:.1f}"
+                                                    for lv in ("68", "95", "99"))
+                         + ", the 68 % coverage's 95 % interval "
+                         + "-".join(f"{v:.1f}" for v in sp["68"]["interval"]) + " %")
+    if not cells:
+        return []
+    return [f"Test coverage's spread over the {runs} test runs (a bootstrap of the runs, whose "
+            "rows share their friction; points at 68 / 95 / 99 %): " + "; ".join(cells)
+            + ".", ""]
+
+
 def data_table(files: Mapping) -> list[str]:
     """Markdown lines naming each data file scored, with its SHA-256."""
     if not files:
@@ -103,7 +122,7 @@ def render_report(m: Mapping, title: str, figures: list[str]) -> str:
              "posterior q(mu | F, state); each force (measured) under the tire model "
              "p(F | mu_GT, state).", "", table_ii(m, with_paper=True), "",
              "## Friction estimates against the references (test rows)", "",
-             methods_table(m), "",
+             methods_table(m), "", *spread_lines(m),
              "MSLL: mean -log density of mu_GT (paper eq. 7; lower is better). Discrete "
              "Bayes spreads each hypothesis' mass over its bin for the log score.", ""]
     cfg = m.get("config", {})
@@ -132,6 +151,7 @@ def render_results(m: Mapping, command: str, eval_dir, figures: list[str] | None
              f"Written by `{command}`.", "",
              "### Coverage next to the paper's Table II", "", table_ii(m, with_paper=True), "",
              "### Against the references (test rows)", "", methods_table(m), "",
+             *spread_lines(m),
              "### Targets", "", "| target | value | met |", "|---|---|---|"]
     for lv in ("68", "95", "99"):
         c = cov.get(lv)

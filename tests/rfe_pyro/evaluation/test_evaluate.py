@@ -78,10 +78,22 @@ def test_references_are_ordered_sensibly(evaluated: dict) -> None:
     assert "gap_to_oracle" in evaluated
 
 
+def test_coverage_spread_over_the_test_runs(evaluated: dict) -> None:
+    # the small dataset's test split has several runs: each method's coverage has a spread
+    # over them, its interval around the coverage itself
+    for key in ("test", "oracle"):
+        mu = evaluated[key]["mu"]
+        sp = mu["coverage_spread"]
+        assert sp["runs"] > 1 and sp["68"]["sd"] > 0
+        lo, hi = sp["68"]["interval"]
+        assert lo <= 100 * mu["coverage"]["68"] <= hi
+
+
 def test_report_and_figures(run_dir: Path, evaluated: dict) -> None:
     ev = run_dir / "eval"
     report = (ev / "report.md").read_text()
     assert "| 68 % |" in report and "paper 68 %" in report and "oracle, noisy inputs" in report
+    assert "Test coverage's spread over the" in report
     for name in ("fig4_slip_bins.png", "fig5_force_bins.png", "fig6_error_hist.png",
                  "fig9_tire_fit.png", "calibration.png"):
         assert (ev / name).read_bytes()[:4] == b"\x89PNG"

@@ -67,6 +67,28 @@ def test_mae_rmse_coverage_known_values() -> None:
         M.run_calibration(np.array([0.2, 1.3]))
 
 
+def test_coverage_spread_is_binomial_for_independent_rows_and_wider_for_runs() -> None:
+    # 4,000 calibrated rows: one row per group, the spread is the binomial sd; the same rows
+    # in 40 groups whose rows share one PIT (as a run's rows share its friction), it is the
+    # binomial sd of 40, ten times wider: the rows would understate it
+    g = np.random.default_rng(0)
+    n, k = 4000, 40
+    pit = g.uniform(size=n)
+    sp = M.run_coverage_spread(pit, np.arange(n))
+    binom = np.sqrt(0.68 * 0.32 / n)
+    assert abs(sp.sd[0.68] / binom - 1) < 0.1 and sp.groups == n
+    shared = np.repeat(g.uniform(size=k), n // k)
+    runs = np.repeat(np.arange(k), n // k)
+    wide = M.run_coverage_spread(shared, runs)
+    assert abs(wide.sd[0.68] / np.sqrt(0.68 * 0.32 / k) - 1) < 0.2
+    assert wide.sd[0.68] > 5 * M.run_coverage_spread(shared, np.arange(n)).sd[0.68]
+    lo, hi = wide.interval[0.95]
+    assert lo <= M.coverage(shared, 0.95) <= hi
+    assert M.run_coverage_spread(shared, runs) == wide  # seeded
+    with pytest.raises(ValueError, match="same"):
+        M.run_coverage_spread(pit, runs[:10])
+
+
 def test_grid_read_outs_match_a_closed_form_gaussian() -> None:
     # a Gaussian log posterior N(m, s) on a grid wide enough: every read-out is known
     grid = torch.linspace(-1.0, 2.0, 3001, dtype=torch.float64)
