@@ -12,7 +12,10 @@ that sees far smaller miscalibration than one SBC does); the pooled z-scores' me
 ((q's mean - truth) / q's sd); and the same for the exact posterior. The exact
 posterior's share below 0.05 says whether the test itself over-rejects at these sizes
 (about 5 % if not); q's, beside it, whether one SBC's low p on a run is that run's q or
-chance. The exact posterior depends on the tire model alone: runs that share one (the same
+chance. A second table splits the replicates both ranked by quintile of the truth drawn,
+with q's and the exact posterior's z-scores in each (where over the prior q departs), and
+gives how much of the model's prior lies beyond the training labels' range. The exact
+posterior depends on the tire model alone: runs that share one (the same
 model.pt) share its row, computed once.
 
 Run:
@@ -44,6 +47,7 @@ def repeat(run_dir: Path, which: str, seeds: int, labels: bool) -> dict:
         label_range,
         run_exact_sbc,
         run_model_sbc,
+        sbc_replicates,
     )
 
     torch.set_num_threads(1)  # per-row work on tiny networks: one thread is fastest
@@ -52,17 +56,21 @@ def repeat(run_dir: Path, which: str, seeds: int, labels: bool) -> dict:
     run.guide.eval()
     tables = run_data(run)
     data = TireData.from_frame(tables.test, tuple(run.config["model"]["observe"]))
-    span = label_range(tables.train["mu"].to_numpy()) if labels else None
-    res = []
+    lab = label_range(tables.train["mu"].to_numpy())
+    span = lab if labels else None
+    res, truths = [], []
     for s in range(seeds):
         config = ReferenceConfig(seed=s, sbc_range=span)
+        # the truths the SBC ranks (it draws the same replicates itself, from the seed)
+        truths.append(sbc_replicates(run.model, data, config).mu.double().numpy())
         res.append(run_model_sbc(run.model, run.guide, data, config) if which == "q"
                    else run_exact_sbc(run.model, data, config))
     p = np.array([r.chi2_pvalue for r in res])
     z = np.concatenate([r.z for r in res])
     out = {"p": p, "pooled": D.rank_chi2_pvalue(np.concatenate([r.ranks for r in res]),
                                                 res[0].num_draws),
-           "z_mean": float(z.mean()), "z_sd": float(z.std())}
+           "z_mean": float(z.mean()), "z_sd": float(z.std()), "labels": lab,
+           "z_by_seed": [r.z for r in res], "truth_by_seed": truths}
     print(f"{_name(run_dir)} {which}: median p {np.median(p):.3g}, below 0.05 "
           f"{np.mean(p < 0.05):.0%}, pooled p {out['pooled']:.3g}", flush=True)
     return out
@@ -85,6 +93,39 @@ def _cells(r: dict | None) -> str:
     p = r["p"]
     return (f"| {np.median(p):.3g} | {np.mean(p < 0.05):.0%} / {np.mean(p < 0.01):.0%} "
             f"({len(p)}) | {r['pooled']:.2g} | {r['z_mean']:+.3f} / {r['z_sd']:.3f} ")
+
+
+def where_lines(rows: list[dict], labels: bool) -> list[str]:
+    """Where q's ranks differ from the exact posterior's: on the replicates both ranked (the
+    first --exact-seeds seeds), the z-scores' mean / sd by quintile of the truth, and the
+    prior's mass beyond the training labels' range."""
+    lines = ["On the replicates that both ranked, by quintile of the truth drawn: z mean / sd "
+             "of q and of the exact posterior" + ("" if labels else "; and the share of the "
+             "truths below and above the training labels' range (the model's prior beyond the "
+             "data)") + ":", "",
+             "| run | quintile | truth | q: z mean / sd | exact: z mean / sd |",
+             "|---|---|---|---|---|"]
+    for r in rows:
+        q, e = r["q"], r["exact"]
+        if e is None or r["shares"]:
+            continue
+        n = len(e["z_by_seed"])
+        mu = np.concatenate(q["truth_by_seed"][:n])
+        if not np.allclose(mu, np.concatenate(e["truth_by_seed"])):
+            raise SystemExit(f"{r['run']}: q's and the exact posterior's replicates differ")
+        zq, ze = np.concatenate(q["z_by_seed"][:n]), np.concatenate(e["z_by_seed"])
+        edges = np.quantile(mu, np.linspace(0, 1, 6))
+        for k, (a, b) in enumerate(zip(edges[:-1], edges[1:], strict=True)):
+            m = (mu >= a) & (mu <= b)
+            lines.append(f"| {r['run']} | {k + 1} | {a:.2f} to {b:.2f} | "
+                         f"{zq[m].mean():+.3f} / {zq[m].std():.3f} | "
+                         f"{ze[m].mean():+.3f} / {ze[m].std():.3f} |")
+        if not labels:
+            lo, hi = q["labels"]
+            lines.append(f"| {r['run']} | beyond the labels ({lo:.2f} to {hi:.2f}) | "
+                         f"{100 * np.mean(mu < lo):.1f} % below, {100 * np.mean(mu > hi):.1f} "
+                         "% above | | |")
+    return lines
 
 
 def _share_interval(k: int, n: int) -> str:
@@ -147,6 +188,8 @@ def main() -> None:
             lines += ["", f"{name}, all runs: p < 0.05 on {below[0]}; p < 0.01 on "
                       f"{below[1]}; the p-values against uniform, Kolmogorov-Smirnov p "
                       f"{stats.kstest(p, 'uniform').pvalue:.2g}."]
+    if args.exact_seeds:
+        lines += ["", *where_lines(rows, args.labels)]
     print("\n".join(lines))
     write_page(args, "SBC repeated over seeds: the guide and the exact posterior",
                "; see the script's docstring.", lines)
