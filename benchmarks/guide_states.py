@@ -106,7 +106,7 @@ def compare(run_dir: Path, rows: int, states_list: tuple[str, ...] = STATES,
         hist = fit_guide(run.model, run.guide, data, val, cfg)
         out.append({"run": run_dir.name, "states": states, "guide": label,
                     "seconds": hist["seconds"],
-                    "steps": hist["steps_run"], "val": min(hist["val_loss"]),
+                    "steps": hist["steps_run"], "val": hist["best_val"],
                     **_score(run, test, sub, exact_nll)})
     return out
 

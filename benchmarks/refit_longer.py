@@ -54,7 +54,13 @@ def continue_refit(run_dir: Path, out: Path, steps: int, lr: float | None = None
     from rfe_pyro.data.tensors import TireData
     from rfe_pyro.evaluation.workflow import run_data
     from rfe_pyro.inference.runs import save_run
-    from rfe_pyro.inference.svi import TrainConfig, TrainingError, _split_and_label, fit_guide
+    from rfe_pyro.inference.svi import (
+        TrainConfig,
+        TrainingError,
+        _split_and_label,
+        fit_guide,
+        kept_val,
+    )
 
     torch.set_num_threads(1)  # tiny networks, one process per core
     run = load_run(run_dir)
@@ -74,7 +80,7 @@ def continue_refit(run_dir: Path, out: Path, steps: int, lr: float | None = None
     try:
         cont = fit_guide(run.model, run.guide, data, val, cfg)
     except TrainingError as err:  # no better guide within the steps: nothing to write
-        return {"run": run_dir.name, "lr": lr, "before": min(done["val_loss"]),
+        return {"run": run_dir.name, "lr": lr, "before": kept_val(done),
                 "error": str(err)}
     config = {k: v for k, v in run.config.items() if k != "format_version"}
     config["refit_continued"] = {"from": str(run_dir.absolute()), "steps": steps, "lr": lr,
@@ -86,8 +92,8 @@ def continue_refit(run_dir: Path, out: Path, steps: int, lr: float | None = None
         save_run(tmp, config=config, model=run.model, guide=run.guide, baseline=run.baseline,
                  history={**history, "guide_fit_continued": cont},
                  tire_text=tire.read_text() if tire.is_file() else None)
-    return {"run": run_dir.name, "lr": lr, "lr_ended": ended, "before": min(done["val_loss"]),
-            "start": cont["val_loss0"], "after": min(cont["val_loss"]),
+    return {"run": run_dir.name, "lr": lr, "lr_ended": ended, "before": kept_val(done),
+            "start": cont["val_loss0"], "after": cont["best_val"],
             "steps_run": cont["steps_run"], "best_step": cont["best_step"],
             "reason": cont.get("convergence", {}).get("reason"),
             "envelope_kl": cont["envelope_check"]["envelope_kl_mean"],

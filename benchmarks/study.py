@@ -252,7 +252,9 @@ def _refit(run: Path, hist: dict) -> tuple[float, float] | None:
     check = fit.get("envelope_check")
     if check is None and (run / "envelope_check.json").is_file():
         check = json.loads((run / "envelope_check.json").read_text())
-    return min(fit["val_loss"]), (check or {}).get("envelope_kl_mean", float("nan"))
+    from rfe_pyro.inference.svi import kept_val
+
+    return kept_val(fit), (check or {}).get("envelope_kl_mean", float("nan"))
 
 
 def _cell(values: list[float], fmt: str, pct: bool = False) -> str:

@@ -269,7 +269,9 @@ def _warn_unconverged(what: str, watched: str, fix: str, conv: dict) -> None:
 
 def _print_trained(run, out: Path) -> None:
     h, m, g = run.history, run.config["model"], run.config["guide"]
-    best = min((v for v in h["val_loss"]), default=float("nan"))
+    from rfe_pyro.inference.svi import kept_val
+
+    best = kept_val(h)
     refit = h.get("guide_fit") or {}
     # history's seconds count the whole fit; the first phase's are what the refit leaves
     first_s = h["seconds"] - refit.get("seconds", 0.0)
@@ -284,7 +286,7 @@ def _print_trained(run, out: Path) -> None:
               f"labels: w = {cal['population_weight']:.3f} (their -log p(mu) "
               f"{cal['held_out_nll_state_only']:.3f} -> {cal['held_out_nll']:.3f} nats/row)")
     if refit:
-        best_ce = min(refit["val_loss"], default=float("nan"))
+        best_ce = kept_val(refit)
         drawn = run.config["train"].get("guide_fit") == "simulated"
         how = " on draws from its model" if drawn else ""
         both = run.config["train"].get("reverse_kl", 0.0)  # > 0 only on draws

@@ -246,6 +246,9 @@ class FitResult:
     val_loss: list[float] = field(default_factory=list)
     val_loss0: float | None = None
     best_step: int = 0
+    #: the validation loss of the parameters kept (at ``best_step``); the early stopping keeps
+    #: only gains of at least its ``min_delta``, so ``min(val_loss)`` can be lower by less
+    best_val: float | None = None
     steps_run: int = 0
     stopped_early: bool = False
     seconds: float = 0.0
@@ -257,6 +260,14 @@ class FitResult:
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
+
+
+def kept_val(history: dict) -> float:
+    """The validation value of the parameters a fit kept (``best_val``, at its best step),
+    from a history dict of either phase; histories written before it was recorded give
+    their curve's minimum, which the early stopping's ``min_delta`` keeps within 1e-4."""
+    kept = history.get("best_val")
+    return kept if kept is not None else min(history.get("val_loss") or [math.nan])
 
 
 def make_elbo(name: str, num_particles: int = 1):
@@ -740,7 +751,7 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
             reinitialized(guide, seed)
         torch.set_rng_state(stream)
         out = _refit(model, guide, data, val, config)
-        done.append({"start": name, "best_val": min(out["val_loss"]),
+        done.append({"start": name, "best_val": out["best_val"],
                      "steps_run": out["steps_run"], "best_step": out["best_step"],
                      "seconds": out["seconds"],
                      "envelope_kl": out["envelope_check"]["envelope_kl_mean"]})
@@ -771,6 +782,25 @@ def reinitialized(module: nn.Module, seed: int) -> nn.Module:
     return module
 
 
+def refit_objective(model: nn.Module, guide: nn.Module, val: TireData, config: TrainConfig,
+                    targets: tuple[Tensor, Tensor] | None = None) -> float:
+    """The guide refit's held-out objective (what its early stopping and its starts are
+    judged by), nats/row: the cross-entropy to the rows' exact posteriors on their grid
+    ``targets`` (:meth:`ExactPosteriorFit.targets`, computed here when not given) plus
+    ``config.reverse_kl`` times their -ELBO. Deterministic: no draws."""
+    exact = ExactPosteriorFit()
+    vt = targets if targets is not None else exact.targets(model, val.inputs, val.obs)
+    with torch.no_grad():
+        v = float(sum(float(exact.cross_entropy(
+            guide, val.inputs[i: i + 4096], val.obs[i: i + 4096], vt[0][:, i: i + 4096],
+            vt[1][:, i: i + 4096])) * min(4096, len(val) - i)
+            for i in range(0, len(val), 4096)) / len(val))
+    # the stopping watches what is trained: with the mode-seeking term, early steps that
+    # move q's mass off where p has none raise the cross-entropy while the sum falls
+    return v + (config.reverse_kl * validation_loss(model, guide, val)
+                if config.reverse_kl else 0.0)  # > 0 only with the simulated refit
+
+
 def _refit(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | None,
            config: TrainConfig) -> dict:
     """One start of :func:`fit_guide`."""
@@ -781,15 +811,7 @@ def _refit(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | N
     vt = exact.targets(model, val.inputs, val.obs) if val is not None else None
 
     def val_loss() -> float:
-        with torch.no_grad():
-            v = float(sum(float(exact.cross_entropy(
-                guide, val.inputs[i: i + 4096], val.obs[i: i + 4096], vt[0][:, i: i + 4096],
-                vt[1][:, i: i + 4096])) * min(4096, len(val) - i)
-                for i in range(0, len(val), 4096)) / len(val))
-        # the stopping watches what is trained: with the mode-seeking term, early steps that
-        # move q's mass off where p has none raise the cross-entropy while the sum falls
-        return v + (config.reverse_kl * validation_loss(model, guide, val)
-                    if config.reverse_kl else 0.0)  # > 0 only with the simulated refit
+        return refit_objective(model, guide, val, config, vt)
 
     opt = torch.optim.Adam([p for p in guide.parameters() if p.requires_grad], lr=config.lr)
     sched = plateau_schedule(opt, config)
@@ -863,6 +885,8 @@ def _refit(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | N
                                 "keep --guide-fit elbo")
         guide.load_state_dict(stopper.best_state)
     out.update(steps_run=step, best_step=stopper.best_step or step,
+               # the kept guide's objective (gains below min_delta keep an earlier state)
+               best_val=stopper.best if stopper.best_state is not None else None,
                seconds=time.perf_counter() - t0)
     # beyond the held-out rows, which the validation sees: over the envelope of the training
     # and held-out rows' states (its own random stream; about a second, not in the seconds)
@@ -968,6 +992,7 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     if best is not None:
         model.load_state_dict(best[0])
         guide.load_state_dict(best[1])
+        res.best_val = stopper.best
     else:
         res.best_step = res.steps_run
     # the gradients of the last step are still in .grad (zeroed only before a backward)

@@ -131,8 +131,8 @@ def test_restarts_keep_the_start_with_the_lowest_held_out_objective(monkeypatch)
         draws.append(torch.rand(2))  # what this start's refit would draw
         with torch.no_grad():
             _first_weight(guide).fill_(float(k))  # marks the guide this start leaves
-        return {"val_loss": [bests[k] + 1.0, bests[k]], "steps_run": 10 * (k + 1),
-                "best_step": 5, "seconds": 1.5, "val_loss0": 9.0,
+        return {"val_loss": [bests[k] + 1.0, bests[k]], "best_val": bests[k],
+                "steps_run": 10 * (k + 1), "best_step": 5, "seconds": 1.5, "val_loss0": 9.0,
                 "envelope_check": {"envelope_kl_mean": 0.1 * k}}
 
     monkeypatch.setattr(svi, "_refit", fake_refit)
@@ -208,3 +208,30 @@ def test_restarts_without_held_out_rows_are_refused_before_any_refit(monkeypatch
         fit_guide(model, guide, data, None,
                   TrainConfig(cut=True, guide_fit="exact", guide_restarts=2))
     assert calls == []
+
+
+def test_the_history_gives_the_kept_guides_validation_value(monkeypatch) -> None:
+    # the early stopping keeps a state only for a gain of min_delta, so a later, smaller gain
+    # leaves the curve's minimum below the kept guide's value; the history must give the
+    # kept guide's (what the refit's starts are compared by). A coarse min_delta makes such
+    # gains common on a small fit.
+    from dataclasses import dataclass
+
+    @dataclass
+    class Coarse(svi.EarlyStopping):
+        min_delta: float = 0.02
+
+    monkeypatch.setattr(svi, "EarlyStopping", Coarse)
+    data = synthetic(1600, runs=6)
+    model, guide = _parts(data)
+    config = TrainConfig(**{**_COLD, "guide_steps": 600, "val_every": 25, "patience": 30})
+    res = fit(model, guide, data, config)
+    h = res.guide_fit
+    assert min(h["val_loss"]) < h["best_val"]  # the case the curve's minimum misreports
+    assert h["best_val"] == h["val_loss"][h["val_steps"].index(h["best_step"])]
+    _, val, _ = _split_and_label(data, None, config)
+    assert svi.refit_objective(model, guide, val, config) == pytest.approx(h["best_val"],
+                                                                           rel=1e-9)
+    assert res.best_val == res.val_loss[res.val_steps.index(res.best_step)]
+    assert svi.kept_val(h) == h["best_val"]
+    assert svi.kept_val({"val_loss": [3.0, 2.0]}) == 2.0  # a history from before best_val
