@@ -9,8 +9,9 @@ random stream, with the run's own objective, envelope and early stopping. The
 continued run is written as a new run folder under ``--out`` (the run's files with the new
 guide.pt and the continuation in history.json's ``guide_fit_continued``), so `rfe
 evaluate`, `rfe reference` and benchmarks/sbc_repeat.py score it like any run; the run
-itself is only read. Printed per run: the held-out objective before and after, the steps,
-and the continuation's envelope check. Run (about 15 minutes per 20,000 steps on one core
+itself is only read. Printed per run: the held-out objective of the run's kept guide (the
+continuation's start, computed anew) and of the continued one, the steps, and the
+continuation's envelope check. Run (about 15 minutes per 20,000 steps on one core
 at paper scale):
 
     .venv/bin/python benchmarks/refit_longer.py RUN [RUN ...] --lr ended 3e-5 --out DIR --jobs 2
@@ -80,7 +81,8 @@ def continue_refit(run_dir: Path, out: Path, steps: int, lr: float | None = None
     try:
         cont = fit_guide(run.model, run.guide, data, val, cfg)
     except TrainingError as err:  # no better guide within the steps: nothing to write
-        return {"run": run_dir.name, "lr": lr, "before": kept_val(done),
+        return {"run": f"{run_dir.parent.name}/{run_dir.name}", "lr": lr, "lr_ended": ended,
+                "before": kept_val(done),
                 "error": str(err)}
     config = {k: v for k, v in run.config.items() if k != "format_version"}
     config["refit_continued"] = {"from": str(run_dir.absolute()), "steps": steps, "lr": lr,
@@ -92,7 +94,8 @@ def continue_refit(run_dir: Path, out: Path, steps: int, lr: float | None = None
         save_run(tmp, config=config, model=run.model, guide=run.guide, baseline=run.baseline,
                  history={**history, "guide_fit_continued": cont},
                  tire_text=tire.read_text() if tire.is_file() else None)
-    return {"run": run_dir.name, "lr": lr, "lr_ended": ended, "before": kept_val(done),
+    return {"run": f"{run_dir.parent.name}/{run_dir.name}", "lr": lr, "lr_ended": ended,
+            "before": kept_val(done),
             "start": cont["val_loss0"], "after": cont["best_val"],
             "steps_run": cont["steps_run"], "best_step": cont["best_step"],
             "reason": cont.get("convergence", {}).get("reason"),
@@ -117,16 +120,17 @@ def _lr_name(lr: float | None) -> str:
 
 
 def table_lines(res: list[dict]) -> list[str]:
-    lines = ["| run | continued at lr | the refit ended at lr | held-out objective: the run "
-             "/ continued | steps run (best) | why it stopped | envelope KL afterwards |",
+    lines = ["| run | continued at lr | the refit ended at lr | held-out objective: the run's "
+             "kept guide / continued | steps run (best) | why it stopped | envelope KL "
+             "afterwards |",
              "|---|---|---|---|---|---|---|"]
     for r in res:
         if "error" in r:
             lines.append(f"| {r['run']} | {r['lr']:.2g} | {r['lr_ended']:.2g} | "
                          f"{r['before']:.5f} / no gain | | {r['error'][:80]} | |")
             continue
-        lines.append(f"| {r['run']} | {r['lr']:.2g} | {r['lr_ended']:.2g} | {r['before']:.5f} "
-                     f"/ {r['after']:.5f} | {r['steps_run']:,} ({r['best_step']:,}) | "
+        lines.append(f"| {r['run']} | {r['lr']:.2g} | {r['lr_ended']:.2g} | {r['start']:.6f} "
+                     f"/ {r['after']:.6f} | {r['steps_run']:,} ({r['best_step']:,}) | "
                      f"{r['reason']} | {r['envelope_kl']:.4f} |")
     return lines
 
