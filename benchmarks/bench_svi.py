@@ -99,9 +99,11 @@ def main() -> None:
     guide = build_guide(GuideSpec(), norm, model.prior, model.label_sigma)
     cfg = TrainConfig(progress=False)
     res = fit(model, guide, data, cfg)
+    from rfe_pyro.inference.svi import kept_val
+
     print(f"convergence (default TrainConfig, mlp, meanfield): {res.seconds:.0f} s, "
           f"{res.steps_run} steps, best at {res.best_step}, early stop {res.stopped_early}, "
-          f"best validation -ELBO {min(res.val_loss):.3f} nats/row")
+          f"best validation -ELBO {kept_val(res.to_dict()):.3f} nats/row")
 
 
 if __name__ == "__main__":
