@@ -18,7 +18,8 @@ from rfe_pyro.references.oracle import GridPosterior, grid_quantiles
 __all__ = [
     "AgreementResult", "run_agreement", "check_agreement", "wasserstein1_samples_grid",
     "GapResult", "run_gaps", "log_evidence_grid", "PsisResult", "run_psis", "check_psis",
-    "SbcResult", "run_sbc", "check_sbc", "rank_chi2_pvalue", "kl_q_p_grid", "kl_standard_error",
+    "SbcResult", "run_sbc", "check_sbc", "rank_chi2_pvalue", "SbcByTruthResult",
+    "run_sbc_by_truth", "kl_q_p_grid", "kl_standard_error",
     "KlByShapeResult", "run_kl_by_shape",
     "ExpectedCoverageResult",
     "run_expected_coverage", "check_expected_coverage", "w1_noise_floor",
@@ -277,6 +278,7 @@ class SbcResult:
     z: np.ndarray  # (posterior mean - truth) / posterior sd
     contraction: np.ndarray  # 1 - posterior var / prior var
     expected: ExpectedCoverageResult | None = None
+    truth: np.ndarray | None = None  # the truths ranked, per replicate
 
 
 def rank_chi2_pvalue(ranks: np.ndarray, num_draws: int, bins: int = 20) -> float:
@@ -295,7 +297,51 @@ def run_sbc(truth: np.ndarray, posterior_draws: np.ndarray, prior_var: float,
     m, s = posterior_draws.mean(0), posterior_draws.std(0)
     return SbcResult(ranks, L, rank_chi2_pvalue(ranks, L, bins),
                      (m - truth) / np.maximum(s, 1e-12),
-                     1 - s**2 / prior_var, run_expected_coverage(truth, posterior_draws))
+                     1 - s**2 / prior_var, run_expected_coverage(truth, posterior_draws),
+                     np.asarray(truth, dtype=float))
+
+
+@dataclass(frozen=True)
+class SbcByTruthResult:
+    """Two posteriors' SBC z-scores on the same replicates, by quantile bin of the truth
+    drawn: where over the prior one departs from the other (a guide from its model's exact
+    posterior). ``edges`` (bins + 1,) of the truth; per bin the z-scores' mean and sd."""
+
+    edges: np.ndarray
+    count: np.ndarray
+    z_mean: np.ndarray
+    z_sd: np.ndarray
+    ref_z_mean: np.ndarray
+    ref_z_sd: np.ndarray
+
+    def summary(self) -> list[dict]:
+        return [{"truth": [float(a), float(b)], "replicates": int(n), "z_mean": float(m),
+                 "z_sd": float(sd), "ref_z_mean": float(rm), "ref_z_sd": float(rsd)}
+                for a, b, n, m, sd, rm, rsd in zip(
+                    self.edges[:-1], self.edges[1:], self.count, self.z_mean, self.z_sd,
+                    self.ref_z_mean, self.ref_z_sd, strict=True)]
+
+
+def run_sbc_by_truth(truth: np.ndarray, z: np.ndarray, ref_z: np.ndarray, bins: int = 5,
+                     ) -> SbcByTruthResult:
+    """The z-scores ``z`` of one posterior and ``ref_z`` of a reference (the exact
+    posterior) on the same replicates, by ``bins`` quantile bins of their ``truth``. Even an
+    exact posterior's z has a mean by bin (it shrinks towards the prior), so a posterior is
+    read against the reference's bins, not against 0 and 1."""
+    truth, z, ref_z = (np.asarray(a, dtype=float) for a in (truth, z, ref_z))
+    if not truth.shape == z.shape == ref_z.shape or truth.ndim != 1:
+        raise ValueError("truth, z and ref_z must be 1-D arrays of one length (the same "
+                         "replicates)")
+    if bins < 1 or len(truth) < 2 * bins:
+        raise ValueError("bins must be >= 1, with at least two replicates per bin")
+    edges = np.quantile(truth, np.linspace(0, 1, bins + 1))
+    idx = np.clip(np.searchsorted(edges, truth, side="right") - 1, 0, bins - 1)
+    parts = [(z[idx == k], ref_z[idx == k]) for k in range(bins)]
+    return SbcByTruthResult(edges, np.array([len(a) for a, _ in parts]),
+                            np.array([a.mean() for a, _ in parts]),
+                            np.array([a.std() for a, _ in parts]),
+                            np.array([b.mean() for _, b in parts]),
+                            np.array([b.std() for _, b in parts]))
 
 
 def check_sbc(r: SbcResult, alpha: float = 0.01) -> CheckResult:

@@ -60,6 +60,20 @@ def reference_run(run_dir: str | Path, data: pd.DataFrame, config=None, *,
     return metrics, out
 
 
+def _sbc_by_truth_lines(bins: list[dict] | None) -> list[str]:
+    """SBC's z-scores by quintile of the truth, VI beside the exact posterior on the same
+    replicates: where over the prior q departs (even the exact posterior's z has a mean by
+    bin, shrinking towards the prior)."""
+    if not bins:
+        return []
+    return ["SBC by the truth drawn (quantile bins; z = (mean - truth) / sd, VI beside the "
+            "exact posterior on the same replicates):", "",
+            "| truth | replicates | VI z mean / sd | exact z mean / sd |", "|---|---|---|---|",
+            *[f"| {b['truth'][0]:.2f} to {b['truth'][1]:.2f} | {b['replicates']} | "
+              f"{b['z_mean']:+.3f} / {b['z_sd']:.3f} | {b['ref_z_mean']:+.3f} / "
+              f"{b['ref_z_sd']:.3f} |" for b in bins], ""]
+
+
 def _sbc_prior(mu_range: list | None) -> str:
     """How SBC drew mu, for the report."""
     if mu_range is None:
@@ -113,6 +127,7 @@ def _reference_report(m: dict, nuts_summary, vi_summary, figs: list[str]) -> str
         f"| seconds per row: NUTS / VI | {n['seconds_per_row']:.3g} / "
         f"{m['vi']['seconds_per_row']:.2g} |", "",
         "Checks: " + "; ".join(f"{k}: {val}" for k, val in m["checks"].items()), "",
+        *_sbc_by_truth_lines(m["sbc"].get("by_truth")),
         *data_table(m.get("data", {})),
         "## ArviZ summaries (first rows)", "", "NUTS (`nuts.nc`):", "",
         "```\n" + str(nuts_summary) + "\n```",

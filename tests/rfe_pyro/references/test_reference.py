@@ -386,6 +386,32 @@ def test_exact_sbc_is_the_null_on_the_same_replicates(sbc_range) -> None:
     assert not D.check_sbc(biased).passed, biased.chi2_pvalue
 
 
+def test_sbc_by_truth_finds_where_over_the_prior_a_guide_departs() -> None:
+    """SBC's z-scores by quintile of the truth, against the exact posterior's on the same
+    replicates: the analytic posterior agrees in every bin; a guide wrong only where the
+    exact mean leaves [-0.3, 1.4] departs in the outer bins alone."""
+    from rfe_pyro.references.compare import ReferenceConfig, run_exact_sbc, run_model_sbc
+
+    prior = NormalPrior(scale=0.6)
+    model = TireModel(LinearDecoder(), GaussianLikelihood(), prior, Normalizer(2))
+    data = synthetic(300, seed=4)
+    config = ReferenceConfig(sbc_replicates=2000)
+    exact = run_exact_sbc(model, data, config)
+    right = run_model_sbc(model, ConjugateGuide(prior), data, config)
+    outside = run_model_sbc(model, ConjugateGuide(prior, wrong_outside=True), data, config)
+    np.testing.assert_array_equal(right.truth, exact.truth)
+    ok = D.run_sbc_by_truth(right.truth, right.z, exact.z)
+    bad = D.run_sbc_by_truth(outside.truth, outside.z, exact.z)
+    assert ok.count.sum() == 2000 and len(ok.summary()) == 5
+    assert np.all(np.abs(ok.z_mean - ok.ref_z_mean) < 0.1)
+    assert np.all(np.abs(ok.z_sd / ok.ref_z_sd - 1) < 0.1)
+    gap = np.abs(bad.z_mean - bad.ref_z_mean)
+    assert gap[0] > 0.5 and gap[-1] > 0.5, gap  # the prior's tails
+    assert np.all(gap[1:-1] < 0.1), gap  # the middle, where the guide is right
+    with pytest.raises(ValueError, match="same replicates"):
+        D.run_sbc_by_truth(right.truth, right.z[:10], exact.z)
+
+
 def test_sbc_range_and_label_range_are_validated() -> None:
     from rfe_pyro.references.compare import ReferenceConfig, label_range
 
