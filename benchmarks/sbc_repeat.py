@@ -97,8 +97,11 @@ def _cells(r: dict | None) -> str:
 
 def where_lines(rows: list[dict], labels: bool) -> list[str]:
     """Where q's ranks differ from the exact posterior's: on the replicates both ranked (the
-    first --exact-seeds seeds), the z-scores' mean / sd by quintile of the truth, and the
-    prior's mass beyond the training labels' range."""
+    first --exact-seeds seeds), the z-scores' mean / sd by quintile of the truth
+    (`run_sbc_by_truth`, what `rfe reference` reports for one SBC), and the prior's mass
+    beyond the training labels' range."""
+    from rfe_pyro.references.diagnostics import run_sbc_by_truth
+
     lines = ["On the replicates that both ranked, by quintile of the truth drawn: z mean / sd "
              "of q and of the exact posterior" + ("" if labels else "; and the share of the "
              "truths below and above the training labels' range (the model's prior beyond the "
@@ -113,13 +116,12 @@ def where_lines(rows: list[dict], labels: bool) -> list[str]:
         mu = np.concatenate(q["truth_by_seed"][:n])
         if not np.allclose(mu, np.concatenate(e["truth_by_seed"])):
             raise SystemExit(f"{r['run']}: q's and the exact posterior's replicates differ")
-        zq, ze = np.concatenate(q["z_by_seed"][:n]), np.concatenate(e["z_by_seed"])
-        edges = np.quantile(mu, np.linspace(0, 1, 6))
-        for k, (a, b) in enumerate(zip(edges[:-1], edges[1:], strict=True)):
-            m = (mu >= a) & (mu <= b)
-            lines.append(f"| {r['run']} | {k + 1} | {a:.2f} to {b:.2f} | "
-                         f"{zq[m].mean():+.3f} / {zq[m].std():.3f} | "
-                         f"{ze[m].mean():+.3f} / {ze[m].std():.3f} |")
+        by = run_sbc_by_truth(mu, np.concatenate(q["z_by_seed"][:n]),
+                              np.concatenate(e["z_by_seed"]))
+        for k, b in enumerate(by.summary()):
+            lines.append(f"| {r['run']} | {k + 1} | {b['truth'][0]:.2f} to {b['truth'][1]:.2f} "
+                         f"| {b['z_mean']:+.3f} / {b['z_sd']:.3f} | {b['ref_z_mean']:+.3f} / "
+                         f"{b['ref_z_sd']:.3f} |")
         if not labels:
             lo, hi = q["labels"]
             lines.append(f"| {r['run']} | beyond the labels ({lo:.2f} to {hi:.2f}) | "
