@@ -103,25 +103,33 @@ def _case_rows(case: str, seed: int, table, meta: dict, tire):
     return out
 
 
+def _bin(mu: np.ndarray, mu_range: tuple[float, float]) -> np.ndarray:
+    """Each friction's bin of BINS equal bins on ``mu_range`` (the ends in the end bins)."""
+    edges = np.linspace(*mu_range, BINS + 1)
+    return np.clip(np.searchsorted(edges, mu, side="right") - 1, 0, BINS - 1)
+
+
+def _shares(mu: np.ndarray, mu_range: tuple[float, float]) -> np.ndarray:
+    return np.bincount(_bin(mu, mu_range), minlength=BINS) / len(mu)
+
+
 def weighted_coverage(pit: np.ndarray, mu: np.ndarray, target: np.ndarray,
-                      mu_range: tuple[float, float], bins: int = BINS) -> list[float]:
+                      mu_range: tuple[float, float]) -> list[float]:
     """Coverage (%) at LEVELS of rows whose friction ``mu`` was drawn uniformly, each row
     weighted by the share of ``target`` friction values in its bin over the uniform share:
     what the same posterior covers on rows with the target's friction distribution."""
-    edges = np.linspace(*mu_range, bins + 1)
-    want = np.histogram(target, edges)[0] / len(target)
-    have = np.histogram(mu, edges)[0] / len(mu)
-    idx = np.clip(np.searchsorted(edges, mu, side="right") - 1, 0, bins - 1)
-    w = want[idx] / np.maximum(have[idx], 1e-12)
-    inside = [np.abs(pit - 0.5) <= lv / 2 for lv in LEVELS]
-    return [100 * float(np.sum(w * hit) / np.sum(w)) for hit in inside]
+    from rfe_pyro.evaluation.metrics import inside
+
+    idx = _bin(mu, mu_range)
+    w = (_shares(target, mu_range) / np.maximum(_shares(mu, mu_range), 1e-12))[idx]
+    return [100 * float(np.sum(w * inside(pit, lv)) / np.sum(w)) for lv in LEVELS]
 
 
 def score(run_dir: Path, case: str, seed: int, rows: int, boot: int) -> dict:
     """The oracle's scores in one case and seed."""
     import torch
 
-    from rfe_pyro.evaluation.metrics import coverage, run_coverage_spread
+    from rfe_pyro.evaluation.metrics import coverage, inside, run_coverage_spread
     from rfe_pyro.references.oracle import exact_posterior, oracle_prior_range
 
     torch.set_num_threads(1)  # one process per case: one thread each
@@ -148,14 +156,12 @@ def score(run_dir: Path, case: str, seed: int, rows: int, boot: int) -> dict:
         if case == "its own null":  # the null's rows weighted to the test rows' friction
             out[name]["weighted"] = weighted_coverage(pit, y, table["mu"].to_numpy(),
                                                       kw["mu_range"])
-            edges = np.linspace(*kw["mu_range"], BINS + 1)
-            idx = np.clip(np.searchsorted(edges, y, side="right") - 1, 0, BINS - 1)
-            hit = np.abs(pit - 0.5) <= LEVELS[0] / 2
-            out[name]["by_mu"] = {"hits": np.bincount(idx, hit, BINS).tolist(),
+            idx = _bin(y, kw["mu_range"])
+            out[name]["by_mu"] = {"hits": np.bincount(idx, inside(pit, LEVELS[0]),
+                                                      BINS).tolist(),
                                   "rows": np.bincount(idx, minlength=BINS).tolist()}
     if case == CASES[0]:
-        edges = np.linspace(*kw["mu_range"], BINS + 1)
-        out["test_share"] = (np.histogram(y, edges)[0] / len(y)).tolist()
+        out["test_share"] = _shares(y, kw["mu_range"]).tolist()
     return out
 
 

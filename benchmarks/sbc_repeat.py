@@ -47,7 +47,6 @@ def repeat(run_dir: Path, which: str, seeds: int, labels: bool) -> dict:
         label_range,
         run_exact_sbc,
         run_model_sbc,
-        sbc_replicates,
     )
 
     torch.set_num_threads(1)  # per-row work on tiny networks: one thread is fastest
@@ -58,11 +57,9 @@ def repeat(run_dir: Path, which: str, seeds: int, labels: bool) -> dict:
     data = TireData.from_frame(tables.test, tuple(run.config["model"]["observe"]))
     lab = label_range(tables.train["mu"].to_numpy())
     span = lab if labels else None
-    res, truths = [], []
+    res = []
     for s in range(seeds):
         config = ReferenceConfig(seed=s, sbc_range=span)
-        # the truths the SBC ranks (it draws the same replicates itself, from the seed)
-        truths.append(sbc_replicates(run.model, data, config).mu.double().numpy())
         res.append(run_model_sbc(run.model, run.guide, data, config) if which == "q"
                    else run_exact_sbc(run.model, data, config))
     p = np.array([r.chi2_pvalue for r in res])
@@ -70,7 +67,7 @@ def repeat(run_dir: Path, which: str, seeds: int, labels: bool) -> dict:
     out = {"p": p, "pooled": D.rank_chi2_pvalue(np.concatenate([r.ranks for r in res]),
                                                 res[0].num_draws),
            "z_mean": float(z.mean()), "z_sd": float(z.std()), "labels": lab,
-           "z_by_seed": [r.z for r in res], "truth_by_seed": truths}
+           "z_by_seed": [r.z for r in res], "truth_by_seed": [r.truth for r in res]}
     print(f"{_name(run_dir)} {which}: median p {np.median(p):.3g}, below 0.05 "
           f"{np.mean(p < 0.05):.0%}, pooled p {out['pooled']:.3g}", flush=True)
     return out

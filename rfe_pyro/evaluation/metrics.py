@@ -18,7 +18,7 @@ from scipy import special, stats
 
 __all__ = [
     "gaussian_nll", "gaussian_pit", "mean_nll", "standardized_nll", "mae", "rmse",
-    "crps_gaussian", "crps_quantiles", "coverage", "CalibrationResult", "run_calibration",
+    "crps_gaussian", "crps_quantiles", "inside", "coverage", "CalibrationResult", "run_calibration",
     "check_calibration", "CoverageSpread", "run_coverage_spread",
     "CheckResult", "LEVELS",
 ]
@@ -70,11 +70,16 @@ def crps_quantiles(y: np.ndarray, quantiles: np.ndarray, taus: np.ndarray) -> np
     return 2 * np.mean(np.maximum(taus * u, (taus - 1) * u), axis=1)
 
 
-def coverage(pit: np.ndarray, level: float) -> float:
-    """Share of rows whose truth lies in the central ``level`` interval."""
+def inside(pit: np.ndarray, level: float) -> np.ndarray:
+    """Per row, whether its truth lies in the central ``level`` interval."""
     if not 0 < level < 1:
         raise ValueError("level must be in (0, 1)")
-    return float(np.mean(np.abs(np.asarray(pit) - 0.5) <= level / 2))
+    return np.abs(np.asarray(pit, dtype=float) - 0.5) <= level / 2
+
+
+def coverage(pit: np.ndarray, level: float) -> float:
+    """Share of rows whose truth lies in the central ``level`` interval."""
+    return float(np.mean(inside(pit, level)))
 
 
 @dataclass(frozen=True)
@@ -142,8 +147,7 @@ def run_coverage_spread(pit: np.ndarray, groups: np.ndarray, levels=LEVELS,
     pick = np.random.default_rng(seed).integers(0, k, size=(draws, k))
     sd, interval = {}, {}
     for lv in levels:
-        hits = np.bincount(inv, weights=(np.abs(pit - 0.5) <= lv / 2).astype(float),
-                           minlength=k)
+        hits = np.bincount(inv, weights=inside(pit, lv).astype(float), minlength=k)
         boots = hits[pick].sum(1) / sizes[pick].sum(1)
         sd[lv] = float(boots.std())
         lo, hi = np.quantile(boots, [0.025, 0.975])
