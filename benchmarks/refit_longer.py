@@ -65,7 +65,7 @@ def continue_refit(run_dir: Path, out: Path, steps: int, lr: float | None = None
 
     torch.set_num_threads(1)  # tiny networks, one process per core
     run = load_run(run_dir)
-    history = json.loads((run_dir / "history.json").read_text())
+    history = run.history
     done = history.get("guide_fit")
     if run.config["train"].get("guide_fit") != "simulated" or not done:
         raise SystemExit(f"{run_dir}: not a run with a simulated refit (--guide-fit simulated)")
