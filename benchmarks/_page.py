@@ -1,5 +1,6 @@
 """What the benchmark scripts share: the results-page options (--results PAGE, --section,
---force), writing their section, and the folder name of a configuration's runs."""
+--force), writing their section, the folder name of a configuration's runs, and the cells
+of their coverage tables."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ import argparse
 import shlex
 import sys
 from pathlib import Path
+
+import numpy as np
 
 from rfe_pyro.data.validation import has_section
 
@@ -54,3 +57,24 @@ def slug(text: str, limit: int | None = None) -> str:
     if limit is None or len(name) <= limit:
         return name
     return f"{name[:limit - 9]}-{hashlib.sha1(text.encode()).hexdigest()[:8]}"
+
+
+#: the central intervals' levels in %, as `rfe evaluate` names them in metrics.json
+NOMINAL = (68, 95, 99)
+
+
+def coverage_cell(c: list[float]) -> str:
+    """Coverages (fractions) at 68 / 95 / 99 % as one cell, in %."""
+    return " / ".join(f"{100 * v:.1f}" for v in c)
+
+
+def spread_cell(v: np.ndarray, fmt: str) -> str:
+    """mean (sd) [min, max] of ``v`` as one cell (sd 0 for one value)."""
+    return (f"{format(v.mean(), fmt)} ({format(v.std(ddof=1) if len(v) > 1 else 0.0, fmt)}) "
+            f"[{format(v.min(), fmt)}, {format(v.max(), fmt)}]")
+
+
+def within_points(cov_pct: np.ndarray, points: float = 4.0) -> np.ndarray:
+    """Per row of coverages in % at 68 / 95 / 99: within ``points`` of nominal at every level
+    (the small scale's target is 4)."""
+    return np.all(np.abs(cov_pct - np.array(NOMINAL)) <= points, axis=1)

@@ -35,7 +35,15 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from _page import add_page_arguments, check_page, slug, write_page  # the helper beside this script
+from _page import (  # the helper beside this script
+    add_page_arguments,
+    check_page,
+    coverage_cell,
+    slug,
+    spread_cell,
+    within_points,
+    write_page,
+)
 
 from rfe_pyro.cli import DEMO_STEPS
 from rfe_pyro.inference.envelope_check import ENVELOPE_KL_LIMIT, check_envelope
@@ -113,15 +121,6 @@ def seed_data(work: Path, mu: str, seed: int) -> Path:
     return data
 
 
-def _cov(c: list[float]) -> str:
-    return " / ".join(f"{100 * v:.1f}" for v in c)
-
-
-def _spread(v: np.ndarray, fmt: str) -> str:
-    return (f"{format(v.mean(), fmt)} ({format(v.std(ddof=1) if len(v) > 1 else 0.0, fmt)}) "
-            f"[{format(v.min(), fmt)}, {format(v.max(), fmt)}]")
-
-
 def table(rows: list[dict], mu: str) -> list[str]:
     rs = [r for r in rows if r["mu"] == mu and "failed" not in r]
     bad = [r for r in rows if r["mu"] == mu and "failed" in r]
@@ -132,7 +131,7 @@ def table(rows: list[dict], mu: str) -> list[str]:
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rs:
         env = "-" if not r.get("envelope") else f"{r['envelope']['envelope_kl_mean']:.3f}"
-        lines.append(f"| {r['seed']} | {_cov(r['vi'])} | {_cov(r['oracle'])} | "
+        lines.append(f"| {r['seed']} | {coverage_cell(r['vi'])} | {coverage_cell(r['oracle'])} | "
                      f"{r['vi_msll']:.3f} | {r['oracle_msll']:.3f} | {r['gap']:.3f} | "
                      f"{_yes(r['converged'])} / {_yes(r['refit_converged'])} | {env} | "
                      f"{r['train_s']:.0f} | "
@@ -142,12 +141,12 @@ def table(rows: list[dict], mu: str) -> list[str]:
     for who in ("vi", "oracle"):
         c = np.array([r[who] for r in rs]) * 100
         lines.append(f"| {'VI' if who == 'vi' else 'oracle'} coverage | "
-                     + " | ".join(_spread(c[:, j], ".1f") for j in range(3)) + " |")
-        within = np.mean(_within_4(c)) * 100
+                     + " | ".join(spread_cell(c[:, j], ".1f") for j in range(3)) + " |")
+        within = np.mean(within_points(c)) * 100
         lines.append(f"| {'VI' if who == 'vi' else 'oracle'}: share of seeds within 4 points "
                      f"at every level | {within:.0f} % | | |")
     g = np.array([r["gap"] for r in rs])
-    lines.append(f"| VI gap to the oracle, nats | {_spread(g, '.3f')} | share ≤ 0.3: "
+    lines.append(f"| VI gap to the oracle, nats | {spread_cell(g, '.3f')} | share ≤ 0.3: "
                  f"{np.mean(g <= 0.3) * 100:.0f} % | |")
     lines += _envelope_lines(rs)
     if bad:
@@ -162,11 +161,6 @@ def _yes(converged: bool | None) -> str:
     return "-" if converged is None else "yes" if converged else "no"
 
 
-def _within_4(cov_pct: np.ndarray) -> np.ndarray:
-    """Per row of coverages in % at 68 / 95 / 99: within 4 points at every level."""
-    return np.all(np.abs(cov_pct - np.array([68, 95, 99])) <= 4, axis=1)
-
-
 def _envelope_lines(rs: list[dict]) -> list[str]:
     """How the envelope check (no test rows) foretold the test coverage: seeds within 4
     points at every level among those it passed and those it flagged."""
@@ -174,7 +168,7 @@ def _envelope_lines(rs: list[dict]) -> list[str]:
     if not checked:
         return []
     ok = np.array([check_envelope(r["envelope"])[0] for r in checked])
-    within = _within_4(np.array([r["vi"] for r in checked]) * 100)
+    within = within_points(np.array([r["vi"] for r in checked]) * 100)
     return ["", f"The envelope check (`rfe train`'s, on draws from the trained model over the "
             f"envelope of the training and held-out rows' states, no test rows; flagged above "
             f"{ENVELOPE_KL_LIMIT:g} nats): passed {ok.sum()} of {len(checked)} seeds, "
