@@ -1,6 +1,9 @@
 """`rfe train`'s two phases (the tire model's fit, the guide's refit) timed on one dataset, for
 this checkout and, with ``--against REV``, for another commit on the same data, and whether
-the two trained the same bytes (model, guide, baseline and history.json but its seconds).
+the two trained the same bytes (model, guide, baseline and history.json but its seconds and
+the refit's process count). ``--workers 1 2`` trains this checkout once per count of
+processes for the refit's starts (``rfe train --workers``; with ``--guide-start both`` two
+starts side by side), the first count's run the one the others are compared with.
 
 A speed-up that keeps a run's bytes keeps every figure measured with it; one that does not
 needs them measured anew. Run it on an idle machine (one thread per phase, as `rfe train`):
@@ -8,6 +11,7 @@ needs them measured anew. Run it on an idle machine (one thread per phase, as `r
     .venv/bin/python benchmarks/bench_train.py --data runs/demo/data --against HEAD~1
     .venv/bin/python benchmarks/bench_train.py --data runs/study/cont --steps 300 \\
         --guide-steps 300 --guide-start both --against 8a1199a
+    .venv/bin/python benchmarks/bench_train.py --guide-start both --workers 1 2
 
 (the small-scale demo data are simulated into --data first when absent, not timed).
 """
@@ -48,16 +52,21 @@ def phases(h: dict) -> tuple[float, float, int, int]:
             h["steps_run"], refit_steps)
 
 
+#: what a history records about how it was computed, not what: left out of the comparison
+_TIMING = ("seconds", "workers")
+
+
 def _without_seconds(obj):
     if isinstance(obj, dict):
-        return {k: _without_seconds(v) for k, v in obj.items() if k != "seconds"}
+        return {k: _without_seconds(v) for k, v in obj.items() if k not in _TIMING}
     if isinstance(obj, list):
         return [_without_seconds(v) for v in obj]
     return obj
 
 
 def same_bytes(a: Path, b: Path) -> list[str]:
-    """The compared files that differ between two runs (history.json without its seconds)."""
+    """The compared files that differ between two runs (history.json without its seconds and
+    process count)."""
     differ = [f for f in COMPARED if (a / f).is_file() != (b / f).is_file()
               or ((a / f).is_file() and not filecmp.cmp(a / f, b / f, shallow=False))]
     ha, hb = (_without_seconds(json.loads((r / "history.json").read_text())) for r in (a, b))
@@ -74,6 +83,8 @@ def main() -> None:
                     help="refit (default rfe demo's)")
     ap.add_argument("--guide-start", default=DEMO_GUIDE_START, help="(default rfe demo's)")
     ap.add_argument("--against", metavar="REV", help="also train with this commit's code")
+    ap.add_argument("--workers", type=int, nargs="+", default=[1], metavar="N",
+                    help="train this checkout with each of these `rfe train --workers`")
     args = ap.parse_args()
     if not (args.data / "meta.json").is_file():
         subprocess.run([sys.executable, "-m", "rfe_pyro.cli", "simulate", "--out",
@@ -84,23 +95,26 @@ def main() -> None:
     data = args.data.resolve()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        codes = {"this checkout": ROOT}
+        # (label, code, extra arguments): this checkout once per process count
+        trains = [(f"here, {n} proc", ROOT, ["--workers", str(n)]) for n in args.workers]
         if args.against:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q",
                             str(tmp / "code"), args.against], check=True)
-            codes[args.against] = tmp / "code"
+            trains.append((args.against, tmp / "code", []))
         try:
             runs = {}
             print(f"rfe train {data} {' '.join(targs)}")
             print(f"{'code':>14} {'fit s':>7} {'steps/s':>8} {'refit s':>8} {'steps/s':>8}")
-            for name, code in codes.items():
+            for name, code, extra in trains:
                 runs[name] = tmp / f"run-{len(runs)}"
-                fs, rs, fn, rn = phases(train(code, data, runs[name], targs))
+                fs, rs, fn, rn = phases(train(code, data, runs[name], targs + extra))
                 print(f"{name:>14} {fs:7.1f} {fn / fs:8.1f} {rs:8.1f} "
                       f"{(rn / rs if rs else float('nan')):8.1f}")
-            if args.against:
-                differ = same_bytes(*runs.values())
-                print("the same bytes" if not differ else f"bytes differ: {', '.join(differ)}")
+            first, *others = runs
+            for name in others:
+                differ = same_bytes(runs[first], runs[name])
+                print(f"{name} against {first}: "
+                      + ("the same bytes" if not differ else f"bytes differ: {', '.join(differ)}"))
         finally:
             if args.against:
                 subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force",

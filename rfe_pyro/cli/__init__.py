@@ -222,11 +222,13 @@ def _cmd_train(args: argparse.Namespace) -> None:
     from rfe_pyro.physics.tir import default_tire_path, read_tir
 
     _threads(1)  # tiny networks: one intra-op thread is fastest, also on a busy machine
+    if args.workers is not None and args.workers < 1:
+        raise CLIError(f"rfe train: --workers must be >= 1, got {args.workers}")
     if args.resume is not None:
         if args.data is not None or args.out is not None:
             raise CLIError("rfe train --resume RUN takes no DATA or --out: the checkpoint "
                            "knows them")
-        run = resume_run(args.resume)
+        run = resume_run(args.resume, workers=_refit_workers(args.workers, None))
         _print_trained(run, args.resume)
         return
     if args.data is None or args.out is None:
@@ -248,10 +250,26 @@ def _cmd_train(args: argparse.Namespace) -> None:
     try:
         run = train_run(df, args.out, mspec, gspec, tcfg, tire=tire,
                         baseline=not args.no_baseline, force=args.force, data_file=src,
-                        data_info={"columns": columns, "alpha_unit": args.alpha_unit})
+                        data_info={"columns": columns, "alpha_unit": args.alpha_unit},
+                        workers=_refit_workers(args.workers, tcfg))
     except ValueError as exc:
         raise CLIError(f"rfe train: {exc}") from None
     _print_trained(run, args.out)
+
+
+def _refit_workers(given: int | None, config) -> int:
+    """Processes for the guide's refit starts: ``given``, or, where the refit has more than
+    one start (``config`` None: a resumed run's, unknown here), the cores other processes
+    leave free (the same bytes either way)."""
+    import os
+
+    if given is not None:
+        return given
+    if config is not None and config.guide_start != "both" and config.guide_restarts == 1:
+        return 1
+    from rfe_pyro.cli.threads import choose_threads, cores_busy_elsewhere
+
+    return choose_threads(os.cpu_count() or 1, cores_busy_elsewhere())
 
 
 def _warn_unconverged(what: str, watched: str, fix: str, conv: dict) -> None:
@@ -301,7 +319,9 @@ def _print_trained(run, out: Path) -> None:
             print(f"  of {len(starts)} starts, kept start {refit['chosen'] + 1} "
                   f"({starts[refit['chosen']]['start']}): their best "
                   + ", ".join(f"{st['start']} {st['best_val']:.3f}" for st in starts)
-                  + f" in {refit['seconds']:.0f} s in all")
+                  + f" in {refit['seconds']:.0f} s in all"
+                  + (f" ({refit['workers']} processes side by side)"
+                     if refit.get("workers", 1) > 1 else ""))
     if refit.get("envelope_check"):
         from rfe_pyro.inference.envelope_check import check_envelope
 
@@ -756,6 +776,10 @@ def _add_train(sub) -> None:
                     "re-initializations of the first under the seed) and "
                     "keep the one with the lowest held-out objective; each start costs one "
                     "refit" + _recipes_say(lambda m, g, t: str(t.guide_restarts)))
+    tr.add_argument("--workers", type=int, metavar="N",
+                    help="processes for the guide's refit starts side by side (--guide-start "
+                    "both, --guide-restarts), the same bytes with any N (default: the cores "
+                    "other processes leave free)")
     tr.add_argument("--paper-guide", action="store_true",
                     help="labelled rows use the plain amortized q (the paper) instead of q "
                     "updated in closed form by their informative prior")

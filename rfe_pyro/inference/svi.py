@@ -33,6 +33,7 @@ from rfe_pyro.inference.objectives import (
     SimulatedPosteriorFit,
     StateEnvelope,
 )
+from rfe_pyro.processes import module_bytes, module_from_bytes, spawn_pool, spawnable
 
 __all__ = ["TrainConfig", "FitResult", "TrainingError", "EarlyStopping", "fit", "fit_guide",
            "make_elbo", "frozen",
@@ -707,7 +708,8 @@ def _calibrate_prior(model: nn.Module, val: TireData | None, labels: Tensor | No
 
 
 def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | None,
-              config: TrainConfig, starts: Sequence[tuple[str, dict]] | None = None) -> dict:
+              config: TrainConfig, starts: Sequence[tuple[str, dict]] | None = None,
+              workers: int = 1) -> dict:
     """Fit ``guide`` to ``model``'s exact posterior, the model frozen, by the mass-covering
     KL: ``config.guide_fit`` "exact" minimizes the cross-entropy -E_p[log q(mu | F)] over
     the training rows, whose grid posteriors are computed once; "simulated" minimizes
@@ -722,16 +724,22 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
     the guide as it is); the re-initialized starts follow, each of the first named guide.
     With more than one start the one with the lowest validation objective is kept, and its
     history gains ``starts`` (each start's name, best validation objective, steps,
-    seconds and envelope KL) and ``chosen`` (its index). Every start draws the same random
+    seconds and envelope KL), ``chosen`` (its index) and ``workers``, and its ``seconds``
+    are the wall time of all the starts. Every start draws the same random
     stream, so the starts differ only where they start and the kept one is, byte for byte,
     the refit that start alone gives; the stream is left where the kept start left it.
-    Returns the kept refit's history, with its ``envelope_check``
+    ``workers`` > 1 runs the starts side by side in that many spawned processes (with this
+    process's intra-op threads each), the same bytes as one after another: the starts are
+    independent given the stream (a model or guide defined in a notebook's ``__main__``
+    runs here). Returns the kept refit's history, with its ``envelope_check``
     (:func:`~rfe_pyro.inference.envelope_check.run_envelope_check`: the guide against its
     model's exact posterior over the envelope of the training and held-out rows' states,
     the stream untouched); raises :class:`TrainingError` when a start does not improve."""
     named = list(starts) if starts is not None else [("given", guide.state_dict())]
     if not named:
         raise ValueError("starts must name at least one guide to refit from")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     if len(named) == 1 and config.guide_restarts == 1:
         guide.load_state_dict(named[0][1])
         return _refit(model, guide, data, val, config)
@@ -744,23 +752,50 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
         (f"re-initialized {k}", initial, config.seed + RESTART_SEED * k)
         for k in range(1, config.guide_restarts)]
     stream = torch.get_rng_state()
-    done, kept = [], None
-    for i, (name, state, seed) in enumerate(plan):
-        guide.load_state_dict(state)
-        if seed is not None:
-            reinitialized(guide, seed)
-        torch.set_rng_state(stream)
-        out = _refit(model, guide, data, val, config)
-        done.append({"start": name, "best_val": out["best_val"],
-                     "steps_run": out["steps_run"], "best_step": out["best_step"],
-                     "seconds": out["seconds"],
-                     "envelope_kl": out["envelope_check"]["envelope_kl_mean"]})
-        if kept is None or done[-1]["best_val"] < done[kept[0]]["best_val"]:
-            kept = (i, out, copy.deepcopy(guide.state_dict()), torch.get_rng_state())
-    guide.load_state_dict(kept[2])
-    torch.set_rng_state(kept[3])
-    return {**kept[1], "starts": done, "chosen": kept[0],
-            "seconds": sum(st["seconds"] for st in done)}
+    t0 = time.perf_counter()
+    workers = min(workers, len(plan)) if spawnable(model, guide) else 1
+    if workers > 1:
+        sent = module_bytes((model, guide))
+        tasks = [(sent, state, seed, stream, data, val, config, torch.get_num_threads(), i)
+                 for i, (_, state, seed) in enumerate(plan)]
+        with spawn_pool(workers) as pool:
+            results = list(pool.map(_start_worker, tasks))
+    else:
+        results = [_start(model, guide, data, val, config, state, seed, stream)
+                   for _, state, seed in plan]
+    done = [{"start": name, "best_val": out["best_val"], "steps_run": out["steps_run"],
+             "best_step": out["best_step"], "seconds": out["seconds"],
+             "envelope_kl": out["envelope_check"]["envelope_kl_mean"]}
+            for (name, _, _), (out, _, _) in zip(plan, results, strict=True)]
+    kept = min(range(len(done)), key=lambda i: (done[i]["best_val"], i))  # the first of ties
+    out, state, after = results[kept]
+    guide.load_state_dict(state)
+    torch.set_rng_state(after)
+    # the wall time (each start's own is in ``starts``): side by side, less than their sum
+    return {**out, "starts": done, "chosen": kept, "workers": workers,
+            "seconds": time.perf_counter() - t0}
+
+
+def _start(model: nn.Module, guide: nn.Module, data: TireData, val: TireData,
+           config: TrainConfig, state: dict, seed: int | None, stream: Tensor,
+           position: int | None = None) -> tuple[dict, dict, Tensor]:
+    """One start of a refit from several: ``guide`` from ``state`` (re-initialized under
+    ``seed`` if given), the stream set to ``stream``. Returns its history, the refitted
+    guide's state (a copy) and the stream where it left it."""
+    guide.load_state_dict(state)
+    if seed is not None:
+        reinitialized(guide, seed)
+    torch.set_rng_state(stream)
+    out = _refit(model, guide, data, val, config, position)
+    return out, copy.deepcopy(guide.state_dict()), torch.get_rng_state()
+
+
+def _start_worker(task: tuple) -> tuple[dict, dict, Tensor]:
+    """:func:`_start` in a spawned process: the model and guide arrive as bytes."""
+    sent, state, seed, stream, data, val, config, threads, position = task
+    torch.set_num_threads(threads)
+    model, guide = module_from_bytes(sent)
+    return _start(model, guide, data, val, config, state, seed, stream, position)
 
 
 def _refit_starts(start: str, trained: dict, built: dict | None) -> list[tuple[str, dict]]:
@@ -802,8 +837,9 @@ def refit_objective(model: nn.Module, guide: nn.Module, val: TireData, config: T
 
 
 def _refit(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | None,
-           config: TrainConfig) -> dict:
-    """One start of :func:`fit_guide`."""
+           config: TrainConfig, position: int | None = None) -> dict:
+    """One start of :func:`fit_guide` (``position``: its progress bar's line, for starts
+    side by side)."""
     exact = ExactPosteriorFit()
     simulated = config.guide_fit == "simulated"
     t0 = time.perf_counter()
@@ -839,8 +875,9 @@ def _refit(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | N
            "val_steps": [], "val_loss": [],
            "val_loss0": val_loss() if val is not None else None, "stopped_early": False}
     limit = config.guide_steps or config.steps
-    bar = tqdm(range(1, limit + 1), desc="guide fit", disable=not config.progress,
-               mininterval=0.5)
+    bar = tqdm(range(1, limit + 1), desc="guide fit" if position is None
+               else f"guide fit {position + 1}", disable=not config.progress, mininterval=0.5,
+               position=position)
     step = 0
     with _support_kept(lambda: step, config.lr), frozen(model):
         for step in bar:
@@ -902,7 +939,7 @@ def _refit(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | N
 def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig = TrainConfig(),
         val: TireData | None = None, *, checkpoint: str | Path | None = None,
         resume: dict | None = None,
-        on_step: Callable[[int, float], None] | None = None) -> FitResult:
+        on_step: Callable[[int, float], None] | None = None, workers: int = 1) -> FitResult:
     """Train ``model`` and ``guide`` jointly on ``data`` (which must carry ground-truth mu for
     the labelled fraction). Without ``val``, ``config.val_fraction`` of the runs is held out.
     Restores the parameters of the best validation ELBO; returns the history.
@@ -910,8 +947,10 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     ``checkpoint``: a file to save the whole state to every ``config.checkpoint_every``
     steps (atomically); ``resume``: such a checkpoint, loaded, to continue from (the result
     equals an uninterrupted fit with the same seed). ``on_step(step, loss)`` is called after
-    every step. Raises :class:`TrainingError` when the loss becomes non-finite or the best
-    validation loss is no better than before training.
+    every step. ``workers``: processes for the guide's refit starts side by side
+    (:func:`fit_guide`; the same bytes with any number). Raises :class:`TrainingError` when
+    the loss becomes non-finite or the best validation loss is no better than before
+    training.
     """
     check_prior_calibration(model, config)
     torch.manual_seed(config.seed)
@@ -1000,6 +1039,6 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     if config.guide_fit in GUIDE_REFITS:
         res.prior_calibration = _calibrate_prior(model, val, val_kw.get("mu_label"))
         res.guide_fit = fit_guide(model, guide, data, val, config, _refit_starts(
-            config.guide_start, guide.state_dict(), built))
+            config.guide_start, guide.state_dict(), built), workers)
     res.seconds = seconds0 + time.perf_counter() - t0
     return res

@@ -60,7 +60,7 @@ def train_run(train: pd.DataFrame, out_dir: str | Path, model_spec: ModelSpec = 
               tire: TireParams | None = None, tire_text: str | None = None,
               baseline: bool = True, data_info: dict | None = None, *, force: bool = False,
               data_file: str | Path | None = None, resume: bool = False,
-              on_step=None) -> LoadedRun:
+              on_step=None, workers: int = 1) -> LoadedRun:
     """Fit normalizer, model, guide (and the L2 baseline) on ``train``; save to ``out_dir``.
 
     Every network is built under ``config.seed``, so one seed gives byte-identical weights.
@@ -68,7 +68,9 @@ def train_run(train: pd.DataFrame, out_dir: str | Path, model_spec: ModelSpec = 
     (with its dataset's test and meta files). ``out_dir`` must be new, empty or, with
     ``force``, an earlier run; it is replaced only when the new run is complete. A checkpoint
     is kept beside it while training (see :func:`checkpoint_dir`); ``resume`` continues from
-    it. Raises :class:`~rfe_pyro.train.TrainingError` for a diverged fit (nothing written).
+    it. ``workers``: processes for the guide's refit starts side by side (the same bytes
+    with any number; see :func:`~rfe_pyro.inference.svi.fit_guide`). Raises
+    :class:`~rfe_pyro.train.TrainingError` for a diverged fit (nothing written).
     """
     import pyro
 
@@ -107,7 +109,7 @@ def train_run(train: pd.DataFrame, out_dir: str | Path, model_spec: ModelSpec = 
          "tire_path": None if tire is None else str(Path(tire.source).absolute())}) + "\n")
     try:
         history = fit(model, guide, data, config, checkpoint=ckpt_dir / "checkpoint.pt",
-                      resume=blob, on_step=on_step).to_dict()
+                      resume=blob, on_step=on_step, workers=workers).to_dict()
     except TrainingError:
         shutil.rmtree(ckpt_dir, ignore_errors=True)  # a diverged fit is nothing to resume
         raise
@@ -129,10 +131,10 @@ def train_run(train: pd.DataFrame, out_dir: str | Path, model_spec: ModelSpec = 
 
 
 def resume_run(out_dir: str | Path, train: pd.DataFrame | None = None,
-               on_step=None) -> LoadedRun:
+               on_step=None, workers: int = 1) -> LoadedRun:
     """Continue an interrupted :func:`train_run` from its last checkpoint; the result
     equals an uninterrupted run with the same seed. ``train``: the training table, needed
-    only when the run was not trained from a file."""
+    only when the run was not trained from a file; ``workers`` as in :func:`train_run`."""
     import json
 
     from rfe_pyro.data.io import load_table
@@ -160,7 +162,7 @@ def resume_run(out_dir: str | Path, train: pd.DataFrame | None = None,
     return train_run(train, out_dir, mspec, guide_spec_from_dict(cfg["guide"]),
                      TrainConfig(**cfg["train"]), tire=tire, baseline=cfg["baseline"],
                      data_info=keep, force=saved["force"], data_file=src, resume=True,
-                     on_step=on_step)
+                     on_step=on_step, workers=workers)
 
 
 def load_run(run_dir: str | Path) -> LoadedRun:

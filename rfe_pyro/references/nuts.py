@@ -21,6 +21,7 @@ from rfe_pyro.data.schema import excitation
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.inference.objectives import prior_span
 from rfe_pyro.inference.svi import frozen
+from rfe_pyro.processes import module_bytes, module_from_bytes, spawn_pool, spawnable
 from rfe_pyro.references.batched_nuts import nuts_1d
 from rfe_pyro.references.oracle import GridPosterior, grid_read_outs
 
@@ -115,7 +116,7 @@ def _nuts_block(task: tuple) -> tuple[np.ndarray, int, list[float], int]:
     largest tree depth."""
     model, inputs, obs, starts, seed, chains, warmup, draws = task
     torch.set_num_threads(1)
-    model = _unpickle(model) if isinstance(model, bytes) else model
+    model = module_from_bytes(model) if isinstance(model, bytes) else model
     x, f = inputs.repeat(chains, 1), obs.repeat(chains, 1)  # chain-major copies
     with frozen(model):
         r = nuts_1d(lambda mu: -model.log_joint(mu, x, f), starts.T.reshape(-1), warmup,
@@ -133,7 +134,7 @@ def _nuts_rows(task: tuple) -> tuple[np.ndarray, int, list[float], int]:
 
     model, inputs, obs, starts, seed, chains, warmup, draws = task
     torch.set_num_threads(1)
-    model = _unpickle(model) if isinstance(model, bytes) else model
+    model = module_from_bytes(model) if isinstance(model, bytes) else model
     out = np.empty((chains, draws, len(inputs)))
     div, steps = 0, []
     for j in range(len(inputs)):
@@ -154,21 +155,6 @@ def _nuts_rows(task: tuple) -> tuple[np.ndarray, int, list[float], int]:
             div += sum(len(v) for v in mcmc.diagnostics().get("divergences", {}).values())
             steps.append(float(kernel.step_size))
     return out, div, steps, -1
-
-
-def _pickle(model: nn.Module) -> bytes:
-    import io
-
-    buf = io.BytesIO()
-    torch.save(model, buf)
-    return buf.getvalue()
-
-
-def _unpickle(raw: bytes) -> nn.Module:
-    import io
-
-    # our own bytes from this process's model, never a file: full unpickling is safe here
-    return torch.load(io.BytesIO(raw), weights_only=False)
 
 
 def run_nuts_per_row(model: nn.Module, data: TireData,
@@ -229,9 +215,6 @@ def chain_starts(model: nn.Module, data: TireData, chains: int) -> torch.Tensor:
 def _run_blocks(work, model: nn.Module, data: TireData, chains: int, warmup: int,
                 draws: int, seed: int, workers: int, progress: bool,
                 rows_per_block: int) -> NutsResult:
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
     import arviz as az
     from tqdm.auto import tqdm
 
@@ -239,14 +222,14 @@ def _run_blocks(work, model: nn.Module, data: TireData, chains: int, warmup: int
         raise ValueError("chains, warmup and draws must be >= 1")
     n = len(data)
     start = chain_starts(model, data, chains)
-    pool_ok = workers > 1 and _picklable(model)
-    sent = _pickle(model) if pool_ok else model
+    pool_ok = workers > 1 and spawnable(model)
+    sent = module_bytes(model) if pool_ok else model
     blocks = [np.arange(i, min(i + rows_per_block, n)) for i in range(0, n, rows_per_block)]
     tasks = [(sent, data.inputs[i], data.obs[i], start[i], seed * 100003 + 7919 * b, chains,
               warmup, draws) for b, i in enumerate(blocks)]
     t0 = time.perf_counter()
     if pool_ok:
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        with spawn_pool(workers) as pool:
             results = list(tqdm(pool.map(work, tasks), total=len(tasks), desc="NUTS",
                                 disable=not progress))
     else:  # one worker, or a user's module from a notebook's __main__: run here
@@ -257,17 +240,6 @@ def _run_blocks(work, model: nn.Module, data: TireData, chains: int, warmup: int
     return NutsResult(samples, idata, seconds, sum(r[1] for r in results),
                       [float(np.median([s for r in results for s in r[2]]))],
                       max(r[3] for r in results))
-
-
-def _picklable(model: nn.Module) -> bool:
-    """Whether a spawned worker can rebuild the model (its classes importable by name)."""
-    import pickle
-
-    try:
-        pickle.dumps(model)
-    except (pickle.PicklingError, AttributeError, TypeError):
-        return False
-    return all(type(m).__module__ != "__main__" for m in model.modules())
 
 
 def log_joint_grid(model: nn.Module, data: TireData, grid: torch.Tensor,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import time
 
 import pytest
 import torch
@@ -125,7 +126,7 @@ def test_restarts_keep_the_start_with_the_lowest_held_out_objective(monkeypatch)
 
     draws: list[torch.Tensor] = []
 
-    def fake_refit(model, guide, data, val, config) -> dict:
+    def fake_refit(model, guide, data, val, config, position=None) -> dict:
         k = len(entry)
         entry.append(_first_weight(guide).detach().clone())
         draws.append(torch.rand(2))  # what this start's refit would draw
@@ -138,12 +139,15 @@ def test_restarts_keep_the_start_with_the_lowest_held_out_objective(monkeypatch)
     monkeypatch.setattr(svi, "_refit", fake_refit)
     config = TrainConfig(cut=True, guide_fit="simulated", guide_restarts=3, seed=4)
     stream = torch.get_rng_state()
+    t0 = time.perf_counter()
     out = fit_guide(model, guide, train, val, config)
+    wall = time.perf_counter() - t0
     assert out["chosen"] == 1 and out["steps_run"] == 20
     assert [st["best_val"] for st in out["starts"]] == bests
     assert [st["envelope_kl"] for st in out["starts"]] == [0.0, 0.1, 0.2]  # each start's
     assert out["envelope_check"] == {"envelope_kl_mean": 0.1}  # the kept start's
-    assert out["seconds"] == pytest.approx(4.5)  # every start's time
+    assert [st["seconds"] for st in out["starts"]] == [1.5] * 3  # each start's own time
+    assert 0 < out["seconds"] <= wall and out["workers"] == 1  # the wall time, one process
     assert bool((_first_weight(guide) == 1.0).all())  # the kept start's guide
     # start 0 from the guide as given; start k from it re-initialized under seed + 1000 k
     assert torch.equal(entry[0], initial[next(k for k in initial if k.endswith("weight"))])
@@ -183,7 +187,7 @@ def test_rfe_train_with_two_refit_starts_says_which_it_kept(small_dataset, tmp_p
                  "16", "16", "--label-sigma", "0.005,0.005", "--supervised-weight", "0",
                  "--validate-on", "labelled", "--no-warm-start", "--guide-start", "built",
                  "--guide-restarts", "2", "--guide-steps", "60", "--no-baseline",
-                 "--quiet"]) == 0
+                 "--workers", "2", "--quiet"]) == 0
     h = json.loads((out / "history.json").read_text())
     starts = h["guide_fit"]["starts"]
     assert len(starts) == 2 and h["guide_fit"]["chosen"] in (0, 1)
@@ -191,6 +195,7 @@ def test_rfe_train_with_two_refit_starts_says_which_it_kept(small_dataset, tmp_p
     assert kept in ("built", "re-initialized 1")
     said = capsys.readouterr()
     assert f"of 2 starts, kept start {h['guide_fit']['chosen'] + 1} ({kept})" in said.out
+    assert h["guide_fit"]["workers"] == 2 and "(2 processes side by side)" in said.out
     env = h["guide_fit"]["envelope_check"]  # the kept guide over the rows' envelope
     assert env["draws"] == 4000 and env["envelope_kl_mean"] == pytest.approx(
         starts[h["guide_fit"]["chosen"]]["envelope_kl"])
@@ -235,3 +240,54 @@ def test_the_history_gives_the_kept_guides_validation_value(monkeypatch) -> None
     assert res.best_val == res.val_loss[res.val_steps.index(res.best_step)]
     assert svi.kept_val(h) == h["best_val"]
     assert svi.kept_val({"val_loss": [3.0, 2.0]}) == 2.0  # a history from before best_val
+
+
+def test_starts_side_by_side_in_processes_give_the_same_bytes() -> None:
+    # the starts are independent given the stream, so spreading them over spawned
+    # processes must change nothing: the kept guide, every start's history and the stream
+    data = synthetic(1600, runs=6)
+    config = TrainConfig(**_COLD, guide_start="both")
+    guides, fits, after = {}, {}, {}
+    for workers in (1, 2):
+        torch.manual_seed(0)  # the same parts each time
+        model, guide = _parts(data)
+        fits[workers] = fit(model, guide, data, config, workers=workers)
+        guides[workers] = guide.state_dict()
+        after[workers] = torch.rand(3)  # where the kept start left the stream
+    one, two = fits[1].guide_fit, fits[2].guide_fit
+    assert [st["best_val"] for st in one["starts"]] == [st["best_val"] for st in two["starts"]]
+    assert one["starts"][0]["best_val"] != one["starts"][1]["best_val"]  # two real starts
+    assert one["chosen"] == two["chosen"] and one["val_loss"] == two["val_loss"]
+    for name, value in guides[1].items():
+        assert torch.equal(guides[2][name], value), name
+    assert torch.equal(after[1], after[2])
+
+
+def test_a_guide_from_main_runs_its_starts_here(monkeypatch) -> None:
+    # a spawned worker cannot import a class defined in a notebook's __main__: such a
+    # model or guide must run its starts in this process, not fail in a worker
+    monkeypatch.setattr(svi, "spawn_pool", lambda n: pytest.fail("no pool for __main__ parts"))
+    data = synthetic(800, runs=6)
+    model, guide = _parts(data)
+    monkeypatch.setattr(type(guide), "__module__", "__main__")
+    train, val = data.split_runs(0.25, seed=0)
+    out = fit_guide(model, guide, train, val, TrainConfig(**_COLD, guide_restarts=2),
+                    workers=2)
+    assert len(out["starts"]) == 2
+
+
+def test_workers_must_be_positive() -> None:
+    data = synthetic(200, runs=4)
+    model, guide = _parts(data)
+    with pytest.raises(ValueError, match="workers must be >= 1, got 0"):
+        fit_guide(model, guide, data, data, TrainConfig(cut=True, guide_fit="exact"),
+                  workers=0)
+
+
+def test_rfe_train_refuses_no_workers_in_one_line(small_dataset, tmp_path, capsys) -> None:
+    from rfe_pyro.cli import main
+
+    out = tmp_path / "run"
+    assert main(["train", str(small_dataset), "--out", str(out), "--workers", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["error: rfe train: --workers must be >= 1, got 0"] and not out.exists()
