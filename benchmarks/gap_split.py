@@ -114,10 +114,14 @@ def split(run_dir: Path, rows: int, seed: int) -> dict:
             "oracle, run's prior": _grid_scores(g, own, mu)}
 
 
-def _name(run: str) -> str:
-    """A run's name in the tables: its folder, or the folder above a demo's ``run``."""
-    p = Path(run)
-    return f"{p.parent.name}/{p.name}" if p.name == "run" else p.name
+def _names(runs: list[str]) -> list[str]:
+    """The runs' names in the tables: each one's folder, with the folder above it where the
+    folder alone does not tell them apart (a demo's ``run``; one configuration's runs on
+    several datasets)."""
+    paths = [Path(r) for r in runs]
+    short = [p.name for p in paths]
+    return [f"{p.parent.name}/{p.name}" if p.name == "run" or short.count(p.name) > 1
+            else p.name for p in paths]
 
 
 def main() -> None:
@@ -135,21 +139,23 @@ def main() -> None:
     out = [split(r, args.rows, args.seed) for r in args.runs]
     cols = ("guide", "model exact", "model, data prior", "oracle, data prior",
             "oracle, run's prior")
-    lines = ["| run | " + " | ".join(f"{c} NLL / MAE" for c in cols) + " |",
-             "|---|" + "---|" * len(cols)]
-    for r in out:
+    names = _names([r["run"] for r in out])
+    lines = ["| run | rows | " + " | ".join(f"{c} NLL / MAE" for c in cols) + " |",
+             "|---|---|" + "---|" * len(cols)]
+    for name, r in zip(names, out, strict=True):
         cells = " | ".join(f"{r[c][0]:.3f} / {r[c][1]:.4f}" for c in cols)
-        lines.append(f"| {_name(r['run'])} | {cells} |")
+        lines.append(f"| {name} | {r['rows']} | {cells} |")
     # a guide that matches its model inherits the model's coverage: where the model's exact
     # posterior is over- or under-confident, closing KL(q || exact) moves coverage off nominal
     lines += ["", "Coverage of the truth by the central 68 / 95 / 99 % intervals of each, %:", "",
               "| run | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
-    for r in out:
+    for name, r in zip(names, out, strict=True):
         cells = " | ".join(" / ".join(f"{100 * v:.1f}" for v in r[c][2:]) for c in cols)
-        lines.append(f"| {_name(r['run'])} | {cells} |")
+        lines.append(f"| {name} | {cells} |")
     print("\n".join(lines))
     write_page(args, "Where the gap to the oracle sits: likelihood, prior or guide",
-               f" on {out[0]['rows']} test rows; mean -log density at the true friction and "
+               f" on each run's test rows (at most {args.rows}, the rows column); mean -log "
+               "density at the true friction and "
                "MAE of the posterior mean. The model under the data's prior against the oracle "
                "under it is the decoder's likelihood alone; the model's exact posterior against "
                "the model under the data's prior is its prior; the guide against the model's "
