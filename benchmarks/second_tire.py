@@ -98,22 +98,23 @@ def _spread68(metrics: dict) -> str:
     return "-" if sp is None else f"{sp['68']['sd']:.1f}"
 
 
-def datasets_table(runs: list[tuple[str, int, int, Path]]) -> list[str]:
-    """The table over the datasets: one row per (dataset, data seed, training seed, run)."""
+def datasets_table(runs: list[tuple[str, str, int, int, Path]]) -> list[str]:
+    """The table over the datasets: one row per (tire, dataset, data seed, training seed,
+    run), then each tire's runs summed up."""
     lines = ["| dataset | data seed | training seed | test runs | VI coverage 68 / 95 / 99 | "
              "VI 68 % sd over the test runs | oracle coverage 68 / 95 / 99 | MSLL gap to "
              "the oracle |", "|---|---|---|---|---|---|---|---|"]
     rows = []
-    for name, data_seed, seed, run in runs:
+    for tire, name, data_seed, seed, run in runs:
         m = json.loads((run / "eval" / "metrics.json").read_text())
         vi, oracle = _coverage(m, "test"), _coverage(m, "oracle")
         sp = m["test"]["mu"].get("coverage_spread")
-        rows.append((name, vi, oracle))
+        rows.append((tire, vi, oracle))
         lines.append(f"| {name} | {data_seed} | {seed} | {sp['runs'] if sp else '-'} | "
                      f"{coverage_cell(vi)} | {_spread68(m)} | {coverage_cell(oracle)} | "
                      f"{m['gap_to_oracle']['vi']['msll']:.3f} |")
-    for tire in sorted({r[0].split("-d")[0] for r in rows}):
-        mine = [r for r in rows if r[0].split("-d")[0] == tire]
+    for tire in sorted({r[0] for r in rows}):
+        mine = [r for r in rows if r[0] == tire]
         lines += ["", f"| {tire}, over {len(mine)} runs: mean (sd) [min, max] | 68 % | 95 % | "
                   "99 % | within 4 points at every level |", "|---|---|---|---|---|"]
         for who, col in (("VI", 1), ("oracle", 2)):
@@ -140,24 +141,25 @@ def main() -> None:
     check_page(args)
     tire = args.tire or write_variant(args.work / "variant.tir")
     tires = {"shipped": default_tire_path(), "second": tire}
-    datasets = [(args.work / dataset_name(t, d), d) for t in args.datasets
+    datasets = [(t, args.work / dataset_name(t, d), d) for t in args.datasets
                 for d in args.data_seeds]
-    for data, d in datasets:
+    for t, data, d in datasets:
         if not (data / "meta.json").is_file():
             subprocess.run([*RFE, "simulate", "--out", str(data), "--scale", "small",
-                            "--tire", str(tires[data.name.split("-d")[0]]), "--seed", str(d),
-                            "--no-figures", "--quiet"], check=True)
+                            "--tire", str(tires[t]), "--seed", str(d), "--no-figures",
+                            "--quiet"], check=True)
     with tempfile.TemporaryDirectory() as tmp:
         tables = Path(tmp) / "study.md"
         subprocess.run([sys.executable, str(HERE / "study.py"),
-                        "--data", *(str(d) for d, _ in datasets), "--work",
+                        "--data", *(str(data) for _, data, _ in datasets), "--work",
                         str(args.work / "runs"), "--seeds", *map(str, args.seeds),
                         "--configs", *args.configs, "--out", str(tables)], check=True)
         lines = tables.read_text().splitlines()[4:]  # study.py's tables, without its heading
     if len(args.data_seeds) > 1:
         for config in args.configs:
-            runs = [(data.name, d, s, args.work / "runs" / data.name / f"{slug(config)}-s{s}")
-                    for data, d in datasets for s in args.seeds]
+            runs = [(t, data.name, d, s,
+                     args.work / "runs" / data.name / f"{slug(config)}-s{s}")
+                    for t, data, d in datasets for s in args.seeds]
             lines += ["", f"### {config}, over the datasets", "", *datasets_table(runs)]
     print("\n".join(lines))
     write_page(args, "Ablation study, small scale: a second tire", "; see "

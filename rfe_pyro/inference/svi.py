@@ -753,7 +753,9 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
         for k in range(1, config.guide_restarts)]
     stream = torch.get_rng_state()
     t0 = time.perf_counter()
-    workers = min(workers, len(plan)) if spawnable(model, guide) else 1
+    workers = min(workers, len(plan))
+    if workers > 1 and not spawnable(model, guide):  # pickled only when it would be sent
+        workers = 1
     if workers > 1:
         sent = module_bytes((model, guide))
         tasks = [(sent, state, seed, stream, data, val, config, torch.get_num_threads(), i)
