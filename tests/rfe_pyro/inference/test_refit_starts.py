@@ -291,3 +291,16 @@ def test_rfe_train_refuses_no_workers_in_one_line(small_dataset, tmp_path, capsy
     assert main(["train", str(small_dataset), "--out", str(out), "--workers", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["error: rfe train: --workers must be >= 1, got 0"] and not out.exists()
+
+
+def _diverge_in_a_worker(message: str) -> None:
+    raise svi.TrainingError(message)
+
+
+def test_a_start_that_diverges_in_a_worker_is_a_training_error_here() -> None:
+    # the caller (train_run) writes nothing on a TrainingError: a start side by side must
+    # surface as one, not as a broken pool or another exception type
+    from rfe_pyro.processes import spawn_pool
+
+    with spawn_pool(1) as pool, pytest.raises(svi.TrainingError, match="diverged at step 7"):
+        pool.submit(_diverge_in_a_worker, "diverged at step 7").result()
