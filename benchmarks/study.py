@@ -163,6 +163,13 @@ CONFIGS = {
     "the posterior recipe, the refit from both starts": _R9,
     "the posterior recipe from both starts, the data's own tire file": [
         *_R9, "--tire", "{data}/tire_front.tir"],
+    # w fitted on two held-out runs is as good as they are typical (0.18 on one second-tire
+    # dataset whose test rows want about 0.5): fitted to every training run, out of fold
+    "the posterior recipe from both starts, the population weight cross-fitted": [
+        *_R9, "--prior", "state:min_scale=0.08,population_mix=true,population_fit=cross_fit"],
+    "the posterior recipe from both starts, cross-fitted, the data's own tire file": [
+        *_R9, "--prior", "state:min_scale=0.08,population_mix=true,population_fit=cross_fit",
+        "--tire", "{data}/tire_front.tir"],
     # at small scale the adaptive envelope was neutral on the refit's held-out objective
     # (better on 2 of 6 demo seeds) and lowered the envelope KL a little (0.135 -> 0.128):
     # measured here at paper scale before it could become the default

@@ -7,6 +7,7 @@ prior's support) for labelled rows, so that the latent means friction (paper Sec
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -20,8 +21,12 @@ from rfe_pyro.data.schema import MU_LOC, MU_SCALE, SLIP_REF
 from rfe_pyro.distributions import NormalMixture1D, TruncatedNormal, Where1D, scaled_beta
 from rfe_pyro.nets import MLP, Normalizer
 
-__all__ = ["LabelSigma", "NormalPrior", "TruncatedNormalPrior", "BetaPrior", "StatePrior",
-           "MixturePrior"]
+__all__ = ["POPULATION_FITS", "LabelSigma", "NormalPrior", "TruncatedNormalPrior", "BetaPrior",
+           "StatePrior", "MixturePrior"]
+
+
+#: what a StatePrior's population weight is fitted to (``population_fit``)
+POPULATION_FITS = ("held_out", "cross_fit")
 
 
 @dataclass(frozen=True)
@@ -177,13 +182,19 @@ class StatePrior(nn.Module):
 
     ``population_mix``: the unlabelled rows' prior becomes
     ``(1 - w) Normal(m(state), s(state)) + w * population``, with ``w`` fitted by maximum
-    likelihood to the held-out runs' labels once the tire model is fitted
-    (:meth:`calibrate`, called by training before the guide's refit). Fitted on the training
-    runs, p(mu | state) is right there and over-confident on new maneuvers (paper-scale
-    continuous data: z-scores' sd 0.94 on the training runs, 1.42 and 1.25 on the held-out
-    ones, two seeds); the population component carries the runs it does not predict. The
-    guide's closed-form label update divides out the Normal, exact while the tire model is
-    fitted (w = 0 until then); the guide refitted afterwards is the unlabelled posterior.
+    likelihood to held-out labels once the tire model is fitted (:meth:`calibrate`, called
+    by training before the guide's refit). Fitted on the training runs, p(mu | state) is
+    right there and over-confident on new maneuvers (paper-scale continuous data: z-scores'
+    sd 0.94 on the training runs, 1.42 and 1.25 on the held-out ones, two seeds); the
+    population component carries the runs it does not predict. The guide's closed-form
+    label update divides out the Normal, exact while the tire model is fitted (w = 0 until
+    then); the guide refitted afterwards is the unlabelled posterior.
+
+    ``population_fit`` says which held-out labels ``w`` is fitted to: "held_out", the
+    held-out runs' under this prior (few runs at small scale: 2 of 10, so ``w`` is as good
+    as those two runs are typical), or "cross_fit", every training run's under a prior
+    fitted without it (:func:`rfe_pyro.inference.prior_fit.cross_fitted_kernel`, folds of
+    runs, each fold's prior started afresh by :meth:`restarted`).
     """
 
     name = "state"
@@ -192,16 +203,23 @@ class StatePrior(nn.Module):
 
     def __init__(self, normalizer: Normalizer, hidden: Sequence[int] = (32, 32),
                  activation: str = "tanh", min_scale: float = 0.02,
-                 population_mix: bool = False) -> None:
+                 population_mix: bool = False, population_fit: str = "held_out") -> None:
         super().__init__()
         if not 0 < min_scale < MU_SCALE:
             raise ValueError(f"StatePrior.min_scale must be in (0, {MU_SCALE})")
         if not isinstance(population_mix, bool):
             raise ValueError("StatePrior.population_mix must be true or false, got "
                              f"{population_mix!r}")
+        if population_fit not in POPULATION_FITS:
+            raise ValueError(f"StatePrior.population_fit must be one of {POPULATION_FITS}, "
+                             f"got {population_fit!r}")
+        if population_fit != "held_out" and not population_mix:
+            raise ValueError("StatePrior.population_fit is how the population weight is "
+                             "fitted: it needs population_mix=true")
         self.normalizer = normalizer
         self.min_scale = float(min_scale)
         self.population_mix = population_mix
+        self.population_fit = population_fit
         #: the population component's weight w; 0 until :meth:`calibrate` (saved with the model)
         self.register_buffer("population_weight", torch.zeros(()))
         self.net = MLP(3, tuple(hidden), 2, activation)
@@ -258,11 +276,35 @@ class StatePrior(nn.Module):
         guide): the optional calibration contract of :class:`models.protocols.Prior`."""
         return self.population_mix
 
+    @property
+    def cross_fits(self) -> bool:
+        """Whether :meth:`calibrate` takes each training row's out-of-fold kernel instead
+        of the held-out runs (``population_fit="cross_fit"``)."""
+        return self.population_mix and self.population_fit == "cross_fit"
+
+    def restarted(self, seed: int) -> StatePrior:
+        """A copy of this prior with p(mu | state) started afresh under ``seed`` (hidden
+        layers drawn anew, the output at the population prior) and ``w`` = 0: a cross-fit
+        fold's start. The global random stream is left as it was."""
+        new = copy.deepcopy(self)
+        new.population_weight.zero_()
+        with torch.random.fork_rng():
+            torch.manual_seed(seed)
+            for m in new.net.modules():
+                if isinstance(m, nn.Linear):
+                    m.reset_parameters()
+        nn.init.zeros_(new.net[-1].weight)
+        nn.init.zeros_(new.net[-1].bias)
+        return new
+
     @torch.no_grad()
-    def calibrate(self, inputs: Tensor, mu: Tensor, iterations: int = 2000) -> dict:
+    def calibrate(self, inputs: Tensor, mu: Tensor, kernel: tuple[Tensor, Tensor] | None = None,
+                  iterations: int = 2000) -> dict:
         """With ``population_mix``, fit ``w`` to held-out rows' labels ``mu`` (NaN:
         unlabelled) by maximum likelihood (EM over the two fixed components; the log
-        likelihood is concave in w) and return what it did."""
+        likelihood is concave in w) and return what it did. ``kernel``: the rows' (loc,
+        scale) of p(mu | state) when it is not this prior's own (a cross-fit's out-of-fold
+        kernel, one per row of ``inputs``)."""
         if not self.population_mix:
             raise ValueError("StatePrior.calibrate: nothing to calibrate without "
                              "population_mix")
@@ -270,7 +312,11 @@ class StatePrior(nn.Module):
         if not bool(keep.any()):
             raise ValueError("StatePrior.calibrate needs held-out rows with labels (mu)")
         y = mu[keep].double()
-        loc, scale = (t.double() for t in self.state_kernel(inputs[keep]))
+        if kernel is not None and any(t.shape != mu.shape for t in kernel):
+            raise ValueError("StatePrior.calibrate: kernel must be (loc, scale) per row of mu")
+        rows = (t[keep] for t in kernel) if kernel is not None else self.state_kernel(
+            inputs[keep])
+        loc, scale = (t.double() for t in rows)
         la = dist.Normal(loc, scale).log_prob(y)
         lb = dist.Normal(self.population.loc, self.population.scale).log_prob(y)
         w = torch.tensor(0.5, dtype=torch.float64)
@@ -284,7 +330,8 @@ class StatePrior(nn.Module):
         self.population_weight.fill_(float(w))
         nll = -self._mixed(loc, scale).log_prob(y).mean()  # the prior it now is
         return {"population_weight": float(self.population_weight), "rows": int(keep.sum()),
-                "held_out_nll_state_only": float(-la.mean()), "held_out_nll": float(nll)}
+                "held_out_nll_state_only": float(-la.mean()), "held_out_nll": float(nll),
+                "fit": "held_out" if kernel is None else "cross_fit"}
 
     def distribution(self, inputs: Tensor, mu_label: Tensor | None = None,
                      sigma: LabelSigma = LabelSigma()) -> dist.Distribution:

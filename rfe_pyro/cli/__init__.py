@@ -300,8 +300,11 @@ def _print_trained(run, out: Path) -> None:
           f"{' (early stop)' if h['stopped_early'] else ''}")
     cal = h.get("prior_calibration") or {}
     if cal:
-        print(f"then the prior's population weight fitted to {cal['rows']:,} held-out rows' "
-              f"labels: w = {cal['population_weight']:.3f} (their -log p(mu) "
+        which = (f"every run's rows' labels out of fold ({cal['rows']:,} rows, {cal['folds']} "
+                 "folds of runs)" if cal.get("fit") == "cross_fit"
+                 else f"{cal['rows']:,} held-out rows' labels")
+        print(f"then the prior's population weight fitted to {which}: "
+              f"w = {cal['population_weight']:.3f} (their -log p(mu) "
               f"{cal['held_out_nll_state_only']:.3f} -> {cal['held_out_nll']:.3f} nats/row)")
     if refit:
         best_ce = kept_val(refit)

@@ -33,6 +33,7 @@ from rfe_pyro.inference.objectives import (
     SimulatedPosteriorFit,
     StateEnvelope,
 )
+from rfe_pyro.inference.prior_fit import cross_fitted_kernel
 from rfe_pyro.processes import module_bytes, module_from_bytes, spawn_pool, spawnable
 
 __all__ = ["TrainConfig", "FitResult", "TrainingError", "EarlyStopping", "fit", "fit_guide",
@@ -695,16 +696,29 @@ def check_prior_calibration(model: nn.Module, config: TrainConfig) -> None:
                          "labels: it needs val_fraction > 0")
 
 
-def _calibrate_prior(model: nn.Module, val: TireData | None, labels: Tensor | None) -> dict:
-    """The prior's own fit to the held-out runs' ``labels`` (their labelled rows' mu, NaN
-    elsewhere; ``prior.calibrate``), once the tire model is fitted and before the guide's
-    refit; {} for a prior with none."""
+def _calibrate_prior(model: nn.Module, val: TireData | None, labels: Tensor | None,
+                     data: TireData, data_labels: Tensor, config: TrainConfig,
+                     steps: int) -> dict:
+    """The prior's own fit to held-out labels (``prior.calibrate``), once the tire model is
+    fitted and before the guide's refit; {} for a prior with none. By default the held-out
+    runs' ``labels`` (their labelled rows' mu, NaN elsewhere); a prior that ``cross_fits``
+    gets every run's labels (``data_labels`` on ``data``, then ``labels`` on ``val``) with
+    each row's out-of-fold kernel (:func:`~rfe_pyro.inference.prior_fit.cross_fitted_kernel`,
+    each fold fitted for the tire model's ``steps`` at its batch size and learning rate)."""
     if not _calibrates(model):
         return {}
     if val is None or labels is None:
         raise ValueError(f"the {type(model.prior).__name__} (population_mix) needs held-out "
                          "runs (val_fraction > 0)")
-    return model.prior.calibrate(val.inputs, labels)
+    if not getattr(model.prior, "cross_fits", False):
+        return model.prior.calibrate(val.inputs, labels)
+    inputs = torch.cat([data.inputs, val.inputs])
+    mu = torch.cat([data_labels, labels])
+    kernel, done = cross_fitted_kernel(model.prior, inputs, mu,
+                                       torch.cat([data.run_id, val.run_id]), steps=steps,
+                                       batch_size=config.batch_size, lr=config.lr,
+                                       seed=config.seed)
+    return {**model.prior.calibrate(inputs, mu, kernel), **done}
 
 
 def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | None,
@@ -1039,7 +1053,8 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     # the gradients of the last step are still in .grad (zeroed only before a backward)
     res.convergence = convergence_report(res, config, _grad_norm(opt))
     if config.guide_fit in GUIDE_REFITS:
-        res.prior_calibration = _calibrate_prior(model, val, val_kw.get("mu_label"))
+        res.prior_calibration = _calibrate_prior(model, val, val_kw.get("mu_label"), data,
+                                                 mu_label, config, max(res.best_step, 1))
         res.guide_fit = fit_guide(model, guide, data, val, config, _refit_starts(
             config.guide_start, guide.state_dict(), built), workers)
     res.seconds = seconds0 + time.perf_counter() - t0

@@ -5,6 +5,7 @@ prior, and a run with it saves and reloads."""
 from __future__ import annotations
 
 import pyro.poutine as poutine
+import pytest
 import torch
 
 from guides.amortized import LabelUpdate
@@ -194,19 +195,64 @@ def test_population_mix_without_a_guide_refit_is_refused_before_anything_is_writ
     assert list(tmp_path.iterdir()) == []
 
 
-def test_population_mix_run_fits_the_weight_and_reloads_it(small_dataset, tmp_path) -> None:
+@pytest.mark.parametrize("fit", ["held_out", "cross_fit"])
+def test_population_mix_run_fits_the_weight_and_reloads_it(small_dataset, tmp_path, fit,
+                                                           capsys) -> None:
     import json
 
     import rfe_pyro
     from rfe_pyro.cli import main
+    from rfe_pyro.data.io import load_table
+    from rfe_pyro.data.tensors import TireData
 
     out = tmp_path / "run"
     assert main(["train", "--recipe", "paper",
                  str(small_dataset), "--out", str(out), "--steps", "40",
                  "--batch-size", "256", "--cut", "--labelled-fraction", "1",
-                 "--guide-fit", "simulated", "--prior", "state:hidden=[16],population_mix=true",
-                 "--no-baseline", "--quiet"]) == 0
+                 "--guide-fit", "simulated", "--prior",
+                 f"state:hidden=[16],population_mix=true,population_fit={fit}",
+                 "--no-baseline"]) == 0
     cal = json.loads((out / "history.json").read_text())["prior_calibration"]
-    w = rfe_pyro.load_run(out).model.prior.population_weight
-    assert cal["rows"] > 0 and 0 < cal["population_weight"] < 1
-    assert float(w) == cal["population_weight"]
+    run = rfe_pyro.load_run(out)
+    assert cal["rows"] > 0 and 0 < cal["population_weight"] < 1 and cal["fit"] == fit
+    assert float(run.model.prior.population_weight) == cal["population_weight"]
+    assert run.model.prior.population_fit == fit
+    said = capsys.readouterr().out
+    if fit == "cross_fit":  # every training run's labels, out of fold
+        runs = len(torch.unique(TireData.from_frame(
+            load_table(small_dataset / "train.parquet"), ("Fx", "Fy")).run_id))
+        assert cal["folds"] == min(10, runs) and cal["runs"] == runs
+        assert "out of fold" in said
+    else:
+        assert "held-out rows' labels" in said
+
+
+def test_population_fit_is_validated() -> None:
+    import pytest
+
+    norm = Normalizer(2)
+    with pytest.raises(ValueError, match="population_fit must be one of"):
+        build_model(ModelSpec(prior="state", prior_args={
+            "population_mix": True, "population_fit": "crossfit"}), norm)
+    with pytest.raises(ValueError, match="needs population_mix=true"):
+        build_model(ModelSpec(prior="state", prior_args={"population_fit": "cross_fit"}), norm)
+    prior, data, loc, scale = _mixing_prior(64)
+    with pytest.raises(ValueError, match="kernel must be"):
+        prior.calibrate(data.inputs, data.mu, (loc[:10], scale[:10]))
+
+
+def test_restarted_prior_starts_at_the_population_and_leaves_the_stream() -> None:
+    prior, data, loc, scale = _mixing_prior(256)
+    prior.population_weight.fill_(0.25)
+    state = torch.get_rng_state()
+    a, b = prior.restarted(5), prior.restarted(5)
+    assert torch.equal(torch.get_rng_state(), state)
+    assert float(a.population_weight) == 0 and float(prior.population_weight) == 0.25
+    with torch.no_grad():
+        a_loc, a_scale = a.state_kernel(data.inputs)
+    assert torch.allclose(a_loc, torch.full_like(a_loc, 0.55))
+    assert torch.allclose(a_scale, torch.full_like(a_scale, 0.3))
+    assert torch.equal(prior.state_kernel(data.inputs)[0], loc)  # the original untouched
+    first = [p for n, p in a.net.named_parameters() if n == "0.weight"][0]
+    assert torch.equal(first, [p for n, p in b.net.named_parameters() if n == "0.weight"][0])
+    assert not torch.equal(first, prior.restarted(6).net[0].weight)

@@ -1,0 +1,87 @@
+"""Cross-fitting a learned prior: out of fold, p(mu | state) is over-confident where it
+memorized runs and not where the state predicts friction, and the population weight fitted
+to its out-of-fold kernels says so both ways."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from models import ModelSpec, build_model
+from rfe_pyro.data.tensors import TireData
+from rfe_pyro.inference.prior_fit import cross_fitted_kernel
+from rfe_pyro.nets import Normalizer
+from tests.helpers import synthetic
+
+RUNS = 8
+
+
+def _prior(data: TireData):
+    norm = Normalizer(2).fit(data.inputs, data.obs)
+    return build_model(ModelSpec(prior="state", prior_args={
+        "population_mix": True, "population_fit": "cross_fit"}), norm).prior
+
+
+def _runs_in_bands(n: int = 4000, state_says: bool = False) -> TireData:
+    """Each run drives in its own band of loads. ``state_says``: friction follows the load
+    in every run (a prior learned on other runs predicts it); otherwise each run has its own
+    random friction, which a prior learns in-sample and cannot predict for a new run."""
+    d = synthetic(n, runs=RUNS)
+    g = torch.Generator().manual_seed(11)
+    band = d.run_id.double()
+    fz = 2500 + 5000 * (band + torch.rand(n, generator=g, dtype=torch.float64)) / RUNS
+    per_run = 0.1 + 0.9 * torch.rand(RUNS, generator=g, dtype=torch.float64)
+    mu = ((0.1 + 0.9 * (fz - 2500) / 5000) if state_says else per_run[d.run_id]) + (
+        0.02 * torch.randn(n, generator=g, dtype=torch.float64))
+    inputs = d.inputs.clone()
+    inputs[:, 2] = fz.to(inputs.dtype)
+    return TireData(inputs, d.obs, mu.to(d.mu.dtype), d.run_id, d.observe)
+
+
+def _fit_in_sample(prior, d: TireData) -> None:
+    opt = torch.optim.Adam(prior.net.parameters(), lr=1e-2)
+    for _ in range(300):
+        opt.zero_grad()
+        (-prior.label_log_prob(d.inputs, d.mu).mean()).backward()
+        opt.step()
+
+
+@pytest.mark.parametrize("state_says", [False, True])
+def test_cross_fitted_weight_is_large_only_where_the_prior_memorized_runs(state_says) -> None:
+    d = _runs_in_bands(state_says=state_says)
+    prior = _prior(d)
+    _fit_in_sample(prior, d)
+    in_sample = prior.calibrate(d.inputs, d.mu)["population_weight"]
+    stream = torch.get_rng_state()
+    kernel, done = cross_fitted_kernel(prior, d.inputs, d.mu, d.run_id, steps=300,
+                                       batch_size=512, lr=1e-2, seed=0)
+    assert torch.equal(torch.get_rng_state(), stream)
+    assert done["folds"] == RUNS and done["runs"] == RUNS  # leave one run out
+    assert bool(torch.isfinite(kernel[0]).all() and (kernel[1] > 0).all())
+    res = prior.calibrate(d.inputs, d.mu, kernel)
+    assert res["fit"] == "cross_fit" and float(prior.population_weight) == res[
+        "population_weight"]
+    assert in_sample < 0.05  # in sample, every prior looks right
+    if state_says:
+        assert res["population_weight"] < 0.1
+    else:
+        assert res["population_weight"] > 0.5
+
+
+def test_cross_fit_deals_runs_into_folds_and_skips_unlabelled_rows() -> None:
+    d = _runs_in_bands(2000, state_says=True)
+    prior = _prior(d)
+    mu = torch.where(d.run_id == 3, torch.nan, d.mu)  # one run without labels
+    (loc, scale), done = cross_fitted_kernel(prior, d.inputs, mu, d.run_id, steps=20,
+                                             batch_size=256, lr=1e-2, seed=0, folds=3)
+    assert done["folds"] == 3 and done["runs"] == RUNS - 1
+    assert bool(loc[d.run_id == 3].isnan().all() and loc[d.run_id != 3].isfinite().all())
+    again, _ = cross_fitted_kernel(prior, d.inputs, mu, d.run_id, steps=20, batch_size=256,
+                                   lr=1e-2, seed=0, folds=3)
+    assert torch.equal(again[0].nan_to_num(), loc.nan_to_num())  # the same seed, the same
+    with pytest.raises(ValueError, match="at least two runs"):
+        cross_fitted_kernel(prior, d.inputs, torch.where(d.run_id == 0, d.mu, torch.nan),
+                            d.run_id, steps=5, batch_size=8, lr=1e-2, seed=0)
+    with pytest.raises(ValueError, match="steps and batch_size"):
+        cross_fitted_kernel(prior, d.inputs, mu, d.run_id, steps=0, batch_size=8, lr=1e-2,
+                            seed=0)
