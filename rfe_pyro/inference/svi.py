@@ -37,7 +37,7 @@ from rfe_pyro.inference.prior_fit import cross_fitted_kernel
 from rfe_pyro.processes import module_bytes, module_from_bytes, spawn_pool, spawnable
 
 __all__ = ["TrainConfig", "FitResult", "TrainingError", "EarlyStopping", "fit", "fit_guide",
-           "make_elbo", "frozen",
+           "make_elbo", "frozen", "recalibrate_prior",
            "label_rows", "Minibatches", "joint_parameters", "load_checkpoint"]
 
 
@@ -719,6 +719,27 @@ def _calibrate_prior(model: nn.Module, val: TireData | None, labels: Tensor | No
                                        batch_size=config.batch_size, lr=config.lr,
                                        seed=config.seed)
     return {**model.prior.calibrate(inputs, mu, kernel), **done}
+
+
+def recalibrate_prior(model: nn.Module, data: TireData, config: TrainConfig, steps: int,
+                      population_fit: str | None = None) -> dict:
+    """Fit a trained model's prior to held-out labels again, as :func:`fit` did with this
+    ``config`` on the training table ``data`` (the same held-out runs, the same labels),
+    with ``population_fit`` in place of the prior's own when given ("held_out" or
+    "cross_fit"; ``steps``: each cross-fit fold's, the tire model's best step in training).
+    The prior keeps the new weight; the guide is not refitted. What a benchmark uses to
+    weigh one population fit against the other on a run."""
+    if not _calibrates(model):
+        raise ValueError(f"the {type(model.prior).__name__} has no fit to held-out labels")
+    data, val, mu_label = _split_and_label(data, None, config)
+    labels = None if val is None else label_rows(val.mu, config.labelled_fraction,
+                                                 config.seed + 2)
+    own = model.prior.population_fit
+    model.prior.population_fit = population_fit or own
+    try:
+        return _calibrate_prior(model, val, labels, data, mu_label, config, steps)
+    finally:
+        model.prior.population_fit = own
 
 
 def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | None,

@@ -204,6 +204,7 @@ def test_population_mix_run_fits_the_weight_and_reloads_it(small_dataset, tmp_pa
     from rfe_pyro.cli import main
     from rfe_pyro.data.io import load_table
     from rfe_pyro.data.tensors import TireData
+    from rfe_pyro.inference.svi import TrainConfig, recalibrate_prior
 
     out = tmp_path / "run"
     assert main(["train", "--recipe", "paper",
@@ -218,9 +219,18 @@ def test_population_mix_run_fits_the_weight_and_reloads_it(small_dataset, tmp_pa
     assert float(run.model.prior.population_weight) == cal["population_weight"]
     assert run.model.prior.population_fit == fit
     said = capsys.readouterr().out
+    # fitted again as training fitted it (what benchmarks/population_fit.py relies on): the
+    # same weight, and the other fit without changing the prior's own
+    train = TireData.from_frame(load_table(small_dataset / "train.parquet"), ("Fx", "Fy"))
+    config = TrainConfig(**run.config["train"])
+    steps = json.loads((out / "history.json").read_text())["best_step"]
+    assert recalibrate_prior(run.model, train, config, steps)["population_weight"] == cal[
+        "population_weight"]
+    other = "held_out" if fit == "cross_fit" else "cross_fit"
+    assert recalibrate_prior(run.model, train, config, steps, other)["fit"] == other
+    assert run.model.prior.population_fit == fit
     if fit == "cross_fit":  # every training run's labels, out of fold
-        runs = len(torch.unique(TireData.from_frame(
-            load_table(small_dataset / "train.parquet"), ("Fx", "Fy")).run_id))
+        runs = len(torch.unique(train.run_id))
         assert cal["folds"] == min(10, runs) and cal["runs"] == runs
         assert "out of fold" in said
     else:

@@ -1,0 +1,128 @@
+"""Which labels should a learned prior's population weight be fitted to?
+
+A StatePrior with ``population_mix`` mixes p(mu | state) with the population prior by a
+weight w fitted to labels it did not learn from: the held-out runs' ("held_out", two runs
+at small scale) or every training run's out of fold ("cross_fit",
+:func:`rfe_pyro.inference.prior_fit.cross_fitted_kernel`). For each trained run this fits w
+both ways again, as training did (the same held-out runs and labels; each fold for the tire
+model's best step), and scores the run's model's exact posterior (quadrature) on the same
+test rows under each w: the coverage of the truth by its central 68 / 95 / 99 % intervals,
+its log loss and whether every level is within 4 points. The guide is not refitted: a guide
+refitted to the model inherits its exact posterior's coverage (within 0.1-3 points on the
+second tire's runs, `gap_split.py`), so this weighs the two fits on a run without
+retraining it. Run (minutes per run on one core):
+
+    .venv/bin/python benchmarks/population_fit.py RUN_DIR [RUN_DIR ...] --rows 6000
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+from _page import (  # the helpers beside this script
+    NOMINAL,
+    add_page_arguments,
+    check_page,
+    spread_cell,
+    within_points,
+    write_page,
+)
+
+FITS = ("held_out", "cross_fit")
+
+
+def weigh(run_dir: Path, rows: int, seed: int, grid: int) -> dict:
+    """Both fits of ``run_dir``'s population weight and its model's exact posterior's
+    scores on at most ``rows`` test rows under each."""
+    from rfe_pyro import load_run
+    from rfe_pyro.data.tensors import TireData
+    from rfe_pyro.evaluation.metrics import coverage
+    from rfe_pyro.evaluation.workflow import run_data
+    from rfe_pyro.inference.svi import TrainConfig, recalibrate_prior
+    from rfe_pyro.references.nuts import quadrature_posterior
+
+    run = load_run(run_dir)
+    rd = run.config
+    prior = run.model.prior
+    if not getattr(prior, "population_mix", False):
+        raise SystemExit(f"{run_dir}: its prior has no population weight (a StatePrior with "
+                         "population_mix=true is needed)")
+    data = run_data(run)
+    observe = tuple(rd["model"]["observe"])
+    config = TrainConfig(**{**rd["train"], "progress": False})
+    train = TireData.from_frame(data.train, observe)
+    test = TireData.from_frame(data.test.sample(min(rows, len(data.test)), random_state=seed),
+                               observe)
+    saved = float(prior.population_weight)
+    out: dict = {"run": str(run_dir), "rows": len(test), "saved_w": saved}
+    for fit in FITS:
+        cal = recalibrate_prior(run.model, train, config, int(run.history["best_step"]), fit)
+        exact = quadrature_posterior(run.model, test, grid_size=grid)
+        out[fit] = {"w": cal["population_weight"], "folds": cal.get("folds"),
+                    "seconds": cal.get("seconds"), "nll": float(np.mean(exact.nll)),
+                    "coverage": [100 * coverage(exact.pit, lv / 100) for lv in NOMINAL]}
+    # the held-out fit done again is the run's own: the reconstruction is the training's
+    out["held_out_matches"] = abs(out["held_out"]["w"] - saved) < 1e-6
+    return out
+
+
+def _name(run: str, runs: list[str]) -> str:
+    p = Path(run)
+    clash = [Path(r).name for r in runs].count(p.name) > 1
+    return f"{p.parent.name}/{p.name}" if clash else p.name
+
+
+def table(out: list[dict]) -> list[str]:
+    runs = [r["run"] for r in out]
+    lines = ["| run | rows | w held-out / cross-fitted (folds, s) | coverage held-out w | "
+             "coverage cross-fitted w | -log p held-out / cross-fitted | within 4 points |",
+             "|---|---|---|---|---|---|---|"]
+    for r in out:
+        h, c = r["held_out"], r["cross_fit"]
+        ok = within_points(np.array([h["coverage"], c["coverage"]]))
+        mark = "" if r["held_out_matches"] else " (the saved w differs!)"
+        lines.append(
+            f"| {_name(r['run'], runs)} | {r['rows']} | {h['w']:.3f}{mark} / {c['w']:.3f} "
+            f"({c['folds']}, {c['seconds']:.0f}) | "
+            + " / ".join(f"{v:.1f}" for v in h["coverage"]) + " | "
+            + " / ".join(f"{v:.1f}" for v in c["coverage"])
+            + f" | {h['nll']:.3f} / {c['nll']:.3f} | {'yes' if ok[0] else 'no'} / "
+            f"{'yes' if ok[1] else 'no'} |")
+    if len(out) > 1:
+        for fit, label in zip(FITS, ("held-out", "cross-fitted"), strict=True):
+            cov = np.array([r[fit]["coverage"] for r in out])
+            lines.append(f"| over the runs, {label} w | | | "
+                         + " / ".join(spread_cell(cov[:, j], ".1f") for j in range(3))
+                         + f" | | | {int(within_points(cov).sum())} of {len(out)} |")
+    return lines
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", type=Path)
+    ap.add_argument("--rows", type=int, default=6000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--grid", type=int, default=801)
+    add_page_arguments(ap, "population weight: held-out runs or cross-fitted")
+    args = ap.parse_args()
+    check_page(args)
+    torch.set_num_threads(1)  # tiny networks, per-row quadrature: one thread is fastest
+    out = []
+    for r in args.runs:
+        out.append(weigh(r, args.rows, args.seed, args.grid))
+        print(table(out[-1:])[-1], flush=True)
+    lines = table(out)
+    print("\n".join(lines))
+    write_page(args, "The population weight: fitted to the held-out runs or cross-fitted",
+               "; each run's model's exact posterior (quadrature, not the guide) on the same "
+               "test rows under w fitted to the held-out runs (the run's own) and to every "
+               "training run out of fold; coverage at 68 / 95 / 99 %, mean -log density at "
+               "the truth; the last rows the mean (sd) [min, max] over the runs and how "
+               "many are within 4 points at every level.", lines)
+
+
+if __name__ == "__main__":
+    main()
