@@ -17,8 +17,10 @@ class Prior(Protocol):
 
     ``gaussian_params``: (loc, scale) of a Gaussian kernel for the guide's closed-form label
     update, or None when there is none. A prior fitted to held-out runs after the tire model
-    has ``calibrates`` True and ``calibrate(inputs, mu) -> dict`` (labels NaN where
-    unlabelled), which training calls before refitting the guide."""
+    has ``calibrates`` True and ``calibrate(inputs, mu, kernel=None) -> dict`` (labels NaN
+    where unlabelled), which training calls before refitting the guide; one whose
+    ``cross_fits`` is True gets every training run's rows with their out-of-fold kernels,
+    fitted from ``restarted(seed)`` copies (:mod:`rfe_pyro.inference.prior_fit`)."""
 
     @property
     def support(self) -> tuple[float, float]: ...
