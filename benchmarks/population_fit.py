@@ -2,9 +2,10 @@
 
 A StatePrior with ``population_mix`` mixes p(mu | state) with the population prior by a
 weight w fitted to labels it did not learn from: the held-out runs' ("held_out", two runs
-at small scale) or every training run's out of fold ("cross_fit",
+at small scale) or every training run's out of fold, folds of runs ("cross_fit") or one
+maneuver out at a time ("cross_fit_maneuvers";
 :func:`rfe_pyro.inference.prior_fit.cross_fitted_kernel`). For each trained run this fits w
-both ways again, as training did (the same held-out runs and labels; each fold for the tire
+all three ways again, as training did (the same held-out runs and labels; each fold for the tire
 model's best step), and scores the run's model's exact posterior (quadrature) on the same
 test rows under each w: the coverage of the truth by its central 68 / 95 / 99 % intervals,
 its log loss and whether every level is within 4 points. The guide is not refitted: a guide
@@ -31,11 +32,12 @@ from _page import (  # the helpers beside this script
     write_page,
 )
 
-FITS = ("held_out", "cross_fit")
+FITS = ("held_out", "cross_fit", "cross_fit_maneuvers")
+LABELS = ("held-out", "runs out of fold", "maneuvers out of fold")
 
 
 def weigh(run_dir: Path, rows: int, seed: int, grid: int) -> dict:
-    """Both fits of ``run_dir``'s population weight and its model's exact posterior's
+    """Each fit of ``run_dir``'s population weight and its model's exact posterior's
     scores on at most ``rows`` test rows under each."""
     from rfe_pyro import load_run
     from rfe_pyro.data.tensors import TireData
@@ -56,16 +58,16 @@ def weigh(run_dir: Path, rows: int, seed: int, grid: int) -> dict:
     train = TireData.from_frame(data.train, observe)
     test = TireData.from_frame(data.test.sample(min(rows, len(data.test)), random_state=seed),
                                observe)
-    saved = float(prior.population_weight)
-    out: dict = {"run": str(run_dir), "rows": len(test), "saved_w": saved}
+    saved, own = float(prior.population_weight), prior.population_fit
+    out: dict = {"run": str(run_dir), "rows": len(test), "saved_w": saved, "own_fit": own}
     for fit in FITS:
         cal = recalibrate_prior(run.model, train, config, int(run.history["best_step"]), fit)
         exact = quadrature_posterior(run.model, test, grid_size=grid)
         out[fit] = {"w": cal["population_weight"], "folds": cal.get("folds"),
                     "seconds": cal.get("seconds"), "nll": float(np.mean(exact.nll)),
                     "coverage": [100 * coverage(exact.pit, lv / 100) for lv in NOMINAL]}
-    # the held-out fit done again is the run's own: the reconstruction is the training's
-    out["held_out_matches"] = abs(out["held_out"]["w"] - saved) < 1e-6
+    # the run's own fit done again is its saved w: the reconstruction is the training's
+    out["own_matches"] = abs(out[own]["w"] - saved) < 1e-6
     return out
 
 
@@ -77,26 +79,31 @@ def _name(run: str, runs: list[str]) -> str:
 
 def table(out: list[dict]) -> list[str]:
     runs = [r["run"] for r in out]
-    lines = ["| run | rows | w held-out / cross-fitted (folds, s) | coverage held-out w | "
-             "coverage cross-fitted w | -log p held-out / cross-fitted | within 4 points |",
-             "|---|---|---|---|---|---|---|"]
+    head = " / ".join(LABELS)
+    lines = [f"| run | rows | w {head} | cross-fit folds, s | "
+             + " | ".join(f"coverage, {lb} w" for lb in LABELS)
+             + f" | -log p {head} | within 4 points |", "|---|---|---|---|"
+             + "---|" * len(FITS) + "---|---|"]
     for r in out:
-        h, c = r["held_out"], r["cross_fit"]
-        ok = within_points(np.array([h["coverage"], c["coverage"]]))
-        mark = "" if r["held_out_matches"] else " (the saved w differs!)"
+        ok = within_points(np.array([r[f]["coverage"] for f in FITS]))
+        mark = "" if r["own_matches"] else f" (its own {r['own_fit']} w is not the saved one!)"
         lines.append(
-            f"| {_name(r['run'], runs)} | {r['rows']} | {h['w']:.3f}{mark} / {c['w']:.3f} "
-            f"({c['folds']}, {c['seconds']:.0f}) | "
-            + " / ".join(f"{v:.1f}" for v in h["coverage"]) + " | "
-            + " / ".join(f"{v:.1f}" for v in c["coverage"])
-            + f" | {h['nll']:.3f} / {c['nll']:.3f} | {'yes' if ok[0] else 'no'} / "
-            f"{'yes' if ok[1] else 'no'} |")
+            f"| {_name(r['run'], runs)} | {r['rows']} | "
+            + " / ".join(f"{r[f]['w']:.3f}" for f in FITS) + mark + " | "
+            + ", ".join(f"{r[f]['folds']} in {r[f]['seconds']:.0f}" for f in FITS[1:]) + " | "
+            + " | ".join(" / ".join(f"{v:.1f}" for v in r[f]["coverage"]) for f in FITS)
+            + " | " + " / ".join(f"{r[f]['nll']:.3f}" for f in FITS) + " | "
+            + " / ".join("yes" if k else "no" for k in ok) + " |")
     if len(out) > 1:
-        for fit, label in zip(FITS, ("held-out", "cross-fitted"), strict=True):
-            cov = np.array([r[fit]["coverage"] for r in out])
-            lines.append(f"| over the runs, {label} w | | | "
-                         + " / ".join(spread_cell(cov[:, j], ".1f") for j in range(3))
-                         + f" | | | {int(within_points(cov).sum())} of {len(out)} |")
+        cells = []
+        for f in FITS:
+            cov = np.array([r[f]["coverage"] for r in out])
+            cells.append("<br>".join(spread_cell(cov[:, j], ".1f") for j in range(3)))
+        nll = " / ".join(f"{np.mean([r[f]['nll'] for r in out]):.3f}" for f in FITS)
+        n = " / ".join(str(int(within_points(np.array([r[f]["coverage"] for r in out])).sum()))
+                       for f in FITS)
+        lines.append(f"| over the runs: mean (sd) [min, max] | | | | {' | '.join(cells)} | "
+                     f"{nll} | {n} of {len(out)} |")
     return lines
 
 
@@ -119,9 +126,9 @@ def main() -> None:
     write_page(args, "The population weight: fitted to the held-out runs or cross-fitted",
                "; each run's model's exact posterior (quadrature, not the guide) on the same "
                "test rows under w fitted to the held-out runs (the run's own) and to every "
-               "training run out of fold; coverage at 68 / 95 / 99 %, mean -log density at "
-               "the truth; the last rows the mean (sd) [min, max] over the runs and how "
-               "many are within 4 points at every level.", lines)
+               "training run out of fold, folds of runs or of maneuvers; coverage at 68 / 95 "
+               "/ 99 %, mean -log density at the truth; the last row the mean (sd) [min, max] "
+               "over the runs and how many are within 4 points at every level.", lines)
 
 
 if __name__ == "__main__":

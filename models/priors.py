@@ -25,8 +25,9 @@ __all__ = ["POPULATION_FITS", "LabelSigma", "NormalPrior", "TruncatedNormalPrior
            "StatePrior", "MixturePrior"]
 
 
-#: what a StatePrior's population weight is fitted to (``population_fit``)
-POPULATION_FITS = ("held_out", "cross_fit")
+#: what a StatePrior's population weight is fitted to (``population_fit``): the held-out
+#: runs, or every training run out of fold with folds of runs or of maneuvers
+POPULATION_FITS = ("held_out", "cross_fit", "cross_fit_maneuvers")
 
 
 @dataclass(frozen=True)
@@ -194,7 +195,10 @@ class StatePrior(nn.Module):
     held-out runs' under this prior (few runs at small scale: 2 of 10, so ``w`` is as good
     as those two runs are typical), or "cross_fit", every training run's under a prior
     fitted without it (:func:`rfe_pyro.inference.prior_fit.cross_fitted_kernel`, folds of
-    runs, each fold's prior started afresh by :meth:`restarted`).
+    runs, each fold's prior started afresh by :meth:`restarted`), or
+    "cross_fit_maneuvers", the same with one fold per maneuver (the table's ``maneuver``
+    column): what a prior says about a maneuver it never saw, as the test's held-out
+    maneuvers ask of it.
     """
 
     name = "state"
@@ -277,10 +281,13 @@ class StatePrior(nn.Module):
         return self.population_mix
 
     @property
-    def cross_fits(self) -> bool:
-        """Whether :meth:`calibrate` takes each training row's out-of-fold kernel instead
-        of the held-out runs (``population_fit="cross_fit"``)."""
-        return self.population_mix and self.population_fit == "cross_fit"
+    def cross_fits(self) -> str | None:
+        """What the folds of a cross-fit are ("runs" or "maneuvers") when :meth:`calibrate`
+        takes each training row's out-of-fold kernel instead of the held-out runs; None
+        when it takes the held-out runs."""
+        if not self.population_mix or self.population_fit == "held_out":
+            return None
+        return "maneuvers" if self.population_fit == "cross_fit_maneuvers" else "runs"
 
     def restarted(self, seed: int) -> StatePrior:
         """A copy of this prior with p(mu | state) started afresh under ``seed`` (hidden
@@ -331,7 +338,7 @@ class StatePrior(nn.Module):
         nll = -self._mixed(loc, scale).log_prob(y).mean()  # the prior it now is
         return {"population_weight": float(self.population_weight), "rows": int(keep.sum()),
                 "held_out_nll_state_only": float(-la.mean()), "held_out_nll": float(nll),
-                "fit": "held_out" if kernel is None else "cross_fit"}
+                "fit": "held_out" if kernel is None else self.population_fit}
 
     def distribution(self, inputs: Tensor, mu_label: Tensor | None = None,
                      sigma: LabelSigma = LabelSigma()) -> dist.Distribution:

@@ -301,7 +301,8 @@ def _print_trained(run, out: Path) -> None:
     cal = h.get("prior_calibration") or {}
     if cal:
         which = (f"every run's rows' labels out of fold ({cal['rows']:,} rows, {cal['folds']} "
-                 "folds of runs)" if cal.get("fit") == "cross_fit"
+                 f"folds of {cal.get('grouped_by', 'runs')})"
+                 if cal.get("fit", "held_out") != "held_out"
                  else f"{cal['rows']:,} held-out rows' labels")
         print(f"then the prior's population weight fitted to {which}: "
               f"w = {cal['population_weight']:.3f} (their -log p(mu) "

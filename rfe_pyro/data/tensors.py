@@ -33,13 +33,16 @@ def rows_per_chunk(per_row: int, itemsize: int = 4) -> int:
 @dataclass(frozen=True)
 class TireData:
     """``inputs`` (N, 3) = [kappa, alpha, Fz]; ``obs`` (N, n_forces); ``mu`` (N,) ground
-    truth or NaN; ``run_id`` (N,) for grouping (-1 when unknown)."""
+    truth or NaN; ``run_id`` (N,) for grouping (-1 when unknown); ``maneuver`` (N,) the
+    rows' maneuver as a code (the table's names in sorted order; -1 where a row names none),
+    None when the table has no maneuver column."""
 
     inputs: Tensor
     obs: Tensor
     mu: Tensor
     run_id: Tensor
     observe: tuple[str, ...]
+    maneuver: Tensor | None = None
 
     def __post_init__(self) -> None:
         n = self.inputs.shape[0]
@@ -49,6 +52,8 @@ class TireData:
             raise ValueError(f"obs must be (N, {len(self.observe)}), got {tuple(self.obs.shape)}")
         if self.mu.shape != (n,) or self.run_id.shape != (n,):
             raise ValueError("mu and run_id must be (N,)")
+        if self.maneuver is not None and self.maneuver.shape != (n,):
+            raise ValueError("maneuver must be (N,)")
 
     def __len__(self) -> int:
         return self.inputs.shape[0]
@@ -68,12 +73,13 @@ class TireData:
               else torch.full((len(df),), float("nan"), dtype=dtype))
         run = (torch.tensor(df["run_id"].to_numpy(np.int64)) if "run_id" in df
                else torch.full((len(df),), -1, dtype=torch.int64))
-        return cls(t(STATE_COLUMNS), t(observe), mu, run, observe)
+        return cls(t(STATE_COLUMNS), t(observe), mu, run, observe,
+                   _maneuver_codes(df["maneuver"]) if "maneuver" in df else None)
 
     def subset(self, idx: Tensor | np.ndarray) -> TireData:
         idx = torch.as_tensor(idx)
         return TireData(self.inputs[idx], self.obs[idx], self.mu[idx], self.run_id[idx],
-                        self.observe)
+                        self.observe, None if self.maneuver is None else self.maneuver[idx])
 
     def split_runs(self, fraction: float, seed: int = 0) -> tuple[TireData, TireData]:
         """Hold out whole runs (about ``fraction`` of them) for validation."""
@@ -88,3 +94,11 @@ class TireData:
         is_val = torch.isin(self.run_id, val_runs)
         return self.subset(torch.nonzero(~is_val).flatten()), self.subset(
             torch.nonzero(is_val).flatten())
+
+
+def _maneuver_codes(names: pd.Series) -> Tensor:
+    """Each row's maneuver name as its index in the table's sorted names; -1 where none."""
+    text = names.astype("string").str.strip()
+    text = text.where(text.notna() & (text != ""))
+    cat = pd.Categorical(text, categories=sorted(text.dropna().unique()))
+    return torch.tensor(np.asarray(cat.codes, dtype=np.int64))

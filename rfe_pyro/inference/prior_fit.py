@@ -6,7 +6,9 @@ runs are such labels, but at small scale they are two runs, and ``w`` is as good
 are typical (the second tire over five datasets: w = 0.18 on one, where the test rows want
 about 0.5). Cross-fitting uses every training run: the runs are dealt into folds, and each
 fold's rows get the kernel of a prior fitted, afresh, on the other folds' labels, as the run's
-own prior was fitted (the same steps, batch size and learning rate).
+own prior was fitted (the same steps, batch size and learning rate). With folds of
+maneuvers (one maneuver out at a time) the prior is asked what the test asks of it where the
+test holds maneuvers out: about one it never saw.
 """
 
 from __future__ import annotations
@@ -38,29 +40,31 @@ def _fit_labels(prior: Any, inputs: Tensor, mu: Tensor, steps: int, batch_size: 
         opt.step()
 
 
-def cross_fitted_kernel(prior: Any, inputs: Tensor, mu: Tensor, runs: Tensor, *, steps: int,
-                        batch_size: int, lr: float, seed: int,
+def cross_fitted_kernel(prior: Any, inputs: Tensor, mu: Tensor, groups: Tensor, *,
+                        steps: int, batch_size: int, lr: float, seed: int,
                         folds: int = FOLDS) -> tuple[tuple[Tensor, Tensor], dict]:
     """Each labelled row's (loc, scale) of p(mu | state) from a prior fitted without its
-    run's fold (NaN on unlabelled rows), and what it did.
+    group's fold (NaN on unlabelled rows), and what it did.
 
     ``prior`` has ``restarted(seed)``, ``label_log_prob`` and ``state_kernel`` (a
     :class:`models.priors.StatePrior`); ``mu`` the rows' labels (NaN: unlabelled);
-    ``runs`` their run ids. The runs with labels are dealt into ``min(folds, runs)`` folds
-    under ``seed``; every fold's prior starts from ``prior.restarted`` under its own seed.
-    The global random stream is left as it was."""
+    ``groups`` their run ids (or maneuver codes: any ids whose rows go out together). The
+    groups with labels are dealt into ``min(folds, groups)`` folds under ``seed``; every
+    fold's prior starts from ``prior.restarted`` under its own seed. The global random
+    stream is left as it was."""
     if steps < 1 or batch_size < 1 or lr <= 0:
         raise ValueError(f"cross_fitted_kernel: steps and batch_size must be >= 1 and lr > 0, "
                          f"got {steps}, {batch_size}, {lr}")
     labelled = torch.isfinite(mu)
-    ids = torch.unique(runs[labelled])
+    ids = torch.unique(groups[labelled])
     if len(ids) < 2:
-        raise ValueError("cross-fitting the prior needs labelled rows from at least two runs")
+        raise ValueError("cross-fitting the prior needs labelled rows from at least two "
+                         "groups (runs or maneuvers)")
     k = min(folds, len(ids))
     g = torch.Generator().manual_seed(seed + FOLD_SEED)
     fold_of = dict(zip(ids[torch.randperm(len(ids), generator=g)].tolist(),
                        [j % k for j in range(len(ids))], strict=True))
-    fold = torch.tensor([fold_of.get(r, -1) for r in runs.tolist()])
+    fold = torch.tensor([fold_of.get(r, -1) for r in groups.tolist()])
     loc = torch.full_like(mu, float("nan"))
     scale = torch.full_like(mu, float("nan"))
     t0 = time.perf_counter()
@@ -71,5 +75,5 @@ def cross_fitted_kernel(prior: Any, inputs: Tensor, mu: Tensor, runs: Tensor, *,
             _fit_labels(p, inputs[rest], mu[rest], steps, batch_size, lr, g)
         with torch.no_grad():
             loc[held], scale[held] = p.state_kernel(inputs[held])
-    return (loc, scale), {"folds": k, "runs": len(ids), "steps": steps,
+    return (loc, scale), {"folds": k, "groups": len(ids), "steps": steps,
                           "seconds": time.perf_counter() - t0}

@@ -33,11 +33,11 @@ from rfe_pyro.inference.objectives import (
     SimulatedPosteriorFit,
     StateEnvelope,
 )
-from rfe_pyro.inference.prior_fit import cross_fitted_kernel
+from rfe_pyro.inference.prior_fit import FOLDS, cross_fitted_kernel
 from rfe_pyro.processes import module_bytes, module_from_bytes, spawn_pool, spawnable
 
 __all__ = ["TrainConfig", "FitResult", "TrainingError", "EarlyStopping", "fit", "fit_guide",
-           "make_elbo", "frozen", "recalibrate_prior",
+           "make_elbo", "frozen", "recalibrate_prior", "check_maneuvers",
            "label_rows", "Minibatches", "joint_parameters", "load_checkpoint"]
 
 
@@ -696,6 +696,19 @@ def check_prior_calibration(model: nn.Module, config: TrainConfig) -> None:
                          "labels: it needs val_fraction > 0")
 
 
+def check_maneuvers(model: nn.Module, data: TireData) -> None:
+    """Refuse, before any training, a prior cross-fitted with folds of maneuvers on a table
+    that does not name every row's maneuver."""
+    if getattr(model.prior, "cross_fits", None) != "maneuvers":
+        return
+    if data.maneuver is None or bool((data.maneuver < 0).any()):
+        what = ("has no maneuver column" if data.maneuver is None
+                else f"names no maneuver on {int((data.maneuver < 0).sum()):,} rows")
+        raise ValueError(f"population_fit=cross_fit_maneuvers leaves one maneuver out at a "
+                         f"time, but the training table {what}: name each row's maneuver, "
+                         "or use population_fit=cross_fit (folds of runs)")
+
+
 def _calibrate_prior(model: nn.Module, val: TireData | None, labels: Tensor | None,
                      data: TireData, data_labels: Tensor, config: TrainConfig,
                      steps: int) -> dict:
@@ -710,15 +723,22 @@ def _calibrate_prior(model: nn.Module, val: TireData | None, labels: Tensor | No
     if val is None or labels is None:
         raise ValueError(f"the {type(model.prior).__name__} (population_mix) needs held-out "
                          "runs (val_fraction > 0)")
-    if not getattr(model.prior, "cross_fits", False):
+    folds = getattr(model.prior, "cross_fits", None)
+    if not folds:
         return model.prior.calibrate(val.inputs, labels)
     inputs = torch.cat([data.inputs, val.inputs])
     mu = torch.cat([data_labels, labels])
-    kernel, done = cross_fitted_kernel(model.prior, inputs, mu,
-                                       torch.cat([data.run_id, val.run_id]), steps=steps,
+    if folds == "maneuvers":  # leave one maneuver out: as many folds as maneuvers
+        check_maneuvers(model, data)
+        check_maneuvers(model, val)
+        groups = torch.cat([data.maneuver, val.maneuver])
+        most = int(torch.unique(groups).numel())
+    else:
+        groups, most = torch.cat([data.run_id, val.run_id]), FOLDS
+    kernel, done = cross_fitted_kernel(model.prior, inputs, mu, groups, steps=steps,
                                        batch_size=config.batch_size, lr=config.lr,
-                                       seed=config.seed)
-    return {**model.prior.calibrate(inputs, mu, kernel), **done}
+                                       seed=config.seed, folds=most)
+    return {**model.prior.calibrate(inputs, mu, kernel), **done, "grouped_by": folds}
 
 
 def recalibrate_prior(model: nn.Module, data: TireData, config: TrainConfig, steps: int,
@@ -990,6 +1010,7 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     training.
     """
     check_prior_calibration(model, config)
+    check_maneuvers(model, data)
     torch.manual_seed(config.seed)
     pyro.set_rng_seed(config.seed)
     data, val, mu_label = _split_and_label(data, val, config)

@@ -195,7 +195,7 @@ def test_population_mix_without_a_guide_refit_is_refused_before_anything_is_writ
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.parametrize("fit", ["held_out", "cross_fit"])
+@pytest.mark.parametrize("fit", ["held_out", "cross_fit", "cross_fit_maneuvers"])
 def test_population_mix_run_fits_the_weight_and_reloads_it(small_dataset, tmp_path, fit,
                                                            capsys) -> None:
     import json
@@ -226,13 +226,17 @@ def test_population_mix_run_fits_the_weight_and_reloads_it(small_dataset, tmp_pa
     steps = json.loads((out / "history.json").read_text())["best_step"]
     assert recalibrate_prior(run.model, train, config, steps)["population_weight"] == cal[
         "population_weight"]
-    other = "held_out" if fit == "cross_fit" else "cross_fit"
+    other = "held_out" if fit != "held_out" else "cross_fit"
     assert recalibrate_prior(run.model, train, config, steps, other)["fit"] == other
     assert run.model.prior.population_fit == fit
     if fit == "cross_fit":  # every training run's labels, out of fold
         runs = len(torch.unique(train.run_id))
-        assert cal["folds"] == min(10, runs) and cal["runs"] == runs
-        assert "out of fold" in said
+        assert cal["folds"] == min(10, runs) and cal["groups"] == runs
+        assert cal["grouped_by"] == "runs" and "folds of runs" in said
+    elif fit == "cross_fit_maneuvers":  # one maneuver out at a time
+        maneuvers = len(torch.unique(train.maneuver))
+        assert cal["folds"] == cal["groups"] == maneuvers > 1
+        assert cal["grouped_by"] == "maneuvers" and "folds of maneuvers" in said
     else:
         assert "held-out rows' labels" in said
 
@@ -266,3 +270,20 @@ def test_restarted_prior_starts_at_the_population_and_leaves_the_stream() -> Non
     first = [p for n, p in a.net.named_parameters() if n == "0.weight"][0]
     assert torch.equal(first, [p for n, p in b.net.named_parameters() if n == "0.weight"][0])
     assert not torch.equal(first, prior.restarted(6).net[0].weight)
+
+
+def test_maneuver_folds_without_maneuver_names_are_refused_in_one_line(
+        small_dataset, tmp_path, capsys) -> None:
+    from rfe_pyro.cli import main
+    from rfe_pyro.data.io import load_table
+
+    table = tmp_path / "no_names.parquet"
+    load_table(small_dataset / "train.parquet").drop(columns="maneuver").to_parquet(table)
+    out = tmp_path / "run"
+    assert main(["train", "--recipe", "paper", str(table), "--out", str(out), "--steps", "20",
+                 "--cut", "--labelled-fraction", "1", "--guide-fit", "simulated", "--prior",
+                 "state:population_mix=true,population_fit=cross_fit_maneuvers",
+                 "--no-baseline", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "has no maneuver column" in err[0] and "cross_fit" in err[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["no_names.parquet"]

@@ -56,7 +56,7 @@ def test_cross_fitted_weight_is_large_only_where_the_prior_memorized_runs(state_
     kernel, done = cross_fitted_kernel(prior, d.inputs, d.mu, d.run_id, steps=300,
                                        batch_size=512, lr=1e-2, seed=0)
     assert torch.equal(torch.get_rng_state(), stream)
-    assert done["folds"] == RUNS and done["runs"] == RUNS  # leave one run out
+    assert done["folds"] == RUNS and done["groups"] == RUNS  # leave one run out
     assert bool(torch.isfinite(kernel[0]).all() and (kernel[1] > 0).all())
     res = prior.calibrate(d.inputs, d.mu, kernel)
     assert res["fit"] == "cross_fit" and float(prior.population_weight) == res[
@@ -74,12 +74,12 @@ def test_cross_fit_deals_runs_into_folds_and_skips_unlabelled_rows() -> None:
     mu = torch.where(d.run_id == 3, torch.nan, d.mu)  # one run without labels
     (loc, scale), done = cross_fitted_kernel(prior, d.inputs, mu, d.run_id, steps=20,
                                              batch_size=256, lr=1e-2, seed=0, folds=3)
-    assert done["folds"] == 3 and done["runs"] == RUNS - 1
+    assert done["folds"] == 3 and done["groups"] == RUNS - 1
     assert bool(loc[d.run_id == 3].isnan().all() and loc[d.run_id != 3].isfinite().all())
     again, _ = cross_fitted_kernel(prior, d.inputs, mu, d.run_id, steps=20, batch_size=256,
                                    lr=1e-2, seed=0, folds=3)
     assert torch.equal(again[0].nan_to_num(), loc.nan_to_num())  # the same seed, the same
-    with pytest.raises(ValueError, match="at least two runs"):
+    with pytest.raises(ValueError, match="at least two groups"):
         cross_fitted_kernel(prior, d.inputs, torch.where(d.run_id == 0, d.mu, torch.nan),
                             d.run_id, steps=5, batch_size=8, lr=1e-2, seed=0)
     with pytest.raises(ValueError, match="steps and batch_size"):

@@ -1,0 +1,33 @@
+"""A table's rows as tensors: the maneuver names become codes that subsets keep."""
+
+from __future__ import annotations
+
+import pandas as pd
+import pytest
+import torch
+
+from rfe_pyro.data.tensors import TireData
+
+
+def _table(maneuver: list | None) -> pd.DataFrame:
+    n = 4
+    df = pd.DataFrame({"kappa": [0.01] * n, "alpha": [0.0] * n, "Fz": [4000.0] * n,
+                       "Fx": [100.0] * n, "Fy": [0.0] * n, "mu": [0.5] * n,
+                       "run_id": [0, 0, 1, 2]})
+    if maneuver is not None:
+        df["maneuver"] = maneuver
+    return df
+
+
+def test_maneuver_names_become_sorted_codes_and_missing_ones_minus_one() -> None:
+    d = TireData.from_frame(_table(["SS", " B/A ", None, ""]))
+    assert d.maneuver.tolist() == [1, 0, -1, -1]
+    assert d.subset(torch.tensor([1, 0])).maneuver.tolist() == [0, 1]
+    assert TireData.from_frame(_table(None)).maneuver is None
+    assert TireData.from_frame(_table(None)).subset(torch.tensor([0])).maneuver is None
+
+
+def test_maneuver_must_have_a_code_per_row() -> None:
+    d = TireData.from_frame(_table(["a", "b", "a", "b"]))
+    with pytest.raises(ValueError, match="maneuver must be"):
+        TireData(d.inputs, d.obs, d.mu, d.run_id, d.observe, torch.zeros(3, dtype=torch.long))
