@@ -745,8 +745,9 @@ def recalibrate_prior(model: nn.Module, data: TireData, config: TrainConfig, ste
                       population_fit: str | None = None) -> dict:
     """Fit a trained model's prior to held-out labels again, as :func:`fit` did with this
     ``config`` on the training table ``data`` (the same held-out runs, the same labels),
-    with ``population_fit`` in place of the prior's own when given ("held_out" or
-    "cross_fit"; ``steps``: each cross-fit fold's, the tire model's best step in training).
+    with ``population_fit`` in place of the prior's own when given (one of
+    :data:`models.priors.POPULATION_FITS`; ``steps``: each cross-fit fold's, the tire
+    model's best step in training).
     The prior keeps the new weight; the guide is not refitted. What a benchmark uses to
     weigh one population fit against the other on a run."""
     if not _calibrates(model):
