@@ -19,7 +19,7 @@ from torch import Tensor, nn
 
 from rfe_pyro.data.schema import MU_LOC, MU_SCALE, SLIP_REF
 from rfe_pyro.distributions import NormalMixture1D, TruncatedNormal, Where1D, scaled_beta
-from rfe_pyro.nets import MLP, Normalizer
+from rfe_pyro.nets import MLP, Normalizer, reinitialized
 
 __all__ = ["POPULATION_FITS", "LabelSigma", "NormalPrior", "TruncatedNormalPrior", "BetaPrior",
            "StatePrior", "MixturePrior"]
@@ -295,11 +295,7 @@ class StatePrior(nn.Module):
         fold's start. The global random stream is left as it was."""
         new = copy.deepcopy(self)
         new.population_weight.zero_()
-        with torch.random.fork_rng():
-            torch.manual_seed(seed)
-            for m in new.net.modules():
-                if isinstance(m, nn.Linear):
-                    m.reset_parameters()
+        reinitialized(new.net, seed)
         nn.init.zeros_(new.net[-1].weight)
         nn.init.zeros_(new.net[-1].bias)
         return new

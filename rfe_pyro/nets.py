@@ -13,7 +13,7 @@ from torch import Tensor, nn
 
 from rfe_pyro.data.schema import FORCE_COLUMNS, STATE_COLUMNS
 
-__all__ = ["MLP", "Normalizer", "STATE_COLUMNS", "FORCE_COLUMNS", "ACTIVATIONS"]
+__all__ = ["MLP", "Normalizer", "reinitialized", "STATE_COLUMNS", "FORCE_COLUMNS", "ACTIVATIONS"]
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "silu": nn.SiLU, "elu": nn.ELU}
 
 
@@ -95,3 +95,15 @@ class Normalizer(nn.Module):
     def forces_back(self, inputs: Tensor, z: Tensor) -> Tensor:
         """Inverse of :meth:`forces`: standardized utilization -> force in N (N m)."""
         return (self.f_mean + self.f_std * z) * inputs[..., 2:3]
+
+
+def reinitialized(module: nn.Module, seed: int) -> nn.Module:
+    """``module`` with every linear layer's weights drawn afresh (PyTorch's default
+    initialization) under ``seed``, the global random stream left as it was: another start
+    of the same network. Other parameters and buffers are kept."""
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        for m in module.modules():
+            if isinstance(m, nn.Linear):
+                m.reset_parameters()
+    return module

@@ -34,6 +34,7 @@ from rfe_pyro.inference.objectives import (
     StateEnvelope,
 )
 from rfe_pyro.inference.prior_fit import FOLDS, cross_fitted_kernel
+from rfe_pyro.nets import reinitialized
 from rfe_pyro.processes import module_bytes, module_from_bytes, spawn_pool, spawnable
 
 __all__ = ["TrainConfig", "FitResult", "TrainingError", "EarlyStopping", "fit", "fit_guide",
@@ -861,18 +862,6 @@ def _refit_starts(start: str, trained: dict, built: dict | None) -> list[tuple[s
     asks for, from the guide as the first phase left it and as it was built."""
     return {"trained": [("trained", trained)], "built": [("built", built)],
             "both": [("trained", trained), ("built", built)]}[start]
-
-
-def reinitialized(module: nn.Module, seed: int) -> nn.Module:
-    """``module`` with every linear layer's weights drawn afresh (PyTorch's default
-    initialization) under ``seed``, the global random stream left as it was: another start
-    of the same network. Other parameters and buffers are kept."""
-    with torch.random.fork_rng():
-        torch.manual_seed(seed)
-        for m in module.modules():
-            if isinstance(m, nn.Linear):
-                m.reset_parameters()
-    return module
 
 
 def refit_objective(model: nn.Module, guide: nn.Module, val: TireData, config: TrainConfig,
