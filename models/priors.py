@@ -320,6 +320,10 @@ class StatePrior(nn.Module):
         rows = (t[keep] for t in kernel) if kernel is not None else self.state_kernel(
             inputs[keep])
         loc, scale = (t.double() for t in rows)
+        if kernel is not None and not bool(torch.isfinite(loc).all() and (scale > 0).all()):
+            raise ValueError("StatePrior.calibrate: the out-of-fold kernel is not finite on "
+                             "every labelled row (a cross-fit fold diverged): lower the "
+                             "learning rate")
         la = dist.Normal(loc, scale).log_prob(y)
         lb = dist.Normal(self.population.loc, self.population.scale).log_prob(y)
         w = torch.tensor(0.5, dtype=torch.float64)

@@ -253,6 +253,8 @@ def test_population_fit_is_validated() -> None:
     prior, data, loc, scale = _mixing_prior(64)
     with pytest.raises(ValueError, match="kernel must be"):
         prior.calibrate(data.inputs, data.mu, (loc[:10], scale[:10]))
+    with pytest.raises(ValueError, match="a cross-fit fold diverged"):
+        prior.calibrate(data.inputs, data.mu, (torch.full_like(loc, torch.nan), scale))
 
 
 def test_restarted_prior_starts_at_the_population_and_leaves_the_stream() -> None:
