@@ -27,7 +27,7 @@ __all__ = ["POPULATION_FITS", "LabelSigma", "NormalPrior", "TruncatedNormalPrior
 
 #: what a StatePrior's population weight is fitted to (``population_fit``): the held-out
 #: runs, or every training run out of fold with folds of runs or of maneuvers
-POPULATION_FITS = ("held_out", "cross_fit", "cross_fit_maneuvers")
+POPULATION_FITS = ("held_out", "cross_fit", "cross_fit_maneuvers", "auto")
 
 
 @dataclass(frozen=True)
@@ -198,7 +198,10 @@ class StatePrior(nn.Module):
     runs, each fold's prior started afresh by :meth:`restarted`), or
     "cross_fit_maneuvers", the same with one fold per maneuver (the table's ``maneuver``
     column): what a prior says about a maneuver it never saw, as the test's held-out
-    maneuvers ask of it.
+    maneuvers ask of it; or "auto", the cross-fit of runs where fewer runs are held out than
+    it has folds (its estimate of ``w`` rests on more runs, at the cost of folds trained
+    without the run's schedule) and the held-out fit from that many on (the trainer
+    decides, knowing the split; :func:`rfe_pyro.inference.prior_fit.population_fit_for`).
     """
 
     name = "state"
@@ -284,10 +287,12 @@ class StatePrior(nn.Module):
     def cross_fits(self) -> str | None:
         """What the folds of a cross-fit are ("runs" or "maneuvers") when :meth:`calibrate`
         takes each training row's out-of-fold kernel instead of the held-out runs; None
-        when it takes the held-out runs."""
+        when it takes the held-out runs; "auto" when the trainer chooses by the number of
+        held-out runs."""
         if not self.population_mix or self.population_fit == "held_out":
             return None
-        return "maneuvers" if self.population_fit == "cross_fit_maneuvers" else "runs"
+        return {"cross_fit_maneuvers": "maneuvers", "auto": "auto"}.get(self.population_fit,
+                                                                        "runs")
 
     def restarted(self, seed: int) -> StatePrior:
         """A copy of this prior with p(mu | state) started afresh under ``seed`` (hidden
@@ -338,7 +343,11 @@ class StatePrior(nn.Module):
         nll = -self._mixed(loc, scale).log_prob(y).mean()  # the prior it now is
         return {"population_weight": float(self.population_weight), "rows": int(keep.sum()),
                 "held_out_nll_state_only": float(-la.mean()), "held_out_nll": float(nll),
-                "fit": "held_out" if kernel is None else self.population_fit}
+                "fit": "held_out" if kernel is None else self._cross_fit_name()}
+
+    def _cross_fit_name(self) -> str:
+        """The cross-fit this prior's ``population_fit`` names ("auto" chooses folds of runs)."""
+        return "cross_fit" if self.population_fit == "auto" else self.population_fit
 
     def distribution(self, inputs: Tensor, mu_label: Tensor | None = None,
                      sigma: LabelSigma = LabelSigma()) -> dist.Distribution:

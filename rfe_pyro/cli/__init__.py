@@ -304,6 +304,8 @@ def _print_trained(run, out: Path) -> None:
                  f"folds of {cal.get('grouped_by', 'runs')})"
                  if cal.get("fit", "held_out") != "held_out"
                  else f"{cal['rows']:,} held-out rows' labels")
+        if cal.get("rule"):
+            which += f" ({cal['rule']})"
         print(f"then the prior's population weight fitted to {which}: "
               f"w = {cal['population_weight']:.3f} (their -log p(mu) "
               f"{cal['held_out_nll_state_only']:.3f} -> {cal['held_out_nll']:.3f} nats/row)")

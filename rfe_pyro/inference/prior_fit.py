@@ -19,7 +19,10 @@ from typing import Any
 import torch
 from torch import Tensor
 
-__all__ = ["FOLDS", "FOLD_SEED", "cross_fitted_kernel"]
+from rfe_pyro.data.tensors import TireData
+
+__all__ = ["FOLDS", "FOLD_SEED", "cross_fitted_kernel", "calibrate_prior", "check_maneuvers",
+           "population_fit_for"]
 
 #: folds of runs at most (leave-one-run-out below that many runs)
 FOLDS = 10
@@ -77,3 +80,64 @@ def cross_fitted_kernel(prior: Any, inputs: Tensor, mu: Tensor, groups: Tensor, 
             loc[held], scale[held] = p.state_kernel(inputs[held])
     return (loc, scale), {"folds": k, "groups": len(ids), "steps": steps,
                           "seconds": time.perf_counter() - t0}
+
+
+def check_maneuvers(prior: Any, data: TireData) -> None:
+    """Refuse, before any training, a prior cross-fitted with folds of maneuvers on a table
+    that does not name every row's maneuver."""
+    if getattr(prior, "cross_fits", None) != "maneuvers":
+        return
+    if data.maneuver is None or bool((data.maneuver < 0).any()):
+        what = ("has no maneuver column" if data.maneuver is None
+                else f"names no maneuver on {int((data.maneuver < 0).sum()):,} rows")
+        raise ValueError(f"population_fit=cross_fit_maneuvers leaves one maneuver out at a "
+                         f"time, but the training table {what}: name each row's maneuver, "
+                         "or use population_fit=cross_fit (folds of runs)")
+
+
+def population_fit_for(prior: Any, val: TireData) -> tuple[str | None, dict]:
+    """What a prior's population weight is fitted to on this split: the folds of its
+    cross-fit ("runs" or "maneuvers") or None for the held-out runs, and, for
+    ``population_fit=auto``, the rule's reading for history.json. "auto" cross-fits with
+    folds of runs where fewer runs are held out than the cross-fit has folds (:data:`FOLDS`):
+    there the held-out runs are too few to say how typical they are, while the cross-fit's
+    folds see every run."""
+    folds = getattr(prior, "cross_fits", None)
+    if folds != "auto":
+        return folds, {}
+    runs = int(torch.unique(val.run_id).numel())
+    folds = "runs" if runs < FOLDS else None
+    return folds, {"rule": f"auto: {runs} held-out runs, "
+                           f"{'fewer than' if folds else 'at least'} {FOLDS}"}
+
+
+def calibrate_prior(prior: Any, val: TireData | None, labels: Tensor | None, data: TireData,
+                    data_labels: Tensor, *, steps: int, batch_size: int, lr: float,
+                    seed: int) -> dict:
+    """The prior's own fit to held-out labels (``prior.calibrate``), once the tire model is
+    fitted and before the guide's refit; {} for a prior with none. By default the held-out
+    runs' ``labels`` (their labelled rows' mu, NaN elsewhere); a prior that ``cross_fits``
+    gets every run's labels (``data_labels`` on ``data``, then ``labels`` on ``val``) with
+    each row's out-of-fold kernel (:func:`cross_fitted_kernel`, each fold fitted for the tire
+    model's ``steps`` at the run's ``batch_size`` and ``lr``, its folds dealt under
+    ``seed``)."""
+    if not getattr(prior, "calibrates", False):
+        return {}
+    if val is None or labels is None:
+        raise ValueError(f"the {type(prior).__name__} (population_mix) needs held-out "
+                         "runs (val_fraction > 0)")
+    folds, rule = population_fit_for(prior, val)
+    if not folds:
+        return {**prior.calibrate(val.inputs, labels), **rule}
+    inputs = torch.cat([data.inputs, val.inputs])
+    mu = torch.cat([data_labels, labels])
+    if folds == "maneuvers":  # leave one maneuver out: as many folds as maneuvers
+        check_maneuvers(prior, data)
+        check_maneuvers(prior, val)
+        groups = torch.cat([data.maneuver, val.maneuver])
+        most = int(torch.unique(groups).numel())
+    else:
+        groups, most = torch.cat([data.run_id, val.run_id]), FOLDS
+    kernel, done = cross_fitted_kernel(prior, inputs, mu, groups, steps=steps,
+                                       batch_size=batch_size, lr=lr, seed=seed, folds=most)
+    return {**prior.calibrate(inputs, mu, kernel), **done, "grouped_by": folds, **rule}

@@ -33,12 +33,12 @@ from rfe_pyro.inference.objectives import (
     SimulatedPosteriorFit,
     StateEnvelope,
 )
-from rfe_pyro.inference.prior_fit import FOLDS, cross_fitted_kernel
+from rfe_pyro.inference.prior_fit import calibrate_prior, check_maneuvers
 from rfe_pyro.nets import reinitialized
 from rfe_pyro.processes import module_bytes, module_from_bytes, spawn_pool, spawnable
 
 __all__ = ["TrainConfig", "FitResult", "TrainingError", "EarlyStopping", "fit", "fit_guide",
-           "make_elbo", "frozen", "recalibrate_prior", "check_maneuvers",
+           "make_elbo", "frozen", "recalibrate_prior",
            "label_rows", "Minibatches", "joint_parameters", "load_checkpoint"]
 
 
@@ -697,51 +697,6 @@ def check_prior_calibration(model: nn.Module, config: TrainConfig) -> None:
                          "labels: it needs val_fraction > 0")
 
 
-def check_maneuvers(model: nn.Module, data: TireData) -> None:
-    """Refuse, before any training, a prior cross-fitted with folds of maneuvers on a table
-    that does not name every row's maneuver."""
-    if getattr(model.prior, "cross_fits", None) != "maneuvers":
-        return
-    if data.maneuver is None or bool((data.maneuver < 0).any()):
-        what = ("has no maneuver column" if data.maneuver is None
-                else f"names no maneuver on {int((data.maneuver < 0).sum()):,} rows")
-        raise ValueError(f"population_fit=cross_fit_maneuvers leaves one maneuver out at a "
-                         f"time, but the training table {what}: name each row's maneuver, "
-                         "or use population_fit=cross_fit (folds of runs)")
-
-
-def _calibrate_prior(model: nn.Module, val: TireData | None, labels: Tensor | None,
-                     data: TireData, data_labels: Tensor, config: TrainConfig,
-                     steps: int) -> dict:
-    """The prior's own fit to held-out labels (``prior.calibrate``), once the tire model is
-    fitted and before the guide's refit; {} for a prior with none. By default the held-out
-    runs' ``labels`` (their labelled rows' mu, NaN elsewhere); a prior that ``cross_fits``
-    gets every run's labels (``data_labels`` on ``data``, then ``labels`` on ``val``) with
-    each row's out-of-fold kernel (:func:`~rfe_pyro.inference.prior_fit.cross_fitted_kernel`,
-    each fold fitted for the tire model's ``steps`` at its batch size and learning rate)."""
-    if not _calibrates(model):
-        return {}
-    if val is None or labels is None:
-        raise ValueError(f"the {type(model.prior).__name__} (population_mix) needs held-out "
-                         "runs (val_fraction > 0)")
-    folds = getattr(model.prior, "cross_fits", None)
-    if not folds:
-        return model.prior.calibrate(val.inputs, labels)
-    inputs = torch.cat([data.inputs, val.inputs])
-    mu = torch.cat([data_labels, labels])
-    if folds == "maneuvers":  # leave one maneuver out: as many folds as maneuvers
-        check_maneuvers(model, data)
-        check_maneuvers(model, val)
-        groups = torch.cat([data.maneuver, val.maneuver])
-        most = int(torch.unique(groups).numel())
-    else:
-        groups, most = torch.cat([data.run_id, val.run_id]), FOLDS
-    kernel, done = cross_fitted_kernel(model.prior, inputs, mu, groups, steps=steps,
-                                       batch_size=config.batch_size, lr=config.lr,
-                                       seed=config.seed, folds=most)
-    return {**model.prior.calibrate(inputs, mu, kernel), **done, "grouped_by": folds}
-
-
 def recalibrate_prior(model: nn.Module, data: TireData, config: TrainConfig, steps: int,
                       population_fit: str | None = None) -> dict:
     """Fit a trained model's prior to held-out labels again, as :func:`fit` did with this
@@ -759,7 +714,8 @@ def recalibrate_prior(model: nn.Module, data: TireData, config: TrainConfig, ste
     own = model.prior.population_fit
     model.prior.population_fit = population_fit or own
     try:
-        return _calibrate_prior(model, val, labels, data, mu_label, config, steps)
+        return calibrate_prior(model.prior, val, labels, data, mu_label, steps=steps,
+                               batch_size=config.batch_size, lr=config.lr, seed=config.seed)
     finally:
         model.prior.population_fit = own
 
@@ -1000,7 +956,7 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     training.
     """
     check_prior_calibration(model, config)
-    check_maneuvers(model, data)
+    check_maneuvers(model.prior, data)
     torch.manual_seed(config.seed)
     pyro.set_rng_seed(config.seed)
     data, val, mu_label = _split_and_label(data, val, config)
@@ -1085,8 +1041,10 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     # the gradients of the last step are still in .grad (zeroed only before a backward)
     res.convergence = convergence_report(res, config, _grad_norm(opt))
     if config.guide_fit in GUIDE_REFITS:
-        res.prior_calibration = _calibrate_prior(model, val, val_kw.get("mu_label"), data,
-                                                 mu_label, config, max(res.best_step, 1))
+        res.prior_calibration = calibrate_prior(
+            model.prior, val, val_kw.get("mu_label"), data, mu_label,
+            steps=max(res.best_step, 1), batch_size=config.batch_size, lr=config.lr,
+            seed=config.seed)
         res.guide_fit = fit_guide(model, guide, data, val, config, _refit_starts(
             config.guide_start, guide.state_dict(), built), workers)
     res.seconds = seconds0 + time.perf_counter() - t0

@@ -77,7 +77,8 @@ def train_run(train: pd.DataFrame, out_dir: str | Path, model_spec: ModelSpec = 
     from rfe_pyro._version import __version__
     from rfe_pyro.data.outputs import building, check_target
     from rfe_pyro.data.provenance import record_data
-    from rfe_pyro.inference.svi import check_maneuvers, check_prior_calibration, load_checkpoint
+    from rfe_pyro.inference.prior_fit import check_maneuvers
+    from rfe_pyro.inference.svi import check_prior_calibration, load_checkpoint
 
     out_dir = Path(out_dir)
     check_target(out_dir, "run", force)
@@ -102,7 +103,7 @@ def train_run(train: pd.DataFrame, out_dir: str | Path, model_spec: ModelSpec = 
     pyro.set_rng_seed(config.seed)
     model, guide, est = build_modules(cfg, tire=tire)
     check_prior_calibration(model, config)  # before anything is written
-    check_maneuvers(model, data)
+    check_maneuvers(model.prior, data)
     model.normalizer.fit(data.inputs, data.obs)
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     (ckpt_dir / "run.json").write_text(json_dumps(

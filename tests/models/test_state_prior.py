@@ -195,7 +195,7 @@ def test_population_mix_without_a_guide_refit_is_refused_before_anything_is_writ
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.parametrize("fit", ["held_out", "cross_fit", "cross_fit_maneuvers"])
+@pytest.mark.parametrize("fit", ["held_out", "cross_fit", "cross_fit_maneuvers", "auto"])
 def test_population_mix_run_fits_the_weight_and_reloads_it(small_dataset, tmp_path, fit,
                                                            capsys) -> None:
     import json
@@ -215,7 +215,9 @@ def test_population_mix_run_fits_the_weight_and_reloads_it(small_dataset, tmp_pa
                  "--no-baseline"]) == 0
     cal = json.loads((out / "history.json").read_text())["prior_calibration"]
     run = rfe_pyro.load_run(out)
-    assert cal["rows"] > 0 and 0 < cal["population_weight"] < 1 and cal["fit"] == fit
+    # auto: the small dataset holds out fewer runs than a cross-fit has folds
+    assert cal["rows"] > 0 and 0 < cal["population_weight"] < 1
+    assert cal["fit"] == (fit if fit != "auto" else "cross_fit")
     assert float(run.model.prior.population_weight) == cal["population_weight"]
     assert run.model.prior.population_fit == fit
     said = capsys.readouterr().out
@@ -229,7 +231,9 @@ def test_population_mix_run_fits_the_weight_and_reloads_it(small_dataset, tmp_pa
     other = "held_out" if fit != "held_out" else "cross_fit"
     assert recalibrate_prior(run.model, train, config, steps, other)["fit"] == other
     assert run.model.prior.population_fit == fit
-    if fit == "cross_fit":  # every training run's labels, out of fold
+    if fit == "auto":
+        assert cal["rule"].endswith("held-out runs, fewer than 10") and cal["rule"] in said
+    elif fit == "cross_fit":  # every training run's labels, out of fold
         runs = len(torch.unique(train.run_id))
         assert cal["folds"] == min(10, runs) and cal["groups"] == runs
         assert cal["grouped_by"] == "runs" and "folds of runs" in said

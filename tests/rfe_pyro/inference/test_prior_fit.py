@@ -85,3 +85,34 @@ def test_cross_fit_deals_runs_into_folds_and_skips_unlabelled_rows() -> None:
     with pytest.raises(ValueError, match="steps and batch_size"):
         cross_fitted_kernel(prior, d.inputs, mu, d.run_id, steps=0, batch_size=8, lr=1e-2,
                             seed=0)
+
+
+@pytest.mark.parametrize("held_out_runs", [4, 10])
+def test_auto_cross_fits_below_ten_held_out_runs_and_is_then_that_fit_exactly(
+        held_out_runs) -> None:
+    from rfe_pyro.inference.prior_fit import calibrate_prior, population_fit_for
+
+    d = synthetic(3000, runs=held_out_runs + 6)
+    val_rows = d.run_id < held_out_runs
+    data, val = d.subset(torch.nonzero(~val_rows)[:, 0]), d.subset(torch.nonzero(val_rows)[:, 0])
+    below = held_out_runs < 10
+    same = "cross_fit" if below else "held_out"
+    res = {}
+    for fit in ("auto", same):
+        torch.manual_seed(0)  # both priors built alike
+        norm = Normalizer(2).fit(d.inputs, d.obs)
+        prior = build_model(ModelSpec(prior="state", prior_args={
+            "population_mix": True, "population_fit": fit}), norm).prior
+        folds, rule = population_fit_for(prior, val)
+        if fit == "auto":
+            assert folds == ("runs" if below else None)
+            assert rule["rule"] == (f"auto: {held_out_runs} held-out runs, "
+                                    f"{'fewer than' if below else 'at least'} 10")
+        else:
+            assert rule == {}
+        res[fit] = calibrate_prior(prior, val, val.mu, data, data.mu, steps=30,
+                                   batch_size=256, lr=1e-2, seed=3)
+    auto = res.pop("auto")
+    assert auto.pop("rule").startswith("auto:")
+    auto.pop("seconds", None), res[same].pop("seconds", None)
+    assert auto == res[same] and auto["fit"] == same  # the same weight, to the bit
