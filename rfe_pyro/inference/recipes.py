@@ -80,11 +80,13 @@ RECIPES: dict[str, Recipe] = {
     "posterior": Recipe(
         summary="the study's best row: the tire model learned under the cut from exact "
                 "labels on every row (hybrid decoder with slip noise, state prior mixed with "
-                "the population's), then a six-component mixture guide fitted on draws "
+                "the population's, its weight cross-fitted where fewer than 10 runs are held "
+                "out), then a six-component mixture guide fitted on draws "
                 "from it, half over the rows' envelope of states, by the KL both ways, from "
                 "the guide as the tire model's fit left it and as built, keeping the refit "
                 "with the lower held-out objective",
-        model={"prior": "state", "prior_args": {"min_scale": 0.08, "population_mix": True},
+        model={"prior": "state", "prior_args": {"min_scale": 0.08, "population_mix": True,
+                                                "population_fit": "auto"},
                "decoder": "hybrid", "decoder_args": {"slip_noise": 0.1},
                "label_sigma": LabelSigma(high_excitation=0.005, low_excitation=0.005)},
         guide={"guide": "mixture", "guide_args": {"components": 6},

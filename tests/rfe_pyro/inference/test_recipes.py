@@ -12,12 +12,15 @@ from rfe_pyro.cli import build_parser, main
 from rfe_pyro.inference.recipes import DEFAULT_RECIPE, RECIPES, Recipe
 
 #: the study's row "the posterior recipe, the refit from both starts"
-#: (benchmarks/study.py) spelled out over the paper's recipe, as docs/results.md measured it
+#: (benchmarks/study.py) spelled out over the paper's recipe, as docs/results.md measured it,
+#: with population_fit=auto since stop 39: at paper scale (10 held-out runs) the held-out fit,
+#: that row's bytes; at small scale the cross-fit (benchmarks/demo_seeds.py's section "demo
+#: seeds, the population weight cross-fitted")
 _STUDY_ROW = ["--recipe", "paper", "--cut", "--labelled-fraction", "1", "--label-sigma",
               "0.005,0.005", "--supervised-weight", "0", "--decoder", "hybrid:slip_noise=0.1",
               "--validate-on", "labelled", "--guide", "mixture:components=6",
               "--guide-hidden", "256", "256", "256", "--guide-fit", "simulated",
-              "--prior", "state:min_scale=0.08,population_mix=true",
+              "--prior", "state:min_scale=0.08,population_mix=true,population_fit=auto",
               "--guide-states", "envelope", "--no-warm-start", "--reverse-kl", "1",
               "--guide-start", "both"]
 
@@ -39,7 +42,8 @@ def test_a_replaced_part_drops_the_recipes_arguments_for_it_and_keeps_the_rest()
     model, guide, train = RECIPES["posterior"].specs(model={"decoder": "mlp"},
                                                      train={"steps": 7})
     assert model.decoder == "mlp" and model.decoder_args == {}
-    assert model.prior_args == {"min_scale": 0.08, "population_mix": True}
+    assert model.prior_args == {"min_scale": 0.08, "population_mix": True,
+                                "population_fit": "auto"}
     assert guide.hidden == (256, 256, 256) and train.steps == 7 and train.cut
     model, _, _ = RECIPES["posterior"].specs(model={"decoder": "hybrid",
                                                     "decoder_args": {"slip_noise": 0.2}})
