@@ -300,12 +300,11 @@ def _print_trained(run, out: Path) -> None:
           f"{' (early stop)' if h['stopped_early'] else ''}")
     cal = h.get("prior_calibration") or {}
     if cal:
+        rule = f"; {cal['rule']}" if cal.get("rule") else ""
         which = (f"every run's rows' labels out of fold ({cal['rows']:,} rows, {cal['folds']} "
-                 f"folds of {cal.get('grouped_by', 'runs')})"
+                 f"folds of {cal.get('grouped_by', 'runs')}{rule})"
                  if cal.get("fit", "held_out") != "held_out"
-                 else f"{cal['rows']:,} held-out rows' labels")
-        if cal.get("rule"):
-            which += f" ({cal['rule']})"
+                 else f"{cal['rows']:,} held-out rows' labels{f' ({rule[2:]})' if rule else ''}")
         print(f"then the prior's population weight fitted to {which}: "
               f"w = {cal['population_weight']:.3f} (their -log p(mu) "
               f"{cal['held_out_nll_state_only']:.3f} -> {cal['held_out_nll']:.3f} nats/row)")
