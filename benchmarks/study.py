@@ -164,7 +164,9 @@ CONFIGS = {
     "the posterior recipe from both starts, the data's own tire file": [
         *_R9, "--tire", "{data}/tire_front.tir"],
     # w fitted on two held-out runs is as good as they are typical (0.18 on one second-tire
-    # dataset whose test rows want about 0.5): fitted to every training run, out of fold
+    # dataset whose test rows want about 0.5): fitted to every training run, out of fold.
+    # Since stop 39 the default (population_fit=auto) is these rows where fewer than 10 runs
+    # are held out (small scale) and the two rows above from 10 on (paper scale)
     "the posterior recipe from both starts, the population weight cross-fitted": [
         *_R9, "--prior", "state:min_scale=0.08,population_mix=true,population_fit=cross_fit"],
     "the posterior recipe from both starts, cross-fitted, the data's own tire file": [
