@@ -9,6 +9,10 @@ fold's rows get the kernel of a prior fitted, afresh, on the other folds' labels
 own prior was fitted (the same steps, batch size and learning rate). With folds of
 maneuvers (one maneuver out at a time) the prior is asked what the test asks of it where the
 test holds maneuvers out: about one it never saw.
+
+:func:`calibrate_prior` is training's one call for it, after the tire model and before the
+guide's refit: the held-out fit or the cross-fit, as the prior's ``population_fit`` says
+(``auto``: :func:`population_fit_for` decides by the number of held-out runs).
 """
 
 from __future__ import annotations
