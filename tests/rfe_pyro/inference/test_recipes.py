@@ -120,3 +120,31 @@ def test_rfe_train_without_flags_is_the_study_row_byte_for_byte(
     assert main(["train", str(small_dataset), "--out", str(tmp_path / "c"), *budget,
                  "--recipe", "paper"]) == 0
     assert (tmp_path / "c" / "guide.pt").read_bytes() != (tmp_path / "a" / "guide.pt").read_bytes()
+
+
+def test_at_paper_scale_the_default_population_fit_is_the_held_out_one() -> None:
+    """The paper-scale runs on docs/results.md keep their bytes under population_fit=auto
+    only while the paper's split holds out at least as many runs as a cross-fit has folds."""
+    import torch
+
+    from rfe_pyro.data.tensors import TireData
+    from rfe_pyro.inference.prior_fit import FOLDS, population_fit_for
+    from rfe_pyro.simulation.dataset import SPLITS
+
+    prior = _default_prior()
+    _, _, train = RECIPES["posterior"].specs()
+    for scale, want in (("paper", None), ("small", "runs")):
+        runs = sum(SPLITS[scale]["train"].values())
+        d = TireData(torch.zeros(runs, 3), torch.zeros(runs, 2), torch.zeros(runs),
+                     torch.arange(runs), ("Fx", "Fy"))
+        _, val = d.split_runs(train.val_fraction, seed=0)
+        assert population_fit_for(prior, val)[0] == want, (scale, len(val.run_id), FOLDS)
+
+
+def _default_prior():
+    from models.priors import StatePrior
+    from rfe_pyro.nets import Normalizer
+
+    model, _, _ = RECIPES["posterior"].specs()
+    assert model.prior == "state"
+    return StatePrior(Normalizer(2), **model.prior_args)
