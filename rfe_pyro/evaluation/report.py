@@ -114,6 +114,23 @@ def convergence_warnings(m: Mapping) -> list[str]:
     return out
 
 
+def prior_lines(m: Mapping) -> list[str]:
+    """How the prior's population weight was fitted, for a run whose prior has one
+    (history.json's ``prior_calibration``); nothing for any other run."""
+    cal = m.get("prior_calibration")
+    if not cal:
+        return []
+    rule = [cal["rule"]] if cal.get("rule") else []
+    if cal.get("fit", "held_out") != "held_out":
+        why = [f"{cal.get('folds')} folds of {cal.get('grouped_by', 'runs')}", *rule]
+        how = "every run's labels out of fold"
+    else:
+        why, how = rule, "the held-out runs' labels"
+    extra = f" ({'; '.join(why)})" if why else ""
+    return [f"Prior: the learned p(mu | state) mixed with the population prior by "
+            f"w = {cal['population_weight']:.3f}, fitted to {how}{extra}.", ""]
+
+
 def render_report(m: Mapping, title: str, figures: list[str]) -> str:
     warn = convergence_warnings(m)
     warn = [*warn, ""] if warn else []
@@ -124,7 +141,8 @@ def render_report(m: Mapping, title: str, figures: list[str]) -> str:
              "## Friction estimates against the references (test rows)", "",
              methods_table(m), "", *spread_lines(m),
              "MSLL: mean -log density of mu_GT (paper eq. 7; lower is better). Discrete "
-             "Bayes spreads each hypothesis' mass over its bin for the log score.", ""]
+             "Bayes spreads each hypothesis' mass over its bin for the log score.", "",
+             *prior_lines(m)]
     cfg = m.get("config", {})
     if "oracle" in m:
         rng = cfg.get("oracle_prior_range")

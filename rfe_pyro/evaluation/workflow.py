@@ -118,6 +118,8 @@ def evaluate_run(run_dir: str | Path, data: RunData, config=None,
     ev.metrics["training"] = run.history.get("convergence", {})
     if refit := (run.history.get("guide_fit") or {}).get("convergence"):
         ev.metrics["guide_refit"] = refit
+    if calibration := run.history.get("prior_calibration"):
+        ev.metrics["prior_calibration"] = calibration  # how the prior's weight was fitted
     if envelope := (run.history.get("guide_fit") or {}).get("envelope_check"):
         ev.metrics["envelope_check"] = envelope  # the training's, from its history
     if note is not None:

@@ -105,3 +105,20 @@ def test_evaluate_refuses_a_tampered_run(small_run: Path, tmp_path: Path, capsys
     (run / "model.pt").write_bytes(b"junk")
     assert main(["evaluate", str(run)]) == 2
     assert "model.pt" in capsys.readouterr().err
+
+
+def test_the_report_says_how_the_priors_population_weight_was_fitted() -> None:
+    from rfe_pyro.evaluation.report import prior_lines
+
+    cal = {"population_weight": 0.2616, "fit": "cross_fit", "folds": 10, "grouped_by": "runs",
+           "rule": "auto: 2 held-out runs, fewer than 10"}
+    line = prior_lines({"prior_calibration": cal})[0]
+    assert "w = 0.262" in line and line.endswith(
+        "out of fold (10 folds of runs; auto: 2 held-out runs, fewer than 10).")
+    held = prior_lines({"prior_calibration": {"population_weight": 0.1, "fit": "held_out"}})
+    assert held[0].endswith("fitted to the held-out runs' labels.")
+    rule = {"population_weight": 0.1, "fit": "held_out",
+            "rule": "auto: 10 held-out runs, at least 10"}
+    assert prior_lines({"prior_calibration": rule})[0].endswith(
+        "the held-out runs' labels (auto: 10 held-out runs, at least 10).")
+    assert prior_lines({}) == [] and prior_lines({"prior_calibration": {}}) == []
