@@ -287,6 +287,7 @@ def _warn_unconverged(what: str, watched: str, fix: str, conv: dict) -> None:
 
 def _print_trained(run, out: Path) -> None:
     h, m, g = run.history, run.config["model"], run.config["guide"]
+    from rfe_pyro.evaluation.report import population_fit_clause
     from rfe_pyro.inference.svi import kept_val
 
     best = kept_val(h)
@@ -300,12 +301,8 @@ def _print_trained(run, out: Path) -> None:
           f"{' (early stop)' if h['stopped_early'] else ''}")
     cal = h.get("prior_calibration") or {}
     if cal:
-        rule = f"; {cal['rule']}" if cal.get("rule") else ""
-        which = (f"every run's rows' labels out of fold ({cal['rows']:,} rows, {cal['folds']} "
-                 f"folds of {cal.get('grouped_by', 'runs')}{rule})"
-                 if cal.get("fit", "held_out") != "held_out"
-                 else f"{cal['rows']:,} held-out rows' labels{f' ({rule[2:]})' if rule else ''}")
-        print(f"then the prior's population weight fitted to {which}: "
+        print(f"then the prior's population weight fitted to "
+              f"{population_fit_clause(cal, rows=True)}: "
               f"w = {cal['population_weight']:.3f} (their -log p(mu) "
               f"{cal['held_out_nll_state_only']:.3f} -> {cal['held_out_nll']:.3f} nats/row)")
     if refit:

@@ -114,21 +114,28 @@ def convergence_warnings(m: Mapping) -> list[str]:
     return out
 
 
+def population_fit_clause(cal: Mapping, *, rows: bool = False) -> str:
+    """What a prior's population weight was fitted to, from history.json's
+    ``prior_calibration`` ``cal``: the one wording of the report and of ``rfe train``'s line
+    (``rows``: with the number of labelled rows it saw)."""
+    why = [f"{cal['rows']:,} rows"] if rows and "rows" in cal else []
+    if cal.get("fit", "held_out") != "held_out":
+        why.append(f"{cal.get('folds')} folds of {cal.get('grouped_by', 'runs')}")
+        how = "every run's labels out of fold"
+    else:
+        how = "the held-out runs' labels"
+    why += [cal["rule"]] if cal.get("rule") else []
+    return how + (f" ({'; '.join(why)})" if why else "")
+
+
 def prior_lines(m: Mapping) -> list[str]:
     """How the prior's population weight was fitted, for a run whose prior has one
     (history.json's ``prior_calibration``); nothing for any other run."""
     cal = m.get("prior_calibration")
     if not cal:
         return []
-    rule = [cal["rule"]] if cal.get("rule") else []
-    if cal.get("fit", "held_out") != "held_out":
-        why = [f"{cal.get('folds')} folds of {cal.get('grouped_by', 'runs')}", *rule]
-        how = "every run's labels out of fold"
-    else:
-        why, how = rule, "the held-out runs' labels"
-    extra = f" ({'; '.join(why)})" if why else ""
     return [f"Prior: the learned p(mu | state) mixed with the population prior by "
-            f"w = {cal['population_weight']:.3f}, fitted to {how}{extra}.", ""]
+            f"w = {cal['population_weight']:.3f}, fitted to {population_fit_clause(cal)}.", ""]
 
 
 def render_report(m: Mapping, title: str, figures: list[str]) -> str:

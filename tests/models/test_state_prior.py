@@ -242,7 +242,7 @@ def test_population_mix_run_fits_the_weight_and_reloads_it(small_dataset, tmp_pa
         assert cal["folds"] == cal["groups"] == maneuvers > 1
         assert cal["grouped_by"] == "maneuvers" and "folds of maneuvers" in said
     else:
-        assert "held-out rows' labels" in said
+        assert f"the held-out runs' labels ({cal['rows']:,} rows)" in said
 
 
 def test_population_fit_is_validated() -> None:

@@ -122,3 +122,17 @@ def test_the_report_says_how_the_priors_population_weight_was_fitted() -> None:
     assert prior_lines({"prior_calibration": rule})[0].endswith(
         "the held-out runs' labels (auto: 10 held-out runs, at least 10).")
     assert prior_lines({}) == [] and prior_lines({"prior_calibration": {}}) == []
+
+
+def test_rfe_train_and_the_report_word_the_population_fit_alike() -> None:
+    from rfe_pyro.evaluation.report import population_fit_clause, prior_lines
+
+    cal = {"population_weight": 0.2616, "fit": "cross_fit", "folds": 10, "grouped_by": "runs",
+           "rule": "auto: 2 held-out runs, fewer than 10", "rows": 12345}
+    assert population_fit_clause(cal, rows=True) == (
+        "every run's labels out of fold (12,345 rows; 10 folds of runs; auto: 2 held-out "
+        "runs, fewer than 10)")
+    assert population_fit_clause(cal) in prior_lines({"prior_calibration": cal})[0]
+    held = {"population_weight": 0.1, "fit": "held_out", "rows": 800}
+    assert population_fit_clause(held, rows=True) == "the held-out runs' labels (800 rows)"
+    assert population_fit_clause(held) == "the held-out runs' labels"
