@@ -1,17 +1,16 @@
 """Which labels should a learned prior's population weight be fitted to?
 
-A StatePrior with ``population_mix`` mixes p(mu | state) with the population prior by a
-weight w fitted to labels it did not learn from: the held-out runs' ("held_out", two runs
-at small scale) or every training run's out of fold, folds of runs ("cross_fit") or one
-maneuver out at a time ("cross_fit_maneuvers";
-:func:`rfe_pyro.inference.prior_fit.cross_fitted_kernel`). For each trained run this fits w
-all three ways again, as training did (the same held-out runs and labels; each fold for the tire
-model's best step), and scores the run's model's exact posterior (quadrature) on the same
-test rows under each w: the coverage of the truth by its central 68 / 95 / 99 % intervals,
-its log loss and whether every level is within 4 points. The guide is not refitted: a guide
-refitted to the model inherits its exact posterior's coverage (within 0.1-3 points on the
-second tire's runs, `gap_split.py`), so this weighs the two fits on a run without
-retraining it. Run (minutes per run on one core):
+A StatePrior with ``population_mix`` mixes p(mu | state) with the population prior by a weight
+w fitted to labels it did not learn from: the held-out runs' ("held_out", two runs at small
+scale) or every training run's out of fold, folds of runs ("cross_fit") or one maneuver out at
+a time ("cross_fit_maneuvers"; :func:`rfe_pyro.inference.prior_fit.cross_fitted_kernel`). For
+each trained run this fits w all three ways again, as training did (the same held-out runs and
+labels; each fold for the tire model's best step at its learning rates), and scores the run's
+model's exact posterior (quadrature) on the same test rows under each w: the coverage of the
+truth by its central 68 / 95 / 99 % intervals, its log loss and whether every level is within 4
+points. The guide is not refitted: a guide refitted to the model inherits its exact posterior's
+coverage (within 0.1-3 points on the second tire's runs, `gap_split.py`), so this weighs the
+two fits on a run without retraining it. Run (minutes per run on one core):
 
     .venv/bin/python benchmarks/population_fit.py RUN_DIR [RUN_DIR ...] --rows 6000
 """
@@ -61,7 +60,8 @@ def weigh(run_dir: Path, rows: int, seed: int, grid: int) -> dict:
     saved, own = float(prior.population_weight), prior.population_fit
     out: dict = {"run": str(run_dir), "rows": len(test), "saved_w": saved, "own_fit": own}
     for fit in FITS:
-        cal = recalibrate_prior(run.model, train, config, int(run.history["best_step"]), fit)
+        cal = recalibrate_prior(run.model, train, config, int(run.history["best_step"]), fit,
+                                run.history.get("lr", ()))
         exact = quadrature_posterior(run.model, test, grid_size=grid)
         out[fit] = {"w": cal["population_weight"], "folds": cal.get("folds"),
                     "seconds": cal.get("seconds"), "nll": float(np.mean(exact.nll)),

@@ -6,7 +6,8 @@ runs are such labels, but at small scale they are two runs, and ``w`` is as good
 are typical (the second tire over five datasets: w = 0.18 on one, where the test rows want
 about 0.5). Cross-fitting uses every training run: the runs are dealt into folds, and each
 fold's rows get the kernel of a prior fitted, afresh, on the other folds' labels, as the run's
-own prior was fitted (the same steps, batch size and learning rate). With folds of
+own prior was fitted (the same steps and batch size, and step by step the learning rate the
+run's schedule gave: :func:`run_learning_rates`). With folds of
 maneuvers (one maneuver out at a time) the prior is asked what the test asks of it where the
 test holds maneuvers out: about one it never saw.
 
@@ -18,6 +19,7 @@ guide's refit: the held-out fit or the cross-fit, as the prior's ``population_fi
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -26,7 +28,7 @@ from torch import Tensor
 from rfe_pyro.data.tensors import TireData
 
 __all__ = ["FOLDS", "FOLD_SEED", "cross_fitted_kernel", "calibrate_prior", "check_maneuvers",
-           "population_fit_for"]
+           "population_fit_for", "run_learning_rates"]
 
 #: folds of runs at most (leave-one-run-out below that many runs)
 FOLDS = 10
@@ -34,13 +36,28 @@ FOLDS = 10
 FOLD_SEED = 7_919
 
 
-def _fit_labels(prior: Any, inputs: Tensor, mu: Tensor, steps: int, batch_size: int,
-                lr: float, g: torch.Generator) -> None:
-    """Maximum likelihood of the labels ``mu`` under p(mu | state) by Adam on minibatches
-    (the label term of the training objective, the only one the prior's net sees there when
-    every row is labelled)."""
-    opt = torch.optim.Adam(prior.net.parameters(), lr=lr)
-    for _ in range(steps):
+def run_learning_rates(lr: float, val_every: int, checked: Sequence[float], steps: int,
+                       ) -> list[float]:
+    """The learning rate of each of a run's first ``steps`` steps: ``lr`` until its first
+    validation check, then what the schedule left after each check (``checked``, history's
+    ``lr``: one entry per check, every ``val_every`` steps; the last one holds past its end).
+    """
+    if lr <= 0 or val_every < 1 or steps < 0:
+        raise ValueError(f"run_learning_rates: lr must be > 0, val_every >= 1 and steps >= 0, "
+                         f"got {lr}, {val_every}, {steps}")
+    rates = [lr, *checked]
+    return [rates[min((t - 1) // val_every, len(rates) - 1)] for t in range(1, steps + 1)]
+
+
+def _fit_labels(prior: Any, inputs: Tensor, mu: Tensor, lrs: Sequence[float], batch_size: int,
+                g: torch.Generator) -> None:
+    """Maximum likelihood of the labels ``mu`` under p(mu | state) by Adam on minibatches,
+    one step at each learning rate of ``lrs`` (the label term of the training objective, the
+    only one the prior's net sees there when every row is labelled)."""
+    opt = torch.optim.Adam(prior.net.parameters(), lr=lrs[0])
+    for lr in lrs:
+        for group in opt.param_groups:
+            group["lr"] = lr
         i = torch.randint(0, len(mu), (min(batch_size, len(mu)),), generator=g)
         opt.zero_grad()
         (-prior.label_log_prob(inputs[i], mu[i]).mean()).backward()
@@ -48,7 +65,7 @@ def _fit_labels(prior: Any, inputs: Tensor, mu: Tensor, steps: int, batch_size: 
 
 
 def cross_fitted_kernel(prior: Any, inputs: Tensor, mu: Tensor, groups: Tensor, *,
-                        steps: int, batch_size: int, lr: float, seed: int,
+                        lrs: Sequence[float], batch_size: int, seed: int,
                         folds: int = FOLDS) -> tuple[tuple[Tensor, Tensor], dict]:
     """Each labelled row's (loc, scale) of p(mu | state) from a prior fitted without its
     group's fold (NaN on unlabelled rows), and what it did.
@@ -57,11 +74,12 @@ def cross_fitted_kernel(prior: Any, inputs: Tensor, mu: Tensor, groups: Tensor, 
     :class:`models.priors.StatePrior`); ``mu`` the rows' labels (NaN: unlabelled);
     ``groups`` their run ids (or maneuver codes: any ids whose rows go out together). The
     groups with labels are dealt into ``min(folds, groups)`` folds under ``seed``; every
-    fold's prior starts from ``prior.restarted`` under its own seed. The global random
-    stream is left as it was."""
-    if steps < 1 or batch_size < 1 or lr <= 0:
-        raise ValueError(f"cross_fitted_kernel: steps and batch_size must be >= 1 and lr > 0, "
-                         f"got {steps}, {batch_size}, {lr}")
+    fold's prior starts from ``prior.restarted`` under its own seed and takes one step at
+    each learning rate of ``lrs``. The global random stream is left as it was."""
+    if not lrs or batch_size < 1 or min(lrs) <= 0:
+        raise ValueError(f"cross_fitted_kernel: lrs needs at least one step, each > 0, and "
+                         f"batch_size must be >= 1, got {len(lrs)} steps (smallest "
+                         f"{min(lrs, default=None)}) and {batch_size}")
     labelled = torch.isfinite(mu)
     ids = torch.unique(groups[labelled])
     if len(ids) < 2:
@@ -79,10 +97,11 @@ def cross_fitted_kernel(prior: Any, inputs: Tensor, mu: Tensor, groups: Tensor, 
         held, rest = labelled & (fold == j), labelled & (fold != j)
         p = prior.restarted(seed + FOLD_SEED + 1 + j)
         with torch.enable_grad():
-            _fit_labels(p, inputs[rest], mu[rest], steps, batch_size, lr, g)
+            _fit_labels(p, inputs[rest], mu[rest], lrs, batch_size, g)
         with torch.no_grad():
             loc[held], scale[held] = p.state_kernel(inputs[held])
-    return (loc, scale), {"folds": k, "groups": len(ids), "steps": steps,
+    return (loc, scale), {"folds": k, "groups": len(ids), "steps": len(lrs),
+                          "lr_range": [min(lrs), max(lrs)],
                           "seconds": time.perf_counter() - t0}
 
 
@@ -116,15 +135,15 @@ def population_fit_for(prior: Any, val: TireData) -> tuple[str | None, dict]:
 
 
 def calibrate_prior(prior: Any, val: TireData | None, labels: Tensor | None, data: TireData,
-                    data_labels: Tensor, *, steps: int, batch_size: int, lr: float,
+                    data_labels: Tensor, *, lrs: Sequence[float], batch_size: int,
                     seed: int) -> dict:
     """The prior's own fit to held-out labels (``prior.calibrate``), once the tire model is
     fitted and before the guide's refit; {} for a prior with none. By default the held-out
     runs' ``labels`` (their labelled rows' mu, NaN elsewhere); a prior that ``cross_fits``
     gets every run's labels (``data_labels`` on ``data``, then ``labels`` on ``val``) with
-    each row's out-of-fold kernel (:func:`cross_fitted_kernel`, each fold fitted for the tire
-    model's ``steps`` at the run's ``batch_size`` and ``lr``, its folds dealt under
-    ``seed``)."""
+    each row's out-of-fold kernel (:func:`cross_fitted_kernel`, each fold fitted one step at
+    each of the tire model's learning rates ``lrs``, from its first step to its best, at the
+    run's ``batch_size``, its folds dealt under ``seed``)."""
     if not getattr(prior, "calibrates", False):
         return {}
     if val is None or labels is None:
@@ -142,6 +161,6 @@ def calibrate_prior(prior: Any, val: TireData | None, labels: Tensor | None, dat
         most = int(torch.unique(groups).numel())
     else:
         groups, most = torch.cat([data.run_id, val.run_id]), FOLDS
-    kernel, done = cross_fitted_kernel(prior, inputs, mu, groups, steps=steps,
-                                       batch_size=batch_size, lr=lr, seed=seed, folds=most)
+    kernel, done = cross_fitted_kernel(prior, inputs, mu, groups, lrs=lrs,
+                                       batch_size=batch_size, seed=seed, folds=most)
     return {**prior.calibrate(inputs, mu, kernel), **done, "grouped_by": folds, **rule}

@@ -33,7 +33,7 @@ from rfe_pyro.inference.objectives import (
     SimulatedPosteriorFit,
     StateEnvelope,
 )
-from rfe_pyro.inference.prior_fit import calibrate_prior, check_maneuvers
+from rfe_pyro.inference.prior_fit import calibrate_prior, check_maneuvers, run_learning_rates
 from rfe_pyro.nets import reinitialized
 from rfe_pyro.processes import module_bytes, module_from_bytes, spawn_pool, spawnable
 
@@ -698,12 +698,14 @@ def check_prior_calibration(model: nn.Module, config: TrainConfig) -> None:
 
 
 def recalibrate_prior(model: nn.Module, data: TireData, config: TrainConfig, steps: int,
-                      population_fit: str | None = None) -> dict:
+                      population_fit: str | None = None,
+                      checked_lrs: Sequence[float] = ()) -> dict:
     """Fit a trained model's prior to held-out labels again, as :func:`fit` did with this
     ``config`` on the training table ``data`` (the same held-out runs, the same labels),
     with ``population_fit`` in place of the prior's own when given (one of
     :data:`models.priors.POPULATION_FITS`; ``steps``: each cross-fit fold's, the tire
-    model's best step in training).
+    model's best step in training; ``checked_lrs``: its learning rate after each validation
+    check, history's ``lr``, which the folds replay; none: ``config.lr`` throughout).
     The prior keeps the new weight; the guide is not refitted. What a benchmark uses to
     weigh one population fit against the other on a run."""
     if not _calibrates(model):
@@ -714,8 +716,10 @@ def recalibrate_prior(model: nn.Module, data: TireData, config: TrainConfig, ste
     own = model.prior.population_fit
     model.prior.population_fit = population_fit or own
     try:
-        return calibrate_prior(model.prior, val, labels, data, mu_label, steps=steps,
-                               batch_size=config.batch_size, lr=config.lr, seed=config.seed)
+        return calibrate_prior(
+            model.prior, val, labels, data, mu_label,
+            lrs=run_learning_rates(config.lr, config.val_every, checked_lrs, steps),
+            batch_size=config.batch_size, seed=config.seed)
     finally:
         model.prior.population_fit = own
 
@@ -1043,8 +1047,8 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     if config.guide_fit in GUIDE_REFITS:
         res.prior_calibration = calibrate_prior(
             model.prior, val, val_kw.get("mu_label"), data, mu_label,
-            steps=max(res.best_step, 1), batch_size=config.batch_size, lr=config.lr,
-            seed=config.seed)
+            lrs=run_learning_rates(config.lr, config.val_every, res.lr, max(res.best_step, 1)),
+            batch_size=config.batch_size, seed=config.seed)
         res.guide_fit = fit_guide(model, guide, data, val, config, _refit_starts(
             config.guide_start, guide.state_dict(), built), workers)
     res.seconds = seconds0 + time.perf_counter() - t0

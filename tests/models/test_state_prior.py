@@ -225,11 +225,12 @@ def test_population_mix_run_fits_the_weight_and_reloads_it(small_dataset, tmp_pa
     # same weight, and the other fit without changing the prior's own
     train = TireData.from_frame(load_table(small_dataset / "train.parquet"), ("Fx", "Fy"))
     config = TrainConfig(**run.config["train"])
-    steps = json.loads((out / "history.json").read_text())["best_step"]
-    assert recalibrate_prior(run.model, train, config, steps)["population_weight"] == cal[
-        "population_weight"]
+    hist = json.loads((out / "history.json").read_text())
+    steps, lrs = hist["best_step"], hist["lr"]
+    assert recalibrate_prior(run.model, train, config, steps, checked_lrs=lrs)[
+        "population_weight"] == cal["population_weight"]
     other = "held_out" if fit != "held_out" else "cross_fit"
-    assert recalibrate_prior(run.model, train, config, steps, other)["fit"] == other
+    assert recalibrate_prior(run.model, train, config, steps, other, lrs)["fit"] == other
     assert run.model.prior.population_fit == fit
     if fit == "auto":
         assert cal["rule"].endswith("held-out runs, fewer than 10") and cal["rule"] in said

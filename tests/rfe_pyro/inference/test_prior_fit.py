@@ -53,8 +53,8 @@ def test_cross_fitted_weight_is_large_only_where_the_prior_memorized_runs(state_
     _fit_in_sample(prior, d)
     in_sample = prior.calibrate(d.inputs, d.mu)["population_weight"]
     stream = torch.get_rng_state()
-    kernel, done = cross_fitted_kernel(prior, d.inputs, d.mu, d.run_id, steps=300,
-                                       batch_size=512, lr=1e-2, seed=0)
+    kernel, done = cross_fitted_kernel(prior, d.inputs, d.mu, d.run_id, lrs=[1e-2] * 300,
+                                       batch_size=512, seed=0)
     assert torch.equal(torch.get_rng_state(), stream)
     assert done["folds"] == RUNS and done["groups"] == RUNS  # leave one run out
     assert bool(torch.isfinite(kernel[0]).all() and (kernel[1] > 0).all())
@@ -72,19 +72,37 @@ def test_cross_fit_deals_runs_into_folds_and_skips_unlabelled_rows() -> None:
     d = _runs_in_bands(2000, state_says=True)
     prior = _prior(d)
     mu = torch.where(d.run_id == 3, torch.nan, d.mu)  # one run without labels
-    (loc, scale), done = cross_fitted_kernel(prior, d.inputs, mu, d.run_id, steps=20,
-                                             batch_size=256, lr=1e-2, seed=0, folds=3)
+    (loc, scale), done = cross_fitted_kernel(prior, d.inputs, mu, d.run_id, lrs=[1e-2] * 20,
+                                             batch_size=256, seed=0, folds=3)
     assert done["folds"] == 3 and done["groups"] == RUNS - 1
     assert bool(loc[d.run_id == 3].isnan().all() and loc[d.run_id != 3].isfinite().all())
-    again, _ = cross_fitted_kernel(prior, d.inputs, mu, d.run_id, steps=20, batch_size=256,
-                                   lr=1e-2, seed=0, folds=3)
+    again, _ = cross_fitted_kernel(prior, d.inputs, mu, d.run_id, lrs=[1e-2] * 20,
+                                   batch_size=256, seed=0, folds=3)
     assert torch.equal(again[0].nan_to_num(), loc.nan_to_num())  # the same seed, the same
     with pytest.raises(ValueError, match="at least two groups"):
         cross_fitted_kernel(prior, d.inputs, torch.where(d.run_id == 0, d.mu, torch.nan),
-                            d.run_id, steps=5, batch_size=8, lr=1e-2, seed=0)
-    with pytest.raises(ValueError, match="steps and batch_size"):
-        cross_fitted_kernel(prior, d.inputs, mu, d.run_id, steps=0, batch_size=8, lr=1e-2,
-                            seed=0)
+                            d.run_id, lrs=[1e-2] * 5, batch_size=8, seed=0)
+    for lrs in ([], [1e-2, 0.0]):
+        with pytest.raises(ValueError, match="lrs needs at least one step, each > 0"):
+            cross_fitted_kernel(prior, d.inputs, mu, d.run_id, lrs=lrs, batch_size=8, seed=0)
+
+
+def test_the_folds_replay_the_runs_learning_rates_step_by_step() -> None:
+    from rfe_pyro.inference.prior_fit import run_learning_rates
+
+    # checks every 3 steps; the schedule halved the rate at the second check
+    assert run_learning_rates(1e-2, 3, [1e-2, 5e-3, 5e-3], 8) == [1e-2] * 6 + [5e-3] * 2
+    assert run_learning_rates(1e-2, 3, [], 4) == [1e-2] * 4  # no check: the first rate
+    assert run_learning_rates(1e-2, 2, [4e-3], 5) == [1e-2] * 2 + [4e-3] * 3  # the last holds
+    with pytest.raises(ValueError, match="val_every >= 1"):
+        run_learning_rates(1e-2, 0, [], 4)
+    # the folds take the rates they are given: a schedule that dropped moves their fit
+    d = _runs_in_bands(2000, state_says=True)
+    prior = _prior(d)
+    fits = [cross_fitted_kernel(prior, d.inputs, d.mu, d.run_id, lrs=lrs, batch_size=256,
+                                seed=0, folds=3)[0][0]
+            for lrs in ([1e-2] * 20, run_learning_rates(1e-2, 5, [1e-3] * 4, 20))]
+    assert not torch.equal(fits[0], fits[1])
 
 
 @pytest.mark.parametrize("held_out_runs", [4, 10])
@@ -110,8 +128,8 @@ def test_auto_cross_fits_below_ten_held_out_runs_and_is_then_that_fit_exactly(
                                     f"{'fewer than' if below else 'at least'} 10")
         else:
             assert rule == {}
-        res[fit] = calibrate_prior(prior, val, val.mu, data, data.mu, steps=30,
-                                   batch_size=256, lr=1e-2, seed=3)
+        res[fit] = calibrate_prior(prior, val, val.mu, data, data.mu, lrs=[1e-2] * 30,
+                                   batch_size=256, seed=3)
     auto = res.pop("auto")
     assert auto.pop("rule").startswith("auto:")
     auto.pop("seconds", None), res[same].pop("seconds", None)
