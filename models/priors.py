@@ -21,13 +21,16 @@ from rfe_pyro.data.schema import MU_LOC, MU_SCALE, SLIP_REF
 from rfe_pyro.distributions import NormalMixture1D, TruncatedNormal, Where1D, scaled_beta
 from rfe_pyro.nets import MLP, Normalizer, reinitialized
 
-__all__ = ["POPULATION_FITS", "LabelSigma", "NormalPrior", "TruncatedNormalPrior", "BetaPrior",
-           "StatePrior", "MixturePrior"]
+__all__ = ["POPULATION_FITS", "FOLD_RATES", "LabelSigma", "NormalPrior",
+           "TruncatedNormalPrior", "BetaPrior", "StatePrior", "MixturePrior"]
 
 
 #: what a StatePrior's population weight is fitted to (``population_fit``): the held-out
 #: runs, or every training run out of fold with folds of runs or of maneuvers
 POPULATION_FITS = ("held_out", "cross_fit", "cross_fit_maneuvers", "auto")
+#: the learning rates a cross-fit's folds are fitted at (``fold_rates``): the run's first
+#: rate throughout, or the run's schedule replayed step by step
+FOLD_RATES = ("first", "schedule")
 
 
 @dataclass(frozen=True)
@@ -202,6 +205,11 @@ class StatePrior(nn.Module):
     it has folds (its estimate of ``w`` rests on more runs, at the cost of folds trained
     without the run's schedule) and the held-out fit from that many on (the trainer
     decides, knowing the split; :func:`rfe_pyro.inference.prior_fit.population_fit_for`).
+    ``fold_rates`` says how a cross-fit's folds are fitted: "first", at the run's first
+    learning rate throughout (what every measured run did), or "schedule", at the rate the
+    run's schedule gave each step (its history's ``lr`` replayed), as the run's own prior
+    was fitted; the two differ only where the schedule lowered the rate before the tire
+    model's best step (never in the demo's 1,000 steps).
     """
 
     name = "state"
@@ -210,7 +218,8 @@ class StatePrior(nn.Module):
 
     def __init__(self, normalizer: Normalizer, hidden: Sequence[int] = (32, 32),
                  activation: str = "tanh", min_scale: float = 0.02,
-                 population_mix: bool = False, population_fit: str = "held_out") -> None:
+                 population_mix: bool = False, population_fit: str = "held_out",
+                 fold_rates: str = "first") -> None:
         super().__init__()
         if not 0 < min_scale < MU_SCALE:
             raise ValueError(f"StatePrior.min_scale must be in (0, {MU_SCALE})")
@@ -223,10 +232,17 @@ class StatePrior(nn.Module):
         if population_fit != "held_out" and not population_mix:
             raise ValueError("StatePrior.population_fit is how the population weight is "
                              "fitted: it needs population_mix=true")
+        if fold_rates not in FOLD_RATES:
+            raise ValueError(f"StatePrior.fold_rates must be one of {FOLD_RATES}, got "
+                             f"{fold_rates!r}")
+        if fold_rates != "first" and population_fit == "held_out":
+            raise ValueError("StatePrior.fold_rates is how a cross-fit's folds are fitted: it "
+                             "needs population_fit=cross_fit, cross_fit_maneuvers or auto")
         self.normalizer = normalizer
         self.min_scale = float(min_scale)
         self.population_mix = population_mix
         self.population_fit = population_fit
+        self.fold_rates = fold_rates
         #: the population component's weight w; 0 until :meth:`calibrate` (saved with the model)
         self.register_buffer("population_weight", torch.zeros(()))
         self.net = MLP(3, tuple(hidden), 2, activation)

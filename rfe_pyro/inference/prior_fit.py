@@ -6,8 +6,9 @@ runs are such labels, but at small scale they are two runs, and ``w`` is as good
 are typical (the second tire over five datasets: w = 0.18 on one, where the test rows want
 about 0.5). Cross-fitting uses every training run: the runs are dealt into folds, and each
 fold's rows get the kernel of a prior fitted, afresh, on the other folds' labels, as the run's
-own prior was fitted (the same steps and batch size, and step by step the learning rate the
-run's schedule gave: :func:`run_learning_rates`). With folds of
+own prior was fitted (the same steps and batch size; the run's first learning rate
+throughout or, with the prior's ``fold_rates="schedule"``, step by step the rate the run's
+schedule gave: :func:`run_learning_rates`). With folds of
 maneuvers (one maneuver out at a time) the prior is asked what the test asks of it where the
 test holds maneuvers out: about one it never saw.
 
@@ -135,15 +136,17 @@ def population_fit_for(prior: Any, val: TireData) -> tuple[str | None, dict]:
 
 
 def calibrate_prior(prior: Any, val: TireData | None, labels: Tensor | None, data: TireData,
-                    data_labels: Tensor, *, lrs: Sequence[float], batch_size: int,
+                    data_labels: Tensor, *, schedule: Sequence[float], batch_size: int,
                     seed: int) -> dict:
     """The prior's own fit to held-out labels (``prior.calibrate``), once the tire model is
     fitted and before the guide's refit; {} for a prior with none. By default the held-out
     runs' ``labels`` (their labelled rows' mu, NaN elsewhere); a prior that ``cross_fits``
     gets every run's labels (``data_labels`` on ``data``, then ``labels`` on ``val``) with
-    each row's out-of-fold kernel (:func:`cross_fitted_kernel`, each fold fitted one step at
-    each of the tire model's learning rates ``lrs``, from its first step to its best, at the
-    run's ``batch_size``, its folds dealt under ``seed``)."""
+    each row's out-of-fold kernel (:func:`cross_fitted_kernel`, each fold fitted for as many
+    steps as ``schedule`` has, the tire model's learning rate at each of its steps up to its
+    best (:func:`run_learning_rates`): at its first rate, or at each step's with the prior's
+    ``fold_rates="schedule"``; at the run's ``batch_size``, its folds dealt under
+    ``seed``)."""
     if not getattr(prior, "calibrates", False):
         return {}
     if val is None or labels is None:
@@ -161,6 +164,9 @@ def calibrate_prior(prior: Any, val: TireData | None, labels: Tensor | None, dat
         most = int(torch.unique(groups).numel())
     else:
         groups, most = torch.cat([data.run_id, val.run_id]), FOLDS
+    rates = getattr(prior, "fold_rates", "first")
+    lrs = list(schedule) if rates == "schedule" else [schedule[0]] * len(schedule)
     kernel, done = cross_fitted_kernel(prior, inputs, mu, groups, lrs=lrs,
                                        batch_size=batch_size, seed=seed, folds=most)
-    return {**prior.calibrate(inputs, mu, kernel), **done, "grouped_by": folds, **rule}
+    return {**prior.calibrate(inputs, mu, kernel), **done, "grouped_by": folds,
+            "fold_rates": rates, **rule}

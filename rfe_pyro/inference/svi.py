@@ -699,13 +699,15 @@ def check_prior_calibration(model: nn.Module, config: TrainConfig) -> None:
 
 def recalibrate_prior(model: nn.Module, data: TireData, config: TrainConfig, steps: int,
                       population_fit: str | None = None,
-                      checked_lrs: Sequence[float] = ()) -> dict:
+                      checked_lrs: Sequence[float] = (), fold_rates: str | None = None,
+                      ) -> dict:
     """Fit a trained model's prior to held-out labels again, as :func:`fit` did with this
     ``config`` on the training table ``data`` (the same held-out runs, the same labels),
     with ``population_fit`` in place of the prior's own when given (one of
     :data:`models.priors.POPULATION_FITS`; ``steps``: each cross-fit fold's, the tire
     model's best step in training; ``checked_lrs``: its learning rate after each validation
-    check, history's ``lr``, which the folds replay; none: ``config.lr`` throughout).
+    check, history's ``lr``, which folds with ``fold_rates="schedule"`` replay; none:
+    ``config.lr`` throughout), and ``fold_rates`` in place of the prior's own when given.
     The prior keeps the new weight; the guide is not refitted. What a benchmark uses to
     weigh one population fit against the other on a run."""
     if not _calibrates(model):
@@ -713,15 +715,16 @@ def recalibrate_prior(model: nn.Module, data: TireData, config: TrainConfig, ste
     data, val, mu_label = _split_and_label(data, None, config)
     labels = None if val is None else label_rows(val.mu, config.labelled_fraction,
                                                  config.seed + 2)
-    own = model.prior.population_fit
-    model.prior.population_fit = population_fit or own
+    own = model.prior.population_fit, model.prior.fold_rates
+    model.prior.population_fit = population_fit or own[0]
+    model.prior.fold_rates = fold_rates or own[1]
     try:
         return calibrate_prior(
             model.prior, val, labels, data, mu_label,
-            lrs=run_learning_rates(config.lr, config.val_every, checked_lrs, steps),
+            schedule=run_learning_rates(config.lr, config.val_every, checked_lrs, steps),
             batch_size=config.batch_size, seed=config.seed)
     finally:
-        model.prior.population_fit = own
+        model.prior.population_fit, model.prior.fold_rates = own
 
 
 def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | None,
@@ -1047,7 +1050,8 @@ def fit(model: nn.Module, guide: nn.Module, data: TireData, config: TrainConfig 
     if config.guide_fit in GUIDE_REFITS:
         res.prior_calibration = calibrate_prior(
             model.prior, val, val_kw.get("mu_label"), data, mu_label,
-            lrs=run_learning_rates(config.lr, config.val_every, res.lr, max(res.best_step, 1)),
+            schedule=run_learning_rates(config.lr, config.val_every, res.lr,
+                                        max(res.best_step, 1)),
             batch_size=config.batch_size, seed=config.seed)
         res.guide_fit = fit_guide(model, guide, data, val, config, _refit_starts(
             config.guide_start, guide.state_dict(), built), workers)

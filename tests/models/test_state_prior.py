@@ -255,6 +255,12 @@ def test_population_fit_is_validated() -> None:
             "population_mix": True, "population_fit": "crossfit"}), norm)
     with pytest.raises(ValueError, match="needs population_mix=true"):
         build_model(ModelSpec(prior="state", prior_args={"population_fit": "cross_fit"}), norm)
+    with pytest.raises(ValueError, match="fold_rates must be one of"):
+        build_model(ModelSpec(prior="state", prior_args={
+            "population_mix": True, "population_fit": "cross_fit", "fold_rates": "last"}), norm)
+    with pytest.raises(ValueError, match="needs population_fit=cross_fit"):
+        build_model(ModelSpec(prior="state", prior_args={
+            "population_mix": True, "fold_rates": "schedule"}), norm)
     prior, data, loc, scale = _mixing_prior(64)
     with pytest.raises(ValueError, match="kernel must be"):
         prior.calibrate(data.inputs, data.mu, (loc[:10], scale[:10]))

@@ -16,10 +16,11 @@ from tests.helpers import synthetic
 RUNS = 8
 
 
-def _prior(data: TireData):
+def _prior(data: TireData, fold_rates: str = "first"):
     norm = Normalizer(2).fit(data.inputs, data.obs)
     return build_model(ModelSpec(prior="state", prior_args={
-        "population_mix": True, "population_fit": "cross_fit"}), norm).prior
+        "population_mix": True, "population_fit": "cross_fit", "fold_rates": fold_rates}),
+        norm).prior
 
 
 def _runs_in_bands(n: int = 4000, state_says: bool = False) -> TireData:
@@ -105,6 +106,29 @@ def test_the_folds_replay_the_runs_learning_rates_step_by_step() -> None:
     assert not torch.equal(fits[0], fits[1])
 
 
+def test_fold_rates_say_whether_the_folds_replay_the_runs_schedule() -> None:
+    from rfe_pyro.inference.prior_fit import calibrate_prior, run_learning_rates
+
+    d = _runs_in_bands(2000, state_says=True)
+    val_rows = d.run_id < 2
+    data, val = d.subset(torch.nonzero(~val_rows)[:, 0]), d.subset(torch.nonzero(val_rows)[:, 0])
+    dropped = run_learning_rates(1e-2, 5, [1e-3] * 4, 20)  # the rate fell at the first check
+    res = {}
+    for rates in ("first", "schedule"):
+        torch.manual_seed(0)  # both priors built alike
+        res[rates] = calibrate_prior(_prior(d, rates), val, val.mu, data, data.mu,
+                                     schedule=dropped, batch_size=256, seed=3)
+        assert res[rates]["fold_rates"] == rates and res[rates]["steps"] == 20
+    assert res["first"]["lr_range"] == [1e-2, 1e-2]
+    assert res["schedule"]["lr_range"] == [1e-3, 1e-2]
+    assert res["first"]["population_weight"] != res["schedule"]["population_weight"]
+    # "first" is the schedule's first rate throughout, to the bit
+    torch.manual_seed(0)
+    flat = calibrate_prior(_prior(d, "schedule"), val, val.mu, data, data.mu,
+                           schedule=[1e-2] * 20, batch_size=256, seed=3)
+    assert flat["population_weight"] == res["first"]["population_weight"]
+
+
 @pytest.mark.parametrize("held_out_runs", [4, 10])
 def test_auto_cross_fits_below_ten_held_out_runs_and_is_then_that_fit_exactly(
         held_out_runs) -> None:
@@ -128,8 +152,8 @@ def test_auto_cross_fits_below_ten_held_out_runs_and_is_then_that_fit_exactly(
                                     f"{'fewer than' if below else 'at least'} 10")
         else:
             assert rule == {}
-        res[fit] = calibrate_prior(prior, val, val.mu, data, data.mu, lrs=[1e-2] * 30,
-                                   batch_size=256, seed=3)
+        res[fit] = calibrate_prior(prior, val, val.mu, data, data.mu,
+                                   schedule=[1e-2] * 30, batch_size=256, seed=3)
     auto = res.pop("auto")
     assert auto.pop("rule").startswith("auto:")
     auto.pop("seconds", None), res[same].pop("seconds", None)
