@@ -120,7 +120,9 @@ def population_fit_clause(cal: Mapping, *, rows: bool = False) -> str:
     (``rows``: with the number of labelled rows it saw)."""
     why = [f"{cal['rows']:,} rows"] if rows and "rows" in cal else []
     if cal.get("fit", "held_out") != "held_out":
-        why.append(f"{cal.get('folds')} folds of {cal.get('grouped_by', 'runs')}")
+        why.append(f"{cal.get('folds')} folds of {cal.get('grouped_by', 'runs')}"
+                   + (" at the run's learning rates" if cal.get("fold_rates") == "schedule"
+                      else ""))
         how = "every run's labels out of fold"
     else:
         how = "the held-out runs' labels"

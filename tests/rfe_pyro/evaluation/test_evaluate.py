@@ -133,6 +133,10 @@ def test_rfe_train_and_the_report_word_the_population_fit_alike() -> None:
         "every run's labels out of fold (12,345 rows; 10 folds of runs; auto: 2 held-out "
         "runs, fewer than 10)")
     assert population_fit_clause(cal) in prior_lines({"prior_calibration": cal})[0]
+    assert population_fit_clause({**cal, "fold_rates": "schedule"}) == (
+        "every run's labels out of fold (10 folds of runs at the run's learning rates; auto: "
+        "2 held-out runs, fewer than 10)")
+    assert population_fit_clause({**cal, "fold_rates": "first"}) == population_fit_clause(cal)
     held = {"population_weight": 0.1, "fit": "held_out", "rows": 800}
     assert population_fit_clause(held, rows=True) == "the held-out runs' labels (800 rows)"
     assert population_fit_clause(held) == "the held-out runs' labels"
