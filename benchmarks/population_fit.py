@@ -36,7 +36,11 @@ from _page import (  # the helpers beside this script
 #: the fits this can weigh, and their names in the table: "cross_fit" with every fold at the
 #: run's first learning rate (``fold_rates="first"``, the default), "cross_fit_schedule"
 #: with the folds at the run's schedule replayed step by step (``fold_rates="schedule"``)
-LABELS = {"held_out": "held-out", "cross_fit": "runs out of fold",
+#: "held_out_fresh" fits w to the held-out runs as training does, but under a p(mu | state)
+#: fitted afresh on the training runs' labels alone, as a fold is: the held-out runs scored
+#: by a fold's kind of fit, which tells the fit's part in w from the runs'
+LABELS = {"held_out": "held-out", "held_out_fresh": "held-out, a fold's fit",
+          "cross_fit": "runs out of fold",
           "cross_fit_schedule": "runs out of fold at the run's rates",
           "cross_fit_maneuvers": "maneuvers out of fold"}
 DEFAULT_FITS = ("held_out", "cross_fit", "cross_fit_maneuvers")
@@ -74,9 +78,11 @@ def weigh(run_dir: Path, rows: int, seed: int, grid: int,
                  "fits": list(fits)}
     for fit in fits:
         scheduled = fit == "cross_fit_schedule"
-        cal = recalibrate_prior(run.model, train, config, int(run.history["best_step"]),
-                                "cross_fit" if scheduled else fit, run.history.get("lr", ()),
-                                "schedule" if scheduled else "first")
+        cal = (held_out_refitted(prior, train, config, int(run.history["best_step"]))
+               if fit == "held_out_fresh" else
+               recalibrate_prior(run.model, train, config, int(run.history["best_step"]),
+                                 "cross_fit" if scheduled else fit, run.history.get("lr", ()),
+                                 "schedule" if scheduled else "first"))
         exact = quadrature_posterior(run.model, test, grid_size=grid)
         out[fit] = {"w": cal["population_weight"], "folds": cal.get("folds"),
                     "seconds": cal.get("seconds"), "nll": float(np.mean(exact.nll)),
@@ -84,6 +90,25 @@ def weigh(run_dir: Path, rows: int, seed: int, grid: int,
     # the run's own fit done again is its saved w: the reconstruction is the training's
     out["own_matches"] = abs(out[own]["w"] - saved) < 1e-6 if own in out else None
     return out
+
+
+def held_out_refitted(prior, train, config, steps: int) -> dict:
+    """``prior``'s w fitted to the held-out runs' labels under the kernel of a p(mu | state)
+    fitted afresh on the training runs' labels alone (the run's first learning rate for the
+    tire model's best ``steps``), as a cross-fit's fold is fitted: the two groups (training
+    rows, held-out rows) are the cross-fit's two folds, and the held-out rows' out-of-fold
+    kernel is the one fitted on the training rows."""
+    from rfe_pyro.inference.prior_fit import cross_fitted_kernel
+    from rfe_pyro.inference.svi import training_split
+
+    data, val, mu, labels = training_split(train, config)
+    groups = torch.cat([torch.zeros(len(data), dtype=torch.long),
+                        torch.ones(len(val), dtype=torch.long)])
+    (loc, scale), done = cross_fitted_kernel(
+        prior, torch.cat([data.inputs, val.inputs]), torch.cat([mu, labels]), groups,
+        lrs=[config.lr] * steps, batch_size=config.batch_size, seed=config.seed, folds=2)
+    n = len(data)
+    return {**prior.calibrate(val.inputs, labels, (loc[n:], scale[n:])), **done}
 
 
 def _name(run: str, runs: list[str]) -> str:

@@ -38,7 +38,7 @@ from rfe_pyro.nets import reinitialized
 from rfe_pyro.processes import module_bytes, module_from_bytes, spawn_pool, spawnable
 
 __all__ = ["TrainConfig", "FitResult", "TrainingError", "EarlyStopping", "fit", "fit_guide",
-           "make_elbo", "frozen", "recalibrate_prior",
+           "make_elbo", "frozen", "recalibrate_prior", "training_split",
            "label_rows", "Minibatches", "joint_parameters", "load_checkpoint"]
 
 
@@ -712,9 +712,7 @@ def recalibrate_prior(model: nn.Module, data: TireData, config: TrainConfig, ste
     weigh one population fit against the other on a run."""
     if not _calibrates(model):
         raise ValueError(f"the {type(model.prior).__name__} has no fit to held-out labels")
-    data, val, mu_label = _split_and_label(data, None, config)
-    labels = None if val is None else label_rows(val.mu, config.labelled_fraction,
-                                                 config.seed + 2)
+    data, val, mu_label, labels = training_split(data, config)
     own = model.prior.population_fit, model.prior.fold_rates
     model.prior.population_fit = population_fit or own[0]
     model.prior.fold_rates = fold_rates or own[1]
@@ -725,6 +723,17 @@ def recalibrate_prior(model: nn.Module, data: TireData, config: TrainConfig, ste
             batch_size=config.batch_size, seed=config.seed)
     finally:
         model.prior.population_fit, model.prior.fold_rates = own
+
+
+def training_split(data: TireData, config: TrainConfig,
+                   ) -> tuple[TireData, TireData | None, Tensor, Tensor | None]:
+    """The training rows, the held-out runs, and their labels (mu on labelled rows, NaN
+    elsewhere) as :func:`fit` makes them from the table ``data`` with this ``config``: what a
+    benchmark needs to redo a step of a trained run on the same rows."""
+    data, val, mu_label = _split_and_label(data, None, config)
+    labels = None if val is None else label_rows(val.mu, config.labelled_fraction,
+                                                 config.seed + 2)
+    return data, val, mu_label, labels
 
 
 def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | None,
