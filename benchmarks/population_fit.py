@@ -4,13 +4,13 @@ A StatePrior with ``population_mix`` mixes p(mu | state) with the population pri
 w fitted to labels it did not learn from: the held-out runs' ("held_out", two runs at small
 scale) or every training run's out of fold, folds of runs ("cross_fit") or one maneuver out at
 a time ("cross_fit_maneuvers"; :func:`rfe_pyro.inference.prior_fit.cross_fitted_kernel`). For
-each trained run this fits w all three ways again, as training did (the same held-out runs and
-labels; each fold for the tire model's best step), and scores the run's
-model's exact posterior (quadrature) on the same test rows under each w: the coverage of the
-truth by its central 68 / 95 / 99 % intervals, its log loss and whether every level is within 4
-points. The guide is not refitted: a guide refitted to the model inherits its exact posterior's
-coverage (within 0.1-3 points on the second tire's runs, `gap_split.py`), so this weighs the
-two fits on a run without retraining it. Run (minutes per run on one core):
+each trained run this fits w again the ways ``--fits`` names (by default those three), as
+training did (the same held-out runs and labels; each fold for the tire model's best step), and
+scores the run's model's exact posterior (quadrature) on the same test rows under each w: the
+coverage of the truth by its central 68 / 95 / 99 % intervals, its log loss and whether every
+level is within 4 points. The guide is not refitted: a guide refitted to the model inherits its
+exact posterior's coverage (within 0.1-3 points on the second tire's runs, `gap_split.py`), so
+this weighs the two fits on a run without retraining it. Run (minutes per run on one core):
 
     .venv/bin/python benchmarks/population_fit.py RUN_DIR [RUN_DIR ...] --rows 6000
 """
@@ -35,7 +35,7 @@ from _page import (  # the helpers beside this script
 
 #: the fits this can weigh, and their names in the table: "cross_fit" with every fold at the
 #: run's first learning rate (``fold_rates="first"``, the default), "cross_fit_schedule"
-#: with the folds at the run's schedule replayed step by step (``fold_rates="schedule"``)
+#: with the folds at the run's schedule replayed step by step (``fold_rates="schedule"``);
 #: "held_out_fresh" fits w to the held-out runs as training does, but under a p(mu | state)
 #: fitted afresh on the training runs' labels alone, as a fold is: the held-out runs scored
 #: by a fold's kind of fit, which tells the fit's part in w from the runs'
@@ -97,7 +97,8 @@ def held_out_refitted(prior, train, config, steps: int) -> dict:
     fitted afresh on the training runs' labels alone (the run's first learning rate for the
     tire model's best ``steps``), as a cross-fit's fold is fitted: the two groups (training
     rows, held-out rows) are the cross-fit's two folds, and the held-out rows' out-of-fold
-    kernel is the one fitted on the training rows."""
+    kernel is the one fitted on the training rows (the other fold's fit, on the held-out
+    labels, is not used: a diagnostic's cost, not training's)."""
     from rfe_pyro.inference.prior_fit import cross_fitted_kernel
     from rfe_pyro.inference.svi import training_split
 

@@ -164,6 +164,9 @@ def calibrate_prior(prior: Any, val: TireData | None, labels: Tensor | None, dat
         most = int(torch.unique(groups).numel())
     else:
         groups, most = torch.cat([data.run_id, val.run_id]), FOLDS
+    if not schedule:
+        raise ValueError("calibrate_prior: the schedule needs the learning rate of at least "
+                         "one step (the tire model's steps up to its best)")
     rates = getattr(prior, "fold_rates", "first")
     lrs = list(schedule) if rates == "schedule" else [schedule[0]] * len(schedule)
     kernel, done = cross_fitted_kernel(prior, inputs, mu, groups, lrs=lrs,

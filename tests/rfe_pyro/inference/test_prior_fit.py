@@ -122,6 +122,9 @@ def test_fold_rates_say_whether_the_folds_replay_the_runs_schedule() -> None:
     assert res["first"]["lr_range"] == [1e-2, 1e-2]
     assert res["schedule"]["lr_range"] == [1e-3, 1e-2]
     assert res["first"]["population_weight"] != res["schedule"]["population_weight"]
+    with pytest.raises(ValueError, match="at least one step"):
+        calibrate_prior(_prior(d), val, val.mu, data, data.mu, schedule=[], batch_size=256,
+                        seed=3)
     # "first" is the schedule's first rate throughout, to the bit
     torch.manual_seed(0)
     flat = calibrate_prior(_prior(d, "schedule"), val, val.mu, data, data.mu,
