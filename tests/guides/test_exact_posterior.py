@@ -114,10 +114,13 @@ def test_trained_guide_matches_the_exact_posterior(guide: str) -> None:
 def test_a_guide_refitted_to_the_exact_posterior_matches_it() -> None:
     # the cut fit (the model learns from the labelled rows, here it has nothing to learn)
     # and then the guide refitted to the model's exact posterior (guide_fit="exact"), with
-    # an encoder wider than the paper's (measured: 20-100 gives 0.091 sd, 64-64 0.042)
+    # an encoder wider than the paper's (measured: 20-100 gives 0.091 sd, 64-64 0.042); the
+    # first phase has nothing to learn here but the guide's start, so it is cut to 2,000 steps
+    # (measured: 0.044 sd, against 0.042 after 6,000 and 0.047 after 1,000; the refit's 6,000
+    # are what matter, 2,000 give 0.053)
     e = _trained_errors(GuideSpec(hidden=(64, 64)), TrainConfig(
-        steps=6000, batch_size=1024, lr=3e-3, labelled_fraction=0.5, progress=False,
-        cut=True, guide_fit="exact"))
+        steps=2000, guide_steps=6000, batch_size=1024, lr=3e-3, labelled_fraction=0.5,
+        progress=False, cut=True, guide_fit="exact"))
     assert _within(e), e
 
 

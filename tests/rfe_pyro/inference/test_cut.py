@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import pyro
 import pytest
 import torch
@@ -345,6 +347,7 @@ def test_mirrored_states_give_the_recombined_slips_both_signs() -> None:
     assert torch.isin(y[1000:, 2], x[:, 2]).all() and (y[:, 2] > 0).all()  # loads keep theirs
 
 
+@functools.cache  # deterministic (seeded inside): "rows" is the baseline of three tests
 def _combined_slip_gap(states: str, one_sided: bool = False, pure_slip: bool = True,
                        other_sign: bool = False) -> float:
     """Median |mean - exact mean| / exact sd at combined-slip rows of a guide refitted on draws
@@ -369,6 +372,7 @@ def _combined_slip_gap(states: str, one_sided: bool = False, pure_slip: bool = T
     return float((err[(test.inputs[:, :2] < -0.02).any(1)] if other_sign else err).median())
 
 
+@pytest.mark.xdist_group("rows_refit")  # one worker fits the rows' baseline once
 def test_recombined_states_carry_the_refit_to_states_the_rows_lack() -> None:
     # measured: 0.70 sd against 2.41 here; on three seeds of the first version of this setup
     # (the pure-slip forces' noise drawn apart): 0.72 / 0.67 / 0.70 against 2.27 / 0.87 / 0.94
@@ -400,11 +404,13 @@ def test_the_envelope_draws_every_slip_combination_within_the_rows_range() -> No
     assert torch.equal(y[:500], rows[:500]) and not torch.isin(y[500:, 2], rows[:, 2]).any()
 
 
+@pytest.mark.xdist_group("rows_refit")  # one worker fits the rows' baseline once
 def test_envelope_states_carry_the_refit_to_states_the_rows_lack() -> None:
     # measured: 0.73 sd against 2.41 here (recombined: 0.70)
     assert _combined_slip_gap("envelope") < 0.8 * _combined_slip_gap("rows")
 
 
+@pytest.mark.xdist_group("rows_refit")  # one worker fits the rows' baseline once
 def test_adaptive_envelope_states_carry_the_refit_to_states_the_rows_lack() -> None:
     # the envelope drawn half where the guide's KL is largest still reaches combined slip
     assert _combined_slip_gap("adaptive") < 0.8 * _combined_slip_gap("rows")

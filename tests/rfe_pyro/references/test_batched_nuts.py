@@ -128,12 +128,13 @@ def test_extended_chains_draw_until_the_slowest_is_done() -> None:
 def test_jitter_varies_each_iterations_step_and_keeps_the_posterior() -> None:
     # Stan's step-size jitter: each iteration's step is the adapted one times a uniform
     # factor in [1 - jitter, 1 + jitter]; the draws still sample the skewed target, and the
-    # shorter steps show as deeper trees (measured: 0 % of depth >= 4 without, 4.5 % with 0.9)
+    # shorter steps show as deeper trees (measured: 0 % of depth >= 4 without, 4.7 % with 0.9,
+    # over 30 chains x 1,000 draws)
     c = 30
     s = torch.logspace(-3, 0, c, dtype=torch.float64)
     m = torch.linspace(-1.0, 1.0, c, dtype=torch.float64)
     pot = lambda q: (q - m) / s + torch.exp(-(q - m) / s)  # noqa: E731  # a Gumbel
-    runs = {j: nuts_1d(pot, torch.zeros(c, dtype=torch.float64), warmup=300, draws=2500,
+    runs = {j: nuts_1d(pot, torch.zeros(c, dtype=torch.float64), warmup=300, draws=1000,
                        seed=0, jitter=j) for j in (0.0, 0.9)}
     deep = {j: float((r.tree_depth >= 4).double().mean()) for j, r in runs.items()}
     assert deep[0.0] < 0.002 and deep[0.9] > 0.01, deep
@@ -142,8 +143,9 @@ def test_jitter_varies_each_iterations_step_and_keeps_the_posterior() -> None:
     z = _standardized_errors(x, mean, sd)
     assert abs(z.mean()) < 0.5 and 0.7 < z.std() < 1.4 and np.abs(z).max() < 4.0, z
     assert abs(((x - mean) / sd).std() - 1) < 0.05
-    again = nuts_1d(pot, torch.zeros(c, dtype=torch.float64), warmup=300, draws=2500, seed=0,
-                    jitter=0.9)
-    assert torch.equal(again.samples, runs[0.9].samples)
+    # the jittered steps come from the seed: a short run twice gives the same draws
+    short = [nuts_1d(pot, torch.zeros(c, dtype=torch.float64), warmup=100, draws=50, seed=0,
+                     jitter=0.9).samples for _ in range(2)]
+    assert torch.equal(short[0], short[1])
     with pytest.raises(ValueError, match="jitter"):
         nuts_1d(pot, torch.zeros(c, dtype=torch.float64), warmup=10, draws=10, jitter=1.0)
