@@ -45,7 +45,7 @@ class MFOutput(NamedTuple):
 
 def _sgn(x: Tensor) -> Tensor:
     # sign with sign(0) = +1, so that an epsilon never cancels (MFeval's protection)
-    return torch.where(x >= 0, 1.0, -1.0).to(x.dtype)
+    return torch.ones_like(x).masked_fill_(x < 0, -1.0)  # not where(): one op fewer, no cast
 
 
 def _cos_atan(x: Tensor) -> Tensor:
@@ -249,8 +249,6 @@ def magic_formula(
     t = (_weight(Bt, Ct, Et, at_eq) * Dt * cos_alpha_p) * P["LFZO"] * smooth
     # Fy' = Gyk * Fy0(gamma = 0) (4.E74); MFeval keeps the camber in Gyk
     Mz = -t * (Gyk * Fy0_g0) + Mzr + s * Fx
-    shape = torch.broadcast_shapes(Fx.shape, Fy.shape, Mz.shape)
-    return MFOutput(
-        Fx.expand(shape), Fy.expand(shape), Mz.expand(shape), mux.expand(shape),
-        muy.expand(shape), Kxk.expand(shape), Kya.expand(shape),
-    )
+    # views of the common shape (torch.broadcast_tensors: torch.broadcast_shapes goes
+    # through its Python reference and cost 9 % of a simulation, one call per time step)
+    return MFOutput(*torch.broadcast_tensors(Fx, Fy, Mz, mux, muy, Kxk, Kya))

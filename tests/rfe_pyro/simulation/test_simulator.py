@@ -116,8 +116,8 @@ def test_spin_out_ends_cleanly(tire) -> None:
 def test_same_seed_gives_byte_identical_files(tmp_path: Path) -> None:
     counts = {"train": {"SS": 1}, "test": {"BC": 1}}
     paths = []
-    for name, seed in (("a", 5), ("b", 5), ("c", 6)):
-        cfg = SimConfig(seed=seed, split_counts=counts)
+    for name, seed in (("a", 5), ("b", 5), ("c", 6)):  # at 10 Hz: a tenth of the time
+        cfg = SimConfig(seed=seed, rate=10.0, split_counts=counts)
         paths.append(write_dataset(tmp_path / name, *simulate_dataset(cfg, progress=False)))
     for f in ("train.parquet", "test.parquet", "meta.json"):
         assert (paths[0] / f).read_bytes() == (paths[1] / f).read_bytes()
