@@ -489,13 +489,19 @@ def _cmd_reference(args: argparse.Namespace) -> None:
     section = f"reference {here.parent.name}/{here.name}"
     if args.results is not None:
         _check_file_target(args.results, "--results", args.force, section=section)
+    for flag in ("sbc_replicates", "per_row_steps"):
+        if getattr(args, flag) < 1:
+            raise CLIError(f"--{flag.replace('_', '-')} {getattr(args, flag)}: give a count "
+                           ">= 1")
     data = run_data(run, args.data, require_mu=False)
     try:
         if sbc_range == "labels":
             sbc_range = _training_label_range(data)
         cfg = ReferenceConfig(points=args.points, chains=args.chains, warmup=args.warmup,
                               draws=args.draws, seed=args.seed, progress=not args.quiet,
-                              nuts=args.nuts, workers=args.workers, sbc_range=sbc_range)
+                              nuts=args.nuts, workers=args.workers, sbc_range=sbc_range,
+                              sbc_replicates=args.sbc_replicates,
+                              per_row_steps=args.per_row_steps)
     except ValueError as exc:
         raise CLIError(f"rfe reference: {exc}") from None
     m, out = reference_run(args.run, data.test, cfg, out_dir=out, force=args.force,
@@ -513,7 +519,11 @@ def _cmd_reference(args: argparse.Namespace) -> None:
                           if v is not None),
                         *(f"--{k} {v}" for k, v, d in (
                             ("warmup", args.warmup, ReferenceConfig.warmup),
-                            ("seed", args.seed, 0)) if v != d),
+                            ("seed", args.seed, 0),
+                            ("sbc-replicates", args.sbc_replicates,
+                             ReferenceConfig.sbc_replicates),
+                            ("per-row-steps", args.per_row_steps,
+                             ReferenceConfig.per_row_steps)) if v != d),
                         *(["--sbc-range", args.sbc_range] if args.sbc_range != "labels"
                           else []),
                         "--results", str(args.results)])
@@ -844,6 +854,12 @@ def _add_reference(sub) -> None:
                     "time (per-row-pyro, its cross-check, 30 times slower per row); or Pyro's "
                     "NUTS, one chain over all rows (joint)")
     rf.add_argument("--workers", type=int, default=2, help="processes for per-row NUTS")
+    rf.add_argument("--sbc-replicates", type=int, default=ReferenceConfig.sbc_replicates,
+                    help="SBC replicates, each a friction drawn from the prior and forces "
+                         "from the model (fewer: a quicker, less sensitive SBC)")
+    rf.add_argument("--per-row-steps", type=int, default=ReferenceConfig.per_row_steps,
+                    help="optimizer steps of the per-row guide that splits the gap into "
+                         "amortization and approximation")
     rf.add_argument("--sbc-range", default="labels", metavar="labels|prior|LOW,HIGH",
                     help="SBC draws mu from the model's prior restricted to the training "
                          "labels' range (labels), to LOW,HIGH, or from the whole prior, "

@@ -259,13 +259,15 @@ def test_cli_reference_writes_metrics_netcdf_figures(small_run, small_dataset,
     small_run = Path(shutil.copytree(small_run, tmp_path / "runs" / small_run.name))
     page = tmp_path / "results.md"
     assert main(["reference", str(small_run), "--data", str(small_dataset), "--points", "12",
-                 "--warmup", "60", "--draws", "120", "--quiet", "--results", str(page)]) == 0
+                 "--warmup", "60", "--draws", "120", "--sbc-replicates", "300",
+                 "--per-row-steps", "400", "--quiet", "--results", str(page)]) == 0
     text = page.read_text()
     assert "## VI vs NUTS vs exact" in text and "over its Monte Carlo floor" in text
     # the section names the run's parent too: a study's runs share names across data folders
     folder = _figure_folder(f"reference {small_run.absolute().parent.name}/{small_run.name}")
     assert f"## VI vs NUTS vs exact: run `{small_run}`" in text
     assert "--draws 120" in text and "--warmup 60" in text  # the command as it ran
+    assert "--sbc-replicates 300" in text and "--per-row-steps 400" in text
     assert (tmp_path / "img" / folder / "sbc.png").is_file()
     out = small_run / "reference"
     m = json.loads((out / "metrics.json").read_text())
@@ -288,16 +290,18 @@ def test_cli_reference_writes_metrics_netcdf_figures(small_run, small_dataset,
         assert (out / name).stat().st_size > 0
 
 
-@pytest.mark.parametrize("bad", ["1,0", "low,high", "0.1"])
-def test_cli_reference_refuses_a_bad_sbc_range(small_run, small_dataset, tmp_path, capsys,
-                                               bad) -> None:
+@pytest.mark.parametrize(("flag", "bad"), [("--sbc-range", "1,0"), ("--sbc-range", "low,high"),
+                                          ("--sbc-range", "0.1"), ("--sbc-replicates", "0"),
+                                          ("--per-row-steps", "-3")])
+def test_cli_reference_refuses_a_bad_sbc_range_or_count(small_run, small_dataset, tmp_path,
+                                                        capsys, flag, bad) -> None:
     from rfe_pyro.cli import main
 
     out = tmp_path / "ref"
     assert main(["reference", str(small_run), "--data", str(small_dataset), "--points", "4",
-                 "--sbc-range", bad, "--out", str(out), "--quiet"]) == 2
+                 flag, bad, "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert "--sbc-range" in err and len(err.strip().splitlines()) == 1 and not out.exists()
+    assert flag in err and len(err.strip().splitlines()) == 1 and not out.exists()
 
 
 @pytest.mark.parametrize(("shift", "exact_sampler"), [(0.0, True), (0.2, False)])

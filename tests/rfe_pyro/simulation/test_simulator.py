@@ -23,6 +23,9 @@ from rfe_pyro.simulation.dataset import (
 from rfe_pyro.simulation.maneuvers import MANEUVERS, make_program
 from rfe_pyro.simulation.vehicle import VehicleParams, simulate
 
+# one worker runs the module, so its simulated dataset (the fixture below) is built once
+pytestmark = pytest.mark.xdist_group("simulator")
+
 COUNTS = {"train": {"SS": 1, "B/A": 1, "Slalom18": 1, "CBM": 1, "SIS": 1},
           "test": {"HSW": 1, "CHB": 1}}
 
