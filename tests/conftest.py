@@ -67,3 +67,11 @@ def small_run(small_dataset: Path, tmp_path_factory) -> Path:
                  str(small_dataset), "--out", str(out), "--steps", "2500",
                  "--quiet"]) == 0
     return out
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The notebooks first: each is a long item (a kernel running a whole notebook), and at
+    the end of the queue they left one pytest-xdist worker idle while the other finished
+    them; first, the short tests fill the end. The order is otherwise as collected."""
+    items.sort(key=lambda item: 0 if item.nodeid.startswith("tests/test_notebooks.py::"
+                                                            "test_runs_in_smoke_mode") else 1)
