@@ -18,11 +18,14 @@ body with semi-implicit Euler at ``substeps`` sub-steps per sample.
 
 from __future__ import annotations
 
+import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 import torch
+from torch import Tensor
 from tqdm.auto import tqdm
 
 from rfe_pyro.physics.magic_formula import magic_formula
@@ -93,10 +96,26 @@ def _path_y(kind: torch.Tensor, a: torch.Tensor, b: torch.Tensor, x: torch.Tenso
     return torch.where(kind == PATH_LANE_CHANGE, lc, torch.where(kind == PATH_SLALOM, sl, 0.0))
 
 
+def _traced(fn: Callable[..., tuple[Tensor, ...]], example: tuple[Tensor, ...],
+            ) -> Callable[..., tuple[Tensor, ...]]:
+    """``fn`` traced on ``example`` into a TorchScript graph. Its Python control flow
+    depends on the configuration only (which tires, the run count), never on a tensor's
+    values, so the trace is exact. The tracer's deprecation and constant-capture warnings
+    are expected here and silenced here only."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        return torch.jit.trace(fn, example, check_trace=False)
+
+
 def simulate(programs: list[Program], tire_front: TireParams, tire_rear: TireParams,
              vehicle: VehicleParams = VehicleParams(), rate: float = 100.0, substeps: int = 4,
-             progress: bool = True) -> SimResult:
-    """Simulate every program; return the wheel states at ``rate`` Hz."""
+             progress: bool = True, jit: bool = True) -> SimResult:
+    """Simulate every program; return the wheel states at ``rate`` Hz.
+
+    With ``jit`` the sub-step runs as one traced TorchScript graph (:func:`_traced`): the
+    same kernels in the same order, so the same bytes as without it (tested), about twice
+    as fast, since at a few dozen wheels per call the time is torch's per-call overhead."""
     if rate <= 0 or substeps < 1:
         raise ValueError("rate must be > 0 and substeps >= 1")
     f64 = torch.float64
@@ -158,6 +177,92 @@ def simulate(programs: list[Program], tire_front: TireParams, tire_rear: TirePar
             reason[i] = why
         alive.logical_and_(~mask)
 
+    share = torch.tensor([vp.lr, vp.lr, vp.lf, vp.lf], dtype=f64) / L
+    load_sign_x = torch.where(front, -1.0, 1.0)
+    load_sign_y = torch.where(side == 0, -1.0, 1.0)
+    side_idx = side.expand(R, 4)[..., None]
+    steered_path = (path == PATH_LANE_CHANGE) | (path == PATH_SLALOM)
+
+    def substep(steer: Tensor, vref: Tensor, brake: Tensor, vx: Tensor, vy: Tensor,
+                r: Tensor, X: Tensor, Y: Tensor, psi: Tensor, s_dist: Tensor, omega: Tensor,
+                ax: Tensor, ay: Tensor, integ: Tensor, kappa_prev: Tensor,
+                ) -> tuple[Tensor, ...]:
+        """One sub-step: the state after it (12 tensors, in the arguments' order from vx)
+        and the wheel states at its start (mu, alpha, Fz, Fx, Fy, Mz, vx; kappa is the
+        state's last)."""
+        # --- driver ---
+        cos_p, sin_p = torch.cos(psi), torch.sin(psi)
+        look = (0.9 * vx).clamp(min=6.0)
+        y_tgt = _path_y(path, pa, pb, X + look)
+        eta = torch.atan2(y_tgt - Y, look) - psi  # pure pursuit
+        delta = torch.where(steered_path, torch.atan(2 * L * torch.sin(eta) / look), steer)
+        radius = torch.where(path == PATH_CIRCLE, pa, 1e9)
+        delta_c = L / radius + 0.3 * (vx / radius - r)
+        delta = torch.where(path == PATH_CIRCLE, delta_c, delta).clamp(-0.5, 0.5)
+        err = vref - vx
+        integ = integ + dt * err
+        f_req = vp.mass * (1.5 * err + 0.3 * integ)
+        f_req = torch.minimum(f_req, (vp.max_power / vx.clamp(min=1.0)).clamp(
+            max=vp.max_drive_force))
+        f_req = f_req.clamp(min=-0.3 * vp.mass * G)
+        braking = brake > 0
+        t_drive = torch.where(braking, 0.0, f_req.clamp(min=0.0)) * Re / 2
+        f_brake = torch.where(braking, vp.mass * brake, (-f_req).clamp(min=0.0))
+        t_brake = f_brake[:, None] * Re * brake_share
+        t_brake = t_brake * ((kappa_prev + 0.25) / 0.13).clamp(0.0, 1.0)  # ABS
+        tcs = (1.0 - (kappa_prev - 0.10) / 0.15).clamp(0.0, 1.0)  # traction control
+        t_wheel = torch.where(front, 0.0, t_drive[:, None] * tcs) - t_brake
+        # --- loads (quasi-static transfer from the last accelerations) ---
+        dfz_x = vp.mass * ax * vp.cg_height / L / 2
+        dfz_y = vp.mass * ay * vp.cg_height / vp.track
+        fz = fz_static + load_sign_x * dfz_x[:, None] + load_sign_y * dfz_y[:, None] * share
+        fz = fz.clamp(min=50.0)
+        # --- wheel kinematics, slips (ISO-W) ---
+        dw = torch.where(front, delta[:, None], 0.0)
+        vxi = vx[:, None] - r[:, None] * yw
+        vyi = vy[:, None] + r[:, None] * xw
+        cd, sd = torch.cos(dw), torch.sin(dw)
+        vxw = vxi * cd + vyi * sd
+        vyw = -vxi * sd + vyi * cd
+        vden = vxw.abs().clamp(min=0.5)
+        kappa = (Re * omega - vxw) / vden
+        alpha = torch.atan(vyw / vden)
+        idx = torch.searchsorted(ends, (s_dist[:, None] + xw).contiguous()).clamp(max=P - 1)
+        mu = torch.gather(mu_side, 1, idx[..., None].expand(-1, -1, 2))
+        mu = torch.gather(mu, 2, side_idx).squeeze(-1)
+        if same_tire:
+            Fx, Fy, Mz, _, _, Kxk, _ = magic_formula(tire_front, fz, kappa, alpha, 0.0, vxw,
+                                                     mu, mu)
+        else:
+            of = magic_formula(tire_front, fz[:, :2], kappa[:, :2], alpha[:, :2], 0.0,
+                               vxw[:, :2], mu[:, :2], mu[:, :2])
+            orr = magic_formula(tire_rear, fz[:, 2:], kappa[:, 2:], alpha[:, 2:], 0.0,
+                                vxw[:, 2:], mu[:, 2:], mu[:, 2:])
+            Fx, Fy, Mz, Kxk = (torch.cat([getattr(of, n), getattr(orr, n)], 1)
+                               for n in ("Fx", "Fy", "Mz", "Kxk"))
+        # --- body dynamics ---
+        fxb = Fx * cd - Fy * sd
+        fyb = Fx * sd + Fy * cd
+        ax = (fxb.sum(1) - vp.drag * vx * vx.abs()) / vp.mass
+        ay = fyb.sum(1) / vp.mass
+        mz_body = (xw * fyb - yw * fxb).sum(1) + Mz.sum(1)
+        vx = vx + dt * (ax + r * vy)
+        vy = vy + dt * (ay - r * vx)
+        r = r + dt * mz_body / vp.yaw_inertia
+        X = X + dt * (vx * cos_p - vy * sin_p)
+        Y = Y + dt * (vx * sin_p + vy * cos_p)
+        psi = psi + dt * r
+        s_dist = s_dist + dt * torch.hypot(vx, vy)
+        # --- wheel spin, linearly implicit in the slip ---
+        jac = Re * Re * Kxk / vden
+        omega_new = omega + dt * (t_wheel - Re * Fx) / (vp.wheel_inertia + dt * jac)
+        omega = torch.where(t_brake > 0, omega_new.clamp(min=0.0), omega_new)
+        return (vx, vy, r, X, Y, psi, s_dist, omega, ax, ay, integ, kappa,
+                mu, alpha, fz, Fx, Fy, Mz, vxw)
+
+    state = (vx, vy, r, X, Y, psi, s_dist, omega, ax, ay, integ, kappa_prev)
+    step = _traced(substep, (steer_p[:, 0], vref_p[:, 0], brake_p[:, 0], *state)) if jit \
+        else substep
     it = tqdm(range(T), desc="simulating", unit="sample", disable=not progress, leave=False,
               mininterval=0.5)
     with torch.no_grad():
@@ -165,90 +270,19 @@ def simulate(programs: list[Program], tire_front: TireParams, tire_rear: TirePar
             end(n_samples <= k, "completed")
             if not alive.any():
                 break
+            inputs = (steer_p[:, k], vref_p[:, k], brake_p[:, k])
             for sub in range(substeps):
-                # --- driver ---
-                delta = steer_p[:, k].clone()
-                cos_p, sin_p = torch.cos(psi), torch.sin(psi)
-                look = (0.9 * vx).clamp(min=6.0)
-                y_tgt = _path_y(path, pa, pb, X + look)
-                eta = torch.atan2(y_tgt - Y, look) - psi  # pure pursuit
-                delta = torch.where((path == PATH_LANE_CHANGE) | (path == PATH_SLALOM),
-                                    torch.atan(2 * L * torch.sin(eta) / look), delta)
-                radius = torch.where(path == PATH_CIRCLE, pa, 1e9)
-                delta_c = L / radius + 0.3 * (vx / radius - r)
-                delta = torch.where(path == PATH_CIRCLE, delta_c, delta).clamp(-0.5, 0.5)
-                err = vref_p[:, k] - vx
-                integ = integ + dt * err
-                f_req = vp.mass * (1.5 * err + 0.3 * integ)
-                f_req = torch.minimum(f_req, (vp.max_power / vx.clamp(min=1.0)).clamp(
-                    max=vp.max_drive_force))
-                f_req = f_req.clamp(min=-0.3 * vp.mass * G)
-                braking = brake_p[:, k] > 0
-                t_drive = torch.where(braking, 0.0, f_req.clamp(min=0.0)) * Re / 2
-                f_brake = torch.where(braking, vp.mass * brake_p[:, k], (-f_req).clamp(min=0.0))
-                t_brake = f_brake[:, None] * Re * brake_share
-                t_brake = t_brake * ((kappa_prev + 0.25) / 0.13).clamp(0.0, 1.0)  # ABS
-                tcs = (1.0 - (kappa_prev - 0.10) / 0.15).clamp(0.0, 1.0)  # traction control
-                t_wheel = torch.where(front, 0.0, t_drive[:, None] * tcs) - t_brake
-                # --- loads (quasi-static transfer from the last accelerations) ---
-                dfz_x = vp.mass * ax * vp.cg_height / L / 2
-                dfz_y = vp.mass * ay * vp.cg_height / vp.track
-                share = torch.tensor([vp.lr, vp.lr, vp.lf, vp.lf], dtype=f64) / L
-                fz = (fz_static + torch.where(front, -1.0, 1.0) * dfz_x[:, None]
-                      + torch.where(side == 0, -1.0, 1.0) * dfz_y[:, None] * share)
-                fz = fz.clamp(min=50.0)
-                # --- wheel kinematics, slips (ISO-W) ---
-                dw = torch.where(front, delta[:, None], 0.0)
-                vxi = vx[:, None] - r[:, None] * yw
-                vyi = vy[:, None] + r[:, None] * xw
-                cd, sd = torch.cos(dw), torch.sin(dw)
-                vxw = vxi * cd + vyi * sd
-                vyw = -vxi * sd + vyi * cd
-                vden = vxw.abs().clamp(min=0.5)
-                kappa = (Re * omega - vxw) / vden
-                kappa_prev = kappa
-                alpha = torch.atan(vyw / vden)
-                idx = torch.searchsorted(ends, (s_dist[:, None] + xw).contiguous()).clamp(
-                    max=P - 1)
-                mu = torch.gather(mu_side, 1, idx[..., None].expand(-1, -1, 2))
-                mu = torch.gather(mu, 2, side.expand(R, 4)[..., None]).squeeze(-1)
-                if same_tire:
-                    Fx, Fy, Mz, _, _, Kxk, _ = magic_formula(tire_front, fz, kappa, alpha, 0.0,
-                                                             vxw, mu, mu)
-                else:
-                    of = magic_formula(tire_front, fz[:, :2], kappa[:, :2], alpha[:, :2], 0.0,
-                                       vxw[:, :2], mu[:, :2], mu[:, :2])
-                    orr = magic_formula(tire_rear, fz[:, 2:], kappa[:, 2:], alpha[:, 2:], 0.0,
-                                        vxw[:, 2:], mu[:, 2:], mu[:, 2:])
-                    Fx, Fy, Mz, Kxk = (torch.cat([getattr(of, n), getattr(orr, n)], 1)
-                                       for n in ("Fx", "Fy", "Mz", "Kxk"))
+                out = step(*inputs, *state)
+                state = out[:12]
                 if sub == 0:
-                    for key, val in (("mu", mu), ("kappa", kappa), ("alpha", alpha),
-                                     ("Fz", fz), ("Fx", Fx), ("Fy", Fy), ("Mz", Mz),
-                                     ("vx", vxw)):
+                    for key, val in zip(("kappa", "mu", "alpha", "Fz", "Fx", "Fy", "Mz", "vx"),
+                                        out[11:], strict=True):
                         rec[key][:, k] = val
                     active[:, k] = alive
-                # --- body dynamics ---
-                fxb = Fx * cd - Fy * sd
-                fyb = Fx * sd + Fy * cd
-                ax = (fxb.sum(1) - vp.drag * vx * vx.abs()) / vp.mass
-                ay = fyb.sum(1) / vp.mass
-                mz_body = (xw * fyb - yw * fxb).sum(1) + Mz.sum(1)
-                vx = vx + dt * (ax + r * vy)
-                vy = vy + dt * (ay - r * vx)
-                r = r + dt * mz_body / vp.yaw_inertia
-                X = X + dt * (vx * cos_p - vy * sin_p)
-                Y = Y + dt * (vx * sin_p + vy * cos_p)
-                psi = psi + dt * r
-                s_dist = s_dist + dt * torch.hypot(vx, vy)
-                # --- wheel spin, linearly implicit in the slip ---
-                jac = Re * Re * Kxk / vden
-                omega_new = omega + dt * (t_wheel - Re * Fx) / (vp.wheel_inertia + dt * jac)
-                omega = torch.where(t_brake > 0, omega_new.clamp(min=0.0), omega_new)
+            vx, vy, X, Y, omega = state[0], state[1], state[3], state[4], state[7]
             end(vx < 2.0, "stopped")
             end(torch.atan2(vy, vx.abs()).abs() > 0.35, "spun out")
-            off_path = ((path == PATH_LANE_CHANGE) | (path == PATH_SLALOM)) & (
-                (Y - _path_y(path, pa, pb, X)).abs() > 6.0)
+            off_path = steered_path & ((Y - _path_y(path, pa, pb, X)).abs() > 6.0)
             end(off_path, "left the path")
             bad = ~torch.isfinite(vx) | ~torch.isfinite(omega).all(1)
             end(bad, "numerical failure")

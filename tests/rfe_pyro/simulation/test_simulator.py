@@ -116,6 +116,28 @@ def test_spin_out_ends_cleanly(tire) -> None:
     assert np.isfinite(res.Fy[0][res.active[0]]).all()
 
 
+@pytest.mark.parametrize("rear", ["same", "other"])
+def test_the_traced_step_gives_the_eager_bytes(tire, rear: str) -> None:
+    # at 10 Hz, a run of each path kind (open loop, lane change, slalom, circle), braking,
+    # and a run that spins out; "other": a rear tire of other grip, the sub-step's
+    # two-tire branch
+    rng = np.random.default_rng(4)
+    progs = [make_program(m, rng, rate=10.0) for m in ("SS", "LC-ISO", "Slalom18", "SSR",
+                                                        "CBM", "HSW")]
+    progs[-1] = dataclasses.replace(progs[-1], v0=30.0, v_ref=np.full_like(progs[-1].v_ref, 30.0))
+    back = tire if rear == "same" else dataclasses.replace(
+        tire, values={**tire.values, "PDX1": 0.8 * tire.values["PDX1"],
+                      "PDY1": 0.8 * tire.values["PDY1"]})
+    traced, eager = (simulate(progs, tire, back, rate=10.0, progress=False, jit=jit)
+                     for jit in (True, False))
+    assert traced.end_reason == eager.end_reason
+    for name in traced._fields:
+        if name != "end_reason":
+            a, b = getattr(traced, name), getattr(eager, name)
+            assert a.tobytes() == b.tobytes(), name
+    assert {"completed", "spun out"} <= set(traced.end_reason)
+
+
 def test_same_seed_gives_byte_identical_files(tmp_path: Path) -> None:
     counts = {"train": {"SS": 1}, "test": {"BC": 1}}
     paths = []
