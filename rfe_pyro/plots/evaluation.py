@@ -42,6 +42,9 @@ def _heat(fig: Figure, ax, grid: np.ndarray, title: str, cmap: str = "viridis",
     m = ax.pcolormesh(EDGES, EDGES, np.ma.masked_invalid(grid), cmap=cmap, vmin=vmin, vmax=vmax)
     ax.set(xscale="log", yscale="log", xlabel="|kappa| [-]", ylabel="|alpha| [rad]",
            title=title)
+    # no minor ticks: over five decades they fall between the bins' half-decade edges, and
+    # their unlabelled Tick artists were three quarters of the figure's drawing time
+    ax.minorticks_off()
     fig.colorbar(m, ax=ax)
 
 
