@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import fcntl
 import os
+from collections.abc import Callable
 from pathlib import Path
 
 import pyro
@@ -46,27 +48,44 @@ def golden():
     return pd.read_csv(DATA / "mfeval_mf61_useMode111.csv")
 
 
+def _built_once(tmp_path_factory: pytest.TempPathFactory, name: str,
+                build: Callable[[Path], None]) -> Path:
+    """The folder ``name``, built by ``build`` once in the whole session. pytest-xdist's
+    workers share their base folders' parent: the first worker to ask builds there while a
+    file lock makes the others wait, so the session's dataset and run cost one worker's
+    time, not each worker's. Tests only read these folders (those that write copy them)."""
+    base = tmp_path_factory.getbasetemp()
+    root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    target = root / name
+    with open(root / f"{name}.fixture-lock", "w") as lock:  # not rfe's own .NAME.lock
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, or the worker dies
+        if not target.exists():  # rfe builds beside and renames: a folder here is whole
+            build(target)
+    return target
+
+
 @pytest.fixture(scope="session")
-def small_dataset(tmp_path_factory) -> Path:
-    """`rfe simulate --scale small` once per test session (about 15 s)."""
+def small_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """`rfe simulate --scale small` once per test session (about 25 s)."""
     from rfe_pyro.cli import main
 
-    out = tmp_path_factory.mktemp("data") / "small"
-    assert main(["simulate", "--out", str(out), "--scale", "small", "--seed", "1",
-                 "--quiet"]) == 0
-    return out
+    def build(out: Path) -> None:
+        assert main(["simulate", "--out", str(out), "--scale", "small", "--seed", "1",
+                     "--quiet"]) == 0
+
+    return _built_once(tmp_path_factory, "small-dataset", build)
 
 
 @pytest.fixture(scope="session")
-def small_run(small_dataset: Path, tmp_path_factory) -> Path:
-    """`rfe train` on the small dataset, once per session (about 20 s)."""
+def small_run(small_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """`rfe train` on the small dataset, once per session (about 55 s)."""
     from rfe_pyro.cli import main
 
-    out = tmp_path_factory.mktemp("runs") / "small"
-    assert main(["train", "--recipe", "paper",
-                 str(small_dataset), "--out", str(out), "--steps", "2500",
-                 "--quiet"]) == 0
-    return out
+    def build(out: Path) -> None:
+        assert main(["train", "--recipe", "paper", str(small_dataset), "--out", str(out),
+                     "--steps", "2500", "--quiet"]) == 0
+
+    return _built_once(tmp_path_factory, "small-run", build)
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

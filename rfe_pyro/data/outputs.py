@@ -8,7 +8,8 @@ goes through :func:`building`:
    output of the same kind without ``force``, or a parent folder that cannot be written are
    refused with one line that names what is there and a path to use instead;
 2. a lock file beside the target makes a second concurrent writer fail at once, naming the
-   first;
+   first: at the check before any work (a look that writes nothing) and again when it
+   starts to write;
 3. the output is built in a hidden folder beside the target and swapped in by rename only
    when it is complete, with its manifest (kind, SHA-256 and size of every file), so a
    failure at any point leaves the previous output intact and loadable.
@@ -108,10 +109,17 @@ def _listing(path: Path, most: int = 4) -> str:
 
 
 def check_target(path: str | Path, kind: str, force: bool = False) -> None:
-    """Refuse a target that would lose or mix files; check that it can be written."""
+    """Refuse a target that would lose or mix files, or that another process is writing now
+    (so that a command fails before its work, not after it); check that it can be written."""
+    path = _absolute(path)
+    if (holder := _writer(path)) is not None:
+        raise _busy(path, holder)
+    _check_contents(path, kind, force)
+
+
+def _check_contents(path: Path, kind: str, force: bool) -> None:
     if kind not in KINDS:
         raise ValueError(f"unknown output kind {kind!r}")
-    path = _absolute(path)
     if path.exists() and not path.is_dir():
         raise OutputError(f"{path}: is an existing file, not a folder; give a folder path for "
                           f"the {kind}, e.g. {_suggest(path)}")
@@ -141,21 +149,47 @@ def _existing_parent(path: Path) -> Path:
     return parent
 
 
+def _lock_file(path: Path) -> Path:
+    return path.parent / f".{path.name}.lock"
+
+
+def _busy(path: Path, holder: str) -> OutputError:
+    return OutputError(f"{path}: {holder} is writing it now; wait for it to finish or choose "
+                       "another folder")
+
+
+def _writer(path: Path) -> str | None:
+    """Who holds ``path``'s lock now (what it wrote in the lock file), or None. Only looks:
+    creates no file, and takes no lock that it does not give back at once."""
+    try:
+        fd = os.open(_lock_file(path), os.O_RDONLY)
+    except OSError:  # no lock file (nobody ever wrote here), or one we may not read
+        return None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)  # fails while a writer holds it
+        except BlockingIOError:
+            return os.pread(fd, 4096, 0).decode(errors="replace").strip() or "another process"
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    finally:
+        os.close(fd)
+
+
 @contextmanager
 def lock(path: str | Path, what: str = "rfe") -> Iterator[None]:
     """An exclusive lock on ``path`` (a file ``.NAME.lock`` beside it); a second holder fails
     at once with a message naming the first."""
     path = _absolute(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    lf = path.parent / f".{path.name}.lock"
+    lf = _lock_file(path)
     fd = os.open(lf, os.O_RDWR | os.O_CREAT, 0o644)
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "another process"
-            raise OutputError(f"{path}: {holder} is writing it now; wait for it to finish or "
-                              "choose another folder") from None
+            raise _busy(path, holder) from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{what} (pid {os.getpid()})".encode(), 0)
         try:
@@ -195,7 +229,7 @@ def building(path: str | Path, kind: str, force: bool = False, *,
     path = _absolute(path)
     check_target(path, kind, force)
     with lock(path, command):
-        check_target(path, kind, force)  # again, now that no one else is writing
+        _check_contents(path, kind, force)  # again, now that no one else is writing
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.building-", dir=path.parent))
         _BUILDING.append((tmp, path))

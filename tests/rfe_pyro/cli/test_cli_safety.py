@@ -91,7 +91,9 @@ class Case:
     setup: Callable[[Path], object] | None = None
 
 
-T = ["train", "d", "--steps", "20", "--quiet", "--no-baseline"]
+# the output rules are the command's whatever it fits: one refit start, in this process (the
+# default's two starts side by side cost two processes' start-up, 28 s against 12 s a call)
+T = ["train", "d", "--steps", "20", "--quiet", "--no-baseline", "--guide-start", "trained"]
 CASES = [
     # output folders that hold other things, or an earlier output, or are files
     Case("train into its own data", ["train", "d", "--out", "d", "--steps", "20"], 2,
@@ -247,12 +249,26 @@ def test_debug_shows_the_traceback(ws: Path) -> None:
         main(["train", "d", "--out", "d", "--debug"])
 
 
-def test_second_writer_fails_at_once(ws: Path, capsys) -> None:
+@pytest.mark.parametrize(("argv", "work"), [
+    ([*T, "--out", "new"], "rfe_pyro.inference.workflow.train_run"),
+    (["evaluate", "r", "--out", "new", "--quiet"], "rfe_pyro.evaluation.workflow.evaluate_run"),
+    (["simulate", "--out", "new", "--scale", "small", "--quiet"],
+     "rfe_pyro.simulation.dataset.simulate_dataset"),
+], ids=["train", "evaluate", "simulate"])
+def test_second_writer_fails_at_once(ws: Path, capsys, monkeypatch, argv: list[str],
+                                     work: str) -> None:
+    # at once: before the command's work, not when its output is written after it
+    def work_started(*args, **kwargs):
+        raise AssertionError(f"{work} ran while another process was writing the output")
+
+    monkeypatch.setattr(work, work_started)
     with lock(ws / "new", "rfe train (test)"):
-        assert main([*T, "--out", "new"]) == 2
+        assert main(argv) == 2
     err = capsys.readouterr().err
     assert "rfe train (test) (pid" in err and "is writing it now" in err
-    assert not (ws / "new").exists()
+    assert len(err.strip().splitlines()) == 1 and not (ws / "new").exists()
+    # and once the writer is done, its lock file (removed) stops nothing
+    assert not (ws / ".new.lock").exists()
 
 
 def test_ctrl_c_stops_with_one_line(ws: Path, capsys, monkeypatch) -> None:
