@@ -139,13 +139,14 @@ def draw_programs(cfg: SimConfig) -> list[tuple[str, Program]]:
     return out
 
 
-def simulate_dataset(cfg: SimConfig, progress: bool = True,
+def simulate_dataset(cfg: SimConfig, progress: bool = True, jit: bool = True,
                      ) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
-    """Simulate; return (train, test, meta)."""
+    """Simulate; return (train, test, meta). ``jit``: the vehicle's sub-step as a traced
+    graph (the same bytes; see :func:`rfe_pyro.simulation.vehicle.simulate`)."""
     front, rear = cfg.tires()
     progs = draw_programs(cfg)
     res = simulate([p for _, p in progs], front, rear, cfg.vehicle, rate=cfg.rate,
-                   progress=progress)
+                   progress=progress, jit=jit)
     rng = np.random.default_rng(np.random.SeedSequence(cfg.seed).spawn(3)[2])
     frames: dict[str, list[pd.DataFrame]] = {"train": [], "test": []}
     runs = []
