@@ -158,6 +158,11 @@ def _busy(path: Path, holder: str) -> OutputError:
                        "another folder")
 
 
+def _holder(fd: int) -> str:
+    """What the lock's holder wrote in its lock file: the command and its pid."""
+    return os.pread(fd, 4096, 0).decode(errors="replace").strip() or "another process"
+
+
 def _writer(path: Path) -> str | None:
     """Who holds ``path``'s lock now (what it wrote in the lock file), or None. Only looks:
     creates no file, and takes no lock that it does not give back at once."""
@@ -169,7 +174,7 @@ def _writer(path: Path) -> str | None:
         try:
             fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)  # fails while a writer holds it
         except BlockingIOError:
-            return os.pread(fd, 4096, 0).decode(errors="replace").strip() or "another process"
+            return _holder(fd)
         fcntl.flock(fd, fcntl.LOCK_UN)
         return None
     finally:
@@ -188,8 +193,7 @@ def lock(path: str | Path, what: str = "rfe") -> Iterator[None]:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            holder = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "another process"
-            raise _busy(path, holder) from None
+            raise _busy(path, _holder(fd)) from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{what} (pid {os.getpid()})".encode(), 0)
         try:

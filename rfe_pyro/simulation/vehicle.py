@@ -273,10 +273,10 @@ def simulate(programs: list[Program], tire_front: TireParams, tire_rear: TirePar
             inputs = (steer_p[:, k], vref_p[:, k], brake_p[:, k])
             for sub in range(substeps):
                 out = step(*inputs, *state)
-                state = out[:12]
-                if sub == 0:
+                state = out[:len(state)]
+                if sub == 0:  # the state's last is kappa, then the wheels' other states
                     for key, val in zip(("kappa", "mu", "alpha", "Fz", "Fx", "Fy", "Mz", "vx"),
-                                        out[11:], strict=True):
+                                        out[len(state) - 1:], strict=True):
                         rec[key][:, k] = val
                     active[:, k] = alive
             vx, vy, X, Y, omega = state[0], state[1], state[3], state[4], state[7]
