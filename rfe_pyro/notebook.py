@@ -12,7 +12,7 @@ import warnings
 __all__ = ["setup", "small_dataset", "CACHE_ENV"]
 
 
-def setup(seed: int = 0, steps: int = 4000, smoke_steps: int = 400) -> tuple[bool, int]:
+def setup(seed: int = 0, steps: int = 4000, smoke_steps: int = 100) -> tuple[bool, int]:
     """Seed Pyro (random, numpy, torch), use one intra-op thread (the networks are tiny),
     quiet arviz's 1.0 announcement; return (SMOKE, STEPS): SMOKE is true in CI, where each
     notebook runs at small sizes (benchmarks/bench_notebooks.py gives how long each takes)."""

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import fcntl
 import os
-from collections.abc import Callable
+import subprocess
+import sys
 from pathlib import Path
 
 import pyro
 import pytest
+
+from tests import session_builds as builds
 
 DATA = Path(__file__).parent / "data"
 
@@ -48,44 +51,62 @@ def golden():
     return pd.read_csv(DATA / "mfeval_mf61_useMode111.csv")
 
 
-def _built_once(tmp_path_factory: pytest.TempPathFactory, name: str,
-                build: Callable[[Path], None]) -> Path:
-    """The folder ``name``, built by ``build`` once in the whole session. pytest-xdist's
-    workers share their base folders' parent: the first worker to ask builds there while a
-    file lock makes the others wait, so the session's dataset and run cost one worker's
-    time, not each worker's. Tests only read these folders (those that write copy them)."""
+def _shared_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The folder every process of this session shares: pytest-xdist's workers' base folders
+    have one parent."""
     base = tmp_path_factory.getbasetemp()
-    root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
-    target = root / name
-    with open(root / f"{name}.fixture-lock", "w") as lock:  # not rfe's own .NAME.lock
-        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, or the worker dies
-        if not target.exists():  # rfe builds beside and renames: a folder here is whole
-            build(target)
-    return target
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _session_builds_in_the_background(request: pytest.FixtureRequest,
+                                      tmp_path_factory: pytest.TempPathFactory):
+    """One process of the session (the first worker, or pytest itself without xdist) starts
+    building the shared folders the collected tests need, in a background process, as its
+    first test starts: the notebooks run first and need none, so the build is done, or
+    nearly, when the first test asks. Each folder's lock is taken here, without waiting,
+    and handed to that process; a folder whose lock another process holds is left to it."""
+    if os.environ.get("PYTEST_XDIST_WORKER", "gw0") != "gw0":
+        yield
+        return
+    root = _shared_root(tmp_path_factory)
+    names = [n for n in builds.wanted([item.fixturenames for item in request.session.items])
+             if not (root / n).exists()]
+    held = []
+    for name in names:
+        f = open(builds.lock_path(root, name), "w")  # noqa: SIM115 (handed to the process)
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.close()
+            break  # another process builds it (and so what follows it)
+        held.append((name, f))
+    proc = None
+    if held:
+        args = [f"{name}={f.fileno()}" for name, f in held]
+        with open(root / "session-builds.log", "w") as log:
+            proc = subprocess.Popen([sys.executable, "-m", "tests.session_builds", str(root),
+                                     *args], cwd=Path(__file__).parents[1], stdout=log,
+                                    stderr=subprocess.STDOUT,
+                                    pass_fds=[f.fileno() for _, f in held])
+        for _, f in held:
+            f.close()  # the process holds the locks now
+    yield
+    if proc is not None:
+        proc.wait()  # other workers may still be waiting for its folders
 
 
 @pytest.fixture(scope="session")
 def small_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """`rfe simulate --scale small` once per test session (about 25 s)."""
-    from rfe_pyro.cli import main
-
-    def build(out: Path) -> None:
-        assert main(["simulate", "--out", str(out), "--scale", "small", "--seed", "1",
-                     "--quiet"]) == 0
-
-    return _built_once(tmp_path_factory, "small-dataset", build)
+    """`rfe simulate --scale small`, once per test session (tests/session_builds.py)."""
+    return builds.built_once(_shared_root(tmp_path_factory), "small-dataset")
 
 
 @pytest.fixture(scope="session")
 def small_run(small_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """`rfe train` on the small dataset, once per session (about 55 s)."""
-    from rfe_pyro.cli import main
-
-    def build(out: Path) -> None:
-        assert main(["train", "--recipe", "paper", str(small_dataset), "--out", str(out),
-                     "--steps", "2500", "--quiet"]) == 0
-
-    return _built_once(tmp_path_factory, "small-run", build)
+    """`rfe train --recipe paper` on the small dataset, once per session; tests only read
+    these folders (those that write copy them)."""
+    return builds.built_once(_shared_root(tmp_path_factory), "small-run")
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from contextlib import contextmanager, redirect_stdout
 from pathlib import Path
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "COMMANDS"]
 
 
 class CLIError(Exception):
@@ -602,7 +602,7 @@ def _quiet(p: argparse.ArgumentParser) -> None:
 def _add_tire(sub) -> None:
     from rfe_pyro.physics.tir import default_tire_path
 
-    t = sub.add_parser("tire", help="evaluate a Magic Formula .tir file on a table, or plot it",
+    t = sub.add_parser("tire", help=COMMANDS["tire"],
                        description="Evaluate MF 6.1 (MFeval useMode 111) on a CSV of tire "
                        "states, or draw its classic curves.", formatter_class=_Help)
     t.add_argument("tir", nargs="?", type=Path, default=None,
@@ -622,7 +622,7 @@ def _add_tire(sub) -> None:
 
 
 def _add_simulate(sub) -> None:
-    s = sub.add_parser("simulate", help="simulate the maneuver dataset (paper Table I)",
+    s = sub.add_parser("simulate", help=COMMANDS["simulate"],
                        description="Simulate the paper's handling maneuvers on roads of known "
                        "friction with a two-track vehicle and Magic Formula tires; write "
                        "train.parquet, test.parquet, meta.json, the tire file(s) and two "
@@ -665,7 +665,7 @@ def _add_train(sub) -> None:
     from rfe_pyro.physics.tir import default_tire_path
 
     tr = sub.add_parser(
-        "train", help="train the tire model and friction estimator by SVI",
+        "train", help=COMMANDS["train"],
         description="Learn p(F | mu, kappa, alpha, Fz) and q(mu | F, kappa, alpha, Fz) jointly "
         "by SVI, and the L2 baseline; write a run folder. A checkpoint is kept beside it while "
         "training; after an interruption, rfe train --resume RUN continues. Each part is "
@@ -802,7 +802,7 @@ def _add_train(sub) -> None:
 
 
 def _add_evaluate(sub) -> None:
-    ev = sub.add_parser("evaluate", help="score a trained run (Table II, references, figures)",
+    ev = sub.add_parser("evaluate", help=COMMANDS["evaluate"],
                         description="Evaluate a run on test (and train) data: the paper's "
                         "measures, the L2 baseline and, for simulated data, the exact oracle "
                         "posteriors and discrete Bayes; writes RUN/eval/ (or --out).",
@@ -831,7 +831,7 @@ def _add_reference(sub) -> None:
     from rfe_pyro.references.compare import NUTS_DEFAULTS, NUTS_KINDS, ReferenceConfig
 
     per_row, other = NUTS_DEFAULTS["per-row"], NUTS_DEFAULTS["joint"]
-    rf = sub.add_parser("reference", help="NUTS and exact posteriors vs the amortized VI",
+    rf = sub.add_parser("reference", help=COMMANDS["reference"],
                         description="Reference posteriors on a subset of rows under the trained "
                         "model (NUTS, quadrature), compared with VI: agreement, gaps, PSIS, SBC; "
                         "writes RUN/reference/ (or --out).", formatter_class=_Help)
@@ -889,7 +889,7 @@ DEMO_GUIDE_START = "built"
 
 
 def _add_demo(sub) -> None:
-    de = sub.add_parser("demo", help="simulate, train and evaluate in one go",
+    de = sub.add_parser("demo", help=COMMANDS["demo"],
                         description="The main job on the built-in default: simulate a dataset, "
                         "train the default model, evaluate it and print the Table II layout.",
                         formatter_class=_Help)
@@ -914,20 +914,57 @@ def _add_demo(sub) -> None:
     de.set_defaults(func=_cmd_demo)
 
 
-def build_parser() -> argparse.ArgumentParser:
+#: each command and its line in `rfe --help`, in that order (the one home of those lines)
+COMMANDS = {
+    "tire": "evaluate a Magic Formula .tir file on a table, or plot it",
+    "simulate": "simulate the maneuver dataset (paper Table I)",
+    "train": "train the tire model and friction estimator by SVI",
+    "evaluate": "score a trained run (Table II, references, figures)",
+    "reference": "NUTS and exact posteriors vs the amortized VI",
+    "demo": "simulate, train and evaluate in one go",
+    "estimate": "friction on a measurement log: per sample and fused over time",
+    "fusion-fit": "choose the fusion filter's settings on runs the estimator did not learn "
+                  "from",
+    "export": "the trained estimator as one TorchScript (.pt) or ONNX (.onnx) file",
+}
+
+
+def _adders() -> dict:
+    from rfe_pyro.cli.field import add_estimate, add_export, add_fusion_fit
+
+    def field(add):
+        return lambda sub: add(sub, _Help, _force, _quiet)
+
+    return {"tire": _add_tire, "simulate": _add_simulate, "train": _add_train,
+            "evaluate": _add_evaluate, "reference": _add_reference, "demo": _add_demo,
+            "estimate": field(add_estimate), "fusion-fit": field(add_fusion_fit),
+            "export": field(add_export)}
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``rfe`` parser, every command's options built; with ``command``, that command's
+    alone, the others listed by their line only: what a command's options need (the
+    registry's parts import torch and Pyro, `rfe reference`'s defaults ArviZ) is imported
+    only for the command run, so `rfe --help` answers in a fraction of a second."""
     p = argparse.ArgumentParser(prog="rfe", description="Road friction estimation on Pyro.",
                                 formatter_class=_Help)
     p.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in (_add_tire, _add_simulate, _add_train, _add_evaluate, _add_reference,
-                _add_demo):
-        add(sub)
-    from rfe_pyro.cli.field import add_estimate, add_export, add_fusion_fit
-
-    add_estimate(sub, _Help, _force, _quiet)
-    add_fusion_fit(sub, _Help, _force, _quiet)
-    add_export(sub, _Help, _force, _quiet)
+    adders = _adders()
+    for name, line in COMMANDS.items():
+        if command is None or name == command:
+            adders[name](sub)
+        else:
+            sub.add_parser(name, help=line)
     return p
+
+
+def _command_in(argv: Sequence[str]) -> str:
+    """The command ``argv`` names (its first word that is not an option: ``rfe`` itself has
+    flags only), or "" where it names none (``rfe --help``) or an unknown one: then every
+    command is listed by its line only and argparse answers."""
+    word = next((a for a in argv if not a.startswith("-")), "")
+    return word if word in COMMANDS else ""
 
 
 #: exit code for a user's mistake (as argparse uses), an interrupt (128 + SIGINT) and a
@@ -958,9 +995,10 @@ def _resume_hint(args: argparse.Namespace) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; a user's mistake prints one line and returns 2, a diverged fit 1,
     Ctrl-C 130; tracebacks only with ``--debug``."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(_command_in(argv) or "").parse_args(argv)
     from rfe_pyro.inference.svi import TrainingError
 
-    args = build_parser().parse_args(argv)
     try:
         if args.command == "tire" and args.tir is None:
             from rfe_pyro.physics.tir import default_tire_path

@@ -10,6 +10,8 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from rfe_pyro.cli import COMMANDS
+
 __all__ = ["add_estimate", "add_export", "add_fusion_fit"]
 
 #: rows of the first sequence kept in memory for --plot
@@ -143,7 +145,7 @@ def add_estimate(sub, help_class, force, quiet) -> None:
 
     d = FusionConfig()
     es = sub.add_parser(
-        "estimate", help="friction on a measurement log: per sample and fused over time",
+        "estimate", help=COMMANDS["estimate"],
         description="Run a trained estimator over every row of a log (CSV or Parquet in the "
         "schema: kappa, alpha [rad], Fz, Fx, Fy [N], optional t [s], run_id, wheel, mu), in "
         "chunks (bounded memory), and fuse the samples over time with a Bayesian filter on a "
@@ -265,7 +267,7 @@ def _run_export(path: Path, fmt: str, data):
 
 def add_export(sub, help_class, force, quiet) -> None:
     ex = sub.add_parser(
-        "export", help="the trained estimator as one TorchScript (.pt) or ONNX (.onnx) file",
+        "export", help=COMMANDS["export"],
         description="Export the amortized friction estimator with its normalizer and "
         "metadata: forward(inputs [kappa, alpha rad, Fz N], forces [N]) -> [mu_mean, mu_sd, "
         "mu_q05, mu_q50, mu_q95]. Loading needs only torch (or onnxruntime). The export is "
@@ -369,8 +371,7 @@ def add_fusion_fit(sub, help_class, force, quiet) -> None:
 
     c = FusionCandidates()
     ff = sub.add_parser(
-        "fusion-fit", help="choose the fusion filter's settings on runs the estimator did "
-        "not learn from",
+        "fusion-fit", help=COMMANDS["fusion-fit"],
         description="Score every combination of the filter's temper, drift, hazard and "
         "floor by the fused posterior's log density at the true mu (a proper score: it "
         "rewards calibrated intervals) on a log with mu that the run was not trained on, by "
