@@ -66,9 +66,22 @@ def wanted(fixture_names: list[list[str]]) -> list[str]:
     return [name for name in FIXTURES if name in out]
 
 
+def _die_with_parent() -> None:
+    """Ask Linux to end this process when the worker that started it ends (an interrupted
+    session leaves no build running); elsewhere a no-op."""
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (AttributeError, OSError):
+        pass
+
+
 def main(argv: list[str]) -> int:
     import torch
 
+    _die_with_parent()
     torch.set_num_threads(1)  # as every worker (tests/conftest.py): the same bytes
     root, held = Path(argv[0]), [a.split("=", 1) for a in argv[1:]]
     for name, fd in held:
