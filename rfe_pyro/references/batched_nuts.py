@@ -182,6 +182,7 @@ class _Chains:
         self.divergences = torch.zeros(c, dtype=torch.long)
         self.accept_sum = torch.zeros_like(q)
         self.width = 2 ** (max_depth - 1)  # the largest subtree's leaves
+        self._sizes = 2 ** torch.arange(1, max_depth)  # the blocks a leaf can complete
         self.P = torch.zeros(c, self.width, dtype=dt)  # the subtree's momenta so far
         self.S = torch.zeros(c, self.width + 1, dtype=dt)  # their running sums
         # every chain's tree state, filled in by its first iteration's start
@@ -290,18 +291,17 @@ class _Chains:
 
     def _block_turns(self, i: Tensor, p: Tensor, s_next: Tensor, j: Tensor) -> Tensor:
         """Whether a block of 2, 4, ... leaves that the new leaf ``i`` completes (the whole
-        subtree included) fails the U-turn criterion (signs only: the inverse mass > 0)."""
-        turned = torch.zeros_like(i, dtype=torch.bool)
-        size = 2
-        while size <= self.width:
-            ends = ((i + 1) % size == 0) & (size <= 2**j)
-            if ends.any():
-                a = (i + 1 - size).clamp_min(0)[:, None]
-                rho = s_next - self.S.gather(1, a)[:, 0]
-                first = self.P.gather(1, a)[:, 0]
-                turned |= ends & ((first * rho <= 0) | (p * rho <= 0))
-            size *= 2
-        return turned
+        subtree included) fails the U-turn criterion (signs only: the inverse mass > 0).
+        Every block size at once, (chains, sizes): a loop over the sizes cost a handful of
+        small tensor calls each, most of a tick's time at a few dozen chains (measured:
+        1.2 of 7.7 s for 30 chains x 1,300 iterations); the arithmetic per block is the
+        same, so the draws are too."""
+        sizes = self._sizes
+        ends = ((i[:, None] + 1) % sizes == 0) & (sizes <= 2 ** j[:, None])
+        a = (i[:, None] + 1 - sizes).clamp_min(0)
+        rho = s_next[:, None] - self.S.gather(1, a)
+        first = self.P.gather(1, a)
+        return (ends & ((first * rho <= 0) | (p[:, None] * rho <= 0))).any(1)
 
     def _end(self, m: Tensor, depth: Tensor, diverged: Tensor) -> None:
         """Finish the iteration of the chains ``m``: their new state, adaptation or the
