@@ -18,8 +18,6 @@ from pathlib import Path
 #: every shared folder, in build order (a run needs the dataset), and the pytest fixture
 #: whose name a test asks for
 FIXTURES = {"small-dataset": "small_dataset", "small-run": "small_run"}
-#: what each folder needs first
-NEEDS = {"small-dataset": (), "small-run": ("small-dataset",)}
 
 
 def build_small_dataset(root: Path, out: Path) -> None:
@@ -59,11 +57,10 @@ def built_once(root: Path, name: str) -> Path:
 
 
 def wanted(fixture_names: list[list[str]]) -> list[str]:
-    """The folders the collected tests need (each test's fixture closure), in build order."""
+    """The folders the collected tests need, in build order (each test's fixture names are
+    its whole closure: a test that asks for the run lists the dataset too)."""
     asked = {n for names in fixture_names for n in names}
-    out = {name for name, fixture in FIXTURES.items() if fixture in asked}
-    out |= {need for name in out for need in NEEDS[name]}
-    return [name for name in FIXTURES if name in out]
+    return [name for name, fixture in FIXTURES.items() if fixture in asked]
 
 
 def _die_with_parent() -> None:

@@ -996,7 +996,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; a user's mistake prints one line and returns 2, a diverged fit 1,
     Ctrl-C 130; tracebacks only with ``--debug``."""
     argv = sys.argv[1:] if argv is None else list(argv)
-    args = build_parser(_command_in(argv) or "").parse_args(argv)
+    args = build_parser(_command_in(argv)).parse_args(argv)
     from rfe_pyro.inference.svi import TrainingError
 
     try:

@@ -373,7 +373,6 @@ def _combined_slip_gap(states: str, one_sided: bool = False, pure_slip: bool = T
 
 
 @pytest.mark.xdist_group("rows_refit")  # one worker fits the rows' baseline once
-@pytest.mark.xdist_group("rows_refit")  # one worker fits the rows' baseline once
 def test_recombined_states_carry_the_refit_to_states_the_rows_lack() -> None:
     # measured: 0.70 sd against 2.41 here; on three seeds of the first version of this setup
     # (the pure-slip forces' noise drawn apart): 0.72 / 0.67 / 0.70 against 2.27 / 0.87 / 0.94
