@@ -59,6 +59,7 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
     from tqdm.auto import tqdm
 
     from rfe_pyro.cli import CLIError, _check_file_target, _figure_format, _threads
+    from rfe_pyro.data.io import parse_column_map
     from rfe_pyro.data.jsonio import json_dumps
     from rfe_pyro.data.validation import atomic_path
     from rfe_pyro.inference.estimate import EstimateConfig, estimate_log
@@ -80,9 +81,11 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
         _check_file_target(args.summary, "--summary", args.force)
     base = _fitted_fusion(args.fusion, args.run) if args.fusion is not None else FusionConfig()
     given = {k: getattr(args, k) for k in _FILTER_FLAGS if getattr(args, k) is not None}
+    columns = parse_column_map(args.columns)
     try:
         cfg = EstimateConfig(chunk_rows=args.chunk_rows, fuse=args.fuse,
-                             alpha_unit=args.alpha_unit, fusion=replace(base, **given))
+                             alpha_unit=args.alpha_unit, columns=columns,
+                             fusion=replace(base, **given))
     except ValueError as exc:
         raise CLIError(f"rfe estimate: {exc}") from None
     run = load_run(args.run)
@@ -174,6 +177,8 @@ def add_estimate(sub, help_class, force, quiet) -> None:
     es.add_argument("--chunk-rows", type=int, default=65536, help="rows per chunk")
     es.add_argument("--alpha-unit", choices=("rad", "deg"), default="rad",
                     help="unit of the slip-angle column")
+    es.add_argument("--columns", help="the log's own names of schema columns, e.g. "
+                    "kappa=SR,alpha=SA,t=time (default: the schema's names)")
     es.add_argument("--plot", type=Path, help="figure of mu over time (first sequence)")
     es.add_argument("--summary", type=Path, help="write the summary (rows, speed, scores "
                     "against the log's mu) as JSON here")
@@ -286,7 +291,7 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
     from tqdm.auto import tqdm
 
     from rfe_pyro.cli import CLIError, _check_file_target, _threads
-    from rfe_pyro.data.io import load_table
+    from rfe_pyro.data.io import load_table, parse_column_map
     from rfe_pyro.data.jsonio import json_dumps
     from rfe_pyro.data.provenance import resolve_data
     from rfe_pyro.data.validation import DataError, atomic_path
@@ -305,6 +310,9 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
     _check_file_target(args.out, "--out", args.force)
     if args.data is not None and not args.data.is_file():
         raise CLIError(f"--data {args.data}: no such file (a .parquet or .csv log with mu)")
+    if args.data is None and (args.columns or args.alpha_unit != "rad"):
+        raise CLIError("--columns and --alpha-unit describe --data's log; the run's own "
+                       "validation runs are read as it was trained: drop them or pass --data")
     identity = _run_identity(args.run)
     try:
         candidates = FusionCandidates(**{k: tuple(v) for k in ("temper", "drift", "hazard",
@@ -328,7 +336,8 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
             raise CLIError(f"rfe fusion-fit {args.run}: {exc} (--data)") from None
         source = f"the run's validation runs of {train}"
     else:
-        df = pd.concat(list(iter_log(args.data, 1 << 20, require)), ignore_index=True)
+        df = pd.concat(list(iter_log(args.data, 1 << 20, require, args.alpha_unit,
+                                     parse_column_map(args.columns))), ignore_index=True)
         source = str(args.data)
     if "mu" not in df.columns or not df["mu"].notna().all():
         raise DataError(f"{source}: needs the true mu on every row to fit the fusion")
@@ -383,6 +392,10 @@ def add_fusion_fit(sub, help_class, force, quiet) -> None:
     ff.add_argument("--out", type=Path, required=True, help="the fit (.json)")
     ff.add_argument("--data", type=Path, help="a log with mu (default: the run's validation "
                     "runs, held out of its training)")
+    ff.add_argument("--columns", help="--data's own names of schema columns, e.g. "
+                    "kappa=SR,alpha=SA (default: the schema's names)")
+    ff.add_argument("--alpha-unit", choices=("rad", "deg"), default="rad",
+                    help="unit of --data's slip-angle column")
     ff.add_argument("--fuse", choices=tuple(k for k, v in FUSE_BY.items() if v is not None),
                     default="wheel", help="filter per run and wheel, or per run")
     for name in ("temper", "drift", "hazard", "floor"):

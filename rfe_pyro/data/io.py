@@ -36,8 +36,30 @@ from rfe_pyro.data.validation import (
     require_columns,
 )
 
-__all__ = ["REQUIRED", "OPTIONAL_NUMERIC", "load_table", "validate_table", "parse_column_map"]
+__all__ = ["REQUIRED", "OPTIONAL_NUMERIC", "load_table", "validate_table", "map_columns",
+           "parse_column_map"]
 
+
+
+def map_columns(df: pd.DataFrame, columns: Mapping[str, str] | None,
+                source: str) -> pd.DataFrame:
+    """``df`` with the file's columns renamed to the schema's by ``columns`` (schema name ->
+    file column); refuses a mapped column the file lacks and a mapping that would leave two
+    columns of one name."""
+    if not columns:
+        return df
+    absent = {k: v for k, v in columns.items() if v not in df.columns}
+    if absent:
+        raise DataError(f"{source}: mapped column(s) not in the file: "
+                        + ", ".join(f"{k}={v}" for k, v in absent.items())
+                        + f"; the file has {', '.join(map(repr, df.columns))}")
+    clash = [k for k, v in columns.items() if k in df.columns and k != v
+             and k not in columns.values()]
+    if clash:
+        raise DataError(f"{source}: column mapping {clash[0]}={columns[clash[0]]} would "
+                        f"give two columns named {clash[0]!r} (the file has one already); "
+                        f"drop that mapping or also map the existing {clash[0]!r} away")
+    return df.rename(columns={v: k for k, v in columns.items()})
 
 
 def parse_column_map(spec: str | None) -> dict[str, str]:
@@ -68,7 +90,7 @@ def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUI
         raise DataError(f"alpha unit must be 'rad' or 'deg', got {alpha_unit!r}")
     if len(df) == 0:
         raise DataError(f"{source}: the table is empty (no data rows)")
-    require_columns(df, require, source)
+    require_columns(df, require, source, mapping_flag="--columns")
     numeric = [c for c in (*REQUIRED, *OPTIONAL_NUMERIC) if c in df.columns]
     check_finite(df, numeric, source)
     positive = [c for c in ("Fz", "mu") if c in df.columns]
@@ -126,17 +148,5 @@ def load_table(path: str | Path, columns: Mapping[str, str] | None = None,
         if isinstance(exc, DataError):
             raise
         raise DataError(f"{source}: cannot read: {exc}") from None
-    if columns:
-        absent = {k: v for k, v in columns.items() if v not in df.columns}
-        if absent:
-            raise DataError(f"{source}: mapped column(s) not in the file: "
-                            + ", ".join(f"{k}={v}" for k, v in absent.items())
-                            + f"; the file has {', '.join(map(repr, df.columns))}")
-        clash = [k for k, v in columns.items() if k in df.columns and k != v
-                 and k not in columns.values()]
-        if clash:
-            raise DataError(f"{source}: column mapping {clash[0]}={columns[clash[0]]} would "
-                            f"give two columns named {clash[0]!r} (the file has one already); "
-                            f"drop that mapping or also map the existing {clash[0]!r} away")
-        df = df.rename(columns={v: k for k, v in columns.items()})
+    df = map_columns(df, columns, source)
     return validate_table(df, source, require=require, alpha_unit=alpha_unit)

@@ -43,14 +43,37 @@ def _where(source: str, row: int | None = None, column: str | None = None) -> st
     return ", ".join(parts)
 
 
-def require_columns(df: pd.DataFrame, columns: Iterable[str], source: str) -> None:
-    """Fail naming every missing column and what the file has instead."""
+def require_columns(df: pd.DataFrame, columns: Iterable[str], source: str,
+                    mapping_flag: str | None = None) -> None:
+    """Fail naming every missing column and what the file has instead; with
+    ``mapping_flag`` (the option that renames a file's columns) also the mapping that would
+    supply them (a file column of the same name but for case or a unit suffix)."""
     missing = [c for c in columns if c not in df.columns]
     if missing:
+        fix = ""
+        if mapping_flag:
+            found = {c: _look_alike(c, df.columns) for c in missing}
+            fix = (f"; map the file's own names with {mapping_flag} "
+                   + ",".join(f"{c}={found[c] or 'NAME'}" for c in missing))
         raise DataError(
             f"{source}: missing column(s) {', '.join(map(repr, missing))}; "
-            f"the file has {', '.join(map(repr, df.columns)) or 'no columns'}"
+            f"the file has {', '.join(map(repr, df.columns)) or 'no columns'}{fix}"
         )
+
+
+#: a column name with a unit a logger may append ("Fz_N", "alpha [rad]", "t(s)")
+_WITH_UNIT = re.compile(r"^(?P<base>.+?)(?:[ _]+[\[(]?(?:n|kn|nm|rad|deg|s|mps|pct)[\])]?"
+                        r"|\s*[\[(](?:n|kn|nm|rad|deg|s|mps|pct|-)[\])])$", re.IGNORECASE)
+
+
+def _look_alike(name: str, have: Iterable[object]) -> str | None:
+    """The one file column that is ``name`` but for case or a unit suffix, else None."""
+    def base(column: str) -> str:
+        m = _WITH_UNIT.match(column)
+        return (m.group("base") if m else column).lower()
+
+    hits = [str(c) for c in have if base(str(c)) == name.lower()]
+    return hits[0] if len(hits) == 1 else None
 
 
 def _first_bad(df: pd.DataFrame, columns: Iterable[str],

@@ -9,7 +9,7 @@ itself, any guide family), the excitation level and, with fusion, the filtered p
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,7 +19,7 @@ import pandas as pd
 import torch
 from torch import nn
 
-from rfe_pyro.data.io import validate_table
+from rfe_pyro.data.io import map_columns, validate_table
 from rfe_pyro.data.schema import excitation
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.data.validation import DataError, atomic_path, check_csv_header
@@ -41,16 +41,23 @@ _PIECE = 8192
 class EstimateConfig:
     """``chunk_rows``: rows read, estimated and written at a time (memory is bounded by it);
     ``fuse``: "wheel" (one filter per run and wheel), "vehicle" (all wheels of a run in one
-    filter: they share the road) or "none"; ``fusion``: the filter's settings."""
+    filter: they share the road) or "none"; ``fusion``: the filter's settings;
+    ``alpha_unit`` the log's slip-angle unit; ``columns`` the log's own names of schema
+    columns (schema name -> log column, as ``rfe train --columns``)."""
 
     chunk_rows: int = 65536
     fuse: str = "wheel"
     fusion: FusionConfig = field(default_factory=FusionConfig)
     alpha_unit: str = "rad"
+    columns: Mapping[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.chunk_rows < 1:
             raise ValueError("chunk_rows must be >= 1")
+        if not all(isinstance(k, str) and k and isinstance(v, str) and v
+                   for k, v in self.columns.items()):
+            raise ValueError("columns must map schema names to the log's column names "
+                             "(non-empty strings)")
         if self.fuse not in FUSE_BY:
             raise ValueError(f"fuse must be one of {', '.join(FUSE_BY)}, got {self.fuse!r}")
 
@@ -93,9 +100,11 @@ class EstimateSummary:
 
 
 def iter_log(path: str | Path, chunk_rows: int, require: tuple[str, ...],
-             alpha_unit: str = "rad") -> Iterator[pd.DataFrame]:
-    """Validated chunks of a Parquet or CSV log, each checked like a whole table (columns,
-    finite values, units); errors name the file and the row in the file."""
+             alpha_unit: str = "rad", columns: Mapping[str, str] | None = None,
+             ) -> Iterator[pd.DataFrame]:
+    """Validated chunks of a Parquet or CSV log, each checked like a whole table (columns
+    after renaming ``columns``, schema name -> log column; finite values; units); errors
+    name the file and the row in the file."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")
@@ -109,7 +118,8 @@ def iter_log(path: str | Path, chunk_rows: int, require: tuple[str, ...],
         try:
             for df in batches:
                 try:
-                    out = validate_table(df, str(path), require, alpha_unit)
+                    out = validate_table(map_columns(df, columns, str(path)), str(path),
+                                         require, alpha_unit)
                 except DataError as exc:
                     if start == 0:  # the first chunk's rows are the file's
                         raise
@@ -243,7 +253,8 @@ def estimate_log(model: nn.Module, guide: nn.Module, source: str | Path, out_pat
     writer = None
     with atomic_path(out_path) as tmp:
         try:
-            for df in iter_log(source, config.chunk_rows, require, config.alpha_unit):
+            for df in iter_log(source, config.chunk_rows, require, config.alpha_unit,
+                               config.columns):
                 out, log_lik = estimate_rows(model, guide, df, observe,
                                              fuser.grid if fuser else None)
                 if fuser is not None:

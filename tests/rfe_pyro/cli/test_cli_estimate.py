@@ -122,3 +122,63 @@ def test_fusion_fit_refusals(small_run: Path, log: Path, tmp_path: Path, capsys)
     assert main(["fusion-fit", str(small_run), "--out", str(new), "--data", str(nomu),
                  "--quiet"]) == 2
     assert "mu" in capsys.readouterr().err and not new.exists()
+
+
+#: a logger's own names of the schema's columns (units in the names, other words)
+_LOGGER = {"kappa": "SlipRatio", "alpha": "SlipAngle_deg", "Fz": "Fz_N", "Fx": "Fx_N",
+           "Fy": "Fy_N", "t": "time", "mu": "friction"}
+
+
+def _as_logged(log: Path, path: Path) -> Path:
+    df = pd.read_csv(log)
+    df["alpha"] = np.rad2deg(df["alpha"])
+    df.rename(columns=_LOGGER).to_csv(path, index=False)
+    return path
+
+
+def test_a_log_with_its_own_column_names_and_units_gives_the_same_estimates(
+        small_run: Path, log: Path, tmp_path: Path) -> None:
+    logged = _as_logged(log, tmp_path / "logger.csv")
+    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
+    assert main(["estimate", str(small_run), "--data", str(log), "--out", str(a),
+                 "--quiet"]) == 0
+    mapping = ",".join(f"{k}={v}" for k, v in _LOGGER.items())
+    assert main(["estimate", str(small_run), "--data", str(logged), "--out", str(b),
+                 "--quiet", "--columns", mapping, "--alpha-unit", "deg"]) == 0
+    ea, eb = pd.read_csv(a), pd.read_csv(b)
+    assert list(ea.columns) == list(eb.columns) and "mu" in eb.columns
+    # the degrees convert back to radians within rounding, so the estimates agree closely
+    assert np.allclose(ea["mu_mean"], eb["mu_mean"], atol=1e-6)
+    assert np.allclose(ea["mu_fused_mean"], eb["mu_fused_mean"], atol=1e-6)
+    # the fusion fit reads the same log by the same mapping
+    fit = tmp_path / "fit.json"
+    assert main(["fusion-fit", str(small_run), "--out", str(fit), "--data", str(logged),
+                 "--columns", mapping, "--alpha-unit", "deg", "--quiet", *_GRID]) == 0
+    assert json.loads(fit.read_text())["rows"] == len(ea)
+
+
+@pytest.mark.parametrize("columns, message", [
+    (None, r"missing column\(s\) 'kappa', 'alpha', 'Fz', 'Fx', 'Fy'; .* map the file's own "
+           r"names with --columns kappa=NAME,alpha=NAME,Fz=Fz_N,Fx=Fx_N,Fy=Fy_N$"),
+    ("kappa=SR", r"mapped column\(s\) not in the file: kappa=SR; the file has .*'SlipRatio'"),
+    ("kappa", r"column mapping 'kappa' must look like name=COLUMN"),
+])
+def test_a_wrong_column_mapping_is_refused_in_one_line_with_nothing_written(
+        small_run: Path, log: Path, tmp_path: Path, capsys, columns, message) -> None:
+    import re
+
+    logged = _as_logged(log, tmp_path / "logger.csv")
+    out = tmp_path / "est.csv"
+    args = ["estimate", str(small_run), "--data", str(logged), "--out", str(out), "--quiet"]
+    assert main([*args, *(["--columns", columns] if columns else [])]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and re.search(message, err[0]), err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["log.csv", "logger.csv"]
+
+
+def test_fusion_fit_refuses_column_flags_without_a_log(small_run: Path, tmp_path: Path,
+                                                       capsys) -> None:
+    out = tmp_path / "fit.json"
+    assert main(["fusion-fit", str(small_run), "--out", str(out), "--columns",
+                 "kappa=SR"]) == 2
+    assert "pass --data" in capsys.readouterr().err and not out.exists()

@@ -141,3 +141,17 @@ def test_rows_per_chunk_fits_the_budget_and_gives_at_least_one_row() -> None:
     assert rows_per_chunk(99 * 8) * 99 * 8 * 4 <= CHUNK_BYTES
     assert (rows_per_chunk(99 * 8) + 1) * 99 * 8 * 4 > CHUNK_BYTES
     assert rows_per_chunk(10 * CHUNK_BYTES) == 1
+
+
+def test_a_missing_column_names_the_file_column_that_looks_like_it() -> None:
+    from rfe_pyro.data.validation import require_columns
+
+    df = pd.DataFrame(columns=["fz", "alpha [rad]", "Fx_N", "Fy (N)", "SR", "t_s"])
+    with pytest.raises(DataError, match=r"--columns kappa=NAME,alpha=alpha \[rad\],Fz=fz,"
+                                        r"Fx=Fx_N,Fy=Fy \(N\),t=t_s$"):
+        require_columns(df, ["kappa", "alpha", "Fz", "Fx", "Fy", "t"], "log.csv", "--columns")
+    # two look-alikes are no suggestion; without a mapping option, no hint
+    with pytest.raises(DataError, match=r"--columns Fz=NAME$"):
+        require_columns(pd.DataFrame(columns=["fz", "Fz_N"]), ["Fz"], "log.csv", "--columns")
+    with pytest.raises(DataError, match=r"the file has 'fz'$"):
+        require_columns(pd.DataFrame(columns=["fz"]), ["Fz"], "log.csv")
