@@ -89,7 +89,12 @@ class TireData:
         g = torch.Generator().manual_seed(seed)
         n_val = max(1, round(fraction * len(runs)))
         if len(runs) < 2:
-            raise ValueError("need at least two runs to hold one out for validation")
+            what = ("has no run_id column" if bool((runs < 0).all())
+                    else f"holds one run (run_id {int(runs[0])})")
+            raise ValueError(f"need at least two runs to hold one out for validation, but the "
+                             f"table {what}: give each recorded run its own run_id "
+                             "(validation holds out whole runs, so that no run is both "
+                             "fitted and scored)")
         val_runs = runs[torch.randperm(len(runs), generator=g)[:n_val]]
         is_val = torch.isin(self.run_id, val_runs)
         return self.subset(torch.nonzero(~is_val).flatten()), self.subset(

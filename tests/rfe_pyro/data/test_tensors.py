@@ -31,3 +31,13 @@ def test_maneuver_must_have_a_code_per_row() -> None:
     d = TireData.from_frame(_table(["a", "b", "a", "b"]))
     with pytest.raises(ValueError, match="maneuver must be"):
         TireData(d.inputs, d.obs, d.mu, d.run_id, d.observe, torch.zeros(3, dtype=torch.long))
+
+
+def test_a_table_of_one_run_is_refused_for_validation_by_what_it_lacks() -> None:
+    table = _table(None)
+    train, val = TireData.from_frame(table).split_runs(0.4)
+    assert len(val.run_id) and not set(val.run_id.tolist()) & set(train.run_id.tolist())
+    with pytest.raises(ValueError, match="the table has no run_id column: give each"):
+        TireData.from_frame(table.drop(columns="run_id")).split_runs(0.2)
+    with pytest.raises(ValueError, match=r"the table holds one run \(run_id 7\)"):
+        TireData.from_frame(table.assign(run_id=7)).split_runs(0.2)
