@@ -7,6 +7,7 @@ import argparse
 import json
 import os
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -93,9 +94,12 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
     kept: list = []
     bars: list = []  # started with the first chunk, so a refused log prints one line only
 
+    started = time.time()
+
     def on_chunk(out) -> None:
         if not bars:
             bars.append(tqdm(unit=" rows", disable=args.quiet, desc="estimate"))
+            bars[0].start_t = started  # its rate counts the first chunk's work too
         bars[0].update(len(out))
         if args.plot is not None and sum(map(len, kept)) < _PLOT_ROWS:
             kept.append(_first_sequence(out, kept))
