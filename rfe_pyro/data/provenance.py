@@ -17,11 +17,22 @@ from pathlib import Path
 from rfe_pyro.data.outputs import file_record, final_path, sha256_file
 from rfe_pyro.data.validation import DataError
 
-__all__ = ["record_data", "resolve_data", "DATASET_FILES"]
+__all__ = ["record_data", "resolve_data", "cpu_capability", "DATASET_FILES"]
 
 #: the files of a dataset folder, by role
 DATASET_FILES = {"train": ("train.parquet", "train.csv"), "test": ("test.parquet", "test.csv"),
                  "meta": ("meta.json",)}
+
+
+def cpu_capability() -> str:
+    """The instruction set torch's CPU kernels run on here ("AVX2", "AVX512", "DEFAULT", ...;
+    ``ATEN_CPU_CAPABILITY`` lowers it). Runs and datasets record it beside the versions: the
+    same seed gives the same bytes on one capability, while another one rounds the same
+    arithmetic differently (measured: a short run's weights differ between AVX2 and DEFAULT
+    on one machine), so a byte comparison across machines must read it first."""
+    import torch
+
+    return str(torch.backends.cpu.get_cpu_capability())
 
 
 def _entry(path: Path, run_dir: Path) -> dict:

@@ -76,7 +76,7 @@ def train_run(train: pd.DataFrame, out_dir: str | Path, model_spec: ModelSpec = 
 
     from rfe_pyro._version import __version__
     from rfe_pyro.data.outputs import building, check_target
-    from rfe_pyro.data.provenance import record_data
+    from rfe_pyro.data.provenance import cpu_capability, record_data
     from rfe_pyro.inference.prior_fit import check_maneuvers
     from rfe_pyro.inference.svi import check_prior_calibration, load_checkpoint
 
@@ -93,7 +93,7 @@ def train_run(train: pd.DataFrame, out_dir: str | Path, model_spec: ModelSpec = 
         "tire": None if tire is None else {"file": Path(tire.source).name,
                                            "sha256": tire.sha256},
         "versions": {"rfe_pyro": __version__, "torch": torch.__version__,
-                     "pyro": pyro.__version__},
+                     "pyro": pyro.__version__, "cpu_capability": cpu_capability()},
     }
     ckpt_dir = checkpoint_dir(out_dir)
     blob = None

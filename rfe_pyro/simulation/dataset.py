@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pandas as pd
 
+from rfe_pyro.data.provenance import cpu_capability
 from rfe_pyro.data.schema import LOW_EXCITATION
 from rfe_pyro.physics.tir import TireParams, default_tire_path, read_tir
 from rfe_pyro.simulation.maneuvers import MANEUVERS, Program, make_program
@@ -211,7 +212,7 @@ def _meta(cfg: SimConfig, front: TireParams, rear: TireParams, runs: list[dict],
         "runs": runs,
         "versions": {"rfe_pyro": __version__, "torch": torch.__version__.split("+")[0],
                      "pyro": pyro.__version__, "numpy": np.__version__,
-                     "pandas": pd.__version__},
+                     "pandas": pd.__version__, "cpu_capability": cpu_capability()},
     }
 
 

@@ -56,6 +56,10 @@ def test_training_history_and_files(small_run: Path) -> None:
     assert h["baseline"]["val_mse"]
     cfg = json.loads((small_run / "config.json").read_text())
     assert cfg["model"]["decoder"] == "mlp" and cfg["train"]["labelled_fraction"] == 0.5
+    # the kernels' instruction set, which a byte comparison across machines must match
+    import torch
+
+    assert cfg["versions"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
 
 
 def test_reload_predicts_bit_for_bit(small_run: Path, small_dataset: Path) -> None:

@@ -53,6 +53,8 @@ def test_meta_records_split_and_tire(sim) -> None:
     assert {m: v["runs"] for m, v in meta["split"]["test"].items()} == COUNTS["test"]
     assert len(meta["tire_front"]["sha256"]) == 64
     assert meta["noise"]["force_std"] == 100.0
+    # the kernels' instruction set, which a byte comparison across machines must match
+    assert meta["versions"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     assert set(train.run_id).isdisjoint(set(test.run_id))
 
 
