@@ -40,7 +40,6 @@ __all__ = ["REQUIRED", "OPTIONAL_NUMERIC", "load_table", "validate_table", "map_
            "parse_column_map"]
 
 
-
 def map_columns(df: pd.DataFrame, columns: Mapping[str, str] | None,
                 source: str) -> pd.DataFrame:
     """``df`` with the file's columns renamed to the schema's by ``columns`` (schema name ->

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import re
+import shlex
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
@@ -53,8 +54,8 @@ def require_columns(df: pd.DataFrame, columns: Iterable[str], source: str,
         fix = ""
         if mapping_flag:
             found = {c: _look_alike(c, df.columns) for c in missing}
-            fix = (f"; map the file's own names with {mapping_flag} "
-                   + ",".join(f"{c}={found[c] or 'NAME'}" for c in missing))
+            spec = ",".join(f"{c}={found[c] or 'NAME'}" for c in missing)
+            fix = f"; map the file's own names with {mapping_flag} {shlex.quote(spec)}"
         raise DataError(
             f"{source}: missing column(s) {', '.join(map(repr, missing))}; "
             f"the file has {', '.join(map(repr, df.columns)) or 'no columns'}{fix}"

@@ -147,8 +147,8 @@ def test_a_missing_column_names_the_file_column_that_looks_like_it() -> None:
     from rfe_pyro.data.validation import require_columns
 
     df = pd.DataFrame(columns=["fz", "alpha [rad]", "Fx_N", "Fy (N)", "SR", "t_s"])
-    with pytest.raises(DataError, match=r"--columns kappa=NAME,alpha=alpha \[rad\],Fz=fz,"
-                                        r"Fx=Fx_N,Fy=Fy \(N\),t=t_s$"):
+    with pytest.raises(DataError, match=r"--columns 'kappa=NAME,alpha=alpha \[rad\],Fz=fz,"
+                                        r"Fx=Fx_N,Fy=Fy \(N\),t=t_s'$"):
         require_columns(df, ["kappa", "alpha", "Fz", "Fx", "Fy", "t"], "log.csv", "--columns")
     # two look-alikes are no suggestion; without a mapping option, no hint
     with pytest.raises(DataError, match=r"--columns Fz=NAME$"):
