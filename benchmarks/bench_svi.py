@@ -18,7 +18,10 @@ from guides import GuideSpec, build_guide
 from models import ModelSpec, build_model
 from rfe_pyro.data.io import load_table
 from rfe_pyro.data.tensors import TireData
-from rfe_pyro.inference.svi import TrainConfig, fit, joint_parameters, label_rows, make_elbo
+from rfe_pyro.inference.batches import joint_parameters, label_rows
+from rfe_pyro.inference.losses import make_elbo
+from rfe_pyro.inference.svi import fit
+from rfe_pyro.inference.train_config import TrainConfig
 from rfe_pyro.nets import Normalizer
 from rfe_pyro.physics.tir import default_tire_path, read_tir
 from rfe_pyro.simulation.dataset import SimConfig, simulate_dataset, write_dataset
@@ -99,7 +102,7 @@ def main() -> None:
     guide = build_guide(GuideSpec(), norm, model.prior, model.label_sigma)
     cfg = TrainConfig(progress=False)
     res = fit(model, guide, data, cfg)
-    from rfe_pyro.inference.svi import kept_val
+    from rfe_pyro.inference.convergence import kept_val
 
     print(f"convergence (default TrainConfig, mlp, meanfield): {res.seconds:.0f} s, "
           f"{res.steps_run} steps, best at {res.best_step}, early stop {res.stopped_early}, "

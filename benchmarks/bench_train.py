@@ -26,7 +26,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from rfe_pyro.cli import DEMO_GUIDE_START, DEMO_STEPS
+from rfe_pyro.cli.demo import DEMO_GUIDE_START, DEMO_STEPS
 
 ROOT = Path(__file__).resolve().parent.parent
 COMPARED = ("model.pt", "guide.pt", "baseline.pt")

@@ -45,7 +45,7 @@ from _page import (  # the helper beside this script
     write_page,
 )
 
-from rfe_pyro.cli import DEMO_STEPS
+from rfe_pyro.cli.demo import DEMO_STEPS
 from rfe_pyro.inference.envelope_check import ENVELOPE_KL_LIMIT, check_envelope
 
 RFE = [sys.executable, "-m", "rfe_pyro.cli"]

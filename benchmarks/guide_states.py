@@ -73,7 +73,10 @@ def compare(run_dir: Path, rows: int, states_list: tuple[str, ...] = STATES,
     from rfe_pyro import load_run
     from rfe_pyro.data.tensors import TireData
     from rfe_pyro.evaluation.workflow import run_data
-    from rfe_pyro.inference.svi import TrainConfig, _split_and_label, fit_guide, reinitialized
+    from rfe_pyro.inference.refit import fit_guide
+    from rfe_pyro.inference.svi import split_and_label
+    from rfe_pyro.inference.train_config import TrainConfig
+    from rfe_pyro.nets import reinitialized
     from rfe_pyro.references.nuts import quadrature_posterior
 
     run = load_run(run_dir)
@@ -99,7 +102,7 @@ def compare(run_dir: Path, rows: int, states_list: tuple[str, ...] = STATES,
         cfg = TrainConfig(**{**run.config["train"], "guide_states": states, "progress": False,
                              **({"patience": patience} if patience else {}),
                              **({"reverse_kl": reverse_kl} if reverse_kl is not None else {})})
-        data, val, _ = _split_and_label(train, None, cfg)
+        data, val, _ = split_and_label(train, None, cfg)
         run.guide.load_state_dict(initial)
         run.guide.train()
         torch.manual_seed(cfg.seed + 3)
@@ -112,7 +115,7 @@ def compare(run_dir: Path, rows: int, states_list: tuple[str, ...] = STATES,
 
 
 def main() -> None:
-    from rfe_pyro.inference.svi import GUIDE_STATES
+    from rfe_pyro.inference.train_config import GUIDE_STATES
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", type=Path)

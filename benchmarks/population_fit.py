@@ -54,7 +54,8 @@ def weigh(run_dir: Path, rows: int, seed: int, grid: int,
     from rfe_pyro.data.tensors import TireData
     from rfe_pyro.evaluation.metrics import coverage
     from rfe_pyro.evaluation.workflow import run_data
-    from rfe_pyro.inference.svi import TrainConfig, recalibrate_prior
+    from rfe_pyro.inference.svi import recalibrate_prior
+    from rfe_pyro.inference.train_config import TrainConfig
     from rfe_pyro.references.nuts import quadrature_posterior
 
     run = load_run(run_dir)

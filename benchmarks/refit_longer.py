@@ -34,7 +34,7 @@ def final_lr(config, val_loss: list[float]) -> float:
     held-out curve (the refit steps the schedule once per check, with these settings)."""
     import torch
 
-    from rfe_pyro.inference.svi import plateau_schedule
+    from rfe_pyro.inference.convergence import plateau_schedule
 
     opt = torch.optim.Adam([torch.nn.Parameter(torch.zeros(()))], lr=config.lr)
     sched = plateau_schedule(opt, config)
@@ -54,14 +54,11 @@ def continue_refit(run_dir: Path, out: Path, steps: int, lr: float | None = None
     from rfe_pyro.data.outputs import building
     from rfe_pyro.data.tensors import TireData
     from rfe_pyro.evaluation.workflow import run_data
+    from rfe_pyro.inference.convergence import kept_val
+    from rfe_pyro.inference.refit import fit_guide
     from rfe_pyro.inference.runs import save_run
-    from rfe_pyro.inference.svi import (
-        TrainConfig,
-        TrainingError,
-        _split_and_label,
-        fit_guide,
-        kept_val,
-    )
+    from rfe_pyro.inference.svi import split_and_label
+    from rfe_pyro.inference.train_config import TrainConfig, TrainingError
 
     torch.set_num_threads(1)  # tiny networks, one process per core
     run = load_run(run_dir)
@@ -74,7 +71,7 @@ def continue_refit(run_dir: Path, out: Path, steps: int, lr: float | None = None
     lr = ended if lr is None else lr
     cfg = dataclasses.replace(base, lr=lr, guide_steps=steps, guide_restarts=1)
     train = TireData.from_frame(run_data(run).train, tuple(run.config["model"]["observe"]))
-    data, val, _ = _split_and_label(train, None, cfg)
+    data, val, _ = split_and_label(train, None, cfg)
     run.model.eval()
     run.guide.train()
     torch.manual_seed(cfg.seed + CONTINUE_SEED)

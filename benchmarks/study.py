@@ -241,12 +241,13 @@ def envelope_check(run_dir: Path) -> None:
     from rfe_pyro.data.tensors import TireData
     from rfe_pyro.evaluation.workflow import run_data
     from rfe_pyro.inference.envelope_check import run_envelope_check
-    from rfe_pyro.inference.svi import TrainConfig, _split_and_label
+    from rfe_pyro.inference.svi import split_and_label
+    from rfe_pyro.inference.train_config import TrainConfig
 
     torch.set_num_threads(1)
     run = load_run(run_dir)
     train = TireData.from_frame(run_data(run).train, tuple(run.config["model"]["observe"]))
-    data, val, _ = _split_and_label(train, None, TrainConfig(**{**run.config["train"],
+    data, val, _ = split_and_label(train, None, TrainConfig(**{**run.config["train"],
                                                                 "progress": False}))
     res = run_envelope_check(run.model, run.guide, data.inputs, held_out=val.inputs)
     (run_dir / "envelope_check.json").write_text(json.dumps(res.to_dict(), indent=1) + "\n")
@@ -261,7 +262,7 @@ def _refit(run: Path, hist: dict) -> tuple[float, float] | None:
     check = fit.get("envelope_check")
     if check is None and (run / "envelope_check.json").is_file():
         check = json.loads((run / "envelope_check.json").read_text())
-    from rfe_pyro.inference.svi import kept_val
+    from rfe_pyro.inference.convergence import kept_val
 
     return kept_val(fit), (check or {}).get("envelope_kl_mean", float("nan"))
 

@@ -6,6 +6,7 @@ several models live side by side in a notebook and a reloaded run predicts bit f
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Sequence
 
 import torch
@@ -13,7 +14,8 @@ from torch import Tensor, nn
 
 from rfe_pyro.data.schema import FORCE_COLUMNS, STATE_COLUMNS
 
-__all__ = ["MLP", "Normalizer", "reinitialized", "STATE_COLUMNS", "FORCE_COLUMNS", "ACTIVATIONS"]
+__all__ = ["MLP", "Normalizer", "reinitialized", "frozen", "STATE_COLUMNS", "FORCE_COLUMNS",
+           "ACTIVATIONS"]
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "silu": nn.SiLU, "elu": nn.ELU}
 
 
@@ -107,3 +109,18 @@ def reinitialized(module: nn.Module, seed: int) -> nn.Module:
             if isinstance(m, nn.Linear):
                 m.reset_parameters()
     return module
+
+
+@contextlib.contextmanager
+def frozen(module: nn.Module):
+    """``module``'s parameters without gradients inside the block (a model held fixed while
+    a guide is fitted to it: its log density still passes gradients to mu), the ones that
+    wanted gradients restored after."""
+    params = [p for p in module.parameters() if p.requires_grad]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p in params:
+            p.requires_grad_(True)

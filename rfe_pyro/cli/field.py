@@ -11,7 +11,16 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from rfe_pyro.cli import COMMANDS
+from rfe_pyro.cli.common import (
+    COMMANDS,
+    CLIError,
+    Help,
+    add_force,
+    add_quiet,
+    check_file_target,
+    figure_format,
+    use_threads,
+)
 
 __all__ = ["add_estimate", "add_export", "add_fusion_fit"]
 
@@ -24,7 +33,6 @@ _RUN_IDENTITY = ("model.pt", "guide.pt")
 
 
 def _run_identity(run: Path) -> dict[str, str]:
-    from rfe_pyro.cli import CLIError
 
     try:
         files = json.loads((run / "manifest.json").read_text())["files"]
@@ -38,7 +46,6 @@ def _fitted_fusion(path: Path, run: Path):
     """The chosen settings of ``rfe fusion-fit``'s file, refused when it is not one or was
     fitted for another run (its settings are only honest for the estimator they were fitted
     with)."""
-    from rfe_pyro.cli import CLIError
     from rfe_pyro.inference.fusion_fit import FusionFit
 
     try:
@@ -59,7 +66,6 @@ def _fitted_fusion(path: Path, run: Path):
 def _cmd_estimate(args: argparse.Namespace) -> None:
     from tqdm.auto import tqdm
 
-    from rfe_pyro.cli import CLIError, _check_file_target, _figure_format, _threads
     from rfe_pyro.data.io import parse_column_map
     from rfe_pyro.data.jsonio import json_dumps
     from rfe_pyro.data.validation import atomic_path
@@ -67,19 +73,19 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
     from rfe_pyro.inference.fusion import FusionConfig
     from rfe_pyro.inference.workflow import load_run
 
-    _threads(1)
+    use_threads(1)
     if not args.data.is_file():
         raise CLIError(f"--data {args.data}: no such file (a .parquet or .csv log)")
     if args.out.suffix.lower() not in (".parquet", ".csv"):
         raise CLIError(f"--out {args.out}: use a .parquet or .csv file name")
     if args.out.exists() and os.path.samefile(args.out, args.data):
         raise CLIError(f"--out {args.out}: is the input log; give another file name")
-    _check_file_target(args.out, "--out", args.force)
+    check_file_target(args.out, "--out", args.force)
     if args.plot is not None:
-        _figure_format(args.plot, "--plot")
-        _check_file_target(args.plot, "--plot", args.force)
+        figure_format(args.plot, "--plot")
+        check_file_target(args.plot, "--plot", args.force)
     if args.summary is not None:
-        _check_file_target(args.summary, "--summary", args.force)
+        check_file_target(args.summary, "--summary", args.force)
     base = _fitted_fusion(args.fusion, args.run) if args.fusion is not None else FusionConfig()
     given = {k: getattr(args, k) for k in _FILTER_FLAGS if getattr(args, k) is not None}
     columns = parse_column_map(args.columns)
@@ -146,7 +152,7 @@ def _first_sequence(out, kept: list):
     return out if mask is None else out[mask]
 
 
-def add_estimate(sub, help_class, force, quiet) -> None:
+def add_estimate(sub) -> None:
     from rfe_pyro.inference.estimate import FUSE_BY
     from rfe_pyro.inference.fusion import FusionConfig
 
@@ -158,7 +164,7 @@ def add_estimate(sub, help_class, force, quiet) -> None:
         "chunks (bounded memory), and fuse the samples over time with a Bayesian filter on a "
         "grid (random walk with change points). Writes per row mu_mean, mu_sd, mu_q05/50/95, "
         "excitation and mu_fused_mean, mu_fused_sd, mu_fused_q05/50/95.",
-        formatter_class=help_class)
+        formatter_class=Help)
     es.add_argument("run", type=Path, help="run folder from rfe train")
     es.add_argument("--data", type=Path, required=True, help="the log (.parquet or .csv)")
     es.add_argument("--out", type=Path, required=True, help="output file (.parquet or .csv)")
@@ -186,8 +192,8 @@ def add_estimate(sub, help_class, force, quiet) -> None:
     es.add_argument("--plot", type=Path, help="figure of mu over time (first sequence)")
     es.add_argument("--summary", type=Path, help="write the summary (rows, speed, scores "
                     "against the log's mu) as JSON here")
-    force(es, "output file")
-    quiet(es)
+    add_force(es, "output file")
+    add_quiet(es)
     es.set_defaults(func=_cmd_estimate)
 
 
@@ -206,7 +212,6 @@ def _cmd_export(args: argparse.Namespace) -> None:
     import torch
 
     from rfe_pyro._version import __version__
-    from rfe_pyro.cli import CLIError, _check_file_target, _threads
     from rfe_pyro.data.schema import STATE_COLUMNS
     from rfe_pyro.data.tensors import TireData
     from rfe_pyro.data.validation import atomic_path
@@ -215,11 +220,11 @@ def _cmd_export(args: argparse.Namespace) -> None:
     from rfe_pyro.inference.predict import posterior_summary
     from rfe_pyro.inference.workflow import load_run
 
-    _threads(1)
+    use_threads(1)
     fmt = {".pt": "torchscript", ".onnx": "onnx"}.get(args.out.suffix.lower())
     if fmt is None:
         raise CLIError(f"--out {args.out}: use a .pt file (TorchScript) or .onnx (ONNX)")
-    _check_file_target(args.out, "--out", args.force)
+    check_file_target(args.out, "--out", args.force)
     if fmt == "onnx":
         try:
             import onnx  # noqa: F401
@@ -274,19 +279,19 @@ def _run_export(path: Path, fmt: str, data):
                                       "forces": data.obs.numpy()})[0], dtype=np.float64)
 
 
-def add_export(sub, help_class, force, quiet) -> None:
+def add_export(sub) -> None:
     ex = sub.add_parser(
         "export", help=COMMANDS["export"],
         description="Export the amortized friction estimator with its normalizer and "
         "metadata: forward(inputs [kappa, alpha rad, Fz N], forces [N]) -> [mu_mean, mu_sd, "
         "mu_q05, mu_q50, mu_q95]. Loading needs only torch (or onnxruntime). The export is "
         "checked against the run on its test rows before it is written.",
-        formatter_class=help_class)
+        formatter_class=Help)
     ex.add_argument("run", type=Path, help="run folder from rfe train")
     ex.add_argument("--out", type=Path, required=True,
                     help="file to write: .pt (TorchScript) or .onnx (ONNX, Normal guide)")
-    force(ex, "export")
-    quiet(ex)
+    add_force(ex, "export")
+    add_quiet(ex)
     ex.set_defaults(func=_cmd_export)
 
 
@@ -294,7 +299,6 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
     import pandas as pd
     from tqdm.auto import tqdm
 
-    from rfe_pyro.cli import CLIError, _check_file_target, _threads
     from rfe_pyro.data.io import load_table, parse_column_map
     from rfe_pyro.data.jsonio import json_dumps
     from rfe_pyro.data.provenance import resolve_data
@@ -308,10 +312,10 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
     )
     from rfe_pyro.inference.workflow import load_run
 
-    _threads(1)
+    use_threads(1)
     if args.out.suffix.lower() != ".json":
         raise CLIError(f"--out {args.out}: use a .json file name")
-    _check_file_target(args.out, "--out", args.force)
+    check_file_target(args.out, "--out", args.force)
     if args.data is not None and not args.data.is_file():
         raise CLIError(f"--data {args.data}: no such file (a .parquet or .csv log with mu)")
     if args.data is None and (args.columns or args.alpha_unit != "rad"):
@@ -378,7 +382,7 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
     print(f"wrote {args.out}; use it with rfe estimate {args.run} --fusion {args.out}")
 
 
-def add_fusion_fit(sub, help_class, force, quiet) -> None:
+def add_fusion_fit(sub) -> None:
     from rfe_pyro.inference.estimate import FUSE_BY
     from rfe_pyro.inference.fusion_fit import RULES, FusionCandidates
 
@@ -391,7 +395,7 @@ def add_fusion_fit(sub, help_class, force, quiet) -> None:
         "default the run's own validation runs, and write the best setting with every "
         "setting's score (log score, coverage 50 / 90 %, MAE) as JSON for rfe estimate "
         "--fusion. Never fit it on the test runs you report.",
-        formatter_class=help_class)
+        formatter_class=Help)
     ff.add_argument("run", type=Path, help="run folder from rfe train")
     ff.add_argument("--out", type=Path, required=True, help="the fit (.json)")
     ff.add_argument("--data", type=Path, help="a log with mu (default: the run's validation "
@@ -415,6 +419,6 @@ def add_fusion_fit(sub, help_class, force, quiet) -> None:
                     "sharpest setting that covers a few roads by chance)")
     ff.add_argument("--max-rows", type=int, default=2_000_000,
                     help="refuse a longer log (every row's terms are held in memory)")
-    force(ff, "output file")
-    quiet(ff)
+    add_force(ff, "output file")
+    add_quiet(ff)
     ff.set_defaults(func=_cmd_fusion_fit)

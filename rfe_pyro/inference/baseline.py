@@ -12,7 +12,9 @@ from tqdm.auto import tqdm
 
 from rfe_pyro.data.schema import MU_LOC, MU_SCALE
 from rfe_pyro.data.tensors import TireData
-from rfe_pyro.inference.svi import EarlyStopping, Minibatches, TrainConfig
+from rfe_pyro.inference.batches import Minibatches
+from rfe_pyro.inference.convergence import EarlyStopping
+from rfe_pyro.inference.train_config import TrainConfig
 from rfe_pyro.nets import MLP, Normalizer
 
 __all__ = ["DeterministicEstimator", "fit_deterministic"]

@@ -27,7 +27,7 @@ from typing import Any
 from guides import GuideSpec
 from models import ModelSpec
 from models.priors import LabelSigma
-from rfe_pyro.inference.svi import TrainConfig
+from rfe_pyro.inference.train_config import TrainConfig
 
 __all__ = ["Recipe", "RECIPES", "DEFAULT_RECIPE", "TRAIN_FIELDS"]
 

@@ -19,7 +19,8 @@ from rfe_pyro.data.jsonio import json_dumps
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.inference.baseline import DeterministicEstimator, fit_deterministic
 from rfe_pyro.inference.runs import LoadedRun, read_run, save_run
-from rfe_pyro.inference.svi import TrainConfig, TrainingError, fit
+from rfe_pyro.inference.svi import fit
+from rfe_pyro.inference.train_config import TrainConfig, TrainingError
 from rfe_pyro.nets import Normalizer
 from rfe_pyro.physics.tir import TireParams, parse_tir
 from rfe_pyro.plots import plot_loss
@@ -69,7 +70,7 @@ def train_run(train: pd.DataFrame, out_dir: str | Path, model_spec: ModelSpec = 
     ``force``, an earlier run; it is replaced only when the new run is complete. A checkpoint
     is kept beside it while training (see :func:`checkpoint_dir`); ``resume`` continues from
     it. ``workers``: processes for the guide's refit starts side by side (the same bytes
-    with any number; see :func:`~rfe_pyro.inference.svi.fit_guide`). Raises
+    with any number; see :func:`~rfe_pyro.inference.refit.fit_guide`). Raises
     :class:`~rfe_pyro.train.TrainingError` for a diverged fit (nothing written).
     """
     import pyro
@@ -77,8 +78,9 @@ def train_run(train: pd.DataFrame, out_dir: str | Path, model_spec: ModelSpec = 
     from rfe_pyro._version import __version__
     from rfe_pyro.data.outputs import building, check_target
     from rfe_pyro.data.provenance import cpu_capability, record_data
+    from rfe_pyro.inference.checkpoint import load_checkpoint
     from rfe_pyro.inference.prior_fit import check_maneuvers
-    from rfe_pyro.inference.svi import check_prior_calibration, load_checkpoint
+    from rfe_pyro.inference.svi import check_prior_calibration
 
     out_dir = Path(out_dir)
     check_target(out_dir, "run", force)

@@ -17,7 +17,8 @@ import torch
 from torch import nn
 
 from rfe_pyro.data.tensors import TireData
-from rfe_pyro.inference.svi import frozen, make_elbo
+from rfe_pyro.inference.losses import make_elbo
+from rfe_pyro.nets import frozen
 from rfe_pyro.references import diagnostics as D
 from rfe_pyro.references.nuts import (
     NUTS_DEFAULTS,

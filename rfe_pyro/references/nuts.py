@@ -20,7 +20,7 @@ from torch import nn
 from rfe_pyro.data.schema import excitation
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.inference.objectives import prior_span
-from rfe_pyro.inference.svi import frozen
+from rfe_pyro.nets import frozen
 from rfe_pyro.processes import module_bytes, module_from_bytes, spawn_pool, spawnable
 from rfe_pyro.references.batched_nuts import nuts_1d
 from rfe_pyro.references.oracle import GridPosterior, grid_read_outs

@@ -17,7 +17,8 @@ from torch import nn
 from guides import GuideSpec, build_guide
 from models import ModelSpec, NormalPrior, build_model, register_decoder
 from rfe_pyro.data.tensors import TireData
-from rfe_pyro.inference.svi import TrainConfig, fit
+from rfe_pyro.inference.svi import fit
+from rfe_pyro.inference.train_config import TrainConfig
 from rfe_pyro.nets import Normalizer
 
 NOISE, GAIN = 150.0, (12.0, -9.0)

@@ -10,8 +10,9 @@ import torch
 from guides import GuideSpec, build_guide
 from models import ModelSpec, build_model
 from rfe_pyro.distributions import Where1D
+from rfe_pyro.inference.batches import label_rows
+from rfe_pyro.inference.losses import validation_loss
 from rfe_pyro.inference.predict import posterior_at_truth, predict
-from rfe_pyro.inference.svi import label_rows, validation_loss
 from rfe_pyro.nets import Normalizer
 from tests.helpers import synthetic
 
@@ -78,7 +79,8 @@ def test_family_arguments_are_validated() -> None:
 @pytest.mark.parametrize(("guide", "args"), FAMILIES, ids=[f[0] for f in FAMILIES])
 @pytest.mark.parametrize("elbo", ["iwae", "rws"])
 def test_multi_particle_objectives_train_every_family(guide: str, args: dict, elbo: str) -> None:
-    from rfe_pyro.inference.svi import joint_parameters, make_elbo
+    from rfe_pyro.inference.batches import joint_parameters
+    from rfe_pyro.inference.losses import make_elbo
 
     data, model, g = _parts(guide, args, n=128)
     labels = label_rows(data.mu, 0.5, seed=0)

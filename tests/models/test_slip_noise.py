@@ -56,7 +56,8 @@ def test_slip_noise_off_leaves_the_scale_as_before(tire) -> None:
 def test_slip_noise_trains_its_own_level(tire, decoder) -> None:
     from guides import GuideSpec, build_guide
     from models import ModelSpec, build_model
-    from rfe_pyro.inference.svi import joint_parameters, label_rows, make_elbo
+    from rfe_pyro.inference.batches import joint_parameters, label_rows
+    from rfe_pyro.inference.losses import make_elbo
     from rfe_pyro.nets import Normalizer
     from tests.helpers import synthetic
 

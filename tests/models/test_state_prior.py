@@ -204,7 +204,8 @@ def test_population_mix_run_fits_the_weight_and_reloads_it(small_dataset, tmp_pa
     from rfe_pyro.cli import main
     from rfe_pyro.data.io import load_table
     from rfe_pyro.data.tensors import TireData
-    from rfe_pyro.inference.svi import TrainConfig, recalibrate_prior
+    from rfe_pyro.inference.svi import recalibrate_prior
+    from rfe_pyro.inference.train_config import TrainConfig
 
     out = tmp_path / "run"
     assert main(["train", "--recipe", "paper",

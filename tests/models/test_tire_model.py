@@ -11,7 +11,8 @@ import torch
 
 from guides import GuideSpec, build_guide
 from models import LabelSigma, ModelSpec, NormalPrior, build_model
-from rfe_pyro.inference.svi import joint_parameters, label_rows, make_elbo
+from rfe_pyro.inference.batches import joint_parameters, label_rows
+from rfe_pyro.inference.losses import make_elbo
 from rfe_pyro.nets import Normalizer
 from tests.helpers import synthetic
 

@@ -11,7 +11,8 @@ from torch import nn
 from guides import AmortizedNormalGuide
 from models import NormalPrior, TireModel
 from rfe_pyro.inference.predict import predict
-from rfe_pyro.inference.svi import TrainConfig, fit
+from rfe_pyro.inference.svi import fit
+from rfe_pyro.inference.train_config import TrainConfig
 from rfe_pyro.nets import Normalizer
 from tests.helpers import synthetic
 

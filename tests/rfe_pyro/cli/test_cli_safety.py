@@ -272,12 +272,13 @@ def test_second_writer_fails_at_once(ws: Path, capsys, monkeypatch, argv: list[s
 
 
 def test_ctrl_c_stops_with_one_line(ws: Path, capsys, monkeypatch) -> None:
-    import rfe_pyro.inference.svi as train
+    from rfe_pyro.inference import losses
 
     def interrupt(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(train, "_svi_loss", interrupt)
+    # the default recipe's fit is cut: each step's losses come from cut_step
+    monkeypatch.setattr(losses, "svi_loss", interrupt)
     before = tree_state(ws)
     assert main([*T, "--out", "r", "--force"]) == 130
     err = capsys.readouterr().err.strip().splitlines()
@@ -290,13 +291,14 @@ def test_a_failed_demo_step_keeps_its_exit_code(tmp_path: Path, capsys, monkeypa
                                                 error: str, code: int) -> None:
     """rfe demo exits as its failed step did (a refused fit 1, a user's mistake 2) and leaves
     no folder."""
-    import rfe_pyro.cli as cli
-    from rfe_pyro.inference.svi import TrainingError
+    from rfe_pyro.cli import simulation
+    from rfe_pyro.cli.common import CLIError
+    from rfe_pyro.inference.train_config import TrainingError
 
     def fail(args):
-        raise TrainingError("refused") if error == "training" else cli.CLIError("bad input")
+        raise TrainingError("refused") if error == "training" else CLIError("bad input")
 
-    monkeypatch.setattr(cli, "_cmd_simulate", fail)
+    monkeypatch.setattr(simulation, "_cmd_simulate", fail)
     assert main(["demo", "--out", str(tmp_path / "d")]) == code
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1] == "error: rfe demo: simulation failed; nothing was written"
@@ -306,6 +308,7 @@ def test_a_failed_demo_step_keeps_its_exit_code(tmp_path: Path, capsys, monkeypa
 def test_the_demo_refits_the_guide_from_one_start(tmp_path: Path, monkeypatch) -> None:
     """rfe demo keeps to its 5 minutes: one start of the refit, not the default's two."""
     import rfe_pyro.cli as cli
+    from rfe_pyro.cli.demo import DEMO_GUIDE_START
 
     real, calls = cli.main, []
     # the steps stand in: simulate succeeds, train fails, so nothing runs and nothing stays
@@ -313,7 +316,7 @@ def test_the_demo_refits_the_guide_from_one_start(tmp_path: Path, monkeypatch) -
         1 if argv[0] == "train" else 0))
     assert real(["demo", "--out", str(tmp_path / "d")]) == 1
     train = next(c for c in calls if c[0] == "train")
-    assert train[train.index("--guide-start") + 1] == cli.DEMO_GUIDE_START == "built"
+    assert train[train.index("--guide-start") + 1] == DEMO_GUIDE_START == "built"
     assert list(tmp_path.iterdir()) == []
 
 

@@ -19,9 +19,9 @@ def _run(refit: dict | None) -> SimpleNamespace:
 
 
 def test_the_first_phase_is_not_charged_the_refit(capsys) -> None:
-    from rfe_pyro.cli import _print_trained
+    from rfe_pyro.cli.train import print_trained
 
-    _print_trained(_run({"val_loss": [12.19], "seconds": 110.0, "steps_run": 3000,
+    print_trained(_run({"val_loss": [12.19], "seconds": 110.0, "steps_run": 3000,
                          "best_step": 2000}), Path("run"))
     first, refit = capsys.readouterr().out.splitlines()[:2]
     assert "1000 steps in 40 s" in first
@@ -29,7 +29,7 @@ def test_the_first_phase_is_not_charged_the_refit(capsys) -> None:
 
 
 def test_without_a_refit_the_fit_has_all_the_seconds(capsys) -> None:
-    from rfe_pyro.cli import _print_trained
+    from rfe_pyro.cli.train import print_trained
 
-    _print_trained(_run(None), Path("run"))
+    print_trained(_run(None), Path("run"))
     assert "1000 steps in 150 s" in capsys.readouterr().out

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from rfe_pyro.cli import CLIError, _check_file_target
+from rfe_pyro.cli.common import CLIError, check_file_target
 from rfe_pyro.data.validation import has_section, write_section
 
 
@@ -37,20 +37,20 @@ def test_a_broken_section_is_refused_and_the_page_kept(tmp_path) -> None:
 def test_an_earlier_section_needs_force_another_does_not(tmp_path) -> None:
     page = tmp_path / "results.md"
     write_section(page, "study", "table")
-    _check_file_target(page, "--results", False, section="demo")  # appends: allowed
+    check_file_target(page, "--results", False, section="demo")  # appends: allowed
     write_section(page, "demo", "run")
     with pytest.raises(CLIError, match="holds a 'demo' section already; pass --force"):
-        _check_file_target(page, "--results", False, section="demo")
-    _check_file_target(page, "--results", True, section="demo")
+        check_file_target(page, "--results", False, section="demo")
+    check_file_target(page, "--results", True, section="demo")
     with pytest.raises(CLIError, match="exists; pass --force"):
-        _check_file_target(page, "--out", False)  # a whole file still needs force
+        check_file_target(page, "--out", False)  # a whole file still needs force
 
 
 def test_a_binary_file_is_refused_as_a_page(tmp_path) -> None:
     png = tmp_path / "figure.png"
     png.write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
     with pytest.raises(CLIError, match="is not a text"):
-        _check_file_target(png, "--results", False, section="demo")
+        check_file_target(png, "--results", False, section="demo")
     assert png.read_bytes() == b"\x89PNG\r\n\x1a\n\xff\xfe"
 
 
@@ -60,9 +60,9 @@ def test_figures_the_section_did_not_write_need_force(tmp_path) -> None:
     mine.mkdir(parents=True)
     (mine / "fig7_slip_distribution.png").write_bytes(b"a user's figure")
     with pytest.raises(CLIError, match="holds figures this page's 'trailer' section did not"):
-        _check_file_target(page, "--results", False, section="trailer")
-    _check_file_target(page, "--results", False, section="demo")  # its folder is empty
-    _check_file_target(page, "--results", True, section="trailer")
+        check_file_target(page, "--results", False, section="trailer")
+    check_file_target(page, "--results", False, section="demo")  # its folder is empty
+    check_file_target(page, "--results", True, section="trailer")
 
 
 def _write_many(page: str, tag: str, n: int, start) -> None:

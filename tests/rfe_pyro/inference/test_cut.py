@@ -10,7 +10,9 @@ import torch
 
 from guides import GuideSpec, build_guide
 from models import ModelSpec, build_model
-from rfe_pyro.inference.svi import TrainConfig, _cut_step, _svi_loss, fit, make_elbo
+from rfe_pyro.inference.losses import cut_step, make_elbo, svi_loss
+from rfe_pyro.inference.svi import fit
+from rfe_pyro.inference.train_config import TrainConfig
 from rfe_pyro.nets import Normalizer
 from tests.helpers import synthetic
 
@@ -30,7 +32,7 @@ def test_unlabelled_rows_move_the_guide_but_not_the_model() -> None:
     data = synthetic(512)
     model, guide = _parts(data)
     unlabelled = torch.full((len(data),), float("nan"))
-    _cut_step(make_elbo("meanfield"), model, guide, data, unlabelled, unlabelled,
+    cut_step(make_elbo("meanfield"), model, guide, data, unlabelled, unlabelled,
               torch.arange(256), 0.0)
     assert all(g is None for g in _grads(model))
     assert any(g is not None and g.abs().sum() > 0 for g in _grads(guide))
@@ -43,22 +45,22 @@ def test_the_model_gradient_is_the_labelled_objective_alone() -> None:
     idx = torch.arange(256)
     elbo = make_elbo("meanfield")
     pyro.set_rng_seed(3)
-    _cut_step(elbo, model, guide, data, mu_label, torch.full_like(mu_label, float("nan")), idx,
+    cut_step(elbo, model, guide, data, mu_label, torch.full_like(mu_label, float("nan")), idx,
               1.0)
     cut = _grads(model)
     model.zero_grad(set_to_none=True)
     guide.zero_grad(set_to_none=True)
     # the same draws: the guide's term first (its draws), then the labelled rows' objective
     pyro.set_rng_seed(3)
-    _svi_loss(elbo, model, guide, data, torch.full_like(mu_label, float("nan")), idx, 0.0)
+    svi_loss(elbo, model, guide, data, torch.full_like(mu_label, float("nan")), idx, 0.0)
     lab = idx[torch.isfinite(mu_label[idx])]
-    (0.5 * _svi_loss(elbo, model, guide, data, mu_label, lab, 1.0)).backward()
+    (0.5 * svi_loss(elbo, model, guide, data, mu_label, lab, 1.0)).backward()
     for a, b in zip(cut, _grads(model), strict=True):
         assert a is not None and torch.allclose(a, b, atol=1e-6)
     # without the cut the unlabelled rows reach the model: the gradients differ
     model.zero_grad(set_to_none=True)
     pyro.set_rng_seed(3)
-    _svi_loss(elbo, model, guide, data, mu_label, idx, 1.0).backward()
+    svi_loss(elbo, model, guide, data, mu_label, idx, 1.0).backward()
     assert any(not torch.allclose(a, b, atol=1e-6) for a, b in zip(cut, _grads(model), strict=True))
 
 
@@ -215,7 +217,7 @@ def test_rfe_train_with_the_simulated_guide_fit_and_its_own_guide_size(small_dat
 
 
 def test_validating_on_the_labelled_rows_watches_the_model_only() -> None:
-    from rfe_pyro.inference.svi import (
+    from rfe_pyro.inference.losses import (
         cut_validation_loss,
         labelled_validation_loss,
         validation_loss,
@@ -241,7 +243,8 @@ def test_validating_on_the_labelled_rows_watches_the_model_only() -> None:
 
 @pytest.mark.parametrize("refit", ["exact", "simulated"])
 def test_a_refit_that_worsens_the_held_out_rows_is_an_error_not_a_result(refit: str) -> None:
-    from rfe_pyro.inference.svi import TrainingError, fit_guide
+    from rfe_pyro.inference.refit import fit_guide
+    from rfe_pyro.inference.train_config import TrainingError
 
     data = synthetic(1200, runs=6)
     model, guide = _parts(data)
@@ -268,13 +271,13 @@ def test_without_the_warm_start_the_guide_learns_from_the_labelled_rows_only() -
     idx = torch.arange(256)
     elbo = make_elbo("meanfield")
     pyro.set_rng_seed(3)
-    value = _cut_step(elbo, model, guide, data, mu_label, hidden, idx, 0.0, guide_term=False)
+    value = cut_step(elbo, model, guide, data, mu_label, hidden, idx, 0.0, guide_term=False)
     cold = _grads(guide), _grads(model)
     model.zero_grad(set_to_none=True)
     guide.zero_grad(set_to_none=True)
     pyro.set_rng_seed(3)
     lab = idx[torch.isfinite(mu_label[idx])]
-    alone = 0.5 * _svi_loss(elbo, model, guide, data, mu_label, lab, 0.0)
+    alone = 0.5 * svi_loss(elbo, model, guide, data, mu_label, lab, 0.0)
     alone.backward()
     # the value and every gradient are the labelled rows' objective's, on the same draws
     assert torch.allclose(value, alone.detach())
@@ -283,7 +286,7 @@ def test_without_the_warm_start_the_guide_learns_from_the_labelled_rows_only() -
     # with the guide's term the guide's gradients differ (it adds every row's ELBO)
     model.zero_grad(set_to_none=True)
     guide.zero_grad(set_to_none=True)
-    _cut_step(elbo, model, guide, data, mu_label, hidden, idx, 0.0)
+    cut_step(elbo, model, guide, data, mu_label, hidden, idx, 0.0)
     assert any(a is not None and not torch.allclose(a, b, atol=1e-6)
                for a, b in zip(_grads(guide), cold[0], strict=True))
 
@@ -454,7 +457,7 @@ def test_the_mode_seeking_term_is_the_kl_to_the_exact_posterior_less_the_evidenc
 
 def test_the_reverse_term_trains_the_guide_and_not_the_frozen_model() -> None:
     from rfe_pyro.inference.objectives import SimulatedPosteriorFit
-    from rfe_pyro.inference.svi import frozen
+    from rfe_pyro.nets import frozen
 
     data = synthetic(256)
     model, guide = _parts(data)
@@ -522,9 +525,9 @@ def test_the_envelope_reaches_the_held_out_runs_states_on_the_rows_scales() -> N
 
 
 def test_the_refit_and_its_check_draw_over_the_held_out_runs_states_too(monkeypatch) -> None:
-    from rfe_pyro.inference import envelope_check, svi
+    from rfe_pyro.inference import envelope_check, refit
     from rfe_pyro.inference.objectives import StateEnvelope
-    from rfe_pyro.inference.svi import fit_guide
+    from rfe_pyro.inference.refit import fit_guide
 
     made: list[tuple[torch.Tensor, torch.Tensor | None]] = []
 
@@ -533,7 +536,7 @@ def test_the_refit_and_its_check_draw_over_the_held_out_runs_states_too(monkeypa
             made.append((inputs, held_out))
             super().__init__(inputs, held_out)
 
-    monkeypatch.setattr(svi, "StateEnvelope", Recorded)
+    monkeypatch.setattr(refit, "StateEnvelope", Recorded)
     monkeypatch.setattr(envelope_check, "StateEnvelope", Recorded)
     torch.manual_seed(0)
     data = synthetic(600, runs=6)

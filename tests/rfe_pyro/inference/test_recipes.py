@@ -28,7 +28,7 @@ _STUDY_ROW = ["--recipe", "paper", "--cut", "--labelled-fraction", "1", "--label
 def test_the_default_recipe_is_the_posterior_one_and_the_paper_keeps_the_dataclasses() -> None:
     from guides import GuideSpec
     from models import ModelSpec
-    from rfe_pyro.inference.svi import TrainConfig
+    from rfe_pyro.inference.train_config import TrainConfig
 
     assert DEFAULT_RECIPE == "posterior"
     model, guide, train = RECIPES["posterior"].specs()
@@ -59,19 +59,19 @@ def test_a_recipe_that_cannot_train_is_refused_where_it_is_defined() -> None:
 
 
 def test_flags_set_only_what_the_user_gave(tmp_path: Path) -> None:
-    from rfe_pyro.cli import _given_settings
+    from rfe_pyro.cli.train import given_settings
 
     parse = build_parser().parse_args
-    model, guide, train = _given_settings(parse(["train", "d", "--out", "r"]))
+    model, guide, train = given_settings(parse(["train", "d", "--out", "r"]))
     assert set(model) == {"observe"} and guide == {}
     assert not {"cut", "labelled_fraction", "guide_fit", "guide_states"} & set(train)
-    _, _, train = _given_settings(parse(["train", "d", "--out", "r", "--no-cut"]))
+    _, _, train = given_settings(parse(["train", "d", "--out", "r", "--no-cut"]))
     assert train["cut"] is False and "warm_start" not in train
-    _, _, train = _given_settings(parse(["train", "d", "--out", "r", "--no-warm-start"]))
+    _, _, train = given_settings(parse(["train", "d", "--out", "r", "--no-warm-start"]))
     assert train["warm_start"] is False
-    model, guide, _ = _given_settings(parse(["train", "d", "--out", "r", "--hidden", "8"]))
+    model, guide, _ = given_settings(parse(["train", "d", "--out", "r", "--hidden", "8"]))
     assert model["hidden"] == guide["hidden"] == (8,)
-    model, guide, _ = _given_settings(parse(["train", "d", "--out", "r", "--hidden", "8",
+    model, guide, _ = given_settings(parse(["train", "d", "--out", "r", "--hidden", "8",
                                              "--guide-hidden", "9", "9"]))
     assert model["hidden"] == (8,) and guide["hidden"] == (9, 9)
 

@@ -10,9 +10,12 @@ import torch
 
 from guides import GuideSpec, build_guide
 from models import ModelSpec, build_model
-from rfe_pyro.inference import svi
-from rfe_pyro.inference.svi import TrainConfig, _split_and_label, fit, fit_guide, reinitialized
-from rfe_pyro.nets import Normalizer
+from rfe_pyro.inference import refit
+from rfe_pyro.inference.convergence import kept_val
+from rfe_pyro.inference.refit import fit_guide
+from rfe_pyro.inference.svi import fit, split_and_label
+from rfe_pyro.inference.train_config import RESTART_SEED, TrainConfig, TrainingError
+from rfe_pyro.nets import Normalizer, reinitialized
 from tests.helpers import synthetic
 
 #: a cut fit without the warm start whose refit runs on draws from its model
@@ -40,7 +43,7 @@ def test_the_refit_starts_from_the_guide_its_config_names(start: str) -> None:
     as_built = copy.deepcopy(guide)
     config = TrainConfig(**_COLD, guide_start=start)
     res = fit(model, guide, data, config)
-    train, val, _ = _split_and_label(data, None, config)
+    train, val, _ = split_and_label(data, None, config)
     # the refit's objective at its start, for the guide as built, against the frozen model
     again = fit_guide(model, as_built, train, val, TrainConfig(**{**_COLD, "guide_steps": 1}))
     if start == "built":
@@ -136,7 +139,7 @@ def test_restarts_keep_the_start_with_the_lowest_held_out_objective(monkeypatch)
                 "steps_run": 10 * (k + 1), "best_step": 5, "seconds": 1.5, "val_loss0": 9.0,
                 "envelope_check": {"envelope_kl_mean": 0.1 * k}}
 
-    monkeypatch.setattr(svi, "_refit", fake_refit)
+    monkeypatch.setattr(refit, "_refit", fake_refit)
     config = TrainConfig(cut=True, guide_fit="simulated", guide_restarts=3, seed=4)
     stream = torch.get_rng_state()
     t0 = time.perf_counter()
@@ -154,7 +157,7 @@ def test_restarts_keep_the_start_with_the_lowest_held_out_objective(monkeypatch)
     for k in (1, 2):
         ref = copy.deepcopy(guide)
         ref.load_state_dict(initial)
-        assert torch.equal(entry[k], _first_weight(reinitialized(ref, 4 + svi.RESTART_SEED * k)))
+        assert torch.equal(entry[k], _first_weight(reinitialized(ref, 4 + RESTART_SEED * k)))
     assert not torch.equal(entry[1], entry[2])
     # every start draws the same stream, and the kept start's stream goes on
     assert torch.equal(draws[0], draws[1]) and torch.equal(draws[0], draws[2])
@@ -168,7 +171,7 @@ def test_restarts_keep_the_start_with_the_lowest_held_out_objective(monkeypatch)
 
 def test_one_start_is_the_refit_itself(monkeypatch) -> None:
     calls = []
-    monkeypatch.setattr(svi, "_refit", lambda *a: calls.append(a) or {"val_loss": [1.0]})
+    monkeypatch.setattr(refit, "_refit", lambda *a: calls.append(a) or {"val_loss": [1.0]})
     data = synthetic(200, runs=4)
     model, guide = _parts(data)
     out = fit_guide(model, guide, data, data, TrainConfig(cut=True, guide_fit="exact"))
@@ -206,7 +209,7 @@ def test_rfe_train_with_two_refit_starts_says_which_it_kept(small_dataset, tmp_p
 
 def test_restarts_without_held_out_rows_are_refused_before_any_refit(monkeypatch) -> None:
     calls = []
-    monkeypatch.setattr(svi, "_refit", lambda *a: calls.append(a) or {"val_loss": [1.0]})
+    monkeypatch.setattr(refit, "_refit", lambda *a: calls.append(a) or {"val_loss": [1.0]})
     data = synthetic(200, runs=4)
     model, guide = _parts(data)
     with pytest.raises(ValueError, match="needs held-out rows"):
@@ -223,10 +226,10 @@ def test_the_history_gives_the_kept_guides_validation_value(monkeypatch) -> None
     from dataclasses import dataclass
 
     @dataclass
-    class Coarse(svi.EarlyStopping):
+    class Coarse(refit.EarlyStopping):
         min_delta: float = 0.02
 
-    monkeypatch.setattr(svi, "EarlyStopping", Coarse)
+    monkeypatch.setattr(refit, "EarlyStopping", Coarse)
     data = synthetic(1600, runs=6)
     model, guide = _parts(data)
     config = TrainConfig(**{**_COLD, "guide_steps": 600, "val_every": 25, "patience": 30})
@@ -234,12 +237,12 @@ def test_the_history_gives_the_kept_guides_validation_value(monkeypatch) -> None
     h = res.guide_fit
     assert min(h["val_loss"]) < h["best_val"]  # the case the curve's minimum misreports
     assert h["best_val"] == h["val_loss"][h["val_steps"].index(h["best_step"])]
-    _, val, _ = _split_and_label(data, None, config)
-    assert svi.refit_objective(model, guide, val, config) == pytest.approx(h["best_val"],
+    _, val, _ = split_and_label(data, None, config)
+    assert refit.refit_objective(model, guide, val, config) == pytest.approx(h["best_val"],
                                                                            rel=1e-9)
     assert res.best_val == res.val_loss[res.val_steps.index(res.best_step)]
-    assert svi.kept_val(h) == h["best_val"]
-    assert svi.kept_val({"val_loss": [3.0, 2.0]}) == 2.0  # a history from before best_val
+    assert kept_val(h) == h["best_val"]
+    assert kept_val({"val_loss": [3.0, 2.0]}) == 2.0  # a history from before best_val
 
 
 def test_starts_side_by_side_in_processes_give_the_same_bytes() -> None:
@@ -266,7 +269,7 @@ def test_starts_side_by_side_in_processes_give_the_same_bytes() -> None:
 def test_a_guide_from_main_runs_its_starts_here(monkeypatch) -> None:
     # a spawned worker cannot import a class defined in a notebook's __main__: such a
     # model or guide must run its starts in this process, not fail in a worker
-    monkeypatch.setattr(svi, "spawn_pool", lambda n: pytest.fail("no pool for __main__ parts"))
+    monkeypatch.setattr(refit, "spawn_pool", lambda n: pytest.fail("no pool for __main__ parts"))
     data = synthetic(800, runs=6)
     model, guide = _parts(data)
     monkeypatch.setattr(type(guide), "__module__", "__main__")
@@ -294,7 +297,7 @@ def test_rfe_train_refuses_no_workers_in_one_line(small_dataset, tmp_path, capsy
 
 
 def _diverge_in_a_worker(message: str) -> None:
-    raise svi.TrainingError(message)
+    raise TrainingError(message)
 
 
 def test_a_start_that_diverges_in_a_worker_is_a_training_error_here() -> None:
@@ -302,5 +305,5 @@ def test_a_start_that_diverges_in_a_worker_is_a_training_error_here() -> None:
     # surface as one, not as a broken pool or another exception type
     from rfe_pyro.processes import spawn_pool
 
-    with spawn_pool(1) as pool, pytest.raises(svi.TrainingError, match="diverged at step 7"):
+    with spawn_pool(1) as pool, pytest.raises(TrainingError, match="diverged at step 7"):
         pool.submit(_diverge_in_a_worker, "diverged at step 7").result()

@@ -20,7 +20,7 @@ from guides import GuideSpec
 from models import ModelSpec
 from rfe_pyro import train_run
 from rfe_pyro.physics.tir import default_tire_path, read_tir
-from rfe_pyro.inference.svi import TrainConfig
+from rfe_pyro.inference.train_config import TrainConfig
 from tests.helpers import synthetic
 
 torch.set_num_threads(1)
@@ -73,7 +73,7 @@ def test_resume_equals_uninterrupted(small_dataset: Path, tmp_path: Path, monkey
             str(small_dataset), "--steps", "300", "--checkpoint-every", "100",
             "--quiet", "--seed", "3"]
     assert main([*argv, "--out", str(tmp_path / "full")]) == 0
-    real, calls = train._svi_loss, {"n": 0}
+    real, calls = train.svi_loss, {"n": 0}
 
     def interrupted(*a, **k):
         calls["n"] += 1
@@ -81,12 +81,12 @@ def test_resume_equals_uninterrupted(small_dataset: Path, tmp_path: Path, monkey
             raise KeyboardInterrupt
         return real(*a, **k)
 
-    monkeypatch.setattr(train, "_svi_loss", interrupted)
+    monkeypatch.setattr(train, "svi_loss", interrupted)
     out = tmp_path / "cut"
     assert main([*argv, "--out", str(out)]) == 130
     assert "--resume" in capsys.readouterr().err
     assert not out.exists() and (tmp_path / ".cut.checkpoint" / "checkpoint.pt").is_file()
-    monkeypatch.setattr(train, "_svi_loss", real)
+    monkeypatch.setattr(train, "svi_loss", real)
     assert main(["train", "--resume", str(out)]) == 0
     assert _weights(out) == _weights(tmp_path / "full")
     h1 = json.loads((out / "history.json").read_text())
@@ -108,7 +108,8 @@ def _default_parts(data):
 
 
 def test_diverged_fit_raises() -> None:
-    from rfe_pyro.inference.svi import TrainConfig, TrainingError, fit
+    from rfe_pyro.inference.svi import fit
+    from rfe_pyro.inference.train_config import TrainConfig, TrainingError
     from tests.helpers import synthetic
 
     data = synthetic(2048, runs=8)
@@ -122,7 +123,8 @@ def test_fit_that_does_not_carry_over_is_named() -> None:
     refused with their own message, not called a divergence; held-out runs from the
     training distribution pass."""
     from rfe_pyro.data.tensors import TireData
-    from rfe_pyro.inference.svi import TrainConfig, TrainingError, fit
+    from rfe_pyro.inference.svi import fit
+    from rfe_pyro.inference.train_config import TrainConfig, TrainingError
     from tests.helpers import synthetic
 
     data = synthetic(2048, runs=8)

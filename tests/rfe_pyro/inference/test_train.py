@@ -16,7 +16,7 @@ from rfe_pyro.data.io import load_table
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.inference.predict import predict
 from rfe_pyro.inference.runs import CheckpointError
-from rfe_pyro.inference.svi import TrainConfig
+from rfe_pyro.inference.train_config import TrainConfig
 from tests.helpers import resign as _resign
 
 
@@ -150,7 +150,8 @@ def test_cli_train_errors(small_dataset: Path, tmp_path: Path, capsys) -> None:
 def test_validation_objective_is_deterministic_and_reports_convergence() -> None:
     from guides import GuideSpec, build_guide
     from models import ModelSpec, build_model
-    from rfe_pyro.inference.svi import fit, validation_loss
+    from rfe_pyro.inference.losses import validation_loss
+    from rfe_pyro.inference.svi import fit
     from rfe_pyro.nets import Normalizer
     from tests.helpers import synthetic
 
@@ -202,20 +203,21 @@ def test_per_row_rws_weights_each_row_and_fits_the_mass_covering_kl() -> None:
 
 
 def test_a_parameter_out_of_its_support_after_an_update_is_a_divergence() -> None:
-    from rfe_pyro.inference.svi import TrainingError, _support_kept
+    from rfe_pyro.inference.convergence import support_kept
+    from rfe_pyro.inference.train_config import TrainingError
 
     def bad_scale() -> None:
         torch.distributions.Normal(torch.zeros(2), torch.zeros(2), validate_args=True)
 
     with pytest.raises(TrainingError, match=r"diverged: at step 5 .*try --lr 0.1"):
-        with _support_kept(lambda: 5, 1.0):
+        with support_kept(lambda: 5, 1.0):
             bad_scale()
     # before any update it is the part's own error, and other errors are never renamed
     with pytest.raises(ValueError, match="to satisfy the constraint"):
-        with _support_kept(lambda: 1, 1.0):
+        with support_kept(lambda: 1, 1.0):
             bad_scale()
     with pytest.raises(ValueError, match="shape"):
-        with _support_kept(lambda: 5, 1.0):
+        with support_kept(lambda: 5, 1.0):
             raise ValueError("shape mismatch")
 
 
@@ -227,7 +229,7 @@ def test_a_parameter_out_of_its_support_after_an_update_is_a_divergence() -> Non
 ])
 def test_a_validation_curve_is_judged_both_ways(curve, stopped, best, converged,
                                                 word) -> None:
-    from rfe_pyro.inference.svi import judge_curve
+    from rfe_pyro.inference.convergence import judge_curve
 
     j = judge_curve(curve, [100, 200, 300, 400], stopped, best, tolerance=0.002)
     assert j["converged"] is converged and word in j["reason"]

@@ -252,7 +252,8 @@ def test_cli_reference_writes_metrics_netcdf_figures(small_run, small_dataset,
 
     import arviz as az
 
-    from rfe_pyro.cli import _figure_folder, main
+    from rfe_pyro.cli import main
+    from rfe_pyro.cli.common import figure_folder
 
     # a copy of the session's run: the reference is written into it, not into the run
     # that other tests (in other workers, in any order) copy
@@ -264,7 +265,7 @@ def test_cli_reference_writes_metrics_netcdf_figures(small_run, small_dataset,
     text = page.read_text()
     assert "## VI vs NUTS vs exact" in text and "over its Monte Carlo floor" in text
     # the section names the run's parent too: a study's runs share names across data folders
-    folder = _figure_folder(f"reference {small_run.absolute().parent.name}/{small_run.name}")
+    folder = figure_folder(f"reference {small_run.absolute().parent.name}/{small_run.name}")
     assert f"## VI vs NUTS vs exact: run `{small_run}`" in text
     assert "--draws 120" in text and "--warmup 60" in text  # the command as it ran
     assert "--sbc-replicates 300" in text and "--per-row-steps 400" in text

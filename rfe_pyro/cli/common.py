@@ -1,0 +1,136 @@
+"""What every command shares: the one-line errors, output-path checks, figure folders, the
+help layout and the flags all commands take."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+class CLIError(Exception):
+    """An error to print as one line, without a traceback."""
+
+
+class StepFailed(Exception):
+    """A command run inside another (``rfe demo``'s steps) failed with exit ``code``, its
+    own message printed already: the outer command exits with the same code."""
+
+    def __init__(self, message: str, code: int) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def figure_format(path: Path, flag: str) -> str:
+    """The image format a figure path asks for, or a one-line refusal."""
+    from matplotlib.figure import Figure
+
+    fmt = path.suffix.lstrip(".").lower()
+    supported = Figure().canvas.get_supported_filetypes()
+    if fmt not in supported:
+        raise CLIError(f"{flag} {path}: unknown image format {path.suffix or '(none)'!r}; use "
+                       f"one of {', '.join('.' + k for k in sorted(supported))}")
+    return fmt
+
+
+def figure_folder(section: str) -> str:
+    """The folder (under the page's img/) that holds a section's figures."""
+    return "results" if section == "demo" else "".join(
+        c if c.isalnum() else "-" for c in section)
+
+
+def check_file_target(path: Path, flag: str, force: bool, section: str | None = None,
+                       ) -> None:
+    """An output file path that can be written: not a folder, in a writable folder, and not
+    an existing file unless ``force`` (it is replaced whole, by rename, when complete). With
+    ``section``, the file is a shared page: only that section is replaced, so only an
+    earlier section of that name needs ``force``."""
+    import os
+
+    from rfe_pyro.data.validation import has_section
+
+    if path.is_dir():
+        raise CLIError(f"{flag} {path}: is a folder; give a file name, e.g. {path / 'out.csv'}")
+    try:
+        earlier = section is not None and has_section(path, section)
+    except UnicodeDecodeError:
+        raise CLIError(f"{flag} {path}: is not a text (Markdown) page; give a .md file") from None
+    if earlier and not force:
+        raise CLIError(f"{flag} {path}: holds a {section!r} section already; pass --force to "
+                       "replace that section (the rest of the page stays), or give a new file")
+    figures = path.parent / "img" / figure_folder(section) if section is not None else None
+    if figures is not None and not earlier and not force and figures.is_dir() and any(
+            figures.glob("*.png")):
+        raise CLIError(f"{flag} {path}: {figures} holds figures this page's {section!r} "
+                       "section did not write; pass --force to replace them, or give a page "
+                       "in another folder")
+    if section is None and path.exists() and not force:
+        raise CLIError(f"{flag} {path}: exists; pass --force to replace it, or give a new "
+                       "file name")
+    parent = path.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise CLIError(f"{flag} {path}: cannot write in {parent} (permission denied)")
+
+
+def copy_figures(src: Path, page: Path, section: str) -> list[str]:
+    """Copy src/*.png into the section's figure folder beside a results page, each
+    atomically; returns the links relative to the page."""
+    import shutil
+
+    from rfe_pyro.data.validation import atomic_path
+
+    folder = figure_folder(section)
+    img = page.parent / "img" / folder
+    img.mkdir(parents=True, exist_ok=True)
+    figs = sorted(src.glob("*.png"))
+    for f in figs:
+        with atomic_path(img / f.name) as tmp:
+            shutil.copyfile(f, tmp)
+    return [f"img/{folder}/{f.name}" for f in figs]
+
+
+def use_threads(n: int) -> None:
+    """Intra-op threads for this command's workload (set at its entry, never at import;
+    more than one only as far as other processes leave cores free)."""
+    from rfe_pyro.cli.threads import set_threads
+
+    set_threads(n)
+
+
+class Help(argparse.HelpFormatter):
+    """Shows a flag's default only where it has one (no "(default: None)")."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if ("%(default)" not in text and action.default not in (None, False, argparse.SUPPRESS)
+                and action.option_strings):
+            text += " (default: %(default)s)"
+        return text
+
+
+def add_force(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--force", action="store_true",
+                   help=f"replace an earlier {what} at that path (it stays intact until the "
+                   "new one is complete); folders of other kinds are never touched")
+
+
+def add_quiet(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                   help="show tracebacks of errors")
+
+
+#: each command and its line in `rfe --help`, in that order (the one home of those lines)
+COMMANDS = {
+    "tire": "evaluate a Magic Formula .tir file on a table, or plot it",
+    "simulate": "simulate the maneuver dataset (paper Table I)",
+    "train": "train the tire model and friction estimator by SVI",
+    "evaluate": "score a trained run (Table II, references, figures)",
+    "reference": "NUTS and exact posteriors vs the amortized VI",
+    "demo": "simulate, train and evaluate in one go",
+    "estimate": "friction on a measurement log: per sample and fused over time",
+    "fusion-fit": "choose the fusion filter's settings on runs the estimator did not learn "
+                  "from",
+    "export": "the trained estimator as one TorchScript (.pt) or ONNX (.onnx) file",
+}

@@ -1,0 +1,134 @@
+"""``rfe demo``: simulate, train and evaluate on the built-in default, each step the command
+itself, into one folder swapped in whole when complete."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from contextlib import contextmanager, redirect_stdout
+from pathlib import Path
+
+from rfe_pyro.cli.common import (
+    COMMANDS,
+    Help,
+    StepFailed,
+    add_force,
+    add_quiet,
+    check_file_target,
+    copy_figures,
+)
+
+
+def _cmd_demo(args: argparse.Namespace) -> None:
+    import json
+    import time
+
+    from rfe_pyro import cli
+    from rfe_pyro.data.outputs import building, check_target
+    from rfe_pyro.inference.recipes import DEFAULT_RECIPE
+
+    t0 = time.perf_counter()
+    check_target(args.out, "demo", args.force)
+    if args.results is not None:
+        check_file_target(args.results, "--results", args.force, section="demo")
+    steps = args.steps or DEMO_STEPS[args.scale][0]
+    guide_steps = args.guide_steps or DEMO_STEPS[args.scale][1]
+    quiet = ["--quiet"] if args.quiet else []
+    with building(args.out, "demo", args.force, command="rfe demo") as tmp, \
+            _shown_as(tmp, args.out):
+        data, run = tmp / "data", tmp / "run"
+        print(f"[1/3] simulating the {args.scale} dataset into {args.out / 'data'}")
+        if (rc := cli.main(["simulate", "--out", str(data), "--scale", args.scale, "--seed",
+                        str(args.seed), "--mu", args.mu, *quiet])) != 0:
+            raise StepFailed("rfe demo: simulation failed", rc)
+        print(f"[2/3] training rfe train's default recipe ({DEFAULT_RECIPE}; at most {steps} "
+              f"SVI steps, {guide_steps} for the guide's refit, from one start: "
+              f"--guide-start {DEMO_GUIDE_START}) into {args.out / 'run'}")
+        if (rc := cli.main(["train", str(data), "--out", str(run), "--steps", str(steps),
+                        "--guide-steps", str(guide_steps), "--seed", str(args.seed),
+                        "--guide-start", DEMO_GUIDE_START, *quiet])) != 0:
+            raise StepFailed("rfe demo: training failed", rc)
+        print("[3/3] evaluating against the oracle, discrete Bayes and the L2 baseline")
+        if (rc := cli.main(["evaluate", str(run), "--max-rows", str(args.max_rows), *quiet])) != 0:
+            raise StepFailed("rfe demo: evaluation failed", rc)
+    run = args.out / "run"
+    metrics = json.loads((run / "eval" / "metrics.json").read_text())
+    if args.results is not None:
+        _write_results(args, run, metrics)
+    print(f"demo done in {time.perf_counter() - t0:.0f} s; report: {run / 'eval' / 'report.md'}")
+
+
+@contextmanager
+def _shown_as(tmp: Path, final: Path):
+    """Print the final path where inner commands print the folder being built."""
+    class _Out:
+        def __init__(self, stream):
+            self.stream = stream
+
+        def write(self, text: str) -> int:
+            return self.stream.write(text.replace(str(tmp), str(final)))
+
+        def __getattr__(self, name: str):
+            return getattr(self.stream, name)
+
+    with redirect_stdout(_Out(sys.stdout)):
+        yield
+
+
+def _write_results(args: argparse.Namespace, run: Path, metrics: dict) -> None:
+    """The demo's section of the results page and its figures (docs/img/results/)."""
+    from rfe_pyro.data.validation import write_section
+    from rfe_pyro.evaluation.report import render_results
+
+    budget = [f"--{k.replace('_', '-')} {v}" for k in ("steps", "guide_steps")
+              if (v := getattr(args, k)) is not None]
+    cmd = " ".join(["rfe demo", "--scale", args.scale, "--mu", args.mu, "--seed",
+                    str(args.seed), *budget, "--out", str(args.out), "--results",
+                    str(args.results)])
+    links = copy_figures(run / "eval", args.results, "demo")
+    write_section(args.results, "demo", render_results(metrics, cmd, run / "eval", links))
+    print(f"wrote the demo section of {args.results}")
+
+
+#: rfe demo's step limits per scale: (the tire model's fit, the guide's refit), chosen for
+#: the 5 minutes. At the small scale, without the warm start, the model's held-out
+#: objective at step 1,000 is within 0.003 nats/row of its best over 2,000 steps (seven
+#: runs: the six demo seeds with R6 and the demo with R7). The refit got 4,000 steps when
+#: the decoder's one stacked call made 4,000 cost what 3,000 had: on the six demo seeds its
+#: held-out objective fell on five (0.030 nats/row on average; one kept its best of step
+#: 3,000) and the envelope check's KL from 0.163 to 0.135 nats on average (no test rows)
+DEMO_STEPS = {"small": (1000, 4000), "paper": (20000, 20000)}
+
+
+#: rfe demo's one start of the guide's refit: a second (the default recipe's
+#: ``--guide-start both``) costs one more refit, about 90 s at the small scale (4,000
+#: steps, idle), which would take the demo past its 5 minutes; the guide as built was
+#: measured over six demo seeds level with the guide as trained (gap 0.253 against 0.254,
+#: benchmarks/demo_seeds.py)
+DEMO_GUIDE_START = "built"
+
+
+def add_demo(sub) -> None:
+    de = sub.add_parser("demo", help=COMMANDS["demo"],
+                        description="The main job on the built-in default: simulate a dataset, "
+                        "train the default model, evaluate it and print the Table II layout.",
+                        formatter_class=Help)
+    de.add_argument("--out", type=Path, default=Path("runs/demo"), help="demo folder "
+                    "(data/ and run/ inside)")
+    de.add_argument("--scale", choices=("small", "paper"), default="small",
+                    help="dataset scale (see rfe simulate)")
+    de.add_argument("--mu", choices=("discrete", "continuous"), default="discrete",
+                    help="road friction levels (see rfe simulate)")
+    de.add_argument("--seed", type=int, default=0, help="random seed")
+    de.add_argument("--steps", type=int, help="maximum SVI steps of the tire model's fit "
+                    f"(default {DEMO_STEPS['small'][0]} small, {DEMO_STEPS['paper'][0]} paper)")
+    de.add_argument("--guide-steps", type=int, metavar="N", help="maximum steps of the "
+                    f"guide's refit (default {DEMO_STEPS['small'][1]} small, "
+                    f"{DEMO_STEPS['paper'][1]} paper)")
+    de.add_argument("--max-rows", type=int, default=20000, help="rows scored per split")
+    de.add_argument("--results", type=Path,
+                    help="also write the demo section of a results page (docs/results.md; "
+                         "other sections, e.g. the study's, stay)")
+    add_force(de, "demo")
+    add_quiet(de)
+    de.set_defaults(func=_cmd_demo)
