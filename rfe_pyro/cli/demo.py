@@ -18,6 +18,21 @@ from rfe_pyro.cli.common import (
     copy_figures,
 )
 
+#: rfe demo's step limits per scale: (the tire model's fit, the guide's refit), chosen for
+#: the 5 minutes. At the small scale, without the warm start, the model's held-out
+#: objective at step 1,000 is within 0.003 nats/row of its best over 2,000 steps (seven
+#: runs: the six demo seeds with R6 and the demo with R7). The refit got 4,000 steps when
+#: the decoder's one stacked call made 4,000 cost what 3,000 had: on the six demo seeds its
+#: held-out objective fell on five (0.030 nats/row on average; one kept its best of step
+#: 3,000) and the envelope check's KL from 0.163 to 0.135 nats on average (no test rows)
+DEMO_STEPS = {"small": (1000, 4000), "paper": (20000, 20000)}
+#: rfe demo's one start of the guide's refit: a second (the default recipe's
+#: ``--guide-start both``) costs one more refit, about 90 s at the small scale (4,000
+#: steps, idle), which would take the demo past its 5 minutes; the guide as built was
+#: measured over six demo seeds level with the guide as trained (gap 0.253 against 0.254,
+#: benchmarks/demo_seeds.py)
+DEMO_GUIDE_START = "built"
+
 
 def _cmd_demo(args: argparse.Namespace) -> None:
     import json
@@ -88,24 +103,6 @@ def _write_results(args: argparse.Namespace, run: Path, metrics: dict) -> None:
     links = copy_figures(run / "eval", args.results, "demo")
     write_section(args.results, "demo", render_results(metrics, cmd, run / "eval", links))
     print(f"wrote the demo section of {args.results}")
-
-
-#: rfe demo's step limits per scale: (the tire model's fit, the guide's refit), chosen for
-#: the 5 minutes. At the small scale, without the warm start, the model's held-out
-#: objective at step 1,000 is within 0.003 nats/row of its best over 2,000 steps (seven
-#: runs: the six demo seeds with R6 and the demo with R7). The refit got 4,000 steps when
-#: the decoder's one stacked call made 4,000 cost what 3,000 had: on the six demo seeds its
-#: held-out objective fell on five (0.030 nats/row on average; one kept its best of step
-#: 3,000) and the envelope check's KL from 0.163 to 0.135 nats on average (no test rows)
-DEMO_STEPS = {"small": (1000, 4000), "paper": (20000, 20000)}
-
-
-#: rfe demo's one start of the guide's refit: a second (the default recipe's
-#: ``--guide-start both``) costs one more refit, about 90 s at the small scale (4,000
-#: steps, idle), which would take the demo past its 5 minutes; the guide as built was
-#: measured over six demo seeds level with the guide as trained (gap 0.253 against 0.254,
-#: benchmarks/demo_seeds.py)
-DEMO_GUIDE_START = "built"
 
 
 def add_demo(sub) -> None:

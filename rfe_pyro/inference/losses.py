@@ -8,10 +8,7 @@ from pyro.infer import Trace_ELBO, TraceMeanField_ELBO
 from torch import Tensor
 
 from rfe_pyro.data.tensors import TireData
-from rfe_pyro.inference.objectives import (
-    PerRowIWAE,
-    PerRowRWS,
-)
+from rfe_pyro.inference.objectives import PerRowIWAE, PerRowRWS
 
 
 def make_elbo(name: str, num_particles: int = 1):

@@ -16,29 +16,17 @@ ELBOS = ("meanfield", "trace", "iwae", "rws")
 #: (measured: a fully labelled cut fit's best step 2,250 of 20,000, its model's exact
 #: posterior log loss -0.61 against -0.80 for the same model fitted to the end)
 VALIDATE_ON = ("objective", "unlabelled", "labelled")
-
-
 #: the seed offset of the guide refit's k-th start (``config.seed + RESTART_SEED * k``):
 #: far from the other streams drawn from ``config.seed`` (+1, +2, +3)
 RESTART_SEED = 1000
-
-
 #: the cut fit's refits of the guide to its frozen model's posterior (see
 #: :func:`~rfe_pyro.inference.refit.fit_guide`)
 GUIDE_REFITS = ("exact", "simulated")
-
-
 GUIDE_STATES = ("rows", "recombined", "mirrored", "envelope", "adaptive")
-
-
 #: how often (steps) the "adaptive" refit redraws its pool of envelope states, and the seed
 #: its pools are drawn under (plus the step)
 ADAPTIVE_EVERY = 250
-
-
 ADAPTIVE_SEED = 1000
-
-
 #: where the guide's refit starts (see ``TrainConfig.guide_start``); "both" refits from each
 GUIDE_STARTS = ("trained", "built", "both")
 
