@@ -6,6 +6,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+__all__ = ["CLIError", "StepFailed", "COMMANDS", "Help", "add_force", "add_quiet",
+           "check_file_target", "figure_format", "figure_folder", "copy_figures", "use_threads"]
+
 
 class CLIError(Exception):
     """An error to print as one line, without a traceback."""

@@ -18,6 +18,8 @@ from rfe_pyro.cli.common import (
     copy_figures,
 )
 
+__all__ = ["add_demo", "DEMO_STEPS", "DEMO_GUIDE_START"]
+
 #: rfe demo's step limits per scale: (the tire model's fit, the guide's refit), chosen for
 #: the 5 minutes. At the small scale, without the warm start, the model's held-out
 #: objective at step 1,000 is within 0.003 nats/row of its best over 2,000 steps (seven

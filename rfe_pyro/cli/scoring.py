@@ -18,6 +18,8 @@ from rfe_pyro.cli.common import (
     use_threads,
 )
 
+__all__ = ["add_evaluate", "add_reference"]
+
 
 def _cmd_evaluate(args: argparse.Namespace) -> None:
     from rfe_pyro.data.io import parse_column_map

@@ -16,6 +16,8 @@ from rfe_pyro.cli.common import (
     figure_format,
 )
 
+__all__ = ["add_tire", "add_simulate"]
+
 
 def _cmd_tire(args: argparse.Namespace) -> None:
     from rfe_pyro.data.validation import atomic_path, read_csv_strict

@@ -16,6 +16,8 @@ from rfe_pyro.cli.common import (
     use_threads,
 )
 
+__all__ = ["add_train", "given_settings", "print_trained"]
+
 
 def _data_file(path: Path, split: str = "train") -> Path:
     if path.is_dir():

@@ -8,6 +8,8 @@ from collections.abc import Iterator
 import torch
 from torch import Tensor, nn
 
+__all__ = ["label_rows", "Minibatches", "joint_parameters"]
+
 
 def label_rows(mu: Tensor, fraction: float, seed: int) -> Tensor:
     """Ground truth on a random ``fraction`` of the rows, NaN on the others."""

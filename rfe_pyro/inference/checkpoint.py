@@ -14,6 +14,8 @@ import torch
 from rfe_pyro.inference.batches import Minibatches
 from rfe_pyro.inference.convergence import EarlyStopping, FitResult
 
+__all__ = ["FitState", "save_checkpoint", "load_checkpoint", "restore_checkpoint"]
+
 
 @dataclass
 class FitState:

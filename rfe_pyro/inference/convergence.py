@@ -14,6 +14,10 @@ import torch
 from rfe_pyro.inference.losses import VAL_NODES
 from rfe_pyro.inference.train_config import TrainConfig, TrainingError
 
+__all__ = ["FitResult", "EarlyStopping", "kept_val", "judge_curve", "convergence_report",
+           "plateau_schedule", "check_learned", "diverged", "support_kept", "grad_norm",
+           "DIVERGENCE_TOL"]
+
 #: a fit whose best validation -ELBO is worse than the untrained model's by more than this
 #: share (plus 1 nat) diverged. Early on, the labelled term can raise the unlabelled
 #: validation -ELBO by a few nats before it falls (measured: +1.1 nats at step 300 of the

@@ -10,6 +10,9 @@ from torch import Tensor
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.inference.objectives import PerRowIWAE, PerRowRWS
 
+__all__ = ["make_elbo", "VAL_NODES", "validation_loss", "labelled_validation_loss",
+           "cut_validation_loss", "labelled_log_q", "svi_loss", "cut_step"]
+
 
 def make_elbo(name: str, num_particles: int = 1):
     """The objective by name: 'trace' (Pyro's Trace_ELBO), 'meanfield' (TraceMeanField_ELBO,

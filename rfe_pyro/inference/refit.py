@@ -39,6 +39,8 @@ from rfe_pyro.inference.train_config import (
 from rfe_pyro.nets import frozen, reinitialized
 from rfe_pyro.processes import module_bytes, module_from_bytes, spawn_pool, spawnable
 
+__all__ = ["fit_guide", "refit_objective", "refit_starts"]
+
 
 def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData | None,
               config: TrainConfig, starts: Sequence[tuple[str, dict]] | None = None,

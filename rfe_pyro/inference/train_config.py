@@ -6,6 +6,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+__all__ = ["TrainConfig", "TrainingError", "ELBOS", "VALIDATE_ON", "GUIDE_REFITS", "GUIDE_STATES",
+           "GUIDE_STARTS", "RESTART_SEED", "ADAPTIVE_EVERY", "ADAPTIVE_SEED"]
+
 #: the training objectives by name (see :func:`~rfe_pyro.inference.losses.make_elbo`)
 ELBOS = ("meanfield", "trace", "iwae", "rws")
 
