@@ -11,12 +11,15 @@ from __future__ import annotations
 import io
 import multiprocessing as mp
 import pickle
+import signal
+from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 
 import torch
 from torch import nn
 
-__all__ = ["module_bytes", "module_from_bytes", "spawnable", "spawn_pool"]
+__all__ = ["module_bytes", "module_from_bytes", "spawnable", "spawn_pool", "ignore_interrupts"]
 
 
 def module_bytes(module: object) -> bytes:
@@ -42,6 +45,33 @@ def spawnable(*modules: nn.Module) -> bool:
     return all(type(m).__module__ != "__main__" for mod in modules for m in mod.modules())
 
 
-def spawn_pool(workers: int) -> ProcessPoolExecutor:
-    """A pool of ``workers`` spawned processes."""
-    return ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+@contextmanager
+def spawn_pool(workers: int) -> Iterator[ProcessPoolExecutor]:
+    """A pool of ``workers`` spawned processes, for a ``with`` block. Its workers ignore
+    Ctrl-C, which the terminal sends to the whole process group: the parent gets it too,
+    and an error or Ctrl-C leaving the block stops them at once rather than waiting for
+    their work (whose tracebacks would bury the parent's one-line message)."""
+    pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
+                               initializer=ignore_interrupts)
+    try:
+        yield pool
+    except BaseException:
+        _stop(pool)
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _stop(pool: ProcessPoolExecutor) -> None:
+    """Terminate a pool's workers mid-task (Python 3.14's ``terminate_workers``; before
+    it, by its process table, which the executor has kept by that name since 3.2)."""
+    if hasattr(pool, "terminate_workers"):
+        pool.terminate_workers()
+        return
+    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+        proc.terminate()
+
+
+def ignore_interrupts() -> None:
+    """A pool worker's initializer: SIGINT is left to the parent, which stops its workers."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
