@@ -2,8 +2,10 @@
 this checkout and, with ``--against REV``, for another commit on the same data, and whether
 the two trained the same bytes (model, guide, baseline and history.json but its seconds and
 the refit's process count). ``--workers 1 2`` trains this checkout once per count of
-processes for the refit's starts (``rfe train --workers``; with ``--guide-start both`` two
-starts side by side), the first count's run the one the others are compared with.
+processes (``rfe train --workers``: with ``--guide-start both`` two starts side by side, and
+with more than one the L2 baseline beside the fit), the first count's run the one the others
+are compared with. Each row gives both phases, the L2 baseline's own seconds (and whether it
+trained beside the fit) and the command's wall time.
 
 A speed-up that keeps a run's bytes keeps every figure measured with it; one that does not
 needs them measured anew. Run it on an idle machine (one thread per phase, as `rfe train`):
@@ -24,6 +26,7 @@ import json
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 from rfe_pyro.cli.demo import DEMO_GUIDE_START, DEMO_STEPS
@@ -34,13 +37,16 @@ COMPARED = ("model.pt", "guide.pt", "baseline.pt")
 
 def train(code: Path, data: Path, out: Path, args: list[str]) -> dict:
     """`rfe train` with the code in ``code`` (its own checkout first on the path); returns
-    the history."""
+    the history, with the command's wall time (imports, the L2 baseline and the writing
+    included) as ``command_seconds``."""
+    t0 = time.perf_counter()
     p = subprocess.run([sys.executable, "-m", "rfe_pyro.cli", "train", str(data), "--out",
                         str(out), "--quiet", *args], cwd=code, stdout=subprocess.DEVNULL,
                        stderr=subprocess.PIPE, text=True)
     if p.returncode != 0:  # its warnings (short budgets) are not the figures; its errors are
         raise SystemExit(f"rfe train with {code} failed ({p.returncode}):\n{p.stderr}")
-    return json.loads((out / "history.json").read_text())
+    return {**json.loads((out / "history.json").read_text()),
+            "command_seconds": time.perf_counter() - t0}
 
 
 def phases(h: dict) -> tuple[float, float, int, int]:
@@ -53,7 +59,7 @@ def phases(h: dict) -> tuple[float, float, int, int]:
 
 
 #: what a history records about how it was computed, not what: left out of the comparison
-_TIMING = ("seconds", "workers")
+_TIMING = ("seconds", "workers", "waited", "beside")
 
 
 def _without_seconds(obj):
@@ -104,12 +110,18 @@ def main() -> None:
         try:
             runs = {}
             print(f"rfe train {data} {' '.join(targs)}")
-            print(f"{'code':>14} {'fit s':>7} {'steps/s':>8} {'refit s':>8} {'steps/s':>8}")
+            print(f"{'code':>14} {'fit s':>7} {'steps/s':>8} {'refit s':>8} {'steps/s':>8} "
+                  f"{'L2 s':>6} {'beside':>6} {'command s':>9}")
             for name, code, extra in trains:
                 runs[name] = tmp / f"run-{len(runs)}"
-                fs, rs, fn, rn = phases(train(code, data, runs[name], targs + extra))
+                h = train(code, data, runs[name], targs + extra)
+                fs, rs, fn, rn = phases(h)
+                base = h.get("baseline") or {}
                 print(f"{name:>14} {fs:7.1f} {fn / fs:8.1f} {rs:8.1f} "
-                      f"{(rn / rs if rs else float('nan')):8.1f}")
+                      f"{(rn / rs if rs else float('nan')):8.1f} "
+                      f"{base.get('seconds', float('nan')):6.1f} "
+                      f"{('yes' if base.get('beside') else 'no'):>6} "
+                      f"{h['command_seconds']:9.1f}")
             first, *others = runs
             for name in others:
                 differ = same_bytes(runs[first], runs[name])

@@ -90,7 +90,7 @@ def _cmd_train(args: argparse.Namespace) -> None:
         if args.data is not None or args.out is not None:
             raise CLIError("rfe train --resume RUN takes no DATA or --out: the checkpoint "
                            "knows them")
-        run = resume_run(args.resume, workers=_refit_workers(args.workers, None))
+        run = resume_run(args.resume, workers=_workers(args.workers))
         print_trained(run, args.resume)
         return
     if args.data is None or args.out is None:
@@ -113,22 +113,19 @@ def _cmd_train(args: argparse.Namespace) -> None:
         run = train_run(df, args.out, mspec, gspec, tcfg, tire=tire,
                         baseline=not args.no_baseline, force=args.force, data_file=src,
                         data_info={"columns": columns, "alpha_unit": args.alpha_unit},
-                        workers=_refit_workers(args.workers, tcfg))
+                        workers=_workers(args.workers))
     except ValueError as exc:
         raise CLIError(f"rfe train: {exc}") from None
     print_trained(run, args.out)
 
 
-def _refit_workers(given: int | None, config) -> int:
-    """Processes for the guide's refit starts: ``given``, or, where the refit has more than
-    one start (``config`` None: a resumed run's, unknown here), the cores other processes
-    leave free (the same bytes either way)."""
+def _workers(given: int | None) -> int:
+    """Processes for the run (the refit's starts side by side, the L2 baseline beside the
+    fit): ``given``, or the cores other processes leave free (the same bytes either way)."""
     import os
 
     if given is not None:
         return given
-    if config is not None and config.guide_start != "both" and config.guide_restarts == 1:
-        return 1
     from rfe_pyro.cli.threads import choose_threads, cores_busy_elsewhere
 
     return choose_threads(os.cpu_count() or 1, cores_busy_elsewhere())
@@ -192,11 +189,26 @@ def print_trained(run, out: Path) -> None:
         passed, message = check_envelope(refit["envelope_check"])
         print(f"  {message}" if passed else f"warning: {message}",
               file=sys.stdout if passed else sys.stderr)
+    if base := h.get("baseline"):
+        _print_baseline(base)
     _warn_unconverged("", "validation -ELBO", "train longer (--steps)",
                       h.get("convergence", {}))
     _warn_unconverged("the guide's refit ", "its validation", "give it more steps "
                       "(--guide-steps)", refit.get("convergence", {}))
     print(f"wrote {out}")
+
+
+def _print_baseline(base: dict) -> None:
+    """The L2 baseline's line (none for a history written before it recorded its steps)."""
+    if "steps_run" not in base:
+        return
+    steps, losses = base.get("val_steps", []), base.get("val_mse", [])
+    best = (f", validation MSE {losses[steps.index(base['best_step'])]:.5f} at step "
+            f"{base['best_step']}" if base["best_step"] in steps else "")
+    where = (f" beside the fit, in its own process (the fit waited {base['waited']:.0f} s "
+             "for it)" if base.get("beside") else "")
+    print(f"and the L2 baseline: {base['steps_run']} steps in {base['seconds']:.0f} s"
+          f"{best}{where}")
 
 
 def _recipes_say(get) -> str:
@@ -339,9 +351,10 @@ def add_train(sub) -> None:
                     "keep the one with the lowest held-out objective; each start costs one "
                     "refit" + _recipes_say(lambda m, g, t: str(t.guide_restarts)))
     tr.add_argument("--workers", type=int, metavar="N",
-                    help="processes for the guide's refit starts side by side (--guide-start "
-                    "both, --guide-restarts), the same bytes with any N (default: the cores "
-                    "other processes leave free)")
+                    help="processes side by side: the guide's refit starts (--guide-start "
+                    "both, --guide-restarts) and, with N > 1, the L2 baseline beside the fit; "
+                    "the same bytes with any N (default: the cores other processes leave "
+                    "free)")
     tr.add_argument("--paper-guide", action="store_true",
                     help="labelled rows use the plain amortized q (the paper) instead of q "
                     "updated in closed form by their informative prior")

@@ -4,7 +4,10 @@ trained by L2 on ground-truth friction of the same rows."""
 from __future__ import annotations
 
 import copy
-from collections.abc import Sequence
+import dataclasses
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 
 import torch
 from torch import Tensor, nn
@@ -16,8 +19,9 @@ from rfe_pyro.inference.batches import Minibatches
 from rfe_pyro.inference.convergence import EarlyStopping
 from rfe_pyro.inference.train_config import TrainConfig
 from rfe_pyro.nets import MLP, Normalizer
+from rfe_pyro.processes import module_bytes, module_from_bytes, spawn_pool, spawnable
 
-__all__ = ["DeterministicEstimator", "fit_deterministic"]
+__all__ = ["DeterministicEstimator", "fit_deterministic", "baseline_beside"]
 
 
 class DeterministicEstimator(nn.Module):
@@ -37,7 +41,9 @@ def fit_deterministic(est: DeterministicEstimator, data: TireData,
                       config: TrainConfig = TrainConfig()) -> dict:
     """Minimize the mean squared error to ground-truth mu (all rows with a label), with the
     same minibatches, Adam and early stopping on held-out runs as
-    :func:`~rfe_pyro.inference.svi.fit`."""
+    :func:`~rfe_pyro.inference.svi.fit`. Its own streams: the global one is set to
+    ``config.seed`` (and left there: the estimator draws nothing from it)."""
+    t0 = time.perf_counter()
     labelled = torch.nonzero(torch.isfinite(data.mu)).flatten()
     if len(labelled) == 0:
         raise ValueError("the deterministic baseline needs ground-truth mu")
@@ -65,4 +71,44 @@ def fit_deterministic(est: DeterministicEstimator, data: TireData,
                 break
     if stopper.best_state is not None:
         est.load_state_dict(stopper.best_state)
+    hist["steps_run"], hist["best_step"] = step, stopper.best_step or step
+    hist["seconds"] = time.perf_counter() - t0
     return hist
+
+
+@contextmanager
+def baseline_beside(est: DeterministicEstimator, data: TireData, config: TrainConfig,
+                    beside: bool) -> Iterator[Callable[[], dict]]:
+    """The L2 baseline's fit, started at once in a spawned process when ``beside`` (and
+    ``est`` can be rebuilt there), so that it trains while this process fits the model.
+
+    Yields ``finish()``: :func:`fit_deterministic`'s history, run here when not beside, or
+    the worker's, waited for, with its weights loaded into ``est``. The same bytes either way
+    (the baseline depends on its own seed alone, with this process's intra-op threads), and
+    the global random stream is left where :func:`fit_deterministic` leaves it. An error or
+    Ctrl-C leaving the block stops the worker (:func:`~rfe_pyro.processes.spawn_pool`)."""
+    if not (beside and spawnable(est)):  # a normalizer from a notebook's __main__ stays here
+        yield lambda: {**fit_deterministic(est, data, config), "beside": False}
+        return
+    quiet = dataclasses.replace(config, progress=False)  # one progress bar: the fit's
+    with spawn_pool(1) as pool:  # an error or Ctrl-C leaving the block stops the worker
+        job = pool.submit(_fit_in_worker, module_bytes(est), data, quiet,
+                          torch.get_num_threads())
+
+        def finish() -> dict:
+            t0 = time.perf_counter()
+            state, hist = job.result()
+            est.load_state_dict(state)
+            torch.manual_seed(config.seed)  # the stream as fit_deterministic here leaves it
+            return {**hist, "beside": True, "waited": time.perf_counter() - t0}
+
+        yield finish
+
+
+def _fit_in_worker(sent: bytes, data: TireData, config: TrainConfig,
+                   threads: int) -> tuple[dict, dict]:
+    """:func:`fit_deterministic` in a spawned process: the estimator arrives as bytes."""
+    torch.set_num_threads(threads)
+    est = module_from_bytes(sent)
+    hist = fit_deterministic(est, data, config)
+    return est.state_dict(), hist

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import shutil
+from contextlib import nullcontext
 from pathlib import Path
 
 import pandas as pd
@@ -17,7 +18,7 @@ from guides import GuideSpec, build_guide, guide_spec_from_dict
 from models import ModelSpec, build_model
 from rfe_pyro.data.jsonio import json_dumps
 from rfe_pyro.data.tensors import TireData
-from rfe_pyro.inference.baseline import DeterministicEstimator, fit_deterministic
+from rfe_pyro.inference.baseline import DeterministicEstimator, baseline_beside
 from rfe_pyro.inference.runs import LoadedRun, read_run, save_run
 from rfe_pyro.inference.svi import fit
 from rfe_pyro.inference.train_config import TrainConfig, TrainingError
@@ -69,8 +70,10 @@ def train_run(train: pd.DataFrame, out_dir: str | Path, model_spec: ModelSpec = 
     (with its dataset's test and meta files). ``out_dir`` must be new, empty or, with
     ``force``, an earlier run; it is replaced only when the new run is complete. A checkpoint
     is kept beside it while training (see :func:`checkpoint_dir`); ``resume`` continues from
-    it. ``workers``: processes for the guide's refit starts side by side (the same bytes
-    with any number; see :func:`~rfe_pyro.inference.refit.fit_guide`). Raises
+    it. ``workers``: processes this run may use, the same bytes with any number: the
+    guide's refit starts side by side (see :func:`~rfe_pyro.inference.refit.fit_guide`)
+    and, with more than one, the L2 baseline trained beside the fit
+    (:func:`~rfe_pyro.inference.baseline.baseline_beside`). Raises
     :class:`~rfe_pyro.train.TrainingError` for a diverged fit (nothing written).
     """
     import pyro
@@ -111,18 +114,21 @@ def train_run(train: pd.DataFrame, out_dir: str | Path, model_spec: ModelSpec = 
     (ckpt_dir / "run.json").write_text(json_dumps(
         {"config": cfg, "force": force,
          "tire_path": None if tire is None else str(Path(tire.source).absolute())}) + "\n")
-    try:
-        history = fit(model, guide, data, config, checkpoint=ckpt_dir / "checkpoint.pt",
-                      resume=blob, on_step=on_step, workers=workers).to_dict()
-    except TrainingError:
-        shutil.rmtree(ckpt_dir, ignore_errors=True)  # a diverged fit is nothing to resume
-        raise
-    except KeyboardInterrupt:
-        if not (ckpt_dir / "checkpoint.pt").is_file():  # stopped before the first checkpoint
-            shutil.rmtree(ckpt_dir, ignore_errors=True)
-        raise
-    if est is not None:
-        history["baseline"] = fit_deterministic(est, data, config)
+    # the L2 baseline depends on its seed alone: with a core to spare it trains beside the fit
+    with (baseline_beside(est, data, config, beside=workers > 1) if est is not None
+          else nullcontext(None)) as baseline_history:
+        try:
+            history = fit(model, guide, data, config, checkpoint=ckpt_dir / "checkpoint.pt",
+                          resume=blob, on_step=on_step, workers=workers).to_dict()
+        except TrainingError:
+            shutil.rmtree(ckpt_dir, ignore_errors=True)  # a diverged fit is nothing to resume
+            raise
+        except KeyboardInterrupt:
+            if not (ckpt_dir / "checkpoint.pt").is_file():  # stopped before the first one
+                shutil.rmtree(ckpt_dir, ignore_errors=True)
+            raise
+        if baseline_history is not None:
+            history["baseline"] = baseline_history()
     fig = plot_loss(history)
     if tire is not None and tire_text is None:
         tire_text = Path(tire.source).read_text()

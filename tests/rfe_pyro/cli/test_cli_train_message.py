@@ -33,3 +33,23 @@ def test_without_a_refit_the_fit_has_all_the_seconds(capsys) -> None:
 
     print_trained(_run(None), Path("run"))
     assert "1000 steps in 150 s" in capsys.readouterr().out
+
+
+def test_the_baseline_says_where_it_trained(capsys) -> None:
+    from rfe_pyro.cli.train import print_trained
+
+    run = _run(None)
+    base = {"val_steps": [250, 500], "val_mse": [0.02, 0.01], "steps_run": 600,
+            "best_step": 500, "seconds": 44.6}
+    run.history["baseline"] = {**base, "beside": True, "waited": 0.2}
+    print_trained(run, Path("run"))
+    assert ("and the L2 baseline: 600 steps in 45 s, validation MSE 0.01000 at step 500 "
+            "beside the fit, in its own process (the fit waited 0 s for it)"
+            in capsys.readouterr().out)
+    run.history["baseline"] = {**base, "beside": False}
+    print_trained(run, Path("run"))
+    said = capsys.readouterr().out
+    assert "and the L2 baseline: 600 steps in 45 s, validation MSE 0.01000 at step 500\n" in said
+    run.history["baseline"] = {"val_steps": [250], "val_mse": [0.02]}  # an older history
+    print_trained(run, Path("run"))
+    assert "L2 baseline" not in capsys.readouterr().out

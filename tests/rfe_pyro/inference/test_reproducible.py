@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from rfe_pyro.cli import main
+from tests.helpers import without_timing
 
 _SCRIPT = r"""
 import hashlib, json, sys
@@ -21,7 +22,7 @@ from models import ModelSpec
 from rfe_pyro import train_run
 from rfe_pyro.physics.tir import default_tire_path, read_tir
 from rfe_pyro.inference.train_config import TrainConfig
-from tests.helpers import synthetic
+from tests.helpers import synthetic, without_timing
 
 torch.set_num_threads(1)
 d = synthetic(1024, runs=8)
@@ -35,8 +36,7 @@ for decoder in ("mlp", "mf", "hybrid", "brush"):
         train_run(df, run, ModelSpec(decoder=decoder), GuideSpec(),
                   TrainConfig(steps=40, batch_size=128, val_every=10, lr=3e-3, elbo=elbo,
                               progress=False), tire=read_tir(default_tire_path()))
-        hist = json.loads((run / "history.json").read_text())
-        hist.pop("seconds")
+        hist = without_timing(json.loads((run / "history.json").read_text()))
         res[run.name] = {n: hashlib.sha256((run / n).read_bytes()).hexdigest()
                          for n in ("model.pt", "guide.pt", "baseline.pt")}
         res[run.name]["history"] = hist
@@ -91,8 +91,7 @@ def test_resume_equals_uninterrupted(small_dataset: Path, tmp_path: Path, monkey
     assert _weights(out) == _weights(tmp_path / "full")
     h1 = json.loads((out / "history.json").read_text())
     h2 = json.loads((tmp_path / "full" / "history.json").read_text())
-    h1.pop("seconds"), h2.pop("seconds")
-    assert h1 == h2
+    assert without_timing(h1) == without_timing(h2)
     assert not (tmp_path / ".cut.checkpoint").exists()
 
 
