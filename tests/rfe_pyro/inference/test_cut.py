@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import functools
 
 import pyro
@@ -350,6 +352,51 @@ def test_mirrored_states_give_the_recombined_slips_both_signs() -> None:
     assert torch.isin(y[1000:, 2], x[:, 2]).all() and (y[:, 2] > 0).all()  # loads keep theirs
 
 
+#: the brush model of :func:`_combined_slip_gap`: the cut fit, then the refit on draws
+_STATES_FIT = TrainConfig(steps=800, batch_size=256, lr=3e-3, val_every=50, progress=False,
+                          cut=True, guide_fit="simulated")
+
+
+def _until_the_refit(model, guide, train, config: TrainConfig) -> dict:
+    """``fit`` up to its guide refit, which it does not run: what the refit would get (the
+    model's state, the starts, the split rows) and the random streams there. The first phase
+    does not read the refit's settings, so a refit from here (:func:`_refit_from`) is, bit for
+    bit, the refit of a whole fit with those settings, and one first phase serves several."""
+    from rfe_pyro.inference import svi
+
+    there = {}
+
+    def stop_at_the_refit(model, guide, data, val, config, starts, workers):
+        there.update(model=copy.deepcopy(model.state_dict()), starts=copy.deepcopy(starts),
+                     data=data, val=val, streams=pyro.util.get_rng_state())
+        return {}
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(svi, "fit_guide", stop_at_the_refit)
+        fit(model, guide, train, config)
+    assert there, "fit did not reach its refit"
+    return there
+
+
+def _refit_from(model, guide, there: dict, config: TrainConfig) -> dict:
+    """The guide refit of a whole fit with ``config``, from :func:`_until_the_refit`."""
+    from rfe_pyro.inference.refit import fit_guide
+
+    model.load_state_dict(there["model"])
+    pyro.util.set_rng_state(there["streams"])
+    return fit_guide(model, guide, there["data"], there["val"], config, there["starts"])
+
+
+@functools.cache  # per dataset: the guide states change the refit alone
+def _first_phase(one_sided: bool, pure_slip: bool) -> tuple:
+    """The model and guide of :func:`_combined_slip_gap` as ``fit`` leaves them for the
+    refit, and what the refit gets."""
+    torch.manual_seed(0)
+    train = synthetic(3000, runs=10, pure_slip=pure_slip, one_sided=one_sided)
+    model, guide = _parts(train, "brush")
+    return model, guide, _until_the_refit(model, guide, train, _STATES_FIT)
+
+
 @functools.cache  # deterministic (seeded inside): "rows" is the baseline of three tests
 def _combined_slip_gap(states: str, one_sided: bool = False, pure_slip: bool = True,
                        other_sign: bool = False) -> float:
@@ -359,12 +406,8 @@ def _combined_slip_gap(states: str, one_sided: bool = False, pure_slip: bool = T
     at the test rows with a slip below -0.02."""
     from rfe_pyro.inference.objectives import grid_posterior
 
-    torch.manual_seed(0)
-    train = synthetic(3000, runs=10, pure_slip=pure_slip, one_sided=one_sided)
-    model, guide = _parts(train, "brush")
-    fit(model, guide, train, TrainConfig(steps=800, batch_size=256, lr=3e-3, val_every=50,
-                                         progress=False, cut=True, guide_fit="simulated",
-                                         guide_states=states))
+    model, guide, there = _first_phase(one_sided, pure_slip)
+    _refit_from(model, guide, there, dataclasses.replace(_STATES_FIT, guide_states=states))
     test = synthetic(1000, seed=7)
     nodes, w = grid_posterior(model, test.inputs, test.obs)
     with torch.no_grad():
@@ -473,6 +516,23 @@ def test_the_reverse_term_trains_the_guide_and_not_the_frozen_model() -> None:
     assert any(not torch.allclose(a, b) for a, b in zip(*grads, strict=True))
 
 
+#: the refit of :func:`_refit_kl`: the KL both ways, or (reverse_kl 0) the mass-covering one
+_KL_FIT = TrainConfig(steps=500, batch_size=256, lr=3e-3, val_every=50, progress=False,
+                      cut=True, labelled_fraction=1.0, supervised_weight=0.0,
+                      validate_on="labelled", guide_fit="simulated", warm_start=False)
+
+
+@functools.cache  # the two refits compared start from one first phase
+def _kl_first_phase() -> tuple:
+    torch.manual_seed(1)
+    train = synthetic(3000, runs=10)
+    norm = Normalizer(2).fit(train.inputs, train.obs)
+    model = build_model(ModelSpec(decoder="brush"), norm)
+    guide = build_guide(GuideSpec(guide="mixture", hidden=(64, 64)), norm, model.prior,
+                        model.label_sigma)
+    return model, guide, _until_the_refit(model, guide, train, _KL_FIT)
+
+
 def _refit_kl(reverse_kl: float) -> float:
     """Mean KL(q || exact) on 400 test rows of a mixture guide refitted on draws from a brush
     model (whose full sliding puts a steep edge in the exact posterior)."""
@@ -482,17 +542,10 @@ def _refit_kl(reverse_kl: float) -> float:
     from rfe_pyro.references.compare import _log_q_grid
     from rfe_pyro.references.nuts import quadrature_posterior
 
-    torch.manual_seed(1)
-    train = synthetic(3000, runs=10)
-    norm = Normalizer(2).fit(train.inputs, train.obs)
-    model = build_model(ModelSpec(decoder="brush"), norm)
-    guide = build_guide(GuideSpec(guide="mixture", hidden=(64, 64)), norm, model.prior,
-                        model.label_sigma)
-    res = fit(model, guide, train, TrainConfig(
-        steps=500, batch_size=256, lr=3e-3, val_every=50, progress=False, cut=True,
-        labelled_fraction=1.0, supervised_weight=0.0, validate_on="labelled",
-        guide_fit="simulated", warm_start=False, reverse_kl=reverse_kl))
-    assert ("KL(q || p)" in res.guide_fit["objective"]) == (reverse_kl > 0)
+    model, guide, there = _kl_first_phase()
+    refit = _refit_from(model, guide, there, dataclasses.replace(_KL_FIT,
+                                                                 reverse_kl=reverse_kl))
+    assert ("KL(q || p)" in refit["objective"]) == (reverse_kl > 0)
     test = synthetic(400, seed=7)
     exact = quadrature_posterior(model, test)
     with torch.no_grad():
