@@ -19,7 +19,7 @@ from contextlib import contextmanager
 import torch
 from torch import nn
 
-__all__ = ["module_bytes", "module_from_bytes", "spawnable", "spawn_pool", "ignore_interrupts"]
+__all__ = ["module_bytes", "module_from_bytes", "spawnable", "spawn_pool"]
 
 
 def module_bytes(module: object) -> bytes:
@@ -52,7 +52,7 @@ def spawn_pool(workers: int) -> Iterator[ProcessPoolExecutor]:
     and an error or Ctrl-C leaving the block stops them at once rather than waiting for
     their work (whose tracebacks would bury the parent's one-line message)."""
     pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
-                               initializer=ignore_interrupts)
+                               initializer=_init_worker)
     try:
         yield pool
     except BaseException:
@@ -72,6 +72,14 @@ def _stop(pool: ProcessPoolExecutor) -> None:
         proc.terminate()
 
 
-def ignore_interrupts() -> None:
-    """A pool worker's initializer: SIGINT is left to the parent, which stops its workers."""
+def _init_worker() -> None:
+    """A pool worker's start: SIGINT is left to the parent, which stops its workers, and
+    progress bars take a thread lock, not tqdm's default one shared between processes (a
+    named semaphore, which a terminated worker cannot release: the resource tracker then
+    warns of it at the parent's exit, under its one-line message)."""
+    import threading
+
+    from tqdm import tqdm
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    tqdm.set_lock(threading.RLock())

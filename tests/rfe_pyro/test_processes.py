@@ -1,6 +1,7 @@
 """Spawned pools stop with their parent: Ctrl-C, which the terminal sends to the whole process
-group, gives the parent's one line and no worker's traceback, and an error leaving the block
-stops the workers mid-task instead of waiting for them."""
+group, gives the parent's one line and no worker's traceback (nor the resource tracker's
+warning of a semaphore a terminated worker held), and an error leaving the block stops the
+workers mid-task instead of waiting for them."""
 
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ import sys
 from concurrent.futures import ProcessPoolExecutor
 import multiprocessing as mp
 from rfe_pyro.processes import spawn_pool
-from tests.rfe_pyro.test_processes import busy, busy_pid
+from tests.rfe_pyro.test_processes import busy_bar, busy_pid
 
 def plain(n):
     return ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"))
@@ -35,7 +36,7 @@ if __name__ == "__main__":
             # and one idle, as when one refit start finishes before the other
             while len({f.result() for f in [p.submit(busy_pid, 1.0) for _ in range(2)]}) < 2:
                 pass
-            long = p.submit(busy, 60.0)
+            long = p.submit(busy_bar, 60.0)
             print("ready", flush=True)
             long.result()
     except KeyboardInterrupt:
@@ -49,6 +50,14 @@ def busy(seconds: float) -> float:
     while time.perf_counter() - t0 < seconds:
         sum(range(1000))
     return seconds
+
+
+def busy_bar(seconds: float) -> None:
+    """Work behind a progress bar, as the refit's starts and the L2 baseline's fit."""
+    from tqdm.auto import tqdm
+
+    for _ in tqdm(range(1), disable=True):  # its lock made at once, even when not shown
+        busy(seconds)
 
 
 def busy_pid(seconds: float) -> int:
