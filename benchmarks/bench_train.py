@@ -30,6 +30,7 @@ import time
 from pathlib import Path
 
 from rfe_pyro.cli.demo import DEMO_GUIDE_START, DEMO_STEPS
+from rfe_pyro.inference.runs import without_timing
 
 ROOT = Path(__file__).resolve().parent.parent
 COMPARED = ("model.pt", "guide.pt", "baseline.pt")
@@ -58,24 +59,12 @@ def phases(h: dict) -> tuple[float, float, int, int]:
             h["steps_run"], refit_steps)
 
 
-#: what a history records about how it was computed, not what: left out of the comparison
-_TIMING = ("seconds", "workers", "waited", "beside")
-
-
-def _without_seconds(obj):
-    if isinstance(obj, dict):
-        return {k: _without_seconds(v) for k, v in obj.items() if k not in _TIMING}
-    if isinstance(obj, list):
-        return [_without_seconds(v) for v in obj]
-    return obj
-
-
 def same_bytes(a: Path, b: Path) -> list[str]:
     """The compared files that differ between two runs (history.json without its seconds and
     process count)."""
     differ = [f for f in COMPARED if (a / f).is_file() != (b / f).is_file()
               or ((a / f).is_file() and not filecmp.cmp(a / f, b / f, shallow=False))]
-    ha, hb = (_without_seconds(json.loads((r / "history.json").read_text())) for r in (a, b))
+    ha, hb = (without_timing(json.loads((r / "history.json").read_text())) for r in (a, b))
     return differ + ([] if ha == hb else ["history.json"])
 
 

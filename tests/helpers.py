@@ -53,15 +53,3 @@ def tree_state(root) -> dict:
     return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(root.rglob("*")) if p.is_file()}
 
-
-#: what a history records about how and how fast it was computed, not what it computed
-TIMING_KEYS = ("seconds", "waited", "beside", "workers")
-
-
-def without_timing(obj):
-    """A history (or any part of one) without :data:`TIMING_KEYS`, for byte comparisons."""
-    if isinstance(obj, dict):
-        return {k: without_timing(v) for k, v in obj.items() if k not in TIMING_KEYS}
-    if isinstance(obj, list):
-        return [without_timing(v) for v in obj]
-    return obj

@@ -30,7 +30,8 @@ from torch import nn
 from rfe_pyro.data.jsonio import json_dumps
 from rfe_pyro.data.outputs import MANIFEST, sha256_file
 
-__all__ = ["CheckpointError", "save_run", "read_run", "LoadedRun", "FORMAT_VERSION"]
+__all__ = ["CheckpointError", "save_run", "read_run", "LoadedRun", "FORMAT_VERSION",
+           "TIMING_KEYS", "without_timing"]
 
 FORMAT_VERSION = 2
 #: files every run has; the manifest must list them
@@ -165,3 +166,18 @@ def read_run(run_dir: str | Path,
     model.eval()
     guide.eval()
     return LoadedRun(config, model, guide, baseline, history, run_dir)
+
+
+#: what a run's history records about how and how fast it was computed, not what it
+#: computed (wall-clock seconds, processes used): left out where two runs are compared
+TIMING_KEYS = ("seconds", "waited", "beside", "workers")
+
+
+def without_timing(history):
+    """``history`` (a run's ``history.json``, or any part of it) without :data:`TIMING_KEYS`:
+    equal for two runs of one seed however many processes or seconds each took."""
+    if isinstance(history, dict):
+        return {k: without_timing(v) for k, v in history.items() if k not in TIMING_KEYS}
+    if isinstance(history, list):
+        return [without_timing(v) for v in history]
+    return history

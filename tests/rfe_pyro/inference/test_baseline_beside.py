@@ -16,9 +16,10 @@ from models import ModelSpec
 from rfe_pyro import train_run
 from rfe_pyro.inference import baseline, workflow
 from rfe_pyro.inference.baseline import DeterministicEstimator, baseline_beside
+from rfe_pyro.inference.runs import without_timing
 from rfe_pyro.inference.train_config import TrainConfig, TrainingError
 from rfe_pyro.nets import Normalizer
-from tests.helpers import synthetic, without_timing
+from tests.helpers import synthetic
 
 _CONFIG = TrainConfig(steps=40, batch_size=128, val_every=10, lr=3e-3, progress=False)
 
@@ -79,3 +80,14 @@ def test_a_baseline_a_worker_cannot_rebuild_trains_here(monkeypatch) -> None:
     with baseline_beside(_estimator(data), data, _CONFIG, beside=True) as finish:
         hist = finish()
     assert hist["beside"] is False and hist["steps_run"] == _CONFIG.steps
+
+
+def test_histories_compare_without_their_timing_and_not_without_their_values() -> None:
+    a = {"seconds": 1.0, "val_loss": [2.0], "baseline": {"seconds": 3.0, "beside": True},
+         "guide_fit": {"starts": [{"seconds": 4.0, "best_val": 5.0}], "workers": 2}}
+    b = {"seconds": 9.0, "val_loss": [2.0], "baseline": {"seconds": 8.0, "beside": False,
+                                                         "waited": 0.1},
+         "guide_fit": {"starts": [{"seconds": 7.0, "best_val": 5.0}], "workers": 1}}
+    assert without_timing(a) == without_timing(b)
+    b["guide_fit"]["starts"][0]["best_val"] = 5.5  # a value, nested in a list: still seen
+    assert without_timing(a) != without_timing(b)

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from rfe_pyro.cli import main
-from tests.helpers import without_timing
+from rfe_pyro.inference.runs import without_timing
 
 _SCRIPT = r"""
 import hashlib, json, sys
@@ -22,7 +22,8 @@ from models import ModelSpec
 from rfe_pyro import train_run
 from rfe_pyro.physics.tir import default_tire_path, read_tir
 from rfe_pyro.inference.train_config import TrainConfig
-from tests.helpers import synthetic, without_timing
+from rfe_pyro.inference.runs import without_timing
+from tests.helpers import synthetic
 
 torch.set_num_threads(1)
 d = synthetic(1024, runs=8)
