@@ -145,7 +145,7 @@ class MagicFormulaDecoder(_PhysicalDecoder):
         m = mu.clamp(min=0.02)
         o = magic_formula(self.tire, inputs[..., 2], inputs[..., 0], inputs[..., 1],
                           LMUX=m, LMUY=m, coefficients=dict(self.coef.items()),
-                          dtype=inputs.dtype)
+                          dtype=inputs.dtype, moment="Mz" in self.observe)
         return torch.stack([getattr(o, _OUT[f]) for f in self.observe], dim=-1)
 
 

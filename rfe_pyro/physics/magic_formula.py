@@ -36,7 +36,7 @@ class MFOutput(NamedTuple):
 
     Fx: Tensor
     Fy: Tensor
-    Mz: Tensor
+    Mz: Tensor | None  # None from magic_formula(..., moment=False)
     mux: Tensor
     muy: Tensor
     Kxk: Tensor  # longitudinal slip stiffness dFx0/dkappa at kappa = 0, N
@@ -86,6 +86,7 @@ def magic_formula(
     pressure: Scalar | None = None,
     coefficients: Mapping[str, Scalar] | None = None,
     dtype: torch.dtype | None = None,
+    moment: bool = True,
 ) -> MFOutput:
     """Evaluate MF 6.1 combined-slip forces and aligning moment.
 
@@ -100,6 +101,11 @@ def magic_formula(
         pressure: inflation pressure, Pa; default INFLPRES.
         coefficients: overrides for any numeric key (e.g. ``{"PDX1": tensor}`` to learn it).
         dtype: computation dtype; default that of the first floating tensor input.
+        moment: compute the aligning moment; False leaves ``Mz`` None, for callers that
+            need the forces only (a decoder observing Fx and Fy, the oracle): the forces
+            are the same bytes (Mz is computed after them from them, never into them) at
+            about half the cost where friction varies, the moment taking more
+            transcendental calls than both forces.
 
     Returns:
         :class:`MFOutput` of tensors broadcast to the inputs' common shape.
@@ -146,9 +152,6 @@ def magic_formula(
     dfz = (Fz - Fz0p) / Fz0p
     dpi = (press - P["NOMPRES"]) / P["NOMPRES"]
     LMUXs, LMUYs = P["LMUX"], P["LMUY"]  # LMUV = 0, Amu = 1: starred = primed = LMU*
-    vsy = torch.tan(alpha) * Vx.abs()
-    vc = torch.sqrt(Vx * Vx + vsy * vsy)
-    cos_alpha_p = Vx / (vc + EPS)  # cos(alpha'), alpha' = acos(Vcx / Vc') (4.E6)
     g2 = gamma * gamma
     fz_pos = Fz > 0
 
@@ -175,8 +178,6 @@ def magic_formula(
     Kya = (P["PKY1"] * Fz0p * press_ky * (1 - P["PKY3"] * gamma.abs())
            * torch.sin(P["PKY4"] * torch.atan(fz_n / ((P["PKY2"] + P["PKY5"] * g2) * press_k2)))
            * P["LKY"])
-    Kya0 = P["PKY1"] * Fz0p * press_ky * torch.sin(
-        P["PKY4"] * torch.atan(fz_n / (P["PKY2"] * press_k2))) * P["LKY"]
     Kyap = Kya + EPS * _sgn(Kya)
     SVyg = Fz * (P["PVY3"] + P["PVY4"] * dfz) * gamma * P["LKYC"] * LMUYs
     Kyg0 = Fz * (P["PKY6"] + P["PKY7"] * dfz) * (1 + P["PPY5"] * dpi) * P["LKYC"]
@@ -194,14 +195,6 @@ def magic_formula(
           * P["LEY"]).clamp(max=1.0)
     By = Kya / (Cy * Dy + EPS * _sgn(Dy))
     Fy0 = _mf_curve(By, Cy, Dy, Ey, ay) + SVy
-    # zero-camber twin, needed for Fy' in the aligning moment (4.E74)
-    SHy_g0 = SHy0 * smooth
-    ay_g0 = alpha + SHy_g0
-    Dy_g0 = muy_g0 * Fz
-    Ey_g0 = ((P["PEY1"] + P["PEY2"] * dfz) * (1 - P["PEY3"] * _sgn(ay_g0))
-             * P["LEY"]).clamp(max=1.0)
-    By_g0 = Kya0 / (Cy * Dy_g0 + EPS * _sgn(Dy_g0))
-    Fy0_g0 = _mf_curve(By_g0, Cy, Dy_g0, Ey_g0, ay_g0) + SVy0 * smooth
 
     # --- combined slip (4.E50-4.E67) ---
     Exa = (P["REX1"] + P["REX2"] * dfz).clamp(max=1.0)
@@ -220,7 +213,25 @@ def magic_formula(
     SVyk = DVyk * torch.sin(P["RVY5"] * torch.atan(P["RVY6"] * kappa)) * P["LVYKA"] * smooth
     Fy = Gyk * Fy0 + SVyk
 
+    if not moment:  # everything below feeds Mz alone
+        Fx, Fy, mux, muy, Kxk, Kya = torch.broadcast_tensors(Fx, Fy, mux, muy, Kxk, Kya)
+        return MFOutput(Fx, Fy, None, mux, muy, Kxk, Kya)
+
+    # zero-camber twin, needed for Fy' in the aligning moment (4.E74)
+    Kya0 = P["PKY1"] * Fz0p * press_ky * torch.sin(
+        P["PKY4"] * torch.atan(fz_n / (P["PKY2"] * press_k2))) * P["LKY"]
+    SHy_g0 = SHy0 * smooth
+    ay_g0 = alpha + SHy_g0
+    Dy_g0 = muy_g0 * Fz
+    Ey_g0 = ((P["PEY1"] + P["PEY2"] * dfz) * (1 - P["PEY3"] * _sgn(ay_g0))
+             * P["LEY"]).clamp(max=1.0)
+    By_g0 = Kya0 / (Cy * Dy_g0 + EPS * _sgn(Dy_g0))
+    Fy0_g0 = _mf_curve(By_g0, Cy, Dy_g0, Ey_g0, ay_g0) + SVy0 * smooth
+
     # --- aligning moment (4.E31-4.E49, 4.E71-4.E78; Besselink A54-A60) ---
+    vsy = torch.tan(alpha) * Vx.abs()
+    vc = torch.sqrt(Vx * Vx + vsy * vsy)
+    cos_alpha_p = Vx / (vc + EPS)  # cos(alpha'), alpha' = acos(Vcx / Vc') (4.E6)
     alpha_r = alpha + SHy + SVy / Kyap
     alpha_t = alpha + P["QHZ1"] + P["QHZ2"] * dfz + (P["QHZ3"] + P["QHZ4"] * dfz) * gamma
     Bt = ((P["QBZ1"] + P["QBZ2"] * dfz + P["QBZ3"] * dfz**2)

@@ -117,11 +117,10 @@ def _loglik(tire: TireParams, states: torch.Tensor, obs: torch.Tensor, mu: torch
     # the Magic Formula in float32 (within 1e-4 relative of float64, i.e. < 1 N against
     # 100 N of sensor noise) at half the cost; the log densities are summed in float64
     o = magic_formula(tire, st[..., 2:3], st[..., 0:1], st[..., 1:2], LMUX=m, LMUY=m,
-                      dtype=mf_dtype)
-    pred = tuple(t.to(states.dtype) for t in (o.Fx, o.Fy, o.Mz))
+                      dtype=mf_dtype, moment="Mz" in observe)  # the forces: a third less
     ll = 0.0
     for j, f in enumerate(observe):
-        z = (obs[:, None, None, j] - pred[_OUT[f]]) / stds[j]
+        z = (obs[:, None, None, j] - o[_OUT[f]].to(states.dtype)) / stds[j]
         ll = ll - 0.5 * z * z
     ll = ll - torch.log(stds).sum() - 0.5 * len(observe) * np.log(2 * np.pi)
     return torch.logsumexp(ll + logw[None, :, None], dim=1)

@@ -100,3 +100,28 @@ def test_gradients_match_finite_differences(tire) -> None:
     g_mu, g_pdy1 = torch.autograd.grad(forces(lmux, pdy1).sum(), (lmux, pdy1))
     assert torch.isfinite(g_mu) and torch.isfinite(g_pdy1)
     assert g_mu.abs() > 0 and g_pdy1.abs() > 0
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_forces_alone_are_the_same_bytes_with_their_gradients(tire, golden, dtype) -> None:
+    # moment=False skips the aligning moment only: the forces, the friction coefficients
+    # and the stiffnesses keep every bit, and so do the forces' gradients (what a decoder
+    # observing Fx and Fy trains through), on every golden row
+    def col(c: str) -> torch.Tensor:
+        return torch.tensor(golden[c].to_numpy(), dtype=dtype)
+
+    def run(moment: bool):
+        lmux = col("LMUX").requires_grad_(True)
+        pdx1 = torch.tensor(tire["PDX1"], dtype=dtype, requires_grad=True)
+        o = magic_formula(tire, col("Fz_N"), col("kappa"), col("alpha_rad"),
+                          col("gamma_rad"), col("Vx_mps"), lmux, col("LMUY"),
+                          coefficients={"PDX1": pdx1}, moment=moment)
+        grads = torch.autograd.grad((o.Fx * 0.3 + o.Fy).sum(), (lmux, pdx1))
+        return o, grads
+
+    (full, g_full), (forces, g_forces) = run(True), run(False)
+    assert forces.Mz is None and full.Mz is not None
+    for name in ("Fx", "Fy", "mux", "muy", "Kxk", "Kya"):
+        assert torch.equal(getattr(full, name), getattr(forces, name)), name
+        assert getattr(forces, name).shape == full.Fx.shape
+    assert all(torch.equal(a, b) for a, b in zip(g_full, g_forces, strict=True))
