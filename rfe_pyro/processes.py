@@ -12,6 +12,7 @@ import io
 import multiprocessing as mp
 import pickle
 import signal
+import sys
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
@@ -46,17 +47,25 @@ def spawnable(*modules: nn.Module) -> bool:
 
 
 @contextmanager
-def spawn_pool(workers: int) -> Iterator[ProcessPoolExecutor]:
+def spawn_pool(workers: int, lines: int = 0) -> Iterator[ProcessPoolExecutor]:
     """A pool of ``workers`` spawned processes, for a ``with`` block. Its workers ignore
     Ctrl-C, which the terminal sends to the whole process group: the parent gets it too,
     and an error or Ctrl-C leaving the block stops them at once rather than waiting for
-    their work (whose tracebacks would bury the parent's one-line message)."""
+    their work (whose tracebacks would bury the parent's one-line message).
+
+    ``lines``: the progress bars the workers draw on stderr (tqdm positions 0 to
+    ``lines`` - 1). A stopped worker's bar is left where it was drawn, the cursor at the end
+    of the first one's line, so the block's end moves past them all: the parent's message
+    then starts a line of its own instead of running on from a bar."""
     pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
                                initializer=_init_worker)
     try:
         yield pool
     except BaseException:
         _stop(pool)
+        if lines > 0:
+            sys.stderr.write("\n" * lines)
+            sys.stderr.flush()
         raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)

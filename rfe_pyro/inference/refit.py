@@ -97,7 +97,8 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
         sent = module_bytes((model, guide))
         tasks = [(sent, state, seed, stream, data, val, config, torch.get_num_threads(), i)
                  for i, (_, state, seed) in enumerate(plan)]
-        with spawn_pool(workers) as pool:
+        # each start's bar at its own position: len(plan) lines to pass on an interrupt
+        with spawn_pool(workers, lines=len(plan) if config.progress else 0) as pool:
             results = list(pool.map(_start_worker, tasks))
     else:
         results = [_start(model, guide, data, val, config, state, seed, stream)

@@ -29,14 +29,16 @@ def plain(n):
     return ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"))
 
 if __name__ == "__main__":
-    pool = spawn_pool if sys.argv[1] == "spawn_pool" else plain
+    kind = sys.argv[1]
+    pool = {"spawn_pool": spawn_pool, "plain": plain,
+            "bars": lambda n: spawn_pool(n, lines=2), "bars unpassed": spawn_pool}[kind]
     try:
         with pool(2) as p:
             # both workers started (two tasks side by side in two processes), then one busy
             # and one idle, as when one refit start finishes before the other
             while len({f.result() for f in [p.submit(busy_pid, 1.0) for _ in range(2)]}) < 2:
                 pass
-            long = p.submit(busy_bar, 60.0)
+            long = p.submit(busy_bar, 60.0, 1 if kind.startswith("bars") else None)
             print("ready", flush=True)
             long.result()
     except KeyboardInterrupt:
@@ -52,11 +54,13 @@ def busy(seconds: float) -> float:
     return seconds
 
 
-def busy_bar(seconds: float) -> None:
-    """Work behind a progress bar, as the refit's starts and the L2 baseline's fit."""
+def busy_bar(seconds: float, position: int | None = None) -> None:
+    """Work behind a progress bar, as the refit's starts and the L2 baseline's fit: shown at
+    ``position`` on stderr (as the second of two refit starts), hidden without one."""
     from tqdm.auto import tqdm
 
-    for _ in tqdm(range(1), disable=True):  # its lock made at once, even when not shown
+    # its lock made at once, even when not shown
+    for _ in tqdm(range(1), desc="start 2", disable=position is None, position=position):
         busy(seconds)
 
 
@@ -65,15 +69,40 @@ def busy_pid(seconds: float) -> int:
     return os.getpid()
 
 
+def _screen(stream: str) -> list[str]:
+    """The rows a terminal shows for ``stream``: tqdm's carriage returns, newlines and
+    cursor-up escapes applied, each character written where the cursor is."""
+    rows, r, c, i = [[]], 0, 0, 0
+    while i < len(stream):
+        if stream.startswith("\x1b[A", i):
+            r, i = max(r - 1, 0), i + 3
+            continue
+        ch, i = stream[i], i + 1
+        if ch == "\n":
+            r, c = r + 1, 0
+        elif ch == "\r":
+            c = 0
+        else:
+            while len(rows) <= r:
+                rows.append([])
+            rows[r].extend(" " * (c + 1 - len(rows[r])))
+            rows[r][c], c = ch, c + 1
+        while len(rows) <= r:
+            rows.append([])
+    return ["".join(row).rstrip() for row in rows]
+
+
 def _interrupted(pool: str) -> str:
     """stderr of the script with ``pool`` sent SIGINT to its process group mid-work."""
     root = Path(__file__).resolve().parents[2]
-    p = subprocess.Popen([sys.executable, "-c", _SCRIPT, pool], cwd=root, text=True,
+    # bytes, decoded here: text mode would turn tqdm's carriage returns into newlines
+    p = subprocess.Popen([sys.executable, "-c", _SCRIPT, pool], cwd=root,
                          start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    assert p.stdout.readline() == "ready\n"
+    assert p.stdout.readline() == b"ready\n"
     time.sleep(1.0)  # the long task taken up
     os.killpg(p.pid, signal.SIGINT)
-    _, err = p.communicate(timeout=60)
+    _, raw = p.communicate(timeout=60)
+    err = raw.decode()
     assert p.returncode == 130, err
     return err
 
@@ -92,3 +121,13 @@ def test_an_error_leaving_the_block_stops_the_workers_mid_task() -> None:
     assert mp.active_children() == []
     with pytest.raises((BrokenExecutor, CancelledError)):  # stopped, not waited for
         job.result(timeout=0)
+
+
+def test_ctrl_c_under_the_workers_bars_gives_the_message_a_line_of_its_own() -> None:
+    rows = _screen(_interrupted("bars"))
+    assert rows[-2:] == ["interrupted []", ""], rows  # a row of its own, below the bar
+    assert any(row.startswith("start 2:") for row in rows[:-2]), rows  # the bar kept
+    # the check can fail: without the pool knowing of the bars, the message runs on
+    # from the first bar's line
+    rows = _screen(_interrupted("bars unpassed"))
+    assert "interrupted []" not in rows, rows
