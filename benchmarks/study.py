@@ -193,7 +193,9 @@ def _job(data: Path, work: Path, name: str, args: list[str], seed: int) -> Path:
                         "--quiet", "--force", "--recipe", "paper", *args], check=True, env=env,
                        stdout=subprocess.DEVNULL)
     if not (run / "eval" / "metrics.json").is_file():
-        subprocess.run([*RFE, "evaluate", str(run), "--quiet"], check=True, env=env,
+        # every run of a dataset is scored on the same test rows: the references once
+        subprocess.run([*RFE, "evaluate", str(run), "--quiet", "--references",
+                        str(work / data.name / "references.npz")], check=True, env=env,
                        stdout=subprocess.DEVNULL)
     check = run / "exact_check.json"
     if not check.is_file() or "sbc_pvalue_labels" not in json.loads(check.read_text()):

@@ -44,7 +44,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
                else f"evaluation {args.run.absolute().name}")
     if args.results is not None:
         check_file_target(args.results, "--results", args.force, section=section)
-    ev, out, note = evaluate_run(args.run, data, cfg, out, force=args.force)
+    given = _given_references(args.references)
+    ev, out, note = evaluate_run(args.run, data, cfg, out, force=args.force, references=given)
     if args.results is not None:
         _write_evaluation_section(args, section, out, ev.metrics)
     print(table_ii(ev.metrics))
@@ -53,6 +54,41 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
     if note is not None and not args.no_oracle:
         print(f"(no oracle: {note})")
     print(f"wrote {out}/report.md, metrics.json and figures")
+    if args.references is not None:
+        print(_kept_references(args.references, given, ev.references))
+
+
+def _given_references(path: Path | None):
+    """The references in ``--references FILE`` when it exists (a refusal for a file of
+    another kind), else None after checking that FILE can be written."""
+    from rfe_pyro.evaluation.references import load_references
+
+    if path is None:
+        return None
+    if path.is_dir():
+        raise CLIError(f"--references {path}: is a folder; give a file name, e.g. "
+                       f"{path / 'references.npz'}")
+    if path.exists():
+        return load_references(path)
+    check_file_target(path, "--references", False)
+    return None
+
+
+def _kept_references(path: Path, given, used) -> str:
+    """Write the references just computed to ``path`` when it held none; say what
+    ``--references`` did."""
+    from rfe_pyro.evaluation.references import save_references
+
+    if used is None:
+        return f"(--references {path}: no references were scored, nothing kept)"
+    if used is given:
+        return f"reused the references in {path}"
+    if given is not None:
+        return (f"{path} holds the references of other rows or settings: these were "
+                f"computed anew and {path} is left as it was")
+    if save_references(used, path):
+        return f"wrote the references to {path} (for later evaluations of the same rows)"
+    return f"{path} was written meanwhile by another evaluation: left as it is"
 
 
 def _write_evaluation_section(args: argparse.Namespace, section: str, eval_dir: Path,
@@ -172,6 +208,11 @@ def add_evaluate(sub) -> None:
     ev.add_argument("--out", type=Path, help="evaluation folder to write (default: RUN/eval)")
     ev.add_argument("--max-rows", type=int, default=30000, help="rows scored per split")
     ev.add_argument("--no-oracle", action="store_true", help="skip the reference posteriors")
+    ev.add_argument("--references", type=Path, metavar="FILE",
+                    help="the reference posteriors on the scored test rows, kept in FILE "
+                    "(.npz): reused when FILE holds these rows' (another run evaluated on "
+                    "the same data and settings), else computed and written there if FILE "
+                    "is new; a FILE of other rows or settings is left as it is")
     ev.add_argument("--columns", help="column mapping, e.g. kappa=SR,alpha=SA (default: the "
                     "run's)")
     ev.add_argument("--alpha-unit", choices=("rad", "deg"),

@@ -31,7 +31,8 @@ from contextlib import contextmanager
 from pathlib import Path
 
 __all__ = ["OutputError", "MANIFEST", "KINDS", "output_kind", "check_target", "building",
-           "final_path", "write_manifest", "file_record", "sha256_file", "lock", "fix_modes"]
+           "final_path", "write_manifest", "file_record", "sha256_file", "lock", "fix_modes",
+           "ordinary_mode"]
 
 MANIFEST = "manifest.json"
 MANIFEST_VERSION = 2
@@ -82,6 +83,12 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def ordinary_mode(path: str | Path) -> None:
+    """Give a file built beside its target the mode an ordinary write would (0666 less the
+    umask; a temporary file is 0600, which would keep others on a shared machine out)."""
+    os.chmod(path, 0o666 & ~_umask())
 
 
 def fix_modes(root: str | Path) -> None:

@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from rfe_pyro.data.outputs import ordinary_mode
+
 __all__ = ["DataError", "require_columns", "check_finite", "check_positive", "atomic_path",
            "read_csv_strict", "check_units", "slip_stiffness", "has_section", "write_section"]
 
@@ -206,6 +208,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        ordinary_mode(tmp_path)
         os.replace(tmp_path, path)
     finally:
         if tmp_path.exists():

@@ -19,9 +19,10 @@ from torch import nn
 
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.evaluation import metrics as M
+from rfe_pyro.evaluation.references import References, compute_references, references_key
 from rfe_pyro.inference.predict import force_pit, posterior_at_truth, predict
 from rfe_pyro.physics.tir import TireParams
-from rfe_pyro.references.oracle import discrete_bayes, exact_posterior, oracle_prior_range
+from rfe_pyro.references.oracle import oracle_prior_range
 
 __all__ = ["EvalConfig", "Evaluation", "evaluate", "TAUS", "mu_metrics", "subset_rows"]
 
@@ -53,6 +54,7 @@ class Evaluation:
 
     metrics: dict
     rows: dict[str, pd.DataFrame]  # per split: states, truth, estimates, scores
+    references: References | None = None  # the test rows' references, when scored
 
 
 def mu_metrics(y: np.ndarray, est: np.ndarray, nll: np.ndarray | None, pit: np.ndarray | None,
@@ -127,9 +129,13 @@ def _score_split(model: nn.Module, guide: nn.Module, baseline: nn.Module | None,
 def evaluate(model: nn.Module, guide: nn.Module, baseline: nn.Module | None,
              frames: Mapping[str, pd.DataFrame], observe: Sequence[str] = ("Fx", "Fy"),
              tire: TireParams | None = None, noise: Mapping | None = None,
-             mu_mode: str = "discrete", config: EvalConfig = EvalConfig()) -> Evaluation:
+             mu_mode: str = "discrete", config: EvalConfig = EvalConfig(),
+             references: References | None = None) -> Evaluation:
     """Score ``frames`` (e.g. {"train": df, "test": df}); references on ``test`` when the
-    true ``tire`` and ``noise`` model are given (simulated data)."""
+    true ``tire`` and ``noise`` model are given (simulated data): ``references`` where
+    their key is the scored test rows' (an earlier evaluation's of the same rows and
+    settings, :mod:`rfe_pyro.evaluation.references`), else computed here. The
+    :class:`Evaluation` carries the references it used."""
     model.eval()
     guide.eval()
     train_mu = frames["train"]["mu"].to_numpy() if "train" in frames else frames["test"]["mu"]
@@ -143,9 +149,16 @@ def evaluate(model: nn.Module, guide: nn.Module, baseline: nn.Module | None,
         rows[split] = table
         if split == "test" and det is not None:
             out["deterministic"] = {"mu": det}
+    refs = None
     if config.oracle and tire is not None and noise is not None and "test" in rows:
-        out.update(_references(rows["test"], observe, tire, noise, mu_mode, config,
-                               np.asarray(train_mu)))
+        settings = dict(grid_size=config.grid_size, nodes=config.nodes, taus=TAUS)
+        if references is not None and references.key == references_key(
+                rows["test"], observe, tire, noise, mu_mode, **settings):
+            refs = references
+        else:
+            refs = compute_references(rows["test"], observe, tire, noise, mu_mode,
+                                      progress=config.progress, **settings)
+        out.update(_reference_scores(rows["test"], refs, np.asarray(train_mu)))
     if "oracle" in out:
         o = out["oracle"]["mu"]
         gap = {"vi": {"msll": out["test"]["mu"]["msll"] - o["msll"],
@@ -158,30 +171,22 @@ def evaluate(model: nn.Module, guide: nn.Module, baseline: nn.Module | None,
     out["config"] = {"max_rows": config.max_rows, "seed": config.seed,
                      "grid_size": config.grid_size, "nodes": list(config.nodes),
                      "mu_mode": mu_mode,
-                     "oracle_prior_range": list(oracle_prior_range(mu_mode))}
-    return Evaluation(out, rows)
+                     "oracle_prior_range": list(oracle_prior_range(mu_mode)),
+                     **({"references_key": refs.key} if refs is not None else {})}
+    return Evaluation(out, rows, refs)
 
 
-def _references(table: pd.DataFrame, observe: Sequence[str], tire: TireParams, noise: Mapping,
-                mu_mode: str, config: EvalConfig, train_mu: np.ndarray) -> dict:
+def _reference_scores(table: pd.DataFrame, refs: References, train_mu: np.ndarray) -> dict:
+    """The references' scores on the test rows, and their estimates in the rows' table."""
     y = table["mu"].to_numpy(np.float64)
-    obs = table[list(observe)].to_numpy(np.float64)
-    kw = dict(observe=tuple(observe), force_std=noise["force_std"], mz_std=noise["mz_std"],
-              slip_rel_std=noise["slip_rel_std"], mu_range=oracle_prior_range(mu_mode),
-              grid_size=config.grid_size, mu_true=y, progress=config.progress)
-    noisy = exact_posterior(tire, table[["kappa", "alpha", "Fz"]].to_numpy(), obs,
-                            noisy_inputs=True, nodes=config.nodes, **kw)
-    clean = exact_posterior(tire, table[["kappa_true", "alpha_true", "Fz_true"]].to_numpy(),
-                            obs, noisy_inputs=False, **kw)
-    disc = discrete_bayes(tire, table[["kappa", "alpha", "Fz"]].to_numpy(), obs,
-                          tuple(observe), noise["force_std"], noise["mz_std"], mu_true=y)
-    table["oracle_mean"], table["oracle_sd"] = noisy.mean, noisy.sd
-    table["oracle_nll"], table["oracle_pit"] = noisy.nll, noisy.pit
-    table["grid_mean"] = disc.mean
+    noisy, clean, disc = (refs.read_outs[k] for k in ("oracle", "oracle_clean", "grid"))
+    table["oracle_mean"], table["oracle_sd"] = noisy["mean"], noisy["sd"]
+    table["oracle_nll"], table["oracle_pit"] = noisy["nll"], noisy["pit"]
+    table["grid_mean"] = disc["mean"]
     res = {}
     for name, post in (("oracle", noisy), ("oracle_clean", clean)):
-        res[name] = {"mu": mu_metrics(y, post.mean, post.nll, post.pit,
-                                         post.quantiles(TAUS), train_mu, _runs(table))}
-    res["grid"] = {"mu": mu_metrics(y, disc.mean, disc.nll, disc.pit, None, train_mu),
-                   "levels": disc.levels.tolist()}
+        res[name] = {"mu": mu_metrics(y, post["mean"], post["nll"], post["pit"],
+                                         post["quantiles"], train_mu, _runs(table))}
+    res["grid"] = {"mu": mu_metrics(y, disc["mean"], disc["nll"], disc["pit"], None, train_mu),
+                   "levels": refs.levels.tolist()}
     return res

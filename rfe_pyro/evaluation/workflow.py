@@ -81,9 +81,11 @@ def run_data(run: LoadedRun, data: str | Path | None = None, columns: dict | Non
 
 
 def evaluate_run(run_dir: str | Path, data: RunData, config=None,
-                 out_dir: str | Path | None = None, force: bool = False):
+                 out_dir: str | Path | None = None, force: bool = False, references=None):
     """Score a saved run on ``data`` (test, and train when present); with the simulator's
-    meta (true tire from the dataset's copy, noise model) also the references. Writes
+    meta (true tire from the dataset's copy, noise model) also the references (reused from
+    ``references`` where they are the scored rows': see
+    :func:`~rfe_pyro.evaluation.evaluate.evaluate`). Writes
     metrics.json, report.md and the figures into ``out_dir`` (default RUN_DIR/eval),
     replacing an earlier evaluation only with ``force``. Returns (Evaluation, out, note):
     ``note`` says why there is no oracle, or is None."""
@@ -113,7 +115,7 @@ def evaluate_run(run_dir: str | Path, data: RunData, config=None,
     elif cfg.oracle:
         note = "the data have no simulator meta.json, so the true tire and noise are unknown"
     ev = evaluate(run.model, run.guide, run.baseline, frames, observe, tire, noise, mu_mode,
-                  cfg)
+                  cfg, references)
     ev.metrics["data"] = data.files
     ev.metrics["training"] = run.history.get("convergence", {})
     if refit := (run.history.get("guide_fit") or {}).get("convergence"):
