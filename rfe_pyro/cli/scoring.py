@@ -55,7 +55,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
         print(f"(no oracle: {note})")
     print(f"wrote {out}/report.md, metrics.json and figures")
     if args.references is not None:
-        print(_kept_references(args.references, given, ev.references))
+        said = _kept_references(args.references, given, ev.references)
+        print(said, file=sys.stderr if said.startswith("warning:") else sys.stdout)
 
 
 def _given_references(path: Path | None):
@@ -86,7 +87,11 @@ def _kept_references(path: Path, given, used) -> str:
     if given is not None:
         return (f"{path} holds the references of other rows or settings: these were "
                 f"computed anew and {path} is left as it was")
-    if save_references(used, path):
+    try:
+        written = save_references(used, path)
+    except OSError as exc:  # the evaluation stands; only the file for later ones is missing
+        return f"warning: the references were not kept in {path} ({exc.strerror or exc})"
+    if written:
         return f"wrote the references to {path} (for later evaluations of the same rows)"
     return f"{path} was written meanwhile by another evaluation: left as it is"
 

@@ -123,6 +123,7 @@ def save_references(refs: References, path: str | Path) -> bool:
     linked into place whole, so that a reader never sees part of it and a file that
     another evaluation wrote meanwhile is kept. Returns whether this call wrote it."""
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)  # a new folder, as for every output
     arrays = {f"{name}.{field}": np.asarray(values)
               for name, fields in refs.read_outs.items() for field, values in fields.items()}
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)

@@ -102,7 +102,7 @@ def test_a_file_of_another_kind_is_refused_by_name(tmp_path: Path) -> None:
 def test_rfe_evaluate_keeps_and_reuses_its_references(small_run: Path, small_dataset: Path,
                                                       tmp_path: Path, capsys) -> None:
     run = Path(shutil.copytree(small_run, tmp_path / small_run.name))
-    refs = tmp_path / "refs.npz"
+    refs = tmp_path / "new folder" / "refs.npz"  # its folder made, as for every output
     base = ["evaluate", str(run), "--data", str(small_dataset), "--quiet",
             "--references", str(refs)]
     assert main([*base, "--max-rows", "300", "--out", str(tmp_path / "e1")]) == 0
@@ -135,3 +135,22 @@ def test_rfe_evaluate_refuses_a_references_path_it_cannot_use(small_run: Path,
     assert rc == 2 and err.count("\n") == 1 and str(path) in err, err
     assert not (tmp_path / "e").exists()  # refused before any work
     assert what == "a folder" or path.read_text() == "mine\n"
+
+
+def test_references_that_cannot_be_kept_leave_the_evaluation(small_run: Path,
+                                                             small_dataset: Path,
+                                                             tmp_path: Path, capsys,
+                                                             monkeypatch) -> None:
+    import rfe_pyro.evaluation.references as R
+
+    def full(refs, path):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(R, "save_references", full)
+    run = Path(shutil.copytree(small_run, tmp_path / small_run.name))
+    rc = main(["evaluate", str(run), "--data", str(small_dataset), "--quiet", "--max-rows",
+               "200", "--out", str(tmp_path / "e"), "--references", str(tmp_path / "r.npz")])
+    err = capsys.readouterr().err
+    assert rc == 0 and (tmp_path / "e" / "metrics.json").is_file()  # the evaluation stands
+    assert err == (f"warning: the references were not kept in {tmp_path / 'r.npz'} "
+                   "(No space left on device)\n")
