@@ -153,14 +153,15 @@ def load_references(path: str | Path) -> References:
 
     try:
         z = np.load(path, allow_pickle=False)
-        if not isinstance(z, np.lib.npyio.NpzFile):
-            raise refused("one array, not an .npz archive")
-        with z:
-            data = {k: z[k] for k in need if k in z.files}
+        if isinstance(z, np.lib.npyio.NpzFile):
+            with z:
+                data = {k: z[k] for k in need if k in z.files}
+        else:  # a .npy file: one array
+            data = None
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-        if isinstance(exc, DataError):
-            raise
         raise refused(f"{type(exc).__name__}: {exc}") from None
+    if data is None:
+        raise refused("one array, not an .npz archive")
     if missing := [k for k in need if k not in data]:
         raise refused(f"no {missing[0]!r}")
     rows = int(data["rows"])

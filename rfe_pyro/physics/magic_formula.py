@@ -104,7 +104,7 @@ def magic_formula(
         moment: compute the aligning moment; False leaves ``Mz`` None, for callers that
             need the forces only (a decoder observing Fx and Fy, the oracle): the forces
             are the same bytes (Mz is computed after them from them, never into them) at
-            about half the cost where friction varies, the moment taking more
+            about two thirds of the cost where friction varies, the moment taking more
             transcendental calls than both forces.
 
     Returns:
