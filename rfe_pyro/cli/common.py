@@ -7,7 +7,11 @@ import argparse
 from pathlib import Path
 
 __all__ = ["CLIError", "StepFailed", "COMMANDS", "Help", "add_force", "add_quiet",
-           "check_file_target", "figure_format", "figure_folder", "copy_figures", "use_threads"]
+           "check_file_target", "figure_format", "figure_folder", "copy_figures", "use_threads",
+           "NEGATED_COLUMN"]
+
+#: every --columns help's last words: a slip or force whose axis has the other sign
+NEGATED_COLUMN = "; a minus sign negates a column of the other sign, e.g. alpha=-SA"
 
 
 class CLIError(Exception):

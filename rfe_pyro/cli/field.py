@@ -13,6 +13,7 @@ from pathlib import Path
 
 from rfe_pyro.cli.common import (
     COMMANDS,
+    NEGATED_COLUMN,
     CLIError,
     Help,
     add_force,
@@ -188,7 +189,7 @@ def add_estimate(sub) -> None:
     es.add_argument("--alpha-unit", choices=("rad", "deg"), default="rad",
                     help="unit of the slip-angle column")
     es.add_argument("--columns", help="the log's own names of schema columns, e.g. "
-                    "kappa=SR,alpha=SA,t=time (default: the schema's names)")
+                    f"kappa=SR,alpha=SA,t=time (default: the schema's names){NEGATED_COLUMN}")
     es.add_argument("--plot", type=Path, help="figure of mu over time (first sequence)")
     es.add_argument("--summary", type=Path, help="write the summary (rows, speed, scores "
                     "against the log's mu) as JSON here")
@@ -401,7 +402,7 @@ def add_fusion_fit(sub) -> None:
     ff.add_argument("--data", type=Path, help="a log with mu (default: the run's validation "
                     "runs, held out of its training)")
     ff.add_argument("--columns", help="--data's own names of schema columns, e.g. "
-                    "kappa=SR,alpha=SA (default: the schema's names)")
+                    f"kappa=SR,alpha=SA (default: the schema's names){NEGATED_COLUMN}")
     ff.add_argument("--alpha-unit", choices=("rad", "deg"), default="rad",
                     help="unit of --data's slip-angle column")
     ff.add_argument("--fuse", choices=tuple(k for k, v in FUSE_BY.items() if v is not None),

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from rfe_pyro.cli.common import (
     COMMANDS,
+    NEGATED_COLUMN,
     CLIError,
     Help,
     add_force,
@@ -219,7 +220,7 @@ def add_evaluate(sub) -> None:
                     "the same data and settings), else computed and written there if FILE "
                     "is new; a FILE of other rows or settings is left as it is")
     ev.add_argument("--columns", help="column mapping, e.g. kappa=SR,alpha=SA (default: the "
-                    "run's)")
+                    f"run's){NEGATED_COLUMN}")
     ev.add_argument("--alpha-unit", choices=("rad", "deg"),
                     help="unit of the slip-angle column (default: the run's)")
     ev.add_argument("--results", type=Path,

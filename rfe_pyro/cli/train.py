@@ -9,6 +9,7 @@ from pathlib import Path
 
 from rfe_pyro.cli.common import (
     COMMANDS,
+    NEGATED_COLUMN,
     CLIError,
     Help,
     add_force,
@@ -291,7 +292,8 @@ def add_train(sub) -> None:
                     "byte-identical weights")
     tr.add_argument("--checkpoint-every", type=int, default=1000,
                     help="SVI steps between checkpoints (for --resume)")
-    tr.add_argument("--columns", help="column mapping for other names, e.g. kappa=SR,alpha=SA")
+    tr.add_argument("--columns", help="column mapping for other names, e.g. "
+                    f"kappa=SR,alpha=SA{NEGATED_COLUMN}")
     tr.add_argument("--alpha-unit", choices=("rad", "deg"), default="rad",
                     help="unit of the slip-angle column")
     tr.add_argument("--label-sigma", metavar="HIGH,LOW",

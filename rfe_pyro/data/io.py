@@ -31,6 +31,7 @@ from rfe_pyro.data.validation import (
     DataError,
     check_finite,
     check_positive,
+    check_signs,
     check_units,
     read_csv_strict,
     require_columns,
@@ -43,26 +44,40 @@ __all__ = ["REQUIRED", "OPTIONAL_NUMERIC", "load_table", "validate_table", "map_
 def map_columns(df: pd.DataFrame, columns: Mapping[str, str] | None,
                 source: str) -> pd.DataFrame:
     """``df`` with the file's columns renamed to the schema's by ``columns`` (schema name ->
-    file column); refuses a mapped column the file lacks and a mapping that would leave two
-    columns of one name."""
+    file column); a file column named with a leading minus sign (``alpha=-SA``) is negated,
+    for a log whose axes have the other sign (:func:`~rfe_pyro.data.validation.check_signs`),
+    unless the file has a column of that very name. Refuses a mapped column the file lacks
+    and a mapping that would leave two columns of one name."""
     if not columns:
         return df
-    absent = {k: v for k, v in columns.items() if v not in df.columns}
+    names, negated = {}, []
+    for k, v in columns.items():
+        if v.startswith("-") and v not in df.columns:
+            v = v[1:]
+            negated.append(k)
+        names[k] = v
+    absent = [k for k, v in names.items() if v not in df.columns]
     if absent:
         raise DataError(f"{source}: mapped column(s) not in the file: "
-                        + ", ".join(f"{k}={v}" for k, v in absent.items())
+                        + ", ".join(f"{k}={columns[k]}" for k in absent)
                         + f"; the file has {', '.join(map(repr, df.columns))}")
-    clash = [k for k, v in columns.items() if k in df.columns and k != v
-             and k not in columns.values()]
+    clash = [k for k, v in names.items() if k in df.columns and k != v
+             and k not in names.values()]
     if clash:
         raise DataError(f"{source}: column mapping {clash[0]}={columns[clash[0]]} would "
                         f"give two columns named {clash[0]!r} (the file has one already); "
                         f"drop that mapping or also map the existing {clash[0]!r} away")
-    return df.rename(columns={v: k for k, v in columns.items()})
+    out = df.rename(columns={v: k for k, v in names.items()})
+    for k in negated:
+        values = pd.to_numeric(out[k], errors="coerce")
+        if values.notna().sum() == out[k].notna().sum():  # else validation names the value
+            out[k] = -values
+    return out
 
 
 def parse_column_map(spec: str | None) -> dict[str, str]:
-    """Parse ``"kappa=SR,alpha=SA"`` (schema name = file column) into a dict."""
+    """Parse ``"kappa=SR,alpha=-SA"`` (schema name = file column, a minus sign negating it)
+    into a dict."""
     if not spec:
         return {}
     out: dict[str, str] = {}
@@ -70,7 +85,7 @@ def parse_column_map(spec: str | None) -> dict[str, str]:
         if "=" not in item:
             raise DataError(f"column mapping {item!r} must look like name=COLUMN")
         k, v = (s.strip() for s in item.split("=", 1))
-        if not k or not v:
+        if not k or not v.lstrip("-"):
             raise DataError(f"column mapping {item!r} must look like name=COLUMN")
         out[k] = v
     return out
@@ -83,7 +98,8 @@ def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUI
     Refuses: an empty table, missing columns, NaN or inf, Fz <= 0, slip angles that look
     like degrees (unless ``alpha_unit="deg"``, which converts them), slip ratios that look
     like percent, loads in kN and friction outside (0, 2] (:func:`check_units`, which uses
-    the tire's slip stiffness, not only thresholds).
+    the tire's slip stiffness, not only thresholds), and slips and forces whose signs say
+    that the log's axes are not ISO-W (:func:`check_signs`).
     """
     if alpha_unit not in ("rad", "deg"):
         raise DataError(f"alpha unit must be 'rad' or 'deg', got {alpha_unit!r}")
@@ -120,6 +136,7 @@ def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUI
                 "Divide it by 100."
             )
     check_units(df, source)
+    check_signs(df, source)
     return df
 
 

@@ -16,7 +16,8 @@ import pandas as pd
 from rfe_pyro.data.outputs import ordinary_mode
 
 __all__ = ["DataError", "require_columns", "check_finite", "check_positive", "atomic_path",
-           "read_csv_strict", "check_units", "slip_stiffness", "has_section", "write_section"]
+           "read_csv_strict", "check_units", "check_signs", "slip_stiffness", "has_section",
+           "write_section", "FORCE_SIGNS"]
 
 #: the friction labels a tire-road pair can have (Magic Formula LMUX = LMUY scale)
 MU_RANGE = (0.0, 2.0)
@@ -31,6 +32,19 @@ FZ_MIN_MEDIAN_N = 100.0
 STIFFNESS_MIN = {"kappa": 0.5, "alpha": 0.5}
 #: the share of rows with the smallest nonzero |slip| taken as the linear region
 LINEAR_QUANTILE = 0.25
+#: the axes of the project's Magic Formula (ISO-W, as MFeval's and a .tir file's): the force
+#: each slip drives and its sign beside the slip's (Fx with kappa, Fy against alpha). A slip
+#: beyond :data:`SIGN_SLIP_MIN` gives its force that sign at every friction, before and past
+#: the peak (the force's slope turns there, never its sign)
+FORCE_SIGNS = {"kappa": ("Fx", 1.0), "alpha": ("Fy", -1.0)}
+#: |slip| (2 % slip, 0.02 rad) beyond which force noise and the curves' shifts cannot turn a
+#: force's sign: on simulated logs (both friction modes, two tires, the trailer), per wheel
+#: and single road, 94-100 % of such rows have the convention's sign (the rest force noise on
+#: ice), so a log whose axes have the other sign shows 0-6 %
+SIGN_SLIP_MIN = 0.02
+#: the fewest such rows that can tell, and the share below which the axes are the other way
+SIGN_ROWS_MIN = 50
+SIGN_AGREE_MIN = 0.5
 
 
 class DataError(ValueError):
@@ -193,6 +207,44 @@ def check_units(df: pd.DataFrame, source: str) -> None:
                 f"data's linear region is {slope:.3g} +- {se:.2g} ({force}/(Fz*{slip}) over "
                 f"{n} rows), far below a tire's (about 10-30); the column looks like {unit}: "
                 f"{fix}")
+
+
+def check_signs(df: pd.DataFrame, source: str) -> None:
+    """Axes of another sign, which units and ranges cannot tell: a log whose slip angle or
+    slip ratio is defined the other way round (SAE's angle, a braking-positive ratio, one
+    side of the car mirrored) passes every other check and gives friction of nonsense (the
+    model explains the forces with friction below zero). Judged per wheel (the ``wheel``
+    column, when there is one) on the rows whose |slip| exceeds :data:`SIGN_SLIP_MIN`; silent
+    with fewer than :data:`SIGN_ROWS_MIN` of them. The refusal names the fix."""
+    groups = list(df.groupby("wheel", sort=False)) if "wheel" in df.columns else [(None, df)]
+    for slip, (force, sign) in FORCE_SIGNS.items():
+        if not {slip, force} <= set(df.columns):
+            continue
+        judged, flipped = [], []
+        for wheel, g in groups:
+            s, f = g[slip].to_numpy(np.float64), g[force].to_numpy(np.float64)
+            big = np.abs(s) > SIGN_SLIP_MIN
+            if big.sum() < SIGN_ROWS_MIN:
+                continue
+            agree = float(np.mean(np.sign(f[big]) == sign * np.sign(s[big])))
+            judged.append(wheel)
+            if agree < SIGN_AGREE_MIN:
+                flipped.append((wheel, agree, int(big.sum())))
+        if not flipped:
+            continue
+        wheel, agree, n = flipped[0]
+        rel = "the sign of" if sign > 0 else "the sign opposite to"
+        where = "" if wheel is None else f", wheel {wheel!r}"
+        said = (f"{source}{where}: {force!r} has {rel} {slip!r} in {agree:.0%} of the {n:,} "
+                f"rows with |{slip}| > {SIGN_SLIP_MIN:g}, where rfe_pyro's axes (ISO-W, as "
+                "MFeval's and a .tir file's) give it that sign at every friction")
+        if len(flipped) < len(judged):
+            names = ", ".join(repr(w) for w, _, _ in flipped)
+            raise DataError(f"{said}, as the log's other wheels do: the log mirrors wheel(s) "
+                            f"{names}; negate their {slip} (or {force}) in the log")
+        raise DataError(f"{said}: the log's {slip} is defined the other way round; negate it "
+                        f"(or {force}) with a minus sign in --columns, e.g. --columns "
+                        f"{slip}=-{slip} ({slip}=-NAME for the log's own NAME)")
 
 
 @contextmanager

@@ -182,3 +182,22 @@ def test_fusion_fit_refuses_column_flags_without_a_log(small_run: Path, tmp_path
     assert main(["fusion-fit", str(small_run), "--out", str(out), "--columns",
                  "kappa=SR"]) == 2
     assert "pass --data" in capsys.readouterr().err and not out.exists()
+
+
+def test_a_log_in_axes_of_the_other_sign_is_refused_and_its_minus_sign_mapping_reads_it(
+        small_run: Path, log: Path, tmp_path: Path, capsys) -> None:
+    # a slip angle defined the other way round passes every unit check and gave friction
+    # of nonsense; it is refused in one line naming the fix, and the fix reads the log as
+    # the original, to the bit
+    flipped = tmp_path / "flipped.csv"
+    df = pd.read_csv(log)
+    df.assign(alpha=-df["alpha"]).to_csv(flipped, index=False)
+    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
+    args = ["estimate", str(small_run), "--quiet", "--data"]
+    assert main([*args, str(flipped), "--out", str(b)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "e.g. --columns alpha=-alpha" in err[0], err
+    assert not b.exists()
+    assert main([*args, str(log), "--out", str(a)]) == 0
+    assert main([*args, str(flipped), "--out", str(b), "--columns", "alpha=-alpha"]) == 0
+    pd.testing.assert_frame_equal(pd.read_csv(a), pd.read_csv(b))

@@ -126,6 +126,71 @@ def test_unit_checks_pass_real_data_at_every_friction(small_dataset: Path) -> No
     assert np.mean([refused(deg(r)) for r in roads]) >= 0.8
 
 
+def _refusal(check, df: pd.DataFrame) -> str | None:
+    try:
+        check(df, "x")
+    except DataError as exc:
+        return str(exc)
+    return None
+
+
+def test_sign_check_passes_real_data_and_refuses_axes_of_the_other_sign(
+        small_dataset: Path) -> None:
+    # both ways: simulated logs (ISO-W) pass on whole splits and on every single road; the
+    # same logs with the slip angle or the slip ratio defined the other way round are refused
+    # on whole splits with the --columns fix, one side of the car mirrored with the wheels
+    # named, and single roads are refused where they carry the evidence
+    from rfe_pyro.data.validation import check_signs
+
+    def flip(d: pd.DataFrame, col: str) -> pd.DataFrame:
+        return d.assign(**{col: -d[col]})
+
+    roads = []
+    for split in ("train", "test"):
+        df = pd.read_parquet(small_dataset / f"{split}.parquet")
+        assert _refusal(check_signs, df) is None
+        for slip, force in (("alpha", "Fy"), ("kappa", "Fx")):
+            for col in (slip, force):
+                said = _refusal(check_signs, flip(df, col))
+                assert said is not None and f"--columns {slip}=-{slip}" in said, said
+        right = df["wheel"].isin(["FR", "RR"])
+        said = _refusal(check_signs, df.assign(Fy=np.where(right, -df["Fy"], df["Fy"])))
+        assert said is not None and "mirrors wheel(s) 'FR', 'RR'" in said, said
+        roads += [g for _, g in df.groupby(["run_id", "mu"])]
+    assert not any(_refusal(check_signs, r) for r in roads)
+    for slip in ("alpha", "kappa"):
+        assert np.mean([_refusal(check_signs, flip(r, slip)) is not None for r in roads]) > 0.25
+
+
+def test_sign_check_says_nothing_without_evidence() -> None:
+    from rfe_pyro.data.validation import SIGN_ROWS_MIN, check_signs
+
+    # too few rows beyond the slip where the sign is sure: silent; one more row: refused
+    n = SIGN_ROWS_MIN - 1
+    df = pd.DataFrame({"kappa": [0.001] * 300 + [0.1] * n, "alpha": 0.0, "Fz": 4000.0,
+                       "Fx": [50.0] * 300 + [-2000.0] * n, "Fy": 0.0})
+    assert _refusal(check_signs, df) is None
+    more = pd.concat([df, df.tail(1)], ignore_index=True)
+    assert "'Fx' has the sign of 'kappa' in 0% of the 50 rows" in _refusal(check_signs, more)
+
+
+def test_a_minus_sign_in_the_column_mapping_negates_the_column(tmp_path: Path) -> None:
+    df = _table().rename(columns={"alpha": "SA", "kappa": "-SR"})
+    src = tmp_path / "log.csv"
+    df.to_csv(src, index=False)
+    out = load_table(src, columns={"alpha": "-SA", "Fy": "-Fy", "kappa": "-SR"})
+    assert np.array_equal(out["alpha"], -df["SA"]) and np.array_equal(out["Fy"], -df["Fy"])
+    # a column whose own name starts with the sign is taken as it is
+    assert np.array_equal(out["kappa"], df["-SR"])
+    # a value that is not a number is named as the log has it, not negated
+    df.astype({"SA": object}).assign(SA=lambda d: d["SA"].where(d.index != 3, "abc")).to_csv(
+        src, index=False)
+    with pytest.raises(DataError, match=r"row 4, column 'alpha': value 'abc'"):
+        load_table(src, columns={"alpha": "-SA", "kappa": "-SR"})
+    with pytest.raises(DataError, match="must look like name=COLUMN"):
+        parse_column_map("alpha=-")
+
+
 def test_unit_check_says_nothing_without_evidence() -> None:
     from rfe_pyro.data.validation import check_units
 
