@@ -4,7 +4,9 @@ itself, into one folder swapped in whole when complete."""
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager, redirect_stdout
 from pathlib import Path
 
@@ -58,21 +60,94 @@ def _cmd_demo(args: argparse.Namespace) -> None:
         if (rc := cli.main(["simulate", "--out", str(data), "--scale", args.scale, "--seed",
                         str(args.seed), "--mu", args.mu, *quiet])) != 0:
             raise StepFailed("rfe demo: simulation failed", rc)
-        print(f"[2/3] training rfe train's default recipe ({DEFAULT_RECIPE}; at most {steps} "
-              f"SVI steps, {guide_steps} for the guide's refit, from one start: "
-              f"--guide-start {DEMO_GUIDE_START}) into {args.out / 'run'}")
-        if (rc := cli.main(["train", str(data), "--out", str(run), "--steps", str(steps),
-                        "--guide-steps", str(guide_steps), "--seed", str(args.seed),
-                        "--guide-start", DEMO_GUIDE_START, *quiet])) != 0:
-            raise StepFailed("rfe demo: training failed", rc)
-        print("[3/3] evaluating against the oracle, discrete Bayes and the L2 baseline")
-        if (rc := cli.main(["evaluate", str(run), "--max-rows", str(args.max_rows), *quiet])) != 0:
-            raise StepFailed("rfe demo: evaluation failed", rc)
+        free = _free_cores()
+        with _references_beside(data, args.max_rows, free >= 2) as references:
+            print(f"[2/3] training rfe train's default recipe ({DEFAULT_RECIPE}; at most "
+                  f"{steps} SVI steps, {guide_steps} for the guide's refit, from one start: "
+                  f"--guide-start {DEMO_GUIDE_START}) into {args.out / 'run'}"
+                  + (" (the test rows' references computed beside it)" if free >= 2 else ""))
+            workers = ["--workers", str(free)] if free >= 2 else []  # measured before them
+            if (rc := cli.main(["train", str(data), "--out", str(run), "--steps", str(steps),
+                                "--guide-steps", str(guide_steps), "--seed", str(args.seed),
+                                "--guide-start", DEMO_GUIDE_START, *workers, *quiet])) != 0:
+                raise StepFailed("rfe demo: training failed", rc)
+            given = references()
+            print("[3/3] evaluating against the oracle, discrete Bayes and the L2 baseline")
+            if (rc := cli.main(["evaluate", str(run), "--max-rows", str(args.max_rows),
+                                *(["--references", str(given)] if given else []),
+                                *quiet])) != 0:
+                raise StepFailed("rfe demo: evaluation failed", rc)
     run = args.out / "run"
     metrics = json.loads((run / "eval" / "metrics.json").read_text())
     if args.results is not None:
         _write_results(args, run, metrics)
     print(f"demo done in {time.perf_counter() - t0:.0f} s; report: {run / 'eval' / 'report.md'}")
+
+
+def _free_cores() -> int:
+    """The cores other processes leave free (at least one)."""
+    from rfe_pyro.cli.threads import choose_threads, cores_busy_elsewhere
+
+    return choose_threads(os.cpu_count() or 1, cores_busy_elsewhere())
+
+
+@contextmanager
+def _references_beside(data: Path, max_rows: int, beside: bool, nice: int = 19,
+                       ) -> Iterator[Callable[[], Path | None]]:
+    """The references of ``data``'s test rows (most of the evaluation's time, and the data's
+    alone), computed while the run trains when ``beside``: in a spawned process of the
+    lowest priority (``nice``) on one thread, which takes the core the fit leaves idle (its
+    refit runs one start) and yields every other one (the demo's run trained in 186.8 s beside it
+    against 186.0 s alone, the same bytes), into a temporary file that the block removes.
+
+    Yields ``ready()``: the file once computed, or None (not beside, or the worker failed:
+    then a one-line note, and the evaluation computes them itself). An error or Ctrl-C
+    leaving the block stops the worker (:func:`~rfe_pyro.processes.spawn_pool`)."""
+    if not beside:
+        yield lambda: None
+        return
+    import shutil
+    import tempfile
+
+    from rfe_pyro.processes import spawn_pool
+
+    folder = Path(tempfile.mkdtemp(prefix="rfe-demo-references-"))
+    path = folder / "references.npz"
+    try:
+        with spawn_pool(1) as pool:
+            job = pool.submit(_references_in_worker, str(data), max_rows, str(path), nice)
+
+            def ready() -> Path | None:
+                try:
+                    job.result()
+                except Exception as exc:  # noqa: BLE001 - the evaluation computes them
+                    print(f"(the references beside the training failed, {type(exc).__name__}: "
+                          f"{exc}; the evaluation computes them)", file=sys.stderr)
+                    return None
+                return path
+
+            yield ready
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def _references_in_worker(data: str, max_rows: int, path: str, nice: int) -> None:
+    """:func:`~rfe_pyro.evaluation.workflow.dataset_references` of the default model's
+    forces at ``rfe evaluate``'s settings, written to ``path``; at priority ``nice``, on
+    one thread (a spawned process: the fit keeps its cores)."""
+    if nice and hasattr(os, "nice"):
+        os.nice(nice)
+    import torch
+
+    from models import ModelSpec
+    from rfe_pyro.evaluation.evaluate import EvalConfig
+    from rfe_pyro.evaluation.references import save_references
+    from rfe_pyro.evaluation.workflow import dataset_references
+
+    torch.set_num_threads(1)
+    refs = dataset_references(data, ModelSpec().observe, EvalConfig(max_rows=max_rows,
+                                                                    progress=False))
+    save_references(refs, path)
 
 
 @contextmanager

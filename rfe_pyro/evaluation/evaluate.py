@@ -24,7 +24,8 @@ from rfe_pyro.inference.predict import force_pit, posterior_at_truth, predict
 from rfe_pyro.physics.tir import TireParams
 from rfe_pyro.references.oracle import oracle_prior_range
 
-__all__ = ["EvalConfig", "Evaluation", "evaluate", "TAUS", "mu_metrics", "subset_rows"]
+__all__ = ["EvalConfig", "Evaluation", "evaluate", "TAUS", "mu_metrics", "subset_rows",
+           "scored_references"]
 
 TAUS = (np.arange(99) + 0.5) / 99
 
@@ -151,13 +152,7 @@ def evaluate(model: nn.Module, guide: nn.Module, baseline: nn.Module | None,
             out["deterministic"] = {"mu": det}
     refs = None
     if config.oracle and tire is not None and noise is not None and "test" in rows:
-        settings = dict(grid_size=config.grid_size, nodes=config.nodes, taus=TAUS)
-        if references is not None and references.key == references_key(
-                rows["test"], observe, tire, noise, mu_mode, **settings):
-            refs = references
-        else:
-            refs = compute_references(rows["test"], observe, tire, noise, mu_mode,
-                                      progress=config.progress, **settings)
+        refs = scored_references(rows["test"], observe, tire, noise, mu_mode, config, references)
         out.update(_reference_scores(rows["test"], refs, np.asarray(train_mu)))
     if "oracle" in out:
         o = out["oracle"]["mu"]
@@ -174,6 +169,20 @@ def evaluate(model: nn.Module, guide: nn.Module, baseline: nn.Module | None,
                      "oracle_prior_range": list(oracle_prior_range(mu_mode)),
                      **({"references_key": refs.key} if refs is not None else {})}
     return Evaluation(out, rows, refs)
+
+
+def scored_references(table: pd.DataFrame, observe: Sequence[str], tire: TireParams,
+                    noise: Mapping, mu_mode: str, config: EvalConfig = EvalConfig(),
+                    given: References | None = None) -> References:
+    """The references :func:`evaluate` scores ``table`` (the test rows it picked) against,
+    at ``config``'s settings: ``given`` where it holds these rows' (its key is theirs), else
+    computed."""
+    settings = dict(grid_size=config.grid_size, nodes=config.nodes, taus=TAUS)
+    if given is not None and given.key == references_key(table, observe, tire, noise, mu_mode,
+                                                         **settings):
+        return given
+    return compute_references(table, observe, tire, noise, mu_mode, progress=config.progress,
+                              **settings)
 
 
 def _reference_scores(table: pd.DataFrame, refs: References, train_mu: np.ndarray) -> dict:

@@ -4,6 +4,7 @@ against the references, and write the evaluation folder."""
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -13,7 +14,8 @@ from rfe_pyro.data.jsonio import json_dumps
 from rfe_pyro.inference.runs import LoadedRun
 from rfe_pyro.inference.workflow import load_run
 
-__all__ = ["RunData", "run_data", "evaluate_run", "true_tire", "close_figures"]
+__all__ = ["RunData", "run_data", "evaluate_run", "true_tire", "close_figures",
+           "dataset_references"]
 
 
 @dataclass
@@ -173,16 +175,16 @@ def close_figures(figs: dict) -> None:
         plt.close(fig)
 
 
-def true_tire(meta: dict, folder: Path | None, run_dir: Path):
+def true_tire(meta: dict, folder: Path | None, run_dir: Path | None):
     """(the simulator's tire, None) found by SHA-256 among the dataset's copy, the shipped
-    tire and the run's; or (None, the reason)."""
+    tire and the run's (when there is a run); or (None, the reason)."""
     from rfe_pyro.physics.tir import default_tire_path, read_tir
 
     want = meta["tire_front"]["sha256"]
     if meta.get("tire_rear", {}).get("sha256", want) != want:
         return None, ("front and rear tires differ; the per-row oracle for two tires is not "
                       "implemented")
-    cands = [default_tire_path(), run_dir / "tire.tir"]
+    cands = [default_tire_path(), *([run_dir / "tire.tir"] if run_dir is not None else [])]
     if folder is not None and meta["tire_front"].get("copy"):
         cands.insert(0, folder / meta["tire_front"]["copy"])
     for cand in cands:
@@ -191,3 +193,31 @@ def true_tire(meta: dict, folder: Path | None, run_dir: Path):
     return None, (f"the simulator's tire {meta['tire_front']['file']} (SHA-256 "
                   f"{want[:12]}...) is not in the dataset folder, the package or the run; "
                   "simulate again with this version (it copies the tire)")
+
+
+def dataset_references(folder: str | Path, observe: Sequence[str], config=None):
+    """The references that :func:`evaluate_run` scores any run of the simulated dataset in
+    ``folder`` against (its test rows as the evaluation picks them, at ``config``'s
+    settings), from the data alone: before a run exists (``rfe demo`` computes them beside
+    the training). A :class:`~rfe_pyro.data.validation.DataError` where the dataset has no
+    simulator meta.json or its tire is not found."""
+    import json
+
+    from rfe_pyro.data.io import load_table
+    from rfe_pyro.data.validation import DataError
+    from rfe_pyro.evaluation.evaluate import EvalConfig, scored_references, subset_rows
+
+    folder = Path(folder)
+    cfg = config or EvalConfig()
+    try:
+        meta = json.loads((folder / "meta.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise DataError(f"{folder}: no simulator meta.json to compute references from "
+                        f"({exc})") from None
+    tire, note = true_tire(meta, folder, None)
+    if tire is None:
+        raise DataError(f"{folder}: {note}")
+    test = load_table(folder / "test.parquet", require=("kappa", "alpha", "Fz", *observe, "mu"))
+    rows = subset_rows(test, cfg.max_rows, cfg.seed)
+    return scored_references(rows, tuple(observe), tire, meta["noise"],
+                           meta.get("mu_mode", "discrete"), cfg)

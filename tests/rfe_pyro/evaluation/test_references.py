@@ -20,7 +20,7 @@ from rfe_pyro.evaluation.references import (
     references_key,
     save_references,
 )
-from rfe_pyro.evaluation.workflow import true_tire
+from rfe_pyro.evaluation.workflow import dataset_references, true_tire
 from rfe_pyro.inference.workflow import load_run
 
 
@@ -154,3 +154,35 @@ def test_references_that_cannot_be_kept_leave_the_evaluation(small_run: Path,
     assert rc == 0 and (tmp_path / "e" / "metrics.json").is_file()  # the evaluation stands
     assert err == (f"warning: the references were not kept in {tmp_path / 'r.npz'} "
                    "(No space left on device)\n")
+
+
+def test_a_datasets_references_are_those_its_runs_are_scored_against(scored,
+                                                                     small_dataset: Path
+                                                                     ) -> None:
+    # from the data alone, before any run: the rows and settings rfe evaluate scores
+    ev, first, _, (observe, _, _) = scored
+    refs = dataset_references(small_dataset, observe, EvalConfig(max_rows=300, progress=False))
+    assert refs.key == first.references.key
+    again = ev(references=refs)
+    assert again.references is refs and again.metrics == first.metrics
+    with pytest.raises(DataError, match="no simulator meta.json"):
+        dataset_references(small_dataset / "nowhere", observe)
+
+
+def test_the_demo_computes_the_references_beside_its_training(scored, small_dataset: Path,
+                                                              tmp_path: Path, capsys) -> None:
+    from rfe_pyro.cli.demo import _references_beside
+
+    _, first, _, _ = scored
+    # at the priority of the tests beside it: at the lowest, it would wait for all of them
+    with _references_beside(small_dataset, 300, True, nice=0) as ready:
+        path = ready()
+        assert path is not None and load_references(path).key == first.references.key
+    assert not path.parent.exists()  # its temporary folder goes with the block
+    with _references_beside(small_dataset, 300, False) as ready:  # no free core: none
+        assert ready() is None
+    # a worker that fails says so in one line, and the evaluation computes them
+    with _references_beside(tmp_path / "no data", 300, True, nice=0) as ready:
+        assert ready() is None
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "the evaluation computes them" in err, err
