@@ -209,6 +209,11 @@ def check_units(df: pd.DataFrame, source: str) -> None:
                 f"{fix}")
 
 
+def _plain(value: object) -> object:
+    """A NumPy scalar as Python's own (its repr then reads as the log's value)."""
+    return value.item() if isinstance(value, np.generic) else value
+
+
 def check_signs(df: pd.DataFrame, source: str) -> None:
     """Axes of another sign, which units and ranges cannot tell: a log whose slip angle or
     slip ratio is defined the other way round (SAE's angle, a braking-positive ratio, one
@@ -216,7 +221,8 @@ def check_signs(df: pd.DataFrame, source: str) -> None:
     model explains the forces with friction below zero). Judged per wheel (the ``wheel``
     column, when there is one) on the rows whose |slip| exceeds :data:`SIGN_SLIP_MIN`; silent
     with fewer than :data:`SIGN_ROWS_MIN` of them. The refusal names the fix."""
-    groups = list(df.groupby("wheel", sort=False)) if "wheel" in df.columns else [(None, df)]
+    groups = ([(_plain(w), g) for w, g in df.groupby("wheel", sort=False)]
+              if "wheel" in df.columns else [(None, df)])
     for slip, (force, sign) in FORCE_SIGNS.items():
         if not {slip, force} <= set(df.columns):
             continue

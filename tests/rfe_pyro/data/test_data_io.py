@@ -156,6 +156,9 @@ def test_sign_check_passes_real_data_and_refuses_axes_of_the_other_sign(
         right = df["wheel"].isin(["FR", "RR"])
         said = _refusal(check_signs, df.assign(Fy=np.where(right, -df["Fy"], df["Fy"])))
         assert said is not None and "mirrors wheel(s) 'FR', 'RR'" in said, said
+        numbered = df.assign(wheel=df["wheel"].map({"FL": 0, "FR": 1, "RL": 2, "RR": 3}),
+                             Fy=np.where(right, -df["Fy"], df["Fy"]))
+        assert "x, wheel 1: " in _refusal(check_signs, numbered)  # as the log names them
         roads += [g for _, g in df.groupby(["run_id", "mu"])]
     assert not any(_refusal(check_signs, r) for r in roads)
     for slip in ("alpha", "kappa"):
