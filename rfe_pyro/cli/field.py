@@ -215,7 +215,7 @@ def _cmd_export(args: argparse.Namespace) -> None:
     from rfe_pyro._version import __version__
     from rfe_pyro.data.schema import STATE_COLUMNS
     from rfe_pyro.data.tensors import TireData
-    from rfe_pyro.data.validation import atomic_path
+    from rfe_pyro.data.validation import AXES, atomic_path
     from rfe_pyro.evaluation.workflow import run_data
     from rfe_pyro.inference.export import OUTPUTS, export_onnx, export_torchscript
     from rfe_pyro.inference.predict import posterior_summary
@@ -242,7 +242,7 @@ def _cmd_export(args: argparse.Namespace) -> None:
             "guide": run.config["guide"]["guide"], "inputs": list(STATE_COLUMNS),
             "forces": list(observe), "outputs": list(OUTPUTS),
             "guide_sha256": hashlib.sha256((args.run / "guide.pt").read_bytes()).hexdigest(),
-            "units": "inputs: kappa [-], alpha [rad], Fz [N]; forces [N]"}
+            "units": "inputs: kappa [-], alpha [rad], Fz [N]; forces [N]", "axes": AXES}
     with atomic_path(args.out) as tmp:
         try:
             if fmt == "torchscript":

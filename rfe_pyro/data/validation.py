@@ -17,7 +17,7 @@ from rfe_pyro.data.outputs import ordinary_mode
 
 __all__ = ["DataError", "require_columns", "check_finite", "check_positive", "atomic_path",
            "read_csv_strict", "check_units", "check_signs", "slip_stiffness", "has_section",
-           "write_section", "FORCE_SIGNS"]
+           "write_section", "FORCE_SIGNS", "AXES"]
 
 #: the friction labels a tire-road pair can have (Magic Formula LMUX = LMUY scale)
 MU_RANGE = (0.0, 2.0)
@@ -37,6 +37,9 @@ LINEAR_QUANTILE = 0.25
 #: beyond :data:`SIGN_SLIP_MIN` gives its force that sign at every friction, before and past
 #: the peak (the force's slope turns there, never its sign)
 FORCE_SIGNS = {"kappa": ("Fx", 1.0), "alpha": ("Fy", -1.0)}
+#: the same in words, for what a table's reader cannot check (an exported estimator's inputs)
+AXES = ("ISO-W (MFeval's, a .tir file's): beyond small slips Fx has the sign of kappa and Fy "
+        "the sign opposite to alpha")
 #: |slip| (2 % slip, 0.02 rad) beyond which force noise and the curves' shifts cannot turn a
 #: force's sign: on simulated logs (both friction modes, two tires, the trailer), per wheel
 #: and single road, 94-100 % of such rows have the convention's sign (the rest force noise on
