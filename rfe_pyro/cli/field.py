@@ -120,6 +120,12 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
     s = summary.to_dict()
     print(f"estimated {s['rows']:,} rows in {s['seconds']:.1f} s "
           f"({s['rows_per_second']:,.0f} rows/s); wrote {args.out}")
+    if n := s["rows_below_zero"]:
+        print(f"warning: {n:,} rows ({100 * n / s['rows']:.1f} %) have a median friction below "
+              "0 (mu_q50 < 0), which no road has: the estimator's own error there, or forces "
+              "that no friction it learned explains (a road below its training's range, "
+              "another tire, a log that is wrong); read them as a flag, not a friction",
+              file=sys.stderr)
     if "mae" in s:
         line = f"against the log's mu: per sample MAE {s['mae']:.4f}, 90 % coverage " \
                f"{100 * s['coverage_90']:.1f} %"

@@ -64,11 +64,16 @@ class EstimateConfig:
 
 @dataclass
 class EstimateSummary:
-    """Rows, seconds and, when the log carries the true ``mu``, per-sample and fused MAE and
-    90 % interval coverage (the fused ones compound any miscalibration of the per-sample q)."""
+    """Rows, seconds, the rows whose per-sample median friction is below zero, which no
+    road has (the estimator's error, or forces that no friction it learned explains: on the
+    demo run's 20,072 simulated test rows none, the same rows with a fifth of their forces
+    5.7 %; the tests' short paper-recipe fit 1.0 % of a simulated log) and, when the log carries
+    the true ``mu``, per-sample and fused MAE and 90 % interval coverage (the fused ones
+    compound any miscalibration of the per-sample q)."""
 
     rows: int = 0
     seconds: float = 0.0
+    below_zero: int = 0
     scored: int = 0
     abs_err: float = 0.0
     inside: float = 0.0
@@ -77,6 +82,7 @@ class EstimateSummary:
 
     def add(self, out: pd.DataFrame) -> None:
         self.rows += len(out)
+        self.below_zero += int((out["mu_q50"] < 0).sum())
         if "mu" not in out:
             return
         y = out["mu"].to_numpy()
@@ -90,7 +96,8 @@ class EstimateSummary:
 
     def to_dict(self) -> dict:
         d = {"rows": self.rows, "seconds": self.seconds,
-             "rows_per_second": self.rows / max(self.seconds, 1e-9)}
+             "rows_per_second": self.rows / max(self.seconds, 1e-9),
+             "rows_below_zero": self.below_zero}
         if self.scored:
             n = self.scored
             d.update(mae=self.abs_err / n, coverage_90=self.inside / n)

@@ -201,3 +201,25 @@ def test_a_log_in_axes_of_the_other_sign_is_refused_and_its_minus_sign_mapping_r
     assert main([*args, str(log), "--out", str(a)]) == 0
     assert main([*args, str(flipped), "--out", str(b), "--columns", "alpha=-alpha"]) == 0
     pd.testing.assert_frame_equal(pd.read_csv(a), pd.read_csv(b))
+
+
+def test_rows_whose_median_friction_is_below_zero_are_counted_and_warned_of(
+        small_run: Path, log: Path, tmp_path: Path, capsys) -> None:
+    # the count is the output's, the warning comes with it, and it cuts both ways: the same
+    # log with a fifth of its forces (a road far below the training's friction range) has
+    # many times the simulated log's share (this short fit's own errors put a few there)
+    weak = tmp_path / "weak.csv"
+    df = pd.read_csv(log)
+    df.assign(Fx=df["Fx"] * 0.2, Fy=df["Fy"] * 0.2).to_csv(weak, index=False)
+    shares = []
+    for src in (log, weak):
+        out, summ = tmp_path / f"est_{src.stem}.csv", tmp_path / f"{src.stem}.json"
+        assert main(["estimate", str(small_run), "--data", str(src), "--out", str(out),
+                     "--summary", str(summ), "--quiet"]) == 0
+        n = json.loads(summ.read_text())["rows_below_zero"]
+        assert n == int((pd.read_csv(out)["mu_q50"] < 0).sum())
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err == ([] if n == 0 else [err[0]]), err
+        assert n == 0 or err[0].startswith(f"warning: {n:,} rows (")
+        shares.append(n / len(df))
+    assert shares[1] > 0.03 and shares[1] > 3 * shares[0], shares
