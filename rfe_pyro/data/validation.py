@@ -16,8 +16,8 @@ import pandas as pd
 from rfe_pyro.data.outputs import ordinary_mode
 
 __all__ = ["DataError", "require_columns", "check_finite", "check_positive", "atomic_path",
-           "read_csv_strict", "check_units", "check_signs", "slip_stiffness", "has_section",
-           "write_section", "FORCE_SIGNS", "AXES"]
+           "read_csv_strict", "check_units", "check_signs", "sign_agreement", "slip_stiffness",
+           "has_section", "write_section", "FORCE_SIGNS", "AXES"]
 
 #: the friction labels a tire-road pair can have (Magic Formula LMUX = LMUY scale)
 MU_RANGE = (0.0, 2.0)
@@ -42,8 +42,8 @@ AXES = ("ISO-W (MFeval's, a .tir file's): beyond small slips Fx has the sign of 
         "the sign opposite to alpha")
 #: |slip| (2 % slip, 0.02 rad) beyond which force noise and the curves' shifts cannot turn a
 #: force's sign: on simulated logs (both friction modes, two tires, the trailer), per wheel
-#: and single road, 94-100 % of such rows have the convention's sign (the rest force noise on
-#: ice), so a log whose axes have the other sign shows 0-6 %
+#: and single road, 90-100 % of such rows have the convention's sign (the rest force noise on
+#: ice), so a log whose axes have the other sign shows 0-10 % (benchmarks/axes_check.py)
 SIGN_SLIP_MIN = 0.02
 #: the fewest such rows that can tell, and the share below which the axes are the other way
 SIGN_ROWS_MIN = 50
@@ -217,6 +217,17 @@ def _plain(value: object) -> object:
     return value.item() if isinstance(value, np.generic) else value
 
 
+def sign_agreement(slip: np.ndarray, force: np.ndarray, sign: float,
+                   ) -> tuple[float, int] | None:
+    """(the share of the rows with |slip| > :data:`SIGN_SLIP_MIN` whose force has ``sign``
+    times the slip's sign, those rows), or None with fewer than :data:`SIGN_ROWS_MIN`."""
+    big = np.abs(slip) > SIGN_SLIP_MIN
+    n = int(big.sum())
+    if n < SIGN_ROWS_MIN:
+        return None
+    return float(np.mean(np.sign(force[big]) == sign * np.sign(slip[big]))), n
+
+
 def check_signs(df: pd.DataFrame, source: str) -> None:
     """Axes of another sign, which units and ranges cannot tell: a log whose slip angle or
     slip ratio is defined the other way round (SAE's angle, a braking-positive ratio, one
@@ -231,14 +242,13 @@ def check_signs(df: pd.DataFrame, source: str) -> None:
             continue
         judged, flipped = [], []
         for wheel, g in groups:
-            s, f = g[slip].to_numpy(np.float64), g[force].to_numpy(np.float64)
-            big = np.abs(s) > SIGN_SLIP_MIN
-            if big.sum() < SIGN_ROWS_MIN:
+            got = sign_agreement(g[slip].to_numpy(np.float64), g[force].to_numpy(np.float64),
+                                 sign)
+            if got is None:
                 continue
-            agree = float(np.mean(np.sign(f[big]) == sign * np.sign(s[big])))
             judged.append(wheel)
-            if agree < SIGN_AGREE_MIN:
-                flipped.append((wheel, agree, int(big.sum())))
+            if got[0] < SIGN_AGREE_MIN:
+                flipped.append((wheel, *got))
         if not flipped:
             continue
         wheel, agree, n = flipped[0]
