@@ -51,7 +51,7 @@ def rows_for(folder: Path) -> list[str]:
     for split in ("train", "test"):
         df = pd.read_parquet(folder / f"{split}.parquet")
         roads = [g for _, g in df.groupby(["run_id", "mu"])]
-        wheels = [w for _, r in enumerate(roads) for _, w in r.groupby("wheel")]
+        wheels = [w for r in roads for _, w in r.groupby("wheel")]
         for slip, (force, sign) in FORCE_SIGNS.items():
             flip = {slip: -df[slip]}
             kept, flipped = (_shares(wheels, slip, force, sign),
