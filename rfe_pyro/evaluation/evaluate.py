@@ -172,8 +172,8 @@ def evaluate(model: nn.Module, guide: nn.Module, baseline: nn.Module | None,
 
 
 def scored_references(table: pd.DataFrame, observe: Sequence[str], tire: TireParams,
-                    noise: Mapping, mu_mode: str, config: EvalConfig = EvalConfig(),
-                    given: References | None = None) -> References:
+                      noise: Mapping, mu_mode: str, config: EvalConfig = EvalConfig(),
+                      given: References | None = None) -> References:
     """The references :func:`evaluate` scores ``table`` (the test rows it picked) against,
     at ``config``'s settings: ``given`` where it holds these rows' (its key is theirs), else
     computed."""

@@ -220,4 +220,4 @@ def dataset_references(folder: str | Path, observe: Sequence[str], config=None):
     test = load_table(folder / "test.parquet", require=("kappa", "alpha", "Fz", *observe, "mu"))
     rows = subset_rows(test, cfg.max_rows, cfg.seed)
     return scored_references(rows, tuple(observe), tire, meta["noise"],
-                           meta.get("mu_mode", "discrete"), cfg)
+                             meta.get("mu_mode", "discrete"), cfg)
