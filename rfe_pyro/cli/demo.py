@@ -43,6 +43,7 @@ def _cmd_demo(args: argparse.Namespace) -> None:
     import time
 
     from rfe_pyro import cli
+    from rfe_pyro.cli.threads import free_cores
     from rfe_pyro.data.outputs import building, check_target
     from rfe_pyro.inference.recipes import DEFAULT_RECIPE
 
@@ -60,13 +61,14 @@ def _cmd_demo(args: argparse.Namespace) -> None:
         if (rc := cli.main(["simulate", "--out", str(data), "--scale", args.scale, "--seed",
                         str(args.seed), "--mu", args.mu, *quiet])) != 0:
             raise StepFailed("rfe demo: simulation failed", rc)
-        free = _free_cores()
-        with _references_beside(data, args.max_rows, free >= 2) as references:
+        free = free_cores()  # measured before the references' process starts
+        beside = free >= 2
+        with _references_beside(data, args.max_rows, beside) as references:
             print(f"[2/3] training rfe train's default recipe ({DEFAULT_RECIPE}; at most "
                   f"{steps} SVI steps, {guide_steps} for the guide's refit, from one start: "
                   f"--guide-start {DEMO_GUIDE_START}) into {args.out / 'run'}"
-                  + (" (the test rows' references computed beside it)" if free >= 2 else ""))
-            workers = ["--workers", str(free)] if free >= 2 else []  # measured before them
+                  + (" (the test rows' references computed beside it)" if beside else ""))
+            workers = ["--workers", str(free)] if beside else []
             if (rc := cli.main(["train", str(data), "--out", str(run), "--steps", str(steps),
                                 "--guide-steps", str(guide_steps), "--seed", str(args.seed),
                                 "--guide-start", DEMO_GUIDE_START, *workers, *quiet])) != 0:
@@ -82,13 +84,6 @@ def _cmd_demo(args: argparse.Namespace) -> None:
     if args.results is not None:
         _write_results(args, run, metrics)
     print(f"demo done in {time.perf_counter() - t0:.0f} s; report: {run / 'eval' / 'report.md'}")
-
-
-def _free_cores() -> int:
-    """The cores other processes leave free (at least one)."""
-    from rfe_pyro.cli.threads import choose_threads, cores_busy_elsewhere
-
-    return choose_threads(os.cpu_count() or 1, cores_busy_elsewhere())
 
 
 @contextmanager

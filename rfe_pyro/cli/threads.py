@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 import time
 
-__all__ = ["cores_busy_elsewhere", "choose_threads", "set_threads"]
+__all__ = ["cores_busy_elsewhere", "choose_threads", "free_cores", "set_threads"]
 
 #: how long the machine's load is watched before choosing (seconds)
 WINDOW_S = 0.25
@@ -57,6 +57,12 @@ def choose_threads(wanted: int, busy_elsewhere: float | None, cores: int | None 
         return max(1, wanted)
     free = (cores or os.cpu_count() or 1) - busy_elsewhere
     return max(1, min(wanted, int(free + 0.5)))
+
+
+def free_cores() -> int:
+    """The cores other processes leave free (at least one): how many processes a command
+    may run side by side."""
+    return choose_threads(os.cpu_count() or 1, cores_busy_elsewhere())
 
 
 def set_threads(wanted: int) -> int:

@@ -123,13 +123,11 @@ def _cmd_train(args: argparse.Namespace) -> None:
 def _workers(given: int | None) -> int:
     """Processes for the run (the refit's starts side by side, the L2 baseline beside the
     fit): ``given``, or the cores other processes leave free (the same bytes either way)."""
-    import os
-
     if given is not None:
         return given
-    from rfe_pyro.cli.threads import choose_threads, cores_busy_elsewhere
+    from rfe_pyro.cli.threads import free_cores
 
-    return choose_threads(os.cpu_count() or 1, cores_busy_elsewhere())
+    return free_cores()
 
 
 def _warn_unconverged(what: str, watched: str, fix: str, conv: dict) -> None:
