@@ -72,7 +72,7 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
     from rfe_pyro.data.validation import atomic_path
     from rfe_pyro.inference.estimate import EstimateConfig, estimate_log
     from rfe_pyro.inference.fusion import FusionConfig
-    from rfe_pyro.inference.workflow import load_run
+    from rfe_pyro.inference.workflow import load_run, run_state_range
 
     use_threads(1)
     if not args.data.is_file():
@@ -98,6 +98,7 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
         raise CLIError(f"rfe estimate: {exc}") from None
     run = load_run(args.run)
     observe = tuple(run.config["model"]["observe"])
+    states = run_state_range(run)
     kept: list = []
     bars: list = []  # started with the first chunk, so a refused log prints one line only
 
@@ -113,7 +114,7 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
 
     try:
         summary = estimate_log(run.model, run.guide, args.data, args.out, observe, cfg,
-                               on_chunk)
+                               on_chunk, states)
     finally:
         for bar in bars:
             bar.close()
@@ -126,6 +127,7 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
               "that no friction it learned explains (a road below its training's range, "
               "another tire, a log that is wrong); read them as a flag, not a friction",
               file=sys.stderr)
+    _warn_beyond(s, states, args.run)
     if "mae" in s:
         line = f"against the log's mu: per sample MAE {s['mae']:.4f}, 90 % coverage " \
                f"{100 * s['coverage_90']:.1f} %"
@@ -146,6 +148,26 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
     if args.summary is not None:
         with atomic_path(args.summary) as tmp:
             tmp.write_text(json_dumps(s) + "\n")
+
+
+def _warn_beyond(s: dict, states, run: Path) -> None:
+    """One line on stderr for the rows beyond the run's training states (what lies beyond,
+    and what the log's loads suggest), or for a run that cannot tell."""
+    from rfe_pyro.data.state_range import load_unit_hint
+
+    if states is None:
+        print(f"note: {run} records no training states and its training file is not found: "
+              "rows beyond them are not flagged (retrain it to record them)", file=sys.stderr)
+        return
+    if not (n := s["rows_beyond_training"]):
+        return
+    ways = ", ".join(f"{way} {k:,}" for way, k in s["beyond_training"].items() if k)
+    line = (f"warning: {n:,} rows ({100 * n / s['rows']:.1f} %) lie beyond the states the "
+            f"estimator was trained and checked on ({states.describe()}; beyond: {ways}; "
+            "column beyond_training): its estimates there are extrapolations")
+    if hint := load_unit_hint(s["load_median"], states):
+        line += f"; {hint}"
+    print(line, file=sys.stderr)
 
 
 def _first_sequence(out, kept: list):
@@ -170,7 +192,8 @@ def add_estimate(sub) -> None:
         "schema: kappa, alpha [rad], Fz, Fx, Fy [N], optional t [s], run_id, wheel, mu), in "
         "chunks (bounded memory), and fuse the samples over time with a Bayesian filter on a "
         "grid (random walk with change points). Writes per row mu_mean, mu_sd, mu_q05/50/95, "
-        "excitation and mu_fused_mean, mu_fused_sd, mu_fused_q05/50/95.",
+        "excitation, beyond_training (the row's state lies beyond the run's training states: an "
+        "extrapolation) and mu_fused_mean, mu_fused_sd, mu_fused_q05/50/95.",
         formatter_class=Help)
     es.add_argument("run", type=Path, help="run folder from rfe train")
     es.add_argument("--data", type=Path, required=True, help="the log (.parquet or .csv)")
@@ -225,7 +248,7 @@ def _cmd_export(args: argparse.Namespace) -> None:
     from rfe_pyro.evaluation.workflow import run_data
     from rfe_pyro.inference.export import OUTPUTS, export_onnx, export_torchscript
     from rfe_pyro.inference.predict import posterior_summary
-    from rfe_pyro.inference.workflow import load_run
+    from rfe_pyro.inference.workflow import load_run, run_state_range
 
     use_threads(1)
     fmt = {".pt": "torchscript", ".onnx": "onnx"}.get(args.out.suffix.lower())
@@ -242,13 +265,16 @@ def _cmd_export(args: argparse.Namespace) -> None:
                            ) from None
     run = load_run(args.run)
     observe = tuple(run.config["model"]["observe"])
+    states = run_state_range(run)
     rows = run_data(run, require_mu=False).test.iloc[:_CHECK_ROWS]
     data = TireData.from_frame(rows, observe)
     meta = {"format": fmt, "rfe_pyro": __version__, "run": str(args.run.absolute()),
             "guide": run.config["guide"]["guide"], "inputs": list(STATE_COLUMNS),
             "forces": list(observe), "outputs": list(OUTPUTS),
             "guide_sha256": hashlib.sha256((args.run / "guide.pt").read_bytes()).hexdigest(),
-            "units": "inputs: kappa [-], alpha [rad], Fz [N]; forces [N]", "axes": AXES}
+            "units": "inputs: kappa [-], alpha [rad], Fz [N]; forces [N]", "axes": AXES,
+            # what a deployment cannot ask the run: where its estimates are extrapolations
+            "training_states": None if states is None else states.to_dict()}
     with atomic_path(args.out) as tmp:
         try:
             if fmt == "torchscript":

@@ -2,7 +2,8 @@
 in chunks so that a log of any length runs in bounded memory.
 
 Per row: the amortized posterior's mean, sd and 5/50/95 % quantiles (from the distribution
-itself, any guide family), the excitation level and, with fusion, the filtered posterior
+itself, any guide family), the excitation level, whether the row lies beyond the run's
+training states (:mod:`rfe_pyro.data.state_range`) and, with fusion, the filtered posterior
 (:mod:`rfe_pyro.inference.fusion`) per wheel or per vehicle.
 """
 
@@ -21,6 +22,7 @@ from torch import nn
 
 from rfe_pyro.data.io import map_columns, validate_table
 from rfe_pyro.data.schema import excitation
+from rfe_pyro.data.state_range import StateRange
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.data.validation import DataError, atomic_path, check_csv_header
 from rfe_pyro.inference.fusion import FilterState, FusionConfig, fuse
@@ -69,7 +71,9 @@ class EstimateSummary:
     demo run's 20,072 simulated test rows none, the same rows with a fifth of their forces
     5.7 %; the tests' short paper-recipe fit 1.0 % of a simulated log) and, when the log carries
     the true ``mu``, per-sample and fused MAE and 90 % interval coverage (the fused ones
-    compound any miscalibration of the per-sample q)."""
+    compound any miscalibration of the per-sample q). Given the run's training states, the
+    rows beyond them, in all and per way (:data:`~rfe_pyro.data.state_range.BEYOND`), and the
+    log's median load (the median of its chunks' medians, exact for one chunk)."""
 
     rows: int = 0
     seconds: float = 0.0
@@ -79,10 +83,21 @@ class EstimateSummary:
     inside: float = 0.0
     fused_abs_err: float = 0.0
     fused_inside: float = 0.0
+    states: StateRange | None = None
+    beyond: dict[str, int] = field(default_factory=dict)
+    beyond_any: int = 0
+    load_medians: list[float] = field(default_factory=list)
 
-    def add(self, out: pd.DataFrame) -> None:
+    def add(self, out: pd.DataFrame, beyond: dict[str, np.ndarray] | None = None,
+            load_median: float | None = None) -> None:
         self.rows += len(out)
         self.below_zero += int((out["mu_q50"] < 0).sum())
+        if beyond is not None:
+            for way, rows in beyond.items():
+                self.beyond[way] = self.beyond.get(way, 0) + int(rows.sum())
+            self.beyond_any += int(out["beyond_training"].sum())
+        if load_median is not None:
+            self.load_medians.append(load_median)
         if "mu" not in out:
             return
         y = out["mu"].to_numpy()
@@ -98,6 +113,11 @@ class EstimateSummary:
         d = {"rows": self.rows, "seconds": self.seconds,
              "rows_per_second": self.rows / max(self.seconds, 1e-9),
              "rows_below_zero": self.below_zero}
+        if self.load_medians:
+            d["load_median"] = float(np.median(self.load_medians))
+        if self.states is not None:
+            d.update(rows_beyond_training=self.beyond_any, beyond_training=dict(self.beyond),
+                     training_states=self.states.to_dict())
         if self.scored:
             n = self.scored
             d.update(mae=self.abs_err / n, coverage_90=self.inside / n)
@@ -244,10 +264,14 @@ class _Fuser:
 
 def estimate_log(model: nn.Module, guide: nn.Module, source: str | Path, out_path: str | Path,
                  observe: tuple[str, ...], config: EstimateConfig = EstimateConfig(),
-                 on_chunk: Callable[[pd.DataFrame], None] | None = None) -> EstimateSummary:
+                 on_chunk: Callable[[pd.DataFrame], None] | None = None,
+                 states: StateRange | None = None) -> EstimateSummary:
     """Estimate every row of the log ``source`` and write ``out_path`` (.parquet or .csv),
     chunk by chunk, into a temporary file beside it that replaces it only when complete.
-    ``on_chunk(output_rows)`` is called after each chunk (progress, plots)."""
+    ``on_chunk(output_rows)`` is called after each chunk (progress, plots). ``states``: the
+    run's training states (:func:`~rfe_pyro.inference.workflow.run_state_range`); with them
+    each row says whether it lies beyond them (``beyond_training``), where no check of the
+    run has looked."""
     model.eval()
     guide.eval()
     out_path = Path(out_path)
@@ -256,7 +280,7 @@ def estimate_log(model: nn.Module, guide: nn.Module, source: str | Path, out_pat
         raise DataError(f"{out_path}: unknown output format {fmt!r}; use .parquet or .csv")
     fuser = _Fuser(model, config) if FUSE_BY[config.fuse] is not None else None
     require = ("kappa", "alpha", "Fz", *observe)
-    summary, t0 = EstimateSummary(), time.perf_counter()
+    summary, t0 = EstimateSummary(states=states), time.perf_counter()
     writer = None
     with atomic_path(out_path) as tmp:
         try:
@@ -266,8 +290,13 @@ def estimate_log(model: nn.Module, guide: nn.Module, source: str | Path, out_pat
                                              fuser.grid if fuser else None)
                 if fuser is not None:
                     fuser(df, out, log_lik)
+                beyond = None
+                if states is not None:
+                    beyond = states.beyond(df["kappa"].to_numpy(), df["alpha"].to_numpy(),
+                                           df["Fz"].to_numpy())
+                    out["beyond_training"] = np.logical_or.reduce(list(beyond.values()))
                 writer = _write(out, tmp, fmt, writer)
-                summary.add(out)
+                summary.add(out, beyond, float(np.median(df["Fz"])) if len(df) else None)
                 if on_chunk is not None:
                     on_chunk(out)
         finally:

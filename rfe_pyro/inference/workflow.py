@@ -17,6 +17,7 @@ import torch
 from guides import GuideSpec, build_guide, guide_spec_from_dict
 from models import ModelSpec, build_model
 from rfe_pyro.data.jsonio import json_dumps
+from rfe_pyro.data.state_range import StateRange
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.inference.baseline import DeterministicEstimator, baseline_beside
 from rfe_pyro.inference.runs import LoadedRun, read_run, save_run
@@ -26,7 +27,8 @@ from rfe_pyro.nets import Normalizer
 from rfe_pyro.physics.tir import TireParams, parse_tir
 from rfe_pyro.plots import plot_loss
 
-__all__ = ["build_modules", "train_run", "resume_run", "checkpoint_dir", "load_run"]
+__all__ = ["build_modules", "train_run", "resume_run", "checkpoint_dir", "load_run",
+           "run_state_range"]
 
 
 def build_modules(config: dict, run_dir: Path | None = None, tire: TireParams | None = None):
@@ -94,7 +96,8 @@ def train_run(train: pd.DataFrame, out_dir: str | Path, model_spec: ModelSpec = 
     cfg = {
         "model": dataclasses.asdict(model_spec), "guide": dataclasses.asdict(guide_spec),
         "train": dataclasses.asdict(config), "baseline": baseline,
-        "data": {"rows": len(data), **info},
+        # the box of states the guide is checked over: what rfe estimate flags rows beyond
+        "data": {"rows": len(data), **info, "states": StateRange.of_frame(train).to_dict()},
         "tire": None if tire is None else {"file": Path(tire.source).name,
                                            "sha256": tire.sha256},
         "versions": {"rfe_pyro": __version__, "torch": torch.__version__,
@@ -178,3 +181,24 @@ def resume_run(out_dir: str | Path, train: pd.DataFrame | None = None,
 def load_run(run_dir: str | Path) -> LoadedRun:
     """Reload a run written by :func:`train_run`, verified against its manifest."""
     return read_run(run_dir, build_modules)
+
+
+def run_state_range(run: LoadedRun) -> StateRange | None:
+    """The states ``run`` was trained on: as it records them (``config.json``'s
+    ``data.states``, since stop 49) or, for an older run, from its training file when that is
+    found unchanged; None when neither is there."""
+    from rfe_pyro.data.io import load_table
+    from rfe_pyro.data.provenance import resolve_data
+    from rfe_pyro.data.validation import DataError
+
+    data = run.config["data"]
+    if "states" in data:
+        return StateRange.from_dict(data["states"])
+    try:
+        src = resolve_data(data, run.run_dir, "train")
+    except DataError:
+        return None
+    if src is None:
+        return None
+    return StateRange.of_frame(load_table(src, data.get("columns"), ("kappa", "alpha", "Fz"),
+                                          data.get("alpha_unit", "rad")))

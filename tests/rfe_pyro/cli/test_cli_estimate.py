@@ -10,6 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from rfe_pyro import load_run
 from rfe_pyro.cli import main
 
 COLUMNS = ("mu_mean", "mu_sd", "mu_q05", "mu_q50", "mu_q95", "excitation", "mu_fused_mean",
@@ -218,8 +219,60 @@ def test_rows_whose_median_friction_is_below_zero_are_counted_and_warned_of(
                      "--summary", str(summ), "--quiet"]) == 0
         n = json.loads(summ.read_text())["rows_below_zero"]
         assert n == int((pd.read_csv(out)["mu_q50"] < 0).sum())
-        err = capsys.readouterr().err.strip().splitlines()
+        err = [line for line in capsys.readouterr().err.strip().splitlines()
+               if "median friction below 0" in line]
         assert err == ([] if n == 0 else [err[0]]), err
         assert n == 0 or err[0].startswith(f"warning: {n:,} rows (")
         shares.append(n / len(df))
     assert shares[1] > 0.03 and shares[1] > 3 * shares[0], shares
+
+
+def test_rows_beyond_the_training_states_are_flagged_and_loads_in_kgf_named(
+        small_run: Path, small_dataset: Path, log: Path, tmp_path: Path, capsys) -> None:
+    # the run records the box of its training states; a log of its own training rows lies
+    # within it (no row, no warning), the same rows with loads in kgf (which pass every unit
+    # check, the forces' ratios to the load unchanged) lie beyond it, every one, and the
+    # warning names the unit and its factor
+    from rfe_pyro.data.io import load_table
+    from rfe_pyro.data.state_range import StateRange
+
+    train = load_table(small_dataset / "train.parquet")
+    recorded = StateRange.from_dict(load_run(small_run).config["data"]["states"])
+    assert recorded == StateRange.of_frame(train)
+    own, kgf = tmp_path / "own.csv", tmp_path / "kgf.csv"
+    rows = train[train["run_id"].isin(train["run_id"].unique()[:2])]
+    rows.to_csv(own, index=False)
+    rows.assign(**{c: rows[c] / 9.80665 for c in ("Fz", "Fx", "Fy")}).to_csv(kgf, index=False)
+    for src, want in ((own, 0), (kgf, len(rows))):
+        out, summ = tmp_path / f"est_{src.stem}.csv", tmp_path / f"{src.stem}.json"
+        assert main(["estimate", str(small_run), "--data", str(src), "--out", str(out),
+                     "--summary", str(summ), "--quiet"]) == 0
+        s, est = json.loads(summ.read_text()), pd.read_csv(out)
+        assert s["rows_beyond_training"] == int(est["beyond_training"].sum()) == want
+        assert s["training_states"] == recorded.to_dict()
+        err = [line for line in capsys.readouterr().err.splitlines() if "beyond" in line]
+        if want:
+            assert s["beyond_training"]["Fz below"] == want
+            assert len(err) == 1 and "in kgf" in err[0] and "9.80665" in err[0], err
+        else:
+            assert err == [] and not any(s["beyond_training"].values())
+    # the test log (other maneuvers) sits mostly within: the flag is not a blanket
+    out, summ = tmp_path / "est_log.csv", tmp_path / "log.json"
+    assert main(["estimate", str(small_run), "--data", str(log), "--out", str(out),
+                 "--summary", str(summ), "--quiet"]) == 0
+    assert json.loads(summ.read_text())["rows_beyond_training"] < 0.1 * len(pd.read_csv(log))
+
+
+def test_an_older_run_gets_its_states_from_its_training_file_or_says_it_cannot(
+        small_run: Path, tmp_path: Path) -> None:
+    import dataclasses
+
+    from rfe_pyro.inference.workflow import run_state_range
+
+    run = load_run(small_run)
+    recorded = run_state_range(run)
+    data = {k: v for k, v in run.config["data"].items() if k != "states"}
+    older = dataclasses.replace(run, config={**run.config, "data": data})
+    assert recorded is not None and run_state_range(older) == recorded
+    gone = {**data, "files": {}}
+    assert run_state_range(dataclasses.replace(run, config={**run.config, "data": gone})) is None

@@ -53,6 +53,8 @@ def test_torchscript_export_matches_and_needs_only_torch(small_run: Path, small_
     _, meta = load_exported(out)
     assert meta["outputs"] == list(OUTPUTS) and meta["guide"] == "amortized"
     assert meta["axes"].startswith("ISO-W")  # what a deployment feeds it cannot be checked
+    # nor can a deployment ask the run where its estimates are extrapolations
+    assert meta["training_states"] == load_run(small_run).config["data"]["states"]
 
 
 def test_onnx_export_matches(small_run: Path, small_dataset: Path, tmp_path: Path) -> None:
