@@ -17,6 +17,7 @@ import pandas as pd
 import torch
 from torch import nn
 
+from rfe_pyro.data.state_range import StateRange
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.evaluation import metrics as M
 from rfe_pyro.evaluation.references import References, compute_references, references_key
@@ -199,3 +200,23 @@ def _reference_scores(table: pd.DataFrame, refs: References, train_mu: np.ndarra
     res["grid"] = {"mu": mu_metrics(y, disc["mean"], disc["nll"], disc["pit"], None, train_mu),
                    "levels": refs.levels.tolist()}
     return res
+
+
+def beyond_training(table: pd.DataFrame, states: StateRange) -> dict:
+    """The scored rows beyond the run's training states (``rfe estimate``'s flag): how many,
+    each way, and the amortized posterior's MAE and coverage of mu on them and on the rest
+    (from the rows' PIT, the distribution's own cdf)."""
+    ways = states.beyond(table["kappa"].to_numpy(), table["alpha"].to_numpy(),
+                         table["Fz"].to_numpy())
+    beyond = np.logical_or.reduce(list(ways.values()))
+    y, loc, pit = (table[c].to_numpy(np.float64) for c in ("mu", "mu_loc", "mu_pit"))
+    out: dict = {"rows": int(beyond.sum()), "share": float(beyond.mean()),
+                 "ways": {w: int(m.sum()) for w, m in ways.items()},
+                 "states": states.to_dict()}
+    for name, rows in (("within", ~beyond), ("beyond", beyond)):
+        if rows.any():
+            out[name] = {"rows": int(rows.sum()), "mae": M.mae(y[rows], loc[rows]),
+                         "coverage": {f"{round(lv * 100)}": M.coverage(pit[rows], lv)
+                                      for lv in M.LEVELS}}
+    return out
+

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
+from rfe_pyro.data.state_range import StateRange
 from rfe_pyro.inference.envelope_check import check_envelope
 
 __all__ = ["table_ii", "methods_table", "render_report", "render_results",
@@ -140,6 +141,27 @@ def prior_lines(m: Mapping) -> list[str]:
             f"w = {cal['population_weight']:.3f}, fitted to {population_fit_clause(cal)}.", ""]
 
 
+def beyond_lines(m: Mapping) -> list[str]:
+    """The test rows beyond the run's training states and the coverage there, against the
+    rest (metrics' ``beyond_training``); nothing for a run that records no states."""
+    b = m.get("beyond_training")
+    if not b:
+        return []
+    box = StateRange.from_dict(b["states"]).describe()
+    if not b["rows"]:
+        return [f"None of the {b['within']['rows']:,} test rows lies beyond the run's "
+                f"training states ({box}).", ""]
+
+    def cov(part: Mapping) -> str:
+        return (" / ".join(f"{100 * part['coverage'][k]:.1f}" for k in ("68", "95", "99"))
+                + f" % (MAE {part['mae']:.3f})")
+
+    within = f" against {cov(b['within'])} within" if "within" in b else ""
+    return [f"Beyond the run's training states ({box}): {b['rows']:,} test rows "
+            f"({100 * b['share']:.1f} %), whose coverage 68 / 95 / 99 is {cov(b['beyond'])}"
+            f"{within}: the estimates there are extrapolations.", ""]
+
+
 def render_report(m: Mapping, title: str, figures: list[str]) -> str:
     warn = convergence_warnings(m)
     warn = [*warn, ""] if warn else []
@@ -151,7 +173,7 @@ def render_report(m: Mapping, title: str, figures: list[str]) -> str:
              methods_table(m), "", *spread_lines(m),
              "MSLL: mean -log density of mu_GT (paper eq. 7; lower is better). Discrete "
              "Bayes spreads each hypothesis' mass over its bin for the log score.", "",
-             *prior_lines(m)]
+             *prior_lines(m), *beyond_lines(m)]
     cfg = m.get("config", {})
     if "oracle" in m:
         rng = cfg.get("oracle_prior_range")

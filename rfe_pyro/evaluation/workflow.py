@@ -12,7 +12,7 @@ import pandas as pd
 
 from rfe_pyro.data.jsonio import json_dumps
 from rfe_pyro.inference.runs import LoadedRun
-from rfe_pyro.inference.workflow import load_run
+from rfe_pyro.inference.workflow import load_run, run_state_range
 
 __all__ = ["RunData", "run_data", "evaluate_run", "true_tire", "close_figures",
            "dataset_references"]
@@ -92,7 +92,7 @@ def evaluate_run(run_dir: str | Path, data: RunData, config=None,
     replacing an earlier evaluation only with ``force``. Returns (Evaluation, out, note):
     ``note`` says why there is no oracle, or is None."""
     from rfe_pyro.data.outputs import building, check_target
-    from rfe_pyro.evaluation.evaluate import EvalConfig, evaluate
+    from rfe_pyro.evaluation.evaluate import EvalConfig, beyond_training, evaluate
     from rfe_pyro.evaluation.report import render_report
     from rfe_pyro.plots.evaluation import (
         plot_calibration,
@@ -126,6 +126,8 @@ def evaluate_run(run_dir: str | Path, data: RunData, config=None,
         ev.metrics["prior_calibration"] = calibration  # how the prior's weight was fitted
     if envelope := (run.history.get("guide_fit") or {}).get("envelope_check"):
         ev.metrics["envelope_check"] = envelope  # the training's, from its history
+    if (states := run_state_range(run)) is not None:
+        ev.metrics["beyond_training"] = beyond_training(ev.rows["test"], states)
     if note is not None:
         ev.metrics["oracle_note"] = note
     t = ev.rows["test"]

@@ -140,3 +140,47 @@ def test_rfe_train_and_the_report_word_the_population_fit_alike() -> None:
     held = {"population_weight": 0.1, "fit": "held_out", "rows": 800}
     assert population_fit_clause(held, rows=True) == "the held-out runs' labels (800 rows)"
     assert population_fit_clause(held) == "the held-out runs' labels"
+
+
+def test_the_test_rows_beyond_the_training_states_are_scored_apart(evaluated: dict,
+                                                                  run_dir: Path) -> None:
+    from rfe_pyro import load_run
+
+    b = evaluated["beyond_training"]
+    assert b["states"] == load_run(run_dir).config["data"]["states"]
+    parts = [b[k]["rows"] for k in ("within", "beyond") if k in b]
+    assert sum(parts) == evaluated["test"]["rows"] and b["rows"] <= sum(b["ways"].values())
+    report = (run_dir / "eval" / "report.md").read_text()
+    assert ("None of the" in report) if b["rows"] == 0 else ("test rows (" in report)
+
+
+def test_rows_beyond_are_scored_apart_both_ways() -> None:
+    # within the box a calibrated posterior (uniform PIT), beyond it one that misses every
+    # row (PIT at the tail): the two coverages come apart, and the report says which is which
+    import numpy as np
+    import pandas as pd
+
+    from rfe_pyro.data.state_range import StateRange
+    from rfe_pyro.evaluation.evaluate import beyond_training
+    from rfe_pyro.evaluation.report import beyond_lines
+
+    rng = np.random.default_rng(0)
+    n = 4000
+    table = pd.DataFrame({"kappa": rng.normal(0, 0.05, n), "alpha": rng.normal(0, 0.05, n),
+                          "Fz": rng.uniform(2000, 6000, n), "mu": 0.5,
+                          "mu_loc": 0.5 + rng.normal(0, 0.05, n), "mu_pit": rng.uniform(0, 1, n)})
+    states = StateRange.of_frame(table)
+    none = beyond_training(table, states)
+    assert none["rows"] == 0 and "beyond" not in none
+    assert abs(none["within"]["coverage"]["95"] - 0.95) < 0.02
+    assert beyond_lines({"beyond_training": none})[0].startswith("None of the 4,000 test rows")
+    heavy = table.index[:400]
+    table.loc[heavy, "Fz"] = 1.5 * states.fz_max
+    table.loc[heavy, "mu_pit"] = 0.001
+    b = beyond_training(table, states)
+    assert b["ways"]["Fz above"] == b["rows"] == 400 and b["share"] == 0.1
+    assert all(v == 0.0 for v in b["beyond"]["coverage"].values())
+    assert abs(b["within"]["coverage"]["68"] - 0.68) < 0.03
+    line = beyond_lines({"beyond_training": b})[0]
+    assert f"{b['rows']:,} test rows" in line and "0.0 / 0.0 / 0.0 %" in line
+    assert "extrapolations" in line
