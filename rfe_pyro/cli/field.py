@@ -93,7 +93,7 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
     try:
         cfg = EstimateConfig(chunk_rows=args.chunk_rows, fuse=args.fuse,
                              alpha_unit=args.alpha_unit, columns=columns,
-                             fusion=replace(base, **given))
+                             fusion=replace(base, **given), invalid_rows=args.invalid_rows)
     except ValueError as exc:
         raise CLIError(f"rfe estimate: {exc}") from None
     run = load_run(args.run)
@@ -127,6 +127,11 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
               "that no friction it learned explains (a road below its training's range, "
               "another tire, a log that is wrong); read them as a flag, not a friction",
               file=sys.stderr)
+    if n := s.get("rows_invalid"):
+        faults = ", ".join(f"{k} {v:,}" for k, v in s["invalid"].items())
+        print(f"warning: {n:,} rows ({100 * n / s['rows']:.1f} %) had values no estimate can "
+              f"use ({faults}) and were written with NaN estimates and valid False; the "
+              "filter fused the others", file=sys.stderr)
     _warn_beyond(s, states, args.run)
     if "mae" in s:
         line = f"against the log's mu: per sample MAE {s['mae']:.4f}, 90 % coverage " \
@@ -182,7 +187,7 @@ def _first_sequence(out, kept: list):
 
 
 def add_estimate(sub) -> None:
-    from rfe_pyro.inference.estimate import FUSE_BY
+    from rfe_pyro.inference.estimate import FUSE_BY, INVALID_ROWS
     from rfe_pyro.inference.fusion import FusionConfig
 
     d = FusionConfig()
@@ -215,6 +220,11 @@ def add_estimate(sub) -> None:
             ("block", int, "samples per process step of the filter")):
         es.add_argument(f"--{name}", type=kind, help=f"{text} (default {getattr(d, name)})")
     es.add_argument("--chunk-rows", type=int, default=65536, help="rows per chunk")
+    es.add_argument("--invalid-rows", choices=INVALID_ROWS, default="refuse",
+                    help="rows whose values no estimate can use (NaN or inf, a load or "
+                    "friction not above 0: a logger's dropouts, a lifted wheel): refuse the "
+                    "log naming the first, or skip: write them with NaN estimates and valid "
+                    "False, count them per fault, and fuse the other rows")
     es.add_argument("--alpha-unit", choices=("rad", "deg"), default="rad",
                     help="unit of the slip-angle column")
     es.add_argument("--columns", help="the log's own names of schema columns, e.g. "

@@ -35,10 +35,12 @@ from rfe_pyro.data.validation import (
     check_units,
     read_csv_strict,
     require_columns,
+    row_faults,
+    row_number,
 )
 
-__all__ = ["REQUIRED", "OPTIONAL_NUMERIC", "load_table", "validate_table", "map_columns",
-           "parse_column_map"]
+__all__ = ["REQUIRED", "OPTIONAL_NUMERIC", "load_table", "validate_table", "value_faults",
+           "map_columns", "parse_column_map"]
 
 
 def map_columns(df: pd.DataFrame, columns: Mapping[str, str] | None,
@@ -91,25 +93,37 @@ def parse_column_map(spec: str | None) -> dict[str, str]:
     return out
 
 
+def _value_columns(df: pd.DataFrame) -> tuple[list[str], list[str]]:
+    """The columns whose values must be finite numbers, and those also above zero."""
+    return ([c for c in (*REQUIRED, *OPTIONAL_NUMERIC) if c in df.columns],
+            [c for c in ("Fz", "mu") if c in df.columns])
+
+
+def value_faults(df: pd.DataFrame) -> dict[str, np.ndarray]:
+    """The rows :func:`validate_table` would refuse for their values, per fault (a logger's
+    dropouts, a lifted wheel's load of 0): :func:`~rfe_pyro.data.validation.row_faults`."""
+    return row_faults(df, *_value_columns(df))
+
+
 def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUIRED,
-                   alpha_unit: str = "rad") -> pd.DataFrame:
+                   alpha_unit: str = "rad", rows: np.ndarray | None = None) -> pd.DataFrame:
     """Check a table in the schema and return it with float64 numeric columns.
 
     Refuses: an empty table, missing columns, NaN or inf, Fz <= 0, slip angles that look
     like degrees (unless ``alpha_unit="deg"``, which converts them), slip ratios that look
     like percent, loads in kN and friction outside (0, 2] (:func:`check_units`, which uses
     the tire's slip stiffness, not only thresholds), and slips and forces whose signs say
-    that the log's axes are not ISO-W (:func:`check_signs`).
+    that the log's axes are not ISO-W (:func:`check_signs`). ``rows``: the file's 1-based
+    data rows of ``df``'s rows, named in the errors, where ``df`` is a part of a file.
     """
     if alpha_unit not in ("rad", "deg"):
         raise DataError(f"alpha unit must be 'rad' or 'deg', got {alpha_unit!r}")
     if len(df) == 0:
         raise DataError(f"{source}: the table is empty (no data rows)")
     require_columns(df, require, source, mapping_flag="--columns")
-    numeric = [c for c in (*REQUIRED, *OPTIONAL_NUMERIC) if c in df.columns]
-    check_finite(df, numeric, source)
-    positive = [c for c in ("Fz", "mu") if c in df.columns]
-    check_positive(df, positive, source)
+    numeric, positive = _value_columns(df)
+    check_finite(df, numeric, source, rows)
+    check_positive(df, positive, source, rows)
     df = df.copy()
     for c in numeric:
         df[c] = pd.to_numeric(df[c]).astype(np.float64)
@@ -121,7 +135,7 @@ def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUI
         big = np.flatnonzero(df["alpha"].abs().to_numpy() > math.pi / 2)
         if big.size:
             raise DataError(
-                f"{source}, row {big[0] + 1}, column 'alpha': slip angle "
+                f"{source}, row {row_number(rows, big[0])}, column 'alpha': slip angle "
                 f"{df['alpha'].iloc[big[0]]:g} exceeds pi/2 rad; the column looks like "
                 "degrees. Convert it (alpha_rad = alpha_deg * pi / 180) or load with "
                 "alpha_unit='deg' "
@@ -131,11 +145,11 @@ def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUI
         big = np.flatnonzero(df["kappa"].abs().to_numpy() > 5.0)
         if big.size:
             raise DataError(
-                f"{source}, row {big[0] + 1}, column 'kappa': slip ratio "
+                f"{source}, row {row_number(rows, big[0])}, column 'kappa': slip ratio "
                 f"{df['kappa'].iloc[big[0]]:g} exceeds 5; the column looks like percent. "
                 "Divide it by 100."
             )
-    check_units(df, source)
+    check_units(df, source, rows)
     check_signs(df, source)
     return df
 

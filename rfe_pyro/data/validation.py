@@ -15,7 +15,8 @@ import pandas as pd
 
 from rfe_pyro.data.outputs import ordinary_mode
 
-__all__ = ["DataError", "require_columns", "check_finite", "check_positive", "atomic_path",
+__all__ = ["DataError", "ValueFault", "require_columns", "check_finite", "check_positive",
+           "row_faults", "row_number", "atomic_path",
            "read_csv_strict", "check_units", "check_signs", "sign_agreement", "slip_stiffness",
            "has_section", "write_section", "FORCE_SIGNS", "AXES"]
 
@@ -96,26 +97,62 @@ def _look_alike(name: str, have: Iterable[object]) -> str | None:
     return hits[0] if len(hits) == 1 else None
 
 
+class ValueFault(DataError):
+    """A row whose value no estimate can use (not a finite number, a load or friction not
+    above zero): the faults :func:`row_faults` finds, which a log's reader may skip."""
+
+
+def row_number(rows: np.ndarray | None, i: int) -> int:
+    """The file's 1-based data row of a table's ``i``-th row: ``rows[i]`` where the table
+    is a part of the file (a chunk, the rows kept), else ``i + 1``."""
+    return int(rows[i]) if rows is not None else i + 1
+
+
+def _values(df: pd.DataFrame, column: str) -> np.ndarray:
+    return pd.to_numeric(df[column], errors="coerce").to_numpy(dtype=float)
+
+
+#: what makes a value a fault: the numeric columns must be finite, these also above zero
+_FAULTS = {"not a finite number": lambda x: ~np.isfinite(x), "must be > 0": lambda x: ~(x > 0)}
+
+
 def _first_bad(df: pd.DataFrame, columns: Iterable[str],
                bad: Callable[[np.ndarray], np.ndarray]) -> Iterator[tuple[int, str, object]]:
     for c in columns:
-        values = pd.to_numeric(df[c], errors="coerce").to_numpy(dtype=float)
-        idx = np.flatnonzero(bad(values))
+        idx = np.flatnonzero(bad(_values(df, c)))
         if idx.size:
             v = df[c].iloc[idx[0]]
             yield int(idx[0]), c, v.item() if isinstance(v, np.generic) else v
 
 
-def check_finite(df: pd.DataFrame, columns: Iterable[str], source: str) -> None:
-    """Every value a finite number; else name the first bad row and column."""
-    for i, c, v in _first_bad(df, columns, lambda x: ~np.isfinite(x)):
-        raise DataError(f"{_where(source, i + 1, c)}: value {v!r} is not a finite number")
+def check_finite(df: pd.DataFrame, columns: Iterable[str], source: str,
+                 rows: np.ndarray | None = None) -> None:
+    """Every value a finite number; else name the first bad row (the file's, given
+    ``rows``: see :func:`row_number`) and column."""
+    for i, c, v in _first_bad(df, columns, _FAULTS["not a finite number"]):
+        raise ValueFault(f"{_where(source, row_number(rows, i), c)}: value {v!r} is not a "
+                         "finite number")
 
 
-def check_positive(df: pd.DataFrame, columns: Iterable[str], source: str) -> None:
+def check_positive(df: pd.DataFrame, columns: Iterable[str], source: str,
+                   rows: np.ndarray | None = None) -> None:
     """Every value > 0 (normal loads); else name the first bad row and column."""
-    for i, c, v in _first_bad(df, columns, lambda x: ~(x > 0)):
-        raise DataError(f"{_where(source, i + 1, c)}: value {v!r} must be > 0")
+    for i, c, v in _first_bad(df, columns, _FAULTS["must be > 0"]):
+        raise ValueFault(f"{_where(source, row_number(rows, i), c)}: value {v!r} must be > 0")
+
+
+def row_faults(df: pd.DataFrame, finite: Iterable[str], positive: Iterable[str],
+               ) -> dict[str, np.ndarray]:
+    """Per fault (``"Fx not a finite number"``, ``"Fz <= 0"``), the rows that have it: what
+    :func:`check_finite` and :func:`check_positive` refuse, row by row. A value that is not
+    a finite number counts under that fault only."""
+    out: dict[str, np.ndarray] = {}
+    for c in finite:
+        out[f"{c} not a finite number"] = _FAULTS["not a finite number"](_values(df, c))
+    for c in positive:
+        x = _values(df, c)
+        out[f"{c} <= 0"] = np.isfinite(x) & ~(x > 0)
+    return {k: v for k, v in out.items() if v.any()}
 
 
 def check_csv_header(header: list[str] | None, source: str) -> list[str]:
@@ -175,7 +212,7 @@ def slip_stiffness(slip: np.ndarray, force: np.ndarray, fz: np.ndarray,
     return abs(slope), se, int(lin.sum())
 
 
-def check_units(df: pd.DataFrame, source: str) -> None:
+def check_units(df: pd.DataFrame, source: str, rows: np.ndarray | None = None) -> None:
     """Unit mistakes that thresholds miss, found with the physics: loads in kN, friction
     outside (0, 2], and slips whose slope of force over load (the tire's normalized slip
     stiffness, measured in the data's own linear region) is far too small for fractions and
@@ -191,7 +228,8 @@ def check_units(df: pd.DataFrame, source: str) -> None:
         mu = df["mu"].to_numpy()
         bad = np.flatnonzero(~((mu > MU_RANGE[0]) & (mu <= MU_RANGE[1])))
         if bad.size:
-            raise DataError(f"{_where(source, int(bad[0]) + 1, 'mu')}: friction {mu[bad[0]]:g} "
+            raise DataError(f"{_where(source, row_number(rows, int(bad[0])), 'mu')}: friction "
+                            f"{mu[bad[0]]:g} "
                             f"is outside ({MU_RANGE[0]:g}, {MU_RANGE[1]:g}]; mu is the road's "
                             "friction coefficient (dry asphalt about 1), not a percentage")
     fixes = {"kappa": ("Fx", "slip ratio", "percent", "divide it by 100"),

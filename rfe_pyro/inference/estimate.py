@@ -20,21 +20,25 @@ import pandas as pd
 import torch
 from torch import nn
 
-from rfe_pyro.data.io import map_columns, validate_table
+from rfe_pyro.data.io import map_columns, validate_table, value_faults
 from rfe_pyro.data.schema import excitation
 from rfe_pyro.data.state_range import StateRange
 from rfe_pyro.data.tensors import TireData
-from rfe_pyro.data.validation import DataError, atomic_path, check_csv_header
+from rfe_pyro.data.validation import DataError, ValueFault, atomic_path, check_csv_header
 from rfe_pyro.inference.fusion import FilterState, FusionConfig, fuse
 from rfe_pyro.inference.predict import SUMMARY_COLUMNS, posterior_summary
 
-__all__ = ["EstimateConfig", "EstimateSummary", "estimate_log", "iter_log", "estimate_rows",
-           "FUSE_BY", "PASS_THROUGH", "log_prior_on"]
+__all__ = ["EstimateConfig", "EstimateSummary", "estimate_log", "iter_log", "iter_log_chunks",
+           "LogChunk", "estimate_rows", "FUSE_BY", "PASS_THROUGH", "INVALID_ROWS",
+           "log_prior_on"]
 
 #: how rows are grouped into filtered sequences: the columns that name one sequence
 FUSE_BY = {"wheel": ("run_id", "wheel"), "vehicle": ("run_id",), "none": None}
 #: input columns copied to the output beside the estimates, when present
 PASS_THROUGH = ("run_id", "wheel", "t", "mu")
+#: what becomes of rows whose values no estimate can use (NaN, a lifted wheel's load of 0):
+#: the log is refused, naming the first; or they are written unestimated (``valid`` False)
+INVALID_ROWS = ("refuse", "skip")
 #: rows per piece of the read-out (the fusion grid's N x 481 log_prob temporaries)
 _PIECE = 8192
 
@@ -45,13 +49,17 @@ class EstimateConfig:
     ``fuse``: "wheel" (one filter per run and wheel), "vehicle" (all wheels of a run in one
     filter: they share the road) or "none"; ``fusion``: the filter's settings;
     ``alpha_unit`` the log's slip-angle unit; ``columns`` the log's own names of schema
-    columns (schema name -> log column, as ``rfe train --columns``)."""
+    columns (schema name -> log column, as ``rfe train --columns``); ``invalid_rows`` one of
+    :data:`INVALID_ROWS`: with "skip" every row is written, those whose values no estimate
+    can use with NaN estimates and ``valid`` False, and the filter fuses the others (a gap
+    in time, as a dropout is)."""
 
     chunk_rows: int = 65536
     fuse: str = "wheel"
     fusion: FusionConfig = field(default_factory=FusionConfig)
     alpha_unit: str = "rad"
     columns: Mapping[str, str] = field(default_factory=dict)
+    invalid_rows: str = "refuse"
 
     def __post_init__(self) -> None:
         if self.chunk_rows < 1:
@@ -62,6 +70,9 @@ class EstimateConfig:
                              "(non-empty strings)")
         if self.fuse not in FUSE_BY:
             raise ValueError(f"fuse must be one of {', '.join(FUSE_BY)}, got {self.fuse!r}")
+        if self.invalid_rows not in INVALID_ROWS:
+            raise ValueError(f"invalid_rows must be one of {', '.join(INVALID_ROWS)}, got "
+                             f"{self.invalid_rows!r}")
 
 
 @dataclass
@@ -87,6 +98,15 @@ class EstimateSummary:
     beyond: dict[str, int] = field(default_factory=dict)
     beyond_any: int = 0
     load_medians: list[float] = field(default_factory=list)
+    invalid: dict[str, int] | None = None  # per fault, with invalid_rows="skip"
+    invalid_rows: int = 0
+
+    def add_invalid(self, faults: dict[str, int], rows: int) -> None:
+        """Rows written unestimated, per fault (a row may have more than one)."""
+        self.rows += rows
+        self.invalid_rows += rows
+        for fault, n in faults.items():
+            self.invalid[fault] = self.invalid.get(fault, 0) + n
 
     def add(self, out: pd.DataFrame, beyond: dict[str, np.ndarray] | None = None,
             load_median: float | None = None) -> None:
@@ -113,6 +133,8 @@ class EstimateSummary:
         d = {"rows": self.rows, "seconds": self.seconds,
              "rows_per_second": self.rows / max(self.seconds, 1e-9),
              "rows_below_zero": self.below_zero}
+        if self.invalid is not None:
+            d.update(rows_invalid=self.invalid_rows, invalid=dict(self.invalid))
         if self.load_medians:
             d["load_median"] = float(np.median(self.load_medians))
         if self.states is not None:
@@ -126,12 +148,27 @@ class EstimateSummary:
         return d
 
 
-def iter_log(path: str | Path, chunk_rows: int, require: tuple[str, ...],
-             alpha_unit: str = "rad", columns: Mapping[str, str] | None = None,
-             ) -> Iterator[pd.DataFrame]:
+@dataclass(frozen=True)
+class LogChunk:
+    """One chunk of a log: ``rows``, its rows with usable values, validated (float64
+    numeric columns, alpha in rad); ``valid``, which of the chunk's rows they are;
+    ``raw``, the whole chunk as read (schema names); ``faults``, the skipped rows per
+    fault (empty unless rows are skipped)."""
+
+    rows: pd.DataFrame
+    valid: np.ndarray
+    raw: pd.DataFrame
+    faults: dict[str, int]
+
+
+def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
+                    alpha_unit: str = "rad", columns: Mapping[str, str] | None = None,
+                    skip_invalid: bool = False) -> Iterator[LogChunk]:
     """Validated chunks of a Parquet or CSV log, each checked like a whole table (columns
     after renaming ``columns``, schema name -> log column; finite values; units); errors
-    name the file and the row in the file."""
+    name the file and the file's own data row. ``skip_invalid``: rows whose values no
+    estimate can use (:func:`~rfe_pyro.data.io.value_faults`) are left out of each chunk's
+    ``rows`` and counted, not refused."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")
@@ -144,20 +181,32 @@ def iter_log(path: str | Path, chunk_rows: int, require: tuple[str, ...],
     with _reader(path, chunk_rows) as batches:  # closed also when a chunk is refused
         try:
             for df in batches:
-                try:
-                    out = validate_table(map_columns(df, columns, str(path)), str(path),
-                                         require, alpha_unit)
-                except DataError as exc:
-                    if start == 0:  # the first chunk's rows are the file's
-                        raise
-                    raise DataError(f"{exc} (row numbers count from data row {start + 1} "
-                                    "of the file)") from None
-                start += len(df)
-                yield out.reset_index(drop=True)
+                raw = map_columns(df, columns, str(path)).reset_index(drop=True)
+                numbers = start + 1 + np.arange(len(raw))  # the file's data rows
+                valid, faults = np.ones(len(raw), dtype=bool), {}
+                if skip_invalid and len(raw):
+                    found = value_faults(raw)
+                    if found:
+                        valid = ~np.logical_or.reduce(list(found.values()))
+                        faults = {k: int(v.sum()) for k, v in found.items()}
+                rows = raw.iloc[:0]
+                if valid.any() or not skip_invalid:
+                    rows = validate_table(raw[valid], str(path), require, alpha_unit,
+                                          numbers[valid]).reset_index(drop=True)
+                start += len(raw)
+                yield LogChunk(rows, valid, raw, faults)
         except pd.errors.ParserError as exc:
             raise DataError(f"{path}: {exc}") from None
     if start == 0:
         raise DataError(f"{path}: the log has no data rows")
+
+
+def iter_log(path: str | Path, chunk_rows: int, require: tuple[str, ...],
+             alpha_unit: str = "rad", columns: Mapping[str, str] | None = None,
+             ) -> Iterator[pd.DataFrame]:
+    """The validated chunks of :func:`iter_log_chunks`, every row required to be usable."""
+    for chunk in iter_log_chunks(path, chunk_rows, require, alpha_unit, columns):
+        yield chunk.rows
 
 
 @contextmanager
@@ -271,7 +320,9 @@ def estimate_log(model: nn.Module, guide: nn.Module, source: str | Path, out_pat
     ``on_chunk(output_rows)`` is called after each chunk (progress, plots). ``states``: the
     run's training states (:func:`~rfe_pyro.inference.workflow.run_state_range`); with them
     each row says whether it lies beyond them (``beyond_training``), where no check of the
-    run has looked."""
+    run has looked. A row whose values no estimate can use is refused, naming its file row,
+    or with ``config.invalid_rows="skip"`` written with NaN estimates and ``valid`` False
+    (counted per fault in the summary)."""
     model.eval()
     guide.eval()
     out_path = Path(out_path)
@@ -280,30 +331,69 @@ def estimate_log(model: nn.Module, guide: nn.Module, source: str | Path, out_pat
         raise DataError(f"{out_path}: unknown output format {fmt!r}; use .parquet or .csv")
     fuser = _Fuser(model, config) if FUSE_BY[config.fuse] is not None else None
     require = ("kappa", "alpha", "Fz", *observe)
-    summary, t0 = EstimateSummary(states=states), time.perf_counter()
+    skip = config.invalid_rows == "skip"
+    summary = EstimateSummary(states=states, invalid={} if skip else None)
+    t0 = time.perf_counter()
     writer = None
     with atomic_path(out_path) as tmp:
         try:
-            for df in iter_log(source, config.chunk_rows, require, config.alpha_unit,
-                               config.columns):
-                out, log_lik = estimate_rows(model, guide, df, observe,
-                                             fuser.grid if fuser else None)
-                if fuser is not None:
-                    fuser(df, out, log_lik)
-                beyond = None
-                if states is not None:
-                    beyond = states.beyond(df["kappa"].to_numpy(), df["alpha"].to_numpy(),
-                                           df["Fz"].to_numpy())
-                    out["beyond_training"] = np.logical_or.reduce(list(beyond.values()))
+            for chunk in iter_log_chunks(source, config.chunk_rows, require, config.alpha_unit,
+                                         config.columns, skip_invalid=skip):
+                df = chunk.rows
+                out, beyond = None, None
+                if len(df):
+                    out, log_lik = estimate_rows(model, guide, df, observe,
+                                                 fuser.grid if fuser else None)
+                    if fuser is not None:
+                        fuser(df, out, log_lik)
+                    if states is not None:
+                        beyond = states.beyond(df["kappa"].to_numpy(), df["alpha"].to_numpy(),
+                                               df["Fz"].to_numpy())
+                        out["beyond_training"] = np.logical_or.reduce(list(beyond.values()))
+                    summary.add(out, beyond, float(np.median(df["Fz"])))
+                if skip:
+                    summary.add_invalid(chunk.faults, int((~chunk.valid).sum()))
+                    out = _with_invalid(out, chunk, _estimate_columns(fuser is not None,
+                                                                      states is not None))
                 writer = _write(out, tmp, fmt, writer)
-                summary.add(out, beyond, float(np.median(df["Fz"])) if len(df) else None)
                 if on_chunk is not None:
                     on_chunk(out)
+        except ValueFault as exc:
+            raise ValueFault(f"{exc}; to estimate the other rows and write such rows "
+                             "unestimated, use invalid_rows='skip' (CLI: --invalid-rows "
+                             "skip)") from None
         finally:
             if writer is not None and fmt == ".parquet":
                 writer.close()
     summary.seconds = time.perf_counter() - t0
     return summary
+
+
+def _estimate_columns(fused: bool, flagged: bool) -> list[str]:
+    """The columns :func:`estimate_rows` (and the filter, the training states' flag) add."""
+    cols = [*SUMMARY_COLUMNS, "excitation"]
+    if fused:
+        cols += ["mu_fused_mean", "mu_fused_sd", "mu_fused_q05", "mu_fused_q50", "mu_fused_q95"]
+    return cols + (["beyond_training"] if flagged else [])
+
+
+def _with_invalid(out: pd.DataFrame | None, chunk: LogChunk, names: list[str]) -> pd.DataFrame:
+    """Every row of the chunk, as read, with its estimates where its values were usable
+    (``out``, None for none), NaN where not, and ``valid`` saying which."""
+    raw, valid = chunk.raw, chunk.valid
+    full = pd.DataFrame({c: pd.to_numeric(raw[c], errors="coerce").astype(np.float64)
+                         if c in ("t", "mu") else raw[c].to_numpy()
+                         for c in PASS_THROUGH if c in raw.columns})
+    for c in names:
+        if c == "beyond_training":
+            col = np.zeros(len(raw), dtype=bool)
+        else:
+            col = np.full(len(raw), np.nan)
+        if out is not None:
+            col[valid] = out[c].to_numpy()
+        full[c] = col
+    full["valid"] = valid
+    return full
 
 
 def _write(out: pd.DataFrame, tmp: Path, fmt: str, writer):

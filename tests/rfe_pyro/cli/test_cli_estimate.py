@@ -276,3 +276,56 @@ def test_an_older_run_gets_its_states_from_its_training_file_or_says_it_cannot(
     assert recorded is not None and run_state_range(older) == recorded
     gone = {**data, "files": {}}
     assert run_state_range(dataclasses.replace(run, config={**run.config, "data": gone})) is None
+
+
+def test_rows_no_estimate_can_use_are_refused_or_written_unestimated(
+        small_run: Path, log: Path, tmp_path: Path, capsys) -> None:
+    # a logger's dropouts (NaN, inf) and a lifted wheel's load of 0: refused by default in
+    # one line naming the file's row and the option, nothing written; with --invalid-rows
+    # skip every row is written in order, those rows with NaN estimates and valid False,
+    # the others as the log without those rows gives them, per sample and fused; a chunk
+    # with no usable row at all is written too
+    df = pd.read_csv(log)
+    holes = df.copy()
+    holes.loc[[5, 1500], "Fx"] = np.nan
+    holes.loc[[7], "Fy"] = np.inf
+    holes.loc[1000:1099, "Fz"] = 0.0  # a whole chunk of 100: none usable
+    bad = holes.index.isin([5, 7, 1500, *range(1000, 1100)])
+    src, kept = tmp_path / "holes.csv", tmp_path / "kept.csv"
+    holes.to_csv(src, index=False)
+    df[~bad].to_csv(kept, index=False)
+    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
+    base = ["estimate", str(small_run), "--quiet", "--chunk-rows", "100", "--data"]
+    assert main([*base, str(src), "--out", str(b)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "row 6, column 'Fx'" in err[0] and "--invalid-rows skip" in err[0]
+    assert not b.exists()
+    summ = tmp_path / "s.json"
+    assert main([*base, str(src), "--out", str(b), "--invalid-rows", "skip",
+                 "--summary", str(summ)]) == 0
+    assert main([*base, str(kept), "--out", str(a)]) == 0
+    got, want = pd.read_csv(b), pd.read_csv(a)
+    assert len(got) == len(df) and np.array_equal(got["t"], df["t"])
+    assert np.array_equal(got["valid"].to_numpy(), ~bad)
+    assert got.loc[bad, ["mu_mean", "mu_q50", "mu_fused_mean"]].isna().all().all()
+    for c in ("mu_mean", "mu_sd", "mu_q05", "mu_q95"):
+        np.testing.assert_array_equal(got.loc[~bad, c].to_numpy(), want[c].to_numpy())
+    np.testing.assert_allclose(got.loc[~bad, "mu_fused_mean"], want["mu_fused_mean"],
+                               atol=1e-9)
+    s = json.loads(summ.read_text())
+    assert s["rows"] == len(df) and s["rows_invalid"] == int(bad.sum())
+    assert s["invalid"] == {"Fx not a finite number": 2, "Fy not a finite number": 1,
+                            "Fz <= 0": 100}
+    err = [line for line in capsys.readouterr().err.splitlines() if "no estimate" in line]
+    assert len(err) == 1 and f"warning: {int(bad.sum())} rows" in err[0]
+
+
+def test_a_refusal_in_a_later_chunk_names_the_files_own_row(small_run: Path, log: Path,
+                                                            tmp_path: Path, capsys) -> None:
+    df = pd.read_csv(log)
+    df.loc[2499, "kappa"] = 12.0  # percent, on the file's data row 2500
+    src = tmp_path / "pct.csv"
+    df.to_csv(src, index=False)
+    assert main(["estimate", str(small_run), "--data", str(src), "--out",
+                 str(tmp_path / "o.csv"), "--chunk-rows", "1000", "--quiet"]) == 2
+    assert "row 2500, column 'kappa'" in capsys.readouterr().err

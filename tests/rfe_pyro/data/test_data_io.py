@@ -65,6 +65,26 @@ def test_bad_values_are_named(tmp_path: Path, row: int, col: str, value: float,
             load_table(src)
 
 
+def test_value_faults_are_the_rows_the_checks_refuse() -> None:
+    # a clean table has none; each refused value is found in its row and no other, as the
+    # fault the refusal names (NaN and inf as not finite, a load of 0 or friction below it)
+    from rfe_pyro.data.io import validate_table, value_faults
+    from rfe_pyro.data.validation import ValueFault
+
+    df = _table(12)
+    assert value_faults(df) == {}
+    df.loc[3, "Fx"], df.loc[0, "Fy"], df.loc[[2, 7], "Fz"] = np.nan, np.inf, 0.0
+    df.loc[5, "mu"], df.loc[7, "Fy"] = -0.1, np.nan
+    got = {k: np.flatnonzero(v).tolist() for k, v in value_faults(df).items()}
+    assert got == {"Fx not a finite number": [3], "Fy not a finite number": [0, 7],
+                   "Fz <= 0": [2, 7], "mu <= 0": [5]}
+    with pytest.raises(ValueFault, match="row 4, column 'Fx'"):  # column by column
+        validate_table(df, "log")
+    # a part of a file names the file's own rows
+    with pytest.raises(ValueFault, match="row 1007, column 'Fx'"):
+        validate_table(df, "log", rows=1004 + np.arange(len(df)))
+
+
 def test_missing_column_and_mapping(tmp_path: Path) -> None:
     src = tmp_path / "m.csv"
     _table().drop(columns="Fy").to_csv(src, index=False)
