@@ -344,9 +344,9 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
 
     from rfe_pyro.data.io import load_table, parse_column_map
     from rfe_pyro.data.jsonio import json_dumps
+    from rfe_pyro.data.logs import iter_log
     from rfe_pyro.data.provenance import resolve_data
     from rfe_pyro.data.validation import DataError, atomic_path
-    from rfe_pyro.inference.estimate import iter_log
     from rfe_pyro.inference.fusion_fit import (
         FusionCandidates,
         check_fusion_fit,

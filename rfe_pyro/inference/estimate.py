@@ -10,8 +10,7 @@ training states (:mod:`rfe_pyro.data.state_range`) and, with fusion, the filtere
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,17 +19,16 @@ import pandas as pd
 import torch
 from torch import nn
 
-from rfe_pyro.data.io import map_columns, validate_table, value_faults
+from rfe_pyro.data.logs import LogChunk, iter_log_chunks
 from rfe_pyro.data.schema import excitation
 from rfe_pyro.data.state_range import StateRange
 from rfe_pyro.data.tensors import TireData
-from rfe_pyro.data.validation import DataError, ValueFault, atomic_path, check_csv_header
+from rfe_pyro.data.validation import DataError, ValueFault, atomic_path
 from rfe_pyro.inference.fusion import FilterState, FusionConfig, fuse
 from rfe_pyro.inference.predict import SUMMARY_COLUMNS, posterior_summary
 
-__all__ = ["EstimateConfig", "EstimateSummary", "estimate_log", "iter_log", "iter_log_chunks",
-           "LogChunk", "estimate_rows", "FUSE_BY", "PASS_THROUGH", "INVALID_ROWS",
-           "log_prior_on"]
+__all__ = ["EstimateConfig", "EstimateSummary", "estimate_log", "estimate_rows", "FUSE_BY",
+           "PASS_THROUGH", "INVALID_ROWS", "log_prior_on"]
 
 #: how rows are grouped into filtered sequences: the columns that name one sequence
 FUSE_BY = {"wheel": ("run_id", "wheel"), "vehicle": ("run_id",), "none": None}
@@ -146,92 +144,6 @@ class EstimateSummary:
             if self.fused_abs_err or self.fused_inside:
                 d.update(fused_mae=self.fused_abs_err / n, fused_coverage_90=self.fused_inside / n)
         return d
-
-
-@dataclass(frozen=True)
-class LogChunk:
-    """One chunk of a log: ``rows``, its rows with usable values, validated (float64
-    numeric columns, alpha in rad); ``valid``, which of the chunk's rows they are;
-    ``raw``, the whole chunk as read (schema names); ``faults``, the skipped rows per
-    fault (empty unless rows are skipped)."""
-
-    rows: pd.DataFrame
-    valid: np.ndarray
-    raw: pd.DataFrame
-    faults: dict[str, int]
-
-
-def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
-                    alpha_unit: str = "rad", columns: Mapping[str, str] | None = None,
-                    skip_invalid: bool = False) -> Iterator[LogChunk]:
-    """Validated chunks of a Parquet or CSV log, each checked like a whole table (columns
-    after renaming ``columns``, schema name -> log column; finite values; units); errors
-    name the file and the file's own data row. ``skip_invalid``: rows whose values no
-    estimate can use (:func:`~rfe_pyro.data.io.value_faults`) are left out of each chunk's
-    ``rows`` and counted, not refused."""
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: no such file")
-    suffix = path.suffix.lower()
-    if suffix not in (".parquet", ".csv", ".txt"):
-        raise DataError(f"{path}: unknown format {suffix!r}; use .parquet or .csv")
-    if suffix != ".parquet":
-        _check_csv_header(path)
-    start = 0
-    with _reader(path, chunk_rows) as batches:  # closed also when a chunk is refused
-        try:
-            for df in batches:
-                raw = map_columns(df, columns, str(path)).reset_index(drop=True)
-                numbers = start + 1 + np.arange(len(raw))  # the file's data rows
-                valid, faults = np.ones(len(raw), dtype=bool), {}
-                if skip_invalid and len(raw):
-                    found = value_faults(raw)
-                    if found:
-                        valid = ~np.logical_or.reduce(list(found.values()))
-                        faults = {k: int(v.sum()) for k, v in found.items()}
-                rows = raw.iloc[:0]
-                if valid.any() or not skip_invalid:
-                    rows = validate_table(raw[valid], str(path), require, alpha_unit,
-                                          numbers[valid]).reset_index(drop=True)
-                start += len(raw)
-                yield LogChunk(rows, valid, raw, faults)
-        except pd.errors.ParserError as exc:
-            raise DataError(f"{path}: {exc}") from None
-    if start == 0:
-        raise DataError(f"{path}: the log has no data rows")
-
-
-def iter_log(path: str | Path, chunk_rows: int, require: tuple[str, ...],
-             alpha_unit: str = "rad", columns: Mapping[str, str] | None = None,
-             ) -> Iterator[pd.DataFrame]:
-    """The validated chunks of :func:`iter_log_chunks`, every row required to be usable."""
-    for chunk in iter_log_chunks(path, chunk_rows, require, alpha_unit, columns):
-        yield chunk.rows
-
-
-@contextmanager
-def _reader(path: Path, chunk_rows: int) -> Iterator[Iterator[pd.DataFrame]]:
-    if path.suffix.lower() == ".parquet":
-        import pyarrow.parquet as pq
-
-        try:
-            f = pq.ParquetFile(path)
-        except Exception as exc:  # noqa: BLE001 - any reader failure is a bad file
-            raise DataError(f"{path}: cannot read as Parquet: {exc}") from None
-        try:
-            yield (b.to_pandas() for b in f.iter_batches(chunk_rows))
-        finally:
-            f.close()
-    else:
-        with pd.read_csv(path, chunksize=chunk_rows, encoding="utf-8-sig") as r:
-            yield iter(r)
-
-
-def _check_csv_header(path: Path) -> None:
-    import csv
-
-    with open(path, newline="", encoding="utf-8-sig") as f:
-        check_csv_header(next(csv.reader(f), None), str(path))
 
 
 @torch.no_grad()

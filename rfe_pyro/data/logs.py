@@ -1,0 +1,104 @@
+"""Measurement logs read in chunks, each validated like a whole table, so that a log of any
+length is read in bounded memory; rows whose values no estimate can use may be left out of
+each chunk and counted instead of refused (``rfe estimate --invalid-rows skip``)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from rfe_pyro.data.io import map_columns, validate_table, value_faults
+from rfe_pyro.data.validation import DataError, check_csv_header
+
+__all__ = ["LogChunk", "iter_log_chunks", "iter_log"]
+
+
+@dataclass(frozen=True)
+class LogChunk:
+    """One chunk of a log: ``rows``, its rows with usable values, validated (float64
+    numeric columns, alpha in rad); ``valid``, which of the chunk's rows they are;
+    ``raw``, the whole chunk as read (schema names); ``faults``, the skipped rows per
+    fault (empty unless rows are skipped)."""
+
+    rows: pd.DataFrame
+    valid: np.ndarray
+    raw: pd.DataFrame
+    faults: dict[str, int]
+
+
+def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
+                    alpha_unit: str = "rad", columns: Mapping[str, str] | None = None,
+                    skip_invalid: bool = False) -> Iterator[LogChunk]:
+    """Validated chunks of a Parquet or CSV log, each checked like a whole table (columns
+    after renaming ``columns``, schema name -> log column; finite values; units); errors
+    name the file and the file's own data row. ``skip_invalid``: rows whose values no
+    estimate can use (:func:`~rfe_pyro.data.io.value_faults`) are left out of each chunk's
+    ``rows`` and counted, not refused."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: no such file")
+    suffix = path.suffix.lower()
+    if suffix not in (".parquet", ".csv", ".txt"):
+        raise DataError(f"{path}: unknown format {suffix!r}; use .parquet or .csv")
+    if suffix != ".parquet":
+        _check_csv_header(path)
+    start = 0
+    with _reader(path, chunk_rows) as batches:  # closed also when a chunk is refused
+        try:
+            for df in batches:
+                raw = map_columns(df, columns, str(path)).reset_index(drop=True)
+                numbers = start + 1 + np.arange(len(raw))  # the file's data rows
+                valid, faults = np.ones(len(raw), dtype=bool), {}
+                if skip_invalid and len(raw):
+                    found = value_faults(raw)
+                    if found:
+                        valid = ~np.logical_or.reduce(list(found.values()))
+                        faults = {k: int(v.sum()) for k, v in found.items()}
+                rows = raw.iloc[:0]
+                if valid.any() or not skip_invalid:
+                    rows = validate_table(raw[valid], str(path), require, alpha_unit,
+                                          numbers[valid]).reset_index(drop=True)
+                start += len(raw)
+                yield LogChunk(rows, valid, raw, faults)
+        except pd.errors.ParserError as exc:
+            raise DataError(f"{path}: {exc}") from None
+    if start == 0:
+        raise DataError(f"{path}: the log has no data rows")
+
+
+def iter_log(path: str | Path, chunk_rows: int, require: tuple[str, ...],
+             alpha_unit: str = "rad", columns: Mapping[str, str] | None = None,
+             ) -> Iterator[pd.DataFrame]:
+    """The validated chunks of :func:`iter_log_chunks`, every row required to be usable."""
+    for chunk in iter_log_chunks(path, chunk_rows, require, alpha_unit, columns):
+        yield chunk.rows
+
+
+@contextmanager
+def _reader(path: Path, chunk_rows: int) -> Iterator[Iterator[pd.DataFrame]]:
+    if path.suffix.lower() == ".parquet":
+        import pyarrow.parquet as pq
+
+        try:
+            f = pq.ParquetFile(path)
+        except Exception as exc:  # noqa: BLE001 - any reader failure is a bad file
+            raise DataError(f"{path}: cannot read as Parquet: {exc}") from None
+        try:
+            yield (b.to_pandas() for b in f.iter_batches(chunk_rows))
+        finally:
+            f.close()
+    else:
+        with pd.read_csv(path, chunksize=chunk_rows, encoding="utf-8-sig") as r:
+            yield iter(r)
+
+
+def _check_csv_header(path: Path) -> None:
+    import csv
+
+    with open(path, newline="", encoding="utf-8-sig") as f:
+        check_csv_header(next(csv.reader(f), None), str(path))
