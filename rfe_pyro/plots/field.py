@@ -12,7 +12,9 @@ __all__ = ["plot_mu_over_time"]
 def plot_mu_over_time(est: pd.DataFrame, title: str = "") -> Figure:
     """mu over time for one sequence of ``rfe estimate``'s output: the per-sample posterior
     mean with its 90 % band (light), the fused one (dark) and ``mu`` (the truth) if present;
-    below, the excitation level (samples under 1 carry little information)."""
+    shaded, the times whose rows lie beyond the run's training states (``beyond_training``:
+    extrapolations) and whose rows were not estimated (``valid`` False); below, the
+    excitation level (samples under 1 carry little information)."""
     t = est["t"].to_numpy() if "t" in est else np.arange(len(est), dtype=float)
     fig = Figure(figsize=(9, 5.2), constrained_layout=True)
     ax, ex = fig.subplots(2, 1, sharex=True, height_ratios=(3, 1))
@@ -25,6 +27,13 @@ def plot_mu_over_time(est: pd.DataFrame, title: str = "") -> Figure:
         ax.plot(t, est["mu_fused_mean"], color="tab:orange", lw=1.4, label="fused, mean")
     if "mu" in est:
         ax.plot(t, est["mu"], color="k", lw=1.2, ls="--", label="true mu")
+    for column, flagged, color, label in (("beyond_training", True, "tab:red",
+                                           "beyond the training states"),
+                                          ("valid", False, "0.5", "not estimated")):
+        if column in est and (mask := est[column].to_numpy() == flagged).any():
+            # one collection for every stretch, however many (the axis' full height)
+            ax.fill_between(t, 0, 1, where=mask, step="mid", color=color, alpha=0.15, lw=0,
+                            transform=ax.get_xaxis_transform(), label=label)
     ax.set_ylabel("friction mu")
     ax.set_ylim(0, 1.5)
     ax.legend(loc="upper right", fontsize=8, ncols=3)
