@@ -158,7 +158,7 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
 def _warn_beyond(s: dict, states, run: Path) -> None:
     """One line on stderr for the rows beyond the run's training states (what lies beyond,
     and what the log's loads suggest), or for a run that cannot tell."""
-    from rfe_pyro.data.state_range import load_unit_hint
+    from rfe_pyro.data.state_range import BEYOND_WARN_SHARE, load_unit_hint
 
     if states is None:
         print(f"note: {run} records no training states and its training file is not found: "
@@ -167,12 +167,12 @@ def _warn_beyond(s: dict, states, run: Path) -> None:
     if not (n := s["rows_beyond_training"]):
         return
     ways = ", ".join(f"{way} {k:,}" for way, k in s["beyond_training"].items() if k)
-    line = (f"warning: {n:,} rows ({100 * n / s['rows']:.1f} %) lie beyond the states the "
+    hint = load_unit_hint(s["load_median"], states)
+    level = "warning" if hint or n >= BEYOND_WARN_SHARE * s["rows"] else "note"
+    line = (f"{level}: {n:,} rows ({100 * n / s['rows']:.1f} %) lie beyond the states the "
             f"estimator was trained and checked on ({states.describe()}; beyond: {ways}; "
             "column beyond_training): its estimates there are extrapolations")
-    if hint := load_unit_hint(s["load_median"], states):
-        line += f"; {hint}"
-    print(line, file=sys.stderr)
+    print(line + (f"; {hint}" if hint else ""), file=sys.stderr)
 
 
 def _first_sequence(out, kept: list):

@@ -239,11 +239,15 @@ def test_rows_beyond_the_training_states_are_flagged_and_loads_in_kgf_named(
     train = load_table(small_dataset / "train.parquet")
     recorded = StateRange.from_dict(load_run(small_run).config["data"]["states"])
     assert recorded == StateRange.of_frame(train)
-    own, kgf = tmp_path / "own.csv", tmp_path / "kgf.csv"
+    own, kgf, few = tmp_path / "own.csv", tmp_path / "kgf.csv", tmp_path / "few.csv"
     rows = train[train["run_id"].isin(train["run_id"].unique()[:2])]
     rows.to_csv(own, index=False)
     rows.assign(**{c: rows[c] / 9.80665 for c in ("Fz", "Fx", "Fy")}).to_csv(kgf, index=False)
-    for src, want in ((own, 0), (kgf, len(rows))):
+    heavy = rows.copy()  # a few rows above the training's loads: a note, not a warning
+    heavy.iloc[:10, heavy.columns.get_loc("Fz")] = 1.2 * recorded.fz_max
+    heavy.to_csv(few, index=False)
+    assert 10 < 0.01 * len(rows)
+    for src, want in ((own, 0), (kgf, len(rows)), (few, 10)):
         out, summ = tmp_path / f"est_{src.stem}.csv", tmp_path / f"{src.stem}.json"
         assert main(["estimate", str(small_run), "--data", str(src), "--out", str(out),
                      "--summary", str(summ), "--quiet"]) == 0
@@ -251,9 +255,13 @@ def test_rows_beyond_the_training_states_are_flagged_and_loads_in_kgf_named(
         assert s["rows_beyond_training"] == int(est["beyond_training"].sum()) == want
         assert s["training_states"] == recorded.to_dict()
         err = [line for line in capsys.readouterr().err.splitlines() if "beyond" in line]
-        if want:
+        if src == kgf:
             assert s["beyond_training"]["Fz below"] == want
-            assert len(err) == 1 and "in kgf" in err[0] and "9.80665" in err[0], err
+            assert len(err) == 1 and err[0].startswith("warning: ") and "in kgf" in err[0] \
+                and "9.80665" in err[0], err
+        elif src == few:
+            assert s["beyond_training"]["Fz above"] == want
+            assert len(err) == 1 and err[0].startswith("note: ") and "kgf" not in err[0], err
         else:
             assert err == [] and not any(s["beyond_training"].values())
     # the test log (other maneuvers) sits mostly within: the flag is not a blanket
