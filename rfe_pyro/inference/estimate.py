@@ -37,8 +37,12 @@ PASS_THROUGH = ("run_id", "wheel", "t", "mu")
 #: what becomes of rows whose values no estimate can use (NaN, a lifted wheel's load of 0):
 #: the log is refused, naming the first; or they are written unestimated (``valid`` False)
 INVALID_ROWS = ("refuse", "skip")
-#: rows per piece of the read-out (the fusion grid's N x 481 log_prob temporaries)
-_PIECE = 8192
+#: rows per piece of the read-out: the fusion grid's log densities make (481, rows, K)
+#: temporaries for a K-component mixture, which at 1,024 rows stay near the cache's size
+#: (12 MB for K = 6): on the demo's run, 20,072 rows' grid terms 1.2-1.4 s against 2.9-3.2 s
+#: at 8,192 rows, `rfe estimate` 1.7-2.2 s against 3.7, the same bytes (each element's ops
+#: are its own)
+_PIECE = 1024
 
 
 @dataclass(frozen=True)

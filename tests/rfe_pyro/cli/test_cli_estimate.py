@@ -337,3 +337,21 @@ def test_a_refusal_in_a_later_chunk_names_the_files_own_row(small_run: Path, log
     assert main(["estimate", str(small_run), "--data", str(src), "--out",
                  str(tmp_path / "o.csv"), "--chunk-rows", "1000", "--quiet"]) == 2
     assert "row 2500, column 'kappa'" in capsys.readouterr().err
+
+
+def test_the_read_outs_pieces_do_not_change_a_bit(small_run: Path, log: Path,
+                                                 monkeypatch) -> None:
+    # the pieces only bound the grid's temporaries (and keep them near the cache's size):
+    # every element's ops are its own, so any piece size gives the same bytes
+    from rfe_pyro.data.logs import iter_log
+    from rfe_pyro.inference import estimate as E
+
+    run = load_run(small_run)
+    df = next(iter_log(log, 1 << 20, ("kappa", "alpha", "Fz", "Fx", "Fy")))
+    grid = E.FusionConfig().points()
+    got = []
+    for piece in (E._PIECE, 97):
+        monkeypatch.setattr(E, "_PIECE", piece)
+        got.append(E.estimate_rows(run.model, run.guide, df, ("Fx", "Fy"), grid))
+    pd.testing.assert_frame_equal(got[0][0], got[1][0], check_exact=True)
+    np.testing.assert_array_equal(got[0][1], got[1][1])
