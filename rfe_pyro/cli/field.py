@@ -344,9 +344,9 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
 
     from rfe_pyro.data.io import load_table, parse_column_map
     from rfe_pyro.data.jsonio import json_dumps
-    from rfe_pyro.data.logs import iter_log
+    from rfe_pyro.data.logs import iter_log_chunks
     from rfe_pyro.data.provenance import resolve_data
-    from rfe_pyro.data.validation import DataError, atomic_path
+    from rfe_pyro.data.validation import DataError, ValueFault, atomic_path
     from rfe_pyro.inference.fusion_fit import (
         FusionCandidates,
         check_fusion_fit,
@@ -361,9 +361,11 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
     check_file_target(args.out, "--out", args.force)
     if args.data is not None and not args.data.is_file():
         raise CLIError(f"--data {args.data}: no such file (a .parquet or .csv log with mu)")
-    if args.data is None and (args.columns or args.alpha_unit != "rad"):
-        raise CLIError("--columns and --alpha-unit describe --data's log; the run's own "
-                       "validation runs are read as it was trained: drop them or pass --data")
+    if args.data is None and (args.columns or args.alpha_unit != "rad"
+                              or args.invalid_rows != "refuse"):
+        raise CLIError("--columns, --alpha-unit and --invalid-rows describe --data's log; the "
+                       "run's own validation runs are read as it was trained: drop them or "
+                       "pass --data")
     identity = _run_identity(args.run)
     try:
         candidates = FusionCandidates(**{k: tuple(v) for k in ("temper", "drift", "hazard",
@@ -387,9 +389,18 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
             raise CLIError(f"rfe fusion-fit {args.run}: {exc} (--data)") from None
         source = f"the run's validation runs of {train}"
     else:
-        df = pd.concat(list(iter_log(args.data, 1 << 20, require, args.alpha_unit,
-                                     parse_column_map(args.columns))), ignore_index=True)
+        try:
+            chunks = list(iter_log_chunks(args.data, 1 << 20, require, args.alpha_unit,
+                                          parse_column_map(args.columns),
+                                          skip_invalid=args.invalid_rows == "skip"))
+        except ValueFault as exc:
+            raise DataError(f"{exc}; to fit on the other rows, pass --invalid-rows skip"
+                            ) from None
+        df = pd.concat([c.rows for c in chunks], ignore_index=True)
         source = str(args.data)
+        if skipped := sum(int((~c.valid).sum()) for c in chunks):
+            print(f"note: {skipped:,} rows of {source} had values no estimate can use and "
+                  "were left out of the fit (--invalid-rows skip)", file=sys.stderr)
     if "mu" not in df.columns or not df["mu"].notna().all():
         raise DataError(f"{source}: needs the true mu on every row to fit the fusion")
     if len(df) > args.max_rows:
@@ -426,7 +437,7 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
 
 
 def add_fusion_fit(sub) -> None:
-    from rfe_pyro.inference.estimate import FUSE_BY
+    from rfe_pyro.inference.estimate import FUSE_BY, INVALID_ROWS
     from rfe_pyro.inference.fusion_fit import RULES, FusionCandidates
 
     c = FusionCandidates()
@@ -447,6 +458,10 @@ def add_fusion_fit(sub) -> None:
                     f"kappa=SR,alpha=SA (default: the schema's names){NEGATED_COLUMN}")
     ff.add_argument("--alpha-unit", choices=("rad", "deg"), default="rad",
                     help="unit of --data's slip-angle column")
+    ff.add_argument("--invalid-rows", choices=INVALID_ROWS, default="refuse",
+                    help="--data's rows whose values no estimate can use (NaN or inf, a load "
+                    "or friction not above 0): refuse the log naming the first, or skip: "
+                    "leave them out of the fit (the filter drifts across the gap by t)")
     ff.add_argument("--fuse", choices=tuple(k for k, v in FUSE_BY.items() if v is not None),
                     default="wheel", help="filter per run and wheel, or per run")
     for name in ("temper", "drift", "hazard", "floor"):

@@ -40,8 +40,10 @@ INVALID_ROWS = ("refuse", "skip")
 #: rows per piece of the read-out: the fusion grid's log densities make (481, rows, K)
 #: temporaries for a K-component mixture, which at 1,024 rows stay near the cache's size
 #: (12 MB for K = 6): on the demo's run, 20,072 rows' grid terms 1.2-1.4 s against 2.9-3.2 s
-#: at 8,192 rows, `rfe estimate` 1.7-2.2 s against 3.7, the same bytes (each element's ops
-#: are its own)
+#: at 8,192 rows, `rfe estimate` 1.7-2.2 s against 3.7, the same bytes here (each element's
+#: ops are its own; see data.tensors.rows_per_chunk for the last bit). Not CHUNK_BYTES'
+#: size (34 rows): each piece also runs the guide's networks, which smaller pieces slow
+#: (256 rows 1.34-1.38 s, 512 rows 1.13-1.15 s, 1,024 1.22-1.36 s)
 _PIECE = 1024
 
 

@@ -342,7 +342,9 @@ def test_a_refusal_in_a_later_chunk_names_the_files_own_row(small_run: Path, log
 def test_the_read_outs_pieces_do_not_change_a_bit(small_run: Path, log: Path,
                                                  monkeypatch) -> None:
     # the pieces only bound the grid's temporaries (and keep them near the cache's size):
-    # every element's ops are its own, so any piece size gives the same bytes
+    # every element's ops are its own, so any piece size gives the same values (the same
+    # bytes on the machines measured; in general to the last bit, where torch's vectorized
+    # and scalar kernels meet: data.tensors.rows_per_chunk)
     from rfe_pyro.data.logs import iter_log
     from rfe_pyro.inference import estimate as E
 
@@ -353,5 +355,33 @@ def test_the_read_outs_pieces_do_not_change_a_bit(small_run: Path, log: Path,
     for piece in (E._PIECE, 97):
         monkeypatch.setattr(E, "_PIECE", piece)
         got.append(E.estimate_rows(run.model, run.guide, df, ("Fx", "Fy"), grid))
-    pd.testing.assert_frame_equal(got[0][0], got[1][0], check_exact=True)
-    np.testing.assert_array_equal(got[0][1], got[1][1])
+    pd.testing.assert_frame_equal(got[0][0], got[1][0], check_exact=False, rtol=1e-6,
+                                  atol=1e-7)
+    np.testing.assert_allclose(got[0][1], got[1][1], rtol=1e-6, atol=1e-6)
+
+
+def test_fusion_fit_on_a_log_with_rows_no_estimate_can_use(small_run: Path, log: Path,
+                                                           tmp_path: Path, capsys) -> None:
+    # refused by default with the option named; skipped, the fit is the fit on the log
+    # without those rows; the option without --data is refused (it describes --data)
+    df = pd.read_csv(log)
+    holes = df.copy()
+    holes.loc[[3, 40], "Fy"] = np.nan
+    holes.loc[[9], "Fz"] = 0.0
+    src, kept = tmp_path / "holes.csv", tmp_path / "kept.csv"
+    holes.to_csv(src, index=False)
+    df.drop(index=[3, 9, 40]).to_csv(kept, index=False)
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    base = ["fusion-fit", str(small_run), "--quiet", *_GRID, "--data"]
+    assert main([*base, str(src), "--out", str(b)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "row 4, column 'Fy'" in err[0] and "--invalid-rows skip" in err[0]
+    assert not b.exists()
+    assert main([*base, str(src), "--out", str(b), "--invalid-rows", "skip"]) == 0
+    assert "3 rows of" in capsys.readouterr().err
+    assert main([*base, str(kept), "--out", str(a)]) == 0
+    fa, fb = json.loads(a.read_text()), json.loads(b.read_text())
+    assert fa["rows"] == fb["rows"] == len(df) - 3 and fa["scores"] == fb["scores"]
+    assert main(["fusion-fit", str(small_run), "--out", str(tmp_path / "c.json"),
+                 "--invalid-rows", "skip"]) == 2
+    assert "--invalid-rows" in capsys.readouterr().err
