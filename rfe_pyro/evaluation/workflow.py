@@ -15,7 +15,7 @@ from rfe_pyro.inference.runs import LoadedRun
 from rfe_pyro.inference.workflow import load_run, run_state_range
 
 __all__ = ["RunData", "run_data", "evaluate_run", "true_tire", "close_figures",
-           "dataset_references"]
+           "dataset_references", "training_records"]
 
 
 @dataclass
@@ -119,13 +119,7 @@ def evaluate_run(run_dir: str | Path, data: RunData, config=None,
     ev = evaluate(run.model, run.guide, run.baseline, frames, observe, tire, noise, mu_mode,
                   cfg, references)
     ev.metrics["data"] = data.files
-    ev.metrics["training"] = run.history.get("convergence", {})
-    if refit := (run.history.get("guide_fit") or {}).get("convergence"):
-        ev.metrics["guide_refit"] = refit
-    if calibration := run.history.get("prior_calibration"):
-        ev.metrics["prior_calibration"] = calibration  # how the prior's weight was fitted
-    if envelope := (run.history.get("guide_fit") or {}).get("envelope_check"):
-        ev.metrics["envelope_check"] = envelope  # the training's, from its history
+    ev.metrics.update(training_records(run.history))
     if (states := run_state_range(run)) is not None:
         ev.metrics["beyond_training"] = beyond_training(ev.rows["test"], states)
     if note is not None:
@@ -159,6 +153,21 @@ def evaluate_run(run_dir: str | Path, data: RunData, config=None,
         (tmp / "report.md").write_text(render_report(ev.metrics, title, list(figs)) + extra)
     close_figures(figs)
     return ev, out, note
+
+
+def training_records(history: dict) -> dict:
+    """What an evaluation's metrics.json carries from the run's history.json: the fit's and
+    the refit's convergence, how the prior's population weight was fitted and the training's
+    envelope check, without the timings (:data:`~rfe_pyro.inference.runs.TIMING_KEYS`: how
+    long, not what), so that one seed's evaluations are the same bytes."""
+    from rfe_pyro.inference.runs import without_timing
+
+    refit = history.get("guide_fit") or {}
+    records = {"training": history.get("convergence", {}),
+               "guide_refit": refit.get("convergence"),
+               "prior_calibration": history.get("prior_calibration"),
+               "envelope_check": refit.get("envelope_check")}
+    return {k: without_timing(v) for k, v in records.items() if v or k == "training"}
 
 
 def _tire_fit(model, table: pd.DataFrame, meta: dict | None):

@@ -184,3 +184,23 @@ def test_rows_beyond_are_scored_apart_both_ways() -> None:
     line = beyond_lines({"beyond_training": b})[0]
     assert f"{b['rows']:,} test rows" in line and "0.0 / 0.0 / 0.0 %" in line
     assert "extrapolations" in line
+
+
+def test_metrics_carry_the_trainings_records_without_its_timings() -> None:
+    # one seed's evaluations are the same bytes: what the training found comes along, how
+    # long it took does not (two demos of one seed differed in prior_calibration.seconds)
+    from rfe_pyro.evaluation.workflow import training_records
+
+    history = {"convergence": {"converged": True, "seconds": 3.0},
+               "prior_calibration": {"population_weight": 0.26, "seconds": 16.3},
+               "guide_fit": {"convergence": {"converged": True},
+                             "envelope_check": {"envelope_kl_mean": 0.1}, "seconds": 150.0,
+                             "workers": 1},
+               "seconds": 212.9}
+    got = training_records(history)
+    assert got == {"training": {"converged": True}, "guide_refit": {"converged": True},
+                   "prior_calibration": {"population_weight": 0.26},
+                   "envelope_check": {"envelope_kl_mean": 0.1}}
+    # a run without a refit or a learned prior: the fit's record alone
+    assert training_records({"convergence": {"converged": False}}) == {
+        "training": {"converged": False}}
