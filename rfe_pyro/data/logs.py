@@ -60,7 +60,9 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
                         valid = ~np.logical_or.reduce(list(found.values()))
                         faults = {k: int(v.sum()) for k, v in found.items()}
                 rows = raw.iloc[:0]
-                if valid.any() or not skip_invalid:
+                if valid.all():  # no copy where every row is usable
+                    rows = validate_table(raw, str(path), require, alpha_unit, numbers)
+                elif valid.any():
                     rows = validate_table(raw[valid], str(path), require, alpha_unit,
                                           numbers[valid]).reset_index(drop=True)
                 start += len(raw)

@@ -151,7 +151,7 @@ def row_faults(df: pd.DataFrame, finite: Iterable[str], positive: Iterable[str],
         out[f"{c} not a finite number"] = _FAULTS["not a finite number"](_values(df, c))
     for c in positive:
         x = _values(df, c)
-        out[f"{c} <= 0"] = np.isfinite(x) & ~(x > 0)
+        out[f"{c} <= 0"] = np.isfinite(x) & _FAULTS["must be > 0"](x)
     return {k: v for k, v in out.items() if v.any()}
 
 

@@ -37,6 +37,8 @@ PASS_THROUGH = ("run_id", "wheel", "t", "mu")
 #: what becomes of rows whose values no estimate can use (NaN, a lifted wheel's load of 0):
 #: the log is refused, naming the first; or they are written unestimated (``valid`` False)
 INVALID_ROWS = ("refuse", "skip")
+#: the fused posterior's read-outs, written as ``mu_fused_<name>``
+_FUSED = ("mean", "sd", "q05", "q50", "q95")
 #: rows per piece of the read-out: the fusion grid's log densities make (481, rows, K)
 #: temporaries for a K-component mixture, which at 1,024 rows stay near the cache's size
 #: (12 MB for K = 6): on the demo's run, 20,072 rows' grid terms 1.2-1.4 s against 2.9-3.2 s
@@ -205,7 +207,7 @@ class _Fuser:
         keys = [c for c in self.by if c in df.columns]
         groups = (df.groupby(keys, sort=False).indices if keys
                   else {(): np.arange(len(df))})
-        cols = {k: np.empty(len(df)) for k in ("mean", "sd", "q05", "q50", "q95")}
+        cols = {k: np.empty(len(df)) for k in _FUSED}
         for key, idx in groups.items():
             key = key if isinstance(key, tuple) else (key,)
             prev = self.states.get(key)
@@ -224,8 +226,7 @@ class _Fuser:
                                          self.states.get(key))
             for k in cols:
                 cols[k][idx] = res[k]
-        out["mu_fused_mean"], out["mu_fused_sd"] = cols["mean"], cols["sd"]
-        for k in ("q05", "q50", "q95"):
+        for k in _FUSED:
             out[f"mu_fused_{k}"] = cols[k]
 
 
@@ -291,7 +292,7 @@ def _estimate_columns(fused: bool, flagged: bool) -> list[str]:
     """The columns :func:`estimate_rows` (and the filter, the training states' flag) add."""
     cols = [*SUMMARY_COLUMNS, "excitation"]
     if fused:
-        cols += ["mu_fused_mean", "mu_fused_sd", "mu_fused_q05", "mu_fused_q50", "mu_fused_q95"]
+        cols += [f"mu_fused_{k}" for k in _FUSED]
     return cols + (["beyond_training"] if flagged else [])
 
 
