@@ -121,6 +121,8 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
     s = summary.to_dict()
     print(f"estimated {s['rows']:,} rows in {s['seconds']:.1f} s "
           f"({s['rows_per_second']:,.0f} rows/s); wrote {args.out}")
+    if summary.csv is not None and not summary.csv.is_default:
+        print(f"note: read {args.data} as {summary.csv.describe()}", file=sys.stderr)
     if n := s["rows_below_zero"]:
         print(f"warning: {n:,} rows ({100 * n / s['rows']:.1f} %) have a median friction below "
               "0 (mu_q50 < 0), which no road has: the estimator's own error there, or forces "

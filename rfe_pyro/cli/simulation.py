@@ -20,7 +20,8 @@ __all__ = ["add_tire", "add_simulate"]
 
 
 def _cmd_tire(args: argparse.Namespace) -> None:
-    from rfe_pyro.data.validation import atomic_path, read_csv_strict
+    from rfe_pyro.data.csvfiles import read_csv_strict
+    from rfe_pyro.data.validation import atomic_path
     from rfe_pyro.physics.tir import read_tir
     from rfe_pyro.physics.tire_table import evaluate_table
 

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from rfe_pyro.data.csvfiles import read_csv_strict
 from rfe_pyro.data.schema import OPTIONAL_NUMERIC, REQUIRED
 from rfe_pyro.data.validation import (
     DataError,
@@ -33,7 +34,6 @@ from rfe_pyro.data.validation import (
     check_positive,
     check_signs,
     check_units,
-    read_csv_strict,
     require_columns,
     row_faults,
     row_number,
@@ -156,7 +156,8 @@ def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUI
 
 def load_table(path: str | Path, columns: Mapping[str, str] | None = None,
                require: Sequence[str] = REQUIRED, alpha_unit: str = "rad") -> pd.DataFrame:
-    """Read a Parquet or CSV file into the schema, renaming ``columns`` (schema -> file).
+    """Read a Parquet or CSV file into the schema, renaming ``columns`` (schema -> file);
+    a CSV in its own separator and decimal mark (:func:`~rfe_pyro.data.csvfiles.sniff_csv`).
 
     Raises :class:`~rfe_pyro.validation.DataError` naming the file, row and column.
     """

@@ -12,8 +12,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from rfe_pyro.data.csvfiles import CsvFormat, check_csv_header, check_marks, sniff_csv
 from rfe_pyro.data.io import map_columns, validate_table, value_faults
-from rfe_pyro.data.validation import DataError, check_csv_header
+from rfe_pyro.data.validation import DataError
 
 __all__ = ["LogChunk", "iter_log_chunks", "iter_log"]
 
@@ -23,12 +24,14 @@ class LogChunk:
     """One chunk of a log: ``rows``, its rows with usable values, validated (float64
     numeric columns, alpha in rad); ``valid``, which of the chunk's rows they are;
     ``raw``, the whole chunk as read (schema names); ``faults``, the skipped rows per
-    fault (empty unless rows are skipped)."""
+    fault (empty unless rows are skipped); ``csv``, the CSV's separator and decimal mark
+    (None for Parquet)."""
 
     rows: pd.DataFrame
     valid: np.ndarray
     raw: pd.DataFrame
     faults: dict[str, int]
+    csv: CsvFormat | None = None
 
 
 def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
@@ -36,7 +39,8 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
                     skip_invalid: bool = False) -> Iterator[LogChunk]:
     """Validated chunks of a Parquet or CSV log, each checked like a whole table (columns
     after renaming ``columns``, schema name -> log column; finite values; units); errors
-    name the file and the file's own data row. ``skip_invalid``: rows whose values no
+    name the file and the file's own data row. A CSV is read in its own separator and
+    decimal mark (:func:`~rfe_pyro.data.csvfiles.sniff_csv`). ``skip_invalid``: rows whose values no
     estimate can use (:func:`~rfe_pyro.data.io.value_faults`) are left out of each chunk's
     ``rows`` and counted, not refused."""
     path = Path(path)
@@ -45,12 +49,16 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
     suffix = path.suffix.lower()
     if suffix not in (".parquet", ".csv", ".txt"):
         raise DataError(f"{path}: unknown format {suffix!r}; use .parquet or .csv")
+    fmt = None
     if suffix != ".parquet":
-        _check_csv_header(path)
+        fmt = sniff_csv(path)
+        _check_csv_header(path, fmt)
     start = 0
-    with _reader(path, chunk_rows) as batches:  # closed also when a chunk is refused
+    with _reader(path, chunk_rows, fmt) as batches:  # closed also when a chunk is refused
         try:
             for df in batches:
+                if fmt is not None:
+                    check_marks(df, fmt, str(path), start + 1)
                 raw = map_columns(df, columns, str(path)).reset_index(drop=True)
                 numbers = start + 1 + np.arange(len(raw))  # the file's data rows
                 valid, faults = np.ones(len(raw), dtype=bool), {}
@@ -66,7 +74,7 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
                     rows = validate_table(raw[valid], str(path), require, alpha_unit,
                                           numbers[valid]).reset_index(drop=True)
                 start += len(raw)
-                yield LogChunk(rows, valid, raw, faults)
+                yield LogChunk(rows, valid, raw, faults, fmt)
         except pd.errors.ParserError as exc:
             raise DataError(f"{path}: {exc}") from None
     if start == 0:
@@ -82,7 +90,8 @@ def iter_log(path: str | Path, chunk_rows: int, require: tuple[str, ...],
 
 
 @contextmanager
-def _reader(path: Path, chunk_rows: int) -> Iterator[Iterator[pd.DataFrame]]:
+def _reader(path: Path, chunk_rows: int, fmt: CsvFormat | None,
+            ) -> Iterator[Iterator[pd.DataFrame]]:
     if path.suffix.lower() == ".parquet":
         import pyarrow.parquet as pq
 
@@ -95,12 +104,13 @@ def _reader(path: Path, chunk_rows: int) -> Iterator[Iterator[pd.DataFrame]]:
         finally:
             f.close()
     else:
-        with pd.read_csv(path, chunksize=chunk_rows, encoding="utf-8-sig") as r:
+        with pd.read_csv(path, chunksize=chunk_rows, sep=fmt.sep, decimal=fmt.decimal,
+                         encoding="utf-8-sig") as r:
             yield iter(r)
 
 
-def _check_csv_header(path: Path) -> None:
+def _check_csv_header(path: Path, fmt: CsvFormat) -> None:
     import csv
 
     with open(path, newline="", encoding="utf-8-sig") as f:
-        check_csv_header(next(csv.reader(f), None), str(path))
+        check_csv_header(next(csv.reader(f, delimiter=fmt.sep), None), str(path))

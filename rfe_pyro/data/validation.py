@@ -17,9 +17,13 @@ from rfe_pyro.data.outputs import ordinary_mode
 
 __all__ = ["DataError", "ValueFault", "require_columns", "check_finite", "check_positive",
            "row_faults", "row_number", "atomic_path",
-           "read_csv_strict", "check_units", "check_signs", "sign_agreement", "slip_stiffness",
+           "DECIMAL_COMMA", "check_units", "check_signs", "sign_agreement", "slip_stiffness",
            "has_section", "write_section", "FORCE_SIGNS", "AXES"]
 
+#: a number written with a decimal comma (``0,25``, ``-1,5e3``), which a comma-separated
+#: file cannot hold unquoted (:mod:`rfe_pyro.data.csvfiles` reads it where the separator is
+#: another)
+DECIMAL_COMMA = re.compile(r"^\s*[+-]?(?:\d+,\d*|,\d+)(?:[eE][+-]?\d+)?\s*$")
 #: the friction labels a tire-road pair can have (Magic Formula LMUX = LMUY scale)
 MU_RANGE = (0.0, 2.0)
 #: a passenger-car or truck tire's normal load is kilonewtons; a median below this, in N,
@@ -130,8 +134,11 @@ def check_finite(df: pd.DataFrame, columns: Iterable[str], source: str,
     """Every value a finite number; else name the first bad row (the file's, given
     ``rows``: see :func:`row_number`) and column."""
     for i, c, v in _first_bad(df, columns, _FAULTS["not a finite number"]):
+        hint = ("; it has a decimal comma, which a comma-separated file cannot hold: write "
+                "the numbers with a point, or separate the fields with ';' (read with decimal "
+                "commas)") if isinstance(v, str) and DECIMAL_COMMA.match(v) else ""
         raise ValueFault(f"{_where(source, row_number(rows, i), c)}: value {v!r} is not a "
-                         "finite number")
+                         f"finite number{hint}")
 
 
 def check_positive(df: pd.DataFrame, columns: Iterable[str], source: str,
@@ -153,43 +160,6 @@ def row_faults(df: pd.DataFrame, finite: Iterable[str], positive: Iterable[str],
         x = _values(df, c)
         out[f"{c} <= 0"] = np.isfinite(x) & _FAULTS["must be > 0"](x)
     return {k: v for k, v in out.items() if v.any()}
-
-
-def check_csv_header(header: list[str] | None, source: str) -> list[str]:
-    """A CSV's header row, refused when absent or when a column name repeats."""
-    from collections import Counter
-
-    if not header:
-        raise DataError(f"{source}: the file is empty")
-    dups = [c for c, n in Counter(header).items() if n > 1]
-    if dups:
-        raise DataError(f"{source}, line 1: duplicate column name(s) "
-                        f"{', '.join(map(repr, dups))}; rename them so each is unique")
-    return header
-
-
-def read_csv_strict(path: str | Path, source: str | None = None) -> pd.DataFrame:
-    """Read a CSV, refusing what pandas would accept silently: an empty or header-only
-    file, duplicate column names, and rows with more or fewer fields than the header
-    (which shift columns)."""
-    import csv
-
-    source = source or str(path)
-    with open(path, newline="", encoding="utf-8-sig") as f:
-        reader = csv.reader(f)
-        header = check_csv_header(next(reader, None), source)
-        rows = 0
-        for row in reader:
-            if not row:
-                continue
-            rows += 1
-            if len(row) != len(header):
-                raise DataError(f"{source}, line {reader.line_num}: {len(row)} fields, the "
-                                f"header has {len(header)}; fix that row (a stray comma or "
-                                "a missing value shifts the columns)")
-    if rows == 0:
-        raise DataError(f"{source}: only a header, no data rows")
-    return pd.read_csv(path, encoding="utf-8-sig")
 
 
 def slip_stiffness(slip: np.ndarray, force: np.ndarray, fz: np.ndarray,

@@ -19,6 +19,7 @@ import pandas as pd
 import torch
 from torch import nn
 
+from rfe_pyro.data.csvfiles import CsvFormat
 from rfe_pyro.data.logs import LogChunk, iter_log_chunks
 from rfe_pyro.data.schema import excitation
 from rfe_pyro.data.state_range import StateRange
@@ -90,7 +91,8 @@ class EstimateSummary:
     the true ``mu``, per-sample and fused MAE and 90 % interval coverage (the fused ones
     compound any miscalibration of the per-sample q). Given the run's training states, the
     rows beyond them, in all and per way (:data:`~rfe_pyro.data.state_range.BEYOND`), and the
-    log's median load (the median of its chunks' medians, exact for one chunk)."""
+    log's median load (the median of its chunks' medians, exact for one chunk). ``csv``: a
+    CSV log's separator and decimal mark as read."""
 
     rows: int = 0
     seconds: float = 0.0
@@ -106,6 +108,7 @@ class EstimateSummary:
     load_medians: list[float] = field(default_factory=list)
     invalid: dict[str, int] | None = None  # per fault, with invalid_rows="skip"
     invalid_rows: int = 0
+    csv: CsvFormat | None = None
 
     def add_invalid(self, faults: dict[str, int], rows: int) -> None:
         """Rows written unestimated, per fault (a row may have more than one)."""
@@ -139,6 +142,8 @@ class EstimateSummary:
         d = {"rows": self.rows, "seconds": self.seconds,
              "rows_per_second": self.rows / max(self.seconds, 1e-9),
              "rows_below_zero": self.below_zero}
+        if self.csv is not None:
+            d["csv"] = self.csv.to_dict()
         if self.invalid is not None:
             d.update(rows_invalid=self.invalid_rows, invalid=dict(self.invalid))
         if self.load_medians:
@@ -259,6 +264,7 @@ def estimate_log(model: nn.Module, guide: nn.Module, source: str | Path, out_pat
             for chunk in iter_log_chunks(source, config.chunk_rows, require, config.alpha_unit,
                                          config.columns, skip_invalid=skip):
                 df = chunk.rows
+                summary.csv = chunk.csv
                 out, beyond = None, None
                 if len(df):
                     out, log_lik = estimate_rows(model, guide, df, observe,

@@ -158,6 +158,22 @@ def test_a_log_with_its_own_column_names_and_units_gives_the_same_estimates(
     assert json.loads(fit.read_text())["rows"] == len(ea)
 
 
+def test_a_spreadsheets_log_with_semicolons_and_decimal_commas_gives_the_same_estimates(
+        small_run: Path, log: Path, tmp_path: Path, capsys) -> None:
+    euro = tmp_path / "euro.csv"
+    pd.read_csv(log).to_csv(euro, index=False, sep=";", decimal=",")
+    a, b, summ = tmp_path / "a.csv", tmp_path / "b.csv", tmp_path / "s.json"
+    assert main(["estimate", str(small_run), "--data", str(log), "--out", str(a),
+                 "--quiet"]) == 0
+    assert "note: read" not in capsys.readouterr().err
+    assert main(["estimate", str(small_run), "--data", str(euro), "--out", str(b),
+                 "--quiet", "--summary", str(summ)]) == 0
+    assert f"note: read {euro} as semicolon-separated, decimal commas" in \
+        capsys.readouterr().err
+    pd.testing.assert_frame_equal(pd.read_csv(a), pd.read_csv(b))  # written as plain CSV
+    assert json.loads(summ.read_text())["csv"] == {"sep": ";", "decimal": ","}
+
+
 @pytest.mark.parametrize("columns, message", [
     (None, r"missing column\(s\) 'kappa', 'alpha', 'Fz', 'Fx', 'Fy'; .* map the file's own "
            r"names with --columns kappa=NAME,alpha=NAME,Fz=Fz_N,Fx=Fx_N,Fy=Fy_N$"),

@@ -1,0 +1,177 @@
+"""CSV files as loggers and spreadsheets write them: the field separator and the decimal
+mark found from the file itself (a comma and a point; a semicolon or a tab with decimal
+commas, as European spreadsheets export), and the strict reading that refuses what pandas
+would accept silently.
+
+The rule (:func:`sniff_csv`), on the header and the first :data:`SNIFF_LINES` lines: the
+separator of :data:`SEPARATORS` that splits the header into the most fields, where more than
+half of those lines have as many (a comma where none splits the header; a broken row is left
+for the strict reader to name); where it is not a comma, numbers written with a decimal
+comma (``0,25``) and none with a point make the decimal mark a comma. Numbers with both
+marks (``1.234,5``: a thousands separator) and a file whose numbers use both marks are
+refused in one line, since no reading of them is safe.
+"""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from rfe_pyro.data.validation import DECIMAL_COMMA, DataError
+
+__all__ = ["CsvFormat", "SEPARATORS", "SNIFF_LINES", "sniff_csv", "check_marks",
+           "check_csv_header", "read_csv_strict"]
+
+#: the field separators a CSV may use, the first the default
+SEPARATORS = (",", ";", "\t")
+#: the lines after the header that the separator and the decimal mark are judged on
+SNIFF_LINES = 200
+_NAMES = {",": "comma", ";": "semicolon", "\t": "tab"}
+_EXP = r"(?:[eE][+-]?\d+)?"
+_POINT_NUMBER = re.compile(rf"^\s*[+-]?(?:\d+\.\d*|\.\d+){_EXP}\s*$")
+_BOTH_MARKS = re.compile(rf"^\s*[+-]?\d[\d.]*\.[\d.]*,\d*{_EXP}\s*$|"
+                         rf"^\s*[+-]?\d[\d,]*,[\d,]*\.\d*{_EXP}\s*$")
+
+
+@dataclass(frozen=True)
+class CsvFormat:
+    """How a CSV writes its fields: ``sep`` between them (one of :data:`SEPARATORS`) and
+    ``decimal``, the mark in its numbers ("." or ","; a comma only where ``sep`` is not)."""
+
+    sep: str = ","
+    decimal: str = "."
+
+    def __post_init__(self) -> None:
+        if self.sep not in SEPARATORS:
+            raise ValueError(f"sep must be one of {SEPARATORS!r}, got {self.sep!r}")
+        if self.decimal not in (".", ","):
+            raise ValueError(f"decimal must be '.' or ',', got {self.decimal!r}")
+        if self.sep == self.decimal:
+            raise ValueError("a comma cannot be both the separator and the decimal mark")
+
+    @property
+    def is_default(self) -> bool:
+        return self == CsvFormat()
+
+    def describe(self) -> str:
+        """``"semicolon-separated, decimal commas"``."""
+        mark = "decimal commas" if self.decimal == "," else "decimal points"
+        return f"{_NAMES[self.sep]}-separated, {mark}"
+
+    def to_dict(self) -> dict:
+        return {"sep": self.sep, "decimal": self.decimal}
+
+
+def _lines(path: Path) -> list[str]:
+    with open(path, newline="", encoding="utf-8-sig") as f:
+        return list(itertools.islice(f, SNIFF_LINES + 1))
+
+
+def _separator(lines: list[str]) -> str:
+    best, most = SEPARATORS[0], 1
+    for sep in SEPARATORS:
+        rows = [r for r in csv.reader(lines, delimiter=sep) if r]
+        if not rows or len(rows[0]) <= most:
+            continue
+        agree = sum(len(r) == len(rows[0]) for r in rows[1:])
+        if 2 * agree > len(rows) - 1:  # a broken row is the reader's to name, not a vote
+            best, most = sep, len(rows[0])
+    return best
+
+
+def sniff_csv(path: str | Path, source: str | None = None) -> CsvFormat:
+    """The separator and decimal mark of the CSV at ``path`` by the module's rule; refuses
+    (:class:`DataError`, naming the file's line) numbers written with both marks and files
+    whose numbers mix decimal points and decimal commas."""
+    path = Path(path)
+    source = source or str(path)
+    lines = _lines(path)
+    sep = _separator(lines)
+    if sep == ",":
+        return CsvFormat()
+    comma = point = None
+    for n, row in enumerate(csv.reader(lines[1:], delimiter=sep), start=2):
+        for value in row:
+            if _BOTH_MARKS.match(value):
+                mark = "." if value.rfind(",") > value.rfind(".") else ","
+                raise DataError(f"{source}, line {n}: the number {value!r} has a thousands "
+                                f"separator; write numbers without one "
+                                f"({value.strip()!r} as {value.strip().replace(mark, '')!r})")
+            if comma is None and DECIMAL_COMMA.match(value):
+                comma = (n, value)
+            elif point is None and _POINT_NUMBER.match(value):
+                point = (n, value)
+    if comma and point:
+        raise DataError(f"{source}: its numbers mix decimal commas (line {comma[0]}: "
+                        f"{comma[1]!r}) and decimal points (line {point[0]}: {point[1]!r}); "
+                        "write them all with one mark")
+    return CsvFormat(sep, "," if comma else ".")
+
+
+def check_marks(df: pd.DataFrame, fmt: CsvFormat, source: str, first_row: int = 1) -> None:
+    """Refuse a number written with the other decimal mark than the file's (or with both)
+    past the lines :func:`sniff_csv` judged, naming its row (``first_row``: the file's
+    1-based data row of ``df``'s first) and column: such a column is read as text. A
+    comma-separated file's quoted decimal comma is left to the finite-number check, which
+    names it."""
+    if fmt.is_default:
+        return
+    other = DECIMAL_COMMA if fmt.decimal == "." else _POINT_NUMBER
+    for c in df.columns:
+        if pd.api.types.is_numeric_dtype(df[c]):
+            continue
+        text = df[c].astype(str)
+        bad = np.flatnonzero(text.str.match(other.pattern) | text.str.match(_BOTH_MARKS.pattern))
+        if bad.size:
+            v = text.iloc[bad[0]]
+            mine = "commas" if fmt.decimal == "," else "points"
+            raise DataError(f"{source}, row {first_row + bad[0]}, column {c!r}: the number "
+                            f"{v!r} is not written as the file's first lines write numbers "
+                            f"({fmt.describe()}); write them all with decimal {mine} and "
+                            "no thousands separator")
+
+
+def check_csv_header(header: list[str] | None, source: str) -> list[str]:
+    """A CSV's header row, refused when absent or when a column name repeats."""
+    from collections import Counter
+
+    if not header:
+        raise DataError(f"{source}: the file is empty")
+    dups = [c for c, n in Counter(header).items() if n > 1]
+    if dups:
+        raise DataError(f"{source}, line 1: duplicate column name(s) "
+                        f"{', '.join(map(repr, dups))}; rename them so each is unique")
+    return header
+
+
+def read_csv_strict(path: str | Path, source: str | None = None) -> pd.DataFrame:
+    """Read a CSV in its own format (:func:`sniff_csv`), refusing what pandas would accept
+    silently: an empty or header-only file, duplicate column names, and rows with more or
+    fewer fields than the header (which shift columns). The format found is the frame's
+    ``attrs["csv"]``."""
+    source = source or str(path)
+    fmt = sniff_csv(path, source)
+    with open(path, newline="", encoding="utf-8-sig") as f:
+        reader = csv.reader(f, delimiter=fmt.sep)
+        header = check_csv_header(next(reader, None), source)
+        rows = 0
+        for row in reader:
+            if not row:
+                continue
+            rows += 1
+            if len(row) != len(header):
+                raise DataError(f"{source}, line {reader.line_num}: {len(row)} fields, the "
+                                f"header has {len(header)}; fix that row (a stray "
+                                f"{_NAMES[fmt.sep]} or a missing value shifts the columns)")
+    if rows == 0:
+        raise DataError(f"{source}: only a header, no data rows")
+    df = pd.read_csv(path, sep=fmt.sep, decimal=fmt.decimal, encoding="utf-8-sig")
+    check_marks(df, fmt, source)
+    df.attrs["csv"] = fmt.to_dict()
+    return df

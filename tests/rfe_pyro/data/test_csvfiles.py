@@ -1,0 +1,128 @@
+"""CSV files in their own separator and decimal mark: every format a spreadsheet or logger
+writes reads to the same table, chunk by chunk too; what no reading makes safe is refused
+in one line."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from rfe_pyro.data.csvfiles import SNIFF_LINES, CsvFormat, read_csv_strict, sniff_csv
+from rfe_pyro.data.io import load_table
+from rfe_pyro.data.logs import iter_log_chunks
+from rfe_pyro.data.validation import DataError
+
+REQUIRE = ("kappa", "alpha", "Fz", "Fx", "Fy")
+FORMATS = [CsvFormat(), CsvFormat(";", ","), CsvFormat(";", "."), CsvFormat("\t", ","),
+           CsvFormat("\t", ".")]
+
+
+def _table(n: int = 40) -> pd.DataFrame:
+    rng = np.random.default_rng(1)
+    kappa, alpha = rng.normal(0, 0.01, n), rng.normal(0, 0.02, n)
+    fz = rng.uniform(2000, 6000, n)
+    return pd.DataFrame({"run_id": np.repeat(["r1", "r2"], n // 2), "kappa": kappa,
+                         "alpha": alpha, "Fz": fz, "Fx": 15 * fz * kappa,
+                         "Fy": -12 * fz * alpha, "mu": 0.5})
+
+
+def _write(df: pd.DataFrame, path: Path, fmt: CsvFormat) -> Path:
+    df.to_csv(path, index=False, sep=fmt.sep, decimal=fmt.decimal)
+    return path
+
+
+@pytest.mark.parametrize("fmt", FORMATS, ids=lambda f: f.describe())
+def test_every_format_is_found_and_reads_to_the_same_table(fmt: CsvFormat,
+                                                           tmp_path: Path) -> None:
+    df = _table()
+    plain = load_table(_write(df, tmp_path / "plain.csv", CsvFormat()), require=REQUIRE)
+    path = _write(df, tmp_path / "log.csv", fmt)
+    assert sniff_csv(path) == fmt
+    assert read_csv_strict(path).attrs["csv"] == fmt.to_dict()
+    pd.testing.assert_frame_equal(load_table(path, require=REQUIRE), plain)
+    chunks = list(iter_log_chunks(path, 7, REQUIRE))  # rows split over chunks
+    assert len(chunks) == 6 and {c.csv for c in chunks} == {fmt}
+    pd.testing.assert_frame_equal(pd.concat([c.rows for c in chunks], ignore_index=True),
+                                  plain)
+
+
+def test_a_file_of_whole_numbers_and_parquet_have_no_decimal_comma(tmp_path: Path) -> None:
+    path = tmp_path / "ints.csv"
+    path.write_text("a;b\n1;2\n3;4\n")
+    assert sniff_csv(path) == CsvFormat(";", ".")
+    df = _table()
+    df.to_parquet(tmp_path / "log.parquet")
+    assert next(iter_log_chunks(tmp_path / "log.parquet", 100, REQUIRE)).csv is None
+
+
+def test_the_format_is_judged_on_the_first_lines_only(tmp_path: Path) -> None:
+    # the other mark first seen after the sniffed lines is the reader's error, named there,
+    # whole or in a later chunk
+    for fmt, old, new in [(CsvFormat(";", ","), ",", "."), (CsvFormat(";", "."), ".", ",")]:
+        path = _write(_table(2 * SNIFF_LINES), tmp_path / "log.csv", fmt)
+        lines = path.read_text().splitlines()
+        lines[SNIFF_LINES + 5] = lines[SNIFF_LINES + 5].replace(old, new, 1)  # data row 205
+        path.write_text("\n".join(lines) + "\n")
+        assert sniff_csv(path) == fmt
+        message = (rf"row {SNIFF_LINES + 5}, column 'kappa': the number '-?0\{new}\d+' is "
+                   rf"not written as the file's first lines write numbers \({fmt.describe()}\)")
+        with pytest.raises(DataError, match=message):
+            load_table(path, require=REQUIRE)
+        with pytest.raises(DataError, match=message):
+            list(iter_log_chunks(path, 64, REQUIRE))
+
+
+@pytest.mark.parametrize("text, message", [
+    ("kappa;alpha;Fz\n0,01;0.02;4000\n", r"line 2: '0,01'\) and decimal points \(line 2: "
+                                         r"'0.02'\); write them all with one mark"),
+    ("kappa;Fz\n0,01;4.000,5\n", r"line 2: the number '4.000,5' has a thousands separator; "
+                                 r"write numbers without one \('4.000,5' as '4000,5'\)"),
+    ("kappa\tFz\n0.01\t4,000.5\n", r"'4,000.5' as '4000.5'"),
+    ("kappa;alpha;Fz;Fx;Fy\n0,01;0,02;4000;1;-1\n0,01;0,02;4000;1\n0,1;0,2;4000;1;-1\n",
+     r"line 3: 4 fields, the header has 5; fix that row \(a stray semicolon"),
+    ("kappa;alpha;Fz\n0,01;0,02\n0,01;0,02\n0,1;0,2;4000\n",  # most rows broken: a comma
+     r"line 2: 3 fields, the header has 1; fix that row \(a stray comma"),
+])
+def test_numbers_no_reading_makes_safe_are_refused_naming_the_line(
+        text: str, message: str, tmp_path: Path) -> None:
+    path = tmp_path / "bad.csv"
+    path.write_text(text)
+    with pytest.raises(DataError, match=re.escape(str(path)) + ".*" + message):
+        load_table(path, require=("kappa",))
+
+
+def test_a_row_with_a_missing_field_is_named_in_its_own_separator(tmp_path: Path) -> None:
+    path = _write(_table(), tmp_path / "log.csv", CsvFormat(";", ","))
+    lines = path.read_text().splitlines()
+    lines[3] = lines[3].rsplit(";", 1)[0] + ";;1"  # one field too many from line 4 on
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError, match=r"line 4: 8 fields, the header has 7; fix that row "
+                                        r"\(a stray semicolon"):
+        load_table(path, require=REQUIRE)
+
+
+def test_a_decimal_comma_in_a_comma_separated_file_is_named_with_the_fix(
+        tmp_path: Path) -> None:
+    path = tmp_path / "quoted.csv"
+    path.write_text('kappa,alpha,Fz,Fx,Fy\n"0,01",0.02,4000,300,-500\n')
+    with pytest.raises(DataError, match=r"row 1, column 'kappa': value '0,01' is not a finite "
+                                        r"number; it has a decimal comma.*separate the fields "
+                                        "with ';'"):
+        load_table(path)
+    # a word is not a decimal comma: no hint
+    path.write_text("kappa,alpha,Fz,Fx,Fy\nabc,0.02,4000,300,-500\n")
+    with pytest.raises(DataError, match=r"value 'abc' is not a finite number$"):
+        load_table(path)
+
+
+def test_a_format_that_cannot_be_is_refused() -> None:
+    with pytest.raises(ValueError, match="both the separator and the decimal mark"):
+        CsvFormat(",", ",")
+    with pytest.raises(ValueError, match="sep must be one of"):
+        CsvFormat("|")
+    assert CsvFormat(";", ",").describe() == "semicolon-separated, decimal commas"
+    assert CsvFormat().is_default and not CsvFormat("\t").is_default
