@@ -127,9 +127,14 @@ def check_marks(df: pd.DataFrame, fmt: CsvFormat, source: str, first_row: int = 
         if pd.api.types.is_numeric_dtype(df[c]):
             continue
         text = df[c].astype(str)
-        bad = np.flatnonzero(text.str.match(other.pattern) | text.str.match(_BOTH_MARKS.pattern))
+        # only values with the other mark can be such a number: a text column costs one scan
+        marked = np.flatnonzero(text.str.contains("," if fmt.decimal == "." else ".",
+                                                  regex=False).to_numpy(dtype=bool))
+        text = text.iloc[marked]
+        bad = marked[(text.str.match(other.pattern) | text.str.match(_BOTH_MARKS.pattern))
+                     .to_numpy(dtype=bool)]
         if bad.size:
-            v = text.iloc[bad[0]]
+            v = df[c].astype(str).iloc[bad[0]]
             mine = "commas" if fmt.decimal == "," else "points"
             raise DataError(f"{source}, row {first_row + bad[0]}, column {c!r}: the number "
                             f"{v!r} is not written as the file's first lines write numbers "
