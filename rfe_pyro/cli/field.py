@@ -93,7 +93,8 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
     try:
         cfg = EstimateConfig(chunk_rows=args.chunk_rows, fuse=args.fuse,
                              alpha_unit=args.alpha_unit, columns=columns,
-                             fusion=replace(base, **given), invalid_rows=args.invalid_rows)
+                             fusion=replace(base, **given), invalid_rows=args.invalid_rows,
+                             time_unit=args.time_unit)
     except ValueError as exc:
         raise CLIError(f"rfe estimate: {exc}") from None
     run = load_run(args.run)
@@ -189,6 +190,7 @@ def _first_sequence(out, kept: list):
 
 
 def add_estimate(sub) -> None:
+    from rfe_pyro.data.schema import TIME_UNITS
     from rfe_pyro.inference.estimate import FUSE_BY, INVALID_ROWS
     from rfe_pyro.inference.fusion import FusionConfig
 
@@ -229,6 +231,8 @@ def add_estimate(sub) -> None:
                     "False, count them per fault, and fuse the other rows")
     es.add_argument("--alpha-unit", choices=("rad", "deg"), default="rad",
                     help="unit of the slip-angle column")
+    es.add_argument("--time-unit", choices=tuple(TIME_UNITS), default="s",
+                    help="unit of the time column t (the output's t is in seconds)")
     es.add_argument("--columns", help="the log's own names of schema columns, e.g. "
                     f"kappa=SR,alpha=SA,t=time (default: the schema's names){NEGATED_COLUMN}")
     es.add_argument("--plot", type=Path, help="figure of mu over time (first sequence)")
@@ -364,8 +368,9 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
     if args.data is not None and not args.data.is_file():
         raise CLIError(f"--data {args.data}: no such file (a .parquet or .csv log with mu)")
     if args.data is None and (args.columns or args.alpha_unit != "rad"
-                              or args.invalid_rows != "refuse"):
-        raise CLIError("--columns, --alpha-unit and --invalid-rows describe --data's log; the "
+                              or args.invalid_rows != "refuse" or args.time_unit != "s"):
+        raise CLIError("--columns, --alpha-unit, --time-unit and --invalid-rows describe "
+                       "--data's log; the "
                        "run's own validation runs are read as it was trained: drop them or "
                        "pass --data")
     identity = _run_identity(args.run)
@@ -394,7 +399,8 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
         try:
             chunks = list(iter_log_chunks(args.data, 1 << 20, require, args.alpha_unit,
                                           parse_column_map(args.columns),
-                                          skip_invalid=args.invalid_rows == "skip"))
+                                          skip_invalid=args.invalid_rows == "skip",
+                                          time_unit=args.time_unit))
         except ValueFault as exc:
             raise DataError(f"{exc}; to fit on the other rows, pass --invalid-rows skip"
                             ) from None
@@ -439,6 +445,7 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
 
 
 def add_fusion_fit(sub) -> None:
+    from rfe_pyro.data.schema import TIME_UNITS
     from rfe_pyro.inference.estimate import FUSE_BY, INVALID_ROWS
     from rfe_pyro.inference.fusion_fit import RULES, FusionCandidates
 
@@ -460,6 +467,8 @@ def add_fusion_fit(sub) -> None:
                     f"kappa=SR,alpha=SA (default: the schema's names){NEGATED_COLUMN}")
     ff.add_argument("--alpha-unit", choices=("rad", "deg"), default="rad",
                     help="unit of --data's slip-angle column")
+    ff.add_argument("--time-unit", choices=tuple(TIME_UNITS), default="s",
+                    help="unit of --data's time column t")
     ff.add_argument("--invalid-rows", choices=INVALID_ROWS, default="refuse",
                     help="--data's rows whose values no estimate can use (NaN or inf, a load "
                     "or friction not above 0): refuse the log naming the first, or skip: "

@@ -27,7 +27,7 @@ import numpy as np
 import pandas as pd
 
 from rfe_pyro.data.csvfiles import read_csv_strict
-from rfe_pyro.data.schema import OPTIONAL_NUMERIC, REQUIRED
+from rfe_pyro.data.schema import OPTIONAL_NUMERIC, REQUIRED, TIME_UNITS
 from rfe_pyro.data.validation import (
     DataError,
     check_finite,
@@ -106,7 +106,8 @@ def value_faults(df: pd.DataFrame) -> dict[str, np.ndarray]:
 
 
 def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUIRED,
-                   alpha_unit: str = "rad", rows: np.ndarray | None = None) -> pd.DataFrame:
+                   alpha_unit: str = "rad", rows: np.ndarray | None = None, *,
+                   time_unit: str = "s") -> pd.DataFrame:
     """Check a table in the schema and return it with float64 numeric columns.
 
     Refuses: an empty table, missing columns, NaN or inf, Fz <= 0, slip angles that look
@@ -115,9 +116,14 @@ def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUI
     the tire's slip stiffness, not only thresholds), and slips and forces whose signs say
     that the log's axes are not ISO-W (:func:`check_signs`). ``rows``: the file's 1-based
     data rows of ``df``'s rows, named in the errors, where ``df`` is a part of a file.
+    ``time_unit``: the unit of ``t`` (:data:`~rfe_pyro.data.schema.TIME_UNITS`), which
+    the table returned has in seconds (the filter's step checks it,
+    :func:`~rfe_pyro.inference.fusion.check_time_step`).
     """
     if alpha_unit not in ("rad", "deg"):
         raise DataError(f"alpha unit must be 'rad' or 'deg', got {alpha_unit!r}")
+    if time_unit not in TIME_UNITS:
+        raise DataError(f"time unit must be one of {', '.join(TIME_UNITS)}, got {time_unit!r}")
     if len(df) == 0:
         raise DataError(f"{source}: the table is empty (no data rows)")
     require_columns(df, require, source, mapping_flag="--columns")
@@ -127,6 +133,8 @@ def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUI
     df = df.copy()
     for c in numeric:
         df[c] = pd.to_numeric(df[c]).astype(np.float64)
+    if "t" in df.columns and time_unit != "s":
+        df["t"] = df["t"] * TIME_UNITS[time_unit]
     if alpha_unit == "deg":
         df["alpha"] = np.deg2rad(df["alpha"])
         if "alpha_true" in df.columns:
@@ -155,9 +163,11 @@ def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUI
 
 
 def load_table(path: str | Path, columns: Mapping[str, str] | None = None,
-               require: Sequence[str] = REQUIRED, alpha_unit: str = "rad") -> pd.DataFrame:
+               require: Sequence[str] = REQUIRED, alpha_unit: str = "rad",
+               time_unit: str = "s") -> pd.DataFrame:
     """Read a Parquet or CSV file into the schema, renaming ``columns`` (schema -> file);
-    a CSV in its own separator and decimal mark (:func:`~rfe_pyro.data.csvfiles.sniff_csv`).
+    a CSV in its own separator and decimal mark (:func:`~rfe_pyro.data.csvfiles.sniff_csv`);
+    ``t`` from ``time_unit`` into seconds.
 
     Raises :class:`~rfe_pyro.validation.DataError` naming the file, row and column.
     """
@@ -180,4 +190,5 @@ def load_table(path: str | Path, columns: Mapping[str, str] | None = None,
             raise
         raise DataError(f"{source}: cannot read: {exc}") from None
     df = map_columns(df, columns, source)
-    return validate_table(df, source, require=require, alpha_unit=alpha_unit)
+    return validate_table(df, source, require=require, alpha_unit=alpha_unit,
+                          time_unit=time_unit)

@@ -36,13 +36,14 @@ class LogChunk:
 
 def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
                     alpha_unit: str = "rad", columns: Mapping[str, str] | None = None,
-                    skip_invalid: bool = False) -> Iterator[LogChunk]:
+                    skip_invalid: bool = False, time_unit: str = "s") -> Iterator[LogChunk]:
     """Validated chunks of a Parquet or CSV log, each checked like a whole table (columns
     after renaming ``columns``, schema name -> log column; finite values; units); errors
     name the file and the file's own data row. A CSV is read in its own separator and
     decimal mark (:func:`~rfe_pyro.data.csvfiles.sniff_csv`). ``skip_invalid``: rows whose values no
     estimate can use (:func:`~rfe_pyro.data.io.value_faults`) are left out of each chunk's
-    ``rows`` and counted, not refused."""
+    ``rows`` and counted, not refused. ``time_unit``: the unit of ``t``, which ``rows``
+    has in seconds."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")
@@ -69,10 +70,12 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
                         faults = {k: int(v.sum()) for k, v in found.items()}
                 rows = raw.iloc[:0]
                 if valid.all():  # no copy where every row is usable
-                    rows = validate_table(raw, str(path), require, alpha_unit, numbers)
+                    rows = validate_table(raw, str(path), require, alpha_unit, numbers,
+                                          time_unit=time_unit)
                 elif valid.any():
                     rows = validate_table(raw[valid], str(path), require, alpha_unit,
-                                          numbers[valid]).reset_index(drop=True)
+                                          numbers[valid], time_unit=time_unit
+                                          ).reset_index(drop=True)
                 start += len(raw)
                 yield LogChunk(rows, valid, raw, faults, fmt)
         except pd.errors.ParserError as exc:

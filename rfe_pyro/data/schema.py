@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["STATE_COLUMNS", "FORCE_COLUMNS", "REQUIRED", "OPTIONAL_NUMERIC", "SLIP_REF",
-           "LOW_EXCITATION", "MU_LOC", "MU_SCALE", "excitation"]
+__all__ = ["STATE_COLUMNS", "FORCE_COLUMNS", "REQUIRED", "OPTIONAL_NUMERIC", "TIME_UNITS",
+           "SLIP_REF", "LOW_EXCITATION", "MU_LOC", "MU_SCALE", "excitation"]
 
 #: columns of a model's ``inputs`` tensor, in order
 STATE_COLUMNS: tuple[str, ...] = ("kappa", "alpha", "Fz")
@@ -15,6 +15,9 @@ FORCE_COLUMNS: tuple[str, ...] = ("Fx", "Fy", "Mz")
 REQUIRED: tuple[str, ...] = ("kappa", "alpha", "Fz", "Fx", "Fy")
 #: optional numeric columns (validated when present)
 OPTIONAL_NUMERIC: tuple[str, ...] = ("Mz", "mu", "t", "vx")
+#: the units a log's time column ``t`` may come in, as seconds (the schema's unit, into
+#: which a table's ``t`` is converted)
+TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6}
 
 #: the paper's low-excitation limits, |kappa| < 0.02 and |alpha| < 0.05 rad; also the slip
 #: scales of the excitation measure

@@ -16,8 +16,8 @@ import pandas as pd
 from rfe_pyro.data.outputs import ordinary_mode
 
 __all__ = ["DataError", "ValueFault", "require_columns", "check_finite", "check_positive",
-           "row_faults", "row_number", "atomic_path",
-           "DECIMAL_COMMA", "check_units", "check_signs", "sign_agreement", "slip_stiffness",
+           "row_faults", "row_number", "atomic_path", "DECIMAL_COMMA", "check_units",
+           "check_time_step", "TIME_STEP_MAX", "check_signs", "sign_agreement", "slip_stiffness",
            "has_section", "write_section", "FORCE_SIGNS", "AXES"]
 
 #: a number written with a decimal comma (``0,25``, ``-1,5e3``), which a comma-separated
@@ -218,6 +218,37 @@ def check_units(df: pd.DataFrame, source: str, rows: np.ndarray | None = None) -
                 f"data's linear region is {slope:.3g} +- {se:.2g} ({force}/(Fz*{slip}) over "
                 f"{n} rows), far below a tire's (about 10-30); the column looks like {unit}: "
                 f"{fix}")
+
+
+#: the largest median step of a sequence's time column ``t``, in seconds, taken as a log's
+#: own: force logs run at 50 Hz-2 kHz, so a step of 1-20 is milliseconds and one of
+#: 500-20,000 microseconds; at 2 Hz the fusion's default hazard (5 change points a second)
+#: forgets 92 % between samples anyway
+TIME_STEP_MAX = 0.5
+#: the positive steps a sequence needs before its median step is judged
+TIME_STEPS_MIN = 10
+
+
+def check_time_step(t: np.ndarray, source: str) -> None:
+    """Refuse a sequence's ``t`` (seconds, in time order) whose median step between samples
+    exceeds :data:`TIME_STEP_MAX`: a log in milliseconds or microseconds, which the fusion
+    over time would read as samples seconds or hours apart, every one a change point (its
+    fused posterior no narrower than one sample's), with no other sign. Silent with fewer
+    than :data:`TIME_STEPS_MIN` steps; gaps (dropouts) do not move the median."""
+    steps = np.diff(np.asarray(t, dtype=np.float64))
+    steps = steps[steps > 0]
+    if steps.size < TIME_STEPS_MIN:
+        return
+    step = float(np.median(steps))
+    if step <= TIME_STEP_MAX:
+        return
+    unit, name, scale = ("ms", "milliseconds", 1e-3) if step <= 100 else \
+        ("us", "microseconds", 1e-6)
+    raise DataError(f"{source}, column 't': the median step between samples is {step:g}, a "
+                    f"sample every {step:g} s if t is in seconds; it looks like {name} "
+                    f"({1 / (step * scale):.3g} Hz): pass --time-unit {unit} (or convert t to "
+                    "seconds); the fusion over time needs t in seconds, and without fusion "
+                    "(--fuse none) t is not used")
 
 
 def _plain(value: object) -> object:

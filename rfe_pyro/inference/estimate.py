@@ -21,10 +21,10 @@ from torch import nn
 
 from rfe_pyro.data.csvfiles import CsvFormat
 from rfe_pyro.data.logs import LogChunk, iter_log_chunks
-from rfe_pyro.data.schema import excitation
+from rfe_pyro.data.schema import TIME_UNITS, excitation
 from rfe_pyro.data.state_range import StateRange
 from rfe_pyro.data.tensors import TireData
-from rfe_pyro.data.validation import DataError, ValueFault, atomic_path
+from rfe_pyro.data.validation import DataError, ValueFault, atomic_path, check_time_step
 from rfe_pyro.inference.fusion import FilterState, FusionConfig, fuse
 from rfe_pyro.inference.predict import SUMMARY_COLUMNS, posterior_summary
 
@@ -59,7 +59,8 @@ class EstimateConfig:
     columns (schema name -> log column, as ``rfe train --columns``); ``invalid_rows`` one of
     :data:`INVALID_ROWS`: with "skip" every row is written, those whose values no estimate
     can use with NaN estimates and ``valid`` False, and the filter fuses the others (a gap
-    in time, as a dropout is)."""
+    in time, as a dropout is); ``time_unit`` the unit of the log's ``t`` (one of
+    :data:`~rfe_pyro.data.schema.TIME_UNITS`; the output's ``t`` is in seconds)."""
 
     chunk_rows: int = 65536
     fuse: str = "wheel"
@@ -67,6 +68,7 @@ class EstimateConfig:
     alpha_unit: str = "rad"
     columns: Mapping[str, str] = field(default_factory=dict)
     invalid_rows: str = "refuse"
+    time_unit: str = "s"
 
     def __post_init__(self) -> None:
         if self.chunk_rows < 1:
@@ -80,6 +82,9 @@ class EstimateConfig:
         if self.invalid_rows not in INVALID_ROWS:
             raise ValueError(f"invalid_rows must be one of {', '.join(INVALID_ROWS)}, got "
                              f"{self.invalid_rows!r}")
+        if self.time_unit not in TIME_UNITS:
+            raise ValueError(f"time_unit must be one of {', '.join(TIME_UNITS)}, got "
+                             f"{self.time_unit!r}")
 
 
 @dataclass
@@ -221,12 +226,14 @@ class _Fuser:
             else:  # no clock: the sample rate, counted on from the samples seen
                 seen = prev.count if prev is not None else 0
                 t = (seen + np.arange(len(idx))) / self.config.rate_hz
+            where = ", ".join(f"{c} {v}" for c, v in zip(keys, key, strict=True))
+            rows = f"the log's rows{' of ' + where if where else ''}"
             back = np.flatnonzero(np.diff(t) < 0)
             if back.size or (prev is not None and len(t) and t[0] < prev.t):
-                where = ", ".join(f"{c} {v}" for c, v in zip(keys, key, strict=True))
-                raise DataError(f"the log's rows{' of ' + where if where else ''} go back in "
-                                "time (column 't'); sort the log by t within each sequence "
-                                "before fusing, or pass --fuse none")
+                raise DataError(f"{rows} go back in time (column 't'); sort the log by t "
+                                "within each sequence before fusing, or pass --fuse none")
+            if "t" in df.columns:
+                check_time_step(t, rows)
             res, self.states[key] = fuse(log_lik[idx], t, self.log_prior, self.config,
                                          self.states.get(key))
             for k in cols:
@@ -262,7 +269,8 @@ def estimate_log(model: nn.Module, guide: nn.Module, source: str | Path, out_pat
     with atomic_path(out_path) as tmp:
         try:
             for chunk in iter_log_chunks(source, config.chunk_rows, require, config.alpha_unit,
-                                         config.columns, skip_invalid=skip):
+                                         config.columns, skip_invalid=skip,
+                                         time_unit=config.time_unit):
                 df = chunk.rows
                 summary.csv = chunk.csv
                 out, beyond = None, None
@@ -279,7 +287,8 @@ def estimate_log(model: nn.Module, guide: nn.Module, source: str | Path, out_pat
                 if skip:
                     summary.add_invalid(chunk.faults, int((~chunk.valid).sum()))
                     out = _with_invalid(out, chunk, _estimate_columns(fuser is not None,
-                                                                      states is not None))
+                                                                      states is not None),
+                                        TIME_UNITS[config.time_unit])
                 writer = _write(out, tmp, fmt, writer)
                 if on_chunk is not None:
                     on_chunk(out)
@@ -302,11 +311,14 @@ def _estimate_columns(fused: bool, flagged: bool) -> list[str]:
     return cols + (["beyond_training"] if flagged else [])
 
 
-def _with_invalid(out: pd.DataFrame | None, chunk: LogChunk, names: list[str]) -> pd.DataFrame:
+def _with_invalid(out: pd.DataFrame | None, chunk: LogChunk, names: list[str],
+                  seconds: float = 1.0) -> pd.DataFrame:
     """Every row of the chunk, as read, with its estimates where its values were usable
-    (``out``, None for none), NaN where not, and ``valid`` saying which."""
+    (``out``, None for none), NaN where not, and ``valid`` saying which; ``seconds``: the
+    log's unit of ``t`` in seconds (the output's ``t`` is in seconds, as the rows')."""
     raw, valid = chunk.raw, chunk.valid
     full = pd.DataFrame({c: pd.to_numeric(raw[c], errors="coerce").astype(np.float64)
+                         * (seconds if c == "t" else 1.0)
                          if c in ("t", "mu") else raw[c].to_numpy()
                          for c in PASS_THROUGH if c in raw.columns})
     for c in names:

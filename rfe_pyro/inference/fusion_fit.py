@@ -29,6 +29,7 @@ import pandas as pd
 import torch
 from torch import nn
 
+from rfe_pyro.data.validation import check_time_step
 from rfe_pyro.inference.estimate import FUSE_BY, estimate_rows, log_prior_on
 from rfe_pyro.inference.fusion import FusionConfig, filtered
 
@@ -155,11 +156,15 @@ def log_sequences(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
     keys = [c for c in FUSE_BY[fuse] if c in df.columns]
     groups = df.groupby(keys, sort=False).indices if keys else {(): np.arange(len(df))}
     seqs = []
-    for idx in groups.values():
+    for key, idx in groups.items():
         t = (df["t"].to_numpy()[idx] if "t" in df.columns
              else np.arange(len(idx)) / rate_hz)
         order = np.argsort(t, kind="stable")
         idx = idx[order]
+        if "t" in df.columns:
+            key = key if isinstance(key, tuple) else (key,)
+            where = ", ".join(f"{c} {v}" for c, v in zip(keys, key, strict=True))
+            check_time_step(t[order], f"the rows{' of ' + where if where else ''}")
         seqs.append(Sequence(log_lik[idx], t[order], y[idx]))
     return seqs, per_sample
 

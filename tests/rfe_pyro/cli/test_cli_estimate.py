@@ -220,6 +220,39 @@ def test_a_log_in_axes_of_the_other_sign_is_refused_and_its_minus_sign_mapping_r
     pd.testing.assert_frame_equal(pd.read_csv(a), pd.read_csv(b))
 
 
+def test_a_log_timed_in_milliseconds_is_refused_for_fusion_and_read_with_its_unit(
+        small_run: Path, log: Path, tmp_path: Path, capsys) -> None:
+    # t in ms made every sample a change point (at the default hazard the filter forgot all
+    # between samples 10 "s" apart), with no other sign; refused in one line naming the fix,
+    # which gives the seconds log's estimates; without fusion t is not used
+    in_ms = tmp_path / "ms.csv"
+    df = pd.read_csv(log)
+    df.assign(t=df["t"] * 1000).to_csv(in_ms, index=False)
+    a, b, c = tmp_path / "a.csv", tmp_path / "b.csv", tmp_path / "c.csv"
+    args = ["estimate", str(small_run), "--quiet", "--data"]
+    assert main([*args, str(in_ms), "--out", str(b)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "the median step between samples is 10, " in err[0] and \
+        "milliseconds (100 Hz): pass --time-unit ms" in err[0], err
+    assert not b.exists()
+    assert main([*args, str(log), "--out", str(a)]) == 0
+    assert main([*args, str(in_ms), "--out", str(b), "--time-unit", "ms"]) == 0
+    ea, eb = pd.read_csv(a), pd.read_csv(b)
+    assert np.allclose(ea["t"], eb["t"], rtol=0, atol=1e-12)  # the output's t in seconds
+    assert np.allclose(ea["mu_fused_mean"], eb["mu_fused_mean"], rtol=0, atol=1e-9)
+    assert np.array_equal(ea["mu_mean"], eb["mu_mean"])
+    assert main([*args, str(in_ms), "--out", str(c), "--fuse", "none"]) == 0
+    # the fusion fit on such a log: the same refusal, and the same fit with the unit
+    fits = [tmp_path / f"fit{i}.json" for i in range(3)]
+    ff = ["fusion-fit", str(small_run), "--quiet", *_GRID, "--data"]
+    assert main([*ff, str(in_ms), "--out", str(fits[0])]) == 2
+    assert "pass --time-unit ms" in capsys.readouterr().err and not fits[0].exists()
+    assert main([*ff, str(log), "--out", str(fits[1])]) == 0
+    assert main([*ff, str(in_ms), "--out", str(fits[2]), "--time-unit", "ms"]) == 0
+    fa, fb = (json.loads(f.read_text()) for f in fits[1:])
+    assert fa["best"] == fb["best"]
+
+
 def test_rows_whose_median_friction_is_below_zero_are_counted_and_warned_of(
         small_run: Path, log: Path, tmp_path: Path, capsys) -> None:
     # the count is the output's, the warning comes with it, and it cuts both ways: the same

@@ -243,3 +243,29 @@ def test_a_missing_column_names_the_file_column_that_looks_like_it() -> None:
         require_columns(pd.DataFrame(columns=["fz", "Fz_N"]), ["Fz"], "log.csv", "--columns")
     with pytest.raises(DataError, match=r"the file has 'fz'$"):
         require_columns(pd.DataFrame(columns=["fz"]), ["Fz"], "log.csv")
+
+
+def test_a_time_column_in_milliseconds_or_microseconds_is_refused_and_converted(
+        tmp_path: Path) -> None:
+    from rfe_pyro.data.validation import TIME_STEP_MAX, check_time_step
+
+    t = np.arange(200) / 100.0  # 100 Hz in seconds
+    for ok in (t, np.arange(200) / 10.0, np.delete(t, np.arange(0, 200, 3)),
+               np.arange(11) * TIME_STEP_MAX):  # 10 Hz, dropouts, the largest step
+        check_time_step(ok, "log")
+    for scale, step, name, unit, hz in [(1e3, "10", "milliseconds", "ms", "100"),
+                                        (1e6, "10000", "microseconds", "us", "100"),
+                                        (1e2, "1", "milliseconds", "ms", "1e\\+03")]:
+        with pytest.raises(DataError, match=rf"^log, column 't': the median step between "
+                                            rf"samples is {step}, .* looks like {name} "
+                                            rf"\({hz} Hz\): pass --time-unit {unit} "):
+            check_time_step(t * scale, "log")
+    check_time_step(t[:10] * 1e3, "log")  # 9 steps: too few to judge
+    with pytest.raises(DataError, match="milliseconds"):
+        check_time_step(t[:11] * 1e3, "log")
+    # the unit converts a table's t to seconds; an unknown unit is refused
+    src = tmp_path / "log.csv"
+    _table().assign(t=np.arange(6) * 10.0).to_csv(src, index=False)
+    np.testing.assert_allclose(load_table(src, time_unit="ms")["t"], np.arange(6) / 100.0)
+    with pytest.raises(DataError, match="time unit must be one of s, ms, us, got 'min'"):
+        load_table(src, time_unit="min")
