@@ -134,11 +134,26 @@ def check_finite(df: pd.DataFrame, columns: Iterable[str], source: str,
     """Every value a finite number; else name the first bad row (the file's, given
     ``rows``: see :func:`row_number`) and column."""
     for i, c, v in _first_bad(df, columns, _FAULTS["not a finite number"]):
-        hint = ("; it has a decimal comma, which a comma-separated file cannot hold: write "
-                "the numbers with a point, or separate the fields with ';' (read with decimal "
-                "commas)") if isinstance(v, str) and DECIMAL_COMMA.match(v) else ""
         raise ValueFault(f"{_where(source, row_number(rows, i), c)}: value {v!r} is not a "
-                         f"finite number{hint}")
+                         f"finite number{_not_a_number_hint(c, v)}")
+
+
+#: a clock time or a date and time (``07:05:13.120``, ``2026-12-24T07:05:13Z``)
+_TIME_STAMP = re.compile(r"^\s*(\d{4}-\d{2}-\d{2}[T ])?\d{1,2}:\d{2}(:\d{2}([.,]\d+)?)?")
+
+
+def _not_a_number_hint(column: str, value: object) -> str:
+    """What a text value that is not a number looks like, with the fix ("" for none)."""
+    if not isinstance(value, str):
+        return ""
+    if DECIMAL_COMMA.match(value):
+        return ("; it has a decimal comma, which a comma-separated file cannot hold: write the "
+                "numbers with a point, or separate the fields with ';' (read with decimal "
+                "commas)")
+    if column == "t" and _TIME_STAMP.match(value):
+        return ("; it is a time stamp: write t as a number of seconds (e.g. since the log's "
+                "start), or of ms or us with --time-unit")
+    return ""
 
 
 def check_positive(df: pd.DataFrame, columns: Iterable[str], source: str,

@@ -113,7 +113,14 @@ def test_a_decimal_comma_in_a_comma_separated_file_is_named_with_the_fix(
                                         r"number; it has a decimal comma.*separate the fields "
                                         "with ';'"):
         load_table(path)
-    # a word is not a decimal comma: no hint
+    # a time stamp in t is named as one, with the fix
+    for stamp in ("2026-12-24 07:05:13.120", "07:05:13,120", "2026-12-24T07:05:13Z"):
+        path.write_text(f'kappa,alpha,Fz,Fx,Fy,t\n0.01,0.02,4000,300,-500,"{stamp}"\n')
+        with pytest.raises(DataError, match=rf"column 't': value '{stamp}' is not a finite "
+                                            r"number; it is a time stamp: write t as a number "
+                                            "of seconds"):
+            load_table(path)
+    # a word is not a decimal comma nor a time stamp: no hint
     path.write_text("kappa,alpha,Fz,Fx,Fy\nabc,0.02,4000,300,-500\n")
     with pytest.raises(DataError, match=r"value 'abc' is not a finite number$"):
         load_table(path)
