@@ -2,7 +2,9 @@
 (guide.posterior and its read-outs), the TorchScript export and the ONNX export (when
 onnxruntime is installed), side by side in one run, one thread each.
 
-Run: .venv/bin/python benchmarks/bench_export.py [RUN] [--threads N]   (default: runs/demo/run, 1)
+Run: .venv/bin/python benchmarks/bench_export.py [RUN] [--threads N] [--flag-beyond]
+     (default: runs/demo/run, 1 thread; --flag-beyond: the export with the training states'
+     flag, rfe export --flag-beyond's)
 Single row: median of 20 repeats of 500 calls; batched: rows/s over the run's test rows
 (up to 200,000, tiled).
 """
@@ -21,11 +23,12 @@ from rfe_pyro import load_run
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.evaluation.workflow import run_data
 from rfe_pyro.inference.export import (
-    PosteriorSummary,
     export_onnx,
     export_torchscript,
     load_exported,
+    summary_module,
 )
+from rfe_pyro.inference.workflow import run_state_range
 
 
 def _latency(fn, repeats: int = 20, calls: int = 500) -> float:
@@ -62,6 +65,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", nargs="?", type=Path, default=Path("runs/demo/run"))
     ap.add_argument("--threads", type=int, default=1, help="intra-op threads of torch and ORT")
+    ap.add_argument("--flag-beyond", action="store_true",
+                    help="with the training states' flag (a sixth output)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     run_dir = args.run
@@ -72,12 +77,15 @@ def main() -> None:
     data = TireData.from_frame(df, observe)
     x, f = data.inputs.repeat(reps, 1)[:200_000], data.obs.repeat(reps, 1)[:200_000]
     x1, f1 = x[:1].clone(), f[:1].clone()
-    eager = PosteriorSummary(run.guide).eval()
+    states = run_state_range(run) if args.flag_beyond else None
+    if args.flag_beyond and states is None:
+        raise SystemExit(f"{run_dir}: the run records no training states")
+    eager = summary_module(run.guide, states)
     rows = []
     with torch.no_grad(), tempfile.TemporaryDirectory() as tmp:
         rows.append(("PyroModule (eager)", _latency(lambda: eager(x1, f1)),
                      _throughput(lambda: eager(x, f), len(x))))
-        export_torchscript(run.guide, Path(tmp) / "e.pt", x[:256], f[:256], {})
+        export_torchscript(run.guide, Path(tmp) / "e.pt", x[:256], f[:256], {}, states)
         ts, _ = load_exported(Path(tmp) / "e.pt")
         ts = torch.jit.optimize_for_inference(torch.jit.freeze(ts)) if hasattr(
             ts, "graph") else ts
@@ -89,7 +97,7 @@ def main() -> None:
             ort = None
         if ort is not None:
             try:
-                export_onnx(run.guide, Path(tmp) / "e.onnx", x[:256], f[:256], {})
+                export_onnx(run.guide, Path(tmp) / "e.onnx", x[:256], f[:256], {}, states)
             except ValueError as exc:
                 print(f"(no ONNX: {exc})")
             else:
@@ -112,7 +120,8 @@ def main() -> None:
                     lambda: single.run_with_iobinding(io)), float("nan")))
         ref = eager(x[:20000], f[:20000]).numpy()
         diff = np.abs(ts(x[:20000], f[:20000]).numpy() - ref).max()
-    print(f"run {run_dir} ({run.config['guide']['guide']} guide), {args.threads} thread(s)")
+    print(f"run {run_dir} ({run.config['guide']['guide']} guide), {args.threads} thread(s)"
+          f"{', with the beyond_training flag' if states is not None else ''}")
     print("| estimator | single row [us] | batched [M rows/s] |")
     print("|---|---|---|")
     for name, lat, thr in rows:

@@ -255,6 +255,7 @@ EXPORT_TOLERANCE = {"torchscript": 1e-6, "onnx": 5e-5}
 def _cmd_export(args: argparse.Namespace) -> None:
     import hashlib
 
+    import numpy as np
     import torch
 
     from rfe_pyro._version import __version__
@@ -262,7 +263,12 @@ def _cmd_export(args: argparse.Namespace) -> None:
     from rfe_pyro.data.tensors import TireData
     from rfe_pyro.data.validation import AXES, atomic_path
     from rfe_pyro.evaluation.workflow import run_data
-    from rfe_pyro.inference.export import OUTPUTS, export_onnx, export_torchscript
+    from rfe_pyro.inference.export import (
+        FLAGGED_OUTPUTS,
+        OUTPUTS,
+        export_onnx,
+        export_torchscript,
+    )
     from rfe_pyro.inference.predict import posterior_summary
     from rfe_pyro.inference.workflow import load_run, run_state_range
 
@@ -282,11 +288,16 @@ def _cmd_export(args: argparse.Namespace) -> None:
     run = load_run(args.run)
     observe = tuple(run.config["model"]["observe"])
     states = run_state_range(run)
+    if args.flag_beyond and states is None:
+        raise CLIError(f"--flag-beyond: {args.run} records no training states and its "
+                       "training file is not found; retrain it, or export without the flag")
+    flag = states if args.flag_beyond else None
     rows = run_data(run, require_mu=False).test.iloc[:_CHECK_ROWS]
     data = TireData.from_frame(rows, observe)
     meta = {"format": fmt, "rfe_pyro": __version__, "run": str(args.run.absolute()),
             "guide": run.config["guide"]["guide"], "inputs": list(STATE_COLUMNS),
-            "forces": list(observe), "outputs": list(OUTPUTS),
+            "forces": list(observe),
+            "outputs": list(FLAGGED_OUTPUTS if flag is not None else OUTPUTS),
             "guide_sha256": hashlib.sha256((args.run / "guide.pt").read_bytes()).hexdigest(),
             "units": "inputs: kappa [-], alpha [rad], Fz [N]; forces [N]", "axes": AXES,
             # what a deployment cannot ask the run: where its estimates are extrapolations
@@ -294,20 +305,29 @@ def _cmd_export(args: argparse.Namespace) -> None:
     with atomic_path(args.out) as tmp:
         try:
             if fmt == "torchscript":
-                export_torchscript(run.guide, tmp, data.inputs[:256], data.obs[:256], meta)
+                export_torchscript(run.guide, tmp, data.inputs[:256], data.obs[:256], meta,
+                                   flag)
             else:
-                export_onnx(run.guide, tmp, data.inputs[:256], data.obs[:256], meta)
+                export_onnx(run.guide, tmp, data.inputs[:256], data.obs[:256], meta, flag)
         except ValueError as exc:
             raise CLIError(f"rfe export: {exc}") from None
         got = _run_export(tmp, fmt, data)
         with torch.no_grad():  # the run's read-out as rfe estimate gives it
             want = posterior_summary(run.guide.posterior(data.inputs, data.obs))
-        diff = float(abs(got - want.double().numpy()).max())
+        diff = float(abs(got[:, :len(OUTPUTS)] - want.double().numpy()).max())
         if not diff <= EXPORT_TOLERANCE[fmt]:
             raise RuntimeError(f"the exported estimator differs from the run's by {diff:.3g} "
                                f"(more than {EXPORT_TOLERANCE[fmt]:g}) on its test rows")
+        flagged = ""
+        if flag is not None:  # the flag is rfe estimate's on the rows as the export sees them
+            x = data.inputs.double().numpy()
+            beyond = np.logical_or.reduce(list(flag.beyond(x[:, 0], x[:, 1], x[:, 2]).values()))
+            if not np.array_equal(got[:, -1], beyond.astype(np.float64)):
+                raise RuntimeError("the exported estimator's beyond_training flag differs from "
+                                   "the run's training states on its test rows")
+            flagged = f"; {int(beyond.sum()):,} of them beyond the training states, flagged"
     print(f"wrote {args.out} ({fmt}; {args.out.stat().st_size / 1024:.0f} KiB): largest "
-          f"difference to the run's posterior on {len(data):,} test rows {diff:.2g}")
+          f"difference to the run's posterior on {len(data):,} test rows {diff:.2g}{flagged}")
 
 
 def _run_export(path: Path, fmt: str, data):
@@ -333,12 +353,16 @@ def add_export(sub) -> None:
         "export", help=COMMANDS["export"],
         description="Export the amortized friction estimator with its normalizer and "
         "metadata: forward(inputs [kappa, alpha rad, Fz N], forces [N]) -> [mu_mean, mu_sd, "
-        "mu_q05, mu_q50, mu_q95]. Loading needs only torch (or onnxruntime). The export is "
-        "checked against the run on its test rows before it is written.",
+        "mu_q05, mu_q50, mu_q95] (and beyond_training with --flag-beyond). Loading needs only "
+        "torch (or onnxruntime). The export is checked against the run on its test rows "
+        "before it is written.",
         formatter_class=Help)
     ex.add_argument("run", type=Path, help="run folder from rfe train")
     ex.add_argument("--out", type=Path, required=True,
                     help="file to write: .pt (TorchScript) or .onnx (ONNX, Normal guide)")
+    ex.add_argument("--flag-beyond", action="store_true",
+                    help="a sixth output, beyond_training: 1.0 where a row lies beyond the "
+                    "run's training states (rfe estimate's flag), else 0.0")
     add_force(ex, "export")
     add_quiet(ex)
     ex.set_defaults(func=_cmd_export)

@@ -4,7 +4,9 @@ The exported module maps physical inputs to the posterior summary in one forward
 normalizer included: ``forward(inputs (N, 3) [kappa, alpha rad, Fz N], forces (N, F) [N])
 -> (N, 5) [mean, sd, q05, q50, q95] of mu``, computed by the guide's own distribution
 (any family; a mixture's quantiles in a fixed number of steps, which a traced graph
-needs).
+needs). Given the run's training states (``states``), a sixth column, ``beyond_training``
+(1.0 or 0.0), says as ``rfe estimate`` does which rows lie beyond them: a deployment
+cannot ask the run where its estimates are extrapolations.
 The file carries its metadata (``rfe_meta.json``: columns, guide, source run and the
 SHA-256 of its weights), and loading it needs only torch::
 
@@ -25,13 +27,16 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
+from rfe_pyro.data.state_range import StateRange
 from rfe_pyro.distributions import NormalMixture1D
 from rfe_pyro.inference.predict import SUMMARY_COLUMNS, posterior_summary
 
-__all__ = ["PosteriorSummary", "export_torchscript", "export_onnx", "load_exported",
-           "OUTPUTS", "META_NAME"]
+__all__ = ["PosteriorSummary", "FlaggedSummary", "export_torchscript", "export_onnx",
+           "load_exported", "OUTPUTS", "FLAGGED_OUTPUTS", "META_NAME", "summary_module"]
 
 OUTPUTS = SUMMARY_COLUMNS
+#: the outputs of an export with the training states' flag
+FLAGGED_OUTPUTS = (*SUMMARY_COLUMNS, "beyond_training")
 META_NAME = "rfe_meta.json"
 
 
@@ -50,6 +55,31 @@ class PosteriorSummary(nn.Module):
 
     def forward(self, inputs: Tensor, forces: Tensor) -> Tensor:
         return posterior_summary(self.guide.posterior(inputs, forces))
+
+
+class FlaggedSummary(PosteriorSummary):
+    """:class:`PosteriorSummary` and a last column, 1.0 where a row lies beyond ``states``
+    (:meth:`~rfe_pyro.data.state_range.StateRange.beyond`, any way) and 0.0 where not. The
+    bounds are float64 and the inputs compared in float64, so the flag is the run's on the
+    float32 values a deployment passes."""
+
+    def __init__(self, guide: nn.Module, states: StateRange) -> None:
+        super().__init__(guide)
+        box = [states.kappa_max, states.alpha_max, states.fz_min, states.fz_max]
+        self.register_buffer("box", torch.tensor(box, dtype=torch.float64))
+
+    def forward(self, inputs: Tensor, forces: Tensor) -> Tensor:
+        summary = super().forward(inputs, forces)
+        x = inputs.double()
+        beyond = ((x[:, 0].abs() > self.box[0]) | (x[:, 1].abs() > self.box[1])
+                  | (x[:, 2] < self.box[2]) | (x[:, 2] > self.box[3]))
+        return torch.cat([summary, beyond.to(summary.dtype)[:, None]], 1)
+
+
+def summary_module(guide: nn.Module, states: StateRange | None = None) -> PosteriorSummary:
+    """What an export runs: the summary, with the flag of ``states`` where given."""
+    module = PosteriorSummary(guide) if states is None else FlaggedSummary(guide, states)
+    return module.eval()
 
 
 def _ndtr_symbolic(g, x):
@@ -73,10 +103,12 @@ class _NoValidation:
 
 
 def export_torchscript(guide: nn.Module, path: str | Path, example_inputs: Tensor,
-                       example_forces: Tensor, meta: dict) -> nn.Module:
-    """Trace :class:`PosteriorSummary` of ``guide`` on example rows, check it on another
-    batch size, and save it (with ``meta`` as rfe_meta.json) to ``path``."""
-    module = PosteriorSummary(guide).eval()
+                       example_forces: Tensor, meta: dict, states: StateRange | None = None,
+                       ) -> nn.Module:
+    """Trace :func:`summary_module` of ``guide`` (with ``states``' flag, where given) on
+    example rows, check it on another batch size, and save it (with ``meta`` as
+    rfe_meta.json) to ``path``."""
+    module = summary_module(guide, states)
     with _NoValidation(), torch.no_grad(), warnings.catch_warnings():
         warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
         warnings.filterwarnings("ignore", category=DeprecationWarning)  # jit.trace's own
@@ -93,7 +125,7 @@ def export_torchscript(guide: nn.Module, path: str | Path, example_inputs: Tenso
 
 
 def export_onnx(guide: nn.Module, path: str | Path, example_inputs: Tensor,
-                example_forces: Tensor, meta: dict) -> None:
+                example_forces: Tensor, meta: dict, states: StateRange | None = None) -> None:
     """The same summary as ONNX (run by onnxruntime), ``meta`` in the model's metadata.
     Families other than :data:`ONNX_FAMILIES` are refused (their quantiles need erfinv or
     ndtri, which ONNX lacks); export them with TorchScript."""
@@ -109,7 +141,7 @@ def export_onnx(guide: nn.Module, path: str | Path, example_inputs: Tensor,
     # mixture's cdf); ONNX has Asinh and Erf
     torch.onnx.register_custom_op_symbolic("aten::asinh", lambda g, x: g.op("Asinh", x), 9)
     torch.onnx.register_custom_op_symbolic("aten::special_ndtr", _ndtr_symbolic, 9)
-    module = PosteriorSummary(guide).eval()
+    module = summary_module(guide, states)
     with _NoValidation(), torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(module, (example_inputs, example_forces), str(path),
