@@ -130,6 +130,13 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
               "that no friction it learned explains (a road below its training's range, "
               "another tire, a log that is wrong); read them as a flag, not a friction",
               file=sys.stderr)
+    if n := s["rows_constant_load"]:
+        print(f"warning: {n:,} rows ({100 * n / s['rows']:.1f} %) belong to wheels whose load "
+              "Fz does not change (relative sd below 0.1 % over 100 rows or more): a static "
+              "load? Friction is read from the forces against the load, and a load that does "
+              "not follow the weight transfer biases it (a simulated log with each wheel's "
+              "median load: MAE 0.130 against 0.079); log the measured load",
+              file=sys.stderr)
     if n := s.get("rows_invalid"):
         faults = ", ".join(f"{k} {v:,}" for k, v in s["invalid"].items())
         print(f"warning: {n:,} rows ({100 * n / s['rows']:.1f} %) had values no estimate can "

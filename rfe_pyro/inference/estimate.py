@@ -29,7 +29,8 @@ from rfe_pyro.inference.fusion import FilterState, FusionConfig, fuse
 from rfe_pyro.inference.predict import SUMMARY_COLUMNS, posterior_summary
 
 __all__ = ["EstimateConfig", "EstimateSummary", "estimate_log", "estimate_rows", "FUSE_BY",
-           "PASS_THROUGH", "INVALID_ROWS", "log_prior_on"]
+           "PASS_THROUGH", "INVALID_ROWS", "log_prior_on", "constant_load", "CONSTANT_LOAD_SD",
+           "CONSTANT_LOAD_ROWS"]
 
 #: how rows are grouped into filtered sequences: the columns that name one sequence
 FUSE_BY = {"wheel": ("run_id", "wheel"), "vehicle": ("run_id",), "none": None}
@@ -38,6 +39,14 @@ PASS_THROUGH = ("run_id", "wheel", "t", "mu")
 #: what becomes of rows whose values no estimate can use (NaN, a lifted wheel's load of 0):
 #: the log is refused, naming the first; or they are written unestimated (``valid`` False)
 INVALID_ROWS = ("refuse", "skip")
+#: a wheel's load whose relative sd over at least CONSTANT_LOAD_ROWS rows of a chunk is below
+#: this does not change: a static load, which no measured one is (the simulated test runs'
+#: wheels 4.8-28 %; the paper's sensor noise alone, 100 N, is 2.5 % of 4 kN). Friction is read from the forces
+#: against the load, so a load that does not follow the weight transfer biases it: the demo
+#: run's 20,072 test rows with each wheel's median load, MAE 0.130 against 0.079, 90 %
+#: coverage 67.4 against 91.8 %, fused MAE 0.135 against 0.062
+CONSTANT_LOAD_SD = 1e-3
+CONSTANT_LOAD_ROWS = 100
 #: the fused posterior's read-outs, written as ``mu_fused_<name>``
 _FUSED = ("mean", "sd", "q05", "q50", "q95")
 #: rows per piece of the read-out: the fusion grid's log densities make (481, rows, K)
@@ -97,7 +106,8 @@ class EstimateSummary:
     compound any miscalibration of the per-sample q). Given the run's training states, the
     rows beyond them, in all and per way (:data:`~rfe_pyro.data.state_range.BEYOND`), and the
     log's median load (the median of its chunks' medians, exact for one chunk). ``csv``: a
-    CSV log's separator and decimal mark as read."""
+    CSV log's separator and decimal mark as read; ``constant_load``: the rows of wheels whose
+    load does not change (:func:`constant_load`: a static load, which biases friction)."""
 
     rows: int = 0
     seconds: float = 0.0
@@ -114,6 +124,7 @@ class EstimateSummary:
     invalid: dict[str, int] | None = None  # per fault, with invalid_rows="skip"
     invalid_rows: int = 0
     csv: CsvFormat | None = None
+    constant_load: int = 0  # rows of wheels whose load does not change (constant_load)
 
     def add_invalid(self, faults: dict[str, int], rows: int) -> None:
         """Rows written unestimated, per fault (a row may have more than one)."""
@@ -146,7 +157,7 @@ class EstimateSummary:
     def to_dict(self) -> dict:
         d = {"rows": self.rows, "seconds": self.seconds,
              "rows_per_second": self.rows / max(self.seconds, 1e-9),
-             "rows_below_zero": self.below_zero}
+             "rows_below_zero": self.below_zero, "rows_constant_load": self.constant_load}
         if self.csv is not None:
             d["csv"] = self.csv.to_dict()
         if self.invalid is not None:
@@ -162,6 +173,20 @@ class EstimateSummary:
             if self.fused_abs_err or self.fused_inside:
                 d.update(fused_mae=self.fused_abs_err / n, fused_coverage_90=self.fused_inside / n)
         return d
+
+
+def constant_load(df: pd.DataFrame) -> np.ndarray:
+    """Which rows belong to a wheel (run and wheel, where the table names them) whose load
+    ``Fz`` does not change in ``df``: relative sd below :data:`CONSTANT_LOAD_SD` over at least
+    :data:`CONSTANT_LOAD_ROWS` rows."""
+    keys = [c for c in FUSE_BY["wheel"] if c in df.columns]
+    groups = df.groupby(keys, sort=False).indices if keys else {(): np.arange(len(df))}
+    fz = df["Fz"].to_numpy()
+    out = np.zeros(len(df), dtype=bool)
+    for idx in groups.values():
+        if len(idx) >= CONSTANT_LOAD_ROWS and fz[idx].std() < CONSTANT_LOAD_SD * fz[idx].mean():
+            out[idx] = True
+    return out
 
 
 @torch.no_grad()
@@ -284,6 +309,7 @@ def estimate_log(model: nn.Module, guide: nn.Module, source: str | Path, out_pat
                                                df["Fz"].to_numpy())
                         out["beyond_training"] = np.logical_or.reduce(list(beyond.values()))
                     summary.add(out, beyond, float(np.median(df["Fz"])))
+                    summary.constant_load += int(constant_load(df).sum())
                 if skip:
                     summary.add_invalid(chunk.faults, int((~chunk.valid).sum()))
                     out = _with_invalid(out, chunk, _estimate_columns(fuser is not None,

@@ -253,6 +253,38 @@ def test_a_log_timed_in_milliseconds_is_refused_for_fusion_and_read_with_its_uni
     assert fa["best"] == fb["best"]
 
 
+def test_wheels_whose_load_does_not_change_are_counted_and_warned_of(
+        small_run: Path, log: Path, tmp_path: Path, capsys) -> None:
+    # a static load (each wheel's median) passes every check and biases friction; it is
+    # counted and warned of, the measured load is not
+    static = tmp_path / "static.csv"
+    df = pd.read_csv(log)
+    df.assign(Fz=df.groupby(["run_id", "wheel"])["Fz"].transform("median")).to_csv(
+        static, index=False)
+    for path, rows in ((log, 0), (static, len(df))):
+        summ = tmp_path / f"{path.stem}.json"
+        assert main(["estimate", str(small_run), "--data", str(path), "--quiet", "--out",
+                     str(tmp_path / f"est-{path.stem}.csv"), "--summary", str(summ)]) == 0
+        assert json.loads(summ.read_text())["rows_constant_load"] == rows
+        assert ("does not change" in capsys.readouterr().err) == bool(rows)
+
+
+def test_constant_load_finds_the_wheels_whose_load_does_not_change() -> None:
+    from rfe_pyro.inference.estimate import CONSTANT_LOAD_ROWS, constant_load
+
+    rng = np.random.default_rng(0)
+    n = CONSTANT_LOAD_ROWS
+    fz = np.r_[np.full(n, 4000.0), 4000 + 100 * rng.standard_normal(n),  # static, measured
+               np.round(4000 + 3 * rng.standard_normal(n)),  # 1 N steps: 0.075 %, static
+               np.full(n - 1, 3000.0)]  # too few rows to tell
+    wheel = np.repeat(["FL", "FR", "RL", "RR"], [n, n, n, n - 1])
+    got = constant_load(pd.DataFrame({"run_id": "r", "wheel": wheel, "Fz": fz}))
+    assert np.array_equal(got, np.repeat([True, False, True, False], [n, n, n, n - 1]))
+    # without wheel names the whole table is one wheel
+    assert not constant_load(pd.DataFrame({"Fz": fz})).any()
+    assert constant_load(pd.DataFrame({"Fz": np.full(n, 5e3)})).all()
+
+
 def test_rows_whose_median_friction_is_below_zero_are_counted_and_warned_of(
         small_run: Path, log: Path, tmp_path: Path, capsys) -> None:
     # the count is the output's, the warning comes with it, and it cuts both ways: the same
