@@ -1,7 +1,14 @@
-"""CSV files as loggers and spreadsheets write them: the field separator and the decimal
-mark found from the file itself (a comma and a point; a semicolon or a tab with decimal
-commas, as European spreadsheets export), and the strict reading that refuses what pandas
-would accept silently.
+"""CSV files as loggers and spreadsheets write them: the text encoding, the field separator
+and the decimal mark found from the file itself (a comma and a point; a semicolon or a tab
+with decimal commas, as European spreadsheets export; UTF-8, UTF-16 as a spreadsheet's
+"Unicode text", or Windows' cp1252), and the strict reading that refuses what pandas would
+accept silently.
+
+The encoding: UTF-16 where the file starts with its byte-order mark; UTF-8 (a BOM or none)
+where its first :data:`ENCODING_BYTES` bytes decode as UTF-8; else cp1252 (Windows' Western
+code page, which a logger's degree sign or umlaut in a column name comes in), or Latin-1
+where cp1252 has no character for a byte. A later byte that does not decode is refused in
+one line.
 
 The rule (:func:`sniff_csv`), on the header and the first :data:`SNIFF_LINES` lines: the
 separator of :data:`SEPARATORS` that splits the header into the most fields, where more than
@@ -25,13 +32,18 @@ import pandas as pd
 
 from rfe_pyro.data.validation import DECIMAL_COMMA, DataError
 
-__all__ = ["CsvFormat", "SEPARATORS", "SNIFF_LINES", "sniff_csv", "check_marks",
-           "check_csv_header", "read_csv_strict"]
+__all__ = ["CsvFormat", "SEPARATORS", "ENCODINGS", "ENCODING_BYTES", "SNIFF_LINES",
+           "sniff_csv", "sniff_encoding", "check_marks", "check_csv_header", "read_csv_strict",
+           "undecodable"]
 
 #: the field separators a CSV may use, the first the default
 SEPARATORS = (",", ";", "\t")
 #: the lines after the header that the separator and the decimal mark are judged on
 SNIFF_LINES = 200
+#: the text encodings a CSV is read in, the first the default
+ENCODINGS = ("utf-8-sig", "utf-16", "cp1252", "latin-1")
+#: the bytes the encoding is judged on
+ENCODING_BYTES = 1 << 16
 _NAMES = {",": "comma", ";": "semicolon", "\t": "tab"}
 _EXP = r"(?:[eE][+-]?\d+)?"
 _POINT_NUMBER = re.compile(rf"^\s*[+-]?(?:\d+\.\d*|\.\d+){_EXP}\s*$")
@@ -41,11 +53,13 @@ _BOTH_MARKS = re.compile(rf"^\s*[+-]?\d[\d.]*\.[\d.]*,\d*{_EXP}\s*$|"
 
 @dataclass(frozen=True)
 class CsvFormat:
-    """How a CSV writes its fields: ``sep`` between them (one of :data:`SEPARATORS`) and
-    ``decimal``, the mark in its numbers ("." or ","; a comma only where ``sep`` is not)."""
+    """How a CSV writes its fields: ``sep`` between them (one of :data:`SEPARATORS`),
+    ``decimal``, the mark in its numbers ("." or ","; a comma only where ``sep`` is not),
+    and ``encoding``, its text's (one of :data:`ENCODINGS`)."""
 
     sep: str = ","
     decimal: str = "."
+    encoding: str = ENCODINGS[0]
 
     def __post_init__(self) -> None:
         if self.sep not in SEPARATORS:
@@ -54,22 +68,51 @@ class CsvFormat:
             raise ValueError(f"decimal must be '.' or ',', got {self.decimal!r}")
         if self.sep == self.decimal:
             raise ValueError("a comma cannot be both the separator and the decimal mark")
+        if self.encoding not in ENCODINGS:
+            raise ValueError(f"encoding must be one of {ENCODINGS!r}, got {self.encoding!r}")
 
     @property
     def is_default(self) -> bool:
         return self == CsvFormat()
 
     def describe(self) -> str:
-        """``"semicolon-separated, decimal commas"``."""
+        """``"semicolon-separated, decimal commas"`` (``", in cp1252"`` where not UTF-8)."""
         mark = "decimal commas" if self.decimal == "," else "decimal points"
-        return f"{_NAMES[self.sep]}-separated, {mark}"
+        text = "" if self.encoding == ENCODINGS[0] else f", in {self.encoding}"
+        return f"{_NAMES[self.sep]}-separated, {mark}{text}"
 
     def to_dict(self) -> dict:
-        return {"sep": self.sep, "decimal": self.decimal}
+        return {"sep": self.sep, "decimal": self.decimal, "encoding": self.encoding}
 
 
-def _lines(path: Path) -> list[str]:
-    with open(path, newline="", encoding="utf-8-sig") as f:
+def sniff_encoding(path: str | Path) -> str:
+    """The text encoding of the file at ``path`` by the module's rule."""
+    with open(path, "rb") as f:
+        head = f.read(ENCODING_BYTES)
+    if head.startswith((b"\xff\xfe", b"\xfe\xff")):
+        return "utf-16"
+    try:
+        head.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        if exc.start < len(head) - 3:  # not a character cut at the end of the bytes read
+            try:
+                head.decode("cp1252")
+            except UnicodeDecodeError:
+                return "latin-1"
+            return "cp1252"
+    return ENCODINGS[0]
+
+
+def undecodable(source: str, fmt: CsvFormat, exc: UnicodeDecodeError) -> DataError:
+    """The one-line refusal of a byte that the file's encoding (found from its start) does
+    not decode."""
+    return DataError(f"{source}: a byte the file's encoding ({fmt.encoding}, as its first "
+                     f"{ENCODING_BYTES:,} bytes read) does not decode ({exc.reason}); save "
+                     "the file as UTF-8")
+
+
+def _lines(path: Path, encoding: str) -> list[str]:
+    with open(path, newline="", encoding=encoding) as f:
         return list(itertools.islice(f, SNIFF_LINES + 1))
 
 
@@ -86,15 +129,19 @@ def _separator(lines: list[str]) -> str:
 
 
 def sniff_csv(path: str | Path, source: str | None = None) -> CsvFormat:
-    """The separator and decimal mark of the CSV at ``path`` by the module's rule; refuses
-    (:class:`DataError`, naming the file's line) numbers written with both marks and files
-    whose numbers mix decimal points and decimal commas."""
+    """The encoding, separator and decimal mark of the CSV at ``path`` by the module's rule;
+    refuses (:class:`DataError`, naming the file's line) numbers written with both marks and
+    files whose numbers mix decimal points and decimal commas."""
     path = Path(path)
     source = source or str(path)
-    lines = _lines(path)
+    encoding = sniff_encoding(path)
+    try:
+        lines = _lines(path, encoding)
+    except UnicodeDecodeError as exc:  # a UTF-16 mark on text that is not
+        raise undecodable(source, CsvFormat(encoding=encoding), exc) from None
     sep = _separator(lines)
     if sep == ",":
-        return CsvFormat()
+        return CsvFormat(encoding=encoding)
     comma = point = None
     for n, row in enumerate(csv.reader(lines[1:], delimiter=sep), start=2):
         for value in row:
@@ -111,7 +158,7 @@ def sniff_csv(path: str | Path, source: str | None = None) -> CsvFormat:
         raise DataError(f"{source}: its numbers mix decimal commas (line {comma[0]}: "
                         f"{comma[1]!r}) and decimal points (line {point[0]}: {point[1]!r}); "
                         "write them all with one mark")
-    return CsvFormat(sep, "," if comma else ".")
+    return CsvFormat(sep, "," if comma else ".", encoding)
 
 
 def check_marks(df: pd.DataFrame, fmt: CsvFormat, source: str, first_row: int = 1) -> None:
@@ -120,7 +167,7 @@ def check_marks(df: pd.DataFrame, fmt: CsvFormat, source: str, first_row: int = 
     1-based data row of ``df``'s first) and column: such a column is read as text. A
     comma-separated file's quoted decimal comma is left to the finite-number check, which
     names it."""
-    if fmt.is_default:
+    if fmt.sep == "," and fmt.decimal == ".":
         return
     other = DECIMAL_COMMA if fmt.decimal == "." else _POINT_NUMBER
     for c in df.columns:
@@ -162,21 +209,25 @@ def read_csv_strict(path: str | Path, source: str | None = None) -> pd.DataFrame
     ``attrs["csv"]``."""
     source = source or str(path)
     fmt = sniff_csv(path, source)
-    with open(path, newline="", encoding="utf-8-sig") as f:
-        reader = csv.reader(f, delimiter=fmt.sep)
-        header = check_csv_header(next(reader, None), source)
-        rows = 0
-        for row in reader:
-            if not row:
-                continue
-            rows += 1
-            if len(row) != len(header):
-                raise DataError(f"{source}, line {reader.line_num}: {len(row)} fields, the "
-                                f"header has {len(header)}; fix that row (a stray "
-                                f"{_NAMES[fmt.sep]} or a missing value shifts the columns)")
+    try:
+        with open(path, newline="", encoding=fmt.encoding) as f:
+            reader = csv.reader(f, delimiter=fmt.sep)
+            header = check_csv_header(next(reader, None), source)
+            rows = 0
+            for row in reader:
+                if not row:
+                    continue
+                rows += 1
+                if len(row) != len(header):
+                    raise DataError(f"{source}, line {reader.line_num}: {len(row)} fields, "
+                                    f"the header has {len(header)}; fix that row (a stray "
+                                    f"{_NAMES[fmt.sep]} or a missing value shifts the "
+                                    "columns)")
+    except UnicodeDecodeError as exc:
+        raise undecodable(source, fmt, exc) from None
     if rows == 0:
         raise DataError(f"{source}: only a header, no data rows")
-    df = pd.read_csv(path, sep=fmt.sep, decimal=fmt.decimal, encoding="utf-8-sig")
+    df = pd.read_csv(path, sep=fmt.sep, decimal=fmt.decimal, encoding=fmt.encoding)
     check_marks(df, fmt, source)
     df.attrs["csv"] = fmt.to_dict()
     return df

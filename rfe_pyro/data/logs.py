@@ -12,7 +12,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from rfe_pyro.data.csvfiles import CsvFormat, check_csv_header, check_marks, sniff_csv
+from rfe_pyro.data.csvfiles import (
+    CsvFormat,
+    check_csv_header,
+    check_marks,
+    sniff_csv,
+    undecodable,
+)
 from rfe_pyro.data.io import map_columns, validate_table, value_faults
 from rfe_pyro.data.validation import DataError
 
@@ -107,13 +113,16 @@ def _reader(path: Path, chunk_rows: int, fmt: CsvFormat | None,
         finally:
             f.close()
     else:
-        with pd.read_csv(path, chunksize=chunk_rows, sep=fmt.sep, decimal=fmt.decimal,
-                         encoding="utf-8-sig") as r:
-            yield iter(r)
+        try:  # pandas decodes a buffer ahead: on opening, or at any chunk
+            with pd.read_csv(path, chunksize=chunk_rows, sep=fmt.sep, decimal=fmt.decimal,
+                             encoding=fmt.encoding) as r:
+                yield iter(r)
+        except UnicodeDecodeError as exc:
+            raise undecodable(str(path), fmt, exc) from None
 
 
 def _check_csv_header(path: Path, fmt: CsvFormat) -> None:
     import csv
 
-    with open(path, newline="", encoding="utf-8-sig") as f:
+    with open(path, newline="", encoding=fmt.encoding) as f:
         check_csv_header(next(csv.reader(f, delimiter=fmt.sep), None), str(path))

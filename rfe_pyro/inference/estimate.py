@@ -41,8 +41,9 @@ PASS_THROUGH = ("run_id", "wheel", "t", "mu")
 INVALID_ROWS = ("refuse", "skip")
 #: a wheel's load whose relative sd over at least CONSTANT_LOAD_ROWS rows of a chunk is below
 #: this does not change: a static load, which no measured one is (the simulated test runs'
-#: wheels 4.8-28 %; the paper's sensor noise alone, 100 N, is 2.5 % of 4 kN). Friction is read from the forces
-#: against the load, so a load that does not follow the weight transfer biases it: the demo
+#: wheels 4.8-28 %; the paper's sensor noise alone, 100 N, is 2.5 % of 4 kN). Friction is
+#: read from the forces against the load, so a load that does not follow the weight
+#: transfer biases it: the demo
 #: run's 20,072 test rows with each wheel's median load, MAE 0.130 against 0.079, 90 %
 #: coverage 67.4 against 91.8 %, fused MAE 0.135 against 0.062
 CONSTANT_LOAD_SD = 1e-3

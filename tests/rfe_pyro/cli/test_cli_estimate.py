@@ -171,7 +171,8 @@ def test_a_spreadsheets_log_with_semicolons_and_decimal_commas_gives_the_same_es
     assert f"note: read {euro} as semicolon-separated, decimal commas" in \
         capsys.readouterr().err
     pd.testing.assert_frame_equal(pd.read_csv(a), pd.read_csv(b))  # written as plain CSV
-    assert json.loads(summ.read_text())["csv"] == {"sep": ";", "decimal": ","}
+    assert json.loads(summ.read_text())["csv"] == {"sep": ";", "decimal": ",",
+                                                  "encoding": "utf-8-sig"}
 
 
 @pytest.mark.parametrize("columns, message", [

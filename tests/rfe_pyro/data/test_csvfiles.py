@@ -1,6 +1,6 @@
-"""CSV files in their own separator and decimal mark: every format a spreadsheet or logger
-writes reads to the same table, chunk by chunk too; what no reading makes safe is refused
-in one line."""
+"""CSV files in their own encoding, separator and decimal mark: every format a spreadsheet or
+logger writes reads to the same table, chunk by chunk too; what no reading makes safe is
+refused in one line."""
 
 from __future__ import annotations
 
@@ -11,14 +11,22 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from rfe_pyro.data.csvfiles import SNIFF_LINES, CsvFormat, read_csv_strict, sniff_csv
+from rfe_pyro.data.csvfiles import (
+    ENCODING_BYTES,
+    SNIFF_LINES,
+    CsvFormat,
+    read_csv_strict,
+    sniff_csv,
+    sniff_encoding,
+)
 from rfe_pyro.data.io import load_table
 from rfe_pyro.data.logs import iter_log_chunks
 from rfe_pyro.data.validation import DataError
 
 REQUIRE = ("kappa", "alpha", "Fz", "Fx", "Fy")
 FORMATS = [CsvFormat(), CsvFormat(";", ","), CsvFormat(";", "."), CsvFormat("\t", ","),
-           CsvFormat("\t", ".")]
+           CsvFormat("\t", "."), CsvFormat(";", ",", "cp1252"), CsvFormat("\t", ".", "utf-16"),
+           CsvFormat(",", ".", "latin-1")]
 
 
 def _table(n: int = 40) -> pd.DataFrame:
@@ -27,11 +35,12 @@ def _table(n: int = 40) -> pd.DataFrame:
     fz = rng.uniform(2000, 6000, n)
     return pd.DataFrame({"run_id": np.repeat(["r1", "r2"], n // 2), "kappa": kappa,
                          "alpha": alpha, "Fz": fz, "Fx": 15 * fz * kappa,
-                         "Fy": -12 * fz * alpha, "mu": 0.5})
+                         "Fy": -12 * fz * alpha, "mu": 0.5, "Straße °C": 21.5})
 
 
 def _write(df: pd.DataFrame, path: Path, fmt: CsvFormat) -> Path:
-    df.to_csv(path, index=False, sep=fmt.sep, decimal=fmt.decimal)
+    path.write_bytes(df.to_csv(index=False, sep=fmt.sep, decimal=fmt.decimal)
+                     .encode(fmt.encoding))
     return path
 
 
@@ -39,6 +48,8 @@ def _write(df: pd.DataFrame, path: Path, fmt: CsvFormat) -> Path:
 def test_every_format_is_found_and_reads_to_the_same_table(fmt: CsvFormat,
                                                            tmp_path: Path) -> None:
     df = _table()
+    if fmt.encoding == "latin-1":  # a byte cp1252 has no character for
+        df = df.rename(columns={"Straße °C": "Straße \x81°C"})
     plain = load_table(_write(df, tmp_path / "plain.csv", CsvFormat()), require=REQUIRE)
     path = _write(df, tmp_path / "log.csv", fmt)
     assert sniff_csv(path) == fmt
@@ -100,7 +111,7 @@ def test_a_row_with_a_missing_field_is_named_in_its_own_separator(tmp_path: Path
     lines = path.read_text().splitlines()
     lines[3] = lines[3].rsplit(";", 1)[0] + ";;1"  # one field too many from line 4 on
     path.write_text("\n".join(lines) + "\n")
-    with pytest.raises(DataError, match=r"line 4: 8 fields, the header has 7; fix that row "
+    with pytest.raises(DataError, match=r"line 4: 9 fields, the header has 8; fix that row "
                                         r"\(a stray semicolon"):
         load_table(path, require=REQUIRE)
 
@@ -126,6 +137,28 @@ def test_a_decimal_comma_in_a_comma_separated_file_is_named_with_the_fix(
         load_table(path)
 
 
+def test_a_byte_the_encoding_found_does_not_decode_is_refused_in_one_line(
+        tmp_path: Path) -> None:
+    # UTF-8 by its first bytes, a cp1252 byte past them: whole or in chunks, one line
+    df = _table(8000)
+    assert len(df.to_csv(index=False).encode()) > 2 * ENCODING_BYTES
+    path = _write(df, tmp_path / "log.csv", CsvFormat())
+    raw = path.read_bytes()
+    cut = raw.index(b"\n", ENCODING_BYTES + 100) + 1
+    path.write_bytes(raw[:cut] + raw[cut:].replace(b"21.5", b"21.5\xb0", 1))
+    assert sniff_encoding(path) == "utf-8-sig"
+    message = r"a byte the file's encoding \(utf-8-sig, as its first 65,536 bytes read\) " \
+              "does not decode .*; save the file as UTF-8$"
+    with pytest.raises(DataError, match=message):
+        load_table(path, require=REQUIRE)
+    with pytest.raises(DataError, match=message):
+        list(iter_log_chunks(path, 500, REQUIRE))
+    # a UTF-16 mark before bytes that are not UTF-16
+    path.write_bytes(b"\xff\xfe k\n")
+    with pytest.raises(DataError, match=r"\(utf-16, as its first .* save the file as UTF-8"):
+        load_table(path)
+
+
 def test_a_format_that_cannot_be_is_refused() -> None:
     with pytest.raises(ValueError, match="both the separator and the decimal mark"):
         CsvFormat(",", ",")
@@ -133,3 +166,6 @@ def test_a_format_that_cannot_be_is_refused() -> None:
         CsvFormat("|")
     assert CsvFormat(";", ",").describe() == "semicolon-separated, decimal commas"
     assert CsvFormat().is_default and not CsvFormat("\t").is_default
+    assert CsvFormat(",", ".", "cp1252").describe() == "comma-separated, decimal points, in cp1252"
+    with pytest.raises(ValueError, match="encoding must be one of"):
+        CsvFormat(encoding="ascii")
