@@ -117,8 +117,8 @@ def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUI
     that the log's axes are not ISO-W (:func:`check_signs`). ``rows``: the file's 1-based
     data rows of ``df``'s rows, named in the errors, where ``df`` is a part of a file.
     ``time_unit``: the unit of ``t`` (:data:`~rfe_pyro.data.schema.TIME_UNITS`), which
-    the table returned has in seconds (the filter's step checks it,
-    :func:`~rfe_pyro.inference.fusion.check_time_step`).
+    the table returned has in seconds (where the fusion reads it, its step is checked:
+    :func:`~rfe_pyro.data.validation.check_time_step`).
     """
     if alpha_unit not in ("rad", "deg"):
         raise DataError(f"alpha unit must be 'rad' or 'deg', got {alpha_unit!r}")
@@ -166,7 +166,8 @@ def load_table(path: str | Path, columns: Mapping[str, str] | None = None,
                require: Sequence[str] = REQUIRED, alpha_unit: str = "rad",
                time_unit: str = "s") -> pd.DataFrame:
     """Read a Parquet or CSV file into the schema, renaming ``columns`` (schema -> file);
-    a CSV in its own separator and decimal mark (:func:`~rfe_pyro.data.csvfiles.sniff_csv`);
+    a CSV in its own encoding, separator and decimal mark
+    (:func:`~rfe_pyro.data.csvfiles.sniff_csv`);
     ``t`` from ``time_unit`` into seconds.
 
     Raises :class:`~rfe_pyro.validation.DataError` naming the file, row and column.

@@ -30,8 +30,8 @@ class LogChunk:
     """One chunk of a log: ``rows``, its rows with usable values, validated (float64
     numeric columns, alpha in rad); ``valid``, which of the chunk's rows they are;
     ``raw``, the whole chunk as read (schema names); ``faults``, the skipped rows per
-    fault (empty unless rows are skipped); ``csv``, the CSV's separator and decimal mark
-    (None for Parquet)."""
+    fault (empty unless rows are skipped); ``csv``, the CSV's encoding, separator and
+    decimal mark (None for Parquet)."""
 
     rows: pd.DataFrame
     valid: np.ndarray
@@ -45,11 +45,11 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
                     skip_invalid: bool = False, time_unit: str = "s") -> Iterator[LogChunk]:
     """Validated chunks of a Parquet or CSV log, each checked like a whole table (columns
     after renaming ``columns``, schema name -> log column; finite values; units); errors
-    name the file and the file's own data row. A CSV is read in its own separator and
-    decimal mark (:func:`~rfe_pyro.data.csvfiles.sniff_csv`). ``skip_invalid``: rows whose values no
-    estimate can use (:func:`~rfe_pyro.data.io.value_faults`) are left out of each chunk's
-    ``rows`` and counted, not refused. ``time_unit``: the unit of ``t``, which ``rows``
-    has in seconds."""
+    name the file and the file's own data row. A CSV is read in its own encoding,
+    separator and decimal mark (:func:`~rfe_pyro.data.csvfiles.sniff_csv`). ``skip_invalid``:
+    rows whose values no estimate can use (:func:`~rfe_pyro.data.io.value_faults`) are left
+    out of each chunk's ``rows`` and counted, not refused. ``time_unit``: the unit of ``t``,
+    which ``rows`` has in seconds."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")

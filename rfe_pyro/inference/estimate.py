@@ -107,8 +107,9 @@ class EstimateSummary:
     compound any miscalibration of the per-sample q). Given the run's training states, the
     rows beyond them, in all and per way (:data:`~rfe_pyro.data.state_range.BEYOND`), and the
     log's median load (the median of its chunks' medians, exact for one chunk). ``csv``: a
-    CSV log's separator and decimal mark as read; ``constant_load``: the rows of wheels whose
-    load does not change (:func:`constant_load`: a static load, which biases friction)."""
+    CSV log's encoding, separator and decimal mark as read; ``constant_load``: the rows of
+    wheels whose load does not change (:func:`constant_load`: a static load, which biases
+    friction)."""
 
     rows: int = 0
     seconds: float = 0.0
