@@ -70,7 +70,12 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
     from rfe_pyro.data.io import parse_column_map
     from rfe_pyro.data.jsonio import json_dumps
     from rfe_pyro.data.validation import atomic_path
-    from rfe_pyro.inference.estimate import EstimateConfig, estimate_log
+    from rfe_pyro.inference.estimate import (
+        MISFIT_WARN_SHARE,
+        MISFIT_Z,
+        EstimateConfig,
+        estimate_log,
+    )
     from rfe_pyro.inference.fusion import FusionConfig
     from rfe_pyro.inference.workflow import load_run, run_state_range
 
@@ -130,6 +135,14 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
               "that no friction it learned explains (a road below its training's range, "
               "another tire, a log that is wrong); read them as a flag, not a friction",
               file=sys.stderr)
+    if (n := s["rows_misfit"]) and n >= MISFIT_WARN_SHARE * s["rows"]:
+        print(f"warning: {n:,} rows ({100 * n / s['rows']:.1f} %) have a force that the run's "
+              f"tire model does not explain at any friction the estimate finds plausible (|z| > "
+              f"{MISFIT_Z:g} "
+              "under its own likelihood at the estimate's 5, 50 and 95 % quantiles, column "
+              "force_z; the demo's run on its own test rows 0.14 %): another tire, a faulty "
+              "sensor or states beyond the training; their estimates are the model's, not the "
+              "road's", file=sys.stderr)
     if n := s["rows_constant_load"]:
         print(f"warning: {n:,} rows ({100 * n / s['rows']:.1f} %) belong to wheels whose load "
               "Fz does not change (relative sd below 0.1 % over 100 rows or more): a static "

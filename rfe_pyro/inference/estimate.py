@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import torch
-from torch import nn
+from torch import Tensor, nn
 
 from rfe_pyro.data.csvfiles import CsvFormat
 from rfe_pyro.data.logs import LogChunk, iter_log_chunks
@@ -30,7 +30,7 @@ from rfe_pyro.inference.predict import SUMMARY_COLUMNS, posterior_summary
 
 __all__ = ["EstimateConfig", "EstimateSummary", "estimate_log", "estimate_rows", "FUSE_BY",
            "PASS_THROUGH", "INVALID_ROWS", "log_prior_on", "constant_load", "CONSTANT_LOAD_SD",
-           "CONSTANT_LOAD_ROWS"]
+           "CONSTANT_LOAD_ROWS", "force_z", "MISFIT_Z", "MISFIT_WARN_SHARE"]
 
 #: how rows are grouped into filtered sequences: the columns that name one sequence
 FUSE_BY = {"wheel": ("run_id", "wheel"), "vehicle": ("run_id",), "none": None}
@@ -48,6 +48,15 @@ INVALID_ROWS = ("refuse", "skip")
 #: coverage 67.4 against 91.8 %, fused MAE 0.135 against 0.062
 CONSTANT_LOAD_SD = 1e-3
 CONSTANT_LOAD_ROWS = 100
+#: a row whose largest force residual, as a standard normal quantile of the model's own
+#: likelihood (``force_z``, the least of it at the estimate's 5, 50 and 95 % quantiles),
+#: exceeds this has forces that no friction the estimate finds plausible explains; from
+#: MISFIT_WARN_SHARE of a log's rows on, ``rfe estimate`` warns (measured on the demo's run:
+#: its own test and training rows 0.14 / 0.11 %; a second tire's, 33 % softer and rounder,
+#: 1.7 / 2.5 %; the trailer scenario's 1.4 / 1.3 %; at the median alone 0.25 / 0.24, 2.7 /
+#: 4.4 and 9.2 / 6.3 %, and a short paper-recipe fit's guide 1.4 % on its model's own draws)
+MISFIT_Z = 3.0
+MISFIT_WARN_SHARE = 0.01
 #: the fused posterior's read-outs, written as ``mu_fused_<name>``
 _FUSED = ("mean", "sd", "q05", "q50", "q95")
 #: rows per piece of the read-out: the fusion grid's log densities make (481, rows, K)
@@ -109,7 +118,8 @@ class EstimateSummary:
     log's median load (the median of its chunks' medians, exact for one chunk). ``csv``: a
     CSV log's encoding, separator and decimal mark as read; ``constant_load``: the rows of
     wheels whose load does not change (:func:`constant_load`: a static load, which biases
-    friction)."""
+    friction); ``misfit``: the rows whose forces the model does not explain at their estimate
+    (:func:`force_z` above :data:`MISFIT_Z`; None for a likelihood without a cdf)."""
 
     rows: int = 0
     seconds: float = 0.0
@@ -127,6 +137,7 @@ class EstimateSummary:
     invalid_rows: int = 0
     csv: CsvFormat | None = None
     constant_load: int = 0  # rows of wheels whose load does not change (constant_load)
+    misfit: int | None = 0  # rows whose force_z exceeds MISFIT_Z; None: the family has no cdf
 
     def add_invalid(self, faults: dict[str, int], rows: int) -> None:
         """Rows written unestimated, per fault (a row may have more than one)."""
@@ -138,6 +149,11 @@ class EstimateSummary:
     def add(self, out: pd.DataFrame, beyond: dict[str, np.ndarray] | None = None,
             load_median: float | None = None) -> None:
         self.rows += len(out)
+        z = out["force_z"].to_numpy()
+        if np.isnan(z).all():
+            self.misfit = None
+        elif self.misfit is not None:
+            self.misfit += int((z > MISFIT_Z).sum())
         self.below_zero += int((out["mu_q50"] < 0).sum())
         if beyond is not None:
             for way, rows in beyond.items():
@@ -159,7 +175,8 @@ class EstimateSummary:
     def to_dict(self) -> dict:
         d = {"rows": self.rows, "seconds": self.seconds,
              "rows_per_second": self.rows / max(self.seconds, 1e-9),
-             "rows_below_zero": self.below_zero, "rows_constant_load": self.constant_load}
+             "rows_below_zero": self.below_zero, "rows_constant_load": self.constant_load,
+             "rows_misfit": self.misfit}
         if self.csv is not None:
             d["csv"] = self.csv.to_dict()
         if self.invalid is not None:
@@ -192,27 +209,52 @@ def constant_load(df: pd.DataFrame) -> np.ndarray:
 
 
 @torch.no_grad()
+def force_z(model: nn.Module, mu: Tensor, inputs: Tensor, obs: Tensor) -> np.ndarray:
+    """Per row, the largest |z| of its forces, z the standard normal quantile of each force's
+    cdf under the model's own likelihood p(F | mu, state) at ``mu`` (a misfit read-out that
+    uses the distribution itself, any family with a cdf): about N(0, 1) where the
+    model explains the forces (less spread, mu being fitted to them). NaN for a likelihood
+    family without a cdf (torch's Student-t)."""
+    lik = model.likelihood_dist(mu, inputs)
+    base = lik.base_dist if isinstance(lik, torch.distributions.Independent) else lik
+    try:
+        u = base.cdf(obs).double()
+    except NotImplementedError:
+        return np.full(len(obs), np.nan)
+    z = torch.special.ndtri(u.clamp(1e-15, 1 - 1e-15))
+    return z.abs().amax(-1).numpy()
+
+
+@torch.no_grad()
 def estimate_rows(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
                   observe: tuple[str, ...], grid: np.ndarray | None = None,
                   ) -> tuple[pd.DataFrame, np.ndarray | None]:
-    """Per-sample estimates of ``df``'s rows and, with ``grid``, each row's log likelihood
-    term log q(mu | F) - log p(mu) on it (N, G), for fusion."""
+    """Per-sample estimates of ``df``'s rows (with :func:`force_z` at each row's median) and,
+    with ``grid``, each row's log likelihood term log q(mu | F) - log p(mu) on it (N, G), for
+    fusion."""
     data = TireData.from_frame(df, observe)
     out = pd.DataFrame({c: df[c].to_numpy() for c in PASS_THROUGH if c in df.columns})
     summary = np.empty((len(df), len(SUMMARY_COLUMNS)))
+    misfit = np.empty(len(df))
     # (N, G) in float32, filled in pieces: the temporaries of log_prob stay small
     log_lik = None if grid is None else np.empty((len(df), len(grid)), dtype=np.float32)
     for i in range(0, len(df), _PIECE):
         sl = slice(i, i + _PIECE)
         x, f = data.inputs[sl], data.obs[sl]
         q = guide.posterior(x, f)
-        summary[sl] = posterior_summary(q).double().numpy()
+        s = posterior_summary(q)
+        summary[sl] = s.double().numpy()
+        # the best of the estimate's 5, 50 and 95 % quantiles: the forces that no friction
+        # the estimate finds plausible explains, not the guide's own error at its median
+        misfit[sl] = np.fmin.reduce([force_z(model, s[:, SUMMARY_COLUMNS.index(c)], x, f)
+                                     for c in ("mu_q05", "mu_q50", "mu_q95")])
         if log_lik is not None:
             g = torch.as_tensor(grid, dtype=x.dtype)[:, None].expand(-1, len(x))
             log_lik[sl] = (q.log_prob(g) - model.prior_dist(x).log_prob(g)).T.numpy()
     for j, col in enumerate(SUMMARY_COLUMNS):
         out[col] = summary[:, j]
     out["excitation"] = excitation(df["kappa"].to_numpy(), df["alpha"].to_numpy())
+    out["force_z"] = misfit
     if log_lik is None:
         return out, None
     return out, np.where(np.isfinite(log_lik), log_lik, np.float32(-1e30))
@@ -333,7 +375,7 @@ def estimate_log(model: nn.Module, guide: nn.Module, source: str | Path, out_pat
 
 def _estimate_columns(fused: bool, flagged: bool) -> list[str]:
     """The columns :func:`estimate_rows` (and the filter, the training states' flag) add."""
-    cols = [*SUMMARY_COLUMNS, "excitation"]
+    cols = [*SUMMARY_COLUMNS, "excitation", "force_z"]
     if fused:
         cols += [f"mu_fused_{k}" for k in _FUSED]
     return cols + (["beyond_training"] if flagged else [])

@@ -13,8 +13,8 @@ import pytest
 from rfe_pyro import load_run
 from rfe_pyro.cli import main
 
-COLUMNS = ("mu_mean", "mu_sd", "mu_q05", "mu_q50", "mu_q95", "excitation", "mu_fused_mean",
-           "mu_fused_sd", "mu_fused_q05", "mu_fused_q50", "mu_fused_q95")
+COLUMNS = ("mu_mean", "mu_sd", "mu_q05", "mu_q50", "mu_q95", "excitation", "force_z",
+           "mu_fused_mean", "mu_fused_sd", "mu_fused_q05", "mu_fused_q50", "mu_fused_q95")
 
 
 @pytest.fixture
@@ -270,6 +270,60 @@ def test_wheels_whose_load_does_not_change_are_counted_and_warned_of(
         assert ("does not change" in capsys.readouterr().err) == bool(rows)
 
 
+def test_forces_the_model_does_not_explain_are_counted_and_warned_of(
+        small_run: Path, log: Path, tmp_path: Path, capsys) -> None:
+    # forces drawn from the run's own model at the log's states and friction are explained
+    # (the short test fit's own test log is not: 10.6 % of its rows); a softer tire's (two
+    # thirds of those at every slip) are not, and cross the warning's 1 %
+    import torch
+
+    from rfe_pyro.data.tensors import TireData
+    from rfe_pyro.inference.estimate import MISFIT_WARN_SHARE, MISFIT_Z
+
+    run = load_run(small_run)
+    df = pd.read_csv(log)
+    d = TireData.from_frame(df, ("Fx", "Fy"))
+    torch.manual_seed(0)
+    with torch.no_grad():
+        f = run.model.likelihood_dist(d.mu, d.inputs).sample().double().numpy()
+    own, softer = tmp_path / "own.csv", tmp_path / "softer.csv"
+    df.assign(Fx=f[:, 0], Fy=f[:, 1]).to_csv(own, index=False)
+    df.assign(Fx=f[:, 0] * 2 / 3, Fy=f[:, 1] * 2 / 3).to_csv(softer, index=False)
+    shares = []
+    for path in (own, softer):
+        out, summ = tmp_path / f"est-{path.stem}.csv", tmp_path / f"{path.stem}.json"
+        assert main(["estimate", str(small_run), "--data", str(path), "--quiet", "--out",
+                     str(out), "--summary", str(summ)]) == 0
+        n = json.loads(summ.read_text())["rows_misfit"]
+        assert n == int((pd.read_csv(out)["force_z"] > MISFIT_Z).sum())
+        shares.append(n / len(df))
+        assert ("does not explain" in capsys.readouterr().err) == (shares[-1] >= 0.01)
+    assert shares[0] < MISFIT_WARN_SHARE <= shares[1], shares
+
+
+def test_force_z_is_each_forces_quantile_under_the_models_likelihood() -> None:
+    import pyro.distributions as pdist
+    import torch
+
+    from rfe_pyro.inference.estimate import force_z
+
+    class Model:
+        def __init__(self, family) -> None:
+            self.family = family
+
+        def likelihood_dist(self, mu, inputs):
+            loc = torch.stack([1000 * mu, -500 * mu], -1)
+            return self.family(loc, torch.full_like(loc, 100.0)).to_event(1)
+
+    mu = torch.tensor([0.5, 0.8], dtype=torch.float64)
+    obs = torch.tensor([[500.0 + 250, -250.0 - 10], [800.0 - 50, -400.0 + 120]],
+                       dtype=torch.float64)
+    z = force_z(Model(pdist.Normal), mu, None, obs)
+    np.testing.assert_allclose(z, [2.5, 1.2], rtol=1e-9)  # the larger |z| of each row
+    student = force_z(Model(lambda loc, s: pdist.StudentT(4.0, loc, s)), mu, None, obs)
+    assert np.isnan(student).all()  # no cdf: not judged
+
+
 def test_constant_load_finds_the_wheels_whose_load_does_not_change() -> None:
     from rfe_pyro.inference.estimate import CONSTANT_LOAD_ROWS, constant_load
 
@@ -336,7 +390,7 @@ def test_rows_beyond_the_training_states_are_flagged_and_loads_in_kgf_named(
         s, est = json.loads(summ.read_text()), pd.read_csv(out)
         assert s["rows_beyond_training"] == int(est["beyond_training"].sum()) == want
         assert s["training_states"] == recorded.to_dict()
-        err = [line for line in capsys.readouterr().err.splitlines() if "beyond" in line]
+        err = [line for line in capsys.readouterr().err.splitlines() if "lie beyond" in line]
         if src == kgf:
             assert s["beyond_training"]["Fz below"] == want
             assert len(err) == 1 and err[0].startswith("warning: ") and "in kgf" in err[0] \
