@@ -218,11 +218,13 @@ def add_estimate(sub) -> None:
     es = sub.add_parser(
         "estimate", help=COMMANDS["estimate"],
         description="Run a trained estimator over every row of a log (CSV or Parquet in the "
-        "schema: kappa, alpha [rad], Fz, Fx, Fy [N], optional t [s], run_id, wheel, mu), in "
-        "chunks (bounded memory), and fuse the samples over time with a Bayesian filter on a "
-        "grid (random walk with change points). Writes per row mu_mean, mu_sd, mu_q05/50/95, "
-        "excitation, beyond_training (the row's state lies beyond the run's training states: an "
-        "extrapolation) and mu_fused_mean, mu_fused_sd, mu_fused_q05/50/95.",
+        "schema: kappa, alpha [rad], Fz, Fx, Fy [N], optional t [s], run_id, wheel, mu; a CSV "
+        "in its own encoding, separator and decimal mark), in chunks (bounded memory), and "
+        "fuse the samples over time with a Bayesian filter on a grid (random walk with change "
+        "points). Writes per row mu_mean, mu_sd, mu_q05/50/95, excitation, force_z (the "
+        "largest |z| of the row's forces under the run's tire model: above 3, forces it does "
+        "not explain), beyond_training (the row's state lies beyond the run's training "
+        "states: an extrapolation) and mu_fused_mean, mu_fused_sd, mu_fused_q05/50/95.",
         formatter_class=Help)
     es.add_argument("run", type=Path, help="run folder from rfe train")
     es.add_argument("--data", type=Path, required=True, help="the log (.parquet or .csv)")
