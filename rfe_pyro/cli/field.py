@@ -71,6 +71,8 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
     from rfe_pyro.data.jsonio import json_dumps
     from rfe_pyro.data.validation import atomic_path
     from rfe_pyro.inference.estimate import (
+        CONSTANT_LOAD_ROWS,
+        CONSTANT_LOAD_SD,
         MISFIT_WARN_SHARE,
         MISFIT_Z,
         EstimateConfig,
@@ -145,9 +147,10 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
               "road's", file=sys.stderr)
     if n := s["rows_constant_load"]:
         print(f"warning: {n:,} rows ({100 * n / s['rows']:.1f} %) belong to wheels whose load "
-              "Fz does not change (relative sd below 0.1 % over 100 rows or more): a static "
-              "load? Friction is read from the forces against the load, and a load that does "
-              "not follow the weight transfer biases it (a simulated log with each wheel's "
+              f"Fz does not change (relative sd below {100 * CONSTANT_LOAD_SD:g} % over "
+              f"{CONSTANT_LOAD_ROWS} rows or more): a static load? Friction is read from the "
+              "forces against the load, and a load that does not follow the weight transfer "
+              "biases it (a simulated log with each wheel's "
               "median load: MAE 0.130 against 0.079); log the measured load",
               file=sys.stderr)
     if n := s.get("rows_invalid"):

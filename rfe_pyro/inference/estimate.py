@@ -30,7 +30,8 @@ from rfe_pyro.inference.predict import SUMMARY_COLUMNS, posterior_summary
 
 __all__ = ["EstimateConfig", "EstimateSummary", "estimate_log", "estimate_rows", "FUSE_BY",
            "PASS_THROUGH", "INVALID_ROWS", "log_prior_on", "constant_load", "CONSTANT_LOAD_SD",
-           "CONSTANT_LOAD_ROWS", "force_z", "MISFIT_Z", "MISFIT_WARN_SHARE"]
+           "CONSTANT_LOAD_ROWS", "force_z", "MISFIT_Z", "MISFIT_WARN_SHARE", "sequences",
+           "sequence_rows"]
 
 #: how rows are grouped into filtered sequences: the columns that name one sequence
 FUSE_BY = {"wheel": ("run_id", "wheel"), "vehicle": ("run_id",), "none": None}
@@ -43,9 +44,8 @@ INVALID_ROWS = ("refuse", "skip")
 #: this does not change: a static load, which no measured one is (the simulated test runs'
 #: wheels 4.8-28 %; the paper's sensor noise alone, 100 N, is 2.5 % of 4 kN). Friction is
 #: read from the forces against the load, so a load that does not follow the weight
-#: transfer biases it: the demo
-#: run's 20,072 test rows with each wheel's median load, MAE 0.130 against 0.079, 90 %
-#: coverage 67.4 against 91.8 %, fused MAE 0.135 against 0.062
+#: transfer biases it: the demo run's 20,072 test rows with each wheel's median load, MAE
+#: 0.130 against 0.079, 90 % coverage 67.4 against 91.8 %, fused MAE 0.135 against 0.062
 CONSTANT_LOAD_SD = 1e-3
 CONSTANT_LOAD_ROWS = 100
 #: a row whose largest force residual, as a standard normal quantile of the model's own
@@ -57,6 +57,8 @@ CONSTANT_LOAD_ROWS = 100
 #: 4.4 and 9.2 / 6.3 %, and a short paper-recipe fit's guide 1.4 % on its model's own draws)
 MISFIT_Z = 3.0
 MISFIT_WARN_SHARE = 0.01
+#: the columns of the read-out whose friction values force_z tries per row (its 5, 50, 95 %)
+_PLAUSIBLE = [SUMMARY_COLUMNS.index(c) for c in ("mu_q05", "mu_q50", "mu_q95")]
 #: the fused posterior's read-outs, written as ``mu_fused_<name>``
 _FUSED = ("mean", "sd", "q05", "q50", "q95")
 #: rows per piece of the read-out: the fusion grid's log densities make (481, rows, K)
@@ -194,15 +196,30 @@ class EstimateSummary:
         return d
 
 
+def sequences(df: pd.DataFrame, by: tuple[str, ...]) -> tuple[list[str], dict[tuple, np.ndarray]]:
+    """The sequences of ``df``'s rows named by the columns of ``by`` that it has (all its rows
+    one sequence where it has none): those columns, and per key (a tuple) its rows' indices
+    in order."""
+    keys = [c for c in by if c in df.columns]
+    if not keys:
+        return keys, {(): np.arange(len(df))}
+    groups = df.groupby(keys, sort=False).indices
+    return keys, {k if isinstance(k, tuple) else (k,): idx for k, idx in groups.items()}
+
+
+def sequence_rows(keys: list[str], key: tuple) -> str:
+    """A sequence named in an error: ``"the log's rows of run_id 3, wheel FL"``."""
+    where = ", ".join(f"{c} {v}" for c, v in zip(keys, key, strict=True))
+    return f"the log's rows{' of ' + where if where else ''}"
+
+
 def constant_load(df: pd.DataFrame) -> np.ndarray:
     """Which rows belong to a wheel (run and wheel, where the table names them) whose load
     ``Fz`` does not change in ``df``: relative sd below :data:`CONSTANT_LOAD_SD` over at least
     :data:`CONSTANT_LOAD_ROWS` rows."""
-    keys = [c for c in FUSE_BY["wheel"] if c in df.columns]
-    groups = df.groupby(keys, sort=False).indices if keys else {(): np.arange(len(df))}
     fz = df["Fz"].to_numpy()
     out = np.zeros(len(df), dtype=bool)
-    for idx in groups.values():
+    for idx in sequences(df, FUSE_BY["wheel"])[1].values():
         if len(idx) >= CONSTANT_LOAD_ROWS and fz[idx].std() < CONSTANT_LOAD_SD * fz[idx].mean():
             out[idx] = True
     return out
@@ -210,17 +227,17 @@ def constant_load(df: pd.DataFrame) -> np.ndarray:
 
 @torch.no_grad()
 def force_z(model: nn.Module, mu: Tensor, inputs: Tensor, obs: Tensor) -> np.ndarray:
-    """Per row, the largest |z| of its forces, z the standard normal quantile of each force's
-    cdf under the model's own likelihood p(F | mu, state) at ``mu`` (a misfit read-out that
-    uses the distribution itself, any family with a cdf): about N(0, 1) where the
-    model explains the forces (less spread, mu being fitted to them). NaN for a likelihood
-    family without a cdf (torch's Student-t)."""
+    """Per row (and per value of ``mu``, (N,) or (S, N)), the largest |z| of its forces, z the
+    standard normal quantile of each force's cdf under the model's own likelihood
+    p(F | mu, state) at ``mu`` (a misfit read-out that uses the distribution itself, any
+    family with a cdf): about N(0, 1) where the model explains the forces (less spread, mu
+    being fitted to them). NaN for a likelihood family without a cdf (torch's Student-t)."""
     lik = model.likelihood_dist(mu, inputs)
     base = lik.base_dist if isinstance(lik, torch.distributions.Independent) else lik
     try:
         u = base.cdf(obs).double()
     except NotImplementedError:
-        return np.full(len(obs), np.nan)
+        return np.full(tuple(mu.shape), np.nan)
     z = torch.special.ndtri(u.clamp(1e-15, 1 - 1e-15))
     return z.abs().amax(-1).numpy()
 
@@ -229,7 +246,8 @@ def force_z(model: nn.Module, mu: Tensor, inputs: Tensor, obs: Tensor) -> np.nda
 def estimate_rows(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
                   observe: tuple[str, ...], grid: np.ndarray | None = None,
                   ) -> tuple[pd.DataFrame, np.ndarray | None]:
-    """Per-sample estimates of ``df``'s rows (with :func:`force_z` at each row's median) and,
+    """Per-sample estimates of ``df``'s rows (with :func:`force_z`, the least at the
+    estimate's 5, 50 and 95 % quantiles) and,
     with ``grid``, each row's log likelihood term log q(mu | F) - log p(mu) on it (N, G), for
     fusion."""
     data = TireData.from_frame(df, observe)
@@ -246,8 +264,7 @@ def estimate_rows(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
         summary[sl] = s.double().numpy()
         # the best of the estimate's 5, 50 and 95 % quantiles: the forces that no friction
         # the estimate finds plausible explains, not the guide's own error at its median
-        misfit[sl] = np.fmin.reduce([force_z(model, s[:, SUMMARY_COLUMNS.index(c)], x, f)
-                                     for c in ("mu_q05", "mu_q50", "mu_q95")])
+        misfit[sl] = force_z(model, s[:, _PLAUSIBLE].T, x, f).min(0)
         if log_lik is not None:
             g = torch.as_tensor(grid, dtype=x.dtype)[:, None].expand(-1, len(x))
             log_lik[sl] = (q.log_prob(g) - model.prior_dist(x).log_prob(g)).T.numpy()
@@ -283,20 +300,16 @@ class _Fuser:
         self.states: dict[tuple, FilterState] = {}
 
     def __call__(self, df: pd.DataFrame, out: pd.DataFrame, log_lik: np.ndarray) -> None:
-        keys = [c for c in self.by if c in df.columns]
-        groups = (df.groupby(keys, sort=False).indices if keys
-                  else {(): np.arange(len(df))})
+        keys, groups = sequences(df, self.by)
         cols = {k: np.empty(len(df)) for k in _FUSED}
         for key, idx in groups.items():
-            key = key if isinstance(key, tuple) else (key,)
             prev = self.states.get(key)
             if "t" in df.columns:
                 t = df["t"].to_numpy()[idx]
             else:  # no clock: the sample rate, counted on from the samples seen
                 seen = prev.count if prev is not None else 0
                 t = (seen + np.arange(len(idx))) / self.config.rate_hz
-            where = ", ".join(f"{c} {v}" for c, v in zip(keys, key, strict=True))
-            rows = f"the log's rows{' of ' + where if where else ''}"
+            rows = sequence_rows(keys, key)
             back = np.flatnonzero(np.diff(t) < 0)
             if back.size or (prev is not None and len(t) and t[0] < prev.t):
                 raise DataError(f"{rows} go back in time (column 't'); sort the log by t "

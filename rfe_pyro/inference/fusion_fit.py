@@ -30,7 +30,13 @@ import torch
 from torch import nn
 
 from rfe_pyro.data.validation import check_time_step
-from rfe_pyro.inference.estimate import FUSE_BY, estimate_rows, log_prior_on
+from rfe_pyro.inference.estimate import (
+    FUSE_BY,
+    estimate_rows,
+    log_prior_on,
+    sequence_rows,
+    sequences,
+)
 from rfe_pyro.inference.fusion import FusionConfig, filtered
 
 #: how the setting is chosen from the scored grid (see the module's docstring)
@@ -153,8 +159,7 @@ def log_sequences(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
     y = df["mu"].to_numpy()
     per_sample = {"mae": float(np.abs(out["mu_mean"].to_numpy() - y).mean()),
                   "coverage_90": float(((out["mu_q05"] <= y) & (y <= out["mu_q95"])).mean())}
-    keys = [c for c in FUSE_BY[fuse] if c in df.columns]
-    groups = df.groupby(keys, sort=False).indices if keys else {(): np.arange(len(df))}
+    keys, groups = sequences(df, FUSE_BY[fuse])
     seqs = []
     for key, idx in groups.items():
         t = (df["t"].to_numpy()[idx] if "t" in df.columns
@@ -162,9 +167,7 @@ def log_sequences(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
         order = np.argsort(t, kind="stable")
         idx = idx[order]
         if "t" in df.columns:
-            key = key if isinstance(key, tuple) else (key,)
-            where = ", ".join(f"{c} {v}" for c, v in zip(keys, key, strict=True))
-            check_time_step(t[order], f"the rows{' of ' + where if where else ''}")
+            check_time_step(t[order], sequence_rows(keys, key))
         seqs.append(Sequence(log_lik[idx], t[order], y[idx]))
     return seqs, per_sample
 
