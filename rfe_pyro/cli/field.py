@@ -70,15 +70,9 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
     from rfe_pyro.data.io import parse_column_map
     from rfe_pyro.data.jsonio import json_dumps
     from rfe_pyro.data.validation import atomic_path
-    from rfe_pyro.inference.estimate import (
-        CONSTANT_LOAD_ROWS,
-        CONSTANT_LOAD_SD,
-        MISFIT_WARN_SHARE,
-        MISFIT_Z,
-        EstimateConfig,
-        estimate_log,
-    )
+    from rfe_pyro.inference.estimate import EstimateConfig, estimate_log
     from rfe_pyro.inference.fusion import FusionConfig
+    from rfe_pyro.inference.log_warnings import log_warnings
     from rfe_pyro.inference.workflow import load_run, run_state_range
 
     use_threads(1)
@@ -131,34 +125,10 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
           f"({s['rows_per_second']:,.0f} rows/s); wrote {args.out}")
     if summary.csv is not None and not summary.csv.is_default:
         print(f"note: read {args.data} as {summary.csv.describe()}", file=sys.stderr)
-    if n := s["rows_below_zero"]:
-        print(f"warning: {n:,} rows ({100 * n / s['rows']:.1f} %) have a median friction below "
-              "0 (mu_q50 < 0), which no road has: the estimator's own error there, or forces "
-              "that no friction it learned explains (a road below its training's range, "
-              "another tire, a log that is wrong); read them as a flag, not a friction",
-              file=sys.stderr)
-    if (n := s["rows_misfit"]) and n >= MISFIT_WARN_SHARE * s["rows"]:
-        print(f"warning: {n:,} rows ({100 * n / s['rows']:.1f} %) have a force that the run's "
-              f"tire model does not explain at any friction the estimate finds plausible (|z| > "
-              f"{MISFIT_Z:g} "
-              "under its own likelihood at the estimate's 5, 50 and 95 % quantiles, column "
-              "force_z; the demo's run on its own test rows 0.14 %): another tire, a faulty "
-              "sensor or states beyond the training; their estimates are the model's, not the "
-              "road's", file=sys.stderr)
-    if n := s["rows_constant_load"]:
-        print(f"warning: {n:,} rows ({100 * n / s['rows']:.1f} %) belong to wheels whose load "
-              f"Fz does not change (relative sd below {100 * CONSTANT_LOAD_SD:g} % over "
-              f"{CONSTANT_LOAD_ROWS} rows or more): a static load? Friction is read from the "
-              "forces against the load, and a load that does not follow the weight transfer "
-              "biases it (a simulated log with each wheel's "
-              "median load: MAE 0.130 against 0.079); log the measured load",
-              file=sys.stderr)
-    if n := s.get("rows_invalid"):
-        faults = ", ".join(f"{k} {v:,}" for k, v in s["invalid"].items())
-        print(f"warning: {n:,} rows ({100 * n / s['rows']:.1f} %) had values no estimate can "
-              f"use ({faults}) and were written with NaN estimates and valid False; the "
-              "filter fused the others", file=sys.stderr)
-    _warn_beyond(s, states, args.run)
+    warned = log_warnings(s, states, str(args.run))
+    for w in warned:
+        print(w.line(), file=sys.stderr)
+    s["warnings"] = {w.kind: w.level for w in warned}
     if "mae" in s:
         line = f"against the log's mu: per sample MAE {s['mae']:.4f}, 90 % coverage " \
                f"{100 * s['coverage_90']:.1f} %"
@@ -179,26 +149,6 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
     if args.summary is not None:
         with atomic_path(args.summary) as tmp:
             tmp.write_text(json_dumps(s) + "\n")
-
-
-def _warn_beyond(s: dict, states, run: Path) -> None:
-    """One line on stderr for the rows beyond the run's training states (what lies beyond,
-    and what the log's loads suggest), or for a run that cannot tell."""
-    from rfe_pyro.data.state_range import BEYOND_WARN_SHARE, load_unit_hint
-
-    if states is None:
-        print(f"note: {run} records no training states and its training file is not found: "
-              "rows beyond them are not flagged (retrain it to record them)", file=sys.stderr)
-        return
-    if not (n := s["rows_beyond_training"]):
-        return
-    ways = ", ".join(f"{way} {k:,}" for way, k in s["beyond_training"].items() if k)
-    hint = load_unit_hint(s["load_median"], states)
-    level = "warning" if hint or n >= BEYOND_WARN_SHARE * s["rows"] else "note"
-    line = (f"{level}: {n:,} rows ({100 * n / s['rows']:.1f} %) lie beyond the states the "
-            f"estimator was trained and checked on ({states.describe()}; beyond: {ways}; "
-            "column beyond_training): its estimates there are extrapolations")
-    print(line + (f"; {hint}" if hint else ""), file=sys.stderr)
 
 
 def _first_sequence(out, kept: list):
@@ -261,8 +211,9 @@ def add_estimate(sub) -> None:
     es.add_argument("--columns", help="the log's own names of schema columns, e.g. "
                     f"kappa=SR,alpha=SA,t=time (default: the schema's names){NEGATED_COLUMN}")
     es.add_argument("--plot", type=Path, help="figure of mu over time (first sequence)")
-    es.add_argument("--summary", type=Path, help="write the summary (rows, speed, scores "
-                    "against the log's mu) as JSON here")
+    es.add_argument("--summary", type=Path, help="write the summary (rows, speed, the "
+                    "checks' counts, the warnings printed by kind, scores against the log's "
+                    "mu) as JSON here")
     add_force(es, "output file")
     add_quiet(es)
     es.set_defaults(func=_cmd_estimate)

@@ -391,6 +391,9 @@ def test_rows_beyond_the_training_states_are_flagged_and_loads_in_kgf_named(
         assert s["rows_beyond_training"] == int(est["beyond_training"].sum()) == want
         assert s["training_states"] == recorded.to_dict()
         err = [line for line in capsys.readouterr().err.splitlines() if "lie beyond" in line]
+        # the summary names what was printed, by kind and level
+        assert s["warnings"].get("beyond_training") == {own: None, kgf: "warning",
+                                                        few: "note"}[src]
         if src == kgf:
             assert s["beyond_training"]["Fz below"] == want
             assert len(err) == 1 and err[0].startswith("warning: ") and "in kgf" in err[0] \

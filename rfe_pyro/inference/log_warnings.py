@@ -1,0 +1,94 @@
+"""What an estimated log's summary warns of: the judgement of every field check in one place,
+so that ``rfe estimate``'s lines, its ``--summary`` and the benchmarks say the same.
+
+:func:`log_warnings` takes :meth:`EstimateSummary.to_dict`'s figures (and the run's training
+states) and returns one :class:`LogWarning` per check that fired, in the order ``rfe
+estimate`` prints them; each has a ``kind`` a script can test for."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from rfe_pyro.data.state_range import BEYOND_WARN_SHARE, StateRange, load_unit_hint
+from rfe_pyro.inference.estimate import (
+    CONSTANT_LOAD_ROWS,
+    CONSTANT_LOAD_SD,
+    MISFIT_WARN_SHARE,
+    MISFIT_Z,
+)
+
+__all__ = ["LogWarning", "log_warnings", "WARNING_KINDS"]
+
+#: every kind :func:`log_warnings` can return, in its order
+WARNING_KINDS = ("below_zero", "misfit", "constant_load", "invalid", "beyond_training",
+                 "no_states")
+
+
+@dataclass(frozen=True)
+class LogWarning:
+    """One check that fired: ``kind`` (one of :data:`WARNING_KINDS`), ``level`` ("warning"
+    or "note": a note tells, a warning says the estimates need another look) and ``text``,
+    one line without the level."""
+
+    kind: str
+    level: str
+    text: str
+
+    def line(self) -> str:
+        return f"{self.level}: {self.text}"
+
+
+def _share(n: int, s: dict) -> str:
+    return f"{n:,} rows ({100 * n / s['rows']:.1f} %)"
+
+
+def log_warnings(s: dict, states: StateRange | None, run: str = "the run") -> list[LogWarning]:
+    """The warnings of an estimated log's summary ``s`` (``EstimateSummary.to_dict()``);
+    ``states`` the run's training states (None: the run cannot say them), ``run`` its name
+    in the lines."""
+    out = []
+    if n := s["rows_below_zero"]:
+        out.append(LogWarning("below_zero", "warning", (
+            f"{_share(n, s)} have a median friction below 0 (mu_q50 < 0), which no road has: "
+            "the estimator's own error there, or forces that no friction it learned explains "
+            "(a road below its training's range, another tire, a log that is wrong); read "
+            "them as a flag, not a friction")))
+    if (n := s["rows_misfit"]) and n >= MISFIT_WARN_SHARE * s["rows"]:
+        out.append(LogWarning("misfit", "warning", (
+            f"{_share(n, s)} have a force that the run's tire model does not explain at any "
+            f"friction the estimate finds plausible (|z| > {MISFIT_Z:g} under its own "
+            "likelihood at the estimate's 5, 50 and 95 % quantiles, column force_z; the demo's "
+            "run on its own test rows 0.14 %): another tire, a faulty sensor or states beyond "
+            "the training; their estimates are the model's, not the road's")))
+    if n := s["rows_constant_load"]:
+        out.append(LogWarning("constant_load", "warning", (
+            f"{_share(n, s)} belong to wheels whose load Fz does not change (relative sd "
+            f"below {100 * CONSTANT_LOAD_SD:g} % over {CONSTANT_LOAD_ROWS} rows or more): a "
+            "static load? Friction is read from the forces against the load, and a load that "
+            "does not follow the weight transfer biases it (a simulated log with each wheel's "
+            "median load: MAE 0.130 against 0.079); log the measured load")))
+    if n := s.get("rows_invalid"):
+        faults = ", ".join(f"{k} {v:,}" for k, v in s["invalid"].items())
+        out.append(LogWarning("invalid", "warning", (
+            f"{_share(n, s)} had values no estimate can use ({faults}) and were written with "
+            "NaN estimates and valid False; the filter fused the others")))
+    out.extend(_beyond(s, states, run))
+    return out
+
+
+def _beyond(s: dict, states: StateRange | None, run: str) -> list[LogWarning]:
+    """The rows beyond the run's training states (what lies beyond, and what the log's loads
+    suggest), or a note that the run cannot tell."""
+    if states is None:
+        return [LogWarning("no_states", "note", (
+            f"{run} records no training states and its training file is not found: rows "
+            "beyond them are not flagged (retrain it to record them)"))]
+    if not (n := s["rows_beyond_training"]):
+        return []
+    ways = ", ".join(f"{way} {k:,}" for way, k in s["beyond_training"].items() if k)
+    hint = load_unit_hint(s["load_median"], states)
+    level = "warning" if hint or n >= BEYOND_WARN_SHARE * s["rows"] else "note"
+    text = (f"{_share(n, s)} lie beyond the states the estimator was trained and checked on "
+            f"({states.describe()}; beyond: {ways}; column beyond_training): its estimates "
+            "there are extrapolations")
+    return [LogWarning("beyond_training", level, text + (f"; {hint}" if hint else ""))]

@@ -1,0 +1,70 @@
+"""log_warnings: each field check fires from its threshold and not below it."""
+
+from __future__ import annotations
+
+import pytest
+
+from rfe_pyro.data.state_range import BEYOND, BEYOND_WARN_SHARE, StateRange
+from rfe_pyro.inference.estimate import MISFIT_WARN_SHARE
+from rfe_pyro.inference.log_warnings import WARNING_KINDS, log_warnings
+
+_STATES = StateRange(kappa_max=0.3, alpha_max=0.2, fz_min=2000.0, fz_max=7000.0,
+                     fz_median=4000.0, rows=10_000)
+
+
+def _summary(**given) -> dict:
+    s = {"rows": 10_000, "rows_below_zero": 0, "rows_misfit": 0, "rows_constant_load": 0,
+         "rows_beyond_training": 0, "beyond_training": dict.fromkeys(BEYOND, 0),
+         "load_median": 4000.0}
+    return {**s, **given}
+
+
+def test_a_clean_log_has_no_warning_and_a_run_without_states_a_note() -> None:
+    assert log_warnings(_summary(), _STATES) == []
+    (w,) = log_warnings(_summary(), None, "runs/old")
+    assert (w.kind, w.level) == ("no_states", "note") and w.text.startswith("runs/old ")
+
+
+@pytest.mark.parametrize(("field", "below", "at", "kind"), [
+    ("rows_below_zero", 0, 1, "below_zero"),
+    ("rows_misfit", int(MISFIT_WARN_SHARE * 10_000) - 1, int(MISFIT_WARN_SHARE * 10_000),
+     "misfit"),
+    ("rows_constant_load", 0, 1, "constant_load"),
+])
+def test_each_count_warns_from_its_threshold(field: str, below: int, at: int,
+                                             kind: str) -> None:
+    assert log_warnings(_summary(**{field: below}), _STATES) == []
+    (w,) = log_warnings(_summary(**{field: at}), _STATES)
+    assert (w.kind, w.level) == (kind, "warning")
+    assert w.line().startswith(f"warning: {at:,} rows ({100 * at / 10_000:.1f} %)")
+
+
+def test_a_likelihood_without_a_cdf_is_not_judged() -> None:
+    assert log_warnings(_summary(rows_misfit=None), _STATES) == []
+
+
+def test_invalid_rows_name_their_faults() -> None:
+    (w,) = log_warnings(_summary(rows_invalid=3, invalid={"NaN": 2, "Fz <= 0": 1}), _STATES)
+    assert w.kind == "invalid" and "(NaN 2, Fz <= 0 1)" in w.text
+
+
+def test_rows_beyond_are_a_note_until_their_share_or_the_loads_unit_says_more() -> None:
+    few = int(BEYOND_WARN_SHARE * 10_000) - 1
+    ways = dict.fromkeys(BEYOND, 0)
+    (note,) = log_warnings(_summary(rows_beyond_training=few,
+                                    beyond_training={**ways, BEYOND[0]: few}), _STATES)
+    assert (note.kind, note.level) == ("beyond_training", "note")
+    (warn,) = log_warnings(_summary(rows_beyond_training=few + 1,
+                                    beyond_training={**ways, BEYOND[0]: few + 1}), _STATES)
+    assert warn.level == "warning"
+    # a log in kgf: every load below the training's, named with its unit, at any share
+    (kgf,) = log_warnings(_summary(rows_beyond_training=few, load_median=4000 / 9.80665,
+                                   beyond_training={**ways, BEYOND[2]: few}), _STATES)
+    assert kgf.level == "warning" and "kgf" in kgf.text
+
+
+def test_the_kinds_come_in_their_order() -> None:
+    s = _summary(rows_below_zero=5, rows_misfit=500, rows_constant_load=7, rows_invalid=1,
+                 invalid={"NaN": 1}, rows_beyond_training=500,
+                 beyond_training=dict.fromkeys(BEYOND, 500))
+    assert [w.kind for w in log_warnings(s, _STATES)] == list(WARNING_KINDS[:-1])
