@@ -4,7 +4,9 @@ with decimal commas, as European spreadsheets export; UTF-8, UTF-16 as a spreads
 "Unicode text", or Windows' cp1252), and the strict reading that refuses what pandas would
 accept silently.
 
-The encoding: UTF-16 where the file starts with its byte-order mark; UTF-8 (a BOM or none)
+The encoding: UTF-16 where the file starts with its byte-order mark, or without one where
+its first bytes pair each character with a zero byte, as ASCII text in UTF-16 does (a file
+with zero bytes otherwise is no text, and refused); UTF-8 (a BOM or none)
 where its first :data:`ENCODING_BYTES` bytes decode as UTF-8; else cp1252 (Windows' Western
 code page, which a logger's degree sign or umlaut in a column name comes in), or Latin-1
 where cp1252 has no character for a byte. A later byte that does not decode is refused in
@@ -41,9 +43,12 @@ SEPARATORS = (",", ";", "\t")
 #: the lines after the header that the separator and the decimal mark are judged on
 SNIFF_LINES = 200
 #: the text encodings a CSV is read in, the first the default
-ENCODINGS = ("utf-8-sig", "utf-16", "cp1252", "latin-1")
+ENCODINGS = ("utf-8-sig", "utf-16", "utf-16-le", "utf-16-be", "cp1252", "latin-1")
 #: the bytes the encoding is judged on
 ENCODING_BYTES = 1 << 16
+#: the first bytes of files that are taken for a CSV, and what they are
+_BINARY = {b"PAR1": "a Parquet file (name it .parquet to read it)",
+           b"PK\x03\x04": "a ZIP archive, as an Excel workbook is (export the sheet as CSV)"}
 _NAMES = {",": "comma", ";": "semicolon", "\t": "tab"}
 _EXP = r"(?:[eE][+-]?\d+)?"
 _POINT_NUMBER = re.compile(rf"^\s*[+-]?(?:\d+\.\d*|\.\d+){_EXP}\s*$")
@@ -91,6 +96,11 @@ def sniff_encoding(path: str | Path) -> str:
         head = f.read(ENCODING_BYTES)
     if head.startswith((b"\xff\xfe", b"\xfe\xff")):
         return "utf-16"
+    for magic, what in _BINARY.items():
+        if head.startswith(magic):
+            raise DataError(f"{path}: is {what}, not a CSV")
+    if b"\x00" in head:  # valid UTF-8, and in no text file but UTF-16's
+        return _utf16_without_bom(path, head)
     try:
         head.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -101,6 +111,20 @@ def sniff_encoding(path: str | Path) -> str:
                 return "latin-1"
             return "cp1252"
     return ENCODINGS[0]
+
+
+def _utf16_without_bom(path: str | Path, head: bytes) -> str:
+    """UTF-16 without its byte-order mark, by the side of each byte pair that is zero (the
+    high byte of ASCII and Latin-1 characters: the second in little-endian); a file whose
+    zero bytes follow no such rule is refused."""
+    pairs = np.frombuffer(head[: len(head) // 2 * 2], np.uint8).reshape(-1, 2)
+    zero = (pairs == 0).mean(0)
+    for side, encoding in ((1, "utf-16-le"), (0, "utf-16-be")):
+        if zero[side] > 0.9 and zero[1 - side] < 0.1:
+            return encoding
+    raise DataError(f"{path}: holds zero bytes, which no text file does (a binary file, or "
+                    "a spreadsheet's own format?); export the log as CSV (or give a .parquet "
+                    "file)")
 
 
 def undecodable(source: str, fmt: CsvFormat, exc: UnicodeDecodeError) -> DataError:

@@ -26,7 +26,8 @@ from rfe_pyro.data.validation import DataError
 REQUIRE = ("kappa", "alpha", "Fz", "Fx", "Fy")
 FORMATS = [CsvFormat(), CsvFormat(";", ","), CsvFormat(";", "."), CsvFormat("\t", ","),
            CsvFormat("\t", "."), CsvFormat(";", ",", "cp1252"), CsvFormat("\t", ".", "utf-16"),
-           CsvFormat(",", ".", "latin-1")]
+           CsvFormat(",", ".", "latin-1"), CsvFormat(";", ",", "utf-16-le"),
+           CsvFormat(",", ".", "utf-16-be")]  # UTF-16 without its byte-order mark
 
 
 def _table(n: int = 40) -> pd.DataFrame:
@@ -157,6 +158,24 @@ def test_a_byte_the_encoding_found_does_not_decode_is_refused_in_one_line(
     path.write_bytes(b"\xff\xfe k\n")
     with pytest.raises(DataError, match=r"\(utf-16, as its first .* save the file as UTF-8"):
         load_table(path)
+
+
+def test_a_file_that_is_no_text_is_refused_for_what_it_is(tmp_path: Path) -> None:
+    # zero bytes in no UTF-16 pattern, a Parquet file or a workbook named .csv: one line
+    # each, never a table of odd column names
+    path = tmp_path / "log.csv"
+    df = _table()
+    for raw, what in [(bytes(range(256)) * 40, "holds zero bytes, which no text file does"),
+                      (b"PAR1" + bytes(100), "is a Parquet file .name it .parquet"),
+                      (b"PK\x03\x04" + bytes(100), "is a ZIP archive, as an Excel workbook")]:
+        path.write_bytes(raw)
+        with pytest.raises(DataError, match=f"^{path}: {what}"):
+            load_table(path, require=REQUIRE)
+    # the same guard passes text: UTF-16 written without a mark, whose every other byte is 0
+    text = df.to_csv(index=False).encode("utf-16-le")
+    assert text.count(0) > len(text) / 3
+    path.write_bytes(text)
+    assert sniff_encoding(path) == "utf-16-le"
 
 
 def test_a_format_that_cannot_be_is_refused() -> None:
