@@ -324,20 +324,29 @@ def check_signs(df: pd.DataFrame, source: str) -> None:
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename onto it only if the block succeeds.
 
-    A failure leaves no partial output behind.
+    A failure leaves no partial output behind: neither the file nor the folders made for it
+    (missing parents are made, and removed again when the block fails and they are empty).
     """
     path = Path(path)
+    made = [p for p in reversed(path.absolute().parents) if not p.exists()]
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
+    done = False
     try:
         yield tmp_path
         ordinary_mode(tmp_path)
         os.replace(tmp_path, path)
+        done = True
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+        for folder in () if done else reversed(made):
+            try:
+                folder.rmdir()  # only where empty: another writer's files stay
+            except OSError:
+                break
 
 
 def _section_markers(name: str) -> tuple[str, str]:

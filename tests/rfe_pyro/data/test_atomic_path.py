@@ -28,3 +28,21 @@ def test_a_failed_write_leaves_nothing(tmp_path: Path) -> None:
             raise RuntimeError("the writer failed")
     assert os.listdir(tmp_path) == ["out.csv"]
     assert (tmp_path / "out.csv").read_text() == "earlier\n"
+
+
+def test_folders_made_for_a_file_go_again_when_its_write_fails(tmp_path: Path) -> None:
+    # a new folder for the output is made; a failure leaves none of it, while a folder that
+    # was there, or that another writer filled meanwhile, stays
+    (tmp_path / "kept").mkdir()
+    with pytest.raises(RuntimeError):
+        with atomic_path(tmp_path / "kept" / "new" / "deeper" / "out.csv"):
+            raise RuntimeError("the writer failed")
+    assert os.listdir(tmp_path) == ["kept"] and os.listdir(tmp_path / "kept") == []
+    with pytest.raises(RuntimeError):
+        with atomic_path(tmp_path / "new" / "deeper" / "out.csv"):
+            (tmp_path / "new" / "other.txt").write_text("someone else's\n")
+            raise RuntimeError("the writer failed")
+    assert sorted(os.listdir(tmp_path / "new")) == ["other.txt"]
+    with atomic_path(tmp_path / "made" / "out.csv") as tmp:
+        tmp.write_text("a\n")
+    assert (tmp_path / "made" / "out.csv").read_text() == "a\n"
