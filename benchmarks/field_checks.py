@@ -31,13 +31,18 @@ from _page import add_page_arguments, check_page, write_page  # the helper besid
 from rfe_pyro.data.provenance import resolve_data
 from rfe_pyro.data.validation import DataError
 from rfe_pyro.inference import estimate as estimate_module
-from rfe_pyro.inference.estimate import MISFIT_WARN_SHARE, EstimateConfig, estimate_log
-from rfe_pyro.inference.log_warnings import log_warnings
+from rfe_pyro.inference.estimate import EstimateConfig, estimate_log
+from rfe_pyro.inference.log_warnings import (
+    BELOW_ZERO_WARN_SHARE,
+    BEYOND_WARN_SHARE,
+    MISFIT_WARN_SHARE,
+    log_warnings,
+)
 from rfe_pyro.inference.workflow import load_run, run_state_range
 
 _HEADER = ["| run | log | rows | per sample: MAE | per sample: 90 % coverage (%) | fused: MAE "
-           "| force_z > 3 (%) | static load (%) | rfe estimate warns of |",
-           "|---|---|---|---|---|---|---|---|---|"]
+           "| fused: 90 % coverage (%) | force_z > 3 (%) | static load (%) | rfe estimate "
+           "warns of |", "|---|---|---|---|---|---|---|---|---|---|"]
 
 
 def _row(run, states, name: str, log: Path, tmp: Path, config: EstimateConfig,
@@ -55,14 +60,15 @@ def _row(run, states, name: str, log: Path, tmp: Path, config: EstimateConfig,
                 summary = estimate_log(run.model, run.guide, log, out, observe, config,
                                        states=states)
     except DataError as exc:
-        return f"{head} - | - | - | - | - | - | refused: {str(exc)[:120]} |"
+        said = "; ".join(str(exc).split("; ")[:2])  # what it found and what it looks like
+        return f"{head} - | - | - | - | - | - | - | refused: {said} |"
     s = summary.to_dict()
     misfit = "-" if s["rows_misfit"] is None else f"{100 * s['rows_misfit'] / s['rows']:.2f}"
     warned = [w.kind for w in log_warnings(s, states) if w.level == "warning"]
     said = (", ".join(warned) or "no warning") + ("" if check_time else
                                                   " (time-step check off)")
     return (f"{head} {s['rows']:,} | {s['mae']:.3f} | {100 * s['coverage_90']:.1f} | "
-            f"{s['fused_mae']:.3f} | "
+            f"{s['fused_mae']:.3f} | {100 * s['fused_coverage_90']:.1f} | "
             f"{misfit} | {100 * s['rows_constant_load'] / s['rows']:.1f} | {said} |")
 
 
@@ -105,9 +111,13 @@ def main() -> None:
                 lines.append(_row(run, states, name, log, tmp, config, check_time))
                 print(lines[-1], flush=True)
     about = (": per-sample read-outs and the default filter (`--fuse wheel`); the mistakes "
-             "are made to the run's own test split. `rfe estimate` warns of a static load "
-             "on any row of it, and of unexplained forces from "
-             f"{100 * MISFIT_WARN_SHARE:.0f} % of a log's rows.")
+             "are made to the run's own test split (a sample in ms read as seconds with the "
+             "time-step check switched off shows what the filter makes of it). The last "
+             "column lists the warnings `rfe estimate` prints (`log_warnings`; notes left "
+             "out): a static load on any row, forces the model does not explain from "
+             f"{100 * MISFIT_WARN_SHARE:g} % of a log's rows, medians below zero from "
+             f"{100 * BELOW_ZERO_WARN_SHARE:g} %, rows beyond the training states from "
+             f"{100 * BEYOND_WARN_SHARE:g} %.")
     write_page(args, "Field checks", about, lines)
 
 

@@ -64,6 +64,25 @@ def _fitted_fusion(path: Path, run: Path):
     return fit.best
 
 
+def _wheel_columns(args: argparse.Namespace):
+    """The layout of --wheel-columns and --wheels, or None (a row per tire)."""
+    from rfe_pyro.data.schema import WHEELS
+    from rfe_pyro.data.wide import WheelColumns
+
+    if args.wheel_columns is None:
+        if args.wheels is not None:
+            raise CLIError("--wheels: names the wheels of --wheel-columns; pass that too "
+                           "(e.g. --wheel-columns '{name}_{wheel}')")
+        return None
+    wheels = WHEELS if args.wheels is None else tuple(
+        w.strip() for w in args.wheels.split(","))
+    try:
+        return WheelColumns(args.wheel_columns, wheels)
+    except ValueError as exc:
+        flag = "--wheels" if "wheels" in str(exc).split(",")[0] else "--wheel-columns"
+        raise CLIError(f"{flag}: {exc}") from None
+
+
 def _cmd_estimate(args: argparse.Namespace) -> None:
     from tqdm.auto import tqdm
 
@@ -95,7 +114,8 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
         cfg = EstimateConfig(chunk_rows=args.chunk_rows, fuse=args.fuse,
                              alpha_unit=args.alpha_unit, columns=columns,
                              fusion=replace(base, **given), invalid_rows=args.invalid_rows,
-                             time_unit=args.time_unit)
+                             time_unit=args.time_unit,
+                             wheel_columns=_wheel_columns(args))
     except ValueError as exc:
         raise CLIError(f"rfe estimate: {exc}") from None
     run = load_run(args.run)
@@ -163,7 +183,7 @@ def _first_sequence(out, kept: list):
 
 
 def add_estimate(sub) -> None:
-    from rfe_pyro.data.schema import TIME_UNITS
+    from rfe_pyro.data.schema import TIME_UNITS, WHEELS
     from rfe_pyro.inference.estimate import FUSE_BY, INVALID_ROWS
     from rfe_pyro.inference.fusion import FusionConfig
 
@@ -210,6 +230,13 @@ def add_estimate(sub) -> None:
                     help="unit of the time column t (the output's t is in seconds)")
     es.add_argument("--columns", help="the log's own names of schema columns, e.g. "
                     f"kappa=SR,alpha=SA,t=time (default: the schema's names){NEGATED_COLUMN}")
+    es.add_argument("--wheel-columns", metavar="PATTERN",
+                    help="a log with a column per wheel, a row per instant: the pattern of "
+                    "its column names, e.g. '{name}_{wheel}' for Fz_FL, Fz_FR, ...; columns "
+                    "it does not match (t, run_id) belong to every wheel; read and written a "
+                    "row per wheel (--columns maps the names before the wheel's)")
+    es.add_argument("--wheels", metavar="LIST",
+                    help=f"the wheels of --wheel-columns (default {','.join(WHEELS)})")
     es.add_argument("--plot", type=Path, help="figure of mu over time (first sequence)")
     es.add_argument("--summary", type=Path, help="write the summary (rows, speed, the "
                     "checks' counts, the warnings printed by kind, scores against the log's "

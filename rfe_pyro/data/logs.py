@@ -20,7 +20,15 @@ from rfe_pyro.data.csvfiles import (
     undecodable,
 )
 from rfe_pyro.data.io import map_columns, validate_table, value_faults
+from rfe_pyro.data.schema import WHEELS
 from rfe_pyro.data.validation import DataError
+from rfe_pyro.data.wide import (
+    WheelColumns,
+    WheelRows,
+    guess_wheel_columns,
+    melt_wheels,
+    wheel_plan,
+)
 
 __all__ = ["LogChunk", "iter_log_chunks", "iter_log"]
 
@@ -42,14 +50,19 @@ class LogChunk:
 
 def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
                     alpha_unit: str = "rad", columns: Mapping[str, str] | None = None,
-                    skip_invalid: bool = False, time_unit: str = "s") -> Iterator[LogChunk]:
+                    skip_invalid: bool = False, time_unit: str = "s",
+                    wheel_columns: WheelColumns | None = None) -> Iterator[LogChunk]:
     """Validated chunks of a Parquet or CSV log, each checked like a whole table (columns
     after renaming ``columns``, schema name -> log column; finite values; units); errors
     name the file and the file's own data row. A CSV is read in its own encoding,
     separator and decimal mark (:func:`~rfe_pyro.data.csvfiles.sniff_csv`). ``skip_invalid``:
     rows whose values no estimate can use (:func:`~rfe_pyro.data.io.value_faults`) are left
     out of each chunk's ``rows`` and counted, not refused. ``time_unit``: the unit of ``t``,
-    which ``rows`` has in seconds."""
+    which ``rows`` has in seconds. ``wheel_columns``: the layout of a log with a column per
+    wheel (:mod:`~rfe_pyro.data.wide`), whose rows are read a row per wheel (``raw`` and
+    ``valid`` too; ``chunk_rows`` then counts those rows, a chunk's file rows the whole
+    part of it per wheel); without it, a log that lacks the schema's columns but has them per wheel
+    is refused with the layout named."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")
@@ -60,14 +73,22 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
     if suffix != ".parquet":
         fmt = sniff_csv(path)
         _check_csv_header(path, fmt)
-    start = 0
+    start, plan = 0, None
+    if wheel_columns is not None:  # a chunk of about chunk_rows tires, as a long log's
+        chunk_rows = max(1, chunk_rows // len(wheel_columns.wheels))
     with _reader(path, chunk_rows, fmt) as batches:  # closed also when a chunk is refused
         try:
             for df in batches:
                 if fmt is not None:
                     check_marks(df, fmt, str(path), start + 1)
+                numbers = start + 1 + np.arange(len(df))  # the file's data rows
+                file_rows = len(df)
+                if wheel_columns is not None:
+                    plan = plan or wheel_plan(list(df.columns), wheel_columns, str(path))
+                    df, numbers = melt_wheels(df, plan), WheelRows(numbers, plan.layout.wheels)
+                elif start == 0:
+                    _check_not_wide(df, require, columns, path)
                 raw = map_columns(df, columns, str(path)).reset_index(drop=True)
-                numbers = start + 1 + np.arange(len(raw))  # the file's data rows
                 valid, faults = np.ones(len(raw), dtype=bool), {}
                 if skip_invalid and len(raw):
                     found = value_faults(raw)
@@ -82,12 +103,27 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
                     rows = validate_table(raw[valid], str(path), require, alpha_unit,
                                           numbers[valid], time_unit=time_unit
                                           ).reset_index(drop=True)
-                start += len(raw)
+                start += file_rows
                 yield LogChunk(rows, valid, raw, faults, fmt)
         except pd.errors.ParserError as exc:
             raise DataError(f"{path}: {exc}") from None
     if start == 0:
         raise DataError(f"{path}: the log has no data rows")
+
+
+def _check_not_wide(df: pd.DataFrame, require: tuple[str, ...],
+                    columns: Mapping[str, str] | None, path: Path) -> None:
+    """Refuse a log (its columns as read) that lacks the schema's columns, by their own names
+    (``columns``), but has them per wheel, naming its layout (the generic missing-column
+    error would list every wheel's column)."""
+    own = [(columns or {}).get(c, c) for c in require]
+    missing = [c for c in own if c not in df.columns and c.lstrip("-") not in df.columns]
+    layout = guess_wheel_columns(df.columns, [c.lstrip("-") for c in missing])
+    if missing and layout is not None:
+        example = ", ".join(layout.column(missing[0].lstrip("-"), w) for w in layout.wheels)
+        raise DataError(f"{path}: has a column per wheel ({example}); read it so with "
+                        f"--wheel-columns '{layout.pattern}' (wheels {', '.join(WHEELS)}; "
+                        "others with --wheels)")
 
 
 def iter_log(path: str | Path, chunk_rows: int, require: tuple[str, ...],

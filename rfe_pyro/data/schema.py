@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["STATE_COLUMNS", "FORCE_COLUMNS", "REQUIRED", "OPTIONAL_NUMERIC", "TIME_UNITS",
+__all__ = ["WHEELS", "STATE_COLUMNS", "FORCE_COLUMNS", "REQUIRED", "OPTIONAL_NUMERIC", "TIME_UNITS",
            "SLIP_REF", "LOW_EXCITATION", "MU_LOC", "MU_SCALE", "excitation"]
 
+#: the wheels' names in the ``wheel`` column, as the simulator writes them (and the default
+#: wheels of a log with a column per wheel)
+WHEELS: tuple[str, ...] = ("FL", "FR", "RL", "RR")
 #: columns of a model's ``inputs`` tensor, in order
 STATE_COLUMNS: tuple[str, ...] = ("kappa", "alpha", "Fz")
 #: observable forces, a prefix or all of them

@@ -19,7 +19,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pandas as pd
 
-__all__ = ["StateRange", "BEYOND", "BEYOND_WARN_SHARE", "LOAD_UNITS", "load_unit_hint"]
+__all__ = ["StateRange", "BEYOND", "LOAD_UNITS", "load_unit_hint"]
 
 #: the ways a row can lie beyond the box, in the order they are reported
 BEYOND = ("|kappa|", "|alpha|", "Fz below", "Fz above")
@@ -27,10 +27,6 @@ BEYOND = ("|kappa|", "|alpha|", "Fz below", "Fz above")
 #: when the log's median load is within :data:`_UNIT_TOLERANCE` of such a ratio
 LOAD_UNITS = {"kgf": 9.80665, "lbf": 4.4482216}
 _UNIT_TOLERANCE = 0.25
-#: the share of a log's rows beyond the box from which ``rfe estimate`` warns (below it, a
-#: note: a simulated test split of other maneuvers has 0.1-0.3 % beyond, by load noise at the
-#: box's edges, and a warning on every ordinary log would teach users to skip warnings)
-BEYOND_WARN_SHARE = 0.01
 
 
 @dataclass(frozen=True)

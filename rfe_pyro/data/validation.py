@@ -106,10 +106,14 @@ class ValueFault(DataError):
     above zero): the faults :func:`row_faults` finds, which a log's reader may skip."""
 
 
-def row_number(rows: np.ndarray | None, i: int) -> int:
+def row_number(rows: np.ndarray | None, i: int) -> int | str:
     """The file's 1-based data row of a table's ``i``-th row: ``rows[i]`` where the table
-    is a part of the file (a chunk, the rows kept), else ``i + 1``."""
-    return int(rows[i]) if rows is not None else i + 1
+    is a part of the file (a chunk, the rows kept), else ``i + 1``; a label where ``rows``
+    gives one (a log with a column per wheel: ``"12, wheel FL"``)."""
+    if rows is None:
+        return i + 1
+    row = rows[i]
+    return row if isinstance(row, str) else int(row)
 
 
 def _values(df: pd.DataFrame, column: str) -> np.ndarray:

@@ -25,12 +25,13 @@ from rfe_pyro.data.schema import TIME_UNITS, excitation
 from rfe_pyro.data.state_range import StateRange
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.data.validation import DataError, ValueFault, atomic_path, check_time_step
+from rfe_pyro.data.wide import WheelColumns
 from rfe_pyro.inference.fusion import FilterState, FusionConfig, fuse
 from rfe_pyro.inference.predict import SUMMARY_COLUMNS, posterior_summary
 
 __all__ = ["EstimateConfig", "EstimateSummary", "estimate_log", "estimate_rows", "FUSE_BY",
            "PASS_THROUGH", "INVALID_ROWS", "log_prior_on", "constant_load", "CONSTANT_LOAD_SD",
-           "CONSTANT_LOAD_ROWS", "force_z", "MISFIT_Z", "MISFIT_WARN_SHARE", "sequences",
+           "CONSTANT_LOAD_ROWS", "force_z", "MISFIT_Z", "sequences",
            "sequence_rows"]
 
 #: how rows are grouped into filtered sequences: the columns that name one sequence
@@ -50,13 +51,9 @@ CONSTANT_LOAD_SD = 1e-3
 CONSTANT_LOAD_ROWS = 100
 #: a row whose largest force residual, as a standard normal quantile of the model's own
 #: likelihood (``force_z``, the least of it at the estimate's 5, 50 and 95 % quantiles),
-#: exceeds this has forces that no friction the estimate finds plausible explains; from
-#: MISFIT_WARN_SHARE of a log's rows on, ``rfe estimate`` warns (measured on the demo's run:
-#: its own test and training rows 0.14 / 0.11 %; a second tire's, 33 % softer and rounder,
-#: 1.7 / 2.5 %; the trailer scenario's 1.4 / 1.3 %; at the median alone 0.25 / 0.24, 2.7 /
-#: 4.4 and 9.2 / 6.3 %, and a short paper-recipe fit's guide 1.4 % on its model's own draws)
+#: exceeds this has forces that no friction the estimate finds plausible explains (the share
+#: of a log's rows from which ``rfe estimate`` warns: log_warnings.MISFIT_WARN_SHARE)
 MISFIT_Z = 3.0
-MISFIT_WARN_SHARE = 0.01
 #: the columns of the read-out whose friction values force_z tries per row (its 5, 50, 95 %)
 _PLAUSIBLE = [SUMMARY_COLUMNS.index(c) for c in ("mu_q05", "mu_q50", "mu_q95")]
 #: the fused posterior's read-outs, written as ``mu_fused_<name>``
@@ -81,7 +78,9 @@ class EstimateConfig:
     :data:`INVALID_ROWS`: with "skip" every row is written, those whose values no estimate
     can use with NaN estimates and ``valid`` False, and the filter fuses the others (a gap
     in time, as a dropout is); ``time_unit`` the unit of the log's ``t`` (one of
-    :data:`~rfe_pyro.data.schema.TIME_UNITS`; the output's ``t`` is in seconds)."""
+    :data:`~rfe_pyro.data.schema.TIME_UNITS`; the output's ``t`` is in seconds);
+    ``wheel_columns`` the layout of a log with a column per wheel
+    (:class:`~rfe_pyro.data.wide.WheelColumns`), read and written a row per wheel."""
 
     chunk_rows: int = 65536
     fuse: str = "wheel"
@@ -90,6 +89,7 @@ class EstimateConfig:
     columns: Mapping[str, str] = field(default_factory=dict)
     invalid_rows: str = "refuse"
     time_unit: str = "s"
+    wheel_columns: WheelColumns | None = None
 
     def __post_init__(self) -> None:
         if self.chunk_rows < 1:
@@ -352,7 +352,8 @@ def estimate_log(model: nn.Module, guide: nn.Module, source: str | Path, out_pat
         try:
             for chunk in iter_log_chunks(source, config.chunk_rows, require, config.alpha_unit,
                                          config.columns, skip_invalid=skip,
-                                         time_unit=config.time_unit):
+                                         time_unit=config.time_unit,
+                                         wheel_columns=config.wheel_columns):
                 df = chunk.rows
                 summary.csv = chunk.csv
                 out, beyond = None, None

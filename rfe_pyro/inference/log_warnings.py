@@ -9,15 +9,29 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from rfe_pyro.data.state_range import BEYOND_WARN_SHARE, StateRange, load_unit_hint
-from rfe_pyro.inference.estimate import (
-    CONSTANT_LOAD_ROWS,
-    CONSTANT_LOAD_SD,
-    MISFIT_WARN_SHARE,
-    MISFIT_Z,
-)
+from rfe_pyro.data.state_range import StateRange, load_unit_hint
+from rfe_pyro.inference.estimate import CONSTANT_LOAD_ROWS, CONSTANT_LOAD_SD, MISFIT_Z
 
-__all__ = ["LogWarning", "log_warnings", "WARNING_KINDS"]
+__all__ = ["LogWarning", "log_warnings", "WARNING_KINDS", "BELOW_ZERO_WARN_SHARE",
+           "MISFIT_WARN_SHARE", "BEYOND_WARN_SHARE"]
+
+# Each share below is where a count turns from a note into a warning: under it the count is
+# what a clean log of the run's own kind shows, and a warning on every ordinary log would
+# teach users to skip warnings (`python benchmarks/field_checks.py RUN ...` measures them).
+#: medians below zero (mu_q50 < 0): the demo's runs (seeds 0 and 1) on their own test and
+#: training rows 0-0.11 %, on the trailer campaign's (roads down to 0.1) 0.12-0.35 %; the
+#: tests' short paper-recipe fit on its own simulated log 1.0 %, on that log's forces cut to
+#: a fifth (a road below the training's range) 5.8 %
+BELOW_ZERO_WARN_SHARE = 0.02
+#: rows whose forces the model does not explain (force_z > MISFIT_Z): the demo's runs (seeds 0
+#: and 1) on their own test and training rows 0.11-0.21 %; a second tire's, 33 % softer and
+#: rounder, 1.7-3.1 %; the trailer campaign's 1.4-3.5 %; a static load 1.4-1.9 % (at the
+#: median alone, seed 0: 0.25 / 0.24, 2.7 / 4.4 and 9.2 / 6.3 %; a short paper-recipe fit's
+#: guide 1.4 % on its model's own draws)
+MISFIT_WARN_SHARE = 0.01
+#: rows beyond the run's training states: a simulated test split of other maneuvers has
+#: 0.1-0.3 % beyond, by load noise at the box's edges
+BEYOND_WARN_SHARE = 0.01
 
 #: every kind :func:`log_warnings` can return, in its order
 WARNING_KINDS = ("below_zero", "misfit", "constant_load", "invalid", "beyond_training",
@@ -48,7 +62,8 @@ def log_warnings(s: dict, states: StateRange | None, run: str = "the run") -> li
     in the lines."""
     out = []
     if n := s["rows_below_zero"]:
-        out.append(LogWarning("below_zero", "warning", (
+        level = "warning" if n >= BELOW_ZERO_WARN_SHARE * s["rows"] else "note"
+        out.append(LogWarning("below_zero", level, (
             f"{_share(n, s)} have a median friction below 0 (mu_q50 < 0), which no road has: "
             "the estimator's own error there, or forces that no friction it learned explains "
             "(a road below its training's range, another tire, a log that is wrong); read "

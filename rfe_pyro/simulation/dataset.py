@@ -19,10 +19,10 @@ import numpy as np
 import pandas as pd
 
 from rfe_pyro.data.provenance import cpu_capability
-from rfe_pyro.data.schema import LOW_EXCITATION
+from rfe_pyro.data.schema import LOW_EXCITATION, WHEELS
 from rfe_pyro.physics.tir import TireParams, default_tire_path, read_tir
 from rfe_pyro.simulation.maneuvers import MANEUVERS, Program, make_program
-from rfe_pyro.simulation.vehicle import WHEELS, VehicleParams, simulate
+from rfe_pyro.simulation.vehicle import VehicleParams, simulate
 
 if TYPE_CHECKING:
     from rfe_pyro.simulation.trailer import TrailerConfig

@@ -34,7 +34,6 @@ from rfe_pyro.simulation.maneuvers import PATH_CIRCLE, PATH_LANE_CHANGE, PATH_SL
 
 __all__ = ["VehicleParams", "SimResult", "simulate"]
 
-WHEELS = ("FL", "FR", "RL", "RR")
 G = 9.81
 
 

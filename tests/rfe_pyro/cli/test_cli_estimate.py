@@ -278,7 +278,8 @@ def test_forces_the_model_does_not_explain_are_counted_and_warned_of(
     import torch
 
     from rfe_pyro.data.tensors import TireData
-    from rfe_pyro.inference.estimate import MISFIT_WARN_SHARE, MISFIT_Z
+    from rfe_pyro.inference.estimate import MISFIT_Z
+    from rfe_pyro.inference.log_warnings import MISFIT_WARN_SHARE
 
     run = load_run(small_run)
     df = pd.read_csv(log)
@@ -345,6 +346,8 @@ def test_rows_whose_median_friction_is_below_zero_are_counted_and_warned_of(
     # the count is the output's, the warning comes with it, and it cuts both ways: the same
     # log with a fifth of its forces (a road far below the training's friction range) has
     # many times the simulated log's share (this short fit's own errors put a few there)
+    from rfe_pyro.inference.log_warnings import BELOW_ZERO_WARN_SHARE
+
     weak = tmp_path / "weak.csv"
     df = pd.read_csv(log)
     df.assign(Fx=df["Fx"] * 0.2, Fy=df["Fy"] * 0.2).to_csv(weak, index=False)
@@ -358,9 +361,11 @@ def test_rows_whose_median_friction_is_below_zero_are_counted_and_warned_of(
         err = [line for line in capsys.readouterr().err.strip().splitlines()
                if "median friction below 0" in line]
         assert err == ([] if n == 0 else [err[0]]), err
-        assert n == 0 or err[0].startswith(f"warning: {n:,} rows (")
         shares.append(n / len(df))
+        level = "warning" if shares[-1] >= BELOW_ZERO_WARN_SHARE else "note"
+        assert n == 0 or err[0].startswith(f"{level}: {n:,} rows (")
     assert shares[1] > 0.03 and shares[1] > 3 * shares[0], shares
+    assert shares[0] < BELOW_ZERO_WARN_SHARE <= shares[1], shares  # a note, then a warning
 
 
 def test_rows_beyond_the_training_states_are_flagged_and_loads_in_kgf_named(
@@ -524,3 +529,36 @@ def test_fusion_fit_on_a_log_with_rows_no_estimate_can_use(small_run: Path, log:
     assert main(["fusion-fit", str(small_run), "--out", str(tmp_path / "c.json"),
                  "--invalid-rows", "skip"]) == 2
     assert "--invalid-rows" in capsys.readouterr().err
+
+
+def test_a_log_with_a_column_per_wheel_gives_the_long_logs_estimates(
+        small_run: Path, log: Path, tmp_path: Path, capsys) -> None:
+    # a vehicle logger's layout (an instant a row, SR_FL ... Fz_RR) read with its pattern and
+    # its own names gives the row-per-tire log's output frame exactly, in chunks too; read
+    # without the pattern it is refused in one line that names it, with nothing written
+    df = pd.read_csv(log)
+    wheels = ("FL", "FR", "RL", "RR")
+    assert (df["wheel"].to_numpy().reshape(-1, 4) == wheels).all()  # an instant's wheels
+    wide = df.iloc[0::4][["run_id", "t"]].reset_index(drop=True)
+    own = {"kappa": "SR", "alpha": "SA"}
+    for j, w in enumerate(wheels):
+        part = df.iloc[j::4].reset_index(drop=True)
+        for c in ("kappa", "alpha", "Fz", "Fx", "Fy", "Mz", "mu"):
+            wide[f"{own.get(c, c)}_{w}"] = part[c]
+    path = tmp_path / "wide.csv"
+    wide.to_csv(path, index=False)
+    want, got = tmp_path / "long-est.csv", tmp_path / "wide-est.csv"
+    assert main(["estimate", str(small_run), "--data", str(log), "--out", str(want),
+                 "--quiet", "--chunk-rows", "404"]) == 0
+    assert main(["estimate", str(small_run), "--data", str(path), "--out", str(got),
+                 "--quiet", "--chunk-rows", "101", "--wheel-columns", "{name}_{wheel}",
+                 "--columns", "kappa=SR,alpha=SA"]) == 0
+    pd.testing.assert_frame_equal(pd.read_csv(got), pd.read_csv(want))
+    capsys.readouterr()
+    refused = tmp_path / "refused.csv"
+    assert main(["estimate", str(small_run), "--data", str(path), "--out", str(refused),
+                 "--quiet", "--columns", "kappa=SR,alpha=SA"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "has a column per wheel (SR_FL, SR_FR, SR_RL, SR_RR); read it " \
+        "so with --wheel-columns '{name}_{wheel}'" in err[0], err
+    assert not refused.exists()

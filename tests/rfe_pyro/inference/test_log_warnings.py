@@ -4,9 +4,14 @@ from __future__ import annotations
 
 import pytest
 
-from rfe_pyro.data.state_range import BEYOND, BEYOND_WARN_SHARE, StateRange
-from rfe_pyro.inference.estimate import MISFIT_WARN_SHARE
-from rfe_pyro.inference.log_warnings import WARNING_KINDS, log_warnings
+from rfe_pyro.data.state_range import BEYOND, StateRange
+from rfe_pyro.inference.log_warnings import (
+    BELOW_ZERO_WARN_SHARE,
+    BEYOND_WARN_SHARE,
+    MISFIT_WARN_SHARE,
+    WARNING_KINDS,
+    log_warnings,
+)
 
 _STATES = StateRange(kappa_max=0.3, alpha_max=0.2, fz_min=2000.0, fz_max=7000.0,
                      fz_median=4000.0, rows=10_000)
@@ -26,7 +31,7 @@ def test_a_clean_log_has_no_warning_and_a_run_without_states_a_note() -> None:
 
 
 @pytest.mark.parametrize(("field", "below", "at", "kind"), [
-    ("rows_below_zero", 0, 1, "below_zero"),
+    ("rows_below_zero", 0, int(BELOW_ZERO_WARN_SHARE * 10_000), "below_zero"),
     ("rows_misfit", int(MISFIT_WARN_SHARE * 10_000) - 1, int(MISFIT_WARN_SHARE * 10_000),
      "misfit"),
     ("rows_constant_load", 0, 1, "constant_load"),
@@ -37,6 +42,13 @@ def test_each_count_warns_from_its_threshold(field: str, below: int, at: int,
     (w,) = log_warnings(_summary(**{field: at}), _STATES)
     assert (w.kind, w.level) == (kind, "warning")
     assert w.line().startswith(f"warning: {at:,} rows ({100 * at / 10_000:.1f} %)")
+
+
+def test_a_few_medians_below_zero_are_a_note() -> None:
+    # a clean log of the run's own kind has a few (its estimator's error at low friction)
+    for n in (1, int(BELOW_ZERO_WARN_SHARE * 10_000) - 1):
+        (w,) = log_warnings(_summary(rows_below_zero=n), _STATES)
+        assert (w.kind, w.level) == ("below_zero", "note")
 
 
 def test_a_likelihood_without_a_cdf_is_not_judged() -> None:
