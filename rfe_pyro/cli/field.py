@@ -64,6 +64,19 @@ def _fitted_fusion(path: Path, run: Path):
     return fit.best
 
 
+def _add_wheel_flags(parser: argparse.ArgumentParser, how: str) -> None:
+    """--wheel-columns and --wheels, for a command that reads a log."""
+    from rfe_pyro.data.schema import WHEELS
+
+    parser.add_argument("--wheel-columns", metavar="PATTERN",
+                        help="a log with a column per wheel, a row per instant: the pattern "
+                        "of its column names, e.g. '{name}_{wheel}' for Fz_FL, Fz_FR, ...; "
+                        f"columns it does not match (t, run_id) belong to every wheel; {how} "
+                        "(--columns maps the names before the wheel's)")
+    parser.add_argument("--wheels", metavar="LIST",
+                        help=f"the wheels of --wheel-columns (default {','.join(WHEELS)})")
+
+
 def _wheel_columns(args: argparse.Namespace):
     """The layout of --wheel-columns and --wheels, or None (a row per tire)."""
     from rfe_pyro.data.schema import WHEELS
@@ -183,7 +196,7 @@ def _first_sequence(out, kept: list):
 
 
 def add_estimate(sub) -> None:
-    from rfe_pyro.data.schema import TIME_UNITS, WHEELS
+    from rfe_pyro.data.schema import TIME_UNITS
     from rfe_pyro.inference.estimate import FUSE_BY, INVALID_ROWS
     from rfe_pyro.inference.fusion import FusionConfig
 
@@ -230,13 +243,7 @@ def add_estimate(sub) -> None:
                     help="unit of the time column t (the output's t is in seconds)")
     es.add_argument("--columns", help="the log's own names of schema columns, e.g. "
                     f"kappa=SR,alpha=SA,t=time (default: the schema's names){NEGATED_COLUMN}")
-    es.add_argument("--wheel-columns", metavar="PATTERN",
-                    help="a log with a column per wheel, a row per instant: the pattern of "
-                    "its column names, e.g. '{name}_{wheel}' for Fz_FL, Fz_FR, ...; columns "
-                    "it does not match (t, run_id) belong to every wheel; read and written a "
-                    "row per wheel (--columns maps the names before the wheel's)")
-    es.add_argument("--wheels", metavar="LIST",
-                    help=f"the wheels of --wheel-columns (default {','.join(WHEELS)})")
+    _add_wheel_flags(es, "read and written a row per wheel")
     es.add_argument("--plot", type=Path, help="figure of mu over time (first sequence)")
     es.add_argument("--summary", type=Path, help="write the summary (rows, speed, the "
                     "checks' counts, the warnings printed by kind, scores against the log's "
@@ -395,11 +402,13 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
     if args.data is not None and not args.data.is_file():
         raise CLIError(f"--data {args.data}: no such file (a .parquet or .csv log with mu)")
     if args.data is None and (args.columns or args.alpha_unit != "rad"
-                              or args.invalid_rows != "refuse" or args.time_unit != "s"):
-        raise CLIError("--columns, --alpha-unit, --time-unit and --invalid-rows describe "
-                       "--data's log; the "
+                              or args.invalid_rows != "refuse" or args.time_unit != "s"
+                              or args.wheel_columns or args.wheels):
+        raise CLIError("--columns, --alpha-unit, --time-unit, --invalid-rows and "
+                       "--wheel-columns describe --data's log; the "
                        "run's own validation runs are read as it was trained: drop them or "
                        "pass --data")
+    wheel_columns = _wheel_columns(args)
     identity = _run_identity(args.run)
     try:
         candidates = FusionCandidates(**{k: tuple(v) for k in ("temper", "drift", "hazard",
@@ -427,7 +436,8 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
             chunks = list(iter_log_chunks(args.data, 1 << 20, require, args.alpha_unit,
                                           parse_column_map(args.columns),
                                           skip_invalid=args.invalid_rows == "skip",
-                                          time_unit=args.time_unit))
+                                          time_unit=args.time_unit,
+                                          wheel_columns=wheel_columns))
         except ValueFault as exc:
             raise DataError(f"{exc}; to fit on the other rows, pass --invalid-rows skip"
                             ) from None
@@ -500,6 +510,7 @@ def add_fusion_fit(sub) -> None:
                     help="--data's rows whose values no estimate can use (NaN or inf, a load "
                     "or friction not above 0): refuse the log naming the first, or skip: "
                     "leave them out of the fit (the filter drifts across the gap by t)")
+    _add_wheel_flags(ff, "read a row per wheel")
     ff.add_argument("--fuse", choices=tuple(k for k, v in FUSE_BY.items() if v is not None),
                     default="wheel", help="filter per run and wheel, or per run")
     for name in ("temper", "drift", "hazard", "floor"):

@@ -554,6 +554,15 @@ def test_a_log_with_a_column_per_wheel_gives_the_long_logs_estimates(
                  "--quiet", "--chunk-rows", "101", "--wheel-columns", "{name}_{wheel}",
                  "--columns", "kappa=SR,alpha=SA"]) == 0
     pd.testing.assert_frame_equal(pd.read_csv(got), pd.read_csv(want))
+    # the fusion fit reads it so too: every setting's scores those of the long log
+    fits = []
+    for data, flags in ((log, []), (path, ["--wheel-columns", "{name}_{wheel}", "--columns",
+                                           "kappa=SR,alpha=SA"])):
+        fits.append(tmp_path / f"fit-{data.stem}.json")
+        assert main(["fusion-fit", str(small_run), "--out", str(fits[-1]), "--data",
+                     str(data), "--quiet", *_GRID, *flags]) == 0
+    a, b = (json.loads(f.read_text()) for f in fits)
+    assert a["scores"] == b["scores"] and a["best"] == b["best"] and a["rows"] == b["rows"]
     capsys.readouterr()
     refused = tmp_path / "refused.csv"
     assert main(["estimate", str(small_run), "--data", str(path), "--out", str(refused),
