@@ -79,7 +79,7 @@ def measure(path: Path) -> list[dict]:
     lp = log_prior_on(run.model, grid)
     val_seqs, val_per = log_sequences(run.model, run.guide,
                                       validation_log(rd.train, run.config["train"]),
-                                      observe, grid)
+                                      observe, grid, sort=True)  # as rfe fusion-fit
     test_seqs, test_per = log_sequences(run.model, run.guide, rd.test, observe, grid)
     rows = [{"method": "per sample", "val": val_per, "test": test_per}]
     scores = run_fusion_fit(val_seqs, lp, base=base, per_sample=val_per).scores

@@ -457,7 +457,8 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
     n_filters = len(candidates) // len(candidates.floor)
     with tqdm(total=n_filters, unit=" settings", disable=args.quiet, desc="fusion fit") as bar:
         fit = fit_for_run(run.model, run.guide, df, observe, args.fuse, candidates,
-                          rule=args.rule, margin=args.margin, on_config=lambda: bar.update(1))
+                          rule=args.rule, margin=args.margin, on_config=lambda: bar.update(1),
+                          sort=args.data is None)  # a training table's rows need no order
     best = fit.best_score()
     out = {"run": str(args.run.resolve()), "run_files": identity, "data": source,
            "fuse": args.fuse, **fit.to_dict()}

@@ -17,7 +17,8 @@ from rfe_pyro.data.outputs import ordinary_mode
 
 __all__ = ["DataError", "ValueFault", "require_columns", "check_finite", "check_positive",
            "row_faults", "row_number", "atomic_path", "DECIMAL_COMMA", "check_units",
-           "check_time_step", "TIME_STEP_MAX", "check_signs", "sign_agreement", "slip_stiffness",
+           "check_time_step", "check_time_order", "TIME_STEP_MAX", "check_signs",
+           "sign_agreement", "slip_stiffness",
            "has_section", "write_section", "FORCE_SIGNS", "AXES"]
 
 #: a number written with a decimal comma (``0,25``, ``-1,5e3``), which a comma-separated
@@ -246,6 +247,30 @@ def check_units(df: pd.DataFrame, source: str, rows: np.ndarray | None = None) -
 TIME_STEP_MAX = 0.5
 #: the positive steps a sequence needs before its median step is judged
 TIME_STEPS_MIN = 10
+
+
+def check_time_order(t: np.ndarray, source: str, earlier: float | None = None) -> None:
+    """Refuse a sequence's ``t`` that goes back in time (``earlier``: the sequence's last
+    ``t`` before these, from an earlier chunk). Where it goes back at few places (at most one
+    in 100 steps), the log likely holds runs one after another, each from its own t = 0,
+    which the filter would fuse as one road: the refusal says to tell them apart by a
+    ``run_id`` (sorting them by t would interleave them)."""
+    t = np.asarray(t, dtype=np.float64)
+    if earlier is not None and len(t):
+        t = np.r_[earlier, t]
+    steps = np.diff(t)
+    back = np.flatnonzero(steps < 0)
+    if not back.size:
+        return
+    before, after = t[back[0]], t[back[0] + 1]
+    runs = back.size <= max(1, steps.size // 100)
+    raise DataError(f"{source} go back in time (column 't') at {back.size:,} place(s), first "
+                    f"from {before:g} to {after:g}; "
+                    + ("a log of runs one after another, each from its own start, needs a "
+                       "run_id column that tells them apart (the filter runs per run_id and "
+                       "wheel); otherwise " if runs else "")
+                    + "sort the log by t within each sequence before fusing, or pass --fuse "
+                    "none")
 
 
 def check_time_step(t: np.ndarray, source: str) -> None:

@@ -24,7 +24,13 @@ from rfe_pyro.data.logs import LogChunk, iter_log_chunks
 from rfe_pyro.data.schema import TIME_UNITS, excitation
 from rfe_pyro.data.state_range import StateRange
 from rfe_pyro.data.tensors import TireData
-from rfe_pyro.data.validation import DataError, ValueFault, atomic_path, check_time_step
+from rfe_pyro.data.validation import (
+    DataError,
+    ValueFault,
+    atomic_path,
+    check_time_order,
+    check_time_step,
+)
 from rfe_pyro.data.wide import WheelColumns
 from rfe_pyro.inference.fusion import FilterState, FusionConfig, fuse
 from rfe_pyro.inference.predict import SUMMARY_COLUMNS, posterior_summary
@@ -310,10 +316,7 @@ class _Fuser:
                 seen = prev.count if prev is not None else 0
                 t = (seen + np.arange(len(idx))) / self.config.rate_hz
             rows = sequence_rows(keys, key)
-            back = np.flatnonzero(np.diff(t) < 0)
-            if back.size or (prev is not None and len(t) and t[0] < prev.t):
-                raise DataError(f"{rows} go back in time (column 't'); sort the log by t "
-                                "within each sequence before fusing, or pass --fuse none")
+            check_time_order(t, rows, prev.t if prev is not None else None)
             if "t" in df.columns:
                 check_time_step(t, rows)
             res, self.states[key] = fuse(log_lik[idx], t, self.log_prior, self.config,

@@ -29,7 +29,7 @@ import pandas as pd
 import torch
 from torch import nn
 
-from rfe_pyro.data.validation import check_time_step
+from rfe_pyro.data.validation import check_time_order, check_time_step
 from rfe_pyro.inference.estimate import (
     FUSE_BY,
     estimate_rows,
@@ -146,9 +146,12 @@ def validation_log(train: pd.DataFrame, config: dict) -> pd.DataFrame:
 
 def log_sequences(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
                   observe: tuple[str, ...], grid: np.ndarray, fuse: str = "wheel",
-                  rate_hz: float = 100.0) -> tuple[list[Sequence], dict]:
+                  rate_hz: float = 100.0, sort: bool = False) -> tuple[list[Sequence], dict]:
     """``df``'s rows (with ``mu``) as filtered sequences grouped like ``rfe estimate --fuse``,
-    in time order, and the per-sample MAE and 90 % coverage of the same rows."""
+    and the per-sample MAE and 90 % coverage of the same rows. A sequence whose ``t`` goes
+    back is refused as ``rfe estimate`` refuses it (a log of runs one after another, without
+    run ids, sorted by t would be fused as one interleaved road), unless ``sort`` (rows
+    whose order is not a log's: a training table's) puts each sequence in time order."""
     if "mu" not in df.columns or not np.isfinite(df["mu"].to_numpy()).all():
         raise ValueError("fitting the fusion needs the true mu on every row")
     if FUSE_BY[fuse] is None:
@@ -164,11 +167,13 @@ def log_sequences(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
     for key, idx in groups.items():
         t = (df["t"].to_numpy()[idx] if "t" in df.columns
              else np.arange(len(idx)) / rate_hz)
-        order = np.argsort(t, kind="stable")
-        idx = idx[order]
+        if sort:
+            order = np.argsort(t, kind="stable")
+            idx, t = idx[order], t[order]
+        check_time_order(t, sequence_rows(keys, key))
         if "t" in df.columns:
-            check_time_step(t[order], sequence_rows(keys, key))
-        seqs.append(Sequence(log_lik[idx], t[order], y[idx]))
+            check_time_step(t, sequence_rows(keys, key))
+        seqs.append(Sequence(log_lik[idx], t, y[idx]))
     return seqs, per_sample
 
 
@@ -269,11 +274,11 @@ def fit_for_run(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
                 observe: tuple[str, ...], fuse: str = "wheel",
                 candidates: FusionCandidates = FusionCandidates(),
                 base: FusionConfig | None = None, rule: str = "covering",
-                margin: float = 0.0, on_config=None) -> FusionFit:
+                margin: float = 0.0, on_config=None, sort: bool = False) -> FusionFit:
     """``log_sequences`` then ``run_fusion_fit`` with the model's population prior."""
     base = FusionConfig() if base is None else base
     grid = base.points()
-    seqs, per = log_sequences(model, guide, df, observe, grid, fuse, base.rate_hz)
+    seqs, per = log_sequences(model, guide, df, observe, grid, fuse, base.rate_hz, sort)
     return run_fusion_fit(seqs, log_prior_on(model, grid), candidates, base, per, rule,
                           margin, on_config)
 

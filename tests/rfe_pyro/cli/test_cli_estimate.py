@@ -571,3 +571,25 @@ def test_a_log_with_a_column_per_wheel_gives_the_long_logs_estimates(
     assert len(err) == 1 and "has a column per wheel (SR_FL, SR_FR, SR_RL, SR_RR); read it " \
         "so with --wheel-columns '{name}_{wheel}'" in err[0], err
     assert not refused.exists()
+
+
+def test_runs_one_after_another_without_run_ids_are_refused_by_both_commands(
+        small_run: Path, log: Path, tmp_path: Path, capsys) -> None:
+    # two runs, each from its own t = 0, with the run ids dropped: rfe estimate refused them
+    # before (sort the log), rfe fusion-fit --data sorted them into one interleaved road; both
+    # now refuse in one line that names the run ids, and write nothing
+    df = pd.read_csv(log)
+    starts = df.groupby("run_id")["t"].min()
+    assert len(starts) == 2 and (starts < 0.1).all()
+    path = tmp_path / "no-ids.csv"
+    df.drop(columns=["run_id"]).to_csv(path, index=False)
+    for argv, out in ((["estimate", str(small_run), "--data", str(path), "--quiet"],
+                       tmp_path / "est.csv"),
+                      (["fusion-fit", str(small_run), "--data", str(path), "--quiet", *_GRID],
+                       tmp_path / "fit.json")):
+        capsys.readouterr()
+        assert main([*argv, "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "go back in time (column 't') at 1 place(s)" in err[0] \
+            and "needs a run_id column" in err[0], err
+        assert not out.exists()

@@ -245,6 +245,25 @@ def test_a_missing_column_names_the_file_column_that_looks_like_it() -> None:
         require_columns(pd.DataFrame(columns=["fz"]), ["Fz"], "log.csv")
 
 
+def test_a_time_column_that_goes_back_is_refused_and_runs_one_after_another_named() -> None:
+    from rfe_pyro.data.validation import check_time_order
+
+    t = np.arange(500) / 100.0
+    check_time_order(t, "log")
+    check_time_order(t, "log", earlier=-0.01)  # on from an earlier chunk
+    check_time_order(np.r_[t, t[-1]], "log")  # a repeated instant is not going back
+    runs = r"a log of runs one after another, each from its own start, needs a run_id"
+    with pytest.raises(DataError, match=rf"^log go back in time \(column 't'\) at 1 place\(s\), "
+                                        rf"first from 4.99 to 0; {runs}"):
+        check_time_order(np.r_[t, t], "log")  # two runs, no run id
+    with pytest.raises(DataError, match=rf"first from 7 to 0; {runs}"):
+        check_time_order(t, "log", earlier=7.0)  # across chunks
+    # shuffled rows go back at many places: sorted, not told apart
+    with pytest.raises(DataError, match="at 2.. place.*; sort the log by t") as exc:
+        check_time_order(np.random.default_rng(0).permutation(t), "log")
+    assert "run_id" not in str(exc.value)
+
+
 def test_a_time_column_in_milliseconds_or_microseconds_is_refused_and_converted(
         tmp_path: Path) -> None:
     from rfe_pyro.data.validation import TIME_STEP_MAX, check_time_step
