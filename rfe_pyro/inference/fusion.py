@@ -11,7 +11,9 @@ a new road patch), so the filter forgets at a stated speed:
 
 Consecutive samples of one road share their errors (the learned tire's misfit, the slip
 sensors' bias), which no product of per-sample terms can average out. Two settings model it:
-``temper`` discounts each term (the effective number of independent samples), and ``floor``
+``temper`` discounts each term (the effective share of independent samples at
+``temper_rate_hz`` samples a second; at another rate it scales with the sequence's step, so
+that the evidence gathered per second does not grow with the logger's rate), and ``floor``
 is the sd of an error b ~ N(0, floor^2) common to the terms of a stretch: they measure
 mu + b, so the filter tracks mu + b and the reported posterior of mu is the filtered density
 convolved with N(0, floor^2) (the filter's own state is not widened, so b is not counted
@@ -31,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["FusionConfig", "FilterState", "fuse", "filtered", "FUSION_TAUS"]
+__all__ = ["FusionConfig", "FilterState", "fuse", "filtered", "sample_step", "FUSION_TAUS"]
 
 #: quantile levels of the fused posterior written per row
 FUSION_TAUS = (0.05, 0.5, 0.95)
@@ -45,7 +47,8 @@ class FusionConfig:
     ``floor``: sd of the error shared by a stretch's samples (added to the reported
     posterior, not to the filter's state); ``block``: samples per process step; ``grid``:
     points on [low, high]; ``rate_hz``: the sample rate assumed when a log has no time
-    column ``t``."""
+    column ``t``; ``temper_rate_hz``: the rate at which ``temper`` is the share of
+    independent samples (:meth:`term_power`)."""
 
     # defaults chosen by `rfe fusion-fit`'s covering rule on the *validation* runs of the two
     # paper-scale default runs (continuous friction, seeds 0 and 1): the best worst-seed log
@@ -63,6 +66,11 @@ class FusionConfig:
     low: float = 0.0
     high: float = 1.5
     rate_hz: float = 100.0
+    #: the rate the defaults were chosen at (the paper's 100 Hz): a 1 kHz log tempered per
+    #: sample as a 100 Hz one gathered ten times the evidence a second (the demo's run on
+    #: its test maneuvers simulated at 1 kHz: fused 90 % coverage 78.4 % against 97.5 % at
+    #: 100 Hz, the fused median sd 0.042 against 0.117)
+    temper_rate_hz: float = 100.0
 
     def __post_init__(self) -> None:
         if self.drift < 0 or self.hazard < 0 or self.floor < 0:
@@ -71,8 +79,17 @@ class FusionConfig:
             raise ValueError("temper must be in (0, 1]")
         if self.block < 1 or self.grid < 11:
             raise ValueError("block must be >= 1 and grid >= 11")
-        if not self.low < self.high or self.rate_hz <= 0:
-            raise ValueError("fusion needs low < high and rate_hz > 0")
+        if not self.low < self.high or self.rate_hz <= 0 or self.temper_rate_hz <= 0:
+            raise ValueError("fusion needs low < high, rate_hz > 0 and temper_rate_hz > 0")
+
+    def term_power(self, step: float | None) -> float:
+        """The power on each term of a sequence sampled every ``step`` seconds: ``temper``
+        times the step in units of 1 / ``temper_rate_hz`` (to 3 significant digits, so that
+        a logger's clock jitter changes nothing; exactly ``temper`` at that rate), at most
+        1; ``temper`` where the step is not known yet (None)."""
+        if step is None:
+            return self.temper
+        return min(1.0, self.temper * float(f"{step * self.temper_rate_hz:.3g}"))
 
     def points(self) -> np.ndarray:
         return np.linspace(self.low, self.high, self.grid)
@@ -100,13 +117,23 @@ class FusionConfig:
 
 @dataclass
 class FilterState:
-    """The filtered log density on the grid after the last sample, that sample's time and
-    the number of samples seen (blocks are counted from the sequence's first sample, so a
-    sequence split into chunks anywhere is filtered exactly as in one pass)."""
+    """The filtered log density on the grid after the last sample, that sample's time, the
+    number of samples seen (blocks are counted from the sequence's first sample, so a
+    sequence split into chunks anywhere is filtered exactly as in one pass) and the
+    sequence's step (:func:`sample_step` of its first rows with one; None before)."""
 
     log_post: np.ndarray
     t: float
     count: int = 0
+    step: float | None = None
+
+
+def sample_step(t: np.ndarray) -> float | None:
+    """A sequence's step between samples: the median of its steps above zero (several
+    wheels at one instant share a filter with ``--fuse vehicle``), None without one."""
+    steps = np.diff(t)
+    steps = steps[steps > 0]
+    return float(np.median(steps)) if steps.size else None
 
 
 def _normalize(logp: np.ndarray) -> np.ndarray:
@@ -200,15 +227,18 @@ def _filter_piece(log_lik: np.ndarray, t: np.ndarray, log_prior: np.ndarray,
     spacing = grid[1] - grid[0]
     prior = _normalize(log_prior)
     if state is None:
-        p, t_prev, seen = prior, float(t[0]) if len(t) else 0.0, 0
+        p, t_prev, seen, step = prior, float(t[0]) if len(t) else 0.0, 0, None
     else:
-        p, t_prev, seen = _normalize(state.log_post), state.t, state.count
+        p, t_prev, seen, step = _normalize(state.log_post), state.t, state.count, state.step
+    if step is None:  # fixed by the sequence's first rows with a step, then carried
+        step = sample_step(np.asarray(t, dtype=np.float64))
+    power = config.term_power(step)
     n, b = len(log_lik), config.block
     lead = seen % b  # rows of an unfinished block of the previous chunk: no process step
     nb = -(-(lead + n) // b)
     # the running sums within each block, in one vectorized pass (the lead rows are zeros)
     within = np.zeros((nb * b, len(grid)))
-    within[lead:lead + n] = config.temper * log_lik if config.temper != 1 else log_lik
+    within[lead:lead + n] = power * log_lik if power != 1 else log_lik
     within = within.reshape(nb, b, -1)
     for j in range(1, b):  # b - 1 adds over all blocks (numpy's cumsum on axis 1 is slow)
         within[:, j] += within[:, j - 1]
@@ -221,4 +251,4 @@ def _filter_piece(log_lik: np.ndarray, t: np.ndarray, log_prior: np.ndarray,
         post[lo:hi] = _normalize(np.log(np.maximum(p, 1e-300))
                                  + within[k, lo + lead - k * b:hi + lead - k * b])
         p, t_prev = post[hi - 1], float(t[hi - 1])
-    return post, FilterState(np.log(np.maximum(p, 1e-300)), t_prev, seen + n)
+    return post, FilterState(np.log(np.maximum(p, 1e-300)), t_prev, seen + n, step)

@@ -88,7 +88,7 @@ def test_tempering_widens_the_fused_posterior() -> None:
 
 
 @pytest.mark.parametrize("bad", [{"temper": 0.0}, {"drift": -1.0}, {"block": 0},
-                                 {"low": 1.0, "high": 0.5}])
+                                 {"low": 1.0, "high": 0.5}, {"temper_rate_hz": 0.0}])
 def test_bad_settings_are_refused(bad: dict) -> None:
     with pytest.raises(ValueError):
         FusionConfig(**bad)
@@ -103,3 +103,38 @@ def test_the_floor_widens_what_is_reported_not_the_filter() -> None:
     assert np.allclose(floored["sd"][late] ** 2, plain["sd"][late] ** 2 + 0.05**2, rtol=0.02)
     assert np.allclose(floored["mean"][late], plain["mean"][late], atol=1e-3)
     assert np.array_equal(s0.log_post, s1.log_post)
+
+
+def test_the_temper_is_per_second_at_any_rate() -> None:
+    from rfe_pyro.inference.fusion import sample_step
+
+    cfg = FusionConfig(temper=0.03)
+    assert cfg.term_power(0.01) == 0.03 and cfg.term_power(0.01 + 1e-12) == 0.03  # jitter
+    assert cfg.term_power(0.001) == pytest.approx(0.003) and cfg.term_power(None) == 0.03
+    assert cfg.term_power(0.1) == pytest.approx(0.3) and cfg.term_power(2.0) == 1.0  # capped
+    # the step between instants: several wheels at one instant share a vehicle's filter
+    assert sample_step(np.repeat(np.arange(50) / 100.0, 4)) == pytest.approx(0.01)
+    assert sample_step(np.zeros(3)) is None
+
+
+def test_a_log_at_ten_times_the_rate_fuses_to_the_same_posterior() -> None:
+    # the 100 Hz sequence logged at 1 kHz: each sample's term ten times, 1 ms apart (errors
+    # that consecutive samples share, which no rate averages out). Tempered per second, the
+    # fused posterior at each 100 Hz instant is the 100 Hz one; tempered per sample as at
+    # 100 Hz (the reading before), it is about sqrt(10) times too narrow
+    cfg = FusionConfig(drift=0.01, hazard=0.05, temper=0.1, floor=0.0, block=1)
+    t, mu, ll, lp = _sequence(4, config=cfg)
+    slow, _ = fuse(ll, t, lp, cfg)
+    fast_t = (np.arange(10 * N) / 1000.0)
+    fast_ll = np.repeat(ll, 10, axis=0)
+    at = np.arange(9, 10 * N, 10)  # the last 1 kHz sample of each 10 ms
+    fast, _ = fuse(fast_ll, fast_t, lp, cfg)
+    before, _ = fuse(fast_ll, fast_t, lp, replace(cfg, temper_rate_hz=1000.0))
+    ratio = fast["sd"][at][100:] / slow["sd"][100:]
+    assert np.median(ratio) == pytest.approx(1.0, abs=0.05), np.median(ratio)
+    assert np.median(before["sd"][at][100:] / slow["sd"][100:]) < 0.6  # 0.43 here
+    # split into chunks anywhere, the step is carried with the state
+    a, state = fuse(fast_ll[:803], fast_t[:803], lp, cfg)
+    b, _ = fuse(fast_ll[803:], fast_t[803:], lp, cfg, state)
+    assert state.step == pytest.approx(0.001)
+    assert np.allclose(np.concatenate([a["mean"], b["mean"]]), fast["mean"])
