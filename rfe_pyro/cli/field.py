@@ -225,8 +225,9 @@ def add_estimate(sub) -> None:
             ("drift", float, "random-walk sd of mu per sqrt(second) between samples"),
             ("hazard", float, "friction change points per second (jumps to a fresh prior "
                               "draw)"),
-            ("temper", float, "power on each sample's term, in (0, 1]: below 1 for "
-                              "correlated samples"),
+            ("temper", float, "power on each sample's term at 100 Hz, in (0, 1]: below 1 "
+                              "for correlated samples (scaled with the log's sample rate, "
+                              "so the evidence per second stays)"),
             ("floor", float, "sd of the error a stretch's samples share, added to the fused "
                              "posterior"),
             ("block", int, "samples per process step of the filter")):
