@@ -73,7 +73,9 @@ def require_columns(df: pd.DataFrame, columns: Iterable[str], source: str,
                     mapping_flag: str | None = None) -> None:
     """Fail naming every missing column and what the file has instead; with
     ``mapping_flag`` (the option that renames a file's columns) also the mapping that would
-    supply them (a file column of the same name but for case or a unit suffix)."""
+    supply them (a file column of the same name but for case or a unit suffix, or of a name
+    loggers give it: :data:`_SYNONYMS`), and ``--alpha-unit deg`` where the slip angle's
+    look-alike says degrees."""
     missing = [c for c in columns if c not in df.columns]
     if missing:
         fix = ""
@@ -81,6 +83,8 @@ def require_columns(df: pd.DataFrame, columns: Iterable[str], source: str,
             found = {c: _look_alike(c, df.columns) for c in missing}
             spec = ",".join(f"{c}={found[c] or 'NAME'}" for c in missing)
             fix = f"; map the file's own names with {mapping_flag} {shlex.quote(spec)}"
+            if found.get("alpha") and _unit(found["alpha"]) == "deg":
+                fix += " --alpha-unit deg"
         raise DataError(
             f"{source}: missing column(s) {', '.join(map(repr, missing))}; "
             f"the file has {', '.join(map(repr, df.columns)) or 'no columns'}{fix}"
@@ -88,17 +92,35 @@ def require_columns(df: pd.DataFrame, columns: Iterable[str], source: str,
 
 
 #: a column name with a unit a logger may append ("Fz_N", "alpha [rad]", "t(s)")
-_WITH_UNIT = re.compile(r"^(?P<base>.+?)(?:[ _]+[\[(]?(?:n|kn|nm|rad|deg|s|mps|pct)[\])]?"
-                        r"|\s*[\[(](?:n|kn|nm|rad|deg|s|mps|pct|-)[\])])$", re.IGNORECASE)
+_WITH_UNIT = re.compile(r"^(?P<base>.+?)(?:[ _]+[\[(]?(?P<u1>n|kn|nm|rad|deg|s|mps|pct)[\])]?"
+                        r"|\s*[\[(](?P<u2>n|kn|nm|rad|deg|s|mps|pct|-)[\])])$", re.IGNORECASE)
+#: the names loggers and test rigs give the schema's columns, compared without case, spaces,
+#: "_", "-", "." and a unit suffix (a refusal names the file's column in its --columns fix)
+_SYNONYMS = {
+    "kappa": ("slipratio", "longitudinalslip", "longslip", "sr", "sx"),
+    "alpha": ("slipangle", "sa"),
+    "Fz": ("normalload", "verticalload", "wheelload", "normalforce", "verticalforce"),
+    "Fx": ("longitudinalforce", "longforce"),
+    "Fy": ("lateralforce", "latforce", "sideforce", "corneringforce"),
+    "Mz": ("aligningmoment", "aligningtorque", "selfaligningtorque"),
+}
+
+
+def _unit(column: str) -> str | None:
+    """The unit suffix of a column name, lower case, or None."""
+    m = _WITH_UNIT.match(column)
+    return None if m is None else (m.group("u1") or m.group("u2")).lower()
 
 
 def _look_alike(name: str, have: Iterable[object]) -> str | None:
-    """The one file column that is ``name`` but for case or a unit suffix, else None."""
-    def base(column: str) -> str:
+    """The one file column that is ``name`` but for case or a unit suffix, or one of the
+    names loggers give it, else None."""
+    def key(column: str) -> str:
         m = _WITH_UNIT.match(column)
-        return (m.group("base") if m else column).lower()
+        return re.sub(r"[\s_.\-]", "", m.group("base") if m else column).lower()
 
-    hits = [str(c) for c in have if base(str(c)) == name.lower()]
+    names = {name.lower(), *_SYNONYMS.get(name, ())}
+    hits = [str(c) for c in have if key(str(c)) in names]
     return hits[0] if len(hits) == 1 else None
 
 

@@ -177,7 +177,8 @@ def test_a_spreadsheets_log_with_semicolons_and_decimal_commas_gives_the_same_es
 
 @pytest.mark.parametrize("columns, message", [
     (None, r"missing column\(s\) 'kappa', 'alpha', 'Fz', 'Fx', 'Fy'; .* map the file's own "
-           r"names with --columns kappa=NAME,alpha=NAME,Fz=Fz_N,Fx=Fx_N,Fy=Fy_N$"),
+           r"names with --columns kappa=SlipRatio,alpha=SlipAngle_deg,Fz=Fz_N,Fx=Fx_N,Fy=Fy_N "
+           r"--alpha-unit deg$"),
     ("kappa=SR", r"mapped column\(s\) not in the file: kappa=SR; the file has .*'SlipRatio'"),
     ("kappa", r"column mapping 'kappa' must look like name=COLUMN"),
 ])
