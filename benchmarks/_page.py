@@ -23,6 +23,13 @@ def add_page_arguments(ap: argparse.ArgumentParser, section: str) -> None:
     ap.add_argument("--force", action="store_true", help="replace an earlier section")
 
 
+def add_runs_and_logs(ap: argparse.ArgumentParser) -> None:
+    """RUN ... (run folders of rfe train) and --data LOG ... (logs with mu scored by each)."""
+    ap.add_argument("runs", type=Path, nargs="+", help="run folders of rfe train")
+    ap.add_argument("--data", type=Path, nargs="*", default=[],
+                    help="more logs with mu (.parquet), scored by every run")
+
+
 def check_page(args: argparse.Namespace) -> None:
     """Refuse, before any work, a page whose section this would replace without --force."""
     if args.results is None:

@@ -21,7 +21,12 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from _page import add_page_arguments, check_page, write_page  # the helper beside this script
+from _page import (  # the helper beside this script
+    add_page_arguments,
+    add_runs_and_logs,
+    check_page,
+    write_page,
+)
 
 from rfe_pyro.data.provenance import resolve_data
 from rfe_pyro.data.state_range import BEYOND
@@ -59,9 +64,7 @@ def row_for(run, name: str, log: Path, tmp: Path) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("runs", type=Path, nargs="+", help="run folders of rfe train")
-    ap.add_argument("--data", type=Path, nargs="*", default=[],
-                    help="more logs with mu (.parquet), scored by every run")
+    add_runs_and_logs(ap)
     add_page_arguments(ap, "beyond training")
     args = ap.parse_args()
     check_page(args)

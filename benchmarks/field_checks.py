@@ -26,7 +26,12 @@ from pathlib import Path
 from unittest import mock
 
 import pandas as pd
-from _page import add_page_arguments, check_page, write_page  # the helper beside this script
+from _page import (  # the helper beside this script
+    add_page_arguments,
+    add_runs_and_logs,
+    check_page,
+    write_page,
+)
 
 from rfe_pyro.data.provenance import resolve_data
 from rfe_pyro.data.validation import DataError
@@ -84,9 +89,7 @@ def _mistakes(test: Path, tmp: Path) -> tuple[Path, Path]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("runs", type=Path, nargs="+", help="run folders of rfe train")
-    ap.add_argument("--data", type=Path, nargs="*", default=[],
-                    help="more logs with mu (.parquet), scored by every run")
+    add_runs_and_logs(ap)
     add_page_arguments(ap, "field checks")
     args = ap.parse_args()
     check_page(args)
