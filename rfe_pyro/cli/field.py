@@ -403,10 +403,10 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
     if args.data is not None and not args.data.is_file():
         raise CLIError(f"--data {args.data}: no such file (a .parquet or .csv log with mu)")
     if args.data is None and (args.columns or args.alpha_unit != "rad"
-                              or args.invalid_rows != "refuse" or args.time_unit != "s"
+                              or args.invalid_rows != "refuse"
                               or args.wheel_columns or args.wheels):
-        raise CLIError("--columns, --alpha-unit, --time-unit, --invalid-rows and "
-                       "--wheel-columns describe --data's log; the "
+        raise CLIError("--columns, --alpha-unit, --invalid-rows and --wheel-columns "
+                       "describe --data's log; the "
                        "run's own validation runs are read as it was trained: drop them or "
                        "pass --data")
     wheel_columns = _wheel_columns(args)
@@ -425,8 +425,9 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
         if train is None:
             raise CLIError(f"{args.run}: the run's training file is not found; pass --data "
                            "with a log (with mu) that the run was not trained on")
+        # the run's names and units, and --time-unit (rfe train does not read t)
         df = load_table(train, run.config["data"].get("columns"), (*require, "run_id"),
-                        run.config["data"].get("alpha_unit", "rad"))
+                        run.config["data"].get("alpha_unit", "rad"), args.time_unit)
         try:
             df = validation_log(df, run.config["train"])
         except ValueError as exc:
@@ -507,7 +508,8 @@ def add_fusion_fit(sub) -> None:
     ff.add_argument("--alpha-unit", choices=("rad", "deg"), default="rad",
                     help="unit of --data's slip-angle column")
     ff.add_argument("--time-unit", choices=tuple(TIME_UNITS), default="s",
-                    help="unit of --data's time column t")
+                    help="unit of the time column t of --data, or of the run's training "
+                    "file (rfe train does not read t)")
     ff.add_argument("--invalid-rows", choices=INVALID_ROWS, default="refuse",
                     help="--data's rows whose values no estimate can use (NaN or inf, a load "
                     "or friction not above 0): refuse the log naming the first, or skip: "

@@ -201,6 +201,14 @@ def test_fusion_fit_refuses_column_flags_without_a_log(small_run: Path, tmp_path
     assert main(["fusion-fit", str(small_run), "--out", str(out), "--columns",
                  "kappa=SR"]) == 2
     assert "pass --data" in capsys.readouterr().err and not out.exists()
+    # --time-unit is the unit of the run's training file's t too (rfe train does not read
+    # it, and a refusal of its step names that flag): it reaches the filter
+    fits = [tmp_path / "s.json", tmp_path / "us.json"]
+    for fit, unit in zip(fits, ("s", "us"), strict=True):
+        assert main(["fusion-fit", str(small_run), "--out", str(fit), "--quiet", *_GRID,
+                     "--time-unit", unit]) == 0
+    a, b = (json.loads(f.read_text()) for f in fits)
+    assert a["rows"] == b["rows"] and a["scores"] != b["scores"]
 
 
 def test_a_log_in_axes_of_the_other_sign_is_refused_and_its_minus_sign_mapping_reads_it(
