@@ -52,8 +52,10 @@ class LogWarning:
         return f"{self.level}: {self.text}"
 
 
-def _share(n: int, s: dict) -> str:
-    return f"{n:,} rows ({100 * n / s['rows']:.1f} %)"
+def _share(n: int, s: dict, plural: str, singular: str) -> str:
+    """``"12 rows (0.1 %) have"``, or ``"1 row (0.0 %) has"``."""
+    return (f"{n:,} {'row' if n == 1 else 'rows'} ({100 * n / s['rows']:.1f} %) "
+            f"{singular if n == 1 else plural}")
 
 
 def log_warnings(s: dict, states: StateRange | None, run: str = "the run") -> list[LogWarning]:
@@ -64,29 +66,30 @@ def log_warnings(s: dict, states: StateRange | None, run: str = "the run") -> li
     if n := s["rows_below_zero"]:
         level = "warning" if n >= BELOW_ZERO_WARN_SHARE * s["rows"] else "note"
         out.append(LogWarning("below_zero", level, (
-            f"{_share(n, s)} have a median friction below 0 (mu_q50 < 0), which no road has: "
-            "the estimator's own error there, or forces that no friction it learned explains "
-            "(a road below its training's range, another tire, a log that is wrong); read "
-            "them as a flag, not a friction")))
+            f"{_share(n, s, 'have', 'has')} a median friction below 0 (mu_q50 < 0), which "
+            "no road has: the estimator's own error there, or forces that no friction it "
+            "learned explains (a road below its training's range, another tire, a log that is "
+            "wrong); read them as a flag, not a friction")))
     if (n := s["rows_misfit"]) and n >= MISFIT_WARN_SHARE * s["rows"]:
         out.append(LogWarning("misfit", "warning", (
-            f"{_share(n, s)} have a force that the run's tire model does not explain at any "
-            f"friction the estimate finds plausible (|z| > {MISFIT_Z:g} under its own "
-            "likelihood at the estimate's 5, 50 and 95 % quantiles, column force_z; the demo's "
-            "run on its own test rows 0.14 %): another tire, a faulty sensor or states beyond "
-            "the training; their estimates are the model's, not the road's")))
+            f"{_share(n, s, 'have', 'has')} a force that the run's tire model does not "
+            f"explain at any friction the estimate finds plausible (|z| > {MISFIT_Z:g} under "
+            "its own likelihood at the estimate's 5, 50 and 95 % quantiles, column force_z; "
+            "the demo's run on its own test rows 0.14 %): another tire, a faulty sensor or "
+            "states beyond the training; their estimates are the model's, not the road's")))
     if n := s["rows_constant_load"]:
         out.append(LogWarning("constant_load", "warning", (
-            f"{_share(n, s)} belong to wheels whose load Fz does not change (relative sd "
-            f"below {100 * CONSTANT_LOAD_SD:g} % over {CONSTANT_LOAD_ROWS} rows or more): a "
-            "static load? Friction is read from the forces against the load, and a load that "
-            "does not follow the weight transfer biases it (a simulated log with each wheel's "
-            "median load: MAE 0.130 against 0.079); log the measured load")))
+            f"{_share(n, s, 'belong', 'belongs')} to wheels whose load Fz does not change "
+            f"(relative sd below {100 * CONSTANT_LOAD_SD:g} % over {CONSTANT_LOAD_ROWS} rows "
+            "or more): a static load? Friction is read from the forces against the load, and "
+            "a load that does not follow the weight transfer biases it (a simulated log with "
+            "each wheel's median load: MAE 0.130 against 0.079); log the measured load")))
     if n := s.get("rows_invalid"):
         faults = ", ".join(f"{k} {v:,}" for k, v in s["invalid"].items())
         out.append(LogWarning("invalid", "warning", (
-            f"{_share(n, s)} had values no estimate can use ({faults}) and were written with "
-            "NaN estimates and valid False; the filter fused the others")))
+            f"{_share(n, s, 'had', 'had')} values no estimate can use ({faults}) and "
+            f"{'was' if n == 1 else 'were'} written with NaN estimates and valid False; the "
+            "filter fused the others")))
     out.extend(_beyond(s, states, run))
     return out
 
@@ -103,7 +106,7 @@ def _beyond(s: dict, states: StateRange | None, run: str) -> list[LogWarning]:
     ways = ", ".join(f"{way} {k:,}" for way, k in s["beyond_training"].items() if k)
     hint = load_unit_hint(s["load_median"], states)
     level = "warning" if hint or n >= BEYOND_WARN_SHARE * s["rows"] else "note"
-    text = (f"{_share(n, s)} lie beyond the states the estimator was trained and checked on "
-            f"({states.describe()}; beyond: {ways}; column beyond_training): its estimates "
-            "there are extrapolations")
+    text = (f"{_share(n, s, 'lie', 'lies')} beyond the states the estimator was trained "
+            f"and checked on ({states.describe()}; beyond: {ways}; column beyond_training): "
+            "its estimates there are extrapolations")
     return [LogWarning("beyond_training", level, text + (f"; {hint}" if hint else ""))]

@@ -41,7 +41,8 @@ def test_each_count_warns_from_its_threshold(field: str, below: int, at: int,
     assert log_warnings(_summary(**{field: below}), _STATES) == []
     (w,) = log_warnings(_summary(**{field: at}), _STATES)
     assert (w.kind, w.level) == (kind, "warning")
-    assert w.line().startswith(f"warning: {at:,} rows ({100 * at / 10_000:.1f} %)")
+    rows = "row" if at == 1 else "rows"
+    assert w.line().startswith(f"warning: {at:,} {rows} ({100 * at / 10_000:.1f} %)")
 
 
 def test_a_few_medians_below_zero_are_a_note() -> None:
