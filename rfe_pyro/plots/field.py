@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-__all__ = ["plot_mu_over_time"]
+__all__ = ["plot_mu_over_time", "plot_fused_by_rate"]
 
 
 def plot_mu_over_time(est: pd.DataFrame, title: str = "") -> Figure:
@@ -42,4 +42,35 @@ def plot_mu_over_time(est: pd.DataFrame, title: str = "") -> Figure:
     ex.axhline(1.0, color="tab:red", lw=0.8, ls=":")
     ex.set_ylabel("excitation")
     ex.set_xlabel("time [s]" if "t" in est else "sample")
+    return fig
+
+
+def plot_fused_by_rate(panels: dict[tuple[str, str], pd.DataFrame]) -> Figure:
+    """The fused posterior of one sequence logged at several rates, read two ways: a grid of
+    panels, a row per rate and a column per reading (``panels[(rate, reading)]`` one
+    sequence of ``rfe estimate``'s output), each the fused mean with its 90 % band and the
+    true ``mu``."""
+    rates = list(dict.fromkeys(r for r, _ in panels))
+    readings = list(dict.fromkeys(k for _, k in panels))
+    fig = Figure(figsize=(4.6 * len(readings), 2.3 * len(rates) + 0.4), constrained_layout=True)
+    axes = fig.subplots(len(rates), len(readings), sharex=True, sharey=True, squeeze=False)
+    for (i, rate), (j, reading) in ((a, b) for a in enumerate(rates)
+                                    for b in enumerate(readings)):
+        ax, est = axes[i, j], panels.get((rate, reading))
+        if est is None:
+            ax.set_visible(False)
+            continue
+        t = est["t"].to_numpy()
+        inside = ((est["mu_fused_q05"] <= est["mu"]) & (est["mu"] <= est["mu_fused_q95"])).mean()
+        ax.fill_between(t, est["mu_fused_q05"], est["mu_fused_q95"], color="tab:orange",
+                        alpha=0.35, lw=0, label="fused, 90 %")
+        ax.plot(t, est["mu_fused_mean"], color="tab:orange", lw=1.2, label="fused, mean")
+        ax.plot(t, est["mu"], color="k", lw=1.0, ls="--", label="true mu")
+        ax.set_title(f"{rate}, {reading}: 90 % covers {100 * inside:.0f} %", fontsize=9)
+        ax.set_ylim(0, 1.3)
+        if j == 0:
+            ax.set_ylabel("friction mu")
+        if i == len(rates) - 1:
+            ax.set_xlabel("time (s)")
+    axes[0, 0].legend(loc="upper right", fontsize=7)
     return fig
