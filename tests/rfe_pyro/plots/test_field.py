@@ -33,3 +33,17 @@ def test_stretches_beyond_the_training_and_unestimated_are_shaded_and_only_they(
     est.loc[200:210, ["mu_mean", "mu_q05", "mu_q95"]] = np.nan
     est.loc[200:210, "valid"] = False
     assert _labels(est) & _MARKS == _MARKS
+
+
+def test_the_fused_panels_by_rate_title_their_coverage() -> None:
+    from rfe_pyro.plots.field import plot_fused_by_rate
+
+    est = _est(100)
+    est["mu_fused_mean"], est["mu_fused_q05"], est["mu_fused_q95"] = 0.6, 0.55, 0.65
+    narrow = est.assign(mu_fused_q05=0.7, mu_fused_q95=0.8)  # misses the truth everywhere
+    fig = plot_fused_by_rate({("10 Hz", "a"): est, ("10 Hz", "b"): narrow,
+                              ("1000 Hz", "b"): est})
+    titles = [ax.get_title() for ax in fig.axes if ax.get_visible()]
+    assert titles == ["10 Hz, a: 90 % covers 100 %", "10 Hz, b: 90 % covers 0 %",
+                      "1000 Hz, b: 90 % covers 100 %"]
+    assert len(fig.axes) == 4  # the panel with no sequence is left empty
