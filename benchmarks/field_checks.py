@@ -26,6 +26,7 @@ from pathlib import Path
 from unittest import mock
 
 import pandas as pd
+import torch
 from _page import (  # the helper beside this script
     add_page_arguments,
     add_runs_and_logs,
@@ -93,6 +94,7 @@ def main() -> None:
     add_page_arguments(ap, "field checks")
     args = ap.parse_args()
     check_page(args)
+    torch.set_num_threads(1)  # the networks are tiny: one thread, as rfe estimate
     lines = list(_HEADER)
     plain, in_ms = EstimateConfig(), EstimateConfig(time_unit="ms")
     with tempfile.TemporaryDirectory() as d:

@@ -79,7 +79,6 @@ def _add_wheel_flags(parser: argparse.ArgumentParser, how: str) -> None:
 
 def _wheel_columns(args: argparse.Namespace):
     """The layout of --wheel-columns and --wheels, or None (a row per tire)."""
-    from rfe_pyro.data.schema import WHEELS
     from rfe_pyro.data.wide import WheelColumns
 
     if args.wheel_columns is None:
@@ -87,13 +86,16 @@ def _wheel_columns(args: argparse.Namespace):
             raise CLIError("--wheels: names the wheels of --wheel-columns; pass that too "
                            "(e.g. --wheel-columns '{name}_{wheel}')")
         return None
-    wheels = WHEELS if args.wheels is None else tuple(
-        w.strip() for w in args.wheels.split(","))
     try:
-        return WheelColumns(args.wheel_columns, wheels)
+        layout = WheelColumns(args.wheel_columns)
     except ValueError as exc:
-        flag = "--wheels" if "wheels" in str(exc).split(",")[0] else "--wheel-columns"
-        raise CLIError(f"{flag}: {exc}") from None
+        raise CLIError(f"--wheel-columns: {exc}") from None
+    if args.wheels is None:
+        return layout
+    try:
+        return WheelColumns(layout.pattern, tuple(w.strip() for w in args.wheels.split(",")))
+    except ValueError as exc:
+        raise CLIError(f"--wheels: {exc}") from None
 
 
 def _cmd_estimate(args: argparse.Namespace) -> None:

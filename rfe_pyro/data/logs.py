@@ -20,7 +20,6 @@ from rfe_pyro.data.csvfiles import (
     undecodable,
 )
 from rfe_pyro.data.io import map_columns, validate_table, value_faults
-from rfe_pyro.data.schema import WHEELS
 from rfe_pyro.data.validation import DataError
 from rfe_pyro.data.wide import (
     WheelColumns,
@@ -60,9 +59,9 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
     out of each chunk's ``rows`` and counted, not refused. ``time_unit``: the unit of ``t``,
     which ``rows`` has in seconds. ``wheel_columns``: the layout of a log with a column per
     wheel (:mod:`~rfe_pyro.data.wide`), whose rows are read a row per wheel (``raw`` and
-    ``valid`` too; ``chunk_rows`` then counts those rows, a chunk's file rows the whole
-    part of it per wheel); without it, a log that lacks the schema's columns but has them per wheel
-    is refused with the layout named."""
+    ``valid`` too; ``chunk_rows`` then counts those rows, so a chunk reads
+    ``chunk_rows // wheels`` of the file's rows); without it, a log that lacks the schema's
+    columns but has them per wheel is refused with the layout named."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")
@@ -116,14 +115,14 @@ def _check_not_wide(df: pd.DataFrame, require: tuple[str, ...],
     """Refuse a log (its columns as read) that lacks the schema's columns, by their own names
     (``columns``), but has them per wheel, naming its layout (the generic missing-column
     error would list every wheel's column)."""
-    own = [(columns or {}).get(c, c) for c in require]
-    missing = [c for c in own if c not in df.columns and c.lstrip("-") not in df.columns]
-    layout = guess_wheel_columns(df.columns, [c.lstrip("-") for c in missing])
-    if missing and layout is not None:
-        example = ", ".join(layout.column(missing[0].lstrip("-"), w) for w in layout.wheels)
+    own = [(columns or {}).get(c, c).lstrip("-") for c in require]  # "-SA": SA negated
+    missing = [c for c in own if c not in df.columns]
+    layout = guess_wheel_columns(df.columns, missing) if missing else None
+    if layout is not None:
+        example = ", ".join(layout.column(missing[0], w) for w in layout.wheels)
         raise DataError(f"{path}: has a column per wheel ({example}); read it so with "
-                        f"--wheel-columns '{layout.pattern}' (wheels {', '.join(WHEELS)}; "
-                        "others with --wheels)")
+                        f"--wheel-columns '{layout.pattern}' (wheels "
+                        f"{', '.join(layout.wheels)}; others with --wheels)")
 
 
 def iter_log(path: str | Path, chunk_rows: int, require: tuple[str, ...],

@@ -96,7 +96,7 @@ def wheel_plan(columns: list[str], layout: WheelColumns, source: str) -> WheelPl
                             "--wheel-columns")
         guess = guess_wheel_columns(columns, ("Fz",))
         hint = ("" if guess is None else f" (its columns look like '{guess.pattern}', e.g. "
-                f"{guess.column('Fz', WHEELS[0])!r})")
+                f"{guess.column('Fz', guess.wheels[0])!r})")
         raise DataError(f"{source}: no column is named as {layout.describe()}{hint}; give "
                         "the pattern its columns follow (--wheel-columns) and its wheels "
                         f"(--wheels); the file has {', '.join(map(repr, columns[:12]))}"
@@ -129,7 +129,7 @@ def melt_wheels(df: pd.DataFrame, plan: WheelPlan) -> pd.DataFrame:
     out["wheel"] = np.tile(np.asarray(wheels, dtype=object), len(df))
     for name in plan.names:
         cols = [df[plan.layout.column(name, w)].to_numpy() for w in wheels]
-        out[name] = np.stack(cols, axis=1).reshape(-1) if len(df) else cols[0]
+        out[name] = np.stack(cols, axis=1).reshape(-1)
     return pd.DataFrame(out)
 
 
@@ -141,9 +141,6 @@ class WheelRows:
                  pos: np.ndarray | None = None) -> None:
         self.numbers, self.wheels = numbers, tuple(wheels)
         self.pos = np.arange(len(numbers) * len(wheels)) if pos is None else pos
-
-    def __len__(self) -> int:
-        return len(self.pos)
 
     def __getitem__(self, key):
         if isinstance(key, (int, np.integer)):

@@ -170,9 +170,10 @@ def log_sequences(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
         if sort:
             order = np.argsort(t, kind="stable")
             idx, t = idx[order], t[order]
-        check_time_order(t, sequence_rows(keys, key))
+        rows = sequence_rows(keys, key)
+        check_time_order(t, rows)
         if "t" in df.columns:
-            check_time_step(t, sequence_rows(keys, key))
+            check_time_step(t, rows)
         seqs.append(Sequence(log_lik[idx], t, y[idx]))
     return seqs, per_sample
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
@@ -54,8 +56,7 @@ def plot_fused_by_rate(panels: dict[tuple[str, str], pd.DataFrame]) -> Figure:
     readings = list(dict.fromkeys(k for _, k in panels))
     fig = Figure(figsize=(4.6 * len(readings), 2.3 * len(rates) + 0.4), constrained_layout=True)
     axes = fig.subplots(len(rates), len(readings), sharex=True, sharey=True, squeeze=False)
-    for (i, rate), (j, reading) in ((a, b) for a in enumerate(rates)
-                                    for b in enumerate(readings)):
+    for (i, rate), (j, reading) in itertools.product(enumerate(rates), enumerate(readings)):
         ax, est = axes[i, j], panels.get((rate, reading))
         if est is None:
             ax.set_visible(False)
