@@ -51,9 +51,12 @@ def main() -> None:
     ap.add_argument("--run", nargs="+", action="append", required=True, metavar="RUN LOG",
                     help="a run folder of rfe train and its logs (test splits with mu)")
     add_page_arguments(ap, "fusion rate")
-    ap.add_argument("--figure", type=Path, help="write the first run's sequences here (.png)")
+    ap.add_argument("--figure", type=Path, help="write the first run's sequences here (.png; "
+                    "an existing file only with --force)")
     args = ap.parse_args()
     check_page(args)
+    if args.figure is not None and args.figure.exists() and not args.force:
+        raise SystemExit(f"--figure {args.figure}: exists; pass --force to replace it")
     panels = {}
     torch.set_num_threads(1)
     lines = ["| run | log | rate (Hz) | rows | per sample: MAE | per sample: 90 % coverage (%) "
