@@ -2,7 +2,8 @@
 what each mistake or mismatch does to the estimates, and whether the check meant for it
 says so.
 
-Per run, its own test split as logged, its training split, and three mistakes of the test
+Per run, its own test split as logged, its training split, its validation runs (the field
+baseline that `rfe train` records and `rfe estimate` quotes), and three mistakes of the test
 split: ``t`` in milliseconds (read as seconds with the time-step check switched off, to
 show what the filter makes of it; then as `rfe estimate` reads it: refused, and read right
 with ``--time-unit ms``), a static load (each wheel's median load in place of the measured
@@ -38,13 +39,14 @@ from rfe_pyro.data.provenance import resolve_data
 from rfe_pyro.data.validation import DataError
 from rfe_pyro.inference import estimate as estimate_module
 from rfe_pyro.inference.estimate import EstimateConfig, estimate_log
+from rfe_pyro.inference.fusion_fit import validation_log
 from rfe_pyro.inference.log_warnings import (
     BELOW_ZERO_WARN_SHARE,
     BEYOND_WARN_SHARE,
     MISFIT_WARN_SHARE,
     log_warnings,
 )
-from rfe_pyro.inference.workflow import load_run, run_state_range
+from rfe_pyro.inference.workflow import load_run, run_field_baseline, run_state_range
 
 _HEADER = ["| run | log | rows | per sample: MAE | per sample: 90 % coverage (%) | fused: MAE "
            "| fused: 90 % coverage (%) | force_z > 3 (%) | static load (%) | rfe estimate "
@@ -78,6 +80,14 @@ def _row(run, states, name: str, log: Path, tmp: Path, config: EstimateConfig,
             f"{misfit} | {100 * s['rows_constant_load'] / s['rows']:.1f} | {said} |")
 
 
+def _validation_runs(run, train: Path, tmp: Path) -> Path:
+    """The rows of the runs ``run`` held out of its training, as a log; its recorded field
+    baseline (or the one measured for an older run) must be what this log's row shows."""
+    val = tmp / "validation.parquet"
+    validation_log(pd.read_parquet(train), run.config["train"]).to_parquet(val)
+    return val
+
+
 def _mistakes(test: Path, tmp: Path) -> tuple[Path, Path]:
     """The test split with ``t`` in ms, and with each wheel's median load for its own."""
     df = pd.read_parquet(test)
@@ -105,8 +115,12 @@ def main() -> None:
             test = resolve_data(run.config["data"], run_dir, "test")
             train = resolve_data(run.config["data"], run_dir, "train")
             ms, static = _mistakes(test, tmp)
+            baseline = run_field_baseline(run)
+            own = ("its validation runs (field baseline: force_z > 3 "
+                   f"{100 * baseline['misfit_share']:.2f} %)")
             cases = [("its test split", test, plain, True),
                      ("its training split", train, plain, True),
+                     (own, _validation_runs(run, train, tmp), plain, True),
                      ("test split, t in ms", ms, plain, False),
                      ("test split, t in ms", ms, plain, True),
                      ("test split, t in ms, --time-unit ms", ms, in_ms, True),

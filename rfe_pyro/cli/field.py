@@ -233,11 +233,12 @@ def _estimate_jobs(args: argparse.Namespace, jobs: list[tuple[Path, Path]], cfg,
     from rfe_pyro.data.jsonio import json_dumps
     from rfe_pyro.data.validation import atomic_path
     from rfe_pyro.inference.estimate import estimate_logs
-    from rfe_pyro.inference.workflow import load_run, run_state_range
+    from rfe_pyro.inference.workflow import load_run, run_field_baseline, run_state_range
 
     run = load_run(args.run)
     observe = tuple(run.config["model"]["observe"])
     states = run_state_range(run)
+    baseline = run_field_baseline(run)
     drawn: dict[int, bytes] = {}  # each log's figure, written once every output is
     bars: dict[int, object] = {}  # one per log (one for all with workers), started with work
     started = time.time()
@@ -275,8 +276,7 @@ def _estimate_jobs(args: argparse.Namespace, jobs: list[tuple[Path, Path]], cfg,
     finally:
         for bar in bars.values():
             bar.close()
-    results = [_report_log(log, out, summary, states, args.run, batch,
-                           run.history.get("field_baseline"))
+    results = [_report_log(log, out, summary, states, args.run, batch, baseline)
                for (log, out), summary in zip(jobs, summaries, strict=True)]
     if batch:
         rows = sum(s["rows"] for s in results)

@@ -135,6 +135,10 @@ def validation_log(train: pd.DataFrame, config: dict) -> pd.DataFrame:
     if not 0 < frac < 1:
         raise ValueError("the run held out no validation runs (val_fraction 0); give a log "
                          "with the true mu that it was not trained on")
+    if "run_id" not in train:
+        raise ValueError("the training data has no run_id column, so its validation runs "
+                         "cannot be told; give a log with the true mu that it was not "
+                         "trained on")
     codes = run_codes(train["run_id"])  # as TireData.from_frame gives them to the split
     run_id = torch.as_tensor(codes)
     runs = torch.unique(run_id)

@@ -41,7 +41,8 @@ MISFIT_WARN_SHARE = 0.01
 #: 0.1-0.3 % beyond, by load noise at the box's edges
 BEYOND_WARN_SHARE = 0.01
 
-#: what a run trained before stop 52 (no ``field_baseline``) is compared with
+#: what a run without a baseline is compared with: one trained before stop 52 (no
+#: ``field_baseline``) whose training file is not found to measure it on
 _DEMO_MISFIT = "the demo's run on its own test rows 0.14 %"
 
 #: every kind :func:`log_warnings` can return, in its order
@@ -92,8 +93,9 @@ def log_warnings(s: dict, states: StateRange | None, run: str = "the run",
                  baseline: dict | None = None) -> list[LogWarning]:
     """The warnings of an estimated log's summary ``s`` (``EstimateSummary.to_dict()``);
     ``states`` the run's training states (None: the run cannot say them), ``run`` its name
-    in the lines, ``baseline`` its :func:`run_baseline` (None for a run trained before stop
-    52, whose lines quote the demo's run)."""
+    in the lines, ``baseline`` its :func:`run_baseline`
+    (:func:`~rfe_pyro.inference.workflow.run_field_baseline`; None where the run has none,
+    and the lines quote the demo's run)."""
     out = []
     if n := s["rows_below_zero"]:
         level = "warning" if n >= BELOW_ZERO_WARN_SHARE * s["rows"] else "note"

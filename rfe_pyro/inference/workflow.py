@@ -28,7 +28,7 @@ from rfe_pyro.physics.tir import TireParams, parse_tir
 from rfe_pyro.plots import plot_loss
 
 __all__ = ["build_modules", "train_run", "resume_run", "checkpoint_dir", "load_run",
-           "run_state_range"]
+           "run_state_range", "run_field_baseline"]
 
 
 def build_modules(config: dict, run_dir: Path | None = None, tire: TireParams | None = None):
@@ -199,22 +199,46 @@ def load_run(run_dir: str | Path) -> LoadedRun:
     return read_run(run_dir, build_modules)
 
 
+def _training_file(run: LoadedRun) -> Path | None:
+    """The run's training file as it recorded it, when found unchanged; None when the run
+    records none, or it is gone or changed (what needs it then does without)."""
+    from rfe_pyro.data.provenance import resolve_data
+    from rfe_pyro.data.validation import DataError
+
+    try:
+        return resolve_data(run.config["data"], run.run_dir, "train")
+    except DataError:
+        return None
+
+
 def run_state_range(run: LoadedRun) -> StateRange | None:
     """The states ``run`` was trained on: as it records them (``config.json``'s
     ``data.states``, since stop 49) or, for an older run, from its training file when that is
     found unchanged; None when neither is there."""
     from rfe_pyro.data.io import load_table
-    from rfe_pyro.data.provenance import resolve_data
-    from rfe_pyro.data.validation import DataError
 
     data = run.config["data"]
     if "states" in data:
         return StateRange.from_dict(data["states"])
-    try:
-        src = resolve_data(data, run.run_dir, "train")
-    except DataError:
-        return None
-    if src is None:
+    if (src := _training_file(run)) is None:
         return None
     return StateRange.of_frame(load_table(src, data.get("columns"), ("kappa", "alpha", "Fz"),
                                           data.get("alpha_unit", "rad")))
+
+
+def run_field_baseline(run: LoadedRun) -> dict | None:
+    """What the field checks find on the runs ``run`` held out of its training (see
+    :func:`rfe_pyro.inference.log_warnings.run_baseline`): as its history records it
+    (``field_baseline``, since stop 52) or, for an older run, measured now on the validation
+    runs of its training file when that is found unchanged (the same split and read-out, so
+    the same figure; nothing is written into the run); None when neither is there."""
+    from rfe_pyro.data.io import load_table
+
+    if "field_baseline" in run.history:
+        return run.history["field_baseline"]
+    if (src := _training_file(run)) is None:
+        return None
+    data, observe = run.config["data"], tuple(run.config["model"]["observe"])
+    train = load_table(src, data.get("columns"), ("kappa", "alpha", "Fz", *observe),
+                       data.get("alpha_unit", "rad"))
+    return _field_baseline(run.model, run.guide, train, run.config["train"], observe)

@@ -112,3 +112,23 @@ def test_a_run_records_the_checks_shares_on_its_own_validation_rows(small_run,
     assert got["rows"] == len(rows) > 0
     assert got["misfit_share"] == pytest.approx(float((out["force_z"] > MISFIT_Z).mean()))
     assert got["below_zero_share"] == pytest.approx(float((out["mu_q50"] < 0).mean()))
+
+
+def test_an_older_run_measures_its_baseline_on_its_training_file_or_has_none(
+        small_run) -> None:
+    import dataclasses
+
+    from rfe_pyro import load_run
+    from rfe_pyro.inference.workflow import run_field_baseline
+
+    run = load_run(small_run)
+    recorded = run_field_baseline(run)
+    assert recorded is not None and recorded == run.history["field_baseline"]
+    history = {k: v for k, v in run.history.items() if k != "field_baseline"}
+    older = dataclasses.replace(run, history=history)
+    measured = run_field_baseline(older)
+    assert measured is not None and measured["rows"] == recorded["rows"] > 0
+    assert measured == pytest.approx(recorded)
+    data = {**run.config["data"], "files": {}}  # its training file not found
+    assert run_field_baseline(dataclasses.replace(older, config={**run.config,
+                                                                 "data": data})) is None
