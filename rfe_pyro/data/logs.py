@@ -29,7 +29,7 @@ from rfe_pyro.data.wide import (
     wheel_plan,
 )
 
-__all__ = ["LogChunk", "iter_log_chunks", "iter_log"]
+__all__ = ["LogChunk", "iter_log_chunks", "iter_log", "validated_chunk"]
 
 
 @dataclass(frozen=True)
@@ -88,26 +88,38 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
                 elif start == 0:
                     _check_not_wide(df, require, columns, path)
                 raw = map_columns(df, columns, str(path)).reset_index(drop=True)
-                valid, faults = np.ones(len(raw), dtype=bool), {}
-                if skip_invalid and len(raw):
-                    found = value_faults(raw)
-                    if found:
-                        valid = ~np.logical_or.reduce(list(found.values()))
-                        faults = {k: int(v.sum()) for k, v in found.items()}
-                rows = raw.iloc[:0]
-                if valid.all():  # no copy where every row is usable
-                    rows = validate_table(raw, str(path), require, alpha_unit, numbers,
-                                          time_unit=time_unit)
-                elif valid.any():
-                    rows = validate_table(raw[valid], str(path), require, alpha_unit,
-                                          numbers[valid], time_unit=time_unit
-                                          ).reset_index(drop=True)
+                chunk = validated_chunk(raw, str(path), require, alpha_unit, numbers,
+                                        skip_invalid, time_unit, fmt)
                 start += file_rows
-                yield LogChunk(rows, valid, raw, faults, fmt)
+                yield chunk
         except pd.errors.ParserError as exc:
             raise DataError(f"{path}: {exc}") from None
     if start == 0:
         raise DataError(f"{path}: the log has no data rows")
+
+
+def validated_chunk(raw: pd.DataFrame, source: str, require: tuple[str, ...],
+                    alpha_unit: str = "rad", numbers: np.ndarray | None = None,
+                    skip_invalid: bool = False, time_unit: str = "s",
+                    fmt: CsvFormat | None = None) -> LogChunk:
+    """One chunk of a log (``raw``, schema names, a fresh index) checked like a whole table
+    (:func:`~rfe_pyro.data.io.validate_table`; ``numbers`` the file's rows of its rows,
+    named in errors), with ``skip_invalid`` its rows whose values no estimate can use left
+    out of ``rows`` and counted instead of refused."""
+    valid, faults = np.ones(len(raw), dtype=bool), {}
+    if skip_invalid and len(raw):
+        found = value_faults(raw)
+        if found:
+            valid = ~np.logical_or.reduce(list(found.values()))
+            faults = {k: int(v.sum()) for k, v in found.items()}
+    rows = raw.iloc[:0]
+    if valid.all():  # no copy where every row is usable
+        rows = validate_table(raw, source, require, alpha_unit, numbers, time_unit=time_unit)
+    elif valid.any():
+        rows = validate_table(raw[valid], source, require, alpha_unit,
+                              None if numbers is None else numbers[valid],
+                              time_unit=time_unit).reset_index(drop=True)
+    return LogChunk(rows, valid, raw, faults, fmt)
 
 
 def _check_not_wide(df: pd.DataFrame, require: tuple[str, ...],

@@ -340,6 +340,8 @@ def check_signs(df: pd.DataFrame, source: str) -> None:
     model explains the forces with friction below zero). Judged per wheel (the ``wheel``
     column, when there is one) on the rows whose |slip| exceeds :data:`SIGN_SLIP_MIN`; silent
     with fewer than :data:`SIGN_ROWS_MIN` of them. The refusal names the fix."""
+    if len(df) < SIGN_ROWS_MIN:  # no wheel can have enough rows (a few rows of a stream)
+        return
     groups = ([(_plain(w), g) for w, g in df.groupby("wheel", sort=False)]
               if "wheel" in df.columns else [(None, df)])
     for slip, (force, sign) in FORCE_SIGNS.items():

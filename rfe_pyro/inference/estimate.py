@@ -42,7 +42,7 @@ __all__ = ["EstimateConfig", "EstimateSummary", "estimate_log", "estimate_logs",
            "check_log_head", "estimate_rows", "FUSE_BY",
            "PASS_THROUGH", "INVALID_ROWS", "log_prior_on", "constant_load", "CONSTANT_LOAD_SD",
            "CONSTANT_LOAD_ROWS", "force_z", "MISFIT_Z", "sequences",
-           "sequence_rows"]
+           "sequence_rows", "SequenceFilters", "estimate_chunk", "chunk_estimates"]
 
 #: how rows are grouped into filtered sequences: the columns that name one sequence
 FUSE_BY = {"wheel": ("run_id", "wheel"), "vehicle": ("run_id",), "none": None}
@@ -304,7 +304,7 @@ def log_prior_on(model: nn.Module, grid: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(lp), lp, -1e30)
 
 
-class _Fuser:
+class SequenceFilters:
     """The filters of every sequence seen so far, carried from chunk to chunk."""
 
     def __init__(self, model: nn.Module, config: EstimateConfig) -> None:
@@ -324,16 +324,59 @@ class _Fuser:
             else:  # no clock: the sample rate, counted on from the samples seen
                 seen = prev.count if prev is not None else 0
                 t = (seen + np.arange(len(idx))) / self.config.rate_hz
-            rows = sequence_rows(keys, key)
-            check_time_order(t, rows, prev.t if prev is not None else None)
-            if "t" in df.columns:
-                check_time_step(t, rows)
-            res, self.states[key] = fuse(log_lik[idx], t, self.log_prior, self.config,
-                                         self.states.get(key))
+            res = self.sequence(key, sequence_rows(keys, key), log_lik[idx], t,
+                                "t" in df.columns)
             for k in cols:
                 cols[k][idx] = res[k]
         for k in _FUSED:
             out[f"mu_fused_{k}"] = cols[k]
+
+    def sequence(self, key: tuple, rows: str, log_lik: np.ndarray, t: np.ndarray,
+                 clock: bool) -> dict[str, np.ndarray]:
+        """One sequence's rows of a chunk filtered on from its state (``rows`` names them in
+        errors; ``clock``: ``t`` is the log's, whose step is checked)."""
+        prev = self.states.get(key)
+        check_time_order(t, rows, prev.t if prev is not None else None)
+        if clock:
+            check_time_step(t, rows)
+        res, self.states[key] = fuse(log_lik, t, self.log_prior, self.config, prev)
+        return res
+
+
+def estimate_chunk(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
+                   observe: tuple[str, ...], fuser: SequenceFilters | None,
+                   states: StateRange | None, summary: EstimateSummary) -> pd.DataFrame:
+    """The estimates of one validated chunk of a log (``df``, rows with usable values): per
+    sample, filtered on by ``fuser`` (None: no fusion), flagged beyond ``states``, and counted
+    into ``summary``."""
+    out, log_lik = estimate_rows(model, guide, df, observe, fuser.grid if fuser else None)
+    if fuser is not None:
+        fuser(df, out, log_lik)
+    beyond = None
+    if states is not None:
+        beyond = states.beyond(df["kappa"].to_numpy(), df["alpha"].to_numpy(),
+                               df["Fz"].to_numpy())
+        out["beyond_training"] = np.logical_or.reduce(list(beyond.values()))
+    summary.add(out, beyond, float(np.median(df["Fz"])))
+    return out
+
+
+def chunk_estimates(model: nn.Module, guide: nn.Module, chunk: LogChunk,
+                    observe: tuple[str, ...], fuser: SequenceFilters | None,
+                    states: StateRange | None, summary: EstimateSummary,
+                    config: EstimateConfig) -> pd.DataFrame | None:
+    """:func:`estimate_chunk` on a chunk as read (:func:`~rfe_pyro.data.logs.validated_chunk`):
+    with ``config.invalid_rows="skip"`` every row of it, those no estimate can use with NaN
+    estimates and ``valid`` False (counted into ``summary``); None for a chunk of no rows."""
+    out = None
+    if len(chunk.rows):
+        out = estimate_chunk(model, guide, chunk.rows, observe, fuser, states, summary)
+    if config.invalid_rows == "skip":
+        summary.add_invalid(chunk.faults, int((~chunk.valid).sum()))
+        out = _with_invalid(out, chunk, _estimate_columns(fuser is not None,
+                                                          states is not None),
+                            TIME_UNITS[config.time_unit])
+    return out
 
 
 def estimate_log(model: nn.Module, guide: nn.Module, source: str | Path, out_path: str | Path,
@@ -485,7 +528,7 @@ def _estimate_into(model: nn.Module, guide: nn.Module, source: Path, tmp: Path, 
                    on_chunk: Callable[[pd.DataFrame], None] | None,
                    states: StateRange | None) -> EstimateSummary:
     """The work of :func:`estimate_log`, written into ``tmp`` in the format ``fmt``."""
-    fuser = _Fuser(model, config) if FUSE_BY[config.fuse] is not None else None
+    fuser = SequenceFilters(model, config) if FUSE_BY[config.fuse] is not None else None
     skip = config.invalid_rows == "skip"
     summary = EstimateSummary(states=states, invalid={} if skip else None)
     t0 = time.perf_counter()
@@ -495,25 +538,10 @@ def _estimate_into(model: nn.Module, guide: nn.Module, source: Path, tmp: Path, 
                                      config.alpha_unit, config.columns, skip_invalid=skip,
                                      time_unit=config.time_unit,
                                      wheel_columns=config.wheel_columns):
-            df = chunk.rows
             summary.csv = chunk.csv
-            out, beyond = None, None
-            if len(df):
-                out, log_lik = estimate_rows(model, guide, df, observe,
-                                             fuser.grid if fuser else None)
-                if fuser is not None:
-                    fuser(df, out, log_lik)
-                if states is not None:
-                    beyond = states.beyond(df["kappa"].to_numpy(), df["alpha"].to_numpy(),
-                                           df["Fz"].to_numpy())
-                    out["beyond_training"] = np.logical_or.reduce(list(beyond.values()))
-                summary.add(out, beyond, float(np.median(df["Fz"])))
-                summary.constant_load += int(constant_load(df).sum())
-            if skip:
-                summary.add_invalid(chunk.faults, int((~chunk.valid).sum()))
-                out = _with_invalid(out, chunk, _estimate_columns(fuser is not None,
-                                                                  states is not None),
-                                    TIME_UNITS[config.time_unit])
+            out = chunk_estimates(model, guide, chunk, observe, fuser, states, summary, config)
+            if len(chunk.rows):
+                summary.constant_load += int(constant_load(chunk.rows).sum())
             writer = _write(out, tmp, fmt, writer)
             if on_chunk is not None:
                 on_chunk(out)

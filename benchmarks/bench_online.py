@@ -1,0 +1,102 @@
+"""The online estimator (`rfe_pyro.inference.online.OnlineEstimator`) in a real-time loop:
+the time of each call with one instant (every wheel's row) and with blocks of instants, one
+thread, per fusion mode, and the answers' largest difference from `rfe estimate` on the
+same rows as one log (which the tests hold to 1e-8 fused; 1e-5 per sample, where one row's
+networks and 1,024 rows' may differ in the last bits).
+
+Run: .venv/bin/python benchmarks/bench_online.py [RUN] [--log LOG] [--instants 1 10 50]
+        [--runs K] [--results docs/results.md --section "online estimator"]
+
+RUN: a run folder of rfe train (default runs/demo/run); LOG: a log with t and wheel
+(default the run's test split); the first K runs of the log (default 3) are streamed, each
+sequence in time order, one call per block of instants.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+from _page import add_page_arguments, check_page, write_page  # the helper beside this script
+
+from rfe_pyro.data.provenance import resolve_data
+from rfe_pyro.inference.estimate import EstimateConfig, estimate_log
+from rfe_pyro.inference.online import OnlineEstimator
+from rfe_pyro.inference.workflow import load_run, run_state_range
+
+_HEADER = ["| run | fuse | instants a call | calls | rows | median ms a call | 99th "
+           "percentile ms | ms an instant | instants a second | largest difference from "
+           "rfe estimate: per sample / fused |", "|---|---|---|---|---|---|---|---|---|---|"]
+_FUSED = ("mu_fused_mean", "mu_fused_sd", "mu_fused_q05", "mu_fused_q50", "mu_fused_q95")
+_PER_SAMPLE = ("mu_mean", "mu_sd", "mu_q05", "mu_q50", "mu_q95")
+
+
+def _stream(log: Path, runs: int) -> pd.DataFrame:
+    df = pd.read_parquet(log) if log.suffix == ".parquet" else pd.read_csv(log)
+    keep = df["run_id"].drop_duplicates().iloc[:runs]
+    df = df[df["run_id"].isin(keep)]
+    return df.sort_values(["run_id", "t", "wheel"], kind="stable").reset_index(drop=True)
+
+
+def _timed(run_dir: Path, df: pd.DataFrame, config: EstimateConfig, instants: int,
+           ) -> tuple[pd.DataFrame, np.ndarray]:
+    est = OnlineEstimator.from_run(run_dir, config)
+    keys = df["run_id"].astype(str) + "@" + df["t"].astype(str)
+    starts = np.flatnonzero(np.r_[True, keys.to_numpy()[1:] != keys.to_numpy()[:-1]])
+    bounds = [*starts[::instants], len(df)]
+    outs, took = [], []
+    for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+        block = df.iloc[lo:hi]
+        t0 = time.perf_counter()
+        outs.append(est.update(block))
+        took.append(time.perf_counter() - t0)
+    return pd.concat(outs, ignore_index=True), np.array(took)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("run", type=Path, nargs="?", default=Path("runs/demo/run"))
+    ap.add_argument("--log", type=Path, help="default: the run's test split")
+    ap.add_argument("--instants", type=int, nargs="+", default=[1, 10, 50])
+    ap.add_argument("--runs", type=int, default=3, help="runs of the log streamed")
+    add_page_arguments(ap, "online estimator")
+    args = ap.parse_args()
+    check_page(args)
+    torch.set_num_threads(1)  # the loop's one core, as rfe estimate
+    run = load_run(args.run)
+    log = args.log or resolve_data(run.config["data"], args.run, "test")
+    df = _stream(log, args.runs)
+    lines = list(_HEADER)
+    with tempfile.TemporaryDirectory() as d:
+        src, out = Path(d) / "log.parquet", Path(d) / "est.parquet"
+        df.to_parquet(src)
+        for fuse in ("wheel", "vehicle"):
+            config = EstimateConfig(fuse=fuse)
+            estimate_log(run.model, run.guide, src, out, tuple(run.config["model"]["observe"]),
+                         config, states=run_state_range(run))
+            want = pd.read_parquet(out)
+            for k in args.instants:
+                got, took = _timed(args.run, df, config, k)
+                per = max(float(np.max(np.abs(got[c] - want[c]))) for c in _PER_SAMPLE)
+                fused = max(float(np.max(np.abs(got[c] - want[c]))) for c in _FUSED)
+                took = took[3:] if len(took) > 10 else took  # the first calls warm up
+                med = 1e3 * float(np.median(took))
+                lines.append(
+                    f"| {args.run.parent.name}/{args.run.name} | {fuse} | {k} | {len(took):,} "
+                    f"| {len(df):,} | {med:.1f} | {1e3 * np.quantile(took, 0.99):.1f} | "
+                    f"{med / k:.2f} | {1e3 * k / med:,.0f} | {per:.1e} / {fused:.1e} |")
+                print(lines[-1], flush=True)
+    about = (f": {len(df):,} rows of {args.runs} runs of {log.name} streamed, one thread, "
+             "every call timed (the first three left out); an instant is one t's rows, one "
+             "per wheel. A real-time loop keeps up where the instants a second exceed the "
+             "logger's rate; blocks trade latency (a block's span) for throughput.")
+    write_page(args, "Online estimator", about, lines)
+
+
+if __name__ == "__main__":
+    main()
