@@ -132,7 +132,8 @@ def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUI
     check_positive(df, positive, source, rows)
     df = df.copy()
     for c in numeric:
-        df[c] = pd.to_numeric(df[c]).astype(np.float64)
+        if df[c].dtype != np.float64:  # (a float64 column as it is: the same values)
+            df[c] = pd.to_numeric(df[c]).astype(np.float64)
     if "t" in df.columns and time_unit != "s":
         df["t"] = df["t"] * TIME_UNITS[time_unit]
     if alpha_unit == "deg":

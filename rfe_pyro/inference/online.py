@@ -5,6 +5,7 @@ answers each at once with what ``rfe estimate`` writes for that row of the whole
 per-sample posterior, ``force_z``, the flag beyond the training states and the posterior
 fused over time per wheel or per vehicle, the filters carried from call to call::
 
+    torch.set_num_threads(1)               # the loop's process: tiny networks, one thread
     est = OnlineEstimator.from_run("runs/demo/run")
     for instant in logger:                 # rows of one instant: t, wheel, kappa, ...
         out = est.update(instant)          # a DataFrame, a row per row given
