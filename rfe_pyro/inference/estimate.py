@@ -42,7 +42,7 @@ __all__ = ["EstimateConfig", "EstimateSummary", "estimate_log", "estimate_logs",
            "check_log_head", "estimate_rows", "FUSE_BY",
            "PASS_THROUGH", "INVALID_ROWS", "log_prior_on", "constant_load", "CONSTANT_LOAD_SD",
            "CONSTANT_LOAD_ROWS", "force_z", "MISFIT_Z", "sequences",
-           "sequence_rows", "SequenceFilters", "estimate_chunk", "chunk_estimates"]
+           "sequence_rows", "SequenceFilters", "chunk_estimates"]
 
 #: how rows are grouped into filtered sequences: the columns that name one sequence
 FUSE_BY = {"wheel": ("run_id", "wheel"), "vehicle": ("run_id",), "none": None}
@@ -343,9 +343,9 @@ class SequenceFilters:
         return res
 
 
-def estimate_chunk(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
-                   observe: tuple[str, ...], fuser: SequenceFilters | None,
-                   states: StateRange | None, summary: EstimateSummary) -> pd.DataFrame:
+def _estimate_usable(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
+                     observe: tuple[str, ...], fuser: SequenceFilters | None,
+                     states: StateRange | None, summary: EstimateSummary) -> pd.DataFrame:
     """The estimates of one validated chunk of a log (``df``, rows with usable values): per
     sample, filtered on by ``fuser`` (None: no fusion), flagged beyond ``states``, and counted
     into ``summary``."""
@@ -365,12 +365,14 @@ def chunk_estimates(model: nn.Module, guide: nn.Module, chunk: LogChunk,
                     observe: tuple[str, ...], fuser: SequenceFilters | None,
                     states: StateRange | None, summary: EstimateSummary,
                     config: EstimateConfig) -> pd.DataFrame | None:
-    """:func:`estimate_chunk` on a chunk as read (:func:`~rfe_pyro.data.logs.validated_chunk`):
-    with ``config.invalid_rows="skip"`` every row of it, those no estimate can use with NaN
-    estimates and ``valid`` False (counted into ``summary``); None for a chunk of no rows."""
+    """The estimates of a chunk as read (:func:`~rfe_pyro.data.logs.validated_chunk`): its
+    usable rows', filtered on by ``fuser`` (None: no fusion), flagged beyond ``states`` and
+    counted into ``summary``; with ``config.invalid_rows="skip"`` every row of it, those no
+    estimate can use with NaN estimates and ``valid`` False (counted too); None for a chunk
+    of no rows."""
     out = None
     if len(chunk.rows):
-        out = estimate_chunk(model, guide, chunk.rows, observe, fuser, states, summary)
+        out = _estimate_usable(model, guide, chunk.rows, observe, fuser, states, summary)
     if config.invalid_rows == "skip":
         summary.add_invalid(chunk.faults, int((~chunk.valid).sum()))
         out = _with_invalid(out, chunk, _estimate_columns(fuser is not None,
