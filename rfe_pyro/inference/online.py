@@ -119,6 +119,7 @@ class OnlineEstimator:
             states=states, invalid={} if config.invalid_rows == "skip" else None)
         self._calls = 0
         self._rows = 0
+        self._of_run = False
 
     @classmethod
     def from_run(cls, run: str | Path, config: EstimateConfig = EstimateConfig(),
@@ -128,8 +129,10 @@ class OnlineEstimator:
         from rfe_pyro.inference.workflow import load_run, run_field_baseline, run_state_range
 
         loaded = load_run(run)
-        return cls(loaded.model, loaded.guide, tuple(loaded.config["model"]["observe"]),
-                   config, run_state_range(loaded), run_field_baseline(loaded), str(run))
+        est = cls(loaded.model, loaded.guide, tuple(loaded.config["model"]["observe"]),
+                  config, run_state_range(loaded), run_field_baseline(loaded), str(run))
+        est._of_run = True  # what it lacks, the run lacks (its warnings say so)
+        return est
 
     def update(self, rows: pd.DataFrame | Mapping[str, object]) -> pd.DataFrame:
         """Estimate ``rows`` (a frame, or a mapping of column to a value or values: one
@@ -139,8 +142,7 @@ class OnlineEstimator:
         the call's row and column, and leaves the filters as they were)."""
         started = time.perf_counter()
         self._calls += 1
-        df = rows if isinstance(rows, pd.DataFrame) else pd.DataFrame(
-            {k: np.atleast_1d(v) for k, v in rows.items()})
+        df = rows if isinstance(rows, pd.DataFrame) else _frame(rows, self._calls)
         source = f"update {self._calls} (rows {self._rows + 1}-{self._rows + len(df)} so far)"
         df = map_columns(df.reset_index(drop=True), self.config.columns, source)
         # only what an estimate reads or writes: a logger's other channels cost time
@@ -167,4 +169,22 @@ class OnlineEstimator:
     def warnings(self) -> list[LogWarning]:
         """What ``rfe estimate`` would warn of on the rows seen so far (a static load is not
         counted online)."""
-        return log_warnings(self.summary.to_dict(), self.states, self.name, self.baseline)
+        out = log_warnings(self.summary.to_dict(), self.states, self.name, self.baseline)
+        if self.states is None and not self._of_run:  # built from parts: none was given
+            out = [LogWarning(w.kind, w.level, "the estimator was given no training states "
+                              "(OnlineEstimator(..., states=run_state_range(run)), or "
+                              "OnlineEstimator.from_run): rows beyond them are not flagged")
+                   if w.kind == "no_states" else w for w in out]
+        return out
+
+
+def _frame(rows: Mapping[str, object], call: int) -> pd.DataFrame:
+    """A mapping of column to a value or values as a frame; refused by name where its
+    columns' lengths differ."""
+    values = {k: np.atleast_1d(v) for k, v in rows.items()}
+    lengths = {k: len(v) for k, v in values.items()}
+    if len(set(lengths.values())) > 1:
+        raise DataError(f"update {call}: the columns hold different numbers of values ("
+                        + ", ".join(f"{k} {n}" for k, n in lengths.items())
+                        + "); give one value per column for one row, or equal-length arrays")
+    return pd.DataFrame(values)

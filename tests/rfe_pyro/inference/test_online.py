@@ -145,6 +145,15 @@ def test_one_row_as_a_mapping_and_what_does_not_apply(small_run: Path, stream) -
         OnlineEstimator.from_run(small_run, EstimateConfig(
             wheel_columns=WheelColumns("{name}_{wheel}", ("FL", "FR"))))
     assert est.warnings() == []
+    with pytest.raises(DataError, match=r"update 3: the columns hold different numbers of "
+                                        r"values \(t 2, wheel 1"):
+        est.update({**row, "t": [1.0, 1.01]})
+    # built from parts without states: its note says so, not that a run lacks them
+    run = load_run(small_run)
+    parts = OnlineEstimator(run.model, run.guide, tuple(run.config["model"]["observe"]))
+    parts.update(row)
+    (note,) = parts.warnings()
+    assert note.kind == "no_states" and "was given no training states" in note.text
 
 
 def test_a_dropout_is_answered_unestimated_with_skip_and_the_stream_goes_on(
