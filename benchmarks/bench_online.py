@@ -4,12 +4,12 @@ thread, per fusion mode, and the answers' largest difference from `rfe estimate`
 same rows as one log (which the tests hold to 1e-8 fused; 1e-5 per sample, where one row's
 networks and 1,024 rows' may differ in the last bits).
 
-Run: .venv/bin/python benchmarks/bench_online.py [RUN] [--log LOG] [--instants 1 10 50]
+Run: .venv/bin/python benchmarks/bench_online.py [RUN ...] [--log LOG] [--instants 1 10 50]
         [--runs K] [--results docs/results.md --section "online estimator"]
 
-RUN: a run folder of rfe train (default runs/demo/run); LOG: a log with t and wheel
-(default the run's test split); the first K runs of the log (default 3) are streamed, each
-sequence in time order, one call per block of instants.
+RUN: run folders of rfe train (default runs/demo/run; e.g. the demo's on two seeds); LOG: a
+log with t and wheel (default each run's own test split); the first K runs of the log
+(default 3) are streamed, each sequence in time order, one call per block of instants.
 """
 
 from __future__ import annotations
@@ -58,20 +58,13 @@ def _timed(run_dir: Path, df: pd.DataFrame, config: EstimateConfig, instants: in
     return pd.concat(outs, ignore_index=True), np.array(took)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("run", type=Path, nargs="?", default=Path("runs/demo/run"))
-    ap.add_argument("--log", type=Path, help="default: the run's test split")
-    ap.add_argument("--instants", type=int, nargs="+", default=[1, 10, 50])
-    ap.add_argument("--runs", type=int, default=3, help="runs of the log streamed")
-    add_page_arguments(ap, "online estimator")
-    args = ap.parse_args()
-    check_page(args)
-    torch.set_num_threads(1)  # the loop's one core, as rfe estimate
-    run = load_run(args.run)
-    log = args.log or resolve_data(run.config["data"], args.run, "test")
+def _run_rows(run_dir: Path, args: argparse.Namespace) -> list[str]:
+    """One run's table rows: each fusion mode and block size, timed and compared."""
+    run = load_run(run_dir)
+    log = args.log or resolve_data(run.config["data"], run_dir, "test")
     df = _stream(log, args.runs)
-    lines = list(_HEADER)
+    seed = run.config["train"]["seed"]
+    rows = []
     with tempfile.TemporaryDirectory() as d:
         src, out = Path(d) / "log.parquet", Path(d) / "est.parquet"
         df.to_parquet(src)
@@ -81,20 +74,39 @@ def main() -> None:
                          config, states=run_state_range(run))
             want = pd.read_parquet(out)
             for k in args.instants:
-                got, took = _timed(args.run, df, config, k)
+                got, took = _timed(run_dir, df, config, k)
                 per = max(float(np.max(np.abs(got[c] - want[c]))) for c in _PER_SAMPLE)
                 fused = max(float(np.max(np.abs(got[c] - want[c]))) for c in _FUSED)
                 took = took[3:] if len(took) > 10 else took  # the first calls warm up
                 med = 1e3 * float(np.median(took))
-                lines.append(
-                    f"| {args.run.parent.name}/{args.run.name} | {fuse} | {k} | {len(took):,} "
-                    f"| {len(df):,} | {med:.1f} | {1e3 * np.quantile(took, 0.99):.1f} | "
-                    f"{med / k:.2f} | {1e3 * k / med:,.0f} | {per:.1e} / {fused:.1e} |")
-                print(lines[-1], flush=True)
-    about = (f": {len(df):,} rows of {args.runs} runs of {log.name} streamed, one thread, "
-             "every call timed (the first three left out); an instant is one t's rows, one "
-             "per wheel. A real-time loop keeps up where the instants a second exceed the "
-             "logger's rate; blocks trade latency (a block's span) for throughput.")
+                rows.append(
+                    f"| {run_dir.parent.name}/{run_dir.name} (seed {seed}) | {fuse} | {k} | "
+                    f"{len(took):,} | {len(df):,} | {med:.1f} | "
+                    f"{1e3 * np.quantile(took, 0.99):.1f} | {med / k:.2f} | "
+                    f"{1e3 * k / med:,.0f} | {per:.1e} / {fused:.1e} |")
+                print(rows[-1], flush=True)
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("run_dirs", metavar="RUN", type=Path, nargs="*",
+                    default=[Path("runs/demo/run")], help="run folders of rfe train")
+    ap.add_argument("--log", type=Path, help="default: the run's test split")
+    ap.add_argument("--instants", type=int, nargs="+", default=[1, 10, 50])
+    ap.add_argument("--runs", type=int, default=3, help="runs of the log streamed")
+    add_page_arguments(ap, "online estimator")
+    args = ap.parse_args()
+    check_page(args)
+    torch.set_num_threads(1)  # the loop's one core, as rfe estimate
+    lines = list(_HEADER)
+    for run_dir in args.run_dirs:
+        lines += _run_rows(run_dir, args)
+    log = args.log.name if args.log else "each run's test split"
+    about = (f": the first {args.runs} runs of {log} streamed, one thread, every call timed "
+             "(the first three left out); an instant is one t's rows, one per wheel. A "
+             "real-time loop keeps up where the instants a second exceed the logger's rate; "
+             "blocks trade latency (a block's span) for throughput.")
     write_page(args, "Online estimator", about, lines)
 
 
