@@ -43,9 +43,10 @@ def _stream(log: Path, runs: int) -> pd.DataFrame:
     return df.sort_values(["run_id", "t", "wheel"], kind="stable").reset_index(drop=True)
 
 
-def _timed(run_dir: Path, df: pd.DataFrame, config: EstimateConfig, instants: int,
+def _timed(run, states, df: pd.DataFrame, config: EstimateConfig, instants: int,
            ) -> tuple[pd.DataFrame, np.ndarray]:
-    est = OnlineEstimator.from_run(run_dir, config)
+    est = OnlineEstimator(run.model, run.guide, tuple(run.config["model"]["observe"]), config,
+                          states)  # fresh filters; the run loaded once
     keys = df["run_id"].astype(str) + "@" + df["t"].astype(str)
     starts = np.flatnonzero(np.r_[True, keys.to_numpy()[1:] != keys.to_numpy()[:-1]])
     bounds = [*starts[::instants], len(df)]
@@ -64,6 +65,7 @@ def _run_rows(run_dir: Path, args: argparse.Namespace) -> list[str]:
     log = args.log or resolve_data(run.config["data"], run_dir, "test")
     df = _stream(log, args.runs)
     seed = run.config["train"]["seed"]
+    states = run_state_range(run)
     rows = []
     with tempfile.TemporaryDirectory() as d:
         src, out = Path(d) / "log.parquet", Path(d) / "est.parquet"
@@ -71,10 +73,10 @@ def _run_rows(run_dir: Path, args: argparse.Namespace) -> list[str]:
         for fuse in ("wheel", "vehicle"):
             config = EstimateConfig(fuse=fuse)
             estimate_log(run.model, run.guide, src, out, tuple(run.config["model"]["observe"]),
-                         config, states=run_state_range(run))
+                         config, states=states)
             want = pd.read_parquet(out)
             for k in args.instants:
-                got, took = _timed(run_dir, df, config, k)
+                got, took = _timed(run, states, df, config, k)
                 per = max(float(np.max(np.abs(got[c] - want[c]))) for c in _PER_SAMPLE)
                 fused = max(float(np.max(np.abs(got[c] - want[c]))) for c in _FUSED)
                 took = took[3:] if len(took) > 10 else took  # the first calls warm up

@@ -72,11 +72,10 @@ class _StreamFilters(SequenceFilters):
 
     def sequence(self, key: tuple, rows: str, log_lik: np.ndarray, t: np.ndarray,
                  clock: bool) -> dict[str, np.ndarray]:
+        if key in self.states and key not in self.pending:  # its step fixed: a log's chunk
+            return super().sequence(key, rows, log_lik, t, clock)
         prev = self.states.get(key)
         check_time_order(t, rows, prev.t if prev is not None else None)
-        if prev is not None and key not in self.pending:  # its step fixed: filter on
-            res, self.states[key] = fuse(log_lik, t, self.log_prior, self.config, prev)
-            return res
         n = len(t)
         if key in self.pending:
             kept_lik, kept_t = self.pending[key]
