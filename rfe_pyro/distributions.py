@@ -176,8 +176,11 @@ class NormalMixture1D(dist.TorchDistribution):
         return (self.log_weights + lp).logsumexp(-1)
 
     def cdf(self, value: Tensor) -> Tensor:
+        return self._cdf(value, self.log_weights.exp())
+
+    def _cdf(self, value: Tensor, weights: Tensor) -> Tensor:
         z = (value[..., None] - self.loc) / self.scale
-        return (self.log_weights.exp() * _ndtr(z)).sum(-1).clamp(0.0, 1.0)
+        return (weights * _ndtr(z)).sum(-1).clamp(0.0, 1.0)
 
     def icdf(self, p: Tensor) -> Tensor:
         comp = self.loc + self.scale * torch.special.ndtri(p[..., None].clamp(1e-12, 1 - 1e-12))
@@ -208,9 +211,10 @@ class NormalMixture1D(dist.TorchDistribution):
         stops moving, at most :attr:`_BISECTIONS`."""
         lo, hi = comp.min(-1).values, comp.max(-1).values
         with torch.no_grad():
+            weights = self.log_weights.exp()  # once, not per step: the same bits
             for _ in range(self._BISECTIONS if steps is None else steps):
                 mid = 0.5 * (lo + hi)
-                below = self.cdf(mid) < p
+                below = self._cdf(mid, weights) < p
                 new_lo, new_hi = torch.where(below, mid, lo), torch.where(below, hi, mid)
                 # a step that moves no end is a fixed point: every later step would repeat
                 # it, so stopping gives the same bits (float32 gets there in ~40 steps)

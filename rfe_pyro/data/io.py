@@ -131,8 +131,9 @@ def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUI
     check_finite(df, numeric, source, rows)
     check_positive(df, positive, source, rows)
     df = df.copy()
+    dtypes = df.dtypes  # one lookup: each column's costs a real-time call's time
     for c in numeric:
-        if df[c].dtype != np.float64:  # (a float64 column as it is: the same values)
+        if dtypes[c] != np.float64:  # (a float64 column as it is: the same values)
             df[c] = pd.to_numeric(df[c]).astype(np.float64)
     if "t" in df.columns and time_unit != "s":
         df["t"] = df["t"] * TIME_UNITS[time_unit]

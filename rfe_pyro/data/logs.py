@@ -20,7 +20,7 @@ from rfe_pyro.data.csvfiles import (
     undecodable,
 )
 from rfe_pyro.data.io import map_columns, validate_table, value_faults
-from rfe_pyro.data.validation import DataError
+from rfe_pyro.data.validation import DataError, check_named, unnamed_faults
 from rfe_pyro.data.wide import (
     WheelColumns,
     WheelRows,
@@ -50,7 +50,8 @@ class LogChunk:
 def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
                     alpha_unit: str = "rad", columns: Mapping[str, str] | None = None,
                     skip_invalid: bool = False, time_unit: str = "s",
-                    wheel_columns: WheelColumns | None = None) -> Iterator[LogChunk]:
+                    wheel_columns: WheelColumns | None = None, named: tuple[str, ...] = (),
+                    ) -> Iterator[LogChunk]:
     """Validated chunks of a Parquet or CSV log, each checked like a whole table (columns
     after renaming ``columns``, schema name -> log column; finite values; units); errors
     name the file and the file's own data row. A CSV is read in its own encoding,
@@ -61,7 +62,8 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
     wheel (:mod:`~rfe_pyro.data.wide`), whose rows are read a row per wheel (``raw`` and
     ``valid`` too; ``chunk_rows`` then counts those rows, so a chunk reads
     ``chunk_rows // wheels`` of the file's rows); without it, a log that lacks the schema's
-    columns but has them per wheel is refused with the layout named."""
+    columns but has them per wheel is refused with the layout named. ``named``: columns
+    every row needs a value in, where the log has them (the fusion's sequence keys)."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")
@@ -89,7 +91,7 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
                     _check_not_wide(df, require, columns, path)
                 raw = map_columns(df, columns, str(path)).reset_index(drop=True)
                 chunk = validated_chunk(raw, str(path), require, alpha_unit, numbers,
-                                        skip_invalid, time_unit, fmt)
+                                        skip_invalid, time_unit, fmt, named)
                 start += file_rows
                 yield chunk
         except pd.errors.ParserError as exc:
@@ -101,14 +103,18 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
 def validated_chunk(raw: pd.DataFrame, source: str, require: tuple[str, ...],
                     alpha_unit: str = "rad", numbers: np.ndarray | None = None,
                     skip_invalid: bool = False, time_unit: str = "s",
-                    fmt: CsvFormat | None = None) -> LogChunk:
+                    fmt: CsvFormat | None = None, named: tuple[str, ...] = ()) -> LogChunk:
     """One chunk of a log (``raw``, schema names, a fresh index) checked like a whole table
     (:func:`~rfe_pyro.data.io.validate_table`; ``numbers`` the file's rows of its rows,
-    named in errors), with ``skip_invalid`` its rows whose values no estimate can use left
-    out of ``rows`` and counted instead of refused."""
+    named in errors), every row with a value in the columns of ``named`` that it has (the
+    fusion's sequence keys: a row of no sequence has no filter to answer it), with
+    ``skip_invalid`` its rows whose values no estimate can use left out of ``rows`` and
+    counted instead of refused."""
     valid, faults = np.ones(len(raw), dtype=bool), {}
-    if skip_invalid and len(raw):
-        found = value_faults(raw)
+    if not skip_invalid:
+        check_named(raw, named, source, numbers)
+    elif len(raw):
+        found = value_faults(raw) | unnamed_faults(raw, named)
         if found:
             valid = ~np.logical_or.reduce(list(found.values()))
             faults = {k: int(v.sum()) for k, v in found.items()}

@@ -12,7 +12,7 @@ from torch import Tensor
 
 from rfe_pyro.data.schema import STATE_COLUMNS
 
-__all__ = ["TireData", "CHUNK_BYTES", "rows_per_chunk", "run_codes"]
+__all__ = ["TireData", "CHUNK_BYTES", "rows_per_chunk", "run_codes", "frame_tensors"]
 
 #: the largest temporary a chunked read-out builds, in bytes. Temporaries that fit a core's
 #: cache stay in the allocator's heap and the cache; larger ones are mapped and unmapped by
@@ -63,17 +63,12 @@ class TireData:
                    dtype: torch.dtype = torch.float32) -> TireData:
         """From a validated table (see :mod:`rfe_pyro.data_io`)."""
         observe = tuple(observe)
-        missing = [c for c in (*STATE_COLUMNS, *observe) if c not in df.columns]
-        if missing:
-            raise ValueError(f"table lacks column(s) {missing} needed for observe={observe}")
-        def t(cols: Sequence[str]) -> Tensor:
-            return torch.tensor(df[list(cols)].to_numpy(np.float64), dtype=dtype)
-
+        inputs, obs = frame_tensors(df, observe, dtype)
         mu = (torch.tensor(df["mu"].to_numpy(np.float64), dtype=dtype) if "mu" in df
               else torch.full((len(df),), float("nan"), dtype=dtype))
         run = (torch.tensor(run_codes(df["run_id"])) if "run_id" in df
                else torch.full((len(df),), -1, dtype=torch.int64))
-        return cls(t(STATE_COLUMNS), t(observe), mu, run, observe,
+        return cls(inputs, obs, mu, run, observe,
                    _maneuver_codes(df["maneuver"]) if "maneuver" in df else None)
 
     def subset(self, idx: Tensor | np.ndarray) -> TireData:
@@ -107,6 +102,24 @@ def _maneuver_codes(names: pd.Series) -> Tensor:
     text = text.where(text.notna() & (text != ""))
     cat = pd.Categorical(text, categories=sorted(text.dropna().unique()))
     return torch.tensor(np.asarray(cat.codes, dtype=np.int64))
+
+
+def frame_tensors(df: pd.DataFrame, observe: Sequence[str] = ("Fx", "Fy"),
+                  dtype: torch.dtype = torch.float32) -> tuple[Tensor, Tensor]:
+    """The states (N, 3) and the ``observe`` forces (N, k) of a validated table: what a
+    read-out needs, without :class:`TireData`'s labels, runs and maneuvers (whose codes cost
+    a real-time loop's call more than its networks do)."""
+    observe = tuple(observe)
+    missing = [c for c in (*STATE_COLUMNS, *observe) if c not in df.columns]
+    if missing:
+        raise ValueError(f"table lacks column(s) {missing} needed for observe={observe}")
+
+    def t(cols: Sequence[str]) -> Tensor:
+        # column by column: a frame's selection of several columns copies it first
+        return torch.tensor(np.column_stack([df[c].to_numpy(np.float64) for c in cols]),
+                            dtype=dtype)
+
+    return t(STATE_COLUMNS), t(observe)
 
 
 def run_codes(run_id: pd.Series) -> np.ndarray:

@@ -6,7 +6,7 @@ import os
 import re
 import shlex
 import tempfile
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -16,7 +16,8 @@ import pandas as pd
 from rfe_pyro.data.outputs import ordinary_mode
 
 __all__ = ["DataError", "ValueFault", "require_columns", "check_finite", "check_positive",
-           "row_faults", "row_number", "atomic_path", "DECIMAL_COMMA", "check_units",
+           "row_faults", "row_number", "unnamed_faults", "check_named", "atomic_path",
+           "DECIMAL_COMMA", "check_units",
            "check_time_step", "check_time_order", "TIME_STEP_MAX", "check_signs",
            "sign_agreement", "slip_stiffness",
            "has_section", "write_section", "FORCE_SIGNS", "AXES"]
@@ -140,7 +141,10 @@ def row_number(rows: np.ndarray | None, i: int) -> int | str:
 
 
 def _values(df: pd.DataFrame, column: str) -> np.ndarray:
-    return pd.to_numeric(df[column], errors="coerce").to_numpy(dtype=float)
+    col = df[column]
+    if isinstance(col.dtype, np.dtype) and col.dtype.kind == "f":  # numbers already: the
+        return col.to_numpy(dtype=float)  # same values, without to_numeric's cost per call
+    return pd.to_numeric(col, errors="coerce").to_numpy(dtype=float)
 
 
 #: what makes a value a fault: the numeric columns must be finite, these also above zero
@@ -204,6 +208,28 @@ def row_faults(df: pd.DataFrame, finite: Iterable[str], positive: Iterable[str],
     return {k: v for k, v in out.items() if v.any()}
 
 
+def unnamed_faults(df: pd.DataFrame, named: Iterable[str]) -> dict[str, np.ndarray]:
+    """Per column of ``named`` that ``df`` has (the columns that name a filtered sequence:
+    ``run_id``, ``wheel``), the rows without a value (``"wheel missing"``): no sequence is
+    theirs, so no filter can answer them."""
+    out = {f"{c} missing": df[c].isna().to_numpy() for c in named if c in df.columns}
+    return {k: v for k, v in out.items() if v.any()}
+
+
+def check_named(df: pd.DataFrame, named: Sequence[str], source: str,
+                rows: np.ndarray | None = None) -> None:
+    """Every row has a value in each column of ``named`` that ``df`` has (the fusion's
+    sequence keys); else name the first row without one (the file's, given ``rows``) and
+    the fixes."""
+    for fault, bad in unnamed_faults(df, named).items():
+        c = fault.removesuffix(" missing")
+        fuse = "vehicle" if c == "wheel" else "none"
+        raise ValueFault(f"{_where(source, row_number(rows, int(np.flatnonzero(bad)[0])), c)}"
+                         f": no value; the filter runs per {' and '.join(named)}, so each row "
+                         f"needs one: fill it in, or fuse without it (fuse='{fuse}'; CLI: "
+                         f"--fuse {fuse})")
+
+
 def slip_stiffness(slip: np.ndarray, force: np.ndarray, fz: np.ndarray,
                    ) -> tuple[float, float, int] | None:
     """Least-squares slope of F/Fz on slip through the origin over the data's own linear
@@ -230,8 +256,9 @@ def check_units(df: pd.DataFrame, source: str, rows: np.ndarray | None = None) -
     stiffness, measured in the data's own linear region) is far too small for fractions and
     radians, as it is for percent and degrees. Each refusal names the evidence and the fix.
     """
-    if "Fz" in df.columns:
-        med = float(np.median(df["Fz"]))
+    fz = df["Fz"].to_numpy() if "Fz" in df.columns else None
+    if fz is not None:
+        med = float(np.median(fz))
         if med < FZ_MIN_MEDIAN_N:
             raise DataError(f"{source}, column 'Fz': median load {med:.4g} N is far below a "
                             "tire's (kilonewtons); the column looks like kN: multiply it by "
@@ -250,7 +277,7 @@ def check_units(df: pd.DataFrame, source: str, rows: np.ndarray | None = None) -
     for slip, (force, name, unit, fix) in fixes.items():
         if not {slip, force, "Fz"} <= set(df.columns):
             continue
-        est = slip_stiffness(df[slip].to_numpy(), df[force].to_numpy(), df["Fz"].to_numpy())
+        est = slip_stiffness(df[slip].to_numpy(), df[force].to_numpy(), fz)
         if est is None:
             continue
         slope, se, n = est

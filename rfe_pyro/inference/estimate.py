@@ -10,7 +10,7 @@ training states (:mod:`rfe_pyro.data.state_range`) and, with fusion, the filtere
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping, MutableMapping, Sequence
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from functools import partial
@@ -25,7 +25,7 @@ from rfe_pyro.data.csvfiles import CsvFormat
 from rfe_pyro.data.logs import LogChunk, iter_log_chunks
 from rfe_pyro.data.schema import TIME_UNITS, excitation
 from rfe_pyro.data.state_range import StateRange
-from rfe_pyro.data.tensors import TireData
+from rfe_pyro.data.tensors import frame_tensors
 from rfe_pyro.data.validation import (
     DataError,
     ValueFault,
@@ -163,31 +163,37 @@ class EstimateSummary:
         for fault, n in faults.items():
             self.invalid[fault] = self.invalid.get(fault, 0) + n
 
-    def add(self, out: pd.DataFrame, beyond: dict[str, np.ndarray] | None = None,
+    def add(self, out: Mapping[str, np.ndarray] | pd.DataFrame,
+            beyond: dict[str, np.ndarray] | None = None,
             load_median: float | None = None) -> None:
-        self.rows += len(out)
-        z = out["force_z"].to_numpy()
+        """Count a chunk's estimates (``out``, a frame or a mapping of column to values)."""
+        col = {c: np.asarray(out[c]) for c in ("force_z", "mu_q50", "mu_mean", "mu_q05",
+                                               "mu_q95", "mu", "mu_fused_mean",
+                                               "mu_fused_q05", "mu_fused_q95",
+                                               "beyond_training") if c in out}
+        z = col["force_z"]
+        self.rows += len(z)
         if np.isnan(z).all():
             self.misfit = None
         elif self.misfit is not None:
             self.misfit += int((z > MISFIT_Z).sum())
-        self.below_zero += int((out["mu_q50"] < 0).sum())
+        self.below_zero += int((col["mu_q50"] < 0).sum())
         if beyond is not None:
             for way, rows in beyond.items():
                 self.beyond[way] = self.beyond.get(way, 0) + int(rows.sum())
-            self.beyond_any += int(out["beyond_training"].sum())
+            self.beyond_any += int(col["beyond_training"].sum())
         if load_median is not None:
             self.load_medians.append(load_median)
-        if "mu" not in out:
+        if "mu" not in col:
             return
-        y = out["mu"].to_numpy()
+        y = col["mu"]
         self.scored += len(y)
-        self.abs_err += float(np.abs(out["mu_mean"].to_numpy() - y).sum())
-        self.inside += float(((out["mu_q05"] <= y) & (y <= out["mu_q95"])).sum())
-        if "mu_fused_mean" in out:
-            self.fused_abs_err += float(np.abs(out["mu_fused_mean"].to_numpy() - y).sum())
-            self.fused_inside += float(((out["mu_fused_q05"] <= y)
-                                        & (y <= out["mu_fused_q95"])).sum())
+        self.abs_err += float(np.abs(col["mu_mean"] - y).sum())
+        self.inside += float(((col["mu_q05"] <= y) & (y <= col["mu_q95"])).sum())
+        if "mu_fused_mean" in col:
+            self.fused_abs_err += float(np.abs(col["mu_fused_mean"] - y).sum())
+            self.fused_inside += float(((col["mu_fused_q05"] <= y)
+                                        & (y <= col["mu_fused_q95"])).sum())
 
     def to_dict(self) -> dict:
         d = {"rows": self.rows, "seconds": self.seconds,
@@ -214,12 +220,27 @@ class EstimateSummary:
 def sequences(df: pd.DataFrame, by: tuple[str, ...]) -> tuple[list[str], dict[tuple, np.ndarray]]:
     """The sequences of ``df``'s rows named by the columns of ``by`` that it has (all its rows
     one sequence where it has none): those columns, and per key (a tuple) its rows' indices
-    in order."""
+    in order, the keys in order of first appearance: pandas' groupby's, at half its cost on
+    a real-time call's few rows. A row missing a key's value is in no sequence (as in
+    groupby), which is why a log's reader refuses or skips it before the filter
+    (:func:`~rfe_pyro.data.validation.check_named`)."""
     keys = [c for c in by if c in df.columns]
     if not keys:
         return keys, {(): np.arange(len(df))}
-    groups = df.groupby(keys, sort=False).indices
-    return keys, {k if isinstance(k, tuple) else (k,): idx for k, idx in groups.items()}
+    factors = [pd.factorize(df[c]) for c in keys]  # codes in order of appearance, -1 missing
+    code = factors[0][0].astype(np.int64)
+    for codes, uniques in factors[1:]:
+        code = np.where((code < 0) | (codes < 0), -1, code * len(uniques) + codes)
+    named = np.flatnonzero(code >= 0)
+    if not named.size:
+        return keys, {}
+    group = pd.factorize(code[named])[0]  # the sequences numbered by first appearance
+    n = int(group.max()) + 1
+    # a stable sort of small ids is a radix sort, linear in the rows as groupby's
+    order = np.argsort(group.astype(np.int16) if n < 2**15 else group, kind="stable")
+    rows = np.split(named[order], np.cumsum(np.bincount(group, minlength=n))[:-1])
+    return keys, {tuple(uniques[codes[idx[0]]] for codes, uniques in factors): idx
+                  for idx in rows}
 
 
 def sequence_rows(keys: list[str], key: tuple) -> str:
@@ -257,7 +278,6 @@ def force_z(model: nn.Module, mu: Tensor, inputs: Tensor, obs: Tensor) -> np.nda
     return z.abs().amax(-1).numpy()
 
 
-@torch.no_grad()
 def estimate_rows(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
                   observe: tuple[str, ...], grid: np.ndarray | None = None,
                   ) -> tuple[pd.DataFrame, np.ndarray | None]:
@@ -265,15 +285,25 @@ def estimate_rows(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
     estimate's 5, 50 and 95 % quantiles) and,
     with ``grid``, each row's log likelihood term log q(mu | F) - log p(mu) on it (N, G), for
     fusion."""
-    data = TireData.from_frame(df, observe)
-    out = pd.DataFrame({c: df[c].to_numpy() for c in PASS_THROUGH if c in df.columns})
+    cols, log_lik = _row_columns(model, guide, df, observe, grid)
+    return pd.DataFrame(cols), log_lik
+
+
+@torch.no_grad()
+def _row_columns(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
+                 observe: tuple[str, ...], grid: np.ndarray | None,
+                 ) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+    """:func:`estimate_rows`' columns as arrays (a frame is built once, when every column
+    is in: a real-time call of one instant spent a third of its time inserting columns)."""
+    inputs, obs = frame_tensors(df, observe)
+    out = {c: df[c].to_numpy() for c in PASS_THROUGH if c in df.columns}
     summary = np.empty((len(df), len(SUMMARY_COLUMNS)))
     misfit = np.empty(len(df))
     # (N, G) in float32, filled in pieces: the temporaries of log_prob stay small
     log_lik = None if grid is None else np.empty((len(df), len(grid)), dtype=np.float32)
     for i in range(0, len(df), _PIECE):
         sl = slice(i, i + _PIECE)
-        x, f = data.inputs[sl], data.obs[sl]
+        x, f = inputs[sl], obs[sl]
         q = guide.posterior(x, f)
         s = posterior_summary(q)
         summary[sl] = s.double().numpy()
@@ -314,18 +344,22 @@ class SequenceFilters:
         self.log_prior = log_prior_on(model, self.grid)
         self.states: dict[tuple, FilterState] = {}
 
-    def __call__(self, df: pd.DataFrame, out: pd.DataFrame, log_lik: np.ndarray) -> None:
+    def __call__(self, df: pd.DataFrame, out: MutableMapping[str, np.ndarray],
+                 log_lik: np.ndarray) -> None:
+        """Filter ``df``'s rows (their terms ``log_lik``) on, per sequence, writing the
+        fused columns into ``out`` (a frame, or a mapping of column to values)."""
         keys, groups = sequences(df, self.by)
         cols = {k: np.empty(len(df)) for k in _FUSED}
+        clock = df["t"].to_numpy() if "t" in df.columns else None
         for key, idx in groups.items():
             prev = self.states.get(key)
-            if "t" in df.columns:
-                t = df["t"].to_numpy()[idx]
+            if clock is not None:
+                t = clock[idx]
             else:  # no clock: the sample rate, counted on from the samples seen
                 seen = prev.count if prev is not None else 0
                 t = (seen + np.arange(len(idx))) / self.config.rate_hz
             res = self.sequence(key, sequence_rows(keys, key), log_lik[idx], t,
-                                "t" in df.columns)
+                                clock is not None)
             for k in cols:
                 cols[k][idx] = res[k]
         for k in _FUSED:
@@ -349,7 +383,7 @@ def _estimate_usable(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
     """The estimates of one validated chunk of a log (``df``, rows with usable values): per
     sample, filtered on by ``fuser`` (None: no fusion), flagged beyond ``states``, and counted
     into ``summary``."""
-    out, log_lik = estimate_rows(model, guide, df, observe, fuser.grid if fuser else None)
+    out, log_lik = _row_columns(model, guide, df, observe, fuser.grid if fuser else None)
     if fuser is not None:
         fuser(df, out, log_lik)
     beyond = None
@@ -357,8 +391,8 @@ def _estimate_usable(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
         beyond = states.beyond(df["kappa"].to_numpy(), df["alpha"].to_numpy(),
                                df["Fz"].to_numpy())
         out["beyond_training"] = np.logical_or.reduce(list(beyond.values()))
-    summary.add(out, beyond, float(np.median(df["Fz"])))
-    return out
+    summary.add(out, beyond, float(np.median(df["Fz"].to_numpy())))
+    return pd.DataFrame(out)
 
 
 def chunk_estimates(model: nn.Module, guide: nn.Module, chunk: LogChunk,
@@ -511,7 +545,8 @@ def check_log_head(source: str | Path, require: tuple[str, ...],
     error: a mistake a batch would otherwise find only when it reaches the log."""
     chunks = iter_log_chunks(source, _HEAD_ROWS, require, config.alpha_unit, config.columns,
                              skip_invalid=config.invalid_rows == "skip",
-                             time_unit=config.time_unit, wheel_columns=config.wheel_columns)
+                             time_unit=config.time_unit, wheel_columns=config.wheel_columns,
+                             named=FUSE_BY[config.fuse] or ())
     try:
         next(chunks, None)
     except ValueFault as exc:
@@ -539,7 +574,8 @@ def _estimate_into(model: nn.Module, guide: nn.Module, source: Path, tmp: Path, 
         for chunk in iter_log_chunks(source, config.chunk_rows, _required(observe),
                                      config.alpha_unit, config.columns, skip_invalid=skip,
                                      time_unit=config.time_unit,
-                                     wheel_columns=config.wheel_columns):
+                                     wheel_columns=config.wheel_columns,
+                                     named=FUSE_BY[config.fuse] or ()):
             summary.csv = chunk.csv
             out = chunk_estimates(model, guide, chunk, observe, fuser, states, summary, config)
             if len(chunk.rows):

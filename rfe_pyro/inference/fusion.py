@@ -30,6 +30,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -92,17 +93,13 @@ class FusionConfig:
         return min(1.0, self.temper * float(f"{step * self.temper_rate_hz:.3g}"))
 
     def points(self) -> np.ndarray:
-        return np.linspace(self.low, self.high, self.grid)
+        return _points(self).copy()
 
     def floor_weights(self) -> np.ndarray | None:
         """The N(0, floor^2) kernel on the grid's steps, cut at 6 sd (2 h + 1 weights, the
         middle one at lag 0); None for floor 0."""
-        if self.floor == 0:
-            return None
-        g = self.points()
-        spacing = g[1] - g[0]
-        h = int(np.ceil(6 * self.floor / spacing))
-        return np.exp(-0.5 * (np.arange(-h, h + 1) * spacing / self.floor) ** 2)
+        w = _floor_weights(self)
+        return None if w is None else w.copy()
 
     def floor_kernel(self) -> np.ndarray | None:
         """The same convolution as a (G, G) matrix: row i spreads grid point i (mass past the
@@ -113,6 +110,27 @@ class FusionConfig:
         h = len(w) // 2
         lag = np.arange(self.grid)[None, :] - np.arange(self.grid)[:, None]
         return np.where(np.abs(lag) <= h, w[np.clip(lag + h, 0, len(w) - 1)], 0.0)
+
+
+# the grid and the floor's kernel, once per configuration: a real-time call filters one
+# row, where building them was a third of the filter's time (read-only: callers get copies)
+@lru_cache(maxsize=16)
+def _points(config: FusionConfig) -> np.ndarray:
+    g = np.linspace(config.low, config.high, config.grid)
+    g.flags.writeable = False
+    return g
+
+
+@lru_cache(maxsize=16)
+def _floor_weights(config: FusionConfig) -> np.ndarray | None:
+    if config.floor == 0:
+        return None
+    g = _points(config)
+    spacing = g[1] - g[0]
+    h = int(np.ceil(6 * config.floor / spacing))
+    w = np.exp(-0.5 * (np.arange(-h, h + 1) * spacing / config.floor) ** 2)
+    w.flags.writeable = False
+    return w
 
 
 @dataclass
@@ -173,15 +191,18 @@ def _summaries(p: np.ndarray, grid: np.ndarray, weights: np.ndarray | None = Non
         p = correlate1d(p, weights, axis=1, mode="constant")
         p = p / p.sum(-1, keepdims=True)
     mean = p @ grid
-    sd = np.sqrt(np.clip(p @ grid**2 - mean**2, 0, None))
+    sd = np.sqrt(np.maximum(p @ grid**2 - mean**2, 0))
     cdf = np.cumsum(p, -1)
-    qs = np.empty((len(p), len(FUSION_TAUS)))
-    for j, tau in enumerate(FUSION_TAUS):
-        i = np.clip((cdf < tau).sum(-1), 1, len(grid) - 1)
-        c0, c1 = np.take_along_axis(cdf, (i - 1)[:, None], 1)[:, 0], np.take_along_axis(
-            cdf, i[:, None], 1)[:, 0]
-        w = np.clip((tau - c0) / np.maximum(c1 - c0, 1e-300), 0, 1)
-        qs[:, j] = grid[i - 1] + w * (grid[i] - grid[i - 1])
+    taus = np.array(FUSION_TAUS)
+    # the levels side by side (n, levels) after each one's count: the same values as level
+    # by level, in a third of the calls (a real-time call has one row, where numpy's cost
+    # per call is the time), with the large temporaries a level's, as before
+    i = np.stack([(cdf < tau).sum(-1) for tau in FUSION_TAUS], -1)
+    i = np.minimum(np.maximum(i, 1), len(grid) - 1)
+    rows = np.arange(len(p))[:, None]
+    c0, c1 = cdf[rows, i - 1], cdf[rows, i]
+    w = np.minimum(np.maximum((taus - c0) / np.maximum(c1 - c0, 1e-300), 0), 1)
+    qs = grid[i - 1] + w * (grid[i] - grid[i - 1])
     return mean, sd, qs
 
 
@@ -197,7 +218,7 @@ def fuse(log_lik: np.ndarray, t: np.ndarray, log_prior: np.ndarray, config: Fusi
     ``state`` carries the filter from an earlier chunk of the same sequence. Returns per row
     ``mean``, ``sd``, ``q05``, ``q50``, ``q95`` (of mu: the floor's error added) and the state
     after the last row."""
-    grid, weights = config.points(), config.floor_weights()
+    grid, weights = _points(config), _floor_weights(config)
     parts = []
     for _, post, after in filtered(log_lik, t, log_prior, config, state):
         mean, sd, qs = _summaries(post, grid, weights)
@@ -223,7 +244,7 @@ def filtered(log_lik: np.ndarray, t: np.ndarray, log_prior: np.ndarray, config: 
 def _filter_piece(log_lik: np.ndarray, t: np.ndarray, log_prior: np.ndarray,
                   config: FusionConfig, state: FilterState | None,
                   ) -> tuple[np.ndarray, FilterState]:
-    grid = config.points()
+    grid = _points(config)
     spacing = grid[1] - grid[0]
     prior = _normalize(log_prior)
     if state is None:

@@ -148,7 +148,8 @@ class OnlineEstimator:
         df = df[[c for c in dict.fromkeys((*self._require, *PASS_THROUGH)) if c in df.columns]]
         chunk = validated_chunk(df, source, self._require, self.config.alpha_unit,
                                 skip_invalid=self.config.invalid_rows == "skip",
-                                time_unit=self.config.time_unit)
+                                time_unit=self.config.time_unit,
+                                named=FUSE_BY[self.config.fuse] or ())
         # a refused call (a sequence's time going back) leaves every filter as it was; the
         # summary counts a call only once its rows are estimated
         saved = None if self._filters is None else (dict(self._filters.states),

@@ -176,3 +176,30 @@ def test_a_dropout_is_answered_unestimated_with_skip_and_the_stream_goes_on(
     with pytest.raises(DataError,
                        match=r"update 23 \(rows 89-92 so far\), row 3, column 'Fx'"):
         _streamed(OnlineEstimator.from_run(small_run), holes)
+
+
+def test_a_row_without_its_wheel_is_refused_or_skipped_never_answered_at_random(
+        small_run: Path, stream, tmp_path) -> None:
+    # a row of no sequence had no filter: its fused columns were np.empty's leftovers
+    holes = stream.astype({"wheel": object})
+    holes.loc[130, "wheel"] = None
+    for refuse in (lambda: _whole_log(small_run, holes, tmp_path),
+                   lambda: _streamed(OnlineEstimator.from_run(small_run), holes)):
+        with pytest.raises(DataError, match=r"row \d+, column 'wheel': no value; the filter "
+                                            r"runs per run_id and wheel.*--fuse vehicle"):
+            refuse()
+    config = EstimateConfig(invalid_rows="skip")
+    est = OnlineEstimator.from_run(small_run, config)
+    got = _streamed(est, holes)
+    want = _whole_log(small_run, holes, tmp_path, config)
+    bad = np.arange(len(holes)) == 130
+    assert np.array_equal(got["valid"].to_numpy(), ~bad)
+    assert np.array_equal(want["valid"].to_numpy(), ~bad)
+    assert got.loc[bad, ["mu_mean", "mu_fused_mean", "mu_fused_sd"]].isna().all().all()
+    _assert_same(got[~bad].reset_index(drop=True), want[~bad].reset_index(drop=True))
+    assert est.summary.to_dict()["invalid"] == {"wheel missing": 1}
+    # fused per vehicle the wheel names no sequence: the row is estimated as any other
+    vehicle = EstimateConfig(fuse="vehicle")
+    got = _streamed(OnlineEstimator.from_run(small_run, vehicle), holes)
+    _assert_same(got, _whole_log(small_run, holes, tmp_path, vehicle))
+    assert np.isfinite(got.loc[bad, "mu_fused_mean"]).all()
