@@ -582,7 +582,7 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
     from rfe_pyro.data.logs import iter_log_chunks
     from rfe_pyro.data.provenance import resolve_data
     from rfe_pyro.data.validation import DataError, ValueFault, atomic_path
-    from rfe_pyro.inference.estimate import EstimateConfig, check_log_head
+    from rfe_pyro.inference.estimate import FUSE_BY, EstimateConfig, check_log_head
     from rfe_pyro.inference.fusion_fit import (
         FusionCandidates,
         check_fusion_fit,
@@ -630,7 +630,7 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
     else:
         read = EstimateConfig(alpha_unit=args.alpha_unit, columns=parse_column_map(args.columns),
                               invalid_rows=args.invalid_rows, time_unit=args.time_unit,
-                              wheel_columns=wheel_columns)  # how each log is read
+                              wheel_columns=wheel_columns, fuse=args.fuse)  # how logs are read
         for log in logs if len(logs) > 1 else ():  # a mistake in the last found at once
             check_log_head(log, require, read)
         chunks, parts = [], []
@@ -640,7 +640,8 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
                                             read.columns,
                                             skip_invalid=read.invalid_rows == "skip",
                                             time_unit=read.time_unit,
-                                            wheel_columns=read.wheel_columns))
+                                            wheel_columns=read.wheel_columns,
+                                            named=FUSE_BY[args.fuse]))
             except ValueFault as exc:
                 raise DataError(f"{exc}; to fit on the other rows, pass --invalid-rows skip"
                                 ) from None

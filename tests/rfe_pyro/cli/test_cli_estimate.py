@@ -123,6 +123,16 @@ def test_fusion_fit_refusals(small_run: Path, log: Path, tmp_path: Path, capsys)
     assert main(["fusion-fit", str(small_run), "--out", str(new), "--data", str(nomu),
                  "--quiet"]) == 2
     assert "mu" in capsys.readouterr().err and not new.exists()
+    # a row without its wheel: no sequence of the filter fitted per wheel has it
+    nowheel = tmp_path / "nowheel.csv"
+    rows = pd.read_csv(log)
+    rows.loc[5, "wheel"] = None
+    rows.to_csv(nowheel, index=False)
+    assert main(["fusion-fit", str(small_run), "--out", str(new), "--data", str(nowheel),
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "row 6, column 'wheel': no value" in err and "--invalid-rows skip" in err
+    assert not new.exists()
 
 
 #: a logger's own names of the schema's columns (units in the names, other words)
