@@ -115,8 +115,11 @@ def frame_tensors(df: pd.DataFrame, observe: Sequence[str] = ("Fx", "Fy"),
         raise ValueError(f"table lacks column(s) {missing} needed for observe={observe}")
 
     def t(cols: Sequence[str]) -> Tensor:
-        # column by column: a frame's selection of several columns copies it first
-        return torch.tensor(np.column_stack([df[c].to_numpy(np.float64) for c in cols]),
+        # column by column (a frame's selection of several columns copies it first), laid
+        # out as that selection's array was: column-major, the (N, k) view of (k, N). The
+        # tensor keeps the strides, and the networks' kernels round a column-major input
+        # otherwise than a row-major one: a run's bytes depend on it (tested)
+        return torch.tensor(np.stack([df[c].to_numpy(np.float64) for c in cols]).T,
                             dtype=dtype)
 
     return t(STATE_COLUMNS), t(observe)

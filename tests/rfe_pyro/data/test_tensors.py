@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pandas as pd
 import pytest
 import torch
 
-from rfe_pyro.data.tensors import TireData
+from rfe_pyro.data.tensors import TireData, frame_tensors
 
 
 def _table(maneuver: list | None) -> pd.DataFrame:
@@ -51,3 +52,18 @@ def test_run_ids_stay_as_numbers_and_names_become_codes_in_order_of_appearance()
     assert TireData.from_frame(named).run_id.tolist() == [0, 0, 1, 2]
     spaced = _table(None).assign(run_id=[7, 7, 3, 9])
     assert TireData.from_frame(spaced).run_id.tolist() == [7, 7, 3, 9]
+
+
+def test_the_tensors_keep_the_layout_that_a_runs_bytes_depend_on() -> None:
+    # column-major, as a frame's selection of several columns gives it: a row-major input
+    # (np.column_stack) gave the networks' kernels other roundings and a notebook's run
+    # other bytes (model.pt a906fd50 -> 64be175d)
+    df = pd.DataFrame({"kappa": [0.01, 0.02, 0.03], "alpha": [0.0, 0.01, 0.02],
+                       "Fz": [4000, 4100, 4200], "Fx": [10.0, 20.0, 30.0],
+                       "Fy": [1.0, 2.0, 3.0]})  # an integer load: a second block
+    inputs, obs = frame_tensors(df, ("Fx", "Fy"))
+    want = torch.tensor(df[["kappa", "alpha", "Fz"]].to_numpy(np.float64), dtype=torch.float32)
+    assert torch.equal(inputs, want) and inputs.stride() == want.stride() == (1, 3)
+    assert obs.stride() == (1, 3)
+    data = TireData.from_frame(df)
+    assert data.inputs.stride() == (1, 3) and torch.equal(data.obs, obs)
