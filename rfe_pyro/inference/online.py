@@ -97,7 +97,8 @@ class OnlineEstimator:
     ``config`` how rows are read and fused, as for ``rfe estimate`` (``chunk_rows`` and
     ``wheel_columns`` do not apply: each call's rows are one chunk in the schema, a row per
     wheel; with ``invalid_rows="skip"`` a row no estimate can use, a sensor's dropout, is
-    answered with NaN estimates and ``valid`` False, and the filters go on); ``states``
+    answered with NaN estimates and ``valid`` False, and the filters go on; so is a row
+    without the ``wheel`` or ``run_id`` that names its filter, else refused); ``states``
     the run's training states (rows beyond them flagged); ``baseline`` the run's field
     baseline, quoted by :meth:`warnings`. :meth:`from_run` fills them from a run folder."""
 
