@@ -225,7 +225,8 @@ def check_named(df: pd.DataFrame, named: Sequence[str], source: str,
         c = fault.removesuffix(" missing")
         fuse = "vehicle" if c == "wheel" else "none"
         raise ValueFault(f"{_where(source, row_number(rows, int(np.flatnonzero(bad)[0])), c)}"
-                         f": no value; the filter runs per {' and '.join(named)}, so each row "
+                         f": no value; the filter runs per "
+                         f"{' and '.join(k for k in named if k in df.columns)}, so each row "
                          f"needs one: fill it in, or fuse without it (fuse='{fuse}'; CLI: "
                          f"--fuse {fuse})")
 

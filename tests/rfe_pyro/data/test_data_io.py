@@ -298,3 +298,24 @@ def test_a_time_column_in_milliseconds_or_microseconds_is_refused_and_converted(
     np.testing.assert_allclose(load_table(src, time_unit="ms")["t"], np.arange(6) / 100.0)
     with pytest.raises(DataError, match="time unit must be one of s, ms, us, got 'min'"):
         load_table(src, time_unit="min")
+
+
+def test_a_row_without_the_name_of_its_sequence_is_found_both_ways() -> None:
+    from rfe_pyro.data.validation import ValueFault, check_named, unnamed_faults
+
+    named = pd.DataFrame({"run_id": [1, 1, 2], "wheel": ["FL", "FR", "FL"]})
+    check_named(named, ("run_id", "wheel"), "log.csv")  # every row named: silent
+    assert unnamed_faults(named, ("run_id", "wheel")) == {}
+    holes = named.astype({"run_id": float, "wheel": object})
+    holes.loc[2, "run_id"], holes.loc[1, "wheel"] = np.nan, None
+    faults = unnamed_faults(holes, ("run_id", "wheel"))
+    assert {k: v.tolist() for k, v in faults.items()} == {
+        "run_id missing": [False, False, True], "wheel missing": [False, True, False]}
+    with pytest.raises(ValueFault, match=r"log.csv, row 12, column 'run_id': no value; the "
+                                         r"filter runs per run_id and wheel.*--fuse none"):
+        check_named(holes, ("run_id", "wheel"), "log.csv", np.array([10, 11, 12]))
+    # fused per vehicle the wheel names nothing; a log without run_id is one run
+    check_named(holes.drop(columns="run_id"), ("run_id",), "log.csv")
+    with pytest.raises(ValueFault, match=r"row 2, column 'wheel': .*runs per wheel, .*"
+                                         r"--fuse vehicle"):
+        check_named(holes.drop(columns="run_id"), ("run_id", "wheel"), "log.csv")
