@@ -30,7 +30,7 @@ def _frame(rng: np.random.Generator, n: int, run_type: str, wheel_type: str) -> 
 
 
 @pytest.mark.parametrize("run_type", ["int32", "int64", "float64", "name"])
-@pytest.mark.parametrize("wheel_type", ["string", "object"])
+@pytest.mark.parametrize("wheel_type", ["string", "object", "category"])
 def test_the_sequences_are_groupbys_in_order_of_first_appearance(run_type: str,
                                                                  wheel_type: str) -> None:
     rng = np.random.default_rng(7)
