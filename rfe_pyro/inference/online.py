@@ -36,12 +36,7 @@ from torch import nn
 from rfe_pyro.data.io import map_columns
 from rfe_pyro.data.logs import validated_chunk
 from rfe_pyro.data.state_range import StateRange
-from rfe_pyro.data.validation import (
-    TIME_STEPS_MIN,
-    DataError,
-    check_time_order,
-    check_time_step,
-)
+from rfe_pyro.data.validation import TIME_STEPS_MIN, DataError
 from rfe_pyro.inference.estimate import (
     FUSE_BY,
     PASS_THROUGH,
@@ -50,7 +45,6 @@ from rfe_pyro.inference.estimate import (
     SequenceFilters,
     chunk_estimates,
 )
-from rfe_pyro.inference.fusion import fuse
 from rfe_pyro.inference.log_warnings import LogWarning, log_warnings
 
 __all__ = ["OnlineEstimator"]
@@ -74,18 +68,13 @@ class _StreamFilters(SequenceFilters):
                  clock: bool) -> dict[str, np.ndarray]:
         if key in self.states and key not in self.pending:  # its step fixed: a log's chunk
             return super().sequence(key, rows, log_lik, t, clock)
-        prev = self.states.get(key)
-        check_time_order(t, rows, prev.t if prev is not None else None)
         n = len(t)
-        if key in self.pending:
-            kept_lik, kept_t = self.pending[key]
+        if key in self.pending:  # filtered again from its first row, as one chunk (the
+            kept_lik, kept_t = self.pending.pop(key)  # time-step check is silent until it
             log_lik, t = np.concatenate([kept_lik, log_lik]), np.concatenate([kept_t, t])
-        if clock:
-            check_time_step(t, rows)  # silent until it has TIME_STEPS_MIN steps
-        res, self.states[key] = fuse(log_lik, t, self.log_prior, self.config, None)
-        if np.count_nonzero(np.diff(t) > 0) >= TIME_STEPS_MIN:
-            self.pending.pop(key, None)
-        else:
+            del self.states[key]  # has TIME_STEPS_MIN steps; a refused call restores both)
+        res = super().sequence(key, rows, log_lik, t, clock)
+        if np.count_nonzero(np.diff(t) > 0) < TIME_STEPS_MIN:
             self.pending[key] = (log_lik, t)
         return {k: v[len(t) - n:] for k, v in res.items()}
 
@@ -113,6 +102,10 @@ class OnlineEstimator:
         self.model, self.guide, self.observe = model, guide, tuple(observe)
         self.config, self.states, self.baseline, self.name = config, states, baseline, name
         self._require = ("kappa", "alpha", "Fz", *self.observe)
+        # what an estimate reads or writes (a logger's other channels cost time), and the
+        # columns that name a filter's sequence
+        self._columns = tuple(dict.fromkeys((*self._require, *PASS_THROUGH)))
+        self._named = FUSE_BY[config.fuse] or ()
         self._filters = (_StreamFilters(model, config) if FUSE_BY[config.fuse] is not None
                          else None)
         self.summary = EstimateSummary(
@@ -145,12 +138,11 @@ class OnlineEstimator:
         df = rows if isinstance(rows, pd.DataFrame) else _frame(rows, self._calls)
         source = f"update {self._calls} (rows {self._rows + 1}-{self._rows + len(df)} so far)"
         df = map_columns(df.reset_index(drop=True), self.config.columns, source)
-        # only what an estimate reads or writes: a logger's other channels cost time
-        df = df[[c for c in dict.fromkeys((*self._require, *PASS_THROUGH)) if c in df.columns]]
+        df = df[[c for c in self._columns if c in df.columns]]
         chunk = validated_chunk(df, source, self._require, self.config.alpha_unit,
                                 skip_invalid=self.config.invalid_rows == "skip",
                                 time_unit=self.config.time_unit,
-                                named=FUSE_BY[self.config.fuse] or ())
+                                named=self._named)
         # a refused call (a sequence's time going back) leaves every filter as it was; the
         # summary counts a call only once its rows are estimated
         saved = None if self._filters is None else (dict(self._filters.states),
