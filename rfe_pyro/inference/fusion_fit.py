@@ -30,15 +30,17 @@ import torch
 from torch import nn
 
 from rfe_pyro.data.tensors import run_codes
-from rfe_pyro.data.validation import check_time_order, check_time_step
+from rfe_pyro.data.validation import DataError, check_time_order, check_time_step
 from rfe_pyro.inference.estimate import (
     FUSE_BY,
+    alike_names,
     estimate_rows,
     log_prior_on,
     sequence_rows,
     sequences,
 )
 from rfe_pyro.inference.fusion import FusionConfig, filtered
+from rfe_pyro.inference.log_warnings import alike_text
 
 #: how the setting is chosen from the scored grid (see the module's docstring)
 RULES = ("covering", "log_score")
@@ -169,6 +171,13 @@ def log_sequences(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
     per_sample = {"mae": float(np.abs(out["mu_mean"].to_numpy() - y).mean()),
                   "coverage_90": float(((out["mu_q05"] <= y) & (y <= out["mu_q95"])).mean())}
     keys, groups = sequences(df, FUSE_BY[fuse])
+    if alike := alike_names(dict.fromkeys(groups, tuple(keys))):
+        text, columns = alike_text(alike)
+        raise DataError(f"fitting the fusion: {text}: each way would be fitted as a sequence "
+                        f"of its own, on part of the samples; write each "
+                        f"{' and '.join(columns)} one way throughout the log"
+                        + (" (or fit per vehicle: --fuse vehicle)" if columns == ["wheel"]
+                           else ""))
     seqs = []
     for key, idx in groups.items():
         t = (df["t"].to_numpy()[idx] if "t" in df.columns

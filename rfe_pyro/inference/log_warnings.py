@@ -20,7 +20,7 @@ from rfe_pyro.inference.estimate import (
     estimate_rows,
 )
 
-__all__ = ["LogWarning", "log_warnings", "run_baseline", "WARNING_KINDS",
+__all__ = ["LogWarning", "log_warnings", "run_baseline", "alike_text", "WARNING_KINDS",
            "BELOW_ZERO_WARN_SHARE", "MISFIT_WARN_SHARE", "BEYOND_WARN_SHARE"]
 
 # Each share below is where a count turns from a note into a warning: under it the count is
@@ -46,8 +46,8 @@ BEYOND_WARN_SHARE = 0.01
 _DEMO_MISFIT = "the demo's run on its own test rows 0.14 %"
 
 #: every kind :func:`log_warnings` can return, in its order
-WARNING_KINDS = ("below_zero", "misfit", "constant_load", "invalid", "beyond_training",
-                 "no_states")
+WARNING_KINDS = ("below_zero", "misfit", "constant_load", "invalid", "alike_names",
+                 "beyond_training", "no_states")
 
 
 @dataclass(frozen=True)
@@ -127,8 +127,42 @@ def log_warnings(s: dict, states: StateRange | None, run: str = "the run",
             f"{_share(n, s, 'had', 'had')} values no estimate can use ({faults}) and "
             f"{'was' if n == 1 else 'were'} written with NaN estimates and valid False; the "
             "filter fused the others")))
+    if alike := s.get("alike_names"):
+        out.append(_alike(alike))
     out.extend(_beyond(s, states, run))
     return out
+
+
+#: groups of alike names a line spells out (the summary lists them all)
+_ALIKE_SHOWN = 3
+
+
+def alike_text(groups: list[dict[str, list]]) -> tuple[str, list[str]]:
+    """Groups of names written more than one way (:func:`~rfe_pyro.inference.estimate.
+    alike_names`) in words, ``"4 names are written more than one way, differing only in case
+    or spaces (wheel 'FL' / 'fl' in run_id 10; ...)"``, and the columns whose names differ."""
+    def group(g: dict[str, list]) -> str:
+        differ = [f"{c} " + " / ".join(repr(v) for v in names)
+                  for c, names in g.items() if len(names) > 1]
+        same = [f"{c} {names[0]!r}" for c, names in g.items() if len(names) == 1]
+        return ", ".join(differ) + (f" in {', '.join(same)}" if same else "")
+
+    shown = "; ".join(group(g) for g in groups[:_ALIKE_SHOWN])
+    more = (f"; and {len(groups) - _ALIKE_SHOWN} more"
+            if len(groups) > _ALIKE_SHOWN else "")
+    columns = sorted({c for g in groups for c, names in g.items() if len(names) > 1})
+    n = len(groups)
+    return (f"{n} {'name is' if n == 1 else 'names are'} written more than one way, differing "
+            f"only in case or spaces ({shown}{more})"), columns
+
+
+def _alike(groups: list[dict[str, list]]) -> LogWarning:
+    """Sequences named alike but for case or spaces (``EstimateSummary``'s ``alike_names``)."""
+    text, columns = alike_text(groups)
+    return LogWarning("alike_names", "warning", (
+        f"{text}: each way is filtered as a sequence of its own, on part of the samples; "
+        f"write each {' and '.join(columns)} one way throughout the log"
+        + (" (or fuse per vehicle: --fuse vehicle)" if columns == ["wheel"] else "")))
 
 
 def _beyond(s: dict, states: StateRange | None, run: str) -> list[LogWarning]:

@@ -133,6 +133,40 @@ def test_fusion_fit_refusals(small_run: Path, log: Path, tmp_path: Path, capsys)
     err = capsys.readouterr().err
     assert "row 6, column 'wheel': no value" in err and "--invalid-rows skip" in err
     assert not new.exists()
+    # a wheel written two ways (a trailing space): fitted as two sequences, so refused
+    spaced = tmp_path / "spaced.csv"
+    rows = pd.read_csv(log)
+    rows.loc[rows.index[::7], "wheel"] += " "
+    rows.to_csv(spaced, index=False)
+    assert main(["fusion-fit", str(small_run), "--out", str(new), "--data", str(spaced),
+                 "--quiet", *_GRID]) == 2
+    err = capsys.readouterr().err
+    assert "written more than one way, differing only in case or spaces (wheel " in err
+    assert "'FL' / 'FL '" in err and "--fuse vehicle" in err and not new.exists()
+    assert main(["fusion-fit", str(small_run), "--out", str(new), "--data", str(spaced),
+                 "--quiet", "--fuse", "vehicle", *_GRID]) == 0  # per vehicle no wheel names
+
+
+def test_a_wheel_written_two_ways_is_warned_of(small_run: Path, log: Path, tmp_path: Path,
+                                               capsys) -> None:
+    out, summ = tmp_path / "est.parquet", tmp_path / "s.json"
+    base = ["estimate", str(small_run), "--out", str(out), "--summary", str(summ), "--quiet"]
+    assert main([*base, "--data", str(log)]) == 0
+    assert "more than one way" not in capsys.readouterr().err
+    assert "alike_names" not in json.loads(summ.read_text())
+    cased = tmp_path / "cased.csv"
+    rows = pd.read_csv(log)
+    first = rows["run_id"] == rows["run_id"].iloc[0]
+    rows.loc[first & (rows["wheel"] == "RR") & (rows.index % 5 == 0), "wheel"] = "rr"
+    rows.to_csv(cased, index=False)
+    assert main([*base, "--data", str(cased), "--force"]) == 0
+    err = capsys.readouterr().err
+    run = rows["run_id"].iloc[0]
+    assert (f"warning: 1 name is written more than one way, differing only in case or spaces "
+            f"(wheel 'RR' / 'rr' in run_id {run}): each way is filtered as a sequence of its "
+            "own") in err
+    assert json.loads(summ.read_text())["alike_names"] == [{"run_id": [int(run)],
+                                                            "wheel": ["RR", "rr"]}]
 
 
 #: a logger's own names of the schema's columns (units in the names, other words)

@@ -79,7 +79,8 @@ def test_rows_beyond_are_a_note_until_their_share_or_the_loads_unit_says_more() 
 def test_the_kinds_come_in_their_order() -> None:
     s = _summary(rows_below_zero=5, rows_misfit=500, rows_constant_load=7, rows_invalid=1,
                  invalid={"NaN": 1}, rows_beyond_training=500,
-                 beyond_training=dict.fromkeys(BEYOND, 500))
+                 beyond_training=dict.fromkeys(BEYOND, 500),
+                 alike_names=[{"wheel": ["FL", "fl"]}])
     assert [w.kind for w in log_warnings(s, _STATES)] == list(WARNING_KINDS[:-1])
 
 
@@ -132,3 +133,18 @@ def test_an_older_run_measures_its_baseline_on_its_training_file_or_has_none(
     data = {**run.config["data"], "files": {}}  # its training file not found
     assert run_field_baseline(dataclasses.replace(older, config={**run.config,
                                                                  "data": data})) is None
+
+
+def test_names_written_two_ways_are_spelled_out_a_few_at_a_time() -> None:
+    groups = [{"run_id": [3], "wheel": [w, w.lower()]} for w in ("FL", "FR", "RL", "RR")]
+    (w,) = log_warnings(_summary(alike_names=groups[:1]), _STATES)
+    assert (w.kind, w.level) == ("alike_names", "warning")
+    assert w.text.startswith("1 name is written more than one way, differing only in case or "
+                             "spaces (wheel 'FL' / 'fl' in run_id 3): ")
+    assert w.text.endswith("write each wheel one way throughout the log (or fuse per "
+                           "vehicle: --fuse vehicle)")
+    (w,) = log_warnings(_summary(alike_names=groups), _STATES)
+    assert w.text.startswith("4 names are") and "RL' / 'rl' in run_id 3; and 1 more)" in w.text
+    (w,) = log_warnings(_summary(alike_names=[{"run_id": ["a1", "A1 "]}]), _STATES)
+    assert "(run_id 'a1' / 'A1 ')" in w.text and w.text.endswith("write each run_id one way "
+                                                                  "throughout the log")

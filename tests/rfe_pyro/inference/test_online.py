@@ -203,3 +203,16 @@ def test_a_row_without_its_wheel_is_refused_or_skipped_never_answered_at_random(
     got = _streamed(OnlineEstimator.from_run(small_run, vehicle), holes)
     _assert_same(got, _whole_log(small_run, holes, tmp_path, vehicle))
     assert np.isfinite(got.loc[bad, "mu_fused_mean"]).all()
+
+
+def test_a_wheel_written_two_ways_is_warned_of_as_by_rfe_estimate(small_run: Path,
+                                                                 stream) -> None:
+    est = OnlineEstimator.from_run(small_run)
+    _streamed(est, stream)
+    assert "alike_names" not in {w.kind for w in est.warnings()}
+    cased = stream.copy()
+    cased.loc[cased.index[-40:][cased["wheel"].iloc[-40:] == "FL"], "wheel"] = "fl"
+    est = OnlineEstimator.from_run(small_run)
+    _streamed(est, cased)
+    (w,) = [w for w in est.warnings() if w.kind == "alike_names"]
+    assert "(wheel 'FL' / 'fl' in run_id " in w.text

@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from rfe_pyro.inference.estimate import sequences
+from rfe_pyro.inference.estimate import alike_names, sequences
 
 
 def _groupby(df: pd.DataFrame, by: tuple[str, ...]) -> dict[tuple, np.ndarray]:
@@ -54,3 +54,19 @@ def test_a_row_missing_a_key_is_in_no_sequence() -> None:
     df = pd.DataFrame({"run_id": [1, 1, 1], "wheel": ["FL", None, "FL"]})
     _, got = sequences(df, ("run_id", "wheel"))
     assert list(got) == [(1, "FL")] and np.array_equal(got[(1, "FL")], [0, 2])
+
+
+def test_names_alike_but_for_case_or_spaces_are_found_within_their_other_keys() -> None:
+    df = pd.DataFrame({"run_id": np.array([1, 1, 1, 1, 2, 2], dtype=np.int32),
+                       "wheel": ["FL", "FR", " fl", "FR", "fl", "RR"]})
+    keys, groups = sequences(df, ("run_id", "wheel"))
+    found = alike_names(dict.fromkeys(groups, tuple(keys)))
+    # run 1's 'FL' and ' fl' are one wheel written two ways; run 2's 'fl' is its own run's
+    assert found == [{"run_id": [1], "wheel": [" fl", "FL"]}]
+    assert type(found[0]["run_id"][0]) is int  # numpy's scalars as Python's, for JSON
+    clean = df.assign(wheel=["FL", "FR", "FL", "FR", "fl", "RR"])
+    keys, groups = sequences(clean, ("run_id", "wheel"))
+    assert alike_names(dict.fromkeys(groups, tuple(keys))) == []
+    named = pd.DataFrame({"run_id": ["Run A", "run a", "Run B"]})
+    keys, groups = sequences(named, ("run_id",))
+    assert alike_names(dict.fromkeys(groups, tuple(keys))) == [{"run_id": ["Run A", "run a"]}]
