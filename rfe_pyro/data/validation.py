@@ -37,6 +37,11 @@ FZ_MIN_MEDIAN_N = 100.0
 #: to about 1 on ice (noise and saturation), so a refusal needs the slope confidently
 #: (4 standard errors) below this
 STIFFNESS_MIN = {"kappa": 0.5, "alpha": 0.5}
+#: the largest force over the load (99th percentile of |F| / Fz) below which a slip stiffness
+#: too small for its units is read as that force in kN, not as its slip in percent or
+#: degrees: the demo's simulated test runs (friction 0.1-0.8, braking to turning) reach
+#: 0.33-0.87 in Fx and 0.09-0.72 in Fy in N, so 0.0001-0.0009 in kN
+FORCE_SHARE_KN = 0.01
 #: the share of rows with the smallest nonzero |slip| taken as the linear region
 LINEAR_QUANTILE = 0.25
 #: the axes of the project's Magic Formula (ISO-W, as MFeval's and a .tir file's): the force
@@ -283,11 +288,28 @@ def check_units(df: pd.DataFrame, source: str, rows: np.ndarray | None = None) -
             continue
         slope, se, n = est
         if slope + 4 * se < STIFFNESS_MIN[slip]:
-            raise DataError(
-                f"{source}, column {slip!r}: the tire's normalized {name} stiffness in the "
-                f"data's linear region is {slope:.3g} +- {se:.2g} ({force}/(Fz*{slip}) over "
-                f"{n} rows), far below a tire's (about 10-30); the column looks like {unit}: "
-                f"{fix}")
+            stiffness = (f"the tire's normalized {name} stiffness in the data's linear region "
+                         f"is {slope:.3g} +- {se:.2g} ({force}/(Fz*{slip}) over {n} rows), "
+                         "far below a tire's (about 10-30)")
+            share = force_share(df[force].to_numpy(), fz)
+            if share is not None and share < FORCE_SHARE_KN:
+                # a slip in percent or degrees leaves its force its size; a force in kN
+                # beside a load in N shrinks its force-over-load a thousandfold
+                raise DataError(
+                    f"{source}, column {force!r}: {stiffness}, and {force} reaches only "
+                    f"{share:.2g} of the load (99th percentile of |{force}|/Fz; a tire's "
+                    "0.1-1 whenever it brakes or turns): the column looks like kN beside a "
+                    "load in N: multiply it by 1000 (or map the right column with --columns)")
+            raise DataError(f"{source}, column {slip!r}: {stiffness}; the column looks like "
+                            f"{unit}: {fix}")
+
+
+def force_share(force: np.ndarray, fz: np.ndarray) -> float | None:
+    """The 99th percentile of |force| / Fz over the rows with a force (a logger's zeros
+    before its sensors start say nothing), or None with fewer than 200 of them."""
+    ratio = np.abs(force) / fz
+    ratio = ratio[ratio > 0]
+    return float(np.quantile(ratio, 0.99)) if ratio.size >= 200 else None
 
 
 #: the largest median step of a sequence's time column ``t``, in seconds, taken as a log's

@@ -156,6 +156,14 @@ CASES = [
          "looks like degrees", lambda ws: _csv(ws, "deg.csv", _scaled("alpha", 180 / np.pi))),
     Case("loads in kN", ["train", "kn.csv", "--out", "new", "--steps", "20"], 2, "kN",
          lambda ws: _csv(ws, "kn.csv", _scaled("Fz", 1e-3))),
+    # a force in kN beside a load in N: its slip's stiffness is too small, as in percent or
+    # degrees, but the fix is the force's (until stop 55 it said to divide the slip by 100)
+    Case("longitudinal force in kN", ["train", "fx.csv", "--out", "new", "--steps", "20"], 2,
+         "column 'Fx': the tire's normalized slip ratio stiffness",
+         lambda ws: _csv(ws, "fx.csv", _scaled("Fx", 1e-3))),
+    Case("lateral force in kN", ["train", "fy.csv", "--out", "new", "--steps", "20"], 2,
+         "the column looks like kN beside a load in N: multiply it by 1000",
+         lambda ws: _csv(ws, "fy.csv", _scaled("Fy", 1e-3))),
     Case("friction 3.5", ["train", "mu.csv", "--out", "new", "--steps", "20"], 2,
          "outside (0, 2]", lambda ws: _csv(ws, "mu.csv", lambda df: df.assign(mu=3.5))),
     Case("label sigma not two numbers", ["train", "d", "--out", "new", "--label-sigma", "0.1"],
