@@ -357,8 +357,10 @@ def _report_log(log: Path, out: Path, summary, states, run: Path, batch: bool,
         print(head + w.line(), file=sys.stderr)
     s["warnings"] = {w.kind: w.level for w in warned}
     if "mae" in s:
-        line = f"{head}against the log's mu: per sample MAE {s['mae']:.4f}, 90 % coverage " \
-               f"{100 * s['coverage_90']:.1f} %"
+        some = (f" (its {s['rows_scored']:,} rows with one)"
+                if s["rows_scored"] < s["rows"] - s.get("rows_invalid", 0) else "")
+        line = f"{head}against the log's mu{some}: per sample MAE {s['mae']:.4f}, 90 % " \
+               f"coverage {100 * s['coverage_90']:.1f} %"
         if "fused_mae" in s:
             line += (f"; fused MAE {s['fused_mae']:.4f}, 90 % coverage "
                      f"{100 * s['fused_coverage_90']:.1f} %")

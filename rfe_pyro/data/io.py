@@ -31,9 +31,11 @@ from rfe_pyro.data.schema import OPTIONAL_NUMERIC, REQUIRED, TIME_UNITS
 from rfe_pyro.data.validation import (
     DataError,
     check_finite,
+    check_gaps,
     check_positive,
     check_signs,
     check_units,
+    gap_faults,
     require_columns,
     row_faults,
     row_number,
@@ -93,21 +95,27 @@ def parse_column_map(spec: str | None) -> dict[str, str]:
     return out
 
 
-def _value_columns(df: pd.DataFrame) -> tuple[list[str], list[str]]:
-    """The columns whose values must be finite numbers, and those also above zero."""
-    return ([c for c in (*REQUIRED, *OPTIONAL_NUMERIC) if c in df.columns],
-            [c for c in ("Fz", "mu") if c in df.columns])
+def _value_columns(df: pd.DataFrame, mu_gaps: bool = False) -> tuple[list[str], list[str]]:
+    """The columns whose values must be finite numbers, and those also above zero (with
+    ``mu_gaps`` neither holds ``mu``, whose missing values are gaps)."""
+    gap = ("mu",) if mu_gaps else ()
+    return ([c for c in (*REQUIRED, *OPTIONAL_NUMERIC) if c in df.columns and c not in gap],
+            [c for c in ("Fz", "mu") if c in df.columns and c not in gap])
 
 
-def value_faults(df: pd.DataFrame) -> dict[str, np.ndarray]:
+def value_faults(df: pd.DataFrame, mu_gaps: bool = False) -> dict[str, np.ndarray]:
     """The rows :func:`validate_table` would refuse for their values, per fault (a logger's
-    dropouts, a lifted wheel's load of 0): :func:`~rfe_pyro.data.validation.row_faults`."""
-    return row_faults(df, *_value_columns(df))
+    dropouts, a lifted wheel's load of 0): :func:`~rfe_pyro.data.validation.row_faults`
+    (with ``mu_gaps`` a missing ``mu`` is none: :func:`~rfe_pyro.data.validation.gap_faults`)."""
+    found = row_faults(df, *_value_columns(df, mu_gaps))
+    if mu_gaps and "mu" in df.columns:
+        found |= gap_faults(df, "mu")
+    return found
 
 
 def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUIRED,
                    alpha_unit: str = "rad", rows: np.ndarray | None = None, *,
-                   time_unit: str = "s") -> pd.DataFrame:
+                   time_unit: str = "s", mu_gaps: bool = False) -> pd.DataFrame:
     """Check a table in the schema and return it with float64 numeric columns.
 
     Refuses: an empty table, missing columns, NaN or inf, Fz <= 0, slip angles that look
@@ -118,7 +126,9 @@ def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUI
     data rows of ``df``'s rows, named in the errors, where ``df`` is a part of a file.
     ``time_unit``: the unit of ``t`` (:data:`~rfe_pyro.data.schema.TIME_UNITS`), which
     the table returned has in seconds (where the fusion reads it, its step is checked:
-    :func:`~rfe_pyro.data.validation.check_time_step`).
+    :func:`~rfe_pyro.data.validation.check_time_step`). ``mu_gaps``: a missing ``mu`` is a
+    row without its reference friction, not a fault (a log to estimate, whose ``mu`` only
+    scores the estimates; its other values are checked as ever).
     """
     if alpha_unit not in ("rad", "deg"):
         raise DataError(f"alpha unit must be 'rad' or 'deg', got {alpha_unit!r}")
@@ -127,9 +137,12 @@ def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUI
     if len(df) == 0:
         raise DataError(f"{source}: the table is empty (no data rows)")
     require_columns(df, require, source, mapping_flag="--columns")
-    numeric, positive = _value_columns(df)
+    numeric, positive = _value_columns(df, mu_gaps)
     check_finite(df, numeric, source, rows)
     check_positive(df, positive, source, rows)
+    if mu_gaps and "mu" in df.columns:
+        check_gaps(df, "mu", source, rows)
+        numeric = [*numeric, "mu"]
     df = df.copy()
     dtypes = df.dtypes  # one lookup: each column's costs a real-time call's time
     for c in numeric:

@@ -51,7 +51,7 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
                     alpha_unit: str = "rad", columns: Mapping[str, str] | None = None,
                     skip_invalid: bool = False, time_unit: str = "s",
                     wheel_columns: WheelColumns | None = None, named: tuple[str, ...] = (),
-                    ) -> Iterator[LogChunk]:
+                    mu_gaps: bool = False) -> Iterator[LogChunk]:
     """Validated chunks of a Parquet or CSV log, each checked like a whole table (columns
     after renaming ``columns``, schema name -> log column; finite values; units); errors
     name the file and the file's own data row. A CSV is read in its own encoding,
@@ -63,7 +63,9 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
     ``valid`` too; ``chunk_rows`` then counts those rows, so a chunk reads
     ``chunk_rows // wheels`` of the file's rows); without it, a log that lacks the schema's
     columns but has them per wheel is refused with the layout named. ``named``: columns
-    every row needs a value in, where the log has them (the fusion's sequence keys)."""
+    every row needs a value in, where the log has them (the fusion's sequence keys).
+    ``mu_gaps``: rows without the reference ``mu`` are read (a log to estimate), not refused
+    (:func:`~rfe_pyro.data.io.validate_table`)."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")
@@ -91,7 +93,7 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
                     _check_not_wide(df, require, columns, path)
                 raw = map_columns(df, columns, str(path)).reset_index(drop=True)
                 chunk = validated_chunk(raw, str(path), require, alpha_unit, numbers,
-                                        skip_invalid, time_unit, fmt, named)
+                                        skip_invalid, time_unit, fmt, named, mu_gaps)
                 start += file_rows
                 yield chunk
         except pd.errors.ParserError as exc:
@@ -103,28 +105,31 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
 def validated_chunk(raw: pd.DataFrame, source: str, require: tuple[str, ...],
                     alpha_unit: str = "rad", numbers: np.ndarray | None = None,
                     skip_invalid: bool = False, time_unit: str = "s",
-                    fmt: CsvFormat | None = None, named: tuple[str, ...] = ()) -> LogChunk:
+                    fmt: CsvFormat | None = None, named: tuple[str, ...] = (),
+                    mu_gaps: bool = False) -> LogChunk:
     """One chunk of a log (``raw``, schema names, a fresh index) checked like a whole table
     (:func:`~rfe_pyro.data.io.validate_table`; ``numbers`` the file's rows of its rows,
     named in errors), every row with a value in the columns of ``named`` that it has (the
     fusion's sequence keys: a row of no sequence has no filter to answer it), with
     ``skip_invalid`` its rows whose values no estimate can use left out of ``rows`` and
-    counted instead of refused."""
+    counted instead of refused; with ``mu_gaps`` a row without its reference ``mu`` is
+    usable."""
     valid, faults = np.ones(len(raw), dtype=bool), {}
     if not skip_invalid:
         check_named(raw, named, source, numbers)
     elif len(raw):
-        found = value_faults(raw) | unnamed_faults(raw, named)
+        found = value_faults(raw, mu_gaps) | unnamed_faults(raw, named)
         if found:
             valid = ~np.logical_or.reduce(list(found.values()))
             faults = {k: int(v.sum()) for k, v in found.items()}
     rows = raw.iloc[:0]
     if valid.all():  # no copy where every row is usable
-        rows = validate_table(raw, source, require, alpha_unit, numbers, time_unit=time_unit)
+        rows = validate_table(raw, source, require, alpha_unit, numbers, time_unit=time_unit,
+                              mu_gaps=mu_gaps)
     elif valid.any():
         rows = validate_table(raw[valid], source, require, alpha_unit,
                               None if numbers is None else numbers[valid],
-                              time_unit=time_unit).reset_index(drop=True)
+                              time_unit=time_unit, mu_gaps=mu_gaps).reset_index(drop=True)
     return LogChunk(rows, valid, raw, faults, fmt)
 
 

@@ -16,7 +16,8 @@ import pandas as pd
 from rfe_pyro.data.outputs import ordinary_mode
 
 __all__ = ["DataError", "ValueFault", "require_columns", "check_finite", "check_positive",
-           "row_faults", "row_number", "unnamed_faults", "check_named", "atomic_path",
+           "check_gaps", "gap_faults", "force_share", "row_faults", "row_number",
+           "unnamed_faults", "check_named", "atomic_path",
            "DECIMAL_COMMA", "check_units",
            "check_time_step", "check_time_order", "TIME_STEP_MAX", "check_signs",
            "sign_agreement", "slip_stiffness",
@@ -199,6 +200,37 @@ def check_positive(df: pd.DataFrame, columns: Iterable[str], source: str,
         raise ValueFault(f"{_where(source, row_number(rows, i), c)}: value {v!r} must be > 0")
 
 
+def _gap_bad(df: pd.DataFrame, column: str) -> dict[str, np.ndarray]:
+    """Per fault, the rows of ``column`` (a column with gaps) whose value is there and bad:
+    inf or a text that is not a number, or not above zero; a missing value is none."""
+    x = _values(df, column)
+    there = df[column].notna().to_numpy()
+    return {"not a finite number": there & ~np.isfinite(x),
+            "must be > 0": np.isfinite(x) & ~(x > 0)}
+
+
+def check_gaps(df: pd.DataFrame, column: str, source: str,
+               rows: np.ndarray | None = None) -> None:
+    """A column with gaps (a log's reference ``mu``, missing where nothing measured it):
+    every value there a finite number above zero; else name the first bad row."""
+    for fault, bad in _gap_bad(df, column).items():
+        if (idx := np.flatnonzero(bad)).size:
+            v = df[column].iloc[idx[0]]
+            v = v.item() if isinstance(v, np.generic) else v
+            what = "is not a finite number" if fault.startswith("not") else fault
+            raise ValueFault(f"{_where(source, row_number(rows, int(idx[0])), column)}: value "
+                             f"{v!r} {what}{_not_a_number_hint(column, v)}; a missing value is "
+                             "a row without one, which is estimated and not scored")
+
+
+def gap_faults(df: pd.DataFrame, column: str) -> dict[str, np.ndarray]:
+    """:func:`row_faults`' faults of a column with gaps (:func:`check_gaps`)."""
+    bad = _gap_bad(df, column)
+    out = {f"{column} not a finite number": bad["not a finite number"],
+           f"{column} <= 0": bad["must be > 0"]}
+    return {k: v for k, v in out.items() if v.any()}
+
+
 def row_faults(df: pd.DataFrame, finite: Iterable[str], positive: Iterable[str],
                ) -> dict[str, np.ndarray]:
     """Per fault (``"Fx not a finite number"``, ``"Fz <= 0"``), the rows that have it: what
@@ -271,7 +303,8 @@ def check_units(df: pd.DataFrame, source: str, rows: np.ndarray | None = None) -
                             "1000 (or map the right column with --columns Fz=NAME)")
     if "mu" in df.columns:
         mu = df["mu"].to_numpy()
-        bad = np.flatnonzero(~((mu > MU_RANGE[0]) & (mu <= MU_RANGE[1])))
+        # a missing reference (a log to estimate, validate_table(mu_gaps=True)) is no unit
+        bad = np.flatnonzero(~np.isnan(mu) & ~((mu > MU_RANGE[0]) & (mu <= MU_RANGE[1])))
         if bad.size:
             raise DataError(f"{_where(source, row_number(rows, int(bad[0])), 'mu')}: friction "
                             f"{mu[bad[0]]:g} "

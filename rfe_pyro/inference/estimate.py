@@ -188,6 +188,8 @@ class EstimateSummary:
             self.load_medians.append(load_median)
         if "mu" not in col:
             return
+        known = np.isfinite(col["mu"])  # a log's rows without a reference are not scored
+        col = {c: v[known] for c, v in col.items()} if not known.all() else col
         y = col["mu"]
         self.scored += len(y)
         self.abs_err += float(np.abs(col["mu_mean"] - y).sum())
@@ -215,7 +217,7 @@ class EstimateSummary:
                      training_states=self.states.to_dict())
         if self.scored:
             n = self.scored
-            d.update(mae=self.abs_err / n, coverage_90=self.inside / n)
+            d.update(rows_scored=n, mae=self.abs_err / n, coverage_90=self.inside / n)
             if self.fused_abs_err or self.fused_inside:
                 d.update(fused_mae=self.fused_abs_err / n, fused_coverage_90=self.fused_inside / n)
         return d
@@ -577,7 +579,7 @@ def check_log_head(source: str | Path, require: tuple[str, ...],
     chunks = iter_log_chunks(source, _HEAD_ROWS, require, config.alpha_unit, config.columns,
                              skip_invalid=config.invalid_rows == "skip",
                              time_unit=config.time_unit, wheel_columns=config.wheel_columns,
-                             named=FUSE_BY[config.fuse] or ())
+                             named=FUSE_BY[config.fuse] or (), mu_gaps=True)
     try:
         next(chunks, None)
     except ValueFault as exc:
@@ -606,7 +608,7 @@ def _estimate_into(model: nn.Module, guide: nn.Module, source: Path, tmp: Path, 
                                      config.alpha_unit, config.columns, skip_invalid=skip,
                                      time_unit=config.time_unit,
                                      wheel_columns=config.wheel_columns,
-                                     named=FUSE_BY[config.fuse] or ()):
+                                     named=FUSE_BY[config.fuse] or (), mu_gaps=True):
             summary.csv = chunk.csv
             out = chunk_estimates(model, guide, chunk, observe, fuser, states, summary, config)
             if len(chunk.rows):

@@ -142,7 +142,7 @@ class OnlineEstimator:
         chunk = validated_chunk(df, source, self._require, self.config.alpha_unit,
                                 skip_invalid=self.config.invalid_rows == "skip",
                                 time_unit=self.config.time_unit,
-                                named=self._named)
+                                named=self._named, mu_gaps=True)
         # a refused call (a sequence's time going back) leaves every filter as it was; the
         # summary counts a call only once its rows are estimated
         saved = None if self._filters is None else (dict(self._filters.states),

@@ -646,3 +646,32 @@ def test_runs_one_after_another_without_run_ids_are_refused_by_both_commands(
         assert len(err) == 1 and "go back in time (column 't') at 1 place(s)" in err[0] \
             and "needs a run_id column" in err[0], err
         assert not out.exists()
+
+
+def test_rows_without_a_reference_friction_are_estimated_and_not_scored(
+        small_run: Path, log: Path, tmp_path: Path, capsys) -> None:
+    # a reference measured now and then: until stop 55 the log was refused at its first gap
+    # with the hint to skip such rows, which would have left them unestimated
+    full, gaps = tmp_path / "full.parquet", tmp_path / "gaps.parquet"
+    rows = pd.read_csv(log)
+    rows.loc[rows.index % 3 == 0, "mu"] = np.nan
+    holes = tmp_path / "holes.csv"
+    rows.to_csv(holes, index=False)
+    summ = tmp_path / "s.json"
+    assert main(["estimate", str(small_run), "--data", str(log), "--out", str(full),
+                 "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["estimate", str(small_run), "--data", str(holes), "--out", str(gaps),
+                 "--summary", str(summ), "--quiet"]) == 0
+    known = rows["mu"].notna().to_numpy()
+    assert f"against the log's mu (its {known.sum():,} rows with one): per sample MAE" in \
+        capsys.readouterr().out
+    a, b = pd.read_parquet(full), pd.read_parquet(gaps)
+    assert a[list(COLUMNS)].equals(b[list(COLUMNS)]) and b["mu"].isna().sum() == (~known).sum()
+    s = json.loads(summ.read_text())
+    assert s["rows"] == len(rows) and s["rows_scored"] == known.sum()
+    mae = np.abs(a["mu_mean"] - a["mu"])[known].mean()
+    assert s["mae"] == pytest.approx(mae, rel=1e-12)
+    # a log to train on still needs its friction on every row
+    assert main(["train", str(holes), "--out", str(tmp_path / "run"), "--steps", "5"]) == 2
+    assert "column 'mu': value nan is not a finite number" in capsys.readouterr().err

@@ -319,3 +319,31 @@ def test_a_row_without_the_name_of_its_sequence_is_found_both_ways() -> None:
     with pytest.raises(ValueFault, match=r"row 2, column 'wheel': .*runs per wheel, .*"
                                          r"--fuse vehicle"):
         check_named(holes.drop(columns="run_id"), ("run_id", "wheel"), "log.csv")
+
+
+def test_a_log_to_estimate_may_lack_its_reference_friction_on_some_rows() -> None:
+    # mu only scores a log's estimates: a row without it is estimated (mu_gaps), while a
+    # table to train on, or a value there that is wrong, is refused as ever
+    from rfe_pyro.data.io import validate_table, value_faults
+
+    df = _table(12)
+    df.loc[[1, 4], "mu"] = np.nan
+    with pytest.raises(DataError, match=r"row 2, column 'mu': value nan is not a finite"):
+        validate_table(df, "t.csv")
+    out = validate_table(df, "t.csv", mu_gaps=True)
+    assert out["mu"].isna().sum() == 2 and out["mu"].dtype == np.float64
+    assert value_faults(df, mu_gaps=True) == {}
+    assert list(value_faults(df)) == ["mu not a finite number"]
+    for bad, fault, says in ((np.inf, "mu not a finite number", "is not a finite number"),
+                             (-0.2, "mu <= 0", "must be > 0")):
+        wrong = df.copy()
+        wrong.loc[7, "mu"] = bad
+        with pytest.raises(DataError, match=rf"row 8, column 'mu': value {bad!r} {says}; a "
+                                            "missing value is a row without one"):
+            validate_table(wrong, "t.csv", mu_gaps=True)
+        found = value_faults(wrong, mu_gaps=True)
+        assert list(found) == [fault] and np.flatnonzero(found[fault]).tolist() == [7]
+    text = df.astype({"mu": object})
+    text.loc[7, "mu"] = "abc"
+    with pytest.raises(DataError, match=r"row 8, column 'mu': value 'abc' is not a finite"):
+        validate_table(text, "t.csv", mu_gaps=True)

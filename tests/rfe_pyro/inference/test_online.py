@@ -216,3 +216,15 @@ def test_a_wheel_written_two_ways_is_warned_of_as_by_rfe_estimate(small_run: Pat
     _streamed(est, cased)
     (w,) = [w for w in est.warnings() if w.kind == "alike_names"]
     assert "(wheel 'FL' / 'fl' in run_id " in w.text
+
+
+def test_rows_without_a_reference_friction_are_answered_and_not_scored(small_run: Path,
+                                                                       stream) -> None:
+    full = OnlineEstimator.from_run(small_run)
+    want = _streamed(full, stream)
+    holes = stream.copy()
+    holes.loc[holes.index % 2 == 0, "mu"] = np.nan
+    est = OnlineEstimator.from_run(small_run)
+    got = _streamed(est, holes)
+    assert got.drop(columns="mu").equals(want.drop(columns="mu"))
+    assert est.summary.to_dict()["rows_scored"] == holes["mu"].notna().sum() < len(holes)
