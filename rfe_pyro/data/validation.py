@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import shlex
@@ -180,7 +181,11 @@ _TIME_STAMP = re.compile(r"^\s*(\d{4}-\d{2}-\d{2}[T ])?\d{1,2}:\d{2}(:\d{2}([.,]
 
 
 def _not_a_number_hint(column: str, value: object) -> str:
-    """What a text value that is not a number looks like, with the fix ("" for none)."""
+    """What a text value that is not a number looks like, with the fix ("" for none); a
+    missing friction, what needs it on every row."""
+    if column == "mu" and isinstance(value, float) and math.isnan(value):
+        return ("; training, evaluating and fitting the fusion need the friction on every row "
+                "(rfe estimate reads a log with gaps in mu and scores the rows that have it)")
     if not isinstance(value, str):
         return ""
     if DECIMAL_COMMA.match(value):

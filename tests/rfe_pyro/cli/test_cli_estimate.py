@@ -674,4 +674,5 @@ def test_rows_without_a_reference_friction_are_estimated_and_not_scored(
     assert s["mae"] == pytest.approx(mae, rel=1e-12)
     # a log to train on still needs its friction on every row
     assert main(["train", str(holes), "--out", str(tmp_path / "run"), "--steps", "5"]) == 2
-    assert "column 'mu': value nan is not a finite number" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "column 'mu': value nan is not a finite number; training, evaluating" in err
