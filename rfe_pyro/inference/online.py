@@ -129,7 +129,8 @@ class OnlineEstimator:
 
     def update(self, rows: pd.DataFrame | Mapping[str, object]) -> pd.DataFrame:
         """Estimate ``rows`` (a frame, or a mapping of column to a value or values: one
-        instant's wheels, or more rows in time order), carrying every sequence's filter on:
+        instant's wheels, or more rows in time order; a single value, such as the instant's
+        ``t``, holds for every row), carrying every sequence's filter on:
         a frame of the columns ``rfe estimate`` writes, a row per row given. Rows are checked
         as a log's are (a refusal raises :class:`~rfe_pyro.data.validation.DataError` naming
         the call's row and column, and leaves the filters as they were)."""
@@ -172,12 +173,15 @@ class OnlineEstimator:
 
 
 def _frame(rows: Mapping[str, object], call: int) -> pd.DataFrame:
-    """A mapping of column to a value or values as a frame; refused by name where its
-    columns' lengths differ."""
-    values = {k: np.atleast_1d(v) for k, v in rows.items()}
-    lengths = {k: len(v) for k, v in values.items()}
+    """A mapping of column to a value or values as a frame: a single value (an instant's
+    ``t``, the vehicle's ``run_id``) holds for every row of the others; refused by name where
+    the arrays' lengths differ."""
+    arrays = {k: np.asarray(v) for k, v in rows.items()}
+    lengths = {k: len(v) for k, v in arrays.items() if v.ndim > 0}
     if len(set(lengths.values())) > 1:
         raise DataError(f"update {call}: the columns hold different numbers of values ("
                         + ", ".join(f"{k} {n}" for k, n in lengths.items())
-                        + "); give one value per column for one row, or equal-length arrays")
-    return pd.DataFrame(values)
+                        + "); give one value per column for one row, a single value for "
+                          "every row (t, run_id), or equal-length arrays")
+    n = next(iter(lengths.values()), 1)
+    return pd.DataFrame({k: np.repeat(v, n) if v.ndim == 0 else v for k, v in arrays.items()})

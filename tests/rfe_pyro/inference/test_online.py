@@ -146,8 +146,17 @@ def test_one_row_as_a_mapping_and_what_does_not_apply(small_run: Path, stream) -
             wheel_columns=WheelColumns("{name}_{wheel}", ("FL", "FR"))))
     assert est.warnings() == []
     with pytest.raises(DataError, match=r"update 3: the columns hold different numbers of "
-                                        r"values \(t 2, wheel 1"):
-        est.update({**row, "t": [1.0, 1.01]})
+                                        r"values \(t 2, wheel 3\); .*a single value for "):
+        est.update({**row, "t": [1.0, 1.01], "wheel": ["FL", "FR", "RL"]})
+    # an instant's wheels as arrays, its time and run once: the values hold for every row
+    times = stream["t"].unique()
+    instant = stream[stream["t"] == times[1]]
+    given = {c: instant[c].to_numpy() for c in ("wheel", "kappa", "alpha", "Fz", "Fx", "Fy")}
+    by_map = OnlineEstimator.from_run(small_run).update(
+        {**given, "t": float(times[1]), "run_id": int(instant["run_id"].iloc[0])})
+    by_frame = OnlineEstimator.from_run(small_run).update(instant)
+    for c in ("run_id", "t", "wheel", *PER_SAMPLE, *FUSED):
+        assert np.array_equal(by_map[c].to_numpy(), by_frame[c].to_numpy()), c
     # built from parts without states: its note says so, not that a run lacks them
     run = load_run(small_run)
     parts = OnlineEstimator(run.model, run.guide, tuple(run.config["model"]["observe"]))
