@@ -97,6 +97,10 @@ class Registry:
         if bad:
             raise ValueError(f"{self.kind} {name!r} has no argument(s) {', '.join(bad)}; "
                              f"it takes {', '.join(known) or 'none'}")
+        for k, v in args.items():  # the kind of value its default says (parse_part gives
+            if (kind := _kind_of(known[k])) and not _is_kind(v, kind):  # text it cannot read)
+                raise ValueError(f"{self.kind} {name!r}: {k} must be {kind} (its default is "
+                                 f"{json.dumps(known[k])}), got {_shown(v)}")
         try:
             json.dumps(dict(args))
         except TypeError as exc:
@@ -127,6 +131,31 @@ class Registry:
         """The module:qualname of a user part (None for a built-in)."""
         e = self.entry(name)
         return None if e.builtin else e.import_path
+
+
+def _kind_of(default: Any) -> str | None:
+    """What kind of value an argument with this default takes: "true or false", "a whole
+    number" (a count: components, bins), "a number", or None where the default does not say
+    (None, text, lists)."""
+    if isinstance(default, bool):
+        return "true or false"
+    if isinstance(default, int):
+        return "a whole number"
+    return "a number" if isinstance(default, float) else None
+
+
+def _is_kind(value: Any, kind: str) -> bool:
+    if isinstance(value, bool) or kind == "true or false":
+        return isinstance(value, bool) and kind == "true or false"
+    return isinstance(value, int) or (kind == "a number" and isinstance(value, float))
+
+
+def _shown(value: Any) -> str:
+    """A value as it is written in a part's text (JSON where it is JSON)."""
+    try:
+        return json.dumps(value)
+    except TypeError:
+        return repr(value)
 
 
 def _value(text: str) -> Any:

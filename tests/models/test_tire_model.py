@@ -101,6 +101,18 @@ def test_bad_specs_are_refused(tire) -> None:
         ModelSpec(prior="laplace")
     with pytest.raises(ValueError, match="has no argument.*hihg.*it takes loc, scale, low, high"):
         ModelSpec(prior="truncnormal", prior_args={"hihg": 1.2})
+    # a value of another kind than its default's, named before the part is built (a word
+    # for a number had been a TypeError from inside the prior, 3.5 mixture components built)
+    with pytest.raises(ValueError, match=r"prior 'state': min_scale must be a number \(its "
+                                         r"default is 0.02\), got \"abc\""):
+        ModelSpec(prior="state", prior_args={"min_scale": "abc"})
+    with pytest.raises(ValueError, match="population_mix must be true or false .*got 1$"):
+        ModelSpec(prior="state", prior_args={"population_mix": 1})
+    with pytest.raises(ValueError, match="components must be a whole number .*got 3.5$"):
+        GuideSpec("mixture", guide_args={"components": 3.5})
+    with pytest.raises(ValueError, match="slip_noise must be a number .*got true$"):
+        ModelSpec(decoder="hybrid", decoder_args={"slip_noise": True})
+    ModelSpec(prior="truncnormal", prior_args={"low": 0, "high": 1})  # an int for a float
     with pytest.raises(ValueError, match="no Gaussian kernel"):
         build_guide(GuideSpec("bounded"), norm := Normalizer(2),
                     build_model(ModelSpec(prior="beta"), norm).prior, LabelSigma())
