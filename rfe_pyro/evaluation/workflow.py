@@ -59,8 +59,11 @@ def run_data(run: LoadedRun, data: str | Path | None = None, columns: dict | Non
                                None)
         if paths["test"] is None:
             raise DataError(f"{data}: no test.parquet or test.csv in this folder")
-    else:
+    elif Path(data).is_file():
         paths = {"test": Path(data), "train": None, "meta": None}
+    else:
+        raise DataError(f"--data {data}: no such file or folder (give a dataset folder with "
+                        "test.parquet or test.csv, or one .parquet or .csv file)")
 
     def load(p: Path) -> pd.DataFrame:
         return load_table(p, columns, require, unit)

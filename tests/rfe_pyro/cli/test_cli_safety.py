@@ -179,6 +179,13 @@ CASES = [
     Case("CSV duplicate column names", ["train", "x.csv", "--out", "new"], 2,
          "duplicate column", lambda ws: (ws / "x.csv").write_text(
              "kappa,alpha,Fz,Fx,Fy,mu,Fx\n0,0,4000,0,0,0.5,0\n")),
+    # data that is not there (until stop 55 an internal error, FileNotFoundError)
+    Case("evaluate --data that is not there", ["evaluate", "r", "--data", "nothere.csv",
+                                               "--out", "new"], 2,
+         "--data nothere.csv: no such file or folder"),
+    Case("reference --data that is not there", ["reference", "r", "--data", "nothere",
+                                                "--out", "new"], 2,
+         "--data nothere: no such file or folder"),
     # runs that cannot be trusted
     Case("evaluate --max-rows 0", ["evaluate", "r", "--max-rows", "0", "--out", "e"], 2,
          "max_rows"),
