@@ -11,8 +11,11 @@ what they share. Here: the parser, which builds only the options of the command 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import signal
 import sys
-from collections.abc import Sequence
+import threading
+from collections.abc import Iterator, Sequence
 
 from rfe_pyro.cli.common import COMMANDS, CLIError, Help, StepFailed
 
@@ -59,7 +62,32 @@ def _command_in(argv: Sequence[str]) -> str:
 
 #: exit code for a user's mistake (as argparse uses), an interrupt (128 + SIGINT) and a
 #: closed output pipe (128 + SIGPIPE)
-EXIT_USAGE, EXIT_INTERRUPT, EXIT_PIPE = 2, 130, 141
+EXIT_USAGE, EXIT_INTERRUPT, EXIT_PIPE, EXIT_TERMINATED = 2, 130, 141, 143
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``timeout``, ``kill``, a scheduler's or CI's cancel) raised where the command
+    is, so that it stops as Ctrl-C stops it: every output under construction removed and
+    its workers stopped. Python's default for SIGTERM ends the process at once, which left
+    the hidden folder being built beside the target (a paper-scale run's: hundreds of MB)."""
+
+
+def _terminate(signum: int, frame: object) -> None:
+    raise Terminated
+
+
+@contextlib.contextmanager
+def _sigterm_stops() -> Iterator[None]:
+    """SIGTERM raises :class:`Terminated` while a command runs (the handler as it was after:
+    ``main`` called from Python, as the tests do, leaves its process's handler alone)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # only the main thread may set a handler
+        return
+    previous = signal.signal(signal.SIGTERM, _terminate)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
@@ -82,19 +110,25 @@ def _resume_hint(args: argparse.Namespace) -> str:
     return f" (continue with: rfe train --resume {run})"
 
 
+def _run(args: argparse.Namespace) -> None:
+    if args.command == "tire" and args.tir is None:
+        from rfe_pyro.physics.tir import default_tire_path
+
+        args.tir = default_tire_path()
+    args.func(args)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; a user's mistake prints one line and returns 2, a diverged fit 1,
-    Ctrl-C 130; tracebacks only with ``--debug``."""
+    Ctrl-C 130, SIGTERM 143 (both leaving every output as it was); tracebacks only with
+    ``--debug``."""
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser(_command_in(argv)).parse_args(argv)
     from rfe_pyro.inference.train_config import TrainingError
 
     try:
-        if args.command == "tire" and args.tir is None:
-            from rfe_pyro.physics.tir import default_tire_path
-
-            args.tir = default_tire_path()
-        args.func(args)
+        with _sigterm_stops():
+            _run(args)
     except _user_errors() as exc:
         if args.debug:
             raise
@@ -118,12 +152,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         except (AttributeError, OSError, ValueError):
             pass
         return EXIT_PIPE
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         if args.debug:
             raise
-        print(f"interrupted: rfe {args.command} stopped; nothing was replaced"
+        how = "terminated (SIGTERM)" if isinstance(exc, Terminated) else "interrupted"
+        print(f"{how}: rfe {args.command} stopped; nothing was replaced"
               + _resume_hint(args), file=sys.stderr)
-        return EXIT_INTERRUPT
+        return EXIT_TERMINATED if isinstance(exc, Terminated) else EXIT_INTERRUPT
     except Exception as exc:  # noqa: BLE001 - a bug: one line here, the traceback with --debug
         if args.debug:
             raise
