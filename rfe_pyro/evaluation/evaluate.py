@@ -21,6 +21,7 @@ from rfe_pyro.data.state_range import StateRange
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.evaluation import metrics as M
 from rfe_pyro.evaluation.references import References, compute_references, references_key
+from rfe_pyro.fields import check_kinds
 from rfe_pyro.inference.predict import force_pit, posterior_at_truth, predict
 from rfe_pyro.physics.tir import TireParams
 from rfe_pyro.references.oracle import oracle_prior_range
@@ -44,6 +45,7 @@ class EvalConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
+        check_kinds(self)  # a value of another kind is named before it is compared
         if self.max_rows < 10:
             raise ValueError("max_rows must be >= 10")
         if self.grid_size < 21:

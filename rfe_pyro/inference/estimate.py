@@ -34,6 +34,7 @@ from rfe_pyro.data.validation import (
     check_time_step,
 )
 from rfe_pyro.data.wide import WheelColumns
+from rfe_pyro.fields import check_kinds
 from rfe_pyro.inference.fusion import FilterState, FusionConfig, fuse
 from rfe_pyro.inference.predict import SUMMARY_COLUMNS, posterior_summary
 from rfe_pyro.processes import module_bytes, module_from_bytes, spawn_pool, spawnable
@@ -107,6 +108,7 @@ class EstimateConfig:
     wheel_columns: WheelColumns | None = None
 
     def __post_init__(self) -> None:
+        check_kinds(self)  # a value of another kind is named before it is compared
         if self.chunk_rows < 1:
             raise ValueError("chunk_rows must be >= 1")
         if not all(isinstance(k, str) and k and isinstance(v, str) and v

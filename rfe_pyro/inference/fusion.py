@@ -34,6 +34,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from rfe_pyro.fields import check_kinds
+
 __all__ = ["FusionConfig", "FilterState", "fuse", "filtered", "sample_step", "FUSION_TAUS"]
 
 #: quantile levels of the fused posterior written per row
@@ -74,6 +76,7 @@ class FusionConfig:
     temper_rate_hz: float = 100.0
 
     def __post_init__(self) -> None:
+        check_kinds(self)  # a value of another kind is named before it is compared
         if self.drift < 0 or self.hazard < 0 or self.floor < 0:
             raise ValueError("drift, hazard and floor must be >= 0")
         if not 0 < self.temper <= 1:

@@ -31,6 +31,7 @@ from torch import nn
 
 from rfe_pyro.data.tensors import run_codes
 from rfe_pyro.data.validation import DataError, check_time_order, check_time_step
+from rfe_pyro.fields import check_kinds
 from rfe_pyro.inference.estimate import (
     FUSE_BY,
     alike_names,
@@ -60,6 +61,7 @@ class FusionCandidates:
     floor: tuple[float, ...] = (0.0, 0.02, 0.04, 0.07, 0.1, 0.15)
 
     def __post_init__(self) -> None:
+        check_kinds(self)  # a value of another kind is named before it is compared
         for name in ("temper", "drift", "hazard", "floor"):
             values = getattr(self, name)
             if not values:

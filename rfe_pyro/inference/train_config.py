@@ -6,6 +6,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from rfe_pyro.fields import check_kinds
+
 __all__ = ["TrainConfig", "TrainingError", "ELBOS", "VALIDATE_ON", "GUIDE_REFITS", "GUIDE_STATES",
            "GUIDE_STARTS", "RESTART_SEED", "ADAPTIVE_EVERY", "ADAPTIVE_SEED"]
 
@@ -129,6 +131,7 @@ class TrainConfig:
     guide_restarts: int = 1
 
     def __post_init__(self) -> None:
+        check_kinds(self)  # a value of another kind is named before it is compared
         if self.steps < 1 or self.batch_size < 1 or self.num_particles < 1:
             raise ValueError("steps, batch_size and num_particles must be >= 1")
         if not self.lr > 0:

@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from rfe_pyro.data.tensors import TireData
+from rfe_pyro.fields import check_kinds
 from rfe_pyro.inference.losses import make_elbo
 from rfe_pyro.nets import frozen
 from rfe_pyro.references import diagnostics as D
@@ -65,6 +66,7 @@ class ReferenceConfig:
     sbc_range: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
+        check_kinds(self)  # a value of another kind is named before it is compared
         if self.nuts not in NUTS_KINDS or self.workers < 1:
             raise ValueError(f"nuts must be one of {NUTS_KINDS}, and workers >= 1")
         chains, draws = NUTS_DEFAULTS[self.nuts]

@@ -20,6 +20,7 @@ import pandas as pd
 
 from rfe_pyro.data.provenance import cpu_capability
 from rfe_pyro.data.schema import LOW_EXCITATION, WHEELS
+from rfe_pyro.fields import check_kinds
 from rfe_pyro.physics.tir import TireParams, default_tire_path, read_tir
 from rfe_pyro.simulation.maneuvers import MANEUVERS, Program, make_program
 from rfe_pyro.simulation.vehicle import VehicleParams, simulate
@@ -96,6 +97,7 @@ class SimConfig:
     split_counts: dict[str, dict[str, int]] | None = None
 
     def __post_init__(self) -> None:
+        check_kinds(self)  # a value of another kind is named before it is compared
         if self.scale not in SPLITS:
             raise ValueError(f"scale must be one of {sorted(SPLITS)}, got {self.scale!r}")
         if self.split_counts is not None:

@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from rfe_pyro.fields import check_kinds
 from rfe_pyro.physics.magic_formula import magic_formula
 from rfe_pyro.physics.tir import TireParams
 
@@ -48,6 +49,7 @@ class TrailerConfig:
     surfaces: dict[str, float] = field(default_factory=lambda: dict(SURFACES))
 
     def __post_init__(self) -> None:
+        check_kinds(self)  # a value of another kind is named before it is compared
         if not 10.0 <= self.rate <= 1000.0 or self.speed <= 0 or self.sweeps < 1:
             raise ValueError("trailer: rate in [10, 1000] Hz, speed > 0 and sweeps >= 1")
         if not 0 < self.peak_slip[0] < self.peak_slip[1] <= 1:
