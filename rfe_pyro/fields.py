@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import numbers
+import os
 import types
 import typing
 from functools import cache
@@ -43,7 +44,8 @@ def _fits(value: object, kinds: frozenset[type]) -> bool:
         return int in kinds or float in kinds
     if isinstance(value, numbers.Real):
         return float in kinds
-    return isinstance(value, str) and str in kinds
+    # a path where text is declared (a tire file's): what the field's users read it with
+    return isinstance(value, str | os.PathLike) and str in kinds
 
 
 def _say(kinds: frozenset[type]) -> str:
@@ -57,7 +59,8 @@ def _say(kinds: frozenset[type]) -> str:
 def check_kinds(config: object) -> None:
     """Refuse a field of the dataclass instance ``config`` whose value is not of its declared
     simple type (an int where a float is declared is a number; a bool is no number; numpy's
-    scalars count as Python's), naming the class, the field, the kind and the value."""
+    scalars count as Python's; a path is text), naming the class, the field, the kind and
+    the value."""
     for name, kinds in _field_kinds(type(config)).items():
         value = getattr(config, name)
         if not _fits(value, kinds):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -33,7 +34,8 @@ class _Toy:
 def test_values_of_their_kind_pass_numpy_scalars_included() -> None:
     _Toy()
     _Toy(count=np.int64(4), rate=2, on=np.True_, limit=7, parts=("anything",))
-    _Toy(rate=np.float32(0.25), limit=None)
+    _Toy(rate=np.float32(0.25), limit=None, name=Path("tires/front.tir"))  # a path is text
+    SimConfig(tire_front=Path("front.tir"))  # as a notebook gives it (read when simulating)
 
 
 @pytest.mark.parametrize(("field", "value", "says"), [
