@@ -46,10 +46,12 @@ def _run_identity(run: Path) -> dict[str, str]:
                        "guide.pt); give a folder written by rfe train") from None
 
 
-def _fitted_fusion(path: Path, run: Path):
-    """The chosen settings of ``rfe fusion-fit``'s file, refused when it is not one or was
-    fitted for another run (its settings are only honest for the estimator they were fitted
-    with)."""
+def _fitted_fusion(path: Path, run: Path, fuse: str | None):
+    """The chosen settings of ``rfe fusion-fit``'s file and the fusion they were fitted for
+    (``fuse``: the one asked for, None for the fit's own), refused when it is not one, was
+    fitted for another run or for another fusion (its settings are only honest for the
+    estimator and the filter they were fitted with: a filter per vehicle fuses four wheels'
+    samples, so its temper is chosen for four times the evidence of a wheel's)."""
     from rfe_pyro.inference.fusion_fit import FusionFit
 
     try:
@@ -64,7 +66,15 @@ def _fitted_fusion(path: Path, run: Path):
         raise CLIError(f"--fusion {path}: was fitted for another estimator than {run} "
                        f"(run {d.get('run', '?')}); fit it for this one with rfe fusion-fit "
                        f"{run}")
-    return fit.best
+    fitted = d.get("fuse", "wheel")  # every fit has recorded it (fusion-fit's default wheel)
+    if fuse is not None and fuse != fitted:
+        raise CLIError(f"--fusion {path}: its settings were fitted with --fuse {fitted}, and "
+                       f"this estimate asks for --fuse {fuse}; leave --fuse out (the fit's "
+                       f"own is the default), or fit the fusion with rfe fusion-fit {run} "
+                       f"--fuse {fuse}" if fuse != "none" else
+                       f"--fusion {path}: with --fuse none nothing is fused; leave --fuse "
+                       f"out to fuse with the fit's settings (--fuse {fitted})")
+    return fit.best, fitted
 
 
 def _add_wheel_flags(parser: argparse.ArgumentParser, how: str) -> None:
@@ -126,7 +136,8 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
     figures = None if args.plot is None else _figure_targets(jobs, args.plot, batch, args.force)
     if args.summary is not None:
         check_file_target(args.summary, "--summary", args.force)
-    base = _fitted_fusion(args.fusion, args.run) if args.fusion is not None else FusionConfig()
+    base, args.fuse = ((_fitted_fusion(args.fusion, args.run, args.fuse))
+                       if args.fusion is not None else (FusionConfig(), args.fuse or "wheel"))
     given = {k: getattr(args, k) for k in _FILTER_FLAGS if getattr(args, k) is not None}
     columns = parse_column_map(args.columns)
     try:
@@ -407,9 +418,9 @@ def add_estimate(sub) -> None:
                     "output named after its log")
     es.add_argument("--out-format", choices=("parquet", "csv"),
                     help="with several logs: the outputs' format (default: each log's own)")
-    es.add_argument("--fuse", choices=tuple(FUSE_BY), default="wheel",
+    es.add_argument("--fuse", choices=tuple(FUSE_BY), default=None,
                     help="one filter per run and wheel, per run (all wheels share the road), "
-                    "or no fusion")
+                    "or no fusion (default: wheel, or the one --fusion was fitted with)")
     es.add_argument("--fusion", type=Path, metavar="FIT.json",
                     help="the filter's settings chosen by rfe fusion-fit for this run (the "
                     "flags below override single settings)")

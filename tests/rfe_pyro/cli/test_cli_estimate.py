@@ -96,6 +96,28 @@ def test_fusion_fit_writes_the_settings_that_estimate_uses(small_run: Path, log:
     assert json.loads(e.read_text())["data"] == str(log)
 
 
+def test_a_fit_per_vehicle_fuses_per_vehicle_and_refuses_another_fusion(
+        small_run: Path, log: Path, tmp_path: Path, capsys) -> None:
+    # its temper was chosen for four wheels' samples a filter: applied per wheel it had
+    # been used silently (the demo's run on one test run: fused coverage 86.6 against 98.5 %)
+    fit = tmp_path / "vehicle.json"
+    assert main(["fusion-fit", str(small_run), "--out", str(fit), "--fuse", "vehicle",
+                 "--quiet", *_GRID]) == 0
+    a, b = tmp_path / "a.parquet", tmp_path / "b.parquet"
+    base = ["estimate", str(small_run), "--data", str(log), "--fusion", str(fit), "--quiet"]
+    assert main([*base, "--out", str(a)]) == 0  # the fit's own fusion, unasked
+    assert main([*base, "--out", str(b), "--fuse", "vehicle"]) == 0
+    ea, eb = pd.read_parquet(a), pd.read_parquet(b)
+    assert np.array_equal(ea["mu_fused_mean"], eb["mu_fused_mean"])
+    capsys.readouterr()
+    c = tmp_path / "c.parquet"
+    assert main([*base, "--out", str(c), "--fuse", "wheel"]) == 2
+    assert ("its settings were fitted with --fuse vehicle, and this estimate asks for --fuse "
+            "wheel") in capsys.readouterr().err and not c.exists()
+    assert main([*base, "--out", str(c), "--fuse", "none"]) == 2
+    assert "with --fuse none nothing is fused" in capsys.readouterr().err and not c.exists()
+
+
 def test_fusion_fit_refusals(small_run: Path, log: Path, tmp_path: Path, capsys) -> None:
     fit = tmp_path / "fit.json"
     assert main(["fusion-fit", str(small_run), "--out", str(fit), "--quiet", *_GRID]) == 0
