@@ -27,15 +27,20 @@ def test_sigterm_mid_simulation_leaves_the_old_dataset_and_no_half_built_one(
     p = subprocess.Popen([*_RFE, "simulate", "--scale", "small", "--seed", "3", "--out",
                           str(old), "--force", "--quiet"], cwd=tmp_path,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    deadline = time.monotonic() + 120
-    while not list(tmp_path.glob(".data.building-*")):
-        assert p.poll() is None, p.communicate()
-        assert time.monotonic() < deadline, "no folder being built after 120 s"
-        time.sleep(0.1)
-    time.sleep(2.0)  # into the simulation
-    assert p.poll() is None, "the simulation ended before it could be stopped"
-    os.kill(p.pid, signal.SIGTERM)  # the command alone, as timeout and kill send it
-    _, err = p.communicate(timeout=120)
+    try:
+        deadline = time.monotonic() + 120
+        while not list(tmp_path.glob(".data.building-*")):
+            assert p.poll() is None, p.communicate()
+            assert time.monotonic() < deadline, "no folder being built after 120 s"
+            time.sleep(0.1)
+        time.sleep(2.0)  # into the simulation
+        assert p.poll() is None, "the simulation ended before it could be stopped"
+        os.kill(p.pid, signal.SIGTERM)  # the command alone, as timeout and kill send it
+        _, err = p.communicate(timeout=120)
+    finally:  # a failed check leaves no simulation running behind the suite
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
     assert p.returncode == 143, err.decode()
     assert "terminated (SIGTERM): rfe simulate stopped; nothing was replaced" in err.decode()
     # the check can fail: Python's default for SIGTERM left .data.building-* (and .data.lock)
