@@ -13,7 +13,7 @@ from functools import cache
 
 import numpy as np
 
-__all__ = ["check_kinds"]
+__all__ = ["check_kinds", "fits", "say"]
 
 #: the simple types whose values are checked; fields of other types (tuples, parts,
 #: mappings) are left to their own checks
@@ -35,7 +35,9 @@ def _field_kinds(cls: type) -> dict[str, frozenset[type]]:
     return out
 
 
-def _fits(value: object, kinds: frozenset[type]) -> bool:
+def fits(value: object, kinds: frozenset[type]) -> bool:
+    """Whether ``value`` is of one of the simple types ``kinds`` (as :func:`check_kinds`
+    reads them; also a part's argument against its default's type)."""
     if value is None:
         return type(None) in kinds
     if isinstance(value, bool | np.bool_):
@@ -48,7 +50,8 @@ def _fits(value: object, kinds: frozenset[type]) -> bool:
     return isinstance(value, str | os.PathLike) and str in kinds
 
 
-def _say(kinds: frozenset[type]) -> str:
+def say(kinds: frozenset[type]) -> str:
+    """The kinds in words: "a whole number", "a number", "true or false", "text", "None"."""
     words = [w for t, w in ((bool, "true or false"), (float, "a number"),
                             (str, "text"), (type(None), "None")) if t in kinds]
     if int in kinds and float not in kinds:
@@ -63,6 +66,6 @@ def check_kinds(config: object) -> None:
     the value."""
     for name, kinds in _field_kinds(type(config)).items():
         value = getattr(config, name)
-        if not _fits(value, kinds):
-            raise ValueError(f"{type(config).__name__}.{name} must be {_say(kinds)}, "
+        if not fits(value, kinds):
+            raise ValueError(f"{type(config).__name__}.{name} must be {say(kinds)}, "
                              f"got {value!r}")

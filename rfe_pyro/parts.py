@@ -17,6 +17,8 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from rfe_pyro.fields import fits, say
+
 __all__ = ["Registry", "PartEntry", "parse_part", "format_part"]
 
 
@@ -98,9 +100,10 @@ class Registry:
             raise ValueError(f"{self.kind} {name!r} has no argument(s) {', '.join(bad)}; "
                              f"it takes {', '.join(known) or 'none'}")
         for k, v in args.items():  # the kind of value its default says (parse_part gives
-            if (kind := _kind_of(known[k])) and not _is_kind(v, kind):  # text it cannot read)
-                raise ValueError(f"{self.kind} {name!r}: {k} must be {kind} (its default is "
-                                 f"{json.dumps(known[k])}), got {_shown(v)}")
+            kinds = _default_kinds(known[k])  # text it cannot read)
+            if kinds and not fits(v, kinds):
+                raise ValueError(f"{self.kind} {name!r}: {k} must be {say(kinds)} (its default "
+                                 f"is {json.dumps(known[k])}), got {_shown(v)}")
         try:
             json.dumps(dict(args))
         except TypeError as exc:
@@ -133,21 +136,11 @@ class Registry:
         return None if e.builtin else e.import_path
 
 
-def _kind_of(default: Any) -> str | None:
-    """What kind of value an argument with this default takes: "true or false", "a whole
-    number" (a count: components, bins), "a number", or None where the default does not say
-    (None, text, lists)."""
-    if isinstance(default, bool):
-        return "true or false"
-    if isinstance(default, int):
-        return "a whole number"
-    return "a number" if isinstance(default, float) else None
-
-
-def _is_kind(value: Any, kind: str) -> bool:
-    if isinstance(value, bool) or kind == "true or false":
-        return isinstance(value, bool) and kind == "true or false"
-    return isinstance(value, int) or (kind == "a number" and isinstance(value, float))
+def _default_kinds(default: Any) -> frozenset[type] | None:
+    """The kind of value an argument with this default takes (a count's default is a whole
+    number, a scale's a number, a switch's true or false), or None where the default does
+    not say (None, text, lists)."""
+    return frozenset({type(default)}) if type(default) in (bool, int, float) else None
 
 
 def _shown(value: Any) -> str:

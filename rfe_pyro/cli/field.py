@@ -67,13 +67,14 @@ def _fitted_fusion(path: Path, run: Path, fuse: str | None):
                        f"(run {d.get('run', '?')}); fit it for this one with rfe fusion-fit "
                        f"{run}")
     fitted = d.get("fuse", "wheel")  # every fit has recorded it (fusion-fit's default wheel)
+    if fuse == "none":
+        raise CLIError(f"--fusion {path}: with --fuse none nothing is fused; leave --fuse out "
+                       f"to fuse with the fit's settings (--fuse {fitted})")
     if fuse is not None and fuse != fitted:
         raise CLIError(f"--fusion {path}: its settings were fitted with --fuse {fitted}, and "
                        f"this estimate asks for --fuse {fuse}; leave --fuse out (the fit's "
                        f"own is the default), or fit the fusion with rfe fusion-fit {run} "
-                       f"--fuse {fuse}" if fuse != "none" else
-                       f"--fusion {path}: with --fuse none nothing is fused; leave --fuse "
-                       f"out to fuse with the fit's settings (--fuse {fitted})")
+                       f"--fuse {fuse}")
     return fit.best, fitted
 
 
@@ -136,7 +137,7 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
     figures = None if args.plot is None else _figure_targets(jobs, args.plot, batch, args.force)
     if args.summary is not None:
         check_file_target(args.summary, "--summary", args.force)
-    base, args.fuse = ((_fitted_fusion(args.fusion, args.run, args.fuse))
+    base, args.fuse = (_fitted_fusion(args.fusion, args.run, args.fuse)
                        if args.fusion is not None else (FusionConfig(), args.fuse or "wheel"))
     given = {k: getattr(args, k) for k in _FILTER_FLAGS if getattr(args, k) is not None}
     columns = parse_column_map(args.columns)

@@ -259,10 +259,10 @@ def _plain(name: object) -> object:
 def alike_names(sequences: Mapping[tuple, tuple[str, ...]]) -> list[dict[str, list]]:
     """The sequences (``{key: the columns that name it}``, as :func:`sequences` gives them)
     whose names differ only in case or in spaces around them, each group as
-    ``{column: [its names]}`` for the columns whose names differ: a wheel written "FL" on
-    some rows and "FL " or "fl" on others (a logger's export, a hand edit) is filtered as two
-    wheels, each on part of the samples at a wrong step between them (the demo's run on a
-    test run with every seventh row's wheel in lower case: fused MAE 0.068 against 0.065)."""
+    ``{column: [its names]}`` (one name where the group's agree, e.g. its run_id): a wheel
+    written "FL" on some rows and "FL " or "fl" on others (a logger's export, a hand edit) is
+    filtered as two wheels, each on part of the samples (the demo's run on a test run with
+    every seventh row's wheel in lower case: fused MAE 0.068 against 0.065)."""
     groups: dict[tuple, list[tuple]] = {}
     for key, cols in sequences.items():
         norm = tuple(v.strip().casefold() if isinstance(v, str) else v for v in key)

@@ -174,12 +174,7 @@ def log_sequences(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
                   "coverage_90": float(((out["mu_q05"] <= y) & (y <= out["mu_q95"])).mean())}
     keys, groups = sequences(df, FUSE_BY[fuse])
     if alike := alike_names(dict.fromkeys(groups, tuple(keys))):
-        text, columns = alike_text(alike)
-        raise DataError(f"fitting the fusion: {text}: each way would be fitted as a sequence "
-                        f"of its own, on part of the samples; write each "
-                        f"{' and '.join(columns)} one way throughout the log"
-                        + (" (or fit per vehicle: --fuse vehicle)" if columns == ["wheel"]
-                           else ""))
+        raise DataError(f"fitting the fusion: {alike_text(alike, 'would be fitted')}")
     seqs = []
     for key, idx in groups.items():
         t = (df["t"].to_numpy()[idx] if "t" in df.columns

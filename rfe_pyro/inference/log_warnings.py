@@ -137,10 +137,11 @@ def log_warnings(s: dict, states: StateRange | None, run: str = "the run",
 _ALIKE_SHOWN = 3
 
 
-def alike_text(groups: list[dict[str, list]]) -> tuple[str, list[str]]:
+def alike_text(groups: list[dict[str, list]], done: str = "is filtered") -> str:
     """Groups of names written more than one way (:func:`~rfe_pyro.inference.estimate.
-    alike_names`) in words, ``"4 names are written more than one way, differing only in case
-    or spaces (wheel 'FL' / 'fl' in run_id 10; ...)"``, and the columns whose names differ."""
+    alike_names`) in one sentence with its fix: ``"4 names are written more than one way,
+    differing only in case or spaces (wheel 'FL' / 'fl' in run_id 10; ...): each way
+    {done} as a sequence of its own, ..."``."""
     def group(g: dict[str, list]) -> str:
         differ = [f"{c} " + " / ".join(repr(v) for v in names)
                   for c, names in g.items() if len(names) > 1]
@@ -153,16 +154,15 @@ def alike_text(groups: list[dict[str, list]]) -> tuple[str, list[str]]:
     columns = sorted({c for g in groups for c, names in g.items() if len(names) > 1})
     n = len(groups)
     return (f"{n} {'name is' if n == 1 else 'names are'} written more than one way, differing "
-            f"only in case or spaces ({shown}{more})"), columns
+            f"only in case or spaces ({shown}{more}): each way {done} as a sequence of its "
+            f"own, on part of the samples; write each {' and '.join(columns)} one way "
+            "throughout the log"
+            + (" (or fuse per vehicle: --fuse vehicle)" if columns == ["wheel"] else ""))
 
 
 def _alike(groups: list[dict[str, list]]) -> LogWarning:
     """Sequences named alike but for case or spaces (``EstimateSummary``'s ``alike_names``)."""
-    text, columns = alike_text(groups)
-    return LogWarning("alike_names", "warning", (
-        f"{text}: each way is filtered as a sequence of its own, on part of the samples; "
-        f"write each {' and '.join(columns)} one way throughout the log"
-        + (" (or fuse per vehicle: --fuse vehicle)" if columns == ["wheel"] else "")))
+    return LogWarning("alike_names", "warning", alike_text(groups))
 
 
 def _beyond(s: dict, states: StateRange | None, run: str) -> list[LogWarning]:
