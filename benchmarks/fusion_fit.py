@@ -16,6 +16,7 @@ each friction change of the test runs, how often and how fast the fused mean com
 from __future__ import annotations
 
 import argparse
+import math
 import shlex
 import sys
 from dataclasses import asdict, replace
@@ -29,7 +30,7 @@ from rfe_pyro import load_run
 from rfe_pyro.data.validation import write_section
 from rfe_pyro.evaluation.workflow import run_data
 from rfe_pyro.inference.estimate import log_prior_on
-from rfe_pyro.inference.fusion import FusionConfig, fuse
+from rfe_pyro.inference.fusion import BLOCK, FusionConfig, fuse
 from rfe_pyro.inference.fusion_fit import (
     choose_setting,
     log_sequences,
@@ -41,7 +42,10 @@ from rfe_pyro.inference.fusion_fit import (
 
 #: the filter's built-in settings before they were chosen on validation runs (chosen by hand
 #: on the small dataset's training log), kept as a row to compare with
-PREVIOUS = FusionConfig(temper=0.1, drift=0.05, hazard=0.2, floor=0.0)
+#: (drift 0.05 and hazard 0.2 in the filter before stop 56, which processed one sample's step
+#: per block: the same settings in its units now)
+PREVIOUS = FusionConfig(temper=0.1, drift=0.05 / math.sqrt(BLOCK), hazard=0.2 / BLOCK,
+                        floor=0.0)
 
 
 def change_response(seqs, log_prior: np.ndarray, cfg: FusionConfig) -> dict:
@@ -51,7 +55,7 @@ def change_response(seqs, log_prior: np.ndarray, cfg: FusionConfig) -> dict:
     reached, times = 0, []
     changes = 0
     for q in seqs:
-        mean = fuse(q.log_lik, q.t, log_prior, cfg)[0]["mean"]
+        mean = fuse(q.log_lik, q.t, log_prior, cfg, sources=q.sources)[0]["mean"]
         at = np.flatnonzero(np.abs(np.diff(q.mu)) > 0.01) + 1
         ends = np.append(at[1:], len(q.mu)) if at.size else at
         for a, b in zip(at, ends, strict=True):

@@ -52,6 +52,7 @@ def _fitted_fusion(path: Path, run: Path, fuse: str | None):
     fitted for another run or for another fusion (its settings are only honest for the
     estimator and the filter they were fitted with: a filter per vehicle fuses four wheels'
     samples, so its temper is chosen for four times the evidence of a wheel's)."""
+    from rfe_pyro.inference.fusion import FILTER_VERSION
     from rfe_pyro.inference.fusion_fit import FusionFit
 
     try:
@@ -66,6 +67,13 @@ def _fitted_fusion(path: Path, run: Path, fuse: str | None):
         raise CLIError(f"--fusion {path}: was fitted for another estimator than {run} "
                        f"(run {d.get('run', '?')}); fit it for this one with rfe fusion-fit "
                        f"{run}")
+    if d.get("filter") != FILTER_VERSION:
+        # its drift and hazard were chosen for a filter that processed one sample's step per
+        # block (a wheel's one in eight): this filter would forget eight times as fast
+        raise CLIError(f"--fusion {path}: was fitted for the filter before stop 56, whose "
+                       "process step left out the time within a block, so its drift and "
+                       "hazard mean other rates here; fit it again with rfe fusion-fit "
+                       f"{run} --fuse {d.get('fuse', 'wheel')} --out {path.name}")
     fitted = d.get("fuse", "wheel")  # every fit has recorded it (fusion-fit's default wheel)
     if fuse == "none":
         raise CLIError(f"--fusion {path}: with --fuse none nothing is fused; leave --fuse out "
@@ -434,8 +442,10 @@ def add_estimate(sub) -> None:
                               "so the evidence per second stays)"),
             ("floor", float, "sd of the error a stretch's samples share, added to the fused "
                              "posterior"),
-            ("block", int, "samples per process step of the filter")):
-        es.add_argument(f"--{name}", type=kind, help=f"{text} (default {getattr(d, name)})")
+            ("block", int, "samples per process step of the filter (each step spans "
+                           "the time since the last, so the block trades speed against the "
+                           "process's time resolution, not its rates)")):
+        es.add_argument(f"--{name}", type=kind, help=f"{text} (default {getattr(d, name):.4g})")
     es.add_argument("--chunk-rows", type=int, default=65536, help="rows per chunk")
     es.add_argument("--workers", type=int, default=1, metavar="N",
                     help="with several logs: processes estimating logs side by side, one "
@@ -597,6 +607,7 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
     from rfe_pyro.data.provenance import resolve_data
     from rfe_pyro.data.validation import DataError, ValueFault, atomic_path
     from rfe_pyro.inference.estimate import FUSE_BY, EstimateConfig, check_log_head
+    from rfe_pyro.inference.fusion import FILTER_VERSION
     from rfe_pyro.inference.fusion_fit import (
         FusionCandidates,
         check_fusion_fit,
@@ -683,7 +694,7 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
     best = fit.best_score()
     out = {"run": str(args.run.resolve()), "run_files": identity, "data": source,
            **({"logs": [str(p) for p in logs]} if logs is not None and len(logs) > 1 else {}),
-           "fuse": args.fuse, **fit.to_dict()}
+           "fuse": args.fuse, "filter": FILTER_VERSION, **fit.to_dict()}
     with atomic_path(args.out) as tmp:
         tmp.write_text(json_dumps(out) + "\n")
     b = fit.best
@@ -755,7 +766,8 @@ def add_fusion_fit(sub) -> None:
                     default="wheel", help="filter per run and wheel, or per run")
     for name in ("temper", "drift", "hazard", "floor"):
         ff.add_argument(f"--{name}", type=float, nargs="+",
-                        help=f"candidate values (default {' '.join(map(str, getattr(c, name)))})")
+                        help="candidate values (default "
+                        f"{' '.join(f'{v:.4g}' for v in getattr(c, name))})")
     ff.add_argument("--rule", choices=RULES, default="covering",
                     help="covering: the best log score among settings whose 50 %% and 90 %% "
                     "intervals cover at least nominal (they carry better to other roads); "

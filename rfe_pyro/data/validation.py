@@ -352,8 +352,8 @@ def force_share(force: np.ndarray, fz: np.ndarray) -> float | None:
 
 #: the largest median step of a sequence's time column ``t``, in seconds, taken as a log's
 #: own: force logs run at 50 Hz-2 kHz, so a step of 1-20 is milliseconds and one of
-#: 500-20,000 microseconds; at 2 Hz the fusion's default hazard (5 change points a second)
-#: forgets 92 % between samples anyway
+#: 500-20,000 microseconds; at 2 Hz the fusion's default hazard (0.625 change points a
+#: second) forgets 92 % in a block of eight samples anyway
 TIME_STEP_MAX = 0.5
 #: the positive steps a sequence needs before its median step is judged
 TIME_STEPS_MIN = 10

@@ -40,7 +40,7 @@ from rfe_pyro.inference.predict import SUMMARY_COLUMNS, posterior_summary
 from rfe_pyro.processes import module_bytes, module_from_bytes, spawn_pool, spawnable
 
 __all__ = ["EstimateConfig", "EstimateSummary", "estimate_log", "estimate_logs",
-           "check_log_head", "estimate_rows", "FUSE_BY",
+           "check_log_head", "estimate_rows", "FUSE_BY", "source_codes",
            "PASS_THROUGH", "INVALID_ROWS", "log_prior_on", "constant_load", "CONSTANT_LOAD_SD",
            "CONSTANT_LOAD_ROWS", "force_z", "MISFIT_Z", "sequences",
            "sequence_rows", "SequenceFilters", "chunk_estimates"]
@@ -385,6 +385,8 @@ class SequenceFilters:
         self.named.update(dict.fromkeys(groups, tuple(keys)))
         cols = {k: np.empty(len(df)) for k in _FUSED}
         clock = df["t"].to_numpy() if "t" in df.columns else None
+        wheels = df["wheel"].to_numpy() if self.by == FUSE_BY["vehicle"] and \
+            "wheel" in df.columns else None
         for key, idx in groups.items():
             prev = self.states.get(key)
             if clock is not None:
@@ -393,22 +395,30 @@ class SequenceFilters:
                 seen = prev.count if prev is not None else 0
                 t = (seen + np.arange(len(idx))) / self.config.rate_hz
             res = self.sequence(key, sequence_rows(keys, key), log_lik[idx], t,
-                                clock is not None)
+                                clock is not None, None if wheels is None else wheels[idx])
             for k in cols:
                 cols[k][idx] = res[k]
         for k in _FUSED:
             out[f"mu_fused_{k}"] = cols[k]
 
     def sequence(self, key: tuple, rows: str, log_lik: np.ndarray, t: np.ndarray,
-                 clock: bool) -> dict[str, np.ndarray]:
+                 clock: bool, wheels: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """One sequence's rows of a chunk filtered on from its state (``rows`` names them in
-        errors; ``clock``: ``t`` is the log's, whose step is checked)."""
+        errors; ``clock``: ``t`` is the log's, whose step is checked; ``wheels``: the rows'
+        wheels where one filter takes several, each sampled at its own step)."""
         prev = self.states.get(key)
         check_time_order(t, rows, prev.t if prev is not None else None)
         if clock:
             check_time_step(t, rows)
-        res, self.states[key] = fuse(log_lik, t, self.log_prior, self.config, prev)
+        res, self.states[key] = fuse(log_lik, t, self.log_prior, self.config, prev,
+                                     source_codes(wheels))
         return res
+
+
+def source_codes(wheels: np.ndarray | None) -> np.ndarray | None:
+    """The rows' wheels as the integer codes :func:`~rfe_pyro.inference.fusion.fuse` takes
+    (None: one source)."""
+    return None if wheels is None else pd.factorize(wheels)[0]
 
 
 def _estimate_usable(model: nn.Module, guide: nn.Module, df: pd.DataFrame,

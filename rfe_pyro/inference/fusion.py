@@ -20,14 +20,18 @@ convolved with N(0, floor^2) (the filter's own state is not widened, so b is not
 twice). :func:`rfe_pyro.inference.fusion_fit.run_fusion_fit` chooses both, and the process
 settings, by the fused log score on runs the estimator was not trained on.
 
-The process step is applied once per ``block`` samples (at 100 Hz, 8 samples = 80 ms);
-within a block every row gets the posterior after its own and the earlier samples, so no row
-sees the future. Any miscalibration of the per-sample q compounds over many samples: compare
+The process step is applied once per ``block`` samples (at 100 Hz, 8 samples = 80 ms) and
+spans the time since the last step (a block's rows are taken at its first row's time), so
+the block sets the process's time resolution and not its rates; within a block every row
+gets the posterior after its own and the earlier samples, so no row sees the future. Where
+one filter takes several wheels, each wheel's own step sets its samples' weight
+(:func:`source_steps`). Any miscalibration of the per-sample q compounds over many samples: compare
 the fused coverage with the per-sample one (``rfe estimate`` reports both).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import lru_cache
@@ -36,10 +40,18 @@ import numpy as np
 
 from rfe_pyro.fields import check_kinds
 
-__all__ = ["FusionConfig", "FilterState", "fuse", "filtered", "sample_step", "FUSION_TAUS"]
+__all__ = ["FusionConfig", "FilterState", "fuse", "filtered", "sample_step", "source_steps",
+           "FUSION_TAUS", "BLOCK",
+           "FILTER_VERSION"]
 
 #: quantile levels of the fused posterior written per row
 FUSION_TAUS = (0.05, 0.5, 0.95)
+#: samples per process step of the filter by default (at 100 Hz, 80 ms)
+BLOCK = 8
+#: the filter a fusion fit's settings are for, recorded in ``rfe fusion-fit``'s file (2 since
+#: stop 56: each process step spans the time since the last; before, a block's own time was
+#: left out)
+FILTER_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -57,11 +69,15 @@ class FusionConfig:
     # paper-scale default runs (continuous friction, seeds 0 and 1): the best worst-seed log
     # score among settings covering at least 50 / 90 % on both (91.8 / 91.3 % at 90 %); the
     # test maneuvers stay unseen. A fit for the run at hand (rfe fusion-fit) beats them.
-    drift: float = 0.01
-    hazard: float = 5.0
+    # Chosen as drift 0.01 and hazard 5 by the filter before stop 56, which processed one
+    # sample's step per block of BLOCK samples (one in eight of a wheel's): these are the
+    # same settings in the units the filter keeps now (the same fused answers per wheel, to
+    # 1e-13, at any sample rate)
+    drift: float = 0.01 / math.sqrt(BLOCK)
+    hazard: float = 5.0 / BLOCK
     temper: float = 0.03
     floor: float = 0.02
-    block: int = 8
+    block: int = BLOCK
     #: 481 points on [0, 1.5]: steps of 0.003; a fused posterior narrower than about two
     #: steps is resolved poorly (its intervals shrink to the grid), so raise it for long
     #: untempered fusion
@@ -140,21 +156,40 @@ def _floor_weights(config: FusionConfig) -> np.ndarray | None:
 class FilterState:
     """The filtered log density on the grid after the last sample, that sample's time, the
     number of samples seen (blocks are counted from the sequence's first sample, so a
-    sequence split into chunks anywhere is filtered exactly as in one pass) and the
-    sequence's step (:func:`sample_step` of its first rows with one; None before)."""
+    sequence split into chunks anywhere is filtered exactly as in one pass), the
+    sequence's step (:func:`sample_step` of its first rows with one; None before) and the
+    time of the last process step (its block's first sample: the next step spans the time
+    since; None: ``t``)."""
 
     log_post: np.ndarray
     t: float
     count: int = 0
     step: float | None = None
+    t_process: float | None = None
 
 
-def sample_step(t: np.ndarray) -> float | None:
-    """A sequence's step between samples: the median of its steps above zero (several
-    wheels at one instant share a filter with ``--fuse vehicle``), None without one."""
-    steps = np.diff(t)
-    steps = steps[steps > 0]
+def sample_step(t: np.ndarray, sources: np.ndarray | None = None) -> float | None:
+    """A sequence's step between samples: the median of :func:`source_steps`, None without
+    one."""
+    steps = source_steps(t, sources)
     return float(np.median(steps)) if steps.size else None
+
+
+def source_steps(t: np.ndarray, sources: np.ndarray | None = None) -> np.ndarray:
+    """A sequence's steps above zero between samples (``t`` in time order): each source's
+    own where ``sources`` gives one per row (integer codes: the wheels that ``--fuse
+    vehicle`` puts in one filter), so that four wheels sampled in turn, a quarter step
+    apart, weigh as four sampled together (measured on the demo's run over its test
+    maneuvers per vehicle, the wheels a quarter step apart: the sequence's own step gave
+    each sample a quarter of its weight, fused MAE 0.060 against 0.051, stop 55's filter)."""
+    t = np.asarray(t, dtype=np.float64)
+    if sources is None:
+        steps = np.diff(t)
+    else:  # a stable sort keeps each source's rows in time order
+        order = np.argsort(sources, kind="stable")
+        same = sources[order][1:] == sources[order][:-1]
+        steps = np.diff(t[order])[same]
+    return steps[steps > 0]
 
 
 def _normalize(logp: np.ndarray) -> np.ndarray:
@@ -215,15 +250,18 @@ _PIECE = 4096
 
 
 def fuse(log_lik: np.ndarray, t: np.ndarray, log_prior: np.ndarray, config: FusionConfig,
-         state: FilterState | None = None) -> tuple[dict[str, np.ndarray], FilterState]:
+         state: FilterState | None = None, sources: np.ndarray | None = None,
+         ) -> tuple[dict[str, np.ndarray], FilterState]:
     """Filter one sequence (rows in time order): ``log_lik`` (n, G) each sample's log
     q(mu | F) - log p(mu) on ``config.points()``, ``t`` (n,) seconds, ``log_prior`` (G,).
-    ``state`` carries the filter from an earlier chunk of the same sequence. Returns per row
+    ``state`` carries the filter from an earlier chunk of the same sequence; ``sources``
+    (n,) integer codes of the rows' sources (wheels) whose own steps fix the sequence's
+    (:func:`source_steps`; None: one source). Returns per row
     ``mean``, ``sd``, ``q05``, ``q50``, ``q95`` (of mu: the floor's error added) and the state
     after the last row."""
     grid, weights = _points(config), _floor_weights(config)
     parts = []
-    for _, post, after in filtered(log_lik, t, log_prior, config, state):
+    for _, post, after in filtered(log_lik, t, log_prior, config, state, sources):
         mean, sd, qs = _summaries(post, grid, weights)
         out = {"mean": mean, "sd": sd}
         for j, tau in enumerate(FUSION_TAUS):
@@ -234,28 +272,31 @@ def fuse(log_lik: np.ndarray, t: np.ndarray, log_prior: np.ndarray, config: Fusi
 
 
 def filtered(log_lik: np.ndarray, t: np.ndarray, log_prior: np.ndarray, config: FusionConfig,
-             state: FilterState | None = None,
+             state: FilterState | None = None, sources: np.ndarray | None = None,
              ) -> Iterator[tuple[int, np.ndarray, FilterState]]:
     """One sequence's filtered densities (rows, G) of mu + b, before the floor's convolution,
-    in pieces: yields ``(first_row, densities, state after the piece)``."""
+    in pieces: yields ``(first_row, densities, state after the piece)`` (``sources`` as for
+    :func:`fuse`)."""
     for i in range(0, max(len(log_lik), 1), _PIECE):
         post, state = _filter_piece(log_lik[i:i + _PIECE], t[i:i + _PIECE], log_prior,
-                                    config, state)
+                                    config, state,
+                                    None if sources is None else sources[i:i + _PIECE])
         yield i, post, state
 
 
 def _filter_piece(log_lik: np.ndarray, t: np.ndarray, log_prior: np.ndarray,
                   config: FusionConfig, state: FilterState | None,
-                  ) -> tuple[np.ndarray, FilterState]:
+                  sources: np.ndarray | None) -> tuple[np.ndarray, FilterState]:
     grid = _points(config)
     spacing = grid[1] - grid[0]
     prior = _normalize(log_prior)
     if state is None:
         p, t_prev, seen, step = prior, float(t[0]) if len(t) else 0.0, 0, None
     else:
-        p, t_prev, seen, step = _normalize(state.log_post), state.t, state.count, state.step
+        p, seen, step = _normalize(state.log_post), state.count, state.step
+        t_prev = state.t if state.t_process is None else state.t_process
     if step is None:  # fixed by the sequence's first rows with a step, then carried
-        step = sample_step(np.asarray(t, dtype=np.float64))
+        step = sample_step(t, sources)
     power = config.term_power(step)
     n, b = len(log_lik), config.block
     lead = seen % b  # rows of an unfinished block of the previous chunk: no process step
@@ -270,9 +311,16 @@ def _filter_piece(log_lik: np.ndarray, t: np.ndarray, log_prior: np.ndarray,
     for k in range(nb):
         lo, hi = max(k * b - lead, 0), min((k + 1) * b - lead, n)
         if k > 0 or lead == 0:
+            # the process over the time since the last step: the block's rows are taken at
+            # its first row's time, so no time between samples goes unprocessed (measured on
+            # the demo's run over its test maneuvers at 100 Hz: stepping from the previous
+            # block's last row instead processed one step in eight, the fused median sd 0.117
+            # against 0.206 with a step per sample at the same settings)
             p = _predict(p, prior, float(t[lo]) - t_prev, config, spacing)
+            t_prev = float(t[lo])
         # the block's rows: its starting density times the running product of their terms
         post[lo:hi] = _normalize(np.log(np.maximum(p, 1e-300))
                                  + within[k, lo + lead - k * b:hi + lead - k * b])
-        p, t_prev = post[hi - 1], float(t[hi - 1])
-    return post, FilterState(np.log(np.maximum(p, 1e-300)), t_prev, seen + n, step)
+        p = post[hi - 1]
+    last = float(t[n - 1]) if n else state.t if state is not None else t_prev
+    return post, FilterState(np.log(np.maximum(p, 1e-300)), last, seen + n, step, t_prev)

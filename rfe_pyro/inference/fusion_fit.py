@@ -21,6 +21,7 @@ and 89.1 / 89.8 %.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -39,8 +40,9 @@ from rfe_pyro.inference.estimate import (
     log_prior_on,
     sequence_rows,
     sequences,
+    source_codes,
 )
-from rfe_pyro.inference.fusion import FusionConfig, filtered
+from rfe_pyro.inference.fusion import BLOCK, FusionConfig, filtered
 from rfe_pyro.inference.log_warnings import alike_text
 
 #: how the setting is chosen from the scored grid (see the module's docstring)
@@ -56,8 +58,11 @@ class FusionCandidates:
     """The values tried for each setting (every combination is scored)."""
 
     temper: tuple[float, ...] = (0.01, 0.03, 0.1, 0.3, 1.0)
-    drift: tuple[float, ...] = (0.01, 0.03, 0.1, 0.3)
-    hazard: tuple[float, ...] = (0.05, 0.2, 1.0, 5.0, 20.0)
+    # the grid of the fits before stop 56 (drift 0.01-0.3, hazard 0.05-20), whose filter
+    # processed one sample's step per block of BLOCK: in the units the filter keeps now, the
+    # same settings (so those fits' figures stand for wheels fused one by one)
+    drift: tuple[float, ...] = tuple(d / math.sqrt(BLOCK) for d in (0.01, 0.03, 0.1, 0.3))
+    hazard: tuple[float, ...] = tuple(h / BLOCK for h in (0.05, 0.2, 1.0, 5.0, 20.0))
     floor: tuple[float, ...] = (0.0, 0.02, 0.04, 0.07, 0.1, 0.15)
 
     def __post_init__(self) -> None:
@@ -124,11 +129,14 @@ class FusionFit:
 
 @dataclass(frozen=True)
 class Sequence:
-    """One filtered sequence: per-sample log terms (n, G), times (n,) and the truth (n,)."""
+    """One filtered sequence: per-sample log terms (n, G), times (n,), the truth (n,) and
+    the rows' sources (integer codes of their wheels where one filter takes several, each
+    at its own step: :func:`~rfe_pyro.inference.fusion.source_steps`; None: one)."""
 
     log_lik: np.ndarray
     t: np.ndarray
     mu: np.ndarray
+    sources: np.ndarray | None = None
 
 
 def validation_log(train: pd.DataFrame, config: dict) -> pd.DataFrame:
@@ -176,6 +184,8 @@ def log_sequences(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
     if alike := alike_names(dict.fromkeys(groups, tuple(keys))):
         raise DataError(f"fitting the fusion: {alike_text(alike, 'would be fitted')}")
     seqs = []
+    wheels = (df["wheel"].to_numpy() if fuse == "vehicle" and "wheel" in df.columns
+              else None)
     for key, idx in groups.items():
         t = (df["t"].to_numpy()[idx] if "t" in df.columns
              else np.arange(len(idx)) / rate_hz)
@@ -186,7 +196,8 @@ def log_sequences(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
         check_time_order(t, rows)
         if "t" in df.columns:
             check_time_step(t, rows)
-        seqs.append(Sequence(log_lik[idx], t, y[idx]))
+        seqs.append(Sequence(log_lik[idx], t, y[idx],
+                             None if wheels is None else source_codes(wheels[idx])))
     return seqs, per_sample
 
 
@@ -213,7 +224,8 @@ def score_fusion(seqs: list[Sequence], log_prior: np.ndarray, config: FusionConf
     sums = np.zeros((len(floors), 4))  # log score, inside 50 %, inside 90 %, abs error
     rows = 0
     for seq in seqs:
-        for i, post, _ in filtered(seq.log_lik, seq.t, log_prior, config):
+        for i, post, _ in filtered(seq.log_lik, seq.t, log_prior, config,
+                                   sources=seq.sources):
             y = seq.mu[i:i + len(post)]
             j1 = np.clip(np.searchsorted(grid, y), 1, len(grid) - 1)
             w = np.clip((y - grid[j1 - 1]) / spacing, 0, 1)

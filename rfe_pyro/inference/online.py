@@ -44,7 +44,9 @@ from rfe_pyro.inference.estimate import (
     EstimateSummary,
     SequenceFilters,
     chunk_estimates,
+    source_codes,
 )
+from rfe_pyro.inference.fusion import source_steps
 from rfe_pyro.inference.log_warnings import LogWarning, log_warnings
 
 __all__ = ["OnlineEstimator"]
@@ -62,20 +64,25 @@ class _StreamFilters(SequenceFilters):
 
     def __init__(self, model: nn.Module, config: EstimateConfig) -> None:
         super().__init__(model, config)
-        self.pending: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+        self.pending: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray | None]] = {}
 
     def sequence(self, key: tuple, rows: str, log_lik: np.ndarray, t: np.ndarray,
-                 clock: bool) -> dict[str, np.ndarray]:
+                 clock: bool, wheels: np.ndarray | None = None) -> dict[str, np.ndarray]:
         if key in self.states and key not in self.pending:  # its step fixed: a log's chunk
-            return super().sequence(key, rows, log_lik, t, clock)
+            return super().sequence(key, rows, log_lik, t, clock, wheels)
         n = len(t)
-        if key in self.pending:  # filtered again from its first row, as one chunk (the
-            kept_lik, kept_t = self.pending.pop(key)  # time-step check is silent until it
+        if key in self.pending:
+            # filtered again from its first row, as one chunk (the time-step check is silent
+            # until it has TIME_STEPS_MIN steps; a refused call restores both)
+            kept_lik, kept_t, kept_wheels = self.pending.pop(key)
             log_lik, t = np.concatenate([kept_lik, log_lik]), np.concatenate([kept_t, t])
-            del self.states[key]  # has TIME_STEPS_MIN steps; a refused call restores both)
-        res = super().sequence(key, rows, log_lik, t, clock)
-        if np.count_nonzero(np.diff(t) > 0) < TIME_STEPS_MIN:
-            self.pending[key] = (log_lik, t)
+            if wheels is not None:
+                wheels = np.concatenate([kept_wheels, wheels])
+            del self.states[key]
+        res = super().sequence(key, rows, log_lik, t, clock, wheels)
+        # the steps that fix the filter's: each wheel's own where one filter takes several
+        if source_steps(t, source_codes(wheels)).size < TIME_STEPS_MIN:
+            self.pending[key] = (log_lik, t, wheels)
         return {k: v[len(t) - n:] for k, v in res.items()}
 
 

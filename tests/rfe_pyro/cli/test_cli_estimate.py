@@ -133,6 +133,15 @@ def test_fusion_fit_refusals(small_run: Path, log: Path, tmp_path: Path, capsys)
     (tmp_path / "junk.json").write_text("[1, 2]")
     assert main([*base, "--fusion", str(tmp_path / "junk.json")]) == 2
     assert "not a fusion fit" in capsys.readouterr().err and not out.exists()
+    # a fit for the filter before stop 56 (no "filter"): its drift and hazard meant rates
+    # this filter reads otherwise, so it is refused with the command that fits it again
+    old = tmp_path / "old.json"
+    old.write_text(json.dumps({k: v for k, v in json.loads(fit.read_text()).items()
+                               if k != "filter"}))
+    assert main([*base, "--fusion", str(old)]) == 2
+    err = capsys.readouterr().err
+    assert "before stop 56" in err and "rfe fusion-fit" in err and not out.exists()
+    assert json.loads(fit.read_text())["filter"] == 2
     # bad candidates, an existing output, a log without mu: one line, nothing written
     before = fit.read_bytes()
     assert main(["fusion-fit", str(small_run), "--out", str(fit), "--quiet"]) == 2

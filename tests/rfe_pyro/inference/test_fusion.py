@@ -138,3 +138,46 @@ def test_a_log_at_ten_times_the_rate_fuses_to_the_same_posterior() -> None:
     b, _ = fuse(fast_ll[803:], fast_t[803:], lp, cfg, state)
     assert state.step == pytest.approx(0.001)
     assert np.allclose(np.concatenate([a["mean"], b["mean"]]), fast["mean"])
+
+
+@pytest.mark.parametrize("block", [1, 8, 25])
+def test_the_process_spans_the_time_within_a_block(block: int) -> None:
+    # no evidence, no change points: the random walk alone widens the prior's variance by
+    # drift^2 per second whatever the block (each step spans the time since the last; the
+    # filter before stop 56 left a block's own time out: a variance growth block times
+    # too slow, which drift and hazard then meant)
+    from rfe_pyro.inference.fusion import _points
+
+    cfg = FusionConfig(drift=0.05, hazard=0.0, temper=1.0, floor=0.0, block=block)
+    g = _points(cfg)
+    t = np.arange(1000) / 100.0
+    out, _ = fuse(np.zeros((len(t), len(g))), t, -0.5 * ((g - 0.7) / 0.05) ** 2, cfg)
+    starts = np.arange(0, len(t), block)[1:]  # each block's rows are at its first row's time
+    np.testing.assert_allclose(out["sd"][starts] ** 2, 0.05**2 + 0.05**2 * t[starts],
+                               rtol=0.02)
+    # split into chunks anywhere, mid-block, the same
+    a, state = fuse(np.zeros((333, len(g))), t[:333], -0.5 * ((g - 0.7) / 0.05) ** 2, cfg)
+    b, _ = fuse(np.zeros((len(t) - 333, len(g))), t[333:], -0.5 * ((g - 0.7) / 0.05) ** 2,
+                cfg, state)
+    np.testing.assert_allclose(np.concatenate([a["sd"], b["sd"]]), out["sd"], rtol=1e-12)
+
+
+def test_wheels_sampled_in_turn_weigh_as_wheels_sampled_together() -> None:
+    from rfe_pyro.inference.fusion import sample_step
+
+    t = np.repeat(np.arange(50) / 100.0, 4)
+    wheel = np.tile(np.arange(4), 50)
+    turn = t + 0.0025 * wheel  # a quarter step apart, in time order
+    assert sample_step(turn) == pytest.approx(0.0025)  # the sequence's own: a quarter
+    assert sample_step(turn, wheel) == pytest.approx(0.01) == sample_step(t, wheel)
+    cfg = FusionConfig(temper=0.1)
+    g = cfg.points()
+    rng = np.random.default_rng(3)
+    centre = 0.6 + 0.25 * rng.standard_normal(len(t))
+    ll, lp = -0.5 * ((g[None] - centre[:, None]) / 0.25) ** 2, -0.5 * ((g - 0.55) / 0.3) ** 2
+    together, _ = fuse(ll, t, lp, cfg, sources=wheel)
+    in_turn, _ = fuse(ll, turn, lp, cfg, sources=wheel)
+    one_source, _ = fuse(ll, turn, lp, cfg)  # each sample a quarter of a wheel's weight
+    late = slice(100, None)
+    assert np.median(in_turn["sd"][late] / together["sd"][late]) == pytest.approx(1, abs=0.01)
+    assert np.median(one_source["sd"][late] / together["sd"][late]) > 1.3

@@ -73,6 +73,20 @@ def test_a_stream_an_instant_at_a_time_is_the_whole_log(small_run: Path, stream,
     _assert_same(_streamed(OnlineEstimator.from_run(small_run, config), stream, 7), want)
 
 
+def test_wheels_sampled_in_turn_streamed_a_row_at_a_time_are_the_whole_log(
+        small_run: Path, stream, tmp_path) -> None:
+    # a vehicle's wheels a quarter step apart, fused per vehicle: each wheel's own step
+    # weighs the samples (the pending rows keep their wheels until the step is fixed), so the
+    # stream is the whole log, and both weigh as the wheels sampled together
+    config = EstimateConfig(fuse="vehicle")
+    turn = stream.assign(t=stream["t"] + 0.0025 * pd.factorize(stream["wheel"])[0])
+    want = _whole_log(small_run, turn, tmp_path, config)
+    _assert_same(_streamed(OnlineEstimator.from_run(small_run, config), turn), want)
+    together = _whole_log(small_run, stream, tmp_path, config)
+    ratio = want["mu_fused_sd"].to_numpy()[40:] / together["mu_fused_sd"].to_numpy()[40:]
+    assert np.median(ratio) == pytest.approx(1.0, abs=0.02), np.median(ratio)
+
+
 def _whole_summary(small_run: Path, df: pd.DataFrame, tmp_path: Path,
                    config: EstimateConfig) -> dict:
     run = load_run(small_run)
