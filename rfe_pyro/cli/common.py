@@ -53,6 +53,7 @@ def check_file_target(path: Path, flag: str, force: bool, section: str | None = 
     earlier section of that name needs ``force``."""
     import os
 
+    from rfe_pyro.data.outputs import listing_output
     from rfe_pyro.data.validation import has_section
 
     if path.is_dir():
@@ -70,6 +71,11 @@ def check_file_target(path: Path, flag: str, force: bool, section: str | None = 
         raise CLIError(f"{flag} {path}: {figures} holds figures this page's {section!r} "
                        "section did not write; pass --force to replace them, or give a page "
                        "in another folder")
+    if (owner := listing_output(path)) is not None:
+        folder, kind = owner
+        raise CLIError(f"{flag} {path}: is a file of the rfe {kind} {folder} (its manifest "
+                       f"lists it), which writing it would break, --force or not; give a "
+                       f"file outside it")
     if section is None and path.exists() and not force:
         raise CLIError(f"{flag} {path}: exists; pass --force to replace it, or give a new "
                        "file name")

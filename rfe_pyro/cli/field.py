@@ -144,7 +144,7 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
         raise CLIError(f"--workers {args.workers}: must be >= 1 (processes)")
     figures = None if args.plot is None else _figure_targets(jobs, args.plot, batch, args.force)
     if args.summary is not None:
-        check_file_target(args.summary, "--summary", args.force)
+        _check_summary_target(args.summary, logs, jobs, figures, args.force)
     base, args.fuse = (_fitted_fusion(args.fusion, args.run, args.fuse)
                        if args.fusion is not None else (FusionConfig(), args.fuse or "wheel"))
     given = {k: getattr(args, k) for k in _FILTER_FLAGS if getattr(args, k) is not None}
@@ -158,6 +158,20 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
     except ValueError as exc:
         raise CLIError(f"rfe estimate: {exc}") from None
     _estimate_jobs(args, jobs, cfg, batch, figures)
+
+
+def _check_summary_target(summary: Path, logs: list[Path], jobs: list[tuple[Path, Path]],
+                          figures: list[Path] | None, force: bool) -> None:
+    """--summary's file: not a log it reads nor another output of the same command (the
+    summary, written last, would replace the estimates), and writable like any output."""
+    if summary.exists() and any(os.path.samefile(summary, log) for log in logs):
+        raise CLIError(f"--summary {summary}: is an input log; give another file name")
+    key = os.path.normcase(os.path.abspath(summary))
+    if key in {os.path.normcase(os.path.abspath(p)) for _, p in jobs} | {
+            os.path.normcase(os.path.abspath(p)) for p in figures or ()}:
+        raise CLIError(f"--summary {summary}: is also where the estimates or figures go; give "
+                       "another file name, e.g. summary.json")
+    check_file_target(summary, "--summary", force)
 
 
 def _expand_logs(paths: list[Path]) -> list[Path]:

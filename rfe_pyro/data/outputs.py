@@ -32,7 +32,7 @@ from pathlib import Path
 
 __all__ = ["OutputError", "MANIFEST", "KINDS", "output_kind", "check_target", "building",
            "final_path", "write_manifest", "file_record", "sha256_file", "lock", "fix_modes",
-           "ordinary_mode"]
+           "ordinary_mode", "stray_files", "listing_output"]
 
 MANIFEST = "manifest.json"
 MANIFEST_VERSION = 2
@@ -71,6 +71,60 @@ def output_kind(path: str | Path) -> str | None:
         return None
     if isinstance(data, dict) and data.get("kind") in KINDS:
         return str(data["kind"])
+    return None
+
+
+def _manifest_files(folder: Path) -> set[str] | None:
+    """The files an rfe output folder's manifest lists (relative, with '/'), and the
+    manifest itself; None where ``folder`` is not an rfe output."""
+    if output_kind(folder) is None:
+        return None
+    try:
+        files = json.loads((folder / MANIFEST).read_text()).get("files", {})
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        return None
+    return {*files, MANIFEST} if isinstance(files, dict) else {MANIFEST}
+
+
+def _rfe_leftover(name: str) -> bool:
+    """A lock, or a folder being built or replaced, that an rfe command left (it was
+    stopped by SIGKILL or a power cut): its own, never a user's."""
+    return name.startswith(".") and (name.endswith(".lock") or ".building-" in name
+                                     or ".old-" in name)
+
+
+def stray_files(root: str | Path) -> list[str]:
+    """The files below the rfe output folder ``root`` that neither its manifest nor the
+    manifest of an output nested in it lists: files a user put there, which replacing the
+    folder would delete (relative paths, sorted)."""
+    root = Path(root)
+    found: list[str] = []
+
+    def walk(folder: Path, listed: set[str]) -> None:
+        own = _manifest_files(folder)
+        if own is not None:
+            listed = listed | own
+        for p in sorted(folder.iterdir()):
+            if _rfe_leftover(p.name):
+                continue
+            if p.is_dir() and not p.is_symlink():
+                walk(p, {x.split("/", 1)[1] for x in listed if x.startswith(p.name + "/")})
+            elif p.name not in listed:
+                found.append(p.relative_to(root).as_posix())
+
+    walk(root, set())
+    return found
+
+
+def listing_output(path: str | Path) -> tuple[Path, str] | None:
+    """The rfe output folder whose manifest lists the file ``path`` (or whose manifest it
+    is), and its kind: a file that writing would break that output with (its hashes no
+    longer match, so it no longer loads); None where no output lists it."""
+    path = _absolute(path)
+    for folder in path.parents:
+        files = _manifest_files(folder)
+        if files is not None and path.relative_to(folder).as_posix() in files:
+            return folder, str(output_kind(folder))
     return None
 
 
@@ -141,6 +195,13 @@ def _check_contents(path: Path, kind: str, force: bool) -> None:
             raise OutputError(f"{path}: holds an earlier {kind}; pass --force to replace it "
                               f"(it stays intact until the new one is complete), or give a "
                               f"new folder, e.g. {_suggest(path)}")
+        if strays := stray_files(path):
+            # the folder is replaced whole: what no rfe command wrote there would go with it
+            shown = ", ".join(strays[:3]) + (f" and {len(strays) - 3} more"
+                                             if len(strays) > 3 else "")
+            raise OutputError(f"{path}: the earlier {kind} holds files no rfe command wrote "
+                              f"there ({shown}), which replacing it would delete; move them "
+                              f"out first, or give a new folder, e.g. {_suggest(path)}")
     parent = _existing_parent(path)
     if not os.access(parent, os.W_OK | os.X_OK):
         raise OutputError(f"{path}: cannot write in {parent} (permission denied); choose a "

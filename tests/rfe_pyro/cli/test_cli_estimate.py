@@ -54,6 +54,25 @@ def test_chunked_streaming_equals_one_pass(small_run: Path, log: Path, tmp_path:
     assert np.allclose(ea["mu_fused_mean"], eb["mu_fused_mean"], atol=1e-9)
 
 
+def test_a_summary_never_replaces_a_runs_file_the_estimates_or_the_log(
+        small_run: Path, log: Path, tmp_path: Path, capsys) -> None:
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(small_run, run)  # the shared run stays safe whatever this finds
+    history = (run / "history.json").read_bytes()
+    out = tmp_path / "est.csv"
+    base = ["estimate", str(run), "--data", str(log), "--out", str(out), "--quiet", "--force"]
+    for summary, says in ((run / "history.json", "is a file of the rfe run"),
+                          (out, "where the estimates"), (log, "is an input log")):
+        capsys.readouterr()
+        assert main([*base, "--summary", str(summary)]) == 2, summary
+        assert says in capsys.readouterr().err and not out.exists()
+    assert (run / "history.json").read_bytes() == history
+    load_run(run)  # still verified against its manifest
+    assert main([*base, "--summary", str(tmp_path / "summary.json")]) == 0 and out.exists()
+
+
 def test_vehicle_fusion_and_no_fusion(small_run: Path, log: Path, tmp_path: Path) -> None:
     v, n = tmp_path / "v.parquet", tmp_path / "n.parquet"
     base = ["estimate", str(small_run), "--data", str(log), "--quiet"]
