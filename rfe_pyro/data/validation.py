@@ -20,7 +20,8 @@ __all__ = ["DataError", "ValueFault", "require_columns", "check_finite", "check_
            "check_gaps", "gap_faults", "force_share", "row_faults", "row_number",
            "unnamed_faults", "check_named", "atomic_path",
            "DECIMAL_COMMA", "check_units",
-           "check_time_step", "check_time_order", "TIME_STEP_MAX", "check_signs",
+           "check_time_step", "check_time_order", "check_time_repeats", "source_diffs",
+           "TIME_STEP_MAX", "check_signs",
            "sign_agreement", "slip_stiffness",
            "has_section", "write_section", "FORCE_SIGNS", "AXES"]
 
@@ -381,6 +382,40 @@ def check_time_order(t: np.ndarray, source: str, earlier: float | None = None) -
                        "wheel); otherwise " if runs else "")
                     + "sort the log by t within each sequence before fusing, or pass --fuse "
                     "none")
+
+
+def source_diffs(t: np.ndarray, sources: np.ndarray | None = None) -> np.ndarray:
+    """A sequence's steps between consecutive samples (``t`` in time order), each source's
+    own where ``sources`` gives one per row (integer codes: the wheels one filter takes)."""
+    t = np.asarray(t, dtype=np.float64)
+    if sources is None:
+        return np.diff(t)
+    order = np.argsort(sources, kind="stable")  # stable: each source's rows stay in order
+    return np.diff(t[order])[sources[order][1:] == sources[order][:-1]]
+
+
+def check_time_repeats(t: np.ndarray, source: str, sources: np.ndarray | None = None,
+                       ) -> None:
+    """Refuse a sequence most of whose samples share their instant with the one before
+    (per source, ``sources`` as for :func:`source_diffs`), once it shows
+    :data:`TIME_STEPS_MIN` such repeats: a clock coarser than the samples (whole seconds; a
+    large ``t`` stored as float32, at 1.7e9 s a step of 128 s) or several wheels in a log
+    without its wheel column. The filter takes a repeated instant's samples without a
+    process step between them and the next instant's step as the sequence's, so each
+    stretch fuses as one instant (measured: the demo's run over its test maneuvers with
+    ``t`` as float32 epoch seconds fused to MAE 0.095 and 90 % coverage 73.1 %, against 0.062
+    and 97.5 %, with no other sign; with ``t`` in whole seconds over a log of more than 10 s
+    the step check said to pass ``--time-unit ms``). A few repeated rows pass."""
+    steps = source_diffs(t, sources)
+    repeats = int(np.count_nonzero(steps == 0))
+    if repeats < TIME_STEPS_MIN or 2 * repeats <= steps.size:
+        return
+    raise DataError(f"{source}, column 't': {repeats:,} of its {steps.size:,} steps between "
+                    "samples are 0: t is coarser than the samples (whole seconds, or large "
+                    "values stored as float32) or the sequence holds several wheels; the "
+                    "fusion needs each sample's own time: give t at the sample rate in "
+                    "float64 seconds, name the wheel column (--columns wheel=NAME) or fuse "
+                    "the wheels as one (--fuse vehicle), or pass --fuse none")
 
 
 def check_time_step(t: np.ndarray, source: str) -> None:

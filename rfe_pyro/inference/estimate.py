@@ -31,6 +31,7 @@ from rfe_pyro.data.validation import (
     ValueFault,
     atomic_path,
     check_time_order,
+    check_time_repeats,
     check_time_step,
 )
 from rfe_pyro.data.wide import WheelColumns
@@ -408,10 +409,12 @@ class SequenceFilters:
         wheels where one filter takes several, each sampled at its own step)."""
         prev = self.states.get(key)
         check_time_order(t, rows, prev.t if prev is not None else None)
+        sources = source_codes(wheels)
         if clock:
+            if self.by != FUSE_BY["vehicle"] or sources is not None:  # one source a row
+                check_time_repeats(t, rows, sources)
             check_time_step(t, rows)
-        res, self.states[key] = fuse(log_lik, t, self.log_prior, self.config, prev,
-                                     source_codes(wheels))
+        res, self.states[key] = fuse(log_lik, t, self.log_prior, self.config, prev, sources)
         return res
 
 

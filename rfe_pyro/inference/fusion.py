@@ -38,6 +38,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from rfe_pyro.data.validation import source_diffs
 from rfe_pyro.fields import check_kinds
 
 __all__ = ["FusionConfig", "FilterState", "fuse", "filtered", "sample_step", "source_steps",
@@ -182,13 +183,7 @@ def source_steps(t: np.ndarray, sources: np.ndarray | None = None) -> np.ndarray
     apart, weigh as four sampled together (measured on the demo's run over its test
     maneuvers per vehicle, the wheels a quarter step apart: the sequence's own step gave
     each sample a quarter of its weight, fused MAE 0.060 against 0.051, stop 55's filter)."""
-    t = np.asarray(t, dtype=np.float64)
-    if sources is None:
-        steps = np.diff(t)
-    else:  # a stable sort keeps each source's rows in time order
-        order = np.argsort(sources, kind="stable")
-        same = sources[order][1:] == sources[order][:-1]
-        steps = np.diff(t[order])[same]
+    steps = source_diffs(t, sources)
     return steps[steps > 0]
 
 

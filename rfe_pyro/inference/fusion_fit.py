@@ -31,7 +31,12 @@ import torch
 from torch import nn
 
 from rfe_pyro.data.tensors import run_codes
-from rfe_pyro.data.validation import DataError, check_time_order, check_time_step
+from rfe_pyro.data.validation import (
+    DataError,
+    check_time_order,
+    check_time_repeats,
+    check_time_step,
+)
 from rfe_pyro.fields import check_kinds
 from rfe_pyro.inference.estimate import (
     FUSE_BY,
@@ -193,11 +198,13 @@ def log_sequences(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
             order = np.argsort(t, kind="stable")
             idx, t = idx[order], t[order]
         rows = sequence_rows(keys, key)
+        sources = None if wheels is None else source_codes(wheels[idx])
         check_time_order(t, rows)
         if "t" in df.columns:
+            if fuse != "vehicle" or sources is not None:  # one source a row
+                check_time_repeats(t, rows, sources)
             check_time_step(t, rows)
-        seqs.append(Sequence(log_lik[idx], t, y[idx],
-                             None if wheels is None else source_codes(wheels[idx])))
+        seqs.append(Sequence(log_lik[idx], t, y[idx], sources))
     return seqs, per_sample
 
 

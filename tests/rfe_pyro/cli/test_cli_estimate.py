@@ -324,6 +324,32 @@ def test_a_log_in_axes_of_the_other_sign_is_refused_and_its_minus_sign_mapping_r
     pd.testing.assert_frame_equal(pd.read_csv(a), pd.read_csv(b))
 
 
+@pytest.mark.parametrize("clock", ["whole seconds", "float32 epoch", "no wheel column"])
+def test_a_clock_coarser_than_the_samples_is_refused_for_fusion(
+        small_run: Path, log: Path, tmp_path: Path, capsys, clock: str) -> None:
+    # a wheel's samples sharing their instants fused each stretch as one instant, silently
+    # (float32 epoch seconds: fused MAE 0.095 and 90 % coverage 73.1 % on the demo's run,
+    # against 0.062 and 97.5 %); refused in one line, and the few duplicates a logger's
+    # glitch writes still pass
+    df = pd.read_csv(log)
+    bad = {"whole seconds": df.assign(t=np.floor(df["t"])),
+           "float32 epoch": df.assign(t=(1.7e9 + df["t"]).astype(np.float32)),
+           "no wheel column": df.drop(columns="wheel")}[clock]
+    src, out = tmp_path / "bad.parquet", tmp_path / "est.csv"
+    bad.to_parquet(src)
+    args = ["estimate", str(small_run), "--quiet", "--data"]
+    assert main([*args, str(src), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "steps between samples are 0" in err[0], err
+    assert not out.exists()
+    assert main([*args, str(src), "--out", str(out), "--fuse", "none"]) == 0
+    if clock == "no wheel column":  # the wheels fused as one: rows at one instant expected
+        assert main([*args, str(src), "--out", str(out), "--fuse", "vehicle", "--force"]) == 0
+    dup = pd.concat([df, df.iloc[::200]]).sort_values(["run_id", "t"], kind="stable")
+    dup.to_parquet(src)
+    assert main([*args, str(src), "--out", str(out), "--force"]) == 0
+
+
 def test_a_log_timed_in_milliseconds_is_refused_for_fusion_and_read_with_its_unit(
         small_run: Path, log: Path, tmp_path: Path, capsys) -> None:
     # t in ms made every sample a change point (at the default hazard the filter forgot all
