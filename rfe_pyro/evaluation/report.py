@@ -9,7 +9,7 @@ from rfe_pyro.inference.envelope_check import check_envelope
 
 __all__ = ["table_ii", "methods_table", "render_report", "render_results",
            "render_evaluation_section", "PAPER_TABLE_II",
-           "trailer_bins", "trailer_section", "PAPER_TRAILER_ERROR"]
+           "trailer_bins", "trailer_section", "PAPER_TRAILER_ERROR", "training_rows_text"]
 
 #: The paper's Table II (simulation, share of ground truth inside the interval).
 PAPER_TABLE_II = {
@@ -112,7 +112,17 @@ def convergence_warnings(m: Mapping) -> list[str]:
         passed, message = check_envelope(m["envelope_check"])
         if not passed:
             out.append(f"**Warning: {message}.**")
+    if m.get("training_rows_scored"):
+        out.append(f"**Warning: {training_rows_text(m['training_rows_scored'])}.**")
     return out
+
+
+def training_rows_text(seen: Mapping) -> str:
+    """The warning of an evaluation that scores rows its run was trained on
+    (metrics' ``training_rows_scored``)."""
+    return (f"{seen['rows']:,} of the scored rows ({100 * seen['share']:.1f} %) are rows the "
+            "run was trained on, so these are not held-out figures; score rows it was not "
+            "trained on (--data)")
 
 
 def population_fit_clause(cal: Mapping, *, rows: bool = False) -> str:

@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from rfe_pyro.data.jsonio import json_dumps
@@ -122,6 +123,8 @@ def evaluate_run(run_dir: str | Path, data: RunData, config=None,
     ev = evaluate(run.model, run.guide, run.baseline, frames, observe, tire, noise, mu_mode,
                   cfg, references)
     ev.metrics["data"] = data.files
+    if (seen := training_rows_scored(run, ev.rows["test"], data, observe)) is not None:
+        ev.metrics["training_rows_scored"] = seen  # scored on what it learned from
     ev.metrics.update(training_records(run.history))
     if (states := run_state_range(run)) is not None:
         ev.metrics["beyond_training"] = beyond_training(ev.rows["test"], states)
@@ -156,6 +159,36 @@ def evaluate_run(run_dir: str | Path, data: RunData, config=None,
         (tmp / "report.md").write_text(render_report(ev.metrics, title, list(figs)) + extra)
     close_figures(figs)
     return ev, out, note
+
+
+def training_rows_scored(run: LoadedRun, test: pd.DataFrame, data: RunData,
+                         observe: tuple[str, ...]) -> dict | None:
+    """How many of the scored rows ``test`` (of ``data``'s test file) are rows the run was
+    trained on (the same slips, load and forces as a row of its training file, or the file
+    itself), or None where none is: an evaluation of the rows a run learned from is no
+    held-out figure. Without the training file at hand, only the file itself is recognized
+    (by its SHA-256)."""
+    from rfe_pyro.data.io import load_table
+    from rfe_pyro.inference.workflow import training_file
+
+    trained_on = run.config["data"].get("files", {}).get("train", {}).get("sha256")
+    if data.files["test"]["sha256"] == trained_on:
+        n = len(test)
+    elif (src := training_file(run)) is not None:
+        cols = ["kappa", "alpha", "Fz", *observe]
+        recorded = run.config["data"]
+        train = (data.train if data.files.get("train", {}).get("sha256") == trained_on
+                 else load_table(src, recorded.get("columns"), cols,
+                                 recorded.get("alpha_unit", "rad")))
+
+        def rows(df: pd.DataFrame) -> np.ndarray:
+            return pd.util.hash_pandas_object(df[cols].astype(np.float64),
+                                              index=False).to_numpy()
+
+        n = int(np.isin(rows(test), rows(train)).sum())
+    else:
+        return None
+    return {"rows": n, "share": n / max(len(test), 1)} if n else None
 
 
 def training_records(history: dict) -> dict:

@@ -28,7 +28,7 @@ from rfe_pyro.physics.tir import TireParams, parse_tir
 from rfe_pyro.plots import plot_loss
 
 __all__ = ["build_modules", "train_run", "resume_run", "checkpoint_dir", "load_run",
-           "run_state_range", "run_field_baseline"]
+           "run_state_range", "run_field_baseline", "training_file"]
 
 
 def build_modules(config: dict, run_dir: Path | None = None, tire: TireParams | None = None):
@@ -199,7 +199,7 @@ def load_run(run_dir: str | Path) -> LoadedRun:
     return read_run(run_dir, build_modules)
 
 
-def _training_file(run: LoadedRun) -> Path | None:
+def training_file(run: LoadedRun) -> Path | None:
     """The run's training file as it recorded it, when found unchanged; None when the run
     records none, or it is gone or changed (what needs it then does without)."""
     from rfe_pyro.data.provenance import resolve_data
@@ -220,7 +220,7 @@ def run_state_range(run: LoadedRun) -> StateRange | None:
     data = run.config["data"]
     if "states" in data:
         return StateRange.from_dict(data["states"])
-    if (src := _training_file(run)) is None:
+    if (src := training_file(run)) is None:
         return None
     return StateRange.of_frame(load_table(src, data.get("columns"), ("kappa", "alpha", "Fz"),
                                           data.get("alpha_unit", "rad")))
@@ -236,7 +236,7 @@ def run_field_baseline(run: LoadedRun) -> dict | None:
 
     if "field_baseline" in run.history:
         return run.history["field_baseline"]
-    if (src := _training_file(run)) is None:
+    if (src := training_file(run)) is None:
         return None
     data, observe = run.config["data"], tuple(run.config["model"]["observe"])
     train = load_table(src, data.get("columns"), ("kappa", "alpha", "Fz", *observe),

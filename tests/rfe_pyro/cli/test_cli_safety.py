@@ -209,6 +209,19 @@ CASES = [
     # rfe estimate: outputs and logs
     Case("estimate onto its own log", ["estimate", "r", "--data", "d/test.parquet", "--out",
                                        "d/test.parquet", "--force"], 2, "is the input log"),
+    # a file an output lists, and a user's file inside an output (stop 56: --summary
+    # r/history.json --force broke the run; --force replaced a run with a user's file in it)
+    Case("estimate --summary onto a run's file",
+         ["estimate", "r", "--data", "d/test.parquet", "--out", "new.csv", "--summary",
+          "r/history.json", "--force"], 2, "is a file of the rfe run"),
+    Case("estimate --summary onto its estimates",
+         ["estimate", "r", "--data", "d/test.parquet", "--out", "new.csv", "--summary",
+          "new.csv"], 2, "is also where the estimates"),
+    Case("export onto a run's weights", ["export", "r", "--out", "r/model.pt", "--force"], 2,
+         "is a file of the rfe run"),
+    Case("train over a run holding a user's file", [*T, "--out", "r", "--force"], 2,
+         "no rfe command wrote there (notes.txt)",
+         lambda ws: (ws / "r" / "notes.txt").write_text("mine\n")),
     Case("estimate over a user's file", ["estimate", "r", "--data", "d/test.parquet",
                                          "--out", "u/mine.csv"], 2, "pass --force",
          lambda ws: (ws / "u" / "mine.csv").write_text("a\n1\n")),
@@ -253,6 +266,21 @@ def test_bad_invocation(case: Case, ws: Path, capsys) -> None:
     assert "Traceback" not in err
     assert tree_state(ws) == before, "the command wrote or changed files"
     assert not list(ws.glob(".*")), "the command left hidden files behind"
+
+
+def test_an_evaluation_of_the_training_rows_says_so(ws: Path, capsys) -> None:
+    # scored on what the run learned from, the figures are no held-out ones: said in the
+    # report and on stderr (stop 56), and not for the dataset's test rows
+    args = ["evaluate", "r", "--max-rows", "500", "--no-oracle", "--quiet"]
+    assert main([*args, "--data", "d/train.parquet", "--out", "e1"]) == 0
+    err = capsys.readouterr().err
+    assert "are rows the run was trained on" in err
+    assert "are rows the run was trained on" in (ws / "e1" / "report.md").read_text()
+    seen = json.loads((ws / "e1" / "metrics.json").read_text())["training_rows_scored"]
+    assert seen["rows"] == 500 and seen["share"] == 1.0
+    assert main([*args, "--out", "e2"]) == 0
+    assert "trained on" not in capsys.readouterr().err
+    assert "training_rows_scored" not in json.loads((ws / "e2" / "metrics.json").read_text())
 
 
 def test_debug_shows_the_traceback(ws: Path) -> None:
