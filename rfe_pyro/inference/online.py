@@ -76,8 +76,8 @@ class _StreamFilters(SequenceFilters):
             # until it has TIME_STEPS_MIN steps; a refused call restores both)
             kept_lik, kept_t, kept_wheels = self.pending.pop(key)
             log_lik, t = np.concatenate([kept_lik, log_lik]), np.concatenate([kept_t, t])
-            if wheels is not None:
-                wheels = np.concatenate([kept_wheels, wheels])
+            wheels = (None if wheels is None or kept_wheels is None  # a call without them
+                      else np.concatenate([kept_wheels, wheels]))
             del self.states[key]
         res = super().sequence(key, rows, log_lik, t, clock, wheels)
         # the steps that fix the filter's: each wheel's own where one filter takes several
