@@ -160,13 +160,15 @@ class FilterState:
     sequence split into chunks anywhere is filtered exactly as in one pass), the
     sequence's step (:func:`sample_step` of its first rows with one; None before) and the
     time of the last process step (its block's first sample: the next step spans the time
-    since; None: ``t``)."""
+    since; None: ``t``) and the rows in that block so far (None: ``count`` modulo the
+    block)."""
 
     log_post: np.ndarray
     t: float
     count: int = 0
     step: float | None = None
     t_process: float | None = None
+    in_block: int | None = None
 
 
 def sample_step(t: np.ndarray, sources: np.ndarray | None = None) -> float | None:
@@ -294,18 +296,25 @@ def _filter_piece(log_lik: np.ndarray, t: np.ndarray, log_prior: np.ndarray,
         step = sample_step(t, sources)
     power = config.term_power(step)
     n, b = len(log_lik), config.block
-    lead = seen % b  # rows of an unfinished block of the previous chunk: no process step
-    nb = -(-(lead + n) // b)
-    # the running sums within each block, in one vectorized pass (the lead rows are zeros)
-    within = np.zeros((nb * b, len(grid)))
-    within[lead:lead + n] = power * log_lik if power != 1 else log_lik
-    within = within.reshape(nb, b, -1)
+    if n == 0:
+        return np.empty((0, len(grid))), state if state is not None else FilterState(
+            np.log(np.maximum(prior, 1e-300)), t_prev, 0, step)
+    # rows of an unfinished block of the previous chunk (no process step before them)
+    lead = seen % b if state is None or state.in_block is None else state.in_block
+    starts = _block_starts(t, b, lead, step, None if state is None else state.t)
+    edges = np.r_[0, starts, n] if not starts.size or starts[0] > 0 else np.r_[starts, n]
+    nb = len(edges) - 1
+    # the running sums within each block, in one vectorized pass: block k's rows in row k
+    # of a (blocks, b) array, zeros after them (a block has at most b rows)
+    block = np.searchsorted(edges, np.arange(n), side="right") - 1
+    within = np.zeros((nb, b, len(grid)))
+    within[block, np.arange(n) - edges[block]] = power * log_lik if power != 1 else log_lik
     for j in range(1, b):  # b - 1 adds over all blocks (numpy's cumsum on axis 1 is slow)
         within[:, j] += within[:, j - 1]
     post = np.empty((n, len(grid)))  # every row's filtered density
     for k in range(nb):
-        lo, hi = max(k * b - lead, 0), min((k + 1) * b - lead, n)
-        if k > 0 or lead == 0:
+        lo, hi = int(edges[k]), int(edges[k + 1])
+        if k > 0 or starts.size and starts[0] == 0:
             # the process over the time since the last step: the block's rows are taken at
             # its first row's time, so no time between samples goes unprocessed (measured on
             # the demo's run over its test maneuvers at 100 Hz: stepping from the previous
@@ -314,8 +323,30 @@ def _filter_piece(log_lik: np.ndarray, t: np.ndarray, log_prior: np.ndarray,
             p = _predict(p, prior, float(t[lo]) - t_prev, config, spacing)
             t_prev = float(t[lo])
         # the block's rows: its starting density times the running product of their terms
-        post[lo:hi] = _normalize(np.log(np.maximum(p, 1e-300))
-                                 + within[k, lo + lead - k * b:hi + lead - k * b])
+        post[lo:hi] = _normalize(np.log(np.maximum(p, 1e-300)) + within[k, :hi - lo])
         p = post[hi - 1]
-    last = float(t[n - 1]) if n else state.t if state is not None else t_prev
-    return post, FilterState(np.log(np.maximum(p, 1e-300)), last, seen + n, step, t_prev)
+    # the rows of the last block: with no block started here, the previous chunk's block
+    in_block = n - int(edges[-2]) + (lead if not starts.size else 0)
+    return post, FilterState(np.log(np.maximum(p, 1e-300)), float(t[-1]), seen + n, step,
+                             t_prev, in_block)
+
+
+def _block_starts(t: np.ndarray, b: int, lead: int, step: float | None,
+                  t_last: float | None) -> np.ndarray:
+    """The rows of a chunk (times ``t``) that start a block, where the process steps: every
+    ``b`` rows counted on from the previous chunk's unfinished block (``lead`` rows, the
+    last at ``t_last``), and the first row after a pause (a step between rows longer than
+    a block's span, ``b`` sample steps), which starts its own: a block's rows are taken at
+    its first row's time, and a drive paused within a block had fused the rows after the
+    pause with the road before it, unforgotten until the next block."""
+    n = len(t)
+    forced = np.empty(0, dtype=np.int64)
+    if step is not None and n:
+        gaps = np.diff(np.r_[t[0] if t_last is None else t_last, t])
+        forced = np.flatnonzero(gaps > b * step)
+    starts: list[int] = []
+    begin, offset = 0, lead
+    for f in [*forced.tolist(), n]:
+        starts.extend(range(begin + (b - offset) % b, f, b))
+        begin, offset = f, 0
+    return np.asarray(starts, dtype=np.int64)

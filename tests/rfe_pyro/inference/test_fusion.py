@@ -181,3 +181,22 @@ def test_wheels_sampled_in_turn_weigh_as_wheels_sampled_together() -> None:
     late = slice(100, None)
     assert np.median(in_turn["sd"][late] / together["sd"][late]) == pytest.approx(1, abs=0.01)
     assert np.median(one_source["sd"][late] / together["sd"][late]) > 1.3
+
+
+def test_a_pause_within_a_block_starts_a_block_of_its_own() -> None:
+    # a drive paused for 100 s mid-block: the rows after it are not fused with the road
+    # before it (they were, unforgotten, until the next block); at the default hazard the
+    # first row after the pause is as a fresh filter's first row
+    cfg = FusionConfig(temper=1.0, floor=0.0)
+    t, mu, ll, lp = _sequence(5, config=cfg)
+    at = 703  # mid-block (blocks of 8 from row 0)
+    t = np.where(np.arange(N) >= at, t + 100.0, t)
+    out, _ = fuse(ll, t, lp, cfg)
+    fresh, _ = fuse(ll[at:], t[at:], lp, cfg)
+    assert out["sd"][at] == pytest.approx(fresh["sd"][0], rel=0.01)
+    assert out["sd"][at] > 3 * out["sd"][at - 1]  # the road before it forgotten
+    # in chunks split anywhere, at the pause too, the same
+    for cut in (at, at - 2, at + 3, 100):
+        a, state = fuse(ll[:cut], t[:cut], lp, cfg)
+        b, _ = fuse(ll[cut:], t[cut:], lp, cfg, state)
+        np.testing.assert_allclose(np.concatenate([a["sd"], b["sd"]]), out["sd"], rtol=1e-12)
