@@ -171,23 +171,25 @@ def training_rows_scored(run: LoadedRun, test: pd.DataFrame, data: RunData,
     from rfe_pyro.data.io import load_table
     from rfe_pyro.inference.workflow import training_file
 
-    trained_on = run.config["data"].get("files", {}).get("train", {}).get("sha256")
+    recorded = run.config["data"]
+    trained_on = recorded.get("files", {}).get("train", {}).get("sha256")
+    cols = ["kappa", "alpha", "Fz", *observe]
     if data.files["test"]["sha256"] == trained_on:
         n = len(test)
-    elif (src := training_file(run)) is not None:
-        cols = ["kappa", "alpha", "Fz", *observe]
-        recorded = run.config["data"]
-        train = (data.train if data.files.get("train", {}).get("sha256") == trained_on
-                 else load_table(src, recorded.get("columns"), cols,
-                                 recorded.get("alpha_unit", "rad")))
+    else:
+        if data.train is not None and data.files["train"]["sha256"] == trained_on:
+            train = data.train  # loaded already (the run's own dataset)
+        elif (src := training_file(run)) is not None:
+            train = load_table(src, recorded.get("columns"), cols,
+                               recorded.get("alpha_unit", "rad"))
+        else:
+            return None
 
         def rows(df: pd.DataFrame) -> np.ndarray:
             return pd.util.hash_pandas_object(df[cols].astype(np.float64),
                                               index=False).to_numpy()
 
         n = int(np.isin(rows(test), rows(train)).sum())
-    else:
-        return None
     return {"rows": n, "share": n / max(len(test), 1)} if n else None
 
 

@@ -156,19 +156,17 @@ def _floor_weights(config: FusionConfig) -> np.ndarray | None:
 @dataclass
 class FilterState:
     """The filtered log density on the grid after the last sample, that sample's time, the
-    number of samples seen (blocks are counted from the sequence's first sample, so a
-    sequence split into chunks anywhere is filtered exactly as in one pass), the
-    sequence's step (:func:`sample_step` of its first rows with one; None before) and the
     time of the last process step (its block's first sample: the next step spans the time
-    since; None: ``t``) and the rows in that block so far (None: ``count`` modulo the
-    block)."""
+    since), the number of samples seen and the rows of the last block so far (so a sequence
+    split into chunks anywhere is filtered exactly as in one pass), and the sequence's step
+    (:func:`sample_step` of its first rows with one; None before)."""
 
     log_post: np.ndarray
     t: float
-    count: int = 0
-    step: float | None = None
-    t_process: float | None = None
-    in_block: int | None = None
+    t_process: float
+    count: int
+    in_block: int
+    step: float | None
 
 
 def sample_step(t: np.ndarray, sources: np.ndarray | None = None) -> float | None:
@@ -290,19 +288,20 @@ def _filter_piece(log_lik: np.ndarray, t: np.ndarray, log_prior: np.ndarray,
     if state is None:
         p, t_prev, seen, step = prior, float(t[0]) if len(t) else 0.0, 0, None
     else:
-        p, seen, step = _normalize(state.log_post), state.count, state.step
-        t_prev = state.t if state.t_process is None else state.t_process
+        p, t_prev, seen, step = (_normalize(state.log_post), state.t_process, state.count,
+                                 state.step)
     if step is None:  # fixed by the sequence's first rows with a step, then carried
         step = sample_step(t, sources)
     power = config.term_power(step)
     n, b = len(log_lik), config.block
     if n == 0:
         return np.empty((0, len(grid))), state if state is not None else FilterState(
-            np.log(np.maximum(prior, 1e-300)), t_prev, 0, step)
+            np.log(np.maximum(prior, 1e-300)), t_prev, t_prev, 0, 0, step)
     # rows of an unfinished block of the previous chunk (no process step before them)
-    lead = seen % b if state is None or state.in_block is None else state.in_block
+    lead = 0 if state is None else state.in_block
     starts = _block_starts(t, b, lead, step, None if state is None else state.t)
-    edges = np.r_[0, starts, n] if not starts.size or starts[0] > 0 else np.r_[starts, n]
+    carried = not starts.size or starts[0] > 0  # row 0 goes on with that block
+    edges = np.r_[0, starts, n] if carried else np.r_[starts, n]
     nb = len(edges) - 1
     # the running sums within each block, in one vectorized pass: block k's rows in row k
     # of a (blocks, b) array, zeros after them (a block has at most b rows)
@@ -314,7 +313,7 @@ def _filter_piece(log_lik: np.ndarray, t: np.ndarray, log_prior: np.ndarray,
     post = np.empty((n, len(grid)))  # every row's filtered density
     for k in range(nb):
         lo, hi = int(edges[k]), int(edges[k + 1])
-        if k > 0 or starts.size and starts[0] == 0:
+        if k > 0 or not carried:
             # the process over the time since the last step: the block's rows are taken at
             # its first row's time, so no time between samples goes unprocessed (measured on
             # the demo's run over its test maneuvers at 100 Hz: stepping from the previous
@@ -327,8 +326,8 @@ def _filter_piece(log_lik: np.ndarray, t: np.ndarray, log_prior: np.ndarray,
         p = post[hi - 1]
     # the rows of the last block: with no block started here, the previous chunk's block
     in_block = n - int(edges[-2]) + (lead if not starts.size else 0)
-    return post, FilterState(np.log(np.maximum(p, 1e-300)), float(t[-1]), seen + n, step,
-                             t_prev, in_block)
+    return post, FilterState(np.log(np.maximum(p, 1e-300)), float(t[-1]), t_prev, seen + n,
+                             in_block, step)
 
 
 def _block_starts(t: np.ndarray, b: int, lead: int, step: float | None,
