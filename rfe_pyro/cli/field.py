@@ -267,12 +267,18 @@ def _estimate_jobs(args: argparse.Namespace, jobs: list[tuple[Path, Path]], cfg,
     from rfe_pyro.data.jsonio import json_dumps
     from rfe_pyro.data.validation import atomic_path
     from rfe_pyro.inference.estimate import estimate_logs
-    from rfe_pyro.inference.workflow import load_run, run_field_baseline, run_state_range
+    from rfe_pyro.inference.workflow import (
+        load_run,
+        run_field_baseline,
+        run_state_range,
+        run_training_rows,
+    )
 
     run = load_run(args.run)
     observe = tuple(run.config["model"]["observe"])
     states = run_state_range(run)
     baseline = run_field_baseline(run)
+    trained = run_training_rows(run)  # a score on the rows it learned from is no held-out one
     drawn: dict[int, bytes] = {}  # each log's figure, written once every output is
     bars: dict[int, object] = {}  # one per log (one for all with workers), started with work
     started = time.time()
@@ -306,7 +312,8 @@ def _estimate_jobs(args: argparse.Namespace, jobs: list[tuple[Path, Path]], cfg,
         summaries = estimate_logs(run.model, run.guide, jobs, observe, cfg,
                                   None if spread else on_chunk, states, workers=args.workers,
                                   on_log=on_log if spread else None,
-                                  before_commit=draw if figures else None)
+                                  before_commit=draw if figures else None,
+                                  trained=trained)
     finally:
         for bar in bars.values():
             bar.close()
@@ -398,6 +405,8 @@ def _report_log(log: Path, out: Path, summary, states, run: Path, batch: bool,
         if "fused_mae" in s:
             line += (f"; fused MAE {s['fused_mae']:.4f}, 90 % coverage "
                      f"{100 * s['fused_coverage_90']:.1f} %")
+        if seen := s.get("rows_scored_training"):
+            line += f" ({seen:,} of them training rows: no held-out figure)"
         print(line)
     return s
 

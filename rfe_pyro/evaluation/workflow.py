@@ -8,7 +8,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
 from rfe_pyro.data.jsonio import json_dumps
@@ -123,7 +122,7 @@ def evaluate_run(run_dir: str | Path, data: RunData, config=None,
     ev = evaluate(run.model, run.guide, run.baseline, frames, observe, tire, noise, mu_mode,
                   cfg, references)
     ev.metrics["data"] = data.files
-    if (seen := training_rows_scored(run, ev.rows["test"], data, observe)) is not None:
+    if (seen := training_rows_scored(run, ev.rows["test"], data)) is not None:
         ev.metrics["training_rows_scored"] = seen  # scored on what it learned from
     ev.metrics.update(training_records(run.history))
     if (states := run_state_range(run)) is not None:
@@ -161,35 +160,22 @@ def evaluate_run(run_dir: str | Path, data: RunData, config=None,
     return ev, out, note
 
 
-def training_rows_scored(run: LoadedRun, test: pd.DataFrame, data: RunData,
-                         observe: tuple[str, ...]) -> dict | None:
+def training_rows_scored(run: LoadedRun, test: pd.DataFrame, data: RunData) -> dict | None:
     """How many of the scored rows ``test`` (of ``data``'s test file) are rows the run was
     trained on (the same slips, load and forces as a row of its training file, or the file
     itself), or None where none is: an evaluation of the rows a run learned from is no
     held-out figure. Without the training file at hand, only the file itself is recognized
     (by its SHA-256)."""
-    from rfe_pyro.data.io import load_table
-    from rfe_pyro.inference.workflow import training_file
+    from rfe_pyro.inference.workflow import run_training_rows
 
-    recorded = run.config["data"]
-    trained_on = recorded.get("files", {}).get("train", {}).get("sha256")
-    cols = ["kappa", "alpha", "Fz", *observe]
+    trained_on = run.config["data"].get("files", {}).get("train", {}).get("sha256")
     if data.files["test"]["sha256"] == trained_on:
         n = len(test)
     else:
-        if data.train is not None and data.files["train"]["sha256"] == trained_on:
-            train = data.train  # loaded already (the run's own dataset)
-        elif (src := training_file(run)) is not None:
-            train = load_table(src, recorded.get("columns"), cols,
-                               recorded.get("alpha_unit", "rad"))
-        else:
+        own = data.train is not None and data.files["train"]["sha256"] == trained_on
+        if (trained := run_training_rows(run, data.train if own else None)) is None:
             return None
-
-        def rows(df: pd.DataFrame) -> np.ndarray:
-            return pd.util.hash_pandas_object(df[cols].astype(np.float64),
-                                              index=False).to_numpy()
-
-        n = int(np.isin(rows(test), rows(train)).sum())
+        n = int(trained.of(test).sum())
     return {"rows": n, "share": n / max(len(test), 1)} if n else None
 
 

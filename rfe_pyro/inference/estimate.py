@@ -23,6 +23,7 @@ from torch import Tensor, nn
 
 from rfe_pyro.data.csvfiles import CsvFormat
 from rfe_pyro.data.logs import LogChunk, iter_log_chunks
+from rfe_pyro.data.row_keys import TrainingRows
 from rfe_pyro.data.schema import TIME_UNITS, excitation
 from rfe_pyro.data.state_range import StateRange
 from rfe_pyro.data.tensors import frame_tensors
@@ -139,7 +140,9 @@ class EstimateSummary:
     CSV log's encoding, separator and decimal mark as read; ``constant_load``: the rows of
     wheels whose load does not change (:func:`constant_load`: a static load, which biases
     friction); ``misfit``: the rows whose forces the model does not explain at their estimate
-    (:func:`force_z` above :data:`MISFIT_Z`; None for a likelihood without a cdf)."""
+    (:func:`force_z` above :data:`MISFIT_Z`; None for a likelihood without a cdf);
+    ``training``: the rows that are rows of the run's training file (and
+    ``training_scored`` of them scored against ``mu``: no held-out figure)."""
 
     rows: int = 0
     seconds: float = 0.0
@@ -160,6 +163,10 @@ class EstimateSummary:
     misfit: int | None = 0  # rows whose force_z exceeds MISFIT_Z; None: the family has no cdf
     #: every sequence filtered so far, its key and the columns that name it (alike_names)
     sequences: dict[tuple, tuple[str, ...]] = field(default_factory=dict)
+    #: rows that are rows of the run's training file, in all and among the scored ones;
+    #: None: not looked for (the run's training file not at hand)
+    training: int | None = None
+    training_scored: int = 0
 
     def add_invalid(self, faults: dict[str, int], rows: int) -> None:
         """Rows written unestimated, per fault (a row may have more than one)."""
@@ -170,8 +177,9 @@ class EstimateSummary:
 
     def add(self, out: Mapping[str, np.ndarray] | pd.DataFrame,
             beyond: dict[str, np.ndarray] | None = None,
-            load_median: float | None = None) -> None:
-        """Count a chunk's estimates (``out``, a frame or a mapping of column to values)."""
+            load_median: float | None = None, trained: np.ndarray | None = None) -> None:
+        """Count a chunk's estimates (``out``, a frame or a mapping of column to values);
+        ``trained``: which of its rows are training rows (None: not looked for)."""
         col = {c: np.asarray(out[c]) for c in ("force_z", "mu_q50", "mu_mean", "mu_q05",
                                                "mu_q95", "mu", "mu_fused_mean",
                                                "mu_fused_q05", "mu_fused_q95",
@@ -189,9 +197,13 @@ class EstimateSummary:
             self.beyond_any += int(col["beyond_training"].sum())
         if load_median is not None:
             self.load_medians.append(load_median)
+        if trained is not None:
+            self.training = (self.training or 0) + int(trained.sum())
         if "mu" not in col:
             return
         known = np.isfinite(col["mu"])  # a log's rows without a reference are not scored
+        if trained is not None:
+            self.training_scored += int((trained & known).sum())
         col = {c: v[known] for c, v in col.items()} if not known.all() else col
         y = col["mu"]
         self.scored += len(y)
@@ -218,9 +230,13 @@ class EstimateSummary:
         if self.states is not None:
             d.update(rows_beyond_training=self.beyond_any, beyond_training=dict(self.beyond),
                      training_states=self.states.to_dict())
+        if self.training is not None:
+            d["rows_training"] = self.training
         if self.scored:
             n = self.scored
             d.update(rows_scored=n, mae=self.abs_err / n, coverage_90=self.inside / n)
+            if self.training is not None:
+                d["rows_scored_training"] = self.training_scored
             if self.fused_abs_err or self.fused_inside:
                 d.update(fused_mae=self.fused_abs_err / n, fused_coverage_90=self.fused_inside / n)
         return d
@@ -426,10 +442,11 @@ def source_codes(wheels: np.ndarray | None) -> np.ndarray | None:
 
 def _estimate_usable(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
                      observe: tuple[str, ...], fuser: SequenceFilters | None,
-                     states: StateRange | None, summary: EstimateSummary) -> pd.DataFrame:
+                     states: StateRange | None, summary: EstimateSummary,
+                     trained: TrainingRows | None = None) -> pd.DataFrame:
     """The estimates of one validated chunk of a log (``df``, rows with usable values): per
     sample, filtered on by ``fuser`` (None: no fusion), flagged beyond ``states``, and counted
-    into ``summary``."""
+    into ``summary`` (with its rows among ``trained``, when given)."""
     out, log_lik = _row_columns(model, guide, df, observe, fuser.grid if fuser else None)
     if fuser is not None:
         fuser(df, out, log_lik)
@@ -439,22 +456,25 @@ def _estimate_usable(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
         beyond = states.beyond(df["kappa"].to_numpy(), df["alpha"].to_numpy(),
                                df["Fz"].to_numpy())
         out["beyond_training"] = np.logical_or.reduce(list(beyond.values()))
-    summary.add(out, beyond, float(np.median(df["Fz"].to_numpy())))
+    summary.add(out, beyond, float(np.median(df["Fz"].to_numpy())),
+                None if trained is None else trained.of(df))
     return pd.DataFrame(out)
 
 
 def chunk_estimates(model: nn.Module, guide: nn.Module, chunk: LogChunk,
                     observe: tuple[str, ...], fuser: SequenceFilters | None,
                     states: StateRange | None, summary: EstimateSummary,
-                    config: EstimateConfig) -> pd.DataFrame | None:
+                    config: EstimateConfig,
+                    trained: TrainingRows | None = None) -> pd.DataFrame | None:
     """The estimates of a chunk as read (:func:`~rfe_pyro.data.logs.validated_chunk`): its
     usable rows', filtered on by ``fuser`` (None: no fusion), flagged beyond ``states`` and
     counted into ``summary``; with ``config.invalid_rows="skip"`` every row of it, those no
     estimate can use with NaN estimates and ``valid`` False (counted too); None for a chunk
-    of no rows."""
+    of no rows; ``trained``: the run's training rows, counted in ``summary``."""
     out = None
     if len(chunk.rows):
-        out = _estimate_usable(model, guide, chunk.rows, observe, fuser, states, summary)
+        out = _estimate_usable(model, guide, chunk.rows, observe, fuser, states, summary,
+                               trained)
     if config.invalid_rows == "skip":
         summary.add_invalid(chunk.faults, int((~chunk.valid).sum()))
         out = _with_invalid(out, chunk, _estimate_columns(fuser is not None,
@@ -466,7 +486,8 @@ def chunk_estimates(model: nn.Module, guide: nn.Module, chunk: LogChunk,
 def estimate_log(model: nn.Module, guide: nn.Module, source: str | Path, out_path: str | Path,
                  observe: tuple[str, ...], config: EstimateConfig = EstimateConfig(),
                  on_chunk: Callable[[pd.DataFrame], None] | None = None,
-                 states: StateRange | None = None) -> EstimateSummary:
+                 states: StateRange | None = None, *,
+                 trained: TrainingRows | None = None) -> EstimateSummary:
     """Estimate every row of the log ``source`` and write ``out_path`` (.parquet or .csv),
     chunk by chunk, into a temporary file beside it that replaces it only when complete.
     ``on_chunk(output_rows)`` is called after each chunk (progress, plots). ``states``: the
@@ -474,10 +495,12 @@ def estimate_log(model: nn.Module, guide: nn.Module, source: str | Path, out_pat
     each row says whether it lies beyond them (``beyond_training``), where no check of the
     run has looked. A row whose values no estimate can use is refused, naming its file row,
     or with ``config.invalid_rows="skip"`` written with NaN estimates and ``valid`` False
-    (counted per fault in the summary)."""
+    (counted per fault in the summary). ``trained``: the run's training rows
+    (:func:`~rfe_pyro.inference.workflow.run_training_rows`); with them the summary counts
+    the log's rows among them (a score on them is no held-out figure)."""
     return estimate_logs(model, guide, [(source, out_path)], observe, config,
                          None if on_chunk is None else lambda _, out: on_chunk(out),
-                         states)[0]
+                         states, trained=trained)[0]
 
 
 def estimate_logs(model: nn.Module, guide: nn.Module,
@@ -487,7 +510,7 @@ def estimate_logs(model: nn.Module, guide: nn.Module,
                   states: StateRange | None = None, *, workers: int = 1,
                   on_log: Callable[[int, EstimateSummary], None] | None = None,
                   before_commit: Callable[[list[Path]], None] | None = None,
-                  ) -> list[EstimateSummary]:
+                  trained: TrainingRows | None = None) -> list[EstimateSummary]:
     """:func:`estimate_log` on each (log, output path) of ``jobs``, all or nothing: every
     output is built beside its target and the outputs replace their targets together once
     every log is done, so a log refused half-way leaves none of them written (and every
@@ -534,13 +557,13 @@ def estimate_logs(model: nn.Module, guide: nn.Module,
                  zip(jobs, tmps, strict=True)]
         if workers > 1:
             summaries = _estimate_spread(model, guide, tasks, observe, config, states,
-                                         workers, on_log)
+                                         workers, on_log, trained)
         else:
             summaries = []
             for i, (src, tmp, fmt) in enumerate(tasks):
                 summaries.append(_estimate_into(
                     model, guide, src, tmp, fmt, observe, config,
-                    None if on_chunk is None else partial(on_chunk, i), states))
+                    None if on_chunk is None else partial(on_chunk, i), states, trained))
                 if on_log is not None:
                     on_log(i, summaries[-1])
         if before_commit is not None:
@@ -552,13 +575,14 @@ def _estimate_spread(model: nn.Module, guide: nn.Module, tasks: list[tuple[Path,
                      observe: tuple[str, ...], config: EstimateConfig,
                      states: StateRange | None, workers: int,
                      on_log: Callable[[int, EstimateSummary], None] | None,
-                     ) -> list[EstimateSummary]:
+                     trained: TrainingRows | None) -> list[EstimateSummary]:
     """The logs of ``tasks`` (log, temporary output, format) in ``workers`` spawned
     processes, their summaries in order."""
     sent = module_bytes((model, guide))
     summaries = []
     with spawn_pool(workers) as pool:
-        futures = [pool.submit(_estimate_worker, sent, src, tmp, fmt, observe, config, states)
+        futures = [pool.submit(_estimate_worker, sent, src, tmp, fmt, observe, config, states,
+                               trained)
                    for src, tmp, fmt in tasks]
         for i, future in enumerate(futures):
             summaries.append(future.result())  # a log's refusal is raised here, as it was
@@ -572,7 +596,8 @@ _WORKER_MODULES: dict[str, tuple[nn.Module, nn.Module]] = {}
 
 
 def _estimate_worker(sent: bytes, src: Path, tmp: Path, fmt: str, observe: tuple[str, ...],
-                     config: EstimateConfig, states: StateRange | None) -> EstimateSummary:
+                     config: EstimateConfig, states: StateRange | None,
+                     trained: TrainingRows | None) -> EstimateSummary:
     """One log of :func:`_estimate_spread`, in a spawned worker on one thread."""
     import hashlib
 
@@ -583,7 +608,7 @@ def _estimate_worker(sent: bytes, src: Path, tmp: Path, fmt: str, observe: tuple
         model, guide = module_from_bytes(sent)
         _WORKER_MODULES[key] = (model.eval(), guide.eval())
     model, guide = _WORKER_MODULES[key]
-    return _estimate_into(model, guide, src, tmp, fmt, observe, config, None, states)
+    return _estimate_into(model, guide, src, tmp, fmt, observe, config, None, states, trained)
 
 
 def check_log_head(source: str | Path, require: tuple[str, ...],
@@ -611,11 +636,13 @@ def _required(observe: tuple[str, ...]) -> tuple[str, ...]:
 def _estimate_into(model: nn.Module, guide: nn.Module, source: Path, tmp: Path, fmt: str,
                    observe: tuple[str, ...], config: EstimateConfig,
                    on_chunk: Callable[[pd.DataFrame], None] | None,
-                   states: StateRange | None) -> EstimateSummary:
+                   states: StateRange | None,
+                   trained: TrainingRows | None = None) -> EstimateSummary:
     """The work of :func:`estimate_log`, written into ``tmp`` in the format ``fmt``."""
     fuser = SequenceFilters(model, config) if FUSE_BY[config.fuse] is not None else None
     skip = config.invalid_rows == "skip"
-    summary = EstimateSummary(states=states, invalid={} if skip else None)
+    summary = EstimateSummary(states=states, invalid={} if skip else None,
+                              training=None if trained is None else 0)
     t0 = time.perf_counter()
     writer = None
     try:
@@ -625,7 +652,8 @@ def _estimate_into(model: nn.Module, guide: nn.Module, source: Path, tmp: Path, 
                                      wheel_columns=config.wheel_columns,
                                      named=FUSE_BY[config.fuse] or (), mu_gaps=True):
             summary.csv = chunk.csv
-            out = chunk_estimates(model, guide, chunk, observe, fuser, states, summary, config)
+            out = chunk_estimates(model, guide, chunk, observe, fuser, states, summary, config,
+                                  trained)
             if len(chunk.rows):
                 summary.constant_load += int(constant_load(chunk.rows).sum())
             writer = _write(out, tmp, fmt, writer)

@@ -21,7 +21,8 @@ from rfe_pyro.inference.estimate import (
 )
 
 __all__ = ["LogWarning", "log_warnings", "run_baseline", "alike_text", "WARNING_KINDS",
-           "BELOW_ZERO_WARN_SHARE", "MISFIT_WARN_SHARE", "BEYOND_WARN_SHARE"]
+           "BELOW_ZERO_WARN_SHARE", "MISFIT_WARN_SHARE", "BEYOND_WARN_SHARE",
+           "TRAINING_WARN_SHARE"]
 
 # Each share below is where a count turns from a note into a warning: under it the count is
 # what a clean log of the run's own kind shows, and a warning on every ordinary log would
@@ -41,13 +42,18 @@ MISFIT_WARN_SHARE = 0.01
 #: 0.1-0.3 % beyond, by load noise at the box's edges
 BEYOND_WARN_SHARE = 0.01
 
+#: scored rows that are training rows (:mod:`rfe_pyro.data.row_keys`): a log cut from the
+#: training file has them all, a log of other maneuvers none (the demo's test split); a
+#: coarsely quantized log may repeat a few exactly (a standstill's zeros)
+TRAINING_WARN_SHARE = 0.01
+
 #: what a run without a baseline is compared with: one trained before stop 52 (no
 #: ``field_baseline``) whose training file is not found to measure it on
 _DEMO_MISFIT = "the demo's run on its own test rows 0.14 %"
 
 #: every kind :func:`log_warnings` can return, in its order
 WARNING_KINDS = ("below_zero", "misfit", "constant_load", "invalid", "alike_names",
-                 "beyond_training", "no_states")
+                 "training_rows", "beyond_training", "no_states")
 
 
 @dataclass(frozen=True)
@@ -129,6 +135,8 @@ def log_warnings(s: dict, states: StateRange | None, run: str = "the run",
             "filter fused the others")))
     if alike := s.get("alike_names"):
         out.append(_alike(alike))
+    if n := s.get("rows_training"):
+        out.append(_training_rows(n, s, run))
     out.extend(_beyond(s, states, run))
     return out
 
@@ -163,6 +171,23 @@ def alike_text(groups: list[dict[str, list]], done: str = "is filtered") -> str:
 def _alike(groups: list[dict[str, list]]) -> LogWarning:
     """Sequences named alike but for case or spaces (``EstimateSummary``'s ``alike_names``)."""
     return LogWarning("alike_names", "warning", alike_text(groups))
+
+
+def _training_rows(n: int, s: dict, run: str) -> LogWarning:
+    """Rows of the run's own training file among the log's (a warning where they are
+    :data:`TRAINING_WARN_SHARE` of the rows the log's ``mu`` scores: a score on them is no
+    held-out figure)."""
+    scored = s.get("rows_scored_training", 0)
+    level = "warning" if scored >= TRAINING_WARN_SHARE * s.get("rows_scored", 0) else "note"
+    text = (f"{_share(n, s, 'are', 'is')} {'a row' if n == 1 else 'rows'} of the training "
+            f"file of {run} (the same slips, load and forces: its training and validation "
+            "runs)")
+    if scored:
+        return LogWarning("training_rows", level, text + (
+            f", {scored:,} of them scored against the log's mu: those scores are on data it "
+            "was fitted and tuned on, no held-out figure; score logs it has not seen"))
+    return LogWarning("training_rows", "note", text + ": their estimates are fits to data it "
+                      "was fitted and tuned on")
 
 
 def _beyond(s: dict, states: StateRange | None, run: str) -> list[LogWarning]:

@@ -17,6 +17,7 @@ import torch
 from guides import GuideSpec, build_guide, guide_spec_from_dict
 from models import ModelSpec, build_model
 from rfe_pyro.data.jsonio import json_dumps
+from rfe_pyro.data.row_keys import TrainingRows
 from rfe_pyro.data.state_range import StateRange
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.inference.baseline import DeterministicEstimator, baseline_beside
@@ -209,6 +210,22 @@ def training_file(run: LoadedRun) -> Path | None:
         return resolve_data(run.config["data"], run.run_dir, "train")
     except DataError:
         return None
+
+
+def run_training_rows(run: LoadedRun, train: pd.DataFrame | None = None
+                      ) -> TrainingRows | None:
+    """The rows ``run`` was trained on (:class:`~rfe_pyro.data.row_keys.TrainingRows` over
+    the slips, load and observed forces), from ``train`` when given (its training table,
+    loaded already) or its training file when found unchanged; None when neither is there."""
+    from rfe_pyro.data.io import load_table
+
+    data = run.config["data"]
+    cols = ("kappa", "alpha", "Fz", *run.config["model"]["observe"])
+    if train is None:
+        if (src := training_file(run)) is None:
+            return None
+        train = load_table(src, data.get("columns"), cols, data.get("alpha_unit", "rad"))
+    return TrainingRows.of_frame(train, cols)
 
 
 def run_state_range(run: LoadedRun) -> StateRange | None:

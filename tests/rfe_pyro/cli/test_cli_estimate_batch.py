@@ -290,3 +290,26 @@ def test_a_refusal_in_a_worker_leaves_nothing_written(small_run: Path, logs: Pat
     assert main(["estimate", str(small_run), "--data", str(logs), "--out", str(out),
                  "--quiet", "--workers", "0"]) == 2
     assert "--workers 0: must be >= 1" in _one_line(capsys)
+
+
+def test_a_log_of_training_rows_is_said_to_be_one_per_log(small_run: Path, small_dataset: Path,
+                                                          logs: Path, tmp_path: Path,
+                                                          capsys) -> None:
+    # scored against its mu, a log cut from the training file gives no held-out figure: each
+    # log's summary counts its training rows, in this process and in workers (stop 57)
+    train = pd.read_parquet(small_dataset / "train.parquet")
+    train[train["run_id"] == train["run_id"].iloc[0]].to_csv(logs / "seen.csv", index=False,
+                                                             float_format="%g")
+    for extra in ([], ["--workers", "2"]):
+        out, summary = tmp_path / f"o{len(extra)}", tmp_path / f"s{len(extra)}.json"
+        assert main(["estimate", str(small_run), "--data", str(logs), "--out", str(out),
+                     "--summary", str(summary), "--quiet", *extra]) == 0
+        got = {Path(s["log"]).name: s for s in json.loads(summary.read_text())["logs"]}
+        seen = got.pop("seen.csv")
+        assert seen["rows_training"] == seen["rows_scored_training"] == seen["rows"]
+        assert seen["warnings"]["training_rows"] == "warning"
+        assert all(s["rows_training"] == 0 and "training_rows" not in s["warnings"]
+                   for s in got.values())
+        captured = capsys.readouterr()
+        assert "seen.csv: warning: " in captured.err and "no held-out figure" in captured.err
+        assert captured.out.count("training rows: no held-out figure") == 1

@@ -9,6 +9,7 @@ from rfe_pyro.inference.log_warnings import (
     BELOW_ZERO_WARN_SHARE,
     BEYOND_WARN_SHARE,
     MISFIT_WARN_SHARE,
+    TRAINING_WARN_SHARE,
     WARNING_KINDS,
     log_warnings,
 )
@@ -80,8 +81,23 @@ def test_the_kinds_come_in_their_order() -> None:
     s = _summary(rows_below_zero=5, rows_misfit=500, rows_constant_load=7, rows_invalid=1,
                  invalid={"NaN": 1}, rows_beyond_training=500,
                  beyond_training=dict.fromkeys(BEYOND, 500),
-                 alike_names=[{"wheel": ["FL", "fl"]}])
+                 alike_names=[{"wheel": ["FL", "fl"]}], rows_training=3)
     assert [w.kind for w in log_warnings(s, _STATES)] == list(WARNING_KINDS[:-1])
+
+
+def test_training_rows_scored_warn_from_their_share_and_unscored_ones_are_a_note() -> None:
+    at = int(TRAINING_WARN_SHARE * 8_000)
+    (w,) = log_warnings(_summary(rows_training=at, rows_scored=8_000,
+                                 rows_scored_training=at), _STATES, "runs/x")
+    assert (w.kind, w.level) == ("training_rows", "warning")
+    assert "training file of runs/x" in w.text and "no held-out figure" in w.text
+    (w,) = log_warnings(_summary(rows_training=at, rows_scored=8_000,
+                                 rows_scored_training=at - 1), _STATES)
+    assert w.level == "note"
+    (w,) = log_warnings(_summary(rows_training=10_000), _STATES)  # no mu: nothing scored
+    assert w.level == "note" and "scored" not in w.text
+    assert log_warnings(_summary(rows_training=0, rows_scored=8_000,
+                                 rows_scored_training=0), _STATES) == []
 
 
 def test_a_runs_own_baseline_is_quoted_and_an_older_run_gets_the_demos() -> None:
