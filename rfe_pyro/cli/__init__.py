@@ -34,13 +34,22 @@ def _adders() -> dict:
             "estimate": add_estimate, "fusion-fit": add_fusion_fit, "export": add_export}
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse's parser whose refusal is one line, as every other refusal of ``rfe`` is:
+    argparse prints the command's whole usage first (11 lines for ``rfe estimate``), which
+    buried the line that says what is wrong; the line names where the usage is instead."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The ``rfe`` parser, every command's options built; with ``command``, that command's
     alone, the others listed by their line only: what a command's options need (the
     registry's parts import torch and Pyro, `rfe reference`'s defaults ArviZ) is imported
     only for the command run, so `rfe --help` answers in a fraction of a second."""
-    p = argparse.ArgumentParser(prog="rfe", description="Road friction estimation on Pyro.",
-                                formatter_class=Help)
+    p = _Parser(prog="rfe", description="Road friction estimation on Pyro.",
+                formatter_class=Help)
     p.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     adders = _adders()

@@ -4,6 +4,7 @@ help layout and the flags all commands take."""
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 __all__ = ["CLIError", "StepFailed", "COMMANDS", "Help", "add_force", "add_quiet",
@@ -101,6 +102,18 @@ def copy_figures(src: Path, page: Path, section: str) -> list[str]:
         with atomic_path(img / f.name) as tmp:
             shutil.copyfile(f, tmp)
     return [f"img/{folder}/{f.name}" for f in figs]
+
+
+def finite(text: str) -> float:
+    """argparse's type for a number option: a float, refused in argparse's one line when it
+    is NaN or infinite (``float`` takes "nan", which passes every later comparison)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return value
 
 
 def use_threads(n: int) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -21,6 +22,7 @@ from rfe_pyro.cli.common import (
     add_quiet,
     check_file_target,
     figure_format,
+    finite,
     use_threads,
 )
 
@@ -457,13 +459,13 @@ def add_estimate(sub) -> None:
                     help="the filter's settings chosen by rfe fusion-fit for this run (the "
                     "flags below override single settings)")
     for name, kind, text in (
-            ("drift", float, "random-walk sd of mu per sqrt(second) between samples"),
-            ("hazard", float, "friction change points per second (jumps to a fresh prior "
+            ("drift", finite, "random-walk sd of mu per sqrt(second) between samples"),
+            ("hazard", finite, "friction change points per second (jumps to a fresh prior "
                               "draw)"),
-            ("temper", float, "power on each sample's term at 100 Hz, in (0, 1]: below 1 "
+            ("temper", finite, "power on each sample's term at 100 Hz, in (0, 1]: below 1 "
                               "for correlated samples (scaled with the log's sample rate, "
                               "so the evidence per second stays)"),
-            ("floor", float, "sd of the error a stretch's samples share, added to the fused "
+            ("floor", finite, "sd of the error a stretch's samples share, added to the fused "
                              "posterior"),
             ("block", int, "samples per process step of the filter (each step spans "
                            "the time since the last, so the block trades speed against the "
@@ -707,8 +709,9 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
         raise CLIError(f"{source}: {len(df):,} rows, more than --max-rows {args.max_rows:,} "
                        "(the fit holds every row's terms in memory, 2 kB a row); give a "
                        "shorter log or raise --max-rows")
-    if args.margin < 0:
-        raise CLIError(f"--margin {args.margin}: must be >= 0 (standard errors)")
+    if not 0 <= args.margin < math.inf:  # NaN fails too
+        raise CLIError(f"--margin {args.margin}: must be a finite number >= 0 (standard "
+                       "errors)")
     n_filters = len(candidates) // len(candidates.floor)
     with tqdm(total=n_filters, unit=" settings", disable=args.quiet, desc="fusion fit") as bar:
         fit = fit_for_run(run.model, run.guide, df, observe, args.fuse, candidates,
@@ -788,14 +791,14 @@ def add_fusion_fit(sub) -> None:
     ff.add_argument("--fuse", choices=tuple(k for k, v in FUSE_BY.items() if v is not None),
                     default="wheel", help="filter per run and wheel, or per run")
     for name in ("temper", "drift", "hazard", "floor"):
-        ff.add_argument(f"--{name}", type=float, nargs="+",
+        ff.add_argument(f"--{name}", type=finite, nargs="+",
                         help="candidate values (default "
                         f"{' '.join(f'{v:.4g}' for v in getattr(c, name))})")
     ff.add_argument("--rule", choices=RULES, default="covering",
                     help="covering: the best log score among settings whose 50 %% and 90 %% "
                     "intervals cover at least nominal (they carry better to other roads); "
                     "log_score: the best log score")
-    ff.add_argument("--margin", type=float, default=0.0,
+    ff.add_argument("--margin", type=finite, default=0.0,
                     help="covering rule: ask each level c for coverage c + MARGIN binomial "
                     "standard errors over the fitting sequences (1 guards against picking the "
                     "sharpest setting that covers a few roads by chance)")

@@ -14,6 +14,7 @@ from rfe_pyro.cli.common import (
     add_quiet,
     check_file_target,
     figure_format,
+    finite,
 )
 
 __all__ = ["add_tire", "add_simulate"]
@@ -144,7 +145,7 @@ def add_simulate(sub) -> None:
                    help="paper: 129 runs split as in the paper; small: 17 runs for tests/demo")
     s.add_argument("--mu", choices=("discrete", "continuous"), default="discrete",
                    help="road friction: the 10 levels 0.1..1.0, or uniform on [0.1, 1.0]")
-    s.add_argument("--rate", type=float, default=100.0, help="sample rate, Hz")
+    s.add_argument("--rate", type=finite, default=100.0, help="sample rate, Hz")
     s.add_argument("--scenario", choices=("maneuvers", "trailer"), default="maneuvers",
                    help="the paper's vehicle maneuvers, or a tire-test-trailer campaign like "
                    "its field tests: one tire, low-friction surfaces, fixed slip angles, "

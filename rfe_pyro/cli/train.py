@@ -14,6 +14,7 @@ from rfe_pyro.cli.common import (
     Help,
     add_force,
     add_quiet,
+    finite,
     use_threads,
 )
 
@@ -258,7 +259,7 @@ def add_train(sub) -> None:
                     + _recipes_say(lambda m, g, t: format_part(g.guide, g.guide_args)))
     tr.add_argument("--tire", type=Path, help="initial .tir for the mf and hybrid decoders "
                     f"(default: the shipped sample tire, {default_tire_path().name})")
-    tr.add_argument("--labelled-fraction", type=float,
+    tr.add_argument("--labelled-fraction", type=finite,
                     help="share of training rows with the informative prior N(mu_GT, sigma^2)"
                     + _recipes_say(lambda m, g, t: t.labelled_fraction))
     tr.add_argument("--observe", default="Fx,Fy", help="observed forces: Fx,Fy or Fx,Fy,Mz")
@@ -285,7 +286,7 @@ def add_train(sub) -> None:
                     help="maximum steps of the guide's refit (--guide-fit exact or simulated; "
                     "default: --steps; unused without a refit)")
     tr.add_argument("--batch-size", type=int, default=1024, help="rows per SVI step")
-    tr.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
+    tr.add_argument("--lr", type=finite, default=1e-3, help="Adam learning rate")
     tr.add_argument("--seed", type=int, default=0, help="random seed; one seed gives "
                     "byte-identical weights")
     tr.add_argument("--checkpoint-every", type=int, default=1000,
@@ -300,7 +301,7 @@ def add_train(sub) -> None:
                     "the simulator, allow 0.005,0.005)" + _recipes_say(
                         lambda m, g, t: f"{m.label_sigma.high_excitation:g},"
                         f"{m.label_sigma.low_excitation:g}"))
-    tr.add_argument("--supervised-weight", type=float,
+    tr.add_argument("--supervised-weight", type=finite,
                     help="weight of the labelled term -log q(mu_GT | F) (Kingma et al. 2014)"
                     + _recipes_say(lambda m, g, t: f"{t.supervised_weight:g}"))
     tr.add_argument("--patience", type=int, default=8,
@@ -333,7 +334,7 @@ def add_train(sub) -> None:
                     "start; without it each of that fit's steps takes about 30 %% less time)"
                     + _recipes_say(lambda m, g, t: "--warm-start" if t.warm_start
                                    else "--no-warm-start"))
-    tr.add_argument("--reverse-kl", type=float, metavar="W",
+    tr.add_argument("--reverse-kl", type=finite, metavar="W",
                     help="with --guide-fit simulated, the weight of the mode-seeking KL(q || p) "
                     "beside the mass-covering KL in the refit (one draw from q per row; 0: off): "
                     "it charges q for mass where the exact posterior has none"

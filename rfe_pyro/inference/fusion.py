@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -94,6 +94,8 @@ class FusionConfig:
 
     def __post_init__(self) -> None:
         check_kinds(self)  # a value of another kind is named before it is compared
+        if bad := [f"{k} {v}" for k, v in asdict(self).items() if not math.isfinite(v)]:
+            raise ValueError(f"fusion settings must be finite numbers, got {', '.join(bad)}")
         if self.drift < 0 or self.hazard < 0 or self.floor < 0:
             raise ValueError("drift, hazard and floor must be >= 0")
         if not 0 < self.temper <= 1:
@@ -147,7 +149,7 @@ def _floor_weights(config: FusionConfig) -> np.ndarray | None:
         return None
     g = _points(config)
     spacing = g[1] - g[0]
-    h = int(np.ceil(6 * config.floor / spacing))
+    h = min(int(np.ceil(6 * config.floor / spacing)), config.grid - 1)  # no lag past the grid
     w = np.exp(-0.5 * (np.arange(-h, h + 1) * spacing / config.floor) ** 2)
     w.flags.writeable = False
     return w
@@ -198,7 +200,9 @@ def _predict(p: np.ndarray, prior: np.ndarray, dt: float, config: FusionConfig,
     """The process step on a normalized density ``p``: random walk, then the hazard mix."""
     sd = config.drift * np.sqrt(max(dt, 0.0)) / spacing  # in grid steps
     if sd >= 1.0:
-        half = int(np.ceil(4 * sd))
+        # past the grid's width the kernel meets only mass that is dropped (and its sum
+        # cancels in the renormalization): a walk wider than the grid in one step is cut there
+        half = min(int(np.ceil(4 * sd)), len(p) - 1)
         k = np.exp(-0.5 * (np.arange(-half, half + 1) / sd) ** 2)
         k = k / k.sum()
     elif sd > 0:  # under one step: the 3-point kernel of the same variance (never skipped)
@@ -207,7 +211,10 @@ def _predict(p: np.ndarray, prior: np.ndarray, dt: float, config: FusionConfig,
     else:
         k = None
     if k is not None:
-        p = np.convolve(p, k, mode="same")
+        if len(k) > len(p):  # mode "same" would keep the kernel's length
+            p = np.convolve(p, k)[len(k) // 2:len(k) // 2 + len(p)]
+        else:
+            p = np.convolve(p, k, mode="same")
         p = p / p.sum()  # mass pushed past the grid's ends is dropped, then renormalized
     h = 1.0 - np.exp(-config.hazard * max(dt, 0.0))
     return (1 - h) * p + h * prior

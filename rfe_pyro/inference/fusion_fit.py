@@ -259,8 +259,8 @@ def run_fusion_fit(seqs: list[Sequence], log_prior: np.ndarray,
     remaining settings (block, grid) are ``base``'s; ``margin``: see :func:`choose_setting`.
     ``on_config()`` is called after each filter setting (progress)."""
     base = FusionConfig() if base is None else base
-    if margin < 0:
-        raise ValueError("fusion fit: margin must be >= 0")
+    if not 0 <= margin < math.inf:  # NaN fails too
+        raise ValueError(f"fusion fit: margin must be a finite number >= 0, got {margin}")
     if not seqs:
         raise ValueError("fusion fit: no sequences to score")
     if rule not in RULES:

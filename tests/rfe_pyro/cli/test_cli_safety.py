@@ -283,6 +283,26 @@ def test_an_evaluation_of_the_training_rows_says_so(ws: Path, capsys) -> None:
     assert "training_rows_scored" not in json.loads((ws / "e2" / "metrics.json").read_text())
 
 
+@pytest.mark.parametrize(("argv", "says"), [
+    (["estimate", "r", "--data", "d", "--out", "o.csv", "--fuse", "x"],
+     "argument --fuse: invalid choice: 'x'"),
+    (["train", "d", "--steps", "abc"], "argument --steps: invalid int value: 'abc'"),
+    (["estimate"], "the following arguments are required: run, --data, --out"),
+    (["bogus"], "invalid choice: 'bogus'"),
+])
+def test_an_option_argparse_refuses_is_one_line_naming_the_help(ws: Path, capsys, argv,
+                                                                 says: str) -> None:
+    # argparse printed the command's whole usage before its line (11 lines for rfe
+    # estimate), unlike every other refusal (stop 57)
+    before = tree_state(ws)
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and len(err.strip().splitlines()) == 1, err
+    assert says in err and err.rstrip().endswith("--help)")
+    assert tree_state(ws) == before
+
+
 def test_debug_shows_the_traceback(ws: Path) -> None:
     from rfe_pyro.data.outputs import OutputError
 

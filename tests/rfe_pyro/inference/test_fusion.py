@@ -8,6 +8,7 @@ little."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -88,10 +89,46 @@ def test_tempering_widens_the_fused_posterior() -> None:
 
 
 @pytest.mark.parametrize("bad", [{"temper": 0.0}, {"drift": -1.0}, {"block": 0},
-                                 {"low": 1.0, "high": 0.5}, {"temper_rate_hz": 0.0}])
+                                 {"low": 1.0, "high": 0.5}, {"temper_rate_hz": 0.0},
+                                 {"drift": math.nan}, {"hazard": math.nan},
+                                 {"hazard": math.inf}, {"floor": math.inf},
+                                 {"high": math.inf}])
 def test_bad_settings_are_refused(bad: dict) -> None:
+    # NaN passed every comparison and filtered to NaN answers; inf hazard times a zero step
+    # is NaN too (stop 57)
     with pytest.raises(ValueError):
         FusionConfig(**bad)
+
+
+@pytest.mark.parametrize("drift", [0.6, 2.5, 1e9])
+def test_a_walk_wider_than_the_grid_is_cut_at_its_edge_with_the_same_answer(drift) -> None:
+    # a kernel past the grid's width only meets mass that is dropped: it had raised (numpy's
+    # "same" convolution keeps the longer length) or asked for terabytes (stop 57)
+    from rfe_pyro.inference.fusion import _predict
+
+    cfg = FusionConfig(drift=drift, hazard=0.0, grid=41)
+    g = cfg.points()
+    spacing = g[1] - g[0]
+    p = np.exp(-0.5 * ((g - 0.4) / 0.1) ** 2)
+    p /= p.sum()
+    out = _predict(p, p, 1.0, cfg, spacing)
+    sd = drift / spacing  # in grid steps; the uncut kernel, on lags up to the grid's width
+    lags = np.arange(-(len(g) - 1), len(g))
+    k = np.exp(-0.5 * (lags / sd) ** 2)
+    want = np.array([sum(p[j] * k[i - j + len(g) - 1] for j in range(len(g)))
+                     for i in range(len(g))])
+    assert np.allclose(out, want / want.sum(), rtol=1e-10, atol=1e-15)
+    t, mu, ll, lp = _sequence(4, config=cfg)
+    fused, _ = fuse(ll[:400], t[:400], lp, replace(cfg, hazard=0.05))
+    assert np.isfinite(fused["mean"]).all() and np.isfinite(fused["q95"]).all()
+
+
+def test_a_floor_wider_than_the_grid_is_the_same_as_at_the_grids_width() -> None:
+    cfg = FusionConfig(grid=41)
+    t, mu, ll, lp = _sequence(5, config=cfg)
+    wide, _ = fuse(ll[:300], t[:300], lp, replace(cfg, floor=1e9))
+    at_width, _ = fuse(ll[:300], t[:300], lp, replace(cfg, floor=1e3))
+    assert np.allclose(wide["mean"], at_width["mean"]) and np.isfinite(wide["sd"]).all()
 
 
 def test_the_floor_widens_what_is_reported_not_the_filter() -> None:
