@@ -2,7 +2,10 @@
 
 A ``.tir`` file is an INI-like text: ``[SECTION]`` headers, ``KEY = value`` lines, ``$``
 starting a comment (at line start or after a value), values that are numbers or quoted
-strings. Only SI units are accepted; the Magic Formula equations assume them.
+strings, and tables: a ``{header}`` line followed by rows of numbers, as the ``[SHAPE]``
+section of MF-Tyre's files holds (the contact's radial and width profile; kept in
+:attr:`TireParams.tables`, read by no equation here). Only SI units are accepted; the Magic
+Formula equations assume them.
 """
 
 from __future__ import annotations
@@ -78,7 +81,8 @@ class TireParams:
     ``values`` maps upper-case keys to numbers (all numeric keys of the file, defaults
     filled in); ``strings`` holds the quoted values (``TYRESIDE``, ``FILE_TYPE``...).
     ``fittyp`` is the Magic Formula version (61 for MF 6.1). ``source`` names the file and
-    ``sha256`` its content, so that data sets can record which tire made them.
+    ``sha256`` its content, so that data sets can record which tire made them. ``tables``
+    maps a section holding a table (``SHAPE``) to its header and rows.
     """
 
     values: Mapping[str, float]
@@ -86,6 +90,7 @@ class TireParams:
     fittyp: int = 61
     source: str = "<memory>"
     sha256: str = ""
+    tables: Mapping[str, tuple[str, tuple[tuple[float, ...], ...]]] = field(default_factory=dict)
 
     def __getitem__(self, key: str) -> float:
         try:
@@ -138,6 +143,7 @@ def parse_tir(text: str, source: str = "<string>") -> TireParams:
     strings: dict[str, str] = {}
     units: dict[str, tuple[str, int]] = {}
     lines: dict[str, int] = {}
+    tables: dict[str, tuple[str, list[tuple[float, ...]]]] = {}
     section = ""
     for lineno, raw in enumerate(text.splitlines(), start=1):
         line = raw.strip().lstrip("\ufeff")
@@ -147,6 +153,8 @@ def parse_tir(text: str, source: str = "<string>") -> TireParams:
             if not line.endswith("]") and "]" not in line:
                 raise TirError(f"{source}:{lineno}: unterminated section header {line!r}")
             section = line[1 : line.index("]")].strip().upper()
+            continue
+        if _table_line(_strip_comment(line), section, tables, source, lineno):
             continue
         m = _LINE.match(_strip_comment(line))
         if m is None:
@@ -196,7 +204,30 @@ def parse_tir(text: str, source: str = "<string>") -> TireParams:
     if values["FNOMIN"] <= 0:
         raise TirError(f"{source}:{lines['FNOMIN']}: FNOMIN must be > 0, got {values['FNOMIN']}")
     digest = hashlib.sha256(text.encode()).hexdigest()
-    return TireParams(values=values, strings=strings, fittyp=fittyp, source=source, sha256=digest)
+    return TireParams(values=values, strings=strings, fittyp=fittyp, source=source, sha256=digest,
+                      tables={k: (head, tuple(rows)) for k, (head, rows) in tables.items()})
+
+
+def _table_line(line: str, section: str, tables: dict, source: str, lineno: int) -> bool:
+    """Take ``line`` into ``section``'s table when it is one's ``{header}`` or a row of
+    numbers after one (True), or leave it to the ``KEY = value`` reader (False)."""
+    if line.startswith("{"):
+        if not line.endswith("}"):
+            raise TirError(f"{source}:{lineno}: unterminated table header {line!r}")
+        if section in tables:
+            raise TirError(f"{source}:{lineno}: a second table in [{section}] (the first at "
+                           f"its header {tables[section][0]!r}); keep one")
+        tables[section] = (line[1:-1].strip(), [])
+        return True
+    try:
+        row = tuple(float(x) for x in line.split())
+    except ValueError:
+        return False
+    if section not in tables:
+        raise TirError(f"{source}:{lineno}: a row of numbers {line!r} outside a table (a "
+                       "table starts with a {header} line)")
+    tables[section][1].append(row)
+    return True
 
 
 def read_tir(path: str | Path) -> TireParams:

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -85,3 +86,27 @@ def test_with_values(tire) -> None:
     assert t2["LMUX"] == 0.5 and tire["LMUX"] == 1.0
     with pytest.raises(KeyError, match="unknown"):
         tire.with_values(NOT_A_KEY=1.0)
+
+
+_SHAPE = "\n[SHAPE]\n{radial width}\n 1.0    0.0\n 1.0    0.4  $ a comment\n 0.9    1.0\n"
+
+
+def test_a_shape_table_is_read_beside_the_coefficients(tire_path: Path) -> None:
+    # MF-Tyre's files carry a [SHAPE] table ({header}, rows of numbers), which had been
+    # refused as "expected 'KEY = value'" (stop 57)
+    text = tire_path.read_text()
+    plain, shaped = parse_tir(text), parse_tir(text + _SHAPE)
+    assert shaped.values == plain.values and plain.tables == {}
+    assert shaped.tables == {"SHAPE": ("radial width", ((1.0, 0.0), (1.0, 0.4), (0.9, 1.0)))}
+
+
+@pytest.mark.parametrize(("tail", "says"), [
+    ("\n[SHAPE]\n 1.0 0.0\n", "outside a table"),
+    ("\n[SHAPE]\n{radial width\n 1.0 0.0\n", "unterminated table header"),
+    ("\n[SHAPE]\n{a}\n 1 0\n{b}\n 1 0\n", "a second table in [SHAPE]"),
+    ("\n[SHAPE]\n{a}\n 1 0\nwidth\n", "expected 'KEY = value'"),
+])
+def test_a_table_that_is_not_one_is_refused_by_its_line(tire_path: Path, tail: str,
+                                                        says: str) -> None:
+    with pytest.raises(TirError, match=re.escape(says)):
+        parse_tir(tire_path.read_text() + tail, "t.tir")
