@@ -116,6 +116,23 @@ def finite(text: str) -> float:
     return value
 
 
+#: the largest seed every generator takes (numpy's legacy seeding and Pyro's set_rng_seed)
+SEED_MAX = 2**32 - 1
+
+
+def seed_number(text: str) -> int:
+    """argparse's type for ``--seed``: a whole number in [0, :data:`SEED_MAX`], refused in
+    argparse's one line (``rfe demo --seed -1`` had simulated first, then failed in training
+    with a second line)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid seed: {text!r} (a whole number)") from None
+    if not 0 <= value <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"seed {value} is outside 0 .. 2**32 - 1")
+    return value
+
+
 def use_threads(n: int) -> None:
     """Intra-op threads for this command's workload (set at its entry, never at import;
     more than one only as far as other processes leave cores free)."""

@@ -18,6 +18,7 @@ from rfe_pyro.cli.common import (
     add_quiet,
     check_file_target,
     copy_figures,
+    seed_number,
 )
 
 __all__ = ["add_demo", "DEMO_STEPS", "DEMO_GUIDE_START"]
@@ -188,7 +189,7 @@ def add_demo(sub) -> None:
                     help="dataset scale (see rfe simulate)")
     de.add_argument("--mu", choices=("discrete", "continuous"), default="discrete",
                     help="road friction levels (see rfe simulate)")
-    de.add_argument("--seed", type=int, default=0, help="random seed")
+    de.add_argument("--seed", type=seed_number, default=0, help="random seed")
     de.add_argument("--steps", type=int, help="maximum SVI steps of the tire model's fit "
                     f"(default {DEMO_STEPS['small'][0]} small, {DEMO_STEPS['paper'][0]} paper)")
     de.add_argument("--guide-steps", type=int, metavar="N", help="maximum steps of the "

@@ -16,6 +16,7 @@ from rfe_pyro.cli.common import (
     add_quiet,
     check_file_target,
     copy_figures,
+    seed_number,
     use_threads,
 )
 
@@ -117,7 +118,7 @@ def _cmd_reference(args: argparse.Namespace) -> None:
     from rfe_pyro.data.outputs import check_target
     from rfe_pyro.evaluation.workflow import run_data
     from rfe_pyro.inference.workflow import load_run
-    from rfe_pyro.references.compare import ReferenceConfig
+    from rfe_pyro.references.compare import SBC_MIN_REPLICATES, ReferenceConfig
     from rfe_pyro.references.workflow import reference_run
 
     use_threads(1)  # NUTS and per-row fits are sequential small work
@@ -130,10 +131,11 @@ def _cmd_reference(args: argparse.Namespace) -> None:
     section = f"reference {here.parent.name}/{here.name}"
     if args.results is not None:
         check_file_target(args.results, "--results", args.force, section=section)
-    for flag in ("sbc_replicates", "per_row_steps"):
-        if getattr(args, flag) < 1:
+    for flag, least in (("sbc_replicates", SBC_MIN_REPLICATES), ("per_row_steps", 1)):
+        if getattr(args, flag) < least:
             raise CLIError(f"--{flag.replace('_', '-')} {getattr(args, flag)}: give a count "
-                           ">= 1")
+                           f">= {least}" + (" (two replicates per bin of SBC by truth)"
+                                            if least > 1 else ""))
     data = run_data(run, args.data, require_mu=False)
     try:
         if sbc_range == "labels":
@@ -253,7 +255,7 @@ def add_reference(sub) -> None:
                     help="NUTS warm-up steps per chain")
     rf.add_argument("--draws", type=int, help=f"NUTS draws per chain (default: {per_row[1]} "
                     f"for per-row, {other[1]} for per-row-pyro and joint)")
-    rf.add_argument("--seed", type=int, default=0, help="random seed")
+    rf.add_argument("--seed", type=seed_number, default=0, help="random seed")
     rf.add_argument("--nuts", choices=NUTS_KINDS, default="per-row",
                     help="NUTS on each row's posterior with its own adaptation: batched, "
                     "every chain of a block of rows side by side, blocks spread over "

@@ -15,6 +15,7 @@ from rfe_pyro.cli.common import (
     check_file_target,
     figure_format,
     finite,
+    seed_number,
 )
 
 __all__ = ["add_tire", "add_simulate"]
@@ -136,7 +137,7 @@ def add_simulate(sub) -> None:
                        "figures.", formatter_class=Help)
     s.add_argument("--out", type=Path, required=True, help="dataset folder to write (new, "
                    "empty, or an earlier dataset with --force)")
-    s.add_argument("--seed", type=int, default=0, help="random seed; one seed gives "
+    s.add_argument("--seed", type=seed_number, default=0, help="random seed; one seed gives "
                    "byte-identical files")
     s.add_argument("--tire", type=Path, help="front (and rear) .tir file (default: the "
                    "shipped MF 6.1 sample tire)")

@@ -15,6 +15,7 @@ from rfe_pyro.cli.common import (
     add_force,
     add_quiet,
     finite,
+    seed_number,
     use_threads,
 )
 
@@ -287,7 +288,7 @@ def add_train(sub) -> None:
                     "default: --steps; unused without a refit)")
     tr.add_argument("--batch-size", type=int, default=1024, help="rows per SVI step")
     tr.add_argument("--lr", type=finite, default=1e-3, help="Adam learning rate")
-    tr.add_argument("--seed", type=int, default=0, help="random seed; one seed gives "
+    tr.add_argument("--seed", type=seed_number, default=0, help="random seed; one seed gives "
                     "byte-identical weights")
     tr.add_argument("--checkpoint-every", type=int, default=1000,
                     help="SVI steps between checkpoints (for --resume)")

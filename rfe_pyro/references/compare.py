@@ -34,8 +34,12 @@ from rfe_pyro.references.oracle import GridPosterior
 
 __all__ = ["ReferenceConfig", "ReferenceComparison", "compare_to_references",
            "label_range", "NUTS_DEFAULTS", "NUTS_KINDS", "optimize_per_row",
-           "run_exact_check", "run_exact_sbc", "run_model_sbc", "sbc_replicates"]
+           "run_exact_check", "run_exact_sbc", "run_model_sbc", "sbc_replicates",
+           "SBC_MIN_REPLICATES"]
 
+
+#: the fewest SBC replicates a reference takes: two per bin of SBC by truth
+SBC_MIN_REPLICATES = 2 * D.SBC_TRUTH_BINS
 
 #: the NUTS runs :class:`ReferenceConfig` knows (their defaults: ``NUTS_DEFAULTS``)
 NUTS_KINDS = tuple(NUTS_DEFAULTS)
@@ -77,6 +81,11 @@ class ReferenceConfig:
         if min(self.points, self.chains, self.warmup, self.draws, self.vi_draws,
                self.per_row_steps, self.sbc_replicates, self.sbc_draws) < 1:
             raise ValueError("every ReferenceConfig count must be >= 1")
+        if self.sbc_replicates < SBC_MIN_REPLICATES:  # SBC by truth needs two per bin
+            raise ValueError(f"sbc_replicates must be >= {SBC_MIN_REPLICATES} (two per bin of "
+                             f"SBC by truth's {D.SBC_TRUTH_BINS}), got {self.sbc_replicates}")
+        if not 0 <= self.seed < 2**32:
+            raise ValueError(f"seed must be in 0 .. 2**32 - 1, got {self.seed}")
         if self.sbc_range is not None and not (
                 len(self.sbc_range) == 2 and all(map(math.isfinite, self.sbc_range))
                 and self.sbc_range[0] < self.sbc_range[1]):

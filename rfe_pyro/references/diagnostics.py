@@ -19,6 +19,7 @@ __all__ = [
     "AgreementResult", "run_agreement", "check_agreement", "wasserstein1_samples_grid",
     "GapResult", "run_gaps", "log_evidence_grid", "PsisResult", "run_psis", "check_psis",
     "SbcResult", "run_sbc", "check_sbc", "rank_chi2_pvalue", "SbcByTruthResult",
+    "SBC_TRUTH_BINS",
     "run_sbc_by_truth", "kl_q_p_grid", "kl_standard_error",
     "KlByShapeResult", "run_kl_by_shape",
     "ExpectedCoverageResult",
@@ -322,7 +323,12 @@ class SbcByTruthResult:
                     self.ref_z_mean, self.ref_z_sd, strict=True)]
 
 
-def run_sbc_by_truth(truth: np.ndarray, z: np.ndarray, ref_z: np.ndarray, bins: int = 5,
+#: quantile bins of the truth in :func:`run_sbc_by_truth` (two replicates each at least)
+SBC_TRUTH_BINS = 5
+
+
+def run_sbc_by_truth(truth: np.ndarray, z: np.ndarray, ref_z: np.ndarray,
+                     bins: int = SBC_TRUTH_BINS,
                      ) -> SbcByTruthResult:
     """The z-scores ``z`` of one posterior and ``ref_z`` of a reference (the exact
     posterior) on the same replicates, by ``bins`` quantile bins of their ``truth``. Even an

@@ -289,6 +289,8 @@ def test_an_evaluation_of_the_training_rows_says_so(ws: Path, capsys) -> None:
     (["train", "d", "--steps", "abc"], "argument --steps: invalid int value: 'abc'"),
     (["estimate"], "the following arguments are required: run, --data, --out"),
     (["bogus"], "invalid choice: 'bogus'"),
+    (["demo", "--seed", "-1"], "argument --seed: seed -1 is outside 0 .. 2**32 - 1"),
+    (["train", "d", "--lr", "nan"], "argument --lr: 'nan' is not a finite number"),
 ])
 def test_an_option_argparse_refuses_is_one_line_naming_the_help(ws: Path, capsys, argv,
                                                                  says: str) -> None:

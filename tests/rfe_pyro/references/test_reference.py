@@ -293,7 +293,7 @@ def test_cli_reference_writes_metrics_netcdf_figures(small_run, small_dataset,
 
 @pytest.mark.parametrize(("flag", "bad"), [("--sbc-range", "1,0"), ("--sbc-range", "low,high"),
                                           ("--sbc-range", "0.1"), ("--sbc-replicates", "0"),
-                                          ("--per-row-steps", "-3")])
+                                          ("--sbc-replicates", "9"), ("--per-row-steps", "-3")])
 def test_cli_reference_refuses_a_bad_sbc_range_or_count(small_run, small_dataset, tmp_path,
                                                         capsys, flag, bad) -> None:
     from rfe_pyro.cli import main
@@ -303,6 +303,19 @@ def test_cli_reference_refuses_a_bad_sbc_range_or_count(small_run, small_dataset
                  flag, bad, "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert flag in err and len(err.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_too_few_sbc_replicates_or_a_seed_past_the_generators_is_refused() -> None:
+    # 1 to 9 replicates had ended in an internal error (SBC by truth's five bins need two
+    # each), a negative seed in numpy's (stop 57)
+    from rfe_pyro.references.compare import SBC_MIN_REPLICATES, ReferenceConfig
+
+    assert ReferenceConfig(sbc_replicates=SBC_MIN_REPLICATES).sbc_replicates == 10
+    with pytest.raises(ValueError, match="sbc_replicates must be >= 10"):
+        ReferenceConfig(sbc_replicates=SBC_MIN_REPLICATES - 1)
+    for bad in (-1, 2**32):
+        with pytest.raises(ValueError, match="seed must be in"):
+            ReferenceConfig(seed=bad)
 
 
 @pytest.mark.parametrize(("shift", "exact_sampler"), [(0.0, True), (0.2, False)])
