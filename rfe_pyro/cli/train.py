@@ -82,6 +82,7 @@ def _cmd_train(args: argparse.Namespace) -> None:
     from models import DECODERS
     from rfe_pyro.data.io import load_table, parse_column_map
     from rfe_pyro.data.outputs import check_target
+    from rfe_pyro.data.training_checks import training_warnings
     from rfe_pyro.inference.recipes import RECIPES
     from rfe_pyro.inference.workflow import resume_run, train_run
     from rfe_pyro.physics.tir import default_tire_path, read_tir
@@ -110,6 +111,8 @@ def _cmd_train(args: argparse.Namespace) -> None:
         raise CLIError(f"rfe train: {exc}{hint}") from None
     require = ("kappa", "alpha", "Fz", *mspec.observe, "mu")
     df = load_table(src, columns=columns, require=require, alpha_unit=args.alpha_unit)
+    for line in training_warnings(df, mspec.observe):  # before the long work, to stop it
+        print(f"warning: {line}", file=sys.stderr)
     needs_tire = "tire" in DECODERS.entry(mspec.decoder).parameters()
     tire = read_tir(args.tire or default_tire_path()) if needs_tire else None
     try:
