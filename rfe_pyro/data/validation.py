@@ -395,7 +395,7 @@ def source_diffs(t: np.ndarray, sources: np.ndarray | None = None) -> np.ndarray
 
 
 def check_time_repeats(t: np.ndarray, source: str, sources: np.ndarray | None = None,
-                       ) -> None:
+                       values: np.ndarray | None = None) -> None:
     """Refuse a sequence most of whose samples share their instant with the one before
     (per source, ``sources`` as for :func:`source_diffs`), once it shows
     :data:`TIME_STEPS_MIN` such repeats: a clock coarser than the samples (whole seconds; a
@@ -405,11 +405,22 @@ def check_time_repeats(t: np.ndarray, source: str, sources: np.ndarray | None = 
     stretch fuses as one instant (measured: the demo's run over its test maneuvers with
     ``t`` as float32 epoch seconds fused to MAE 0.095 and 90 % coverage 73.1 %, against 0.062
     and 97.5 %, with no other sign; with ``t`` in whole seconds over a log of more than 10 s
-    the step check said to pass ``--time-unit ms``). A few repeated rows pass."""
+    the step check said to pass ``--time-unit ms``). A few repeated rows pass. ``values``:
+    a row of numbers per sample (its likelihood terms) by which a sample written twice, the
+    same instant and every value as the row before, is told from a coarse clock and named
+    as what it is."""
     steps = source_diffs(t, sources)
     repeats = int(np.count_nonzero(steps == 0))
     if repeats < TIME_STEPS_MIN or 2 * repeats <= steps.size:
         return
+    if values is not None and len(t) > 1:
+        again = (np.diff(t) == 0) & np.all(values[1:] == values[:-1], axis=1)
+        if 2 * int(again.sum()) >= repeats:
+            raise DataError(f"{source}: {int(again.sum()):,} of its {len(t):,} rows repeat the "
+                            "row before exactly (its time and every value): the log holds "
+                            "samples twice (a logger that wrote its buffer twice?), which the "
+                            "fusion would count twice; drop the repeats (pandas: "
+                            "df.drop_duplicates()) or pass --fuse none")
     raise DataError(f"{source}, column 't': {repeats:,} of its {steps.size:,} steps between "
                     "samples are 0: t is coarser than the samples (whole seconds, or large "
                     "values stored as float32) or the sequence holds several wheels; the "

@@ -428,7 +428,7 @@ class SequenceFilters:
         sources = source_codes(wheels)
         if clock:
             if self.by != FUSE_BY["vehicle"] or sources is not None:  # one source a row
-                check_time_repeats(t, rows, sources)
+                check_time_repeats(t, rows, sources, log_lik)
             check_time_step(t, rows)
         res, self.states[key] = fuse(log_lik, t, self.log_prior, self.config, prev, sources)
         return res

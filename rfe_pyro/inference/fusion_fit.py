@@ -202,7 +202,7 @@ def log_sequences(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
         check_time_order(t, rows)
         if "t" in df.columns:
             if fuse != "vehicle" or sources is not None:  # one source a row
-                check_time_repeats(t, rows, sources)
+                check_time_repeats(t, rows, sources, log_lik[idx])
             check_time_step(t, rows)
         seqs.append(Sequence(log_lik[idx], t, y[idx], sources))
     return seqs, per_sample

@@ -350,6 +350,21 @@ def test_a_clock_coarser_than_the_samples_is_refused_for_fusion(
     assert main([*args, str(src), "--out", str(out), "--force"]) == 0
 
 
+def test_a_log_holding_each_sample_twice_is_refused_as_such_for_fusion(
+        small_run: Path, log: Path, tmp_path: Path, capsys) -> None:
+    # every row written twice had been refused as a clock coarser than the samples, whose
+    # fixes (float64 t, the wheel column) do not apply (stop 57)
+    df = pd.read_csv(log)
+    src, out = tmp_path / "twice.parquet", tmp_path / "est.csv"
+    df.loc[df.index.repeat(2)].to_parquet(src)
+    args = ["estimate", str(small_run), "--quiet", "--data", str(src), "--out", str(out)]
+    assert main(args) == 2
+    (err,) = capsys.readouterr().err.strip().splitlines()
+    assert "rows repeat the row before exactly" in err and "drop_duplicates" in err
+    assert not out.exists()
+    assert main([*args, "--fuse", "none"]) == 0  # each row's own estimate is unaffected
+
+
 def test_a_log_timed_in_milliseconds_is_refused_for_fusion_and_read_with_its_unit(
         small_run: Path, log: Path, tmp_path: Path, capsys) -> None:
     # t in ms made every sample a change point (at the default hazard the filter forgot all
