@@ -26,7 +26,7 @@ the axes' signs (judged on 50 rows with slip); check a recorded log with ``rfe e
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -134,17 +134,20 @@ class OnlineEstimator:
         est._of_run = True  # what it lacks, the run lacks (its warnings say so)
         return est
 
-    def update(self, rows: pd.DataFrame | Mapping[str, object]) -> pd.DataFrame:
+    def update(self, rows: pd.DataFrame | Mapping[str, object] | Sequence[Mapping[str, object]]
+               | np.ndarray) -> pd.DataFrame:
         """Estimate ``rows`` (a frame, or a mapping of column to a value or values: one
         instant's wheels, or more rows in time order; a single value, such as the instant's
-        ``t``, holds for every row), carrying every sequence's filter on:
+        ``t``, holds for every row; or a list of row mappings, or a numpy structured array),
+        carrying every sequence's filter on:
         a frame of the columns ``rfe estimate`` writes, a row per row given. Rows are checked
         as a log's are (a refusal raises :class:`~rfe_pyro.data.validation.DataError` naming
         the call's row and column, and leaves the filters as they were)."""
         started = time.perf_counter()
         self._calls += 1
         df = rows if isinstance(rows, pd.DataFrame) else _frame(rows, self._calls)
-        source = f"update {self._calls} (rows {self._rows + 1}-{self._rows + len(df)} so far)"
+        source = (f"update {self._calls} (rows {self._rows + 1}-{self._rows + len(df)} so far)"
+                  if len(df) else f"update {self._calls} (no rows; {self._rows} so far)")
         df = map_columns(df.reset_index(drop=True), self.config.columns, source)
         df = df[[c for c in self._columns if c in df.columns]]
         chunk = validated_chunk(df, source, self._require, self.config.alpha_unit,
@@ -179,10 +182,20 @@ class OnlineEstimator:
         return out
 
 
-def _frame(rows: Mapping[str, object], call: int) -> pd.DataFrame:
+def _frame(rows: object, call: int) -> pd.DataFrame:
     """A mapping of column to a value or values as a frame: a single value (an instant's
     ``t``, the vehicle's ``run_id``) holds for every row of the others; refused by name where
-    the arrays' lengths differ."""
+    the arrays' lengths differ. A sequence of mappings (a row each, as a logger's records
+    come) and a numpy structured array are frames of their rows; anything else is refused
+    naming what is taken."""
+    if isinstance(rows, np.ndarray) and rows.dtype.names:
+        return pd.DataFrame.from_records(rows)
+    if isinstance(rows, (list, tuple)) and all(isinstance(r, Mapping) for r in rows):
+        return pd.DataFrame.from_records(list(rows))
+    if not isinstance(rows, (Mapping, pd.Series)):  # a Series: one row, its index the columns
+        raise DataError(f"update {call}: rows of type {type(rows).__name__} are not taken; give "
+                        "a DataFrame, a mapping of column to values, a list of row mappings "
+                        "or a numpy structured array")
     arrays = {k: np.asarray(v) for k, v in rows.items()}
     lengths = {k: len(v) for k, v in arrays.items() if v.ndim > 0}
     if len(set(lengths.values())) > 1:

@@ -179,6 +179,26 @@ def test_one_row_as_a_mapping_and_what_does_not_apply(small_run: Path, stream) -
     assert note.kind == "no_states" and "was given no training states" in note.text
 
 
+def test_rows_as_records_a_structured_array_or_a_series_are_the_frames_rows(
+        small_run: Path, stream) -> None:
+    # a logger's records (a list of row dicts) and a numpy structured array had ended in an
+    # AttributeError; anything else is refused naming what is taken (stop 57)
+    times = stream["t"].unique()
+    first = stream[stream["t"] == times[0]]
+    want = OnlineEstimator.from_run(small_run).update(first)
+    for given in (first.to_dict("records"), first.to_records(index=False)):
+        got = OnlineEstimator.from_run(small_run).update(given)
+        for c in ("wheel", *PER_SAMPLE, *FUSED):
+            assert np.array_equal(got[c].to_numpy(), want[c].to_numpy()), c
+    one = OnlineEstimator.from_run(small_run).update(first.iloc[0])  # a Series: one row
+    assert len(one) == 1 and one["mu_mean"].iloc[0] == pytest.approx(want["mu_mean"].iloc[0])
+    est = OnlineEstimator.from_run(small_run)
+    with pytest.raises(DataError, match="rows of type str are not taken"):
+        est.update("FL,0.01,0.02")
+    with pytest.raises(DataError, match=r"update 2 \(no rows; 0 so far\): the table is empty"):
+        est.update(first.iloc[:0])
+
+
 def test_a_dropout_is_answered_unestimated_with_skip_and_the_stream_goes_on(
         small_run: Path, stream, tmp_path) -> None:
     # past each wheel's first 10 steps (before them an answer uses the step seen so far,
