@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import pyro.distributions as dist
 from torch import Tensor
 
+from rfe_pyro.fields import check_kinds
+
 __all__ = ["GaussianLikelihood", "StudentTLikelihood"]
 
 
@@ -33,6 +35,7 @@ class StudentTLikelihood:
     name = "studentt"
 
     def __post_init__(self) -> None:
+        check_kinds(self)  # a value of another kind, NaN or infinity, named first
         if self.df <= 2:
             raise ValueError("StudentTLikelihood.df must be > 2 (finite variance)")
 

@@ -19,6 +19,7 @@ from torch import Tensor, nn
 
 from rfe_pyro.data.schema import MU_LOC, MU_SCALE, SLIP_REF
 from rfe_pyro.distributions import NormalMixture1D, TruncatedNormal, Where1D, scaled_beta
+from rfe_pyro.fields import check_kinds
 from rfe_pyro.nets import MLP, Normalizer, reinitialized
 
 __all__ = ["POPULATION_FITS", "FOLD_RATES", "LabelSigma", "NormalPrior",
@@ -49,6 +50,7 @@ class LabelSigma:
     alpha_ref: float = SLIP_REF["alpha"]
 
     def __post_init__(self) -> None:
+        check_kinds(self)  # a value of another kind, NaN or infinity, named first
         if not 0 < self.high_excitation <= self.low_excitation:
             raise ValueError("LabelSigma needs 0 < high_excitation <= low_excitation")
         if self.kappa_ref <= 0 or self.alpha_ref <= 0:
@@ -93,6 +95,7 @@ class NormalPrior:
     name = "normal"
 
     def __post_init__(self) -> None:
+        check_kinds(self)  # a value of another kind, NaN or infinity, named first
         if self.scale <= 0:
             raise ValueError("NormalPrior.scale must be > 0")
 
@@ -127,6 +130,7 @@ class TruncatedNormalPrior:
         return (self.loc, self.scale)
 
     def __post_init__(self) -> None:
+        check_kinds(self)  # a value of another kind, NaN or infinity, named first
         if self.scale <= 0 or not self.low < self.high:
             raise ValueError("TruncatedNormalPrior needs scale > 0 and low < high")
 
@@ -153,6 +157,7 @@ class BetaPrior:
     gaussian_params = None
 
     def __post_init__(self) -> None:
+        check_kinds(self)  # a value of another kind, NaN or infinity, named first
         if self.a <= 0 or self.b <= 0 or not self.low < self.high:
             raise ValueError("BetaPrior needs a, b > 0 and low < high")
 

@@ -5,6 +5,7 @@ not met later as a TypeError from a comparison or a fractional count."""
 from __future__ import annotations
 
 import dataclasses
+import math
 import numbers
 import os
 import types
@@ -62,10 +63,14 @@ def say(kinds: frozenset[type]) -> str:
 def check_kinds(config: object) -> None:
     """Refuse a field of the dataclass instance ``config`` whose value is not of its declared
     simple type (an int where a float is declared is a number; a bool is no number; numpy's
-    scalars count as Python's; a path is text), naming the class, the field, the kind and
-    the value."""
+    scalars count as Python's; a path is text), or a number that is NaN or infinite (NaN
+    passes every range check after, as a comparison with it is false; no setting here means
+    infinity), naming the class, the field, the kind and the value."""
     for name, kinds in _field_kinds(type(config)).items():
         value = getattr(config, name)
         if not fits(value, kinds):
             raise ValueError(f"{type(config).__name__}.{name} must be {say(kinds)}, "
+                             f"got {value!r}")
+        if isinstance(value, numbers.Real) and not math.isfinite(value):
+            raise ValueError(f"{type(config).__name__}.{name} must be a finite number, "
                              f"got {value!r}")

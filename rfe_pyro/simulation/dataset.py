@@ -56,6 +56,7 @@ class NoiseModel:
     slip_rel_std: float = 0.10  # fraction of |kappa| and |alpha|
 
     def __post_init__(self) -> None:
+        check_kinds(self)  # a value of another kind, NaN or infinity, named first
         if min(self.force_std, self.mz_std, self.slip_rel_std) < 0:
             raise ValueError("noise standard deviations must be >= 0")
 

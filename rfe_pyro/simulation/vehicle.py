@@ -28,6 +28,7 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from rfe_pyro.fields import check_kinds
 from rfe_pyro.physics.magic_formula import magic_formula
 from rfe_pyro.physics.tir import TireParams
 from rfe_pyro.simulation.maneuvers import PATH_CIRCLE, PATH_LANE_CHANGE, PATH_SLALOM, Program
@@ -55,6 +56,7 @@ class VehicleParams:
     brake_front_share: float = 0.65
 
     def __post_init__(self) -> None:
+        check_kinds(self)  # a value of another kind, NaN or infinity, named first
         for name in ("mass", "yaw_inertia", "lf", "lr", "track", "cg_height", "wheel_inertia",
                      "rolling_radius", "max_power", "max_drive_force"):
             if getattr(self, name) <= 0:

@@ -59,3 +59,30 @@ def test_every_config_checks_its_fields(config: type, field: str, value: object)
     config()  # its defaults pass
     with pytest.raises(ValueError, match=rf"^{config.__name__}\.{field} must be "):
         config(**{field: value})
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), -float("inf"), np.float32("nan")])
+def test_a_number_that_is_nan_or_infinite_is_refused(value: float) -> None:
+    # NaN passed every range check (a comparison with it is false): TrainConfig(lr=nan),
+    # NormalPrior(loc=nan) or NoiseModel(force_std=nan) were taken (stop 57)
+    with pytest.raises(ValueError, match=r"^_Toy\.rate must be a finite number, got "):
+        _Toy(rate=value)
+
+
+@pytest.mark.parametrize(("config", "field"), [
+    (TrainConfig, "lr"), (TrainConfig, "supervised_weight"), (TrailerConfig, "speed"),
+    ("models.priors.NormalPrior", "loc"), ("models.priors.BetaPrior", "a"),
+    ("models.priors.LabelSigma", "kappa_ref"), ("models.likelihoods.StudentTLikelihood", "df"),
+    ("rfe_pyro.simulation.dataset.NoiseModel", "force_std"),
+    ("rfe_pyro.simulation.vehicle.VehicleParams", "mass"),
+])
+def test_every_config_and_part_refuses_nan_and_infinity(config, field: str) -> None:
+    import importlib
+
+    if isinstance(config, str):
+        module, name = config.rsplit(".", 1)
+        config = getattr(importlib.import_module(module), name)
+    config()
+    for bad in (float("nan"), float("inf")):
+        with pytest.raises(ValueError, match=rf"\.{field} must be a finite number"):
+            config(**{field: bad})
