@@ -634,8 +634,10 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
     from rfe_pyro.inference.estimate import FUSE_BY, EstimateConfig, check_log_head
     from rfe_pyro.inference.fusion import FILTER_VERSION
     from rfe_pyro.inference.fusion_fit import (
+        FIT_MIN_ROWS,
         FusionCandidates,
         check_fusion_fit,
+        coverage_se,
         fit_for_run,
         validation_log,
     )
@@ -730,7 +732,14 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
           f"{100 * fit.per_sample['coverage_90']:.1f} %")
     print(f"chosen: temper {b.temper:g}, drift {b.drift:g}, hazard {b.hazard:g}, floor "
           f"{b.floor:g}: log score {best.log_score:.3f}, coverage 50 / 90 "
-          f"{100 * best.coverage_50:.1f} / {100 * best.coverage_90:.1f} %, MAE {best.mae:.4f}")
+          f"{100 * best.coverage_50:.1f} / {100 * best.coverage_90:.1f} % (standard error "
+          f"{100 * coverage_se(0.9, fit.sequences):.1f} points at 90 % over "
+          f"{fit.sequences} sequences), MAE {best.mae:.4f}")
+    if fit.rows < FIT_MIN_ROWS:
+        print(f"warning: a fit on {fit.rows:,} rows ({fit.sequences} sequences) is noise: the "
+              "filter's settings are rates per second that a few seconds of samples cannot "
+              f"tell apart; fit on {FIT_MIN_ROWS:,} rows or more (runs of several maneuvers "
+              "and roads)", file=sys.stderr)
     if args.rule == "covering" and not fit.covered:
         print("note: no setting's fused 50 % and 90 % intervals covered at least nominal on "
               "these rows, so the best log score was chosen; widen the candidates (--floor, "

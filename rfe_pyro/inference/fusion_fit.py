@@ -55,7 +55,7 @@ RULES = ("covering", "log_score")
 
 __all__ = ["RULES", "FusionCandidates", "FusionScore", "FusionFit", "Sequence", "log_sequences",
            "validation_log", "run_fusion_fit", "check_fusion_fit", "score_fusion", "fit_for_run",
-           "read_fusion_fit", "choose_setting", "setting"]
+           "read_fusion_fit", "choose_setting", "setting", "coverage_se", "FIT_MIN_ROWS"]
 
 
 @dataclass(frozen=True)
@@ -283,7 +283,7 @@ def choose_setting(scores: list[FusionScore] | tuple[FusionScore, ...], rule: st
     errors over the fitting sequences (the independent units), against the winner's curse of
     picking the sharpest setting that covers on a few roads."""
     def need(c: float) -> float:
-        return c + margin * np.sqrt(c * (1 - c) / max(sequences, 1))
+        return c + margin * coverage_se(c, sequences)
 
     covering = [s for s in scores if s.coverage_50 >= need(0.5) and s.coverage_90 >= need(0.9)]
     pool = covering if rule == "covering" and covering else scores
@@ -294,6 +294,17 @@ def setting(base: FusionConfig, score: FusionScore) -> FusionConfig:
     """``base`` with the scored setting's temper, drift, hazard and floor."""
     return replace(base, temper=score.temper, drift=score.drift, hazard=score.hazard,
                    floor=score.floor)
+
+
+#: fewer rows than this (10 s of one wheel at 100 Hz) and a fit's choice is noise: its
+#: settings are rates per second that a few seconds of samples cannot tell apart
+FIT_MIN_ROWS = 1000
+
+
+def coverage_se(coverage: float, sequences: int) -> float:
+    """The binomial standard error of a fused coverage over ``sequences`` (the independent
+    units: rows of one road are correlated), as :func:`choose_setting`'s margin counts it."""
+    return float(np.sqrt(coverage * (1 - coverage) / max(sequences, 1)))
 
 
 def check_fusion_fit(score: FusionScore, tolerance: float = 0.05) -> bool:

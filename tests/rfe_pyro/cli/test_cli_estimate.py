@@ -95,7 +95,9 @@ def test_fusion_fit_writes_the_settings_that_estimate_uses(small_run: Path, log:
     assert main(["fusion-fit", str(small_run), "--out", str(fit), "--quiet", *_GRID]) == 0
     d = json.loads(fit.read_text())
     assert len(d["scores"]) == 4 and d["rule"] == "covering" and d["rows"] > 0
-    assert "the run's validation runs" in d["data"] and "chosen:" in capsys.readouterr().out
+    out, err = capsys.readouterr()
+    assert "the run's validation runs" in d["data"] and "chosen:" in out
+    assert "standard error" in out and "is noise" not in err
     a, b = tmp_path / "a.parquet", tmp_path / "b.parquet"
     base = ["estimate", str(small_run), "--data", str(log), "--quiet"]
     assert main([*base, "--out", str(a), "--fusion", str(fit)]) == 0
@@ -113,6 +115,13 @@ def test_fusion_fit_writes_the_settings_that_estimate_uses(small_run: Path, log:
     assert main(["fusion-fit", str(small_run), "--out", str(e), "--data", str(log),
                  "--quiet", *_GRID]) == 0
     assert json.loads(e.read_text())["data"] == str(log)
+    # a fit on a few rows says it is noise (12 rows had been fitted as any other, stop 57)
+    short = tmp_path / "short.csv"
+    pd.read_csv(log).head(12).to_csv(short, index=False)
+    capsys.readouterr()
+    assert main(["fusion-fit", str(small_run), "--out", str(tmp_path / "s.json"), "--data",
+                 str(short), "--quiet", *_GRID]) == 0
+    assert "warning: a fit on 12 rows (4 sequences) is noise" in capsys.readouterr().err
 
 
 def test_a_fit_per_vehicle_fuses_per_vehicle_and_refuses_another_fusion(

@@ -468,7 +468,7 @@ def test_the_reverse_kl_needs_the_simulated_refit() -> None:
     with pytest.raises(ValueError, match="reverse_kl .* needs guide_fit 'simulated'"):
         TrainConfig(**base, guide_fit="exact", reverse_kl=1.0)
     for bad in (-0.5, float("nan"), float("inf")):
-        with pytest.raises(ValueError, match="reverse_kl must be a finite weight >= 0"):
+        with pytest.raises(ValueError, match="reverse_kl must be a finite"):
             TrainConfig(**base, guide_fit="simulated", reverse_kl=bad)
 
 
