@@ -391,7 +391,9 @@ def _report_log(log: Path, out: Path, summary, states, run: Path, batch: bool,
     head = f"{log.name}: " if batch else ""
     if batch:
         s = {"log": str(log), "out": str(out), **s}
-    print(f"{head}estimated {s['rows']:,} rows in {s['seconds']:.1f} s "
+    unused = s.get("rows_invalid", 0)  # written unestimated (--invalid-rows skip)
+    done = f"{s['rows'] - unused:,} of {s['rows']:,} rows" if unused else f"{s['rows']:,} rows"
+    print(f"{head}estimated {done} in {s['seconds']:.1f} s "
           f"({s['rows_per_second']:,.0f} rows/s)" + ("" if batch else f"; wrote {out}"))
     if summary.csv is not None and not summary.csv.is_default:
         print(f"note: read {log} as {summary.csv.describe()}", file=sys.stderr)

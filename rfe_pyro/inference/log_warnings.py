@@ -131,8 +131,9 @@ def log_warnings(s: dict, states: StateRange | None, run: str = "the run",
         faults = ", ".join(f"{k} {v:,}" for k, v in s["invalid"].items())
         out.append(LogWarning("invalid", "warning", (
             f"{_share(n, s, 'had', 'had')} values no estimate can use ({faults}) and "
-            f"{'was' if n == 1 else 'were'} written with NaN estimates and valid False; the "
-            "filter fused the others")))
+            f"{'was' if n == 1 else 'were'} written with NaN estimates and valid False; "
+            + ("the filter fused the others" if n < s["rows"] else
+               "no row of the log could be estimated"))))
     if alike := s.get("alike_names"):
         out.append(_alike(alike))
     if n := s.get("rows_training"):

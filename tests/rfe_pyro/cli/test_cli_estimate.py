@@ -621,8 +621,11 @@ def test_rows_no_estimate_can_use_are_refused_or_written_unestimated(
     assert s["rows"] == len(df) and s["rows_invalid"] == int(bad.sum())
     assert s["invalid"] == {"Fx not a finite number": 2, "Fy not a finite number": 1,
                             "Fz <= 0": 100}
-    err = [line for line in capsys.readouterr().err.splitlines() if "no estimate" in line]
+    captured = capsys.readouterr()
+    err = [line for line in captured.err.splitlines() if "no estimate" in line]
     assert len(err) == 1 and f"warning: {int(bad.sum())} rows" in err[0]
+    # the rows estimated, not read, are what the first line counts (stop 57)
+    assert f"estimated {int((~bad).sum()):,} of {len(df):,} rows in" in captured.out
 
 
 def test_a_refusal_in_a_later_chunk_names_the_files_own_row(small_run: Path, log: Path,

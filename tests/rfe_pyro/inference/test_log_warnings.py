@@ -60,6 +60,9 @@ def test_a_likelihood_without_a_cdf_is_not_judged() -> None:
 def test_invalid_rows_name_their_faults() -> None:
     (w,) = log_warnings(_summary(rows_invalid=3, invalid={"NaN": 2, "Fz <= 0": 1}), _STATES)
     assert w.kind == "invalid" and "(NaN 2, Fz <= 0 1)" in w.text
+    assert w.text.endswith("the filter fused the others")
+    (w,) = log_warnings(_summary(rows_invalid=10_000, invalid={"NaN": 10_000}), _STATES)
+    assert w.text.endswith("no row of the log could be estimated")  # no others (stop 57)
 
 
 def test_rows_beyond_are_a_note_until_their_share_or_the_loads_unit_says_more() -> None:
