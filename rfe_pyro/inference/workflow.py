@@ -174,6 +174,10 @@ def resume_run(out_dir: str | Path, train: pd.DataFrame | None = None,
 
     ckpt = checkpoint_dir(out_dir)
     if not (ckpt / "checkpoint.pt").is_file() or not (ckpt / "run.json").is_file():
+        if (Path(out_dir) / "manifest.json").is_file():  # a finished run keeps none
+            raise CheckpointError(f"{out_dir}: a finished run, nothing to resume (its "
+                                  "checkpoint goes once the run is written); evaluate or "
+                                  "estimate with it, or train again into another --out")
         raise CheckpointError(f"{out_dir}: no checkpoint to resume from (looked in {ckpt}); "
                               "start the training again")
     saved = json.loads((ckpt / "run.json").read_text())

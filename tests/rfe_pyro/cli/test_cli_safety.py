@@ -204,7 +204,9 @@ CASES = [
     Case("changed data file", ["evaluate", "r", "--out", "e"], 2, "changed since",
          lambda ws: (ws / "d" / "test.parquet").write_bytes(
              (ws / "d" / "train.parquet").read_bytes())),
-    Case("resume without a checkpoint", ["train", "--resume", "r"], 2,
+    Case("resume a finished run", ["train", "--resume", "r"], 2,
+         "a finished run, nothing to resume"),  # had said to start the training again
+    Case("resume without a checkpoint", ["train", "--resume", "u"], 2,
          "no checkpoint to resume"),
     # rfe estimate: outputs and logs
     Case("estimate onto its own log", ["estimate", "r", "--data", "d/test.parquet", "--out",
