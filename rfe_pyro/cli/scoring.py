@@ -27,7 +27,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
     from rfe_pyro.data.io import parse_column_map
     from rfe_pyro.data.outputs import check_target
     from rfe_pyro.evaluation.evaluate import EvalConfig
-    from rfe_pyro.evaluation.report import methods_table, table_ii, training_rows_text
+    from rfe_pyro.evaluation.report import (
+        few_scored_text,
+        methods_table,
+        table_ii,
+        training_rows_text,
+    )
     from rfe_pyro.evaluation.workflow import evaluate_run, run_data
     from rfe_pyro.inference.workflow import load_run
 
@@ -58,6 +63,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
     print(f"wrote {out}/report.md, metrics.json and figures")
     if seen := ev.metrics.get("training_rows_scored"):
         print(f"warning: {training_rows_text(seen)}", file=sys.stderr)
+    if few := ev.metrics.get("few_scored"):
+        print(f"warning: {few_scored_text(few)}", file=sys.stderr)
     if args.references is not None:
         said = _kept_references(args.references, given, ev.references)
         print(said, file=sys.stderr if said.startswith("warning:") else sys.stdout)

@@ -69,7 +69,8 @@ def mu_metrics(y: np.ndarray, est: np.ndarray, nll: np.ndarray | None, pit: np.n
     out: dict = {"mae": M.mae(y, est), "rmse": M.rmse(y, est)}
     if nll is not None:
         out["msll"] = M.mean_nll(nll)
-        out["smsll"] = M.standardized_nll(nll, y, float(train_mu.mean()), float(train_mu.std()))
+        if (spread := float(train_mu.std())) > 0:  # a trivial predictor of one value has none
+            out["smsll"] = M.standardized_nll(nll, y, float(train_mu.mean()), spread)
     if pit is not None:
         cal = M.run_calibration(pit)
         out["coverage"] = {f"{round(lv * 100)}": c for lv, c in cal.coverage.items()}

@@ -9,7 +9,8 @@ from rfe_pyro.inference.envelope_check import check_envelope
 
 __all__ = ["table_ii", "methods_table", "render_report", "render_results",
            "render_evaluation_section", "PAPER_TABLE_II",
-           "trailer_bins", "trailer_section", "PAPER_TRAILER_ERROR", "training_rows_text"]
+           "trailer_bins", "trailer_section", "PAPER_TRAILER_ERROR", "training_rows_text",
+           "few_scored_text"]
 
 #: The paper's Table II (simulation, share of ground truth inside the interval).
 PAPER_TABLE_II = {
@@ -114,7 +115,19 @@ def convergence_warnings(m: Mapping) -> list[str]:
             out.append(f"**Warning: {message}.**")
     if m.get("training_rows_scored"):
         out.append(f"**Warning: {training_rows_text(m['training_rows_scored'])}.**")
+    if m.get("few_scored"):
+        out.append(f"**Warning: {few_scored_text(m['few_scored'])}.**")
     return out
+
+
+def few_scored_text(few: Mapping) -> str:
+    """The warning of an evaluation on few runs (metrics' ``few_scored``)."""
+    n, runs = few["rows"], few["runs"]
+    source = (f"{runs} run{'' if runs == 1 else 's'}" if runs is not None
+              else "a table without run ids")
+    return (f"only {n:,} row{'' if n == 1 else 's'} of {source} were scored: a run's rows "
+            "share its road and maneuver, so these figures say little of another run "
+            "(coverage moves by whole rows and runs); score more runs")
 
 
 def training_rows_text(seen: Mapping) -> str:

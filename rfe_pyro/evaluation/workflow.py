@@ -124,6 +124,8 @@ def evaluate_run(run_dir: str | Path, data: RunData, config=None,
     ev.metrics["data"] = data.files
     if (seen := training_rows_scored(run, ev.rows["test"], data)) is not None:
         ev.metrics["training_rows_scored"] = seen  # scored on what it learned from
+    if (few := few_scored(ev.rows["test"])) is not None:
+        ev.metrics["few_scored"] = few  # figures that say little
     ev.metrics.update(training_records(run.history))
     if (states := run_state_range(run)) is not None:
         ev.metrics["beyond_training"] = beyond_training(ev.rows["test"], states)
@@ -177,6 +179,22 @@ def training_rows_scored(run: LoadedRun, test: pd.DataFrame, data: RunData) -> d
             return None
         n = int(trained.of(test).sum())
     return {"rows": n, "share": n / max(len(test), 1)} if n else None
+
+
+#: fewer scored runs than this (or, without run ids, rows) and an evaluation's figures say
+#: little: a run's rows share its road and maneuver, so runs are the independent units (the
+#: paper-scale test split's 64 runs give its 95 % coverage a run-bootstrap sd of 1.65 points)
+EVAL_MIN_RUNS = 5
+EVAL_MIN_ROWS = 1000
+
+
+def few_scored(test: pd.DataFrame) -> dict | None:
+    """``{"rows", "runs"}`` where the scored rows ``test`` come from fewer than
+    :data:`EVAL_MIN_RUNS` runs (``runs`` None without a ``run_id`` column, and then fewer
+    than :data:`EVAL_MIN_ROWS` rows); None where they are enough to say something."""
+    runs = int(test["run_id"].nunique()) if "run_id" in test.columns else None
+    few = runs < EVAL_MIN_RUNS if runs is not None else len(test) < EVAL_MIN_ROWS
+    return {"rows": len(test), "runs": runs} if few else None
 
 
 def training_records(history: dict) -> dict:

@@ -285,6 +285,22 @@ def test_an_evaluation_of_the_training_rows_says_so(ws: Path, capsys) -> None:
     assert "training_rows_scored" not in json.loads((ws / "e2" / "metrics.json").read_text())
 
 
+def test_an_evaluation_of_few_runs_says_its_figures_say_little(ws: Path, capsys) -> None:
+    # 12 rows of one run had been reported as coverage 100.00 % like any other (stop 57)
+    one = pd.read_parquet(ws / "d" / "test.parquet")
+    one[one["run_id"] == one["run_id"].iloc[0]].head(12).to_csv(ws / "one.csv", index=False)
+    args = ["evaluate", "r", "--no-oracle", "--quiet"]
+    assert main([*args, "--data", "one.csv", "--out", "e1"]) == 0  # one friction: no SMSLL
+    err = capsys.readouterr().err
+    assert "warning: only 12 rows of 1 run were scored" in err
+    assert "only 12 rows of 1 run" in (ws / "e1" / "report.md").read_text()
+    assert json.loads((ws / "e1" / "metrics.json").read_text())["few_scored"] == {
+        "rows": 12, "runs": 1}
+    assert main([*args, "--max-rows", "500", "--out", "e2"]) == 0  # the test split's runs
+    assert "were scored" not in capsys.readouterr().err
+    assert "few_scored" not in json.loads((ws / "e2" / "metrics.json").read_text())
+
+
 @pytest.mark.parametrize(("argv", "says"), [
     (["estimate", "r", "--data", "d", "--out", "o.csv", "--fuse", "x"],
      "argument --fuse: invalid choice: 'x'"),
