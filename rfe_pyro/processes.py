@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import io
 import multiprocessing as mp
+import os
 import pickle
 import signal
 import sys
+import time
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
@@ -58,7 +60,7 @@ def spawn_pool(workers: int, lines: int = 0) -> Iterator[ProcessPoolExecutor]:
     of the first one's line, so the block's end moves past them all: the parent's message
     then starts a line of its own instead of running on from a bar."""
     pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
-                               initializer=_init_worker)
+                               initializer=_init_worker, initargs=(os.getpid(),))
     try:
         yield pool
     except BaseException:
@@ -81,14 +83,32 @@ def _stop(pool: ProcessPoolExecutor) -> None:
         proc.terminate()
 
 
-def _init_worker() -> None:
+def _init_worker(parent: int) -> None:
     """A pool worker's start: SIGINT is left to the parent, which stops its workers, and
     progress bars take a thread lock, not tqdm's default one shared between processes (a
     named semaphore, which a terminated worker cannot release: the resource tracker then
-    warns of it at the parent's exit, under its one-line message)."""
+    warns of it at the parent's exit, under its one-line message); the worker ends once its
+    ``parent`` (the pool's process) is gone (:func:`_exit_with_parent`)."""
     import threading
 
     from tqdm import tqdm
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     tqdm.set_lock(threading.RLock())
+    # the parent's id as it gave it: one killed while this interpreter started is gone
+    threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True).start()
+
+
+#: how often a worker looks whether its parent still lives, in seconds
+_PARENT_POLL_S = 0.5
+
+
+def _exit_with_parent(parent: int) -> None:
+    """End this worker once its parent is gone: a parent killed outright (SIGKILL, the OOM
+    killer, a CI runner's hard cancel) cannot stop its workers, which had gone on with
+    their tasks, holding cores and memory, orphaned (measured: two workers alive 26 s after
+    their parent's SIGKILL, past their 3 s tasks; one from a killed `rfe reference` for an
+    hour)."""
+    while os.getppid() == parent:
+        time.sleep(_PARENT_POLL_S)
+    os._exit(1)

@@ -20,16 +20,24 @@ from rfe_pyro.processes import spawn_pool
 
 _SCRIPT = r"""
 import sys
+import time
 from concurrent.futures import ProcessPoolExecutor
 import multiprocessing as mp
 from rfe_pyro.processes import spawn_pool
-from tests.rfe_pyro.test_processes import busy_bar, busy_pid
+from tests.rfe_pyro.test_processes import busy, busy_bar, busy_pid
 
 def plain(n):
     return ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"))
 
 if __name__ == "__main__":
     kind = sys.argv[1]
+    if kind in ("killed", "killed plain"):  # the parent killed outright mid-task
+        import os, signal
+        with (spawn_pool(1) if kind == "killed" else plain(1)) as p:
+            print(p.submit(busy_pid, 0.0).result(), flush=True)  # the worker's id, started
+            p.submit(busy, 60.0)
+            time.sleep(0.5)
+            os.kill(os.getpid(), signal.SIGKILL)
     pool = {"spawn_pool": spawn_pool, "plain": plain,
             "bars": lambda n: spawn_pool(n, lines=2), "bars unpassed": spawn_pool}[kind]
     try:
@@ -131,3 +139,39 @@ def test_ctrl_c_under_the_workers_bars_gives_the_message_a_line_of_its_own() -> 
     # from the first bar's line
     rows = _screen(_interrupted("bars unpassed"))
     assert "interrupted []" not in rows, rows
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def _worker_after_killed_parent(kind: str) -> bool:
+    """Whether the script's worker still lives 5 s after its parent was SIGKILLed mid-task
+    (the worker is stopped here either way)."""
+    root = Path(__file__).resolve().parents[2]
+    p = subprocess.Popen([sys.executable, "-c", _SCRIPT, kind], cwd=root,
+                         start_new_session=True, stdout=subprocess.PIPE,
+                         stderr=subprocess.DEVNULL)
+    with p.stdout:
+        worker = int(p.stdout.readline())
+    p.wait(timeout=60)
+    try:
+        deadline = time.monotonic() + 5.0
+        while _alive(worker) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        return _alive(worker)
+    finally:
+        if _alive(worker):
+            os.kill(worker, signal.SIGKILL)
+
+
+def test_a_worker_ends_once_its_parent_is_killed_outright() -> None:
+    # SIGKILL (the OOM killer, a CI runner's hard cancel) gives the parent no chance to stop
+    # its workers: one from a killed rfe reference had run on for an hour (stop 57)
+    assert not _worker_after_killed_parent("killed")
+    # the check can fail: a plain pool's worker goes on with its task
+    assert _worker_after_killed_parent("killed plain")
