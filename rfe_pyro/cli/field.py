@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import time
@@ -713,9 +712,8 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
         raise CLIError(f"{source}: {len(df):,} rows, more than --max-rows {args.max_rows:,} "
                        "(the fit holds every row's terms in memory, 2 kB a row); give a "
                        "shorter log or raise --max-rows")
-    if not 0 <= args.margin < math.inf:  # NaN fails too
-        raise CLIError(f"--margin {args.margin}: must be a finite number >= 0 (standard "
-                       "errors)")
+    if args.margin < 0:  # a finite number by its type
+        raise CLIError(f"--margin {args.margin}: must be >= 0 (standard errors)")
     n_filters = len(candidates) // len(candidates.floor)
     with tqdm(total=n_filters, unit=" settings", disable=args.quiet, desc="fusion fit") as bar:
         fit = fit_for_run(run.model, run.guide, df, observe, args.fuse, candidates,

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -93,9 +93,7 @@ class FusionConfig:
     temper_rate_hz: float = 100.0
 
     def __post_init__(self) -> None:
-        check_kinds(self)  # a value of another kind is named before it is compared
-        if bad := [f"{k} {v}" for k, v in asdict(self).items() if not math.isfinite(v)]:
-            raise ValueError(f"fusion settings must be finite numbers, got {', '.join(bad)}")
+        check_kinds(self)  # a value of another kind, NaN or infinity, named before compared
         if self.drift < 0 or self.hazard < 0 or self.floor < 0:
             raise ValueError("drift, hazard and floor must be >= 0")
         if not 0 < self.temper <= 1:
