@@ -632,7 +632,12 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
     from rfe_pyro.data.logs import iter_log_chunks
     from rfe_pyro.data.provenance import resolve_data
     from rfe_pyro.data.validation import DataError, ValueFault, atomic_path
-    from rfe_pyro.inference.estimate import FUSE_BY, EstimateConfig, check_log_head
+    from rfe_pyro.inference.estimate import (
+        FUSE_BY,
+        EstimateConfig,
+        check_log_head,
+        unmapped_columns,
+    )
     from rfe_pyro.inference.fusion import FILTER_VERSION
     from rfe_pyro.inference.fusion_fit import (
         FIT_MIN_ROWS,
@@ -642,6 +647,7 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
         fit_for_run,
         validation_log,
     )
+    from rfe_pyro.inference.log_warnings import unmapped_warning
     from rfe_pyro.inference.workflow import load_run
 
     use_threads(1)
@@ -699,6 +705,8 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
                 raise DataError(f"{exc}; to fit on the other rows, pass --invalid-rows skip"
                                 ) from None
             chunks += mine
+            if mine and (unmapped := unmapped_columns(mine[0].raw.columns, args.fuse)):
+                print(f"{unmapped_warning(unmapped).line()} ({log})", file=sys.stderr)
             part = pd.concat([c.rows for c in mine], ignore_index=True)
             parts.append(part if len(logs) == 1 else _runs_of_log(part, log))
         df = pd.concat(parts, ignore_index=True)

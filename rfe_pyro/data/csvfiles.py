@@ -65,8 +65,14 @@ class CsvFormat:
     sep: str = ","
     decimal: str = "."
     encoding: str = ENCODINGS[0]
+    #: lines before the header: comments ("# logger v1.2") and a spreadsheet's "sep=;"
+    skip: int = 0
+    #: a space after each separator ("t, kappa, alpha"), not part of the fields
+    spaces: bool = False
 
     def __post_init__(self) -> None:
+        if isinstance(self.skip, bool) or not isinstance(self.skip, int) or self.skip < 0:
+            raise ValueError(f"skip must be an int >= 0, got {self.skip!r}")
         if self.sep not in SEPARATORS:
             raise ValueError(f"sep must be one of {SEPARATORS!r}, got {self.sep!r}")
         if self.decimal not in (".", ","):
@@ -84,10 +90,25 @@ class CsvFormat:
         """``"semicolon-separated, decimal commas"`` (``", in cp1252"`` where not UTF-8)."""
         mark = "decimal commas" if self.decimal == "," else "decimal points"
         text = "" if self.encoding == ENCODINGS[0] else f", in {self.encoding}"
+        if self.spaces:
+            text += ", a space after each separator"
+        if self.skip:
+            text += f", its header on line {self.skip + 1}"
         return f"{_NAMES[self.sep]}-separated, {mark}{text}"
 
     def to_dict(self) -> dict:
-        return {"sep": self.sep, "decimal": self.decimal, "encoding": self.encoding}
+        """The format's settings (``skip`` and ``spaces`` where they are not the default)."""
+        d = {"sep": self.sep, "decimal": self.decimal, "encoding": self.encoding}
+        if self.skip:
+            d["skip"] = self.skip
+        if self.spaces:
+            d["spaces"] = True
+        return d
+
+    def reader_options(self) -> dict:
+        """The format as pandas' ``read_csv`` takes it."""
+        return {"sep": self.sep, "decimal": self.decimal, "encoding": self.encoding,
+                "skiprows": self.skip, "skipinitialspace": self.spaces}
 
 
 def sniff_encoding(path: str | Path) -> str:
@@ -163,11 +184,16 @@ def sniff_csv(path: str | Path, source: str | None = None) -> CsvFormat:
         lines = _lines(path, encoding)
     except UnicodeDecodeError as exc:  # a UTF-16 mark on text that is not
         raise undecodable(source, CsvFormat(encoding=encoding), exc) from None
-    sep = _separator(lines)
+    skip, given = _preamble(lines, source)
+    lines = lines[skip:]
+    sep = given or _separator(lines)
+    spaces = _spaces_after(lines[0] if lines else "", sep)
     if sep == ",":
-        return CsvFormat(encoding=encoding)
+        _check_units_line(lines, CsvFormat(encoding=encoding, skip=skip, spaces=spaces), source)
+        return CsvFormat(encoding=encoding, skip=skip, spaces=spaces)
     comma = point = None
-    for n, row in enumerate(csv.reader(lines[1:], delimiter=sep), start=2):
+    for n, row in enumerate(csv.reader(lines[1:], delimiter=sep, skipinitialspace=spaces),
+                            start=skip + 2):
         for value in row:
             if _BOTH_MARKS.match(value):
                 mark = "." if value.rfind(",") > value.rfind(".") else ","
@@ -182,7 +208,87 @@ def sniff_csv(path: str | Path, source: str | None = None) -> CsvFormat:
         raise DataError(f"{source}: its numbers mix decimal commas (line {comma[0]}: "
                         f"{comma[1]!r}) and decimal points (line {point[0]}: {point[1]!r}); "
                         "write them all with one mark")
-    return CsvFormat(sep, "," if comma else ".", encoding)
+    fmt = CsvFormat(sep, "," if comma else ".", encoding, skip, spaces)
+    _check_units_line(lines, fmt, source)
+    return fmt
+
+
+#: how loggers write a missing value (a first row of dropouts is no line of units)
+_MISSING = {"", "na", "n/a", "nan", "-nan", "null", "none", "#n/a", "#na", "<na>", "nat"}
+
+
+def _is_number(value: str, decimal: str) -> bool:
+    try:
+        float(value.replace(decimal, ".") if decimal != "." else value)
+    except ValueError:
+        return False
+    return True
+
+
+def _check_units_line(lines: list[str], fmt: CsvFormat, source: str) -> None:
+    """Refuse a line of units under the header ("s,-,rad,N"), as loggers write it: its
+    fields are text where the next line's are numbers. Read as data it is refused at its
+    first field; named so, the fix is plain (and the units it gives are for the options
+    that take them)."""
+    rows = list(csv.reader(lines[1:3], delimiter=fmt.sep, skipinitialspace=fmt.spaces))
+    if len(rows) < 2 or len(rows[0]) != len(rows[1]):
+        return
+    numeric = [i for i, v in enumerate(rows[1]) if _is_number(v, fmt.decimal)]
+    text = [i for i in numeric if rows[0][i].strip().lower() not in _MISSING
+            and not _is_number(rows[0][i], fmt.decimal)]
+    if numeric and 2 * len(text) > len(numeric):
+        shown = ", ".join(repr(rows[0][i]) for i in text[:5])
+        raise DataError(f"{source}, line {fmt.skip + 2}: text ({shown}) where the lines after "
+                        "it hold numbers: a line of units under the header? Remove it (and "
+                        "give a slip angle in degrees or a time in ms by --alpha-unit or "
+                        "--time-unit)")
+
+
+#: a spreadsheet's first line naming the separator (Excel reads and writes it)
+_SEP_LINE = re.compile(r"^sep=(.)\s*$")
+
+
+def _preamble(lines: list[str], source: str) -> tuple[int, str | None]:
+    """The lines before a CSV's header (comments starting with "#", a spreadsheet's
+    "sep=X" line) and the separator that line names (None: none named). A header written
+    as a comment ("# t,kappa,...", its next line numbers) is refused: the names would be
+    lost."""
+    skip, sep = 0, None
+    for line in lines:
+        if line.lstrip().startswith("#"):
+            skip += 1
+        elif (m := _SEP_LINE.match(line.lstrip("\ufeff"))) is not None and skip == 0:
+            sep = {",": ",", ";": ";", "\t": "\t"}.get(m.group(1))
+            if sep is None:
+                raise DataError(f"{source}, line 1: names the separator {m.group(1)!r}; "
+                                f"a CSV here is separated by {', '.join(map(repr, SEPARATORS))}")
+            skip += 1
+        else:
+            break
+    if skip and skip < len(lines) and _is_header(lines[skip - 1].lstrip().lstrip("#"),
+                                                 lines[skip], sep):
+        raise DataError(f"{source}, line {skip}: the header is written as a comment "
+                        f"({lines[skip - 1].strip()[:40]!r}, and line {skip + 1} holds "
+                        "numbers); remove its '#'")
+    return skip, sep
+
+
+def _is_header(comment: str, line: str, sep: str | None) -> bool:
+    """Whether a comment line is the header of the line after it: as many fields (more
+    than one), names where that line has numbers."""
+    sep = sep or _separator([comment, line])
+    names, values = (next(csv.reader([x], delimiter=sep), []) for x in (comment, line))
+    if len(names) < 2 or len(names) != len(values):
+        return False
+    numbers = [i for i, v in enumerate(values) if _is_number(v, ".") or _is_number(v, ",")]
+    return bool(numbers) and not any(_is_number(names[i], ".") for i in numbers)
+
+
+def _spaces_after(header: str, sep: str) -> bool:
+    """Whether each of the header's separators is followed by a space ("t, kappa")."""
+    fields = next(csv.reader([header], delimiter=sep), [])
+    return len(fields) > 1 and all(f[:1] in (" ", "\t") and f.strip() for f in fields[1:]) \
+        and sep != "\t"
 
 
 def check_marks(df: pd.DataFrame, fmt: CsvFormat, source: str, first_row: int = 1) -> None:
@@ -213,15 +319,16 @@ def check_marks(df: pd.DataFrame, fmt: CsvFormat, source: str, first_row: int = 
                             "no thousands separator")
 
 
-def check_csv_header(header: list[str] | None, source: str) -> list[str]:
-    """A CSV's header row, refused when absent or when a column name repeats."""
+def check_csv_header(header: list[str] | None, source: str, line: int = 1) -> list[str]:
+    """A CSV's header row (the file's ``line``), refused when absent or when a column name
+    repeats."""
     from collections import Counter
 
     if not header:
         raise DataError(f"{source}: the file is empty")
     dups = [c for c, n in Counter(header).items() if n > 1]
     if dups:
-        raise DataError(f"{source}, line 1: duplicate column name(s) "
+        raise DataError(f"{source}, line {line}: duplicate column name(s) "
                         f"{', '.join(map(repr, dups))}; rename them so each is unique")
     return header
 
@@ -235,15 +342,18 @@ def read_csv_strict(path: str | Path, source: str | None = None) -> pd.DataFrame
     fmt = sniff_csv(path, source)
     try:
         with open(path, newline="", encoding=fmt.encoding) as f:
-            reader = csv.reader(f, delimiter=fmt.sep)
-            header = check_csv_header(next(reader, None), source)
+            for _ in range(fmt.skip):
+                f.readline()
+            reader = csv.reader(f, delimiter=fmt.sep, skipinitialspace=fmt.spaces)
+            header = check_csv_header(next(reader, None), source, fmt.skip + 1)
             rows = 0
             for row in reader:
                 if not row:
                     continue
                 rows += 1
                 if len(row) != len(header):
-                    raise DataError(f"{source}, line {reader.line_num}: {len(row)} fields, "
+                    raise DataError(f"{source}, line {fmt.skip + reader.line_num}: "
+                                    f"{len(row)} fields, "
                                     f"the header has {len(header)}; fix that row (a stray "
                                     f"{_NAMES[fmt.sep]} or a missing value shifts the "
                                     "columns)")
@@ -251,7 +361,7 @@ def read_csv_strict(path: str | Path, source: str | None = None) -> pd.DataFrame
         raise undecodable(source, fmt, exc) from None
     if rows == 0:
         raise DataError(f"{source}: only a header, no data rows")
-    df = pd.read_csv(path, sep=fmt.sep, decimal=fmt.decimal, encoding=fmt.encoding)
+    df = pd.read_csv(path, **fmt.reader_options())
     check_marks(df, fmt, source)
     df.attrs["csv"] = fmt.to_dict()
     return df

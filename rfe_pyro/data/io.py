@@ -27,9 +27,10 @@ import numpy as np
 import pandas as pd
 
 from rfe_pyro.data.csvfiles import read_csv_strict
-from rfe_pyro.data.schema import OPTIONAL_NUMERIC, REQUIRED, TIME_UNITS
+from rfe_pyro.data.schema import OPTIONAL_KEYS, OPTIONAL_NUMERIC, REQUIRED, TIME_UNITS
 from rfe_pyro.data.validation import (
     DataError,
+    ValueFault,
     check_finite,
     check_gaps,
     check_positive,
@@ -42,7 +43,8 @@ from rfe_pyro.data.validation import (
 )
 
 __all__ = ["REQUIRED", "OPTIONAL_NUMERIC", "load_table", "validate_table", "value_faults",
-           "map_columns", "parse_column_map"]
+           "map_columns", "parse_column_map", "index_as_columns", "times_as_seconds",
+           "format_error"]
 
 
 def map_columns(df: pd.DataFrame, columns: Mapping[str, str] | None,
@@ -77,6 +79,85 @@ def map_columns(df: pd.DataFrame, columns: Mapping[str, str] | None,
         if values.notna().sum() == out[k].notna().sum():  # else validation names the value
             out[k] = -values
     return out
+
+
+#: the suffixes of compressed files, which are read once decompressed
+_COMPRESSED = (".gz", ".bz2", ".xz", ".zip", ".zst", ".7z")
+
+
+def format_error(source: str, suffix: str) -> DataError:
+    """The refusal of a file that is neither Parquet nor CSV, by its suffix."""
+    if suffix in _COMPRESSED:
+        return DataError(f"{source}: a compressed file ({suffix}); decompress it and give the "
+                         ".csv or .parquet inside")
+    return DataError(f"{source}: unknown format {suffix!r}; use .parquet or .csv")
+
+
+def index_as_columns(df: pd.DataFrame) -> pd.DataFrame:
+    """``df`` with its named index levels as columns: a frame written by
+    ``df.set_index("t").to_parquet(...)`` reads back with ``t`` (or ``run_id`` and
+    ``wheel``) in its index, where the schema's columns would miss it. A level named as one
+    of the columns stays in the index (the column holds it)."""
+    names = [n for n in df.index.names if n is not None and n not in df.columns]
+    return df.reset_index(level=names) if names else df
+
+
+def times_as_seconds(df: pd.DataFrame, source: str, time_unit: str = "s",
+                     rows: np.ndarray | None = None, strict: bool = True) -> pd.DataFrame:
+    """``df`` with a ``t`` of datetimes (datetime64, in any time zone, or ISO 8601 text as
+    loggers write it: ``2026-05-01T12:00:00.010``, read as UTC where it names no zone) as
+    float64 seconds since 1970-01-01 UTC, and of durations (timedelta64) as float64
+    seconds; other tables as they are. Such a t carries its own unit, so a ``time_unit``
+    other than "s" is refused (before: datetimes were read as their nanoseconds, and the
+    step check advised a unit that was wrong). A text value of such a column that is no
+    date and time is refused naming its row (``rows``: the file's rows of ``df``'s), or
+    with ``strict`` False read as NaN (a row to skip)."""
+    if "t" not in df.columns:
+        return df
+    t = df["t"]
+    if pd.api.types.is_datetime64_any_dtype(t):
+        seconds = _epoch_seconds(t)
+    elif pd.api.types.is_timedelta64_dtype(t):
+        seconds = t.dt.total_seconds()
+    elif (t.dtype == object or pd.api.types.is_string_dtype(t)) and _iso_text(t):
+        parsed = pd.to_datetime(t, format="ISO8601", utc=True, errors="coerce")
+        bad = np.flatnonzero((parsed.isna() & t.notna()).to_numpy())
+        if strict and bad.size:
+            raise ValueFault(f"{source}, row {row_number(rows, bad[0])}, column 't': value "
+                             f"{t.iloc[bad[0]]!r} is not a date and time as the column's "
+                             f"first ({t.dropna().iloc[0]!r}) is")
+        seconds = _epoch_seconds(parsed)
+    else:
+        return df
+    if time_unit != "s":
+        raise DataError(f"{source}, column 't': holds datetimes or durations, which carry "
+                        f"their own unit; drop time_unit={time_unit!r} (CLI: --time-unit)")
+    return df.assign(t=seconds.astype(np.float64))
+
+
+def _epoch_seconds(t: pd.Series) -> pd.Series:
+    """Datetimes as seconds since 1970-01-01 UTC (NaT as NaN)."""
+    if t.dt.tz is not None:
+        t = t.dt.tz_convert("UTC").dt.tz_localize(None)
+    return (t - pd.Timestamp(0)).dt.total_seconds()
+
+
+def _iso_text(t: pd.Series) -> bool:
+    """Whether a column of text holds ISO 8601 datetimes: its first value is one (and not a
+    number written as text)."""
+    first = t.dropna()
+    if not len(first) or not isinstance(v := first.iloc[0], str):
+        return False
+    try:
+        float(v.replace(",", "."))
+        return False
+    except ValueError:
+        pass
+    try:
+        pd.to_datetime(v, format="ISO8601")
+    except (ValueError, TypeError):
+        return False
+    return True
 
 
 def parse_column_map(spec: str | None) -> dict[str, str]:
@@ -136,7 +217,8 @@ def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUI
         raise DataError(f"time unit must be one of {', '.join(TIME_UNITS)}, got {time_unit!r}")
     if len(df) == 0:
         raise DataError(f"{source}: the table is empty (no data rows)")
-    require_columns(df, require, source, mapping_flag="--columns")
+    require_columns(df, require, source, mapping_flag="--columns", optional=OPTIONAL_KEYS)
+    df = times_as_seconds(df, source, time_unit)
     numeric, positive = _value_columns(df, mu_gaps)
     check_finite(df, numeric, source, rows)
     check_positive(df, positive, source, rows)
@@ -194,11 +276,11 @@ def load_table(path: str | Path, columns: Mapping[str, str] | None = None,
     suffix = path.suffix.lower()
     try:
         if suffix == ".parquet":
-            df = pd.read_parquet(path)
+            df = index_as_columns(pd.read_parquet(path)).reset_index(drop=True)
         elif suffix in (".csv", ".txt"):
             df = read_csv_strict(path, source)
         else:
-            raise DataError(f"{source}: unknown format {suffix!r}; use .parquet or .csv")
+            raise format_error(source, suffix)
     except pd.errors.EmptyDataError:
         raise DataError(f"{source}: the file is empty") from None
     except (OSError, ValueError, pd.errors.ParserError) as exc:

@@ -19,7 +19,14 @@ from rfe_pyro.data.csvfiles import (
     sniff_csv,
     undecodable,
 )
-from rfe_pyro.data.io import map_columns, validate_table, value_faults
+from rfe_pyro.data.io import (
+    format_error,
+    index_as_columns,
+    map_columns,
+    times_as_seconds,
+    validate_table,
+    value_faults,
+)
 from rfe_pyro.data.validation import DataError, check_named, unnamed_faults
 from rfe_pyro.data.wide import (
     WheelColumns,
@@ -71,7 +78,7 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
         raise DataError(f"{path}: no such file")
     suffix = path.suffix.lower()
     if suffix not in (".parquet", ".csv", ".txt"):
-        raise DataError(f"{path}: unknown format {suffix!r}; use .parquet or .csv")
+        raise format_error(str(path), suffix)
     fmt = None
     if suffix != ".parquet":
         fmt = sniff_csv(path)
@@ -114,6 +121,8 @@ def validated_chunk(raw: pd.DataFrame, source: str, require: tuple[str, ...],
     ``skip_invalid`` its rows whose values no estimate can use left out of ``rows`` and
     counted instead of refused; with ``mu_gaps`` a row without its reference ``mu`` is
     usable."""
+    # before its values are judged: a skipped row's time that is none is NaN
+    raw = times_as_seconds(raw, source, time_unit, numbers, strict=not skip_invalid)
     valid, faults = np.ones(len(raw), dtype=bool), {}
     if not skip_invalid:
         check_named(raw, named, source, numbers)
@@ -167,13 +176,12 @@ def _reader(path: Path, chunk_rows: int, fmt: CsvFormat | None,
         except Exception as exc:  # noqa: BLE001 - any reader failure is a bad file
             raise DataError(f"{path}: cannot read as Parquet: {exc}") from None
         try:
-            yield (b.to_pandas() for b in f.iter_batches(chunk_rows))
+            yield (index_as_columns(b.to_pandas()) for b in f.iter_batches(chunk_rows))
         finally:
             f.close()
     else:
         try:  # pandas decodes a buffer ahead: on opening, or at any chunk
-            with pd.read_csv(path, chunksize=chunk_rows, sep=fmt.sep, decimal=fmt.decimal,
-                             encoding=fmt.encoding) as r:
+            with pd.read_csv(path, chunksize=chunk_rows, **fmt.reader_options()) as r:
                 yield iter(r)
         except UnicodeDecodeError as exc:
             raise undecodable(str(path), fmt, exc) from None
@@ -183,4 +191,7 @@ def _check_csv_header(path: Path, fmt: CsvFormat) -> None:
     import csv
 
     with open(path, newline="", encoding=fmt.encoding) as f:
-        check_csv_header(next(csv.reader(f, delimiter=fmt.sep), None), str(path))
+        for _ in range(fmt.skip):
+            f.readline()
+        check_csv_header(next(csv.reader(f, delimiter=fmt.sep, skipinitialspace=fmt.spaces),
+                              None), str(path), fmt.skip + 1)

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["WHEELS", "STATE_COLUMNS", "FORCE_COLUMNS", "REQUIRED", "OPTIONAL_NUMERIC", "TIME_UNITS",
+__all__ = ["WHEELS", "STATE_COLUMNS", "FORCE_COLUMNS", "REQUIRED", "OPTIONAL_NUMERIC",
+           "OPTIONAL_KEYS", "TIME_UNITS",
            "SLIP_REF", "LOW_EXCITATION", "MU_LOC", "MU_SCALE", "excitation"]
 
 #: the wheels' names in the ``wheel`` column, as the simulator writes them (and the default
@@ -18,6 +19,9 @@ FORCE_COLUMNS: tuple[str, ...] = ("Fx", "Fy", "Mz")
 REQUIRED: tuple[str, ...] = ("kappa", "alpha", "Fz", "Fx", "Fy")
 #: optional numeric columns (validated when present)
 OPTIONAL_NUMERIC: tuple[str, ...] = ("Mz", "mu", "t", "vx")
+#: optional columns a log is read better with, passed on to an estimate's output: the
+#: fusion's sequence keys and time, and the reference friction that scores the estimates
+OPTIONAL_KEYS: tuple[str, ...] = ("run_id", "wheel", "t", "mu")
 #: the units a log's time column ``t`` may come in, as seconds (the schema's unit, into
 #: which a table's ``t`` is converted)
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6}

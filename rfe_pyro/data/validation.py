@@ -15,8 +15,10 @@ import numpy as np
 import pandas as pd
 
 from rfe_pyro.data.outputs import ordinary_mode
+from rfe_pyro.data.schema import OPTIONAL_KEYS
 
-__all__ = ["DataError", "ValueFault", "require_columns", "check_finite", "check_positive",
+__all__ = ["DataError", "ValueFault", "require_columns", "unmapped_look_alikes", "check_finite",
+           "check_positive",
            "check_gaps", "gap_faults", "force_share", "row_faults", "row_number",
            "unnamed_faults", "check_named", "atomic_path",
            "DECIMAL_COMMA", "check_units",
@@ -79,30 +81,63 @@ def _where(source: str, row: int | None = None, column: str | None = None) -> st
 
 
 def require_columns(df: pd.DataFrame, columns: Iterable[str], source: str,
-                    mapping_flag: str | None = None) -> None:
+                    mapping_flag: str | None = None, optional: Iterable[str] = ()) -> None:
     """Fail naming every missing column and what the file has instead; with
     ``mapping_flag`` (the option that renames a file's columns) also the mapping that would
     supply them (a file column of the same name but for case or a unit suffix, or of a name
-    loggers give it: :data:`_SYNONYMS`), and ``--alpha-unit deg`` where the slip angle's
-    look-alike says degrees."""
+    loggers give it: :data:`_SYNONYMS`), with the columns of ``optional`` that the file
+    has under such a name (:func:`unmapped_look_alikes`: the fix maps them too, or its next
+    run would be fused without them), and ``--alpha-unit deg`` where the slip angle's
+    look-alike says degrees (``--time-unit`` where the time's says ms or us), in the
+    option's form and in Python's (``columns=``, ``alpha_unit=``, as ``EstimateConfig`` and
+    ``load_table`` take them)."""
     missing = [c for c in columns if c not in df.columns]
     if missing:
         fix = ""
         if mapping_flag:
-            found = {c: _look_alike(c, df.columns) for c in missing}
-            spec = ",".join(f"{c}={found[c] or 'NAME'}" for c in missing)
+            found = {c: _look_alike(c, df.columns) or "NAME" for c in missing}
+            found |= unmapped_look_alikes(df.columns, optional)
+            spec = ",".join(f"{c}={v}" for c, v in found.items())
             fix = f"; map the file's own names with {mapping_flag} {shlex.quote(spec)}"
-            if found.get("alpha") and _unit(found["alpha"]) == "deg":
-                fix += " --alpha-unit deg"
+            # the same fix for a library caller (OnlineEstimator, load_table, EstimateConfig)
+            python = f"columns={found!r}"
+            for flag, unit in _unit_fixes(found):
+                fix += f" --{flag.replace('_', '-')} {unit}"
+                python += f", {flag}={unit!r}"
+            fix += f" (in Python: {python})"
         raise DataError(
             f"{source}: missing column(s) {', '.join(map(repr, missing))}; "
             f"the file has {', '.join(map(repr, df.columns)) or 'no columns'}{fix}"
         )
 
 
+def _unit_fixes(found: dict[str, str]) -> list[tuple[str, str]]:
+    """The unit settings a mapping's file columns say they need: (setting, unit)."""
+    out = []
+    if "alpha" in found and _unit(found["alpha"]) == "deg":
+        out.append(("alpha_unit", "deg"))
+    if "t" in found and _unit(found["t"]) in ("ms", "us"):
+        out.append(("time_unit", _unit(found["t"])))
+    return out
+
+
+def unmapped_look_alikes(columns: Iterable[object], names: Iterable[str] = OPTIONAL_KEYS,
+                         ) -> dict[str, str]:
+    """The columns of ``names`` that ``columns`` lacks but has one look-alike of (``'Time'``
+    for ``t``, ``'Wheel'`` for ``wheel``: :func:`_look_alike`), each with that column: a log
+    read so is fused without its time or its wheels and not scored without its ``mu``."""
+    have = [str(c) for c in columns]
+    out = {}
+    for name in names:
+        if name not in have and (alike := _look_alike(name, have)) is not None:
+            out[name] = alike
+    return out
+
+
 #: a column name with a unit a logger may append ("Fz_N", "alpha [rad]", "t(s)")
-_WITH_UNIT = re.compile(r"^(?P<base>.+?)(?:[ _]+[\[(]?(?P<u1>n|kn|nm|rad|deg|s|mps|pct)[\])]?"
-                        r"|\s*[\[(](?P<u2>n|kn|nm|rad|deg|s|mps|pct|-)[\])])$", re.IGNORECASE)
+_WITH_UNIT = re.compile(r"^(?P<base>.+?)(?:[ _]+[\[(]?(?P<u1>n|kn|nm|rad|deg|s|ms|us|mps|pct)"
+                        r"[\])]?|\s*[\[(](?P<u2>n|kn|nm|rad|deg|s|ms|us|mps|pct|-)[\])])$",
+                        re.IGNORECASE)
 #: the names loggers and test rigs give the schema's columns, compared without case, spaces,
 #: "_", "-", "." and a unit suffix (a refusal names the file's column in its --columns fix)
 _SYNONYMS = {
@@ -112,6 +147,10 @@ _SYNONYMS = {
     "Fx": ("longitudinalforce", "longforce"),
     "Fy": ("lateralforce", "latforce", "sideforce", "corneringforce"),
     "Mz": ("aligningmoment", "aligningtorque", "selfaligningtorque"),
+    "t": ("time", "timestamp", "times"),
+    "wheel": ("wheelid", "wheelname", "wheelpos", "wheelposition", "corner"),
+    "run_id": ("run", "runid", "runnumber", "runno", "testid", "testrun"),
+    "mu": ("friction", "frictioncoefficient", "muref", "mureference", "roadfriction"),
 }
 
 
@@ -194,8 +233,9 @@ def _not_a_number_hint(column: str, value: object) -> str:
                 "numbers with a point, or separate the fields with ';' (read with decimal "
                 "commas)")
     if column == "t" and _TIME_STAMP.match(value):
-        return ("; it is a time stamp: write t as a number of seconds (e.g. since the log's "
-                "start), or of ms or us with --time-unit")
+        return ("; it is a time stamp without its date: write t as a number of seconds "
+                "(e.g. since the log's start), of ms or us with --time-unit, or as dates and "
+                "times (ISO 8601: 2026-05-01T12:00:00.010)")
     return ""
 
 

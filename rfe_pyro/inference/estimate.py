@@ -10,7 +10,7 @@ training states (:mod:`rfe_pyro.data.state_range`) and, with fusion, the filtere
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Mapping, MutableMapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, MutableMapping, Sequence
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from functools import partial
@@ -24,7 +24,7 @@ from torch import Tensor, nn
 from rfe_pyro.data.csvfiles import CsvFormat
 from rfe_pyro.data.logs import LogChunk, iter_log_chunks
 from rfe_pyro.data.row_keys import TrainingRows
-from rfe_pyro.data.schema import TIME_UNITS, excitation
+from rfe_pyro.data.schema import OPTIONAL_KEYS, TIME_UNITS, excitation
 from rfe_pyro.data.state_range import StateRange
 from rfe_pyro.data.tensors import frame_tensors
 from rfe_pyro.data.validation import (
@@ -34,6 +34,7 @@ from rfe_pyro.data.validation import (
     check_time_order,
     check_time_repeats,
     check_time_step,
+    unmapped_look_alikes,
 )
 from rfe_pyro.data.wide import WheelColumns
 from rfe_pyro.fields import check_kinds
@@ -42,7 +43,7 @@ from rfe_pyro.inference.predict import SUMMARY_COLUMNS, posterior_summary
 from rfe_pyro.processes import module_bytes, module_from_bytes, spawn_pool, spawnable
 
 __all__ = ["EstimateConfig", "EstimateSummary", "estimate_log", "estimate_logs",
-           "check_log_head", "estimate_rows", "FUSE_BY", "source_codes",
+           "unmapped_columns", "check_log_head", "estimate_rows", "FUSE_BY", "source_codes",
            "PASS_THROUGH", "INVALID_ROWS", "log_prior_on", "constant_load", "CONSTANT_LOAD_SD",
            "CONSTANT_LOAD_ROWS", "force_z", "MISFIT_Z", "sequences",
            "sequence_rows", "SequenceFilters", "chunk_estimates"]
@@ -50,7 +51,7 @@ __all__ = ["EstimateConfig", "EstimateSummary", "estimate_log", "estimate_logs",
 #: how rows are grouped into filtered sequences: the columns that name one sequence
 FUSE_BY = {"wheel": ("run_id", "wheel"), "vehicle": ("run_id",), "none": None}
 #: input columns copied to the output beside the estimates, when present
-PASS_THROUGH = ("run_id", "wheel", "t", "mu")
+PASS_THROUGH = OPTIONAL_KEYS
 #: what becomes of rows whose values no estimate can use (NaN, a lifted wheel's load of 0):
 #: the log is refused, naming the first; or they are written unestimated (``valid`` False)
 INVALID_ROWS = ("refuse", "skip")
@@ -167,6 +168,8 @@ class EstimateSummary:
     #: None: not looked for (the run's training file not at hand)
     training: int | None = None
     training_scored: int = 0
+    #: optional columns the log lacks but has a look-alike of, not used (unmapped_columns)
+    unmapped: dict[str, str] = field(default_factory=dict)
 
     def add_invalid(self, faults: dict[str, int], rows: int) -> None:
         """Rows written unestimated, per fault (a row may have more than one)."""
@@ -227,6 +230,8 @@ class EstimateSummary:
             d["load_median"] = float(np.median(self.load_medians))
         if alike := alike_names(self.sequences):
             d["alike_names"] = alike
+        if self.unmapped:
+            d["unmapped_columns"] = dict(self.unmapped)
         if self.states is not None:
             d.update(rows_beyond_training=self.beyond_any, beyond_training=dict(self.beyond),
                      training_states=self.states.to_dict())
@@ -240,6 +245,15 @@ class EstimateSummary:
             if self.fused_abs_err or self.fused_inside:
                 d.update(fused_mae=self.fused_abs_err / n, fused_coverage_90=self.fused_inside / n)
         return d
+
+
+def unmapped_columns(columns: Iterable[object], fuse: str) -> dict[str, str]:
+    """The optional columns an estimate fused by ``fuse`` would use (the filter's keys and
+    time, the reference ``mu``) that ``columns`` lacks but has a look-alike of, each with
+    that column (:func:`~rfe_pyro.data.validation.unmapped_look_alikes`)."""
+    keys = FUSE_BY[fuse]
+    used = ("mu",) if keys is None else (*keys, "t", "mu")
+    return unmapped_look_alikes(columns, used)
 
 
 def sequences(df: pd.DataFrame, by: tuple[str, ...]) -> tuple[list[str], dict[tuple, np.ndarray]]:
@@ -652,6 +666,8 @@ def _estimate_into(model: nn.Module, guide: nn.Module, source: Path, tmp: Path, 
                                      wheel_columns=config.wheel_columns,
                                      named=FUSE_BY[config.fuse] or (), mu_gaps=True):
             summary.csv = chunk.csv
+            if writer is None:  # the first chunk: a file's columns are its first chunk's
+                summary.unmapped = unmapped_columns(chunk.raw.columns, config.fuse)
             out = chunk_estimates(model, guide, chunk, observe, fuser, states, summary, config,
                                   trained)
             if len(chunk.rows):

@@ -7,6 +7,7 @@ estimate`` prints them; each has a ``kind`` a script can test for."""
 
 from __future__ import annotations
 
+import shlex
 from dataclasses import dataclass
 
 import pandas as pd
@@ -20,7 +21,8 @@ from rfe_pyro.inference.estimate import (
     estimate_rows,
 )
 
-__all__ = ["LogWarning", "log_warnings", "run_baseline", "alike_text", "WARNING_KINDS",
+__all__ = ["LogWarning", "log_warnings", "run_baseline", "alike_text", "unmapped_warning",
+           "WARNING_KINDS",
            "BELOW_ZERO_WARN_SHARE", "MISFIT_WARN_SHARE", "BEYOND_WARN_SHARE",
            "TRAINING_WARN_SHARE"]
 
@@ -52,8 +54,8 @@ TRAINING_WARN_SHARE = 0.01
 _DEMO_MISFIT = "the demo's run on its own test rows 0.14 %"
 
 #: every kind :func:`log_warnings` can return, in its order
-WARNING_KINDS = ("below_zero", "misfit", "constant_load", "invalid", "alike_names",
-                 "training_rows", "beyond_training", "no_states")
+WARNING_KINDS = ("unmapped_columns", "below_zero", "misfit", "constant_load", "invalid",
+                 "alike_names", "training_rows", "beyond_training", "no_states")
 
 
 @dataclass(frozen=True)
@@ -103,6 +105,8 @@ def log_warnings(s: dict, states: StateRange | None, run: str = "the run",
     (:func:`~rfe_pyro.inference.workflow.run_field_baseline`; None where the run has none,
     and the lines quote the demo's run)."""
     out = []
+    if unmapped := s.get("unmapped_columns"):
+        out.append(unmapped_warning(unmapped))
     if n := s["rows_below_zero"]:
         level = "warning" if n >= BELOW_ZERO_WARN_SHARE * s["rows"] else "note"
         own = _baseline_text(baseline, "below_zero_share")
@@ -140,6 +144,25 @@ def log_warnings(s: dict, states: StateRange | None, run: str = "the run",
         out.append(_training_rows(n, s, run))
     out.extend(_beyond(s, states, run))
     return out
+
+
+#: what an estimate misses without each optional column
+_WITHOUT = {"t": "without t the fusion takes the rows at its nominal rate",
+            "wheel": "without wheel or run_id it fuses their rows as one sequence",
+            "run_id": "without wheel or run_id it fuses their rows as one sequence",
+            "mu": "without mu nothing is scored"}
+
+
+def unmapped_warning(found: dict[str, str]) -> LogWarning:
+    """Optional columns the log has under other names (``EstimateSummary``'s
+    ``unmapped_columns``), with the mapping that reads them."""
+    said = ", ".join(f"{v!r} for {k}" for k, v in found.items())
+    spec = ",".join(f"{k}={v}" for k, v in found.items())
+    effects = "; ".join(dict.fromkeys(_WITHOUT[k] for k in found))
+    return LogWarning("unmapped_columns", "warning", (
+        f"the log's columns {said} look like the schema's and were not read as them ({effects}"
+        f"): map them with --columns {shlex.quote(spec)} (in Python: columns={found!r}), or "
+        "rename them in the log"))
 
 
 #: groups of alike names a line spells out (the summary lists them all)

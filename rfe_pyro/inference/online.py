@@ -36,7 +36,11 @@ from torch import nn
 from rfe_pyro.data.io import map_columns
 from rfe_pyro.data.logs import validated_chunk
 from rfe_pyro.data.state_range import StateRange
-from rfe_pyro.data.validation import TIME_STEPS_MIN, DataError
+from rfe_pyro.data.validation import (
+    TIME_STEPS_MIN,
+    DataError,
+    require_columns,
+)
 from rfe_pyro.inference.estimate import (
     FUSE_BY,
     PASS_THROUGH,
@@ -45,6 +49,7 @@ from rfe_pyro.inference.estimate import (
     SequenceFilters,
     chunk_estimates,
     source_codes,
+    unmapped_columns,
 )
 from rfe_pyro.inference.fusion import source_steps
 from rfe_pyro.inference.log_warnings import LogWarning, log_warnings
@@ -149,6 +154,11 @@ class OnlineEstimator:
         source = (f"update {self._calls} (rows {self._rows + 1}-{self._rows + len(df)} so far)"
                   if len(df) else f"update {self._calls} (no rows; {self._rows} so far)")
         df = map_columns(df.reset_index(drop=True), self.config.columns, source)
+        # before the columns are cut: the refusal names the given column that looks like one
+        require_columns(df, self._require, source, mapping_flag="--columns",
+                        optional=PASS_THROUGH)
+        if not self.summary.unmapped:
+            self.summary.unmapped = unmapped_columns(df.columns, self.config.fuse)
         df = df[[c for c in self._columns if c in df.columns]]
         chunk = validated_chunk(df, source, self._require, self.config.alpha_unit,
                                 skip_invalid=self.config.invalid_rows == "skip",

@@ -280,8 +280,9 @@ def test_a_spreadsheets_log_with_semicolons_and_decimal_commas_gives_the_same_es
 
 @pytest.mark.parametrize("columns, message", [
     (None, r"missing column\(s\) 'kappa', 'alpha', 'Fz', 'Fx', 'Fy'; .* map the file's own "
-           r"names with --columns kappa=SlipRatio,alpha=SlipAngle_deg,Fz=Fz_N,Fx=Fx_N,Fy=Fy_N "
-           r"--alpha-unit deg$"),
+           r"names with --columns kappa=SlipRatio,alpha=SlipAngle_deg,Fz=Fz_N,Fx=Fx_N,Fy=Fy_N,"
+           r"t=time,mu=friction --alpha-unit deg \(in Python: columns=\{'kappa': 'SlipRatio', "
+           r".*'mu': 'friction'\}, alpha_unit='deg'\)$"),
     ("kappa=SR", r"mapped column\(s\) not in the file: kappa=SR; the file has .*'SlipRatio'"),
     ("kappa", r"column mapping 'kappa' must look like name=COLUMN"),
 ])

@@ -125,12 +125,13 @@ def test_a_decimal_comma_in_a_comma_separated_file_is_named_with_the_fix(
                                         r"number; it has a decimal comma.*separate the fields "
                                         "with ';'"):
         load_table(path)
-    # a time stamp in t is named as one, with the fix
-    for stamp in ("2026-12-24 07:05:13.120", "07:05:13,120", "2026-12-24T07:05:13Z"):
+    # a time stamp without its date in t is named as one, with the fix; dates and times
+    # are read (tests/rfe_pyro/data/test_log_layouts.py)
+    for stamp in ("07:05:13,120", "7:05"):
         path.write_text(f'kappa,alpha,Fz,Fx,Fy,t\n0.01,0.02,4000,300,-500,"{stamp}"\n')
         with pytest.raises(DataError, match=rf"column 't': value '{stamp}' is not a finite "
-                                            r"number; it is a time stamp: write t as a number "
-                                            "of seconds"):
+                                            r"number; it is a time stamp without its date: "
+                                            r"write t as a number of seconds"):
             load_table(path)
     # a word is not a decimal comma nor a time stamp: no hint
     path.write_text("kappa,alpha,Fz,Fx,Fy\nabc,0.02,4000,300,-500\n")
@@ -188,3 +189,68 @@ def test_a_format_that_cannot_be_is_refused() -> None:
     assert CsvFormat(",", ".", "cp1252").describe() == "comma-separated, decimal points, in cp1252"
     with pytest.raises(ValueError, match="encoding must be one of"):
         CsvFormat(encoding="ascii")
+
+
+@pytest.mark.parametrize("preamble, skip", [("# logger v1.2\n# 2026-05-01\n", 2),
+                                            ("sep=;\n", 1), ("", 0)])
+@pytest.mark.parametrize("spaces", [False, True])
+def test_lines_before_the_header_and_spaces_after_separators_read_to_the_same_table(
+        tmp_path: Path, preamble: str, skip: int, spaces: bool) -> None:
+    # a logger's comment lines, a spreadsheet's "sep=;" line and "t, kappa, alpha" had been
+    # read as a header of one column or names with a leading space (stop 58)
+    df = _table()
+    sep = ";" if preamble.startswith("sep=") else ","
+    text = df.to_csv(index=False, sep=sep)
+    if spaces:
+        text = text.replace(sep, sep + " ")
+    path = tmp_path / "log.csv"
+    path.write_text(preamble + text)
+    fmt = sniff_csv(path)
+    assert (fmt.sep, fmt.skip, fmt.spaces) == (sep, skip, spaces)
+    plain = load_table(_write(df, tmp_path / "plain.csv", CsvFormat()), require=REQUIRE)
+    got = load_table(path, require=REQUIRE)
+    pd.testing.assert_frame_equal(got, plain)
+    chunks = list(iter_log_chunks(path, 7, REQUIRE))
+    pd.testing.assert_frame_equal(pd.concat([c.rows for c in chunks], ignore_index=True),
+                                  plain)
+    # a broken row is named by its line in the file, the preamble counted
+    lines = (preamble + text).splitlines(True)
+    lines[skip + 3] = lines[skip + 3].rstrip("\n") + sep + "9\n"
+    path.write_text("".join(lines))
+    with pytest.raises(DataError, match=rf", line {skip + 4}: 9 fields, the header has 8"):
+        load_table(path, require=REQUIRE)
+
+
+def test_a_header_written_as_a_comment_or_an_odd_separator_line_is_refused(
+        tmp_path: Path) -> None:
+    text = _table().to_csv(index=False)
+    path = tmp_path / "log.csv"
+    path.write_text("# " + text)  # "# run_id,kappa,...": its names would be lost
+    with pytest.raises(DataError, match=r"log.csv, line 1: the header is written as a "
+                                        r"comment .*remove its '#'$"):
+        sniff_csv(path)
+    path.write_text("sep=|\n" + text)
+    with pytest.raises(DataError, match=r"line 1: names the separator '\|'"):
+        sniff_csv(path)
+    path.write_text("# a comment\n" + text)  # the same names after a comment: read
+    assert sniff_csv(path).skip == 1
+
+
+@pytest.mark.parametrize("sep", [",", ";"])
+def test_a_line_of_units_under_the_header_is_named_and_a_row_of_dropouts_is_not(
+        tmp_path: Path, sep: str) -> None:
+    df = _table()
+    lines = df.to_csv(index=False, sep=sep, decimal="," if sep == ";" else ".").splitlines(True)
+    units = sep.join(["-", "-", "rad", "N", "N", "N", "-", "degC"]) + "\n"
+    path = tmp_path / "log.csv"
+    path.write_text(lines[0] + units + "".join(lines[1:]))
+    with pytest.raises(DataError, match=r"log.csv, line 2: text \('-', 'rad', 'N', 'N', 'N'\) "
+                                        r"where the lines after it hold numbers: a line of "
+                                        r"units under the header\?"):
+        sniff_csv(path)
+    dropout = sep.join(["r1", "n/a", "NaN", "", "NA", "null", "0" + ("," if sep == ";" else ".")
+                        + "5", "21"]) + "\n"
+    path.write_text(lines[0] + dropout + "".join(lines[1:]))
+    sniff_csv(path)  # read; its values are the finite check's (or --invalid-rows skip's)
+    with pytest.raises(DataError, match=r"row 1, column 'kappa'"):
+        load_table(path, require=REQUIRE)

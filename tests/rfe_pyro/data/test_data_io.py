@@ -236,20 +236,26 @@ def test_a_missing_column_names_the_file_column_that_looks_like_it() -> None:
 
     df = pd.DataFrame(columns=["fz", "alpha [rad]", "Fx_N", "Fy (N)", "SR", "t_s"])
     with pytest.raises(DataError, match=r"--columns 'kappa=SR,alpha=alpha \[rad\],Fz=fz,"
-                                        r"Fx=Fx_N,Fy=Fy \(N\),t=t_s'$"):
+                                        r"Fx=Fx_N,Fy=Fy \(N\),t=t_s' \(in Python: columns="
+                                        r"\{'kappa': 'SR', 'alpha': 'alpha \[rad\]', 'Fz': 'fz', "
+                                        r"'Fx': 'Fx_N', 'Fy': 'Fy \(N\)', 't': 't_s'\}\)$"):
         require_columns(df, ["kappa", "alpha", "Fz", "Fx", "Fy", "t"], "log.csv", "--columns")
     # the names rigs and loggers give them, with a slip angle in degrees named so
     rig = pd.DataFrame(columns=["Slip Ratio", "Slip-Angle [deg]", "Normal Load (N)",
                                 "Longitudinal_Force_N", "lateral force", "Mz"])
     with pytest.raises(DataError, match=r"--columns 'kappa=Slip Ratio,alpha=Slip-Angle \[deg\],"
                                         r"Fz=Normal Load \(N\),Fx=Longitudinal_Force_N,"
-                                        r"Fy=lateral force' --alpha-unit deg$"):
+                                        r"Fy=lateral force' --alpha-unit deg \(in Python: "
+                                        r"columns=\{.*'Fy': 'lateral force'\}, "
+                                        r"alpha_unit='deg'\)$"):
         require_columns(rig, ["kappa", "alpha", "Fz", "Fx", "Fy"], "log.csv", "--columns")
-    with pytest.raises(DataError, match=r"--columns kappa=NAME$"):  # not a guess too far
+    with pytest.raises(DataError, match=r"--columns kappa=NAME \(in Python: columns="
+                                        r"\{'kappa': 'NAME'\}\)$"):  # not a guess too far
         require_columns(pd.DataFrame(columns=["slip", "ratio"]), ["kappa"], "log.csv",
                         "--columns")
     # two look-alikes are no suggestion; without a mapping option, no hint
-    with pytest.raises(DataError, match=r"--columns Fz=NAME$"):
+    with pytest.raises(DataError, match=r"--columns Fz=NAME \(in Python: columns="
+                                        r"\{'Fz': 'NAME'\}\)$"):
         require_columns(pd.DataFrame(columns=["fz", "Fz_N"]), ["Fz"], "log.csv", "--columns")
     with pytest.raises(DataError, match=r"the file has 'fz'$"):
         require_columns(pd.DataFrame(columns=["fz"]), ["Fz"], "log.csv")

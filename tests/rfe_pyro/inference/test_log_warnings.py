@@ -84,8 +84,50 @@ def test_the_kinds_come_in_their_order() -> None:
     s = _summary(rows_below_zero=5, rows_misfit=500, rows_constant_load=7, rows_invalid=1,
                  invalid={"NaN": 1}, rows_beyond_training=500,
                  beyond_training=dict.fromkeys(BEYOND, 500),
-                 alike_names=[{"wheel": ["FL", "fl"]}], rows_training=3)
+                 alike_names=[{"wheel": ["FL", "fl"]}], rows_training=3,
+                 unmapped_columns={"t": "Time"})
     assert [w.kind for w in log_warnings(s, _STATES)] == list(WARNING_KINDS[:-1])
+
+
+def test_optional_columns_under_other_names_are_warned_of_where_the_estimate_uses_them(
+        small_run, small_dataset, tmp_path) -> None:
+    # a log with Time, Wheel and RunID columns had been fused as one sequence at the
+    # nominal rate without a word (stop 58)
+    import pandas as pd
+
+    from rfe_pyro.inference.estimate import EstimateConfig, estimate_log
+    from rfe_pyro.inference.online import OnlineEstimator
+    from rfe_pyro.inference.workflow import load_run
+
+    run = load_run(small_run)
+    observe = tuple(run.config["model"]["observe"])
+    df = pd.read_parquet(small_dataset / "test.parquet").head(400)
+    src = tmp_path / "log.parquet"
+    df.rename(columns={"t": "Time", "wheel": "Wheel", "mu": "Friction"}).to_parquet(src)
+    said = {}
+    for fuse in ("wheel", "vehicle", "none"):
+        s = estimate_log(run.model, run.guide, src, tmp_path / f"{fuse}.parquet", observe,
+                         EstimateConfig(fuse=fuse)).to_dict()
+        found = [w for w in log_warnings(s, None) if w.kind == "unmapped_columns"]
+        said[fuse] = s.get("unmapped_columns")
+        assert len(found) == 1 and found[0].level == "warning"
+    assert said == {"wheel": {"wheel": "Wheel", "t": "Time", "mu": "Friction"},
+                    "vehicle": {"t": "Time", "mu": "Friction"}, "none": {"mu": "Friction"}}
+    (w,) = [w for w in log_warnings({**s, "unmapped_columns": said["wheel"]}, None)
+            if w.kind == "unmapped_columns"]
+    assert w.text.startswith("the log's columns 'Wheel' for wheel, 'Time' for t, 'Friction' "
+                             "for mu look like the schema's")
+    assert w.text.endswith("map them with --columns wheel=Wheel,t=Time,mu=Friction (in Python: "
+                           "columns={'wheel': 'Wheel', 't': 'Time', 'mu': 'Friction'}), or "
+                           "rename them in the log")
+    # mapped, nothing is said; online the same rows are found the same way
+    s = estimate_log(run.model, run.guide, src, tmp_path / "mapped.parquet", observe,
+                     EstimateConfig(columns={"t": "Time", "wheel": "Wheel", "mu": "Friction"})
+                     ).to_dict()
+    assert "unmapped_columns" not in s
+    est = OnlineEstimator.from_run(small_run)
+    est.update(df.rename(columns={"t": "Time", "wheel": "Wheel"}).head(4))
+    assert [w.kind for w in est.warnings()][:1] == ["unmapped_columns"]
 
 
 def test_training_rows_scored_warn_from_their_share_and_unscored_ones_are_a_note() -> None:

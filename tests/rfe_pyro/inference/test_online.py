@@ -153,8 +153,10 @@ def test_one_row_as_a_mapping_and_what_does_not_apply(small_run: Path, stream) -
     row = {c: stream[c].iloc[0] for c in ("t", "wheel", "kappa", "alpha", "Fz", "Fx", "Fy")}
     out = est.update(row)
     assert len(out) == 1 and "mu_fused_mean" not in out and out["mu_sd"].iloc[0] > 0
-    with pytest.raises(DataError, match="Fx"):
-        est.update({k: v for k, v in row.items() if k != "Fx"})
+    # a missing column's fix in the form a library caller gives it, beside the CLI's
+    with pytest.raises(DataError, match=r"missing column\(s\) 'Fx'.*--columns Fx=Fx_N "
+                                        r"\(in Python: columns=\{'Fx': 'Fx_N'\}\)$"):
+        est.update({("Fx_N" if k == "Fx" else k): v for k, v in row.items()})
     with pytest.raises(ValueError, match="wheel_columns does not apply"):
         OnlineEstimator.from_run(small_run, EstimateConfig(
             wheel_columns=WheelColumns("{name}_{wheel}", ("FL", "FR"))))
