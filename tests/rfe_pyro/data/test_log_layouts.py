@@ -47,7 +47,7 @@ def test_a_named_index_reads_as_its_columns(tmp_path: Path, index: list[str]) ->
     flat, want = tmp_path / "flat.parquet", tmp_path / "indexed.parquet"
     df.to_parquet(flat)
     df.set_index(index).to_parquet(want)
-    for got, plain in zip(_read_both(want), _read_both(flat)):
+    for got, plain in zip(_read_both(want), _read_both(flat), strict=True):
         pd.testing.assert_frame_equal(got[plain.columns], plain)
     # an unnamed index stays out (pandas' own RangeIndex, or one written on purpose)
     df.set_index(pd.Index(np.arange(len(df)) * 7)).to_parquet(want)
