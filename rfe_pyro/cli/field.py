@@ -184,8 +184,14 @@ def _expand_logs(paths: list[Path]) -> list[Path]:
             found = sorted(f for f in p.iterdir()
                            if f.is_file() and f.suffix.lower() in _LOG_SUFFIXES)
             if not found:
-                raise CLIError(f"--data {p}: holds no .parquet or .csv log; give a folder of "
-                               "logs or the files themselves")
+                from rfe_pyro.data.io import COMPRESSED_SUFFIXES
+
+                packed = sorted(f.name for f in p.iterdir() if f.is_file()
+                                and f.suffix.lower() in COMPRESSED_SUFFIXES)
+                said = (f" (it holds {len(packed)} compressed file(s), {packed[0]}: "
+                        "decompress them)" if packed else "")
+                raise CLIError(f"--data {p}: holds no .parquet or .csv log{said}; give a "
+                               "folder of logs or the files themselves")
             logs += found
         elif p.is_file():
             logs.append(p)

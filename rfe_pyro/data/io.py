@@ -44,7 +44,7 @@ from rfe_pyro.data.validation import (
 
 __all__ = ["REQUIRED", "OPTIONAL_NUMERIC", "load_table", "validate_table", "value_faults",
            "map_columns", "parse_column_map", "index_as_columns", "times_as_seconds",
-           "format_error"]
+           "format_error", "COMPRESSED_SUFFIXES"]
 
 
 def map_columns(df: pd.DataFrame, columns: Mapping[str, str] | None,
@@ -82,12 +82,12 @@ def map_columns(df: pd.DataFrame, columns: Mapping[str, str] | None,
 
 
 #: the suffixes of compressed files, which are read once decompressed
-_COMPRESSED = (".gz", ".bz2", ".xz", ".zip", ".zst", ".7z")
+COMPRESSED_SUFFIXES = (".gz", ".bz2", ".xz", ".zip", ".zst", ".7z")
 
 
 def format_error(source: str, suffix: str) -> DataError:
     """The refusal of a file that is neither Parquet nor CSV, by its suffix."""
-    if suffix in _COMPRESSED:
+    if suffix in COMPRESSED_SUFFIXES:
         return DataError(f"{source}: a compressed file ({suffix}); decompress it and give the "
                          ".csv or .parquet inside")
     return DataError(f"{source}: unknown format {suffix!r}; use .parquet or .csv")

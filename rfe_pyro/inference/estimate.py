@@ -45,7 +45,7 @@ from rfe_pyro.processes import module_bytes, module_from_bytes, spawn_pool, spaw
 __all__ = ["EstimateConfig", "EstimateSummary", "estimate_log", "estimate_logs",
            "unmapped_columns", "check_log_head", "estimate_rows", "FUSE_BY", "source_codes",
            "PASS_THROUGH", "INVALID_ROWS", "log_prior_on", "constant_load", "CONSTANT_LOAD_SD",
-           "CONSTANT_LOAD_ROWS", "force_z", "MISFIT_Z", "sequences",
+           "CONSTANT_LOAD_ROWS", "force_z", "MISFIT_Z", "sequences", "zero_forces",
            "sequence_rows", "SequenceFilters", "chunk_estimates"]
 
 #: how rows are grouped into filtered sequences: the columns that name one sequence
@@ -170,6 +170,13 @@ class EstimateSummary:
     training_scored: int = 0
     #: optional columns the log lacks but has a look-alike of, not used (unmapped_columns)
     unmapped: dict[str, str] = field(default_factory=dict)
+    #: per observed force, the rows where it is exactly 0 (zero_forces)
+    zero_force: dict[str, int] = field(default_factory=dict)
+
+    def add_zero_forces(self, counts: Mapping[str, int]) -> None:
+        for c, n in counts.items():
+            if n:
+                self.zero_force[c] = self.zero_force.get(c, 0) + n
 
     def add_invalid(self, faults: dict[str, int], rows: int) -> None:
         """Rows written unestimated, per fault (a row may have more than one)."""
@@ -232,6 +239,8 @@ class EstimateSummary:
             d["alike_names"] = alike
         if self.unmapped:
             d["unmapped_columns"] = dict(self.unmapped)
+        if self.zero_force:
+            d["zero_force"] = dict(self.zero_force)
         if self.states is not None:
             d.update(rows_beyond_training=self.beyond_any, beyond_training=dict(self.beyond),
                      training_states=self.states.to_dict())
@@ -310,6 +319,14 @@ def sequence_rows(keys: list[str], key: tuple) -> str:
     """A sequence named in an error: ``"the log's rows of run_id 3, wheel FL"``."""
     where = ", ".join(f"{c} {v}" for c, v in zip(keys, key, strict=True))
     return f"the log's rows{' of ' + where if where else ''}"
+
+
+def zero_forces(df: pd.DataFrame, observe: tuple[str, ...]) -> dict[str, int]:
+    """Per observed force, the rows of ``df`` where it is exactly 0: no measured force is
+    (a simulated or logged force has noise in its last digits), but a channel a logger fills
+    with 0 where it is not logged, or a vehicle standing still, is; the model reads such a
+    0 as a measurement."""
+    return {c: int((df[c].to_numpy() == 0.0).sum()) for c in observe}
 
 
 def constant_load(df: pd.DataFrame) -> np.ndarray:
@@ -489,6 +506,7 @@ def chunk_estimates(model: nn.Module, guide: nn.Module, chunk: LogChunk,
     if len(chunk.rows):
         out = _estimate_usable(model, guide, chunk.rows, observe, fuser, states, summary,
                                trained)
+        summary.add_zero_forces(zero_forces(chunk.rows, observe))
     if config.invalid_rows == "skip":
         summary.add_invalid(chunk.faults, int((~chunk.valid).sum()))
         out = _with_invalid(out, chunk, _estimate_columns(fuser is not None,

@@ -24,6 +24,7 @@ from rfe_pyro.inference.estimate import (
 __all__ = ["LogWarning", "log_warnings", "run_baseline", "alike_text", "unmapped_warning",
            "WARNING_KINDS",
            "BELOW_ZERO_WARN_SHARE", "MISFIT_WARN_SHARE", "BEYOND_WARN_SHARE",
+           "ZERO_FORCE_WARN_SHARE",
            "TRAINING_WARN_SHARE"]
 
 # Each share below is where a count turns from a note into a warning: under it the count is
@@ -44,6 +45,10 @@ MISFIT_WARN_SHARE = 0.01
 #: 0.1-0.3 % beyond, by load noise at the box's edges
 BEYOND_WARN_SHARE = 0.01
 
+#: rows with an observed force of exactly 0: a simulated or logged force has noise in its
+#: last digits (none of the demo's 66,332 rows; a quantized log of 1 N steps at most a few)
+ZERO_FORCE_WARN_SHARE = 0.01
+
 #: scored rows that are training rows (:mod:`rfe_pyro.data.row_keys`): a log cut from the
 #: training file has them all, a log of other maneuvers none (the demo's test split); a
 #: coarsely quantized log may repeat a few exactly (a standstill's zeros)
@@ -54,8 +59,8 @@ TRAINING_WARN_SHARE = 0.01
 _DEMO_MISFIT = "the demo's run on its own test rows 0.14 %"
 
 #: every kind :func:`log_warnings` can return, in its order
-WARNING_KINDS = ("unmapped_columns", "below_zero", "misfit", "constant_load", "invalid",
-                 "alike_names", "training_rows", "beyond_training", "no_states")
+WARNING_KINDS = ("unmapped_columns", "zero_force", "below_zero", "misfit", "constant_load",
+                 "invalid", "alike_names", "training_rows", "beyond_training", "no_states")
 
 
 @dataclass(frozen=True)
@@ -107,6 +112,17 @@ def log_warnings(s: dict, states: StateRange | None, run: str = "the run",
     out = []
     if unmapped := s.get("unmapped_columns"):
         out.append(unmapped_warning(unmapped))
+    if zero := s.get("zero_force"):
+        n = max(zero.values())
+        if n >= ZERO_FORCE_WARN_SHARE * s["rows"]:
+            each = ", ".join(f"{c} on {v:,}" for c, v in zero.items())
+            out.append(LogWarning("zero_force", "warning", (
+                f"{_share(n, s, 'have', 'has')} an observed force of exactly 0 ({each}), which "
+                "no measured force is: a channel the logger fills with 0 where it is not "
+                "logged, or a vehicle standing still; the model reads 0 as a measured force, "
+                "and its forces at zero slip change with friction (the tire's offsets), so "
+                "such rows get confident estimates that are not the road's (the demo's run: "
+                "0.83, sd 0.16, on a road of 0.2): leave them out of the log")))
     if n := s["rows_below_zero"]:
         level = "warning" if n >= BELOW_ZERO_WARN_SHARE * s["rows"] else "note"
         own = _baseline_text(baseline, "below_zero_share")

@@ -131,7 +131,9 @@ def test_a_mistake_in_the_last_log_is_refused_before_any_is_estimated(
     ("plot", r"--plot .*mu\.png: several logs draw a figure each into a folder"),
     ("plot-exists", r"--plot .*run1\.png.*--force"),
     ("format-one", r"--out-format: sets the outputs' format of several logs"),
-    ("empty", r"--data .*empty: holds no \.parquet or \.csv log"),
+    ("empty", r"--data .*empty: holds no \.parquet or \.csv log; give"),
+    ("packed", r"--data .*packed: holds no \.parquet or \.csv log \(it holds 1 compressed "
+               r"file\(s\), run0\.csv\.gz: decompress them\)"),
     ("missing", r"--data .*nowhere: no such file or folder"),
 ])
 def test_batch_mistakes_are_refused_in_one_line_with_nothing_written(
@@ -171,6 +173,10 @@ def test_batch_mistakes_are_refused_in_one_line_with_nothing_written(
         data = [str(tmp_path / "empty")]
     elif case == "missing":
         data.append(str(tmp_path / "nowhere"))
+    elif case == "packed":
+        (tmp_path / "packed").mkdir()
+        (tmp_path / "packed" / "run0.csv.gz").write_bytes(b"\x1f\x8b")
+        data = [str(tmp_path / "packed")]
     before = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*")}
     assert main(["estimate", str(small_run), "--data", *data, "--out", str(out), "--quiet",
                  *extra]) == 2

@@ -11,6 +11,7 @@ from rfe_pyro.inference.log_warnings import (
     MISFIT_WARN_SHARE,
     TRAINING_WARN_SHARE,
     WARNING_KINDS,
+    ZERO_FORCE_WARN_SHARE,
     log_warnings,
 )
 
@@ -85,7 +86,7 @@ def test_the_kinds_come_in_their_order() -> None:
                  invalid={"NaN": 1}, rows_beyond_training=500,
                  beyond_training=dict.fromkeys(BEYOND, 500),
                  alike_names=[{"wheel": ["FL", "fl"]}], rows_training=3,
-                 unmapped_columns={"t": "Time"})
+                 unmapped_columns={"t": "Time"}, zero_force={"Fy": 500})
     assert [w.kind for w in log_warnings(s, _STATES)] == list(WARNING_KINDS[:-1])
 
 
@@ -209,3 +210,33 @@ def test_names_written_two_ways_are_spelled_out_a_few_at_a_time() -> None:
     (w,) = log_warnings(_summary(alike_names=[{"run_id": ["a1", "A1 "]}]), _STATES)
     assert "(run_id 'a1' / 'A1 ')" in w.text and w.text.endswith("write each run_id one way "
                                                                   "throughout the log")
+
+
+def test_forces_of_exactly_zero_warn_from_their_share_and_are_counted_per_force(
+        small_run, small_dataset, tmp_path) -> None:
+    # a log whose Fy channel a logger filled with 0 (or a standing vehicle) had been
+    # estimated without a word: the model reads 0 as a measured force (stop 58)
+    import pandas as pd
+
+    from rfe_pyro.inference.estimate import EstimateConfig, estimate_log
+    from rfe_pyro.inference.online import OnlineEstimator
+    from rfe_pyro.inference.workflow import load_run
+
+    at = int(ZERO_FORCE_WARN_SHARE * 10_000)
+    assert [w.kind for w in log_warnings(_summary(zero_force={"Fy": at - 1}), _STATES)] == []
+    (w,) = log_warnings(_summary(zero_force={"Fx": 3, "Fy": at}), _STATES)
+    assert w.kind == "zero_force" and w.text.startswith(
+        "100 rows (1.0 %) have an observed force of exactly 0 (Fx on 3, Fy on 100)")
+    run = load_run(small_run)
+    observe = tuple(run.config["model"]["observe"])
+    df = pd.read_parquet(small_dataset / "test.parquet").head(400)
+    src = tmp_path / "log.parquet"
+    for fy, want in ((df["Fy"], None), (df["Fy"].where(df.index % 4 != 0, 0.0), {"Fy": 100})):
+        df.assign(Fy=fy).to_parquet(src)
+        s = estimate_log(run.model, run.guide, src, tmp_path / "out.parquet", observe,
+                         EstimateConfig()).to_dict()
+        assert s.get("zero_force") == want
+        assert ("zero_force" in [w.kind for w in log_warnings(s, None)]) == (want is not None)
+    est = OnlineEstimator.from_run(small_run)
+    est.update(df.assign(Fx=0.0).head(8))
+    assert est.summary.to_dict()["zero_force"] == {"Fx": 8}
