@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from rfe_pyro.data.schema import MU_LOC, MU_SCALE
-from rfe_pyro.nets import ACTIVATIONS, Normalizer
+from rfe_pyro.nets import ACTIVATIONS, Normalizer, check_hidden
 from rfe_pyro.parts import Registry
 
 from .amortized import (
@@ -116,8 +116,7 @@ class GuideSpec:
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}")
         object.__setattr__(self, "hidden", tuple(self.hidden))
-        if not self.hidden or min(self.hidden) < 1:
-            raise ValueError("the guide's hidden sizes must be >= 1 (--guide-hidden)")
+        check_hidden(self.hidden, "the guide's hidden sizes (--guide-hidden)")
         object.__setattr__(self, "guide_args", dict(self.guide_args))
 
     def to_dict(self) -> dict:

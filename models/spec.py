@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from rfe_pyro.nets import ACTIVATIONS, Normalizer
+from rfe_pyro.nets import ACTIVATIONS, Normalizer, check_hidden
 from rfe_pyro.parts import Registry
 from rfe_pyro.physics.tir import TireParams
 
@@ -93,8 +93,7 @@ class ModelSpec:
             raise ValueError(f"observe must be Fx,Fy or Fx,Fy,Mz, got {','.join(self.observe)}")
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}")
-        if not self.hidden or any(h < 1 for h in self.hidden):
-            raise ValueError("hidden sizes must be >= 1")
+        check_hidden(tuple(self.hidden), "the model's hidden sizes (--hidden)")
         object.__setattr__(self, "observe", tuple(self.observe))
         object.__setattr__(self, "hidden", tuple(self.hidden))
         for kind in _PARTS:

@@ -15,8 +15,22 @@ from torch import Tensor, nn
 from rfe_pyro.data.schema import FORCE_COLUMNS, STATE_COLUMNS
 
 __all__ = ["MLP", "Normalizer", "reinitialized", "frozen", "STATE_COLUMNS", "FORCE_COLUMNS",
-           "ACTIVATIONS"]
+           "ACTIVATIONS", "MAX_HIDDEN", "check_hidden"]
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "silu": nn.SiLU, "elu": nn.ELU}
+#: the widest hidden layer taken: 16 times the posterior recipe's 256 (two such layers are
+#: 67 M weights, 0.8 GB with Adam's moments); a width of 1e9 had been built until the
+#: kernel's OOM killer ended the command (and could have ended another process)
+MAX_HIDDEN = 4096
+
+
+def check_hidden(hidden: tuple[int, ...], what: str) -> None:
+    """Refuse hidden sizes (``what``: whose, and the flag) that are empty, below 1 or wider
+    than :data:`MAX_HIDDEN`."""
+    if not hidden or min(hidden) < 1:
+        raise ValueError(f"{what} must be >= 1")
+    if max(hidden) > MAX_HIDDEN:
+        raise ValueError(f"{what} must be <= {MAX_HIDDEN:,} (a layer of {max(hidden):,} units "
+                         "needs more memory than these one-dimensional posteriors can use)")
 
 
 class MLP(nn.Sequential):

@@ -119,6 +119,24 @@ def _resume_hint(args: argparse.Namespace) -> str:
     return f" (continue with: rfe train --resume {run})"
 
 
+def _out_of_memory(exc: BaseException) -> str | None:
+    """The line for an allocation this machine could not make (torch's "can't allocate
+    memory", Python's MemoryError): the sizes given, too large for it; None for another
+    error."""
+    import re
+
+    text = str(exc)
+    if not isinstance(exc, MemoryError) and not (
+            isinstance(exc, RuntimeError) and ("can't allocate memory" in text
+                                               or "out of memory" in text)):
+        return None
+    m = re.search(r"allocate (\d+) bytes", text)
+    size = f" (one allocation of {int(m.group(1)) / 1e9:.1f} GB)" if m else ""
+    return (f"not enough memory{size}: a network, a batch or a part is too large for this "
+            "machine; give smaller sizes (--hidden, --guide-hidden, --batch-size, "
+            "--particles, --chunk-rows, a part's components or bins)")
+
+
 def _run(args: argparse.Namespace) -> None:
     if args.command == "tire" and args.tir is None:
         from rfe_pyro.physics.tir import default_tire_path
@@ -171,6 +189,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:  # noqa: BLE001 - a bug: one line here, the traceback with --debug
         if args.debug:
             raise
+        if (said := _out_of_memory(exc)) is not None:  # sizes a user gave, not a bug
+            print(f"error: {said}; nothing was replaced", file=sys.stderr)
+            return EXIT_USAGE
         print(f"internal error: {type(exc).__name__}: {exc} (rerun with --debug for the "
               "traceback, and please report it)", file=sys.stderr)
         return 1

@@ -103,6 +103,11 @@ CASES = [
     Case("train over a run without --force", [*T, "--out", "r"], 2, "pass --force"),
     Case("train --out an existing file", [*T, "--out", "u/README.md"], 2, "existing file"),
     Case("train --out below a file", [*T, "--out", "u/README.md/run"], 2, "is a file"),
+    # a width of 1e9 had been built until the kernel's OOM killer ended the command (stop 58)
+    Case("train --hidden too wide", [*T, "--out", "new", "--hidden", "1000000000"], 2,
+         "the model's hidden sizes (--hidden) must be <= 4,096"),
+    Case("train --guide-hidden too wide", [*T, "--out", "new", "--guide-hidden", "5000"], 2,
+         "the guide's hidden sizes (--guide-hidden) must be <= 4,096"),
     Case("simulate into a user's folder", ["simulate", "--out", "u", "--scale", "small"], 2,
          "not an rfe output"),
     Case("simulate over a run", ["simulate", "--out", "r", "--scale", "small", "--force"], 2,
@@ -352,6 +357,28 @@ def test_second_writer_fails_at_once(ws: Path, capsys, monkeypatch, argv: list[s
     assert len(err.strip().splitlines()) == 1 and not (ws / "new").exists()
     # and once the writer is done, its lock file (removed) stops nothing
     assert not (ws / ".new.lock").exists()
+
+
+@pytest.mark.parametrize("error, code, said", [
+    (RuntimeError("[enforce fail at alloc_cpu.cpp:127] err == 0. DefaultCPUAllocator: can't "
+                  "allocate memory: you tried to allocate 52428800000 bytes. Error code 12"), 2,
+     "error: not enough memory (one allocation of 52.4 GB): a network, a batch or a part is "
+     "too large for this machine; give smaller sizes"),
+    (MemoryError(), 2, "error: not enough memory: a network"),
+    (RuntimeError("a bug"), 1, "internal error: RuntimeError: a bug"),
+], ids=["torch", "python", "other"])
+def test_an_allocation_the_machine_cannot_make_is_one_line_naming_the_sizes(
+        ws: Path, capsys, monkeypatch, error: Exception, code: int, said: str) -> None:
+    # a guide of 100,000 mixture components had ended as an internal error (stop 58)
+    def allocate(*a, **k):
+        raise error
+
+    monkeypatch.setattr("rfe_pyro.inference.workflow.train_run", allocate)
+    before = tree_state(ws)
+    assert main([*T, "--out", "new"]) == code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(said), err
+    assert tree_state(ws) == before
 
 
 def test_ctrl_c_stops_with_one_line(ws: Path, capsys, monkeypatch) -> None:
