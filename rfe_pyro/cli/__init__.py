@@ -119,10 +119,18 @@ def _resume_hint(args: argparse.Namespace) -> str:
     return f" (continue with: rfe train --resume {run})"
 
 
-def _out_of_memory(exc: BaseException) -> str | None:
+#: per command, the sizes that an allocation too large for the machine comes from
+_SIZES = {"train": "--hidden, --guide-hidden, --batch-size, --particles, a part's components "
+                   "or bins",
+          "reference": "--points, --chains, --draws, --sbc-replicates",
+          "estimate": "--chunk-rows", "fusion-fit": "--max-rows", "evaluate": "--max-rows",
+          "demo": "--max-rows"}
+
+
+def _out_of_memory(exc: BaseException, command: str) -> str | None:
     """The line for an allocation this machine could not make (torch's "can't allocate
-    memory", Python's MemoryError): the sizes given, too large for it; None for another
-    error."""
+    memory", Python's MemoryError): the sizes given to ``command``, too large for it; None
+    for another error."""
     import re
 
     text = str(exc)
@@ -132,9 +140,9 @@ def _out_of_memory(exc: BaseException) -> str | None:
         return None
     m = re.search(r"allocate (\d+) bytes", text)
     size = f" (one allocation of {int(m.group(1)) / 1e9:.1f} GB)" if m else ""
-    return (f"not enough memory{size}: a network, a batch or a part is too large for this "
-            "machine; give smaller sizes (--hidden, --guide-hidden, --batch-size, "
-            "--particles, --chunk-rows, a part's components or bins)")
+    flags = _SIZES.get(command)
+    return (f"not enough memory{size}: what was asked is too large for this machine; give "
+            f"smaller sizes{f' ({flags})' if flags else ''}")
 
 
 def _run(args: argparse.Namespace) -> None:
@@ -189,7 +197,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:  # noqa: BLE001 - a bug: one line here, the traceback with --debug
         if args.debug:
             raise
-        if (said := _out_of_memory(exc)) is not None:  # sizes a user gave, not a bug
+        if (said := _out_of_memory(exc, args.command)) is not None:  # sizes a user gave, not a bug
             print(f"error: {said}; nothing was replaced", file=sys.stderr)
             return EXIT_USAGE
         print(f"internal error: {type(exc).__name__}: {exc} (rerun with --debug for the "

@@ -362,9 +362,9 @@ def test_second_writer_fails_at_once(ws: Path, capsys, monkeypatch, argv: list[s
 @pytest.mark.parametrize("error, code, said", [
     (RuntimeError("[enforce fail at alloc_cpu.cpp:127] err == 0. DefaultCPUAllocator: can't "
                   "allocate memory: you tried to allocate 52428800000 bytes. Error code 12"), 2,
-     "error: not enough memory (one allocation of 52.4 GB): a network, a batch or a part is "
-     "too large for this machine; give smaller sizes"),
-    (MemoryError(), 2, "error: not enough memory: a network"),
+     "error: not enough memory (one allocation of 52.4 GB): what was asked is too large for "
+     "this machine; give smaller sizes (--hidden, --guide-hidden, --batch-size"),
+    (MemoryError(), 2, "error: not enough memory: what was asked"),
     (RuntimeError("a bug"), 1, "internal error: RuntimeError: a bug"),
 ], ids=["torch", "python", "other"])
 def test_an_allocation_the_machine_cannot_make_is_one_line_naming_the_sizes(
