@@ -39,8 +39,13 @@ class _Parser(argparse.ArgumentParser):
     argparse prints the command's whole usage first (11 lines for ``rfe estimate``), which
     buried the line that says what is wrong; the line names where the usage is instead."""
 
+    #: the command being parsed, on the top-level parser: argparse refuses a command's
+    #: unknown option there, whose usage is the command's
+    command: str | None = None
+
     def error(self, message: str):
-        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        where = f"{self.prog} {self.command}" if self.command else self.prog
+        self.exit(2, f"{self.prog}: error: {message} (see {where} --help)\n")
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
@@ -50,6 +55,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     only for the command run, so `rfe --help` answers in a fraction of a second."""
     p = _Parser(prog="rfe", description="Road friction estimation on Pyro.",
                 formatter_class=Help)
+    p.command = command
     p.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     adders = _adders()

@@ -149,6 +149,10 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
     base, args.fuse = (_fitted_fusion(args.fusion, args.run, args.fuse)
                        if args.fusion is not None else (FusionConfig(), args.fuse or "wheel"))
     given = {k: getattr(args, k) for k in _FILTER_FLAGS if getattr(args, k) is not None}
+    if given and args.fuse == "none":  # as --fusion is: a setting that would do nothing
+        flags = " ".join(f"--{k}" for k in given)
+        raise CLIError(f"{flags}: with --fuse none nothing is fused, so the filter's settings "
+                       "do nothing; leave --fuse none out to fuse (per wheel), or the settings")
     columns = parse_column_map(args.columns)
     try:
         cfg = EstimateConfig(chunk_rows=args.chunk_rows, fuse=args.fuse,

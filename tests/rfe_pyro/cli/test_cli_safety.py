@@ -214,6 +214,10 @@ CASES = [
     Case("resume without a checkpoint", ["train", "--resume", "u"], 2,
          "no checkpoint to resume"),
     # rfe estimate: outputs and logs
+    # a filter setting with --fuse none had been taken and done nothing (stop 58)
+    Case("estimate --fuse none with a filter setting", ["estimate", "r", "--data",
+         "d/test.parquet", "--out", "u/e.csv", "--fuse", "none", "--drift", "0.1", "--hazard",
+         "1"], 2, "--drift --hazard: with --fuse none nothing is fused"),
     Case("estimate onto its own log", ["estimate", "r", "--data", "d/test.parquet", "--out",
                                        "d/test.parquet", "--force"], 2, "is the input log"),
     # a file an output lists, and a user's file inside an output (stop 56: --summary
@@ -314,6 +318,10 @@ def test_an_evaluation_of_few_runs_says_its_figures_say_little(ws: Path, capsys)
     (["bogus"], "invalid choice: 'bogus'"),
     (["demo", "--seed", "-1"], "argument --seed: seed -1 is outside 0 .. 2**32 - 1"),
     (["train", "d", "--lr", "nan"], "argument --lr: 'nan' is not a finite number"),
+    # an option the command lacks is refused by the top-level parser: the command's help
+    # is named, not rfe's (stop 58)
+    (["tire", "--quiet"], "unrecognized arguments: --quiet (see rfe tire --help)"),
+    (["bogus", "--x"], "invalid choice: 'bogus'"),
 ])
 def test_an_option_argparse_refuses_is_one_line_naming_the_help(ws: Path, capsys, argv,
                                                                  says: str) -> None:
