@@ -83,6 +83,7 @@ def _cmd_train(args: argparse.Namespace) -> None:
     from rfe_pyro.data.io import load_table, parse_column_map
     from rfe_pyro.data.outputs import check_target
     from rfe_pyro.data.training_checks import training_warnings
+    from rfe_pyro.data.validation import unmapped_look_alikes
     from rfe_pyro.inference.recipes import RECIPES
     from rfe_pyro.inference.workflow import resume_run, train_run
     from rfe_pyro.physics.tir import default_tire_path, read_tir
@@ -111,6 +112,11 @@ def _cmd_train(args: argparse.Namespace) -> None:
         raise CLIError(f"rfe train: {exc}{hint}") from None
     require = ("kappa", "alpha", "Fz", *mspec.observe, "mu")
     df = load_table(src, columns=columns, require=require, alpha_unit=args.alpha_unit)
+    if "run_id" not in df.columns and (alike := unmapped_look_alikes(df.columns, ("run_id",))):
+        # the runs are what validation holds out: without them the fit cannot start
+        raise CLIError(f"{src}: has no run_id column, but {alike['run_id']!r} looks like one; "
+                       f"map it with --columns run_id={alike['run_id']} (validation holds out "
+                       "whole runs)")
     for line in training_warnings(df, mspec.observe):  # before the long work, to stop it
         print(f"warning: {line}", file=sys.stderr)
     needs_tire = "tire" in DECODERS.entry(mspec.decoder).parameters()

@@ -159,6 +159,12 @@ CASES = [
          "looks like percent", lambda ws: _csv(ws, "pct.csv", _scaled("kappa", 100))),
     Case("slip angle in degrees", ["train", "deg.csv", "--out", "new", "--steps", "20"], 2,
          "looks like degrees", lambda ws: _csv(ws, "deg.csv", _scaled("alpha", 180 / np.pi))),
+    # the runs are what validation holds out: under a logger's name they had been missed
+    # as "no run_id column" without the mapping (stop 58)
+    Case("run ids under another name", ["train", "ids.csv", "--out", "new", "--steps", "20"],
+         2, "has no run_id column, but 'RunID' looks like one; map it with --columns "
+         "run_id=RunID", lambda ws: _csv(ws, "ids.csv",
+                                         lambda df: df.rename(columns={"run_id": "RunID"}))),
     Case("loads in kN", ["train", "kn.csv", "--out", "new", "--steps", "20"], 2, "kN",
          lambda ws: _csv(ws, "kn.csv", _scaled("Fz", 1e-3))),
     # a force in kN beside a load in N: its slip's stiffness is too small, as in percent or
