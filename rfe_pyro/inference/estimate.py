@@ -364,7 +364,9 @@ def estimate_rows(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
     """Per-sample estimates of ``df``'s rows (with :func:`force_z`, the least at the
     estimate's 5, 50 and 95 % quantiles) and,
     with ``grid``, each row's log likelihood term log q(mu | F) - log p(mu) on it (N, G), for
-    fusion."""
+    fusion. The rows are taken as :func:`~rfe_pyro.data.io.validate_table` returns them and
+    not checked here (a NaN ends in the guide's argument check): a frame from a user goes
+    through ``OnlineEstimator.update`` or ``validate_table`` first."""
     cols, log_lik = _row_columns(model, guide, df, observe, grid)
     return pd.DataFrame(cols), log_lik
 
