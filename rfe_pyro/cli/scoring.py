@@ -47,6 +47,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
     check_target(out, "evaluation", args.force)
     columns = parse_column_map(args.columns) if args.columns else None
     data = run_data(run, args.data, columns, args.alpha_unit)
+    _warn_unmapped_runs(data.test, args.data)
     section = ("trailer" if (data.meta or {}).get("scenario") == "trailer"
                else f"evaluation {args.run.absolute().name}")
     if args.results is not None:
@@ -68,6 +69,19 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
     if args.references is not None:
         said = _kept_references(args.references, given, ev.references)
         print(said, file=sys.stderr if said.startswith("warning:") else sys.stdout)
+
+
+def _warn_unmapped_runs(test, given) -> None:
+    """One line where the scored rows lack ``run_id`` but have a column like it: the
+    evaluation counts runs by it (its warning of few runs, the runs' bootstrap)."""
+    from rfe_pyro.data.validation import unmapped_look_alikes
+
+    if "run_id" in test.columns or not (alike := unmapped_look_alikes(test.columns,
+                                                                     ("run_id",))):
+        return
+    print(f"warning: {given}: the rows have no run_id column, but {alike['run_id']!r} looks "
+          f"like one and was not read as it (the evaluation counts runs by it); map it with "
+          f"--columns run_id={alike['run_id']}", file=sys.stderr)
 
 
 def _given_references(path: Path | None):

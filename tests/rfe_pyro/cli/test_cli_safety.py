@@ -314,6 +314,14 @@ def test_an_evaluation_of_few_runs_says_its_figures_say_little(ws: Path, capsys)
     assert main([*args, "--max-rows", "500", "--out", "e2"]) == 0  # the test split's runs
     assert "were scored" not in capsys.readouterr().err
     assert "few_scored" not in json.loads((ws / "e2" / "metrics.json").read_text())
+    # run ids under a logger's name are named with their mapping, not dropped unsaid (stop 58)
+    one.head(12).rename(columns={"run_id": "RunID"}).to_csv(ws / "ids.csv", index=False)
+    assert main([*args, "--data", "ids.csv", "--out", "e3"]) == 0
+    assert ("the rows have no run_id column, but 'RunID' looks like one and was not read as "
+            "it (the evaluation counts runs by it); map it with --columns run_id=RunID"
+            ) in capsys.readouterr().err
+    assert main([*args, "--data", "ids.csv", "--out", "e4", "--columns", "run_id=RunID"]) == 0
+    assert "looks like one" not in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(("argv", "says"), [
