@@ -157,7 +157,7 @@ class OnlineEstimator:
         # before the columns are cut: the refusal names the given column that looks like one
         require_columns(df, self._require, source, mapping_flag="--columns",
                         optional=PASS_THROUGH)
-        if not self.summary.unmapped:
+        if self._rows == 0:  # the stream's columns, as its first rows give them
             self.summary.unmapped = unmapped_columns(df.columns, self.config.fuse)
         df = df[[c for c in self._columns if c in df.columns]]
         chunk = validated_chunk(df, source, self._require, self.config.alpha_unit,
