@@ -155,8 +155,10 @@ class OnlineEstimator:
                   if len(df) else f"update {self._calls} (no rows; {self._rows} so far)")
         df = map_columns(df.reset_index(drop=True), self.config.columns, source)
         # before the columns are cut: the refusal names the given column that looks like one
-        require_columns(df, self._require, source, mapping_flag="--columns",
-                        optional=PASS_THROUGH)
+        # (no rows: the table's own refusal, "empty", says more)
+        if len(df):
+            require_columns(df, self._require, source, mapping_flag="--columns",
+                            optional=PASS_THROUGH)
         if self._rows == 0:  # the stream's columns, as its first rows give them
             self.summary.unmapped = unmapped_columns(df.columns, self.config.fuse)
         df = df[[c for c in self._columns if c in df.columns]]

@@ -199,6 +199,8 @@ def test_rows_as_records_a_structured_array_or_a_series_are_the_frames_rows(
         est.update("FL,0.01,0.02")
     with pytest.raises(DataError, match=r"update 2 \(no rows; 0 so far\): the table is empty"):
         est.update(first.iloc[:0])
+    with pytest.raises(DataError, match=r"update 3 \(no rows; 0 so far\): the table is empty"):
+        est.update({})  # no rows and no columns: empty, not missing every column
 
 
 def test_a_dropout_is_answered_unestimated_with_skip_and_the_stream_goes_on(
