@@ -76,8 +76,7 @@ def _warn_unmapped_runs(test, given) -> None:
     evaluation counts runs by it (its warning of few runs, the runs' bootstrap)."""
     from rfe_pyro.data.validation import unmapped_look_alikes
 
-    if "run_id" in test.columns or not (alike := unmapped_look_alikes(test.columns,
-                                                                     ("run_id",))):
+    if not (alike := unmapped_look_alikes(test.columns, ("run_id",))):
         return
     print(f"warning: {given}: the rows have no run_id column, but {alike['run_id']!r} looks "
           f"like one and was not read as it (the evaluation counts runs by it); map it with "

@@ -112,7 +112,7 @@ def _cmd_train(args: argparse.Namespace) -> None:
         raise CLIError(f"rfe train: {exc}{hint}") from None
     require = ("kappa", "alpha", "Fz", *mspec.observe, "mu")
     df = load_table(src, columns=columns, require=require, alpha_unit=args.alpha_unit)
-    if "run_id" not in df.columns and (alike := unmapped_look_alikes(df.columns, ("run_id",))):
+    if alike := unmapped_look_alikes(df.columns, ("run_id",)):
         # the runs are what validation holds out: without them the fit cannot start
         raise CLIError(f"{src}: has no run_id column, but {alike['run_id']!r} looks like one; "
                        f"map it with --columns run_id={alike['run_id']} (validation holds out "

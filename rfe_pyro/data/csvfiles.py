@@ -35,8 +35,8 @@ import pandas as pd
 from rfe_pyro.data.validation import DECIMAL_COMMA, DataError
 
 __all__ = ["CsvFormat", "SEPARATORS", "ENCODINGS", "ENCODING_BYTES", "SNIFF_LINES",
-           "sniff_csv", "sniff_encoding", "check_marks", "check_csv_header", "read_csv_strict",
-           "undecodable"]
+           "sniff_csv", "sniff_encoding", "check_marks", "check_csv_header", "csv_rows",
+           "read_csv_strict", "undecodable"]
 
 #: the field separators a CSV may use, the first the default
 SEPARATORS = (",", ";", "\t")
@@ -258,7 +258,7 @@ def _preamble(lines: list[str], source: str) -> tuple[int, str | None]:
         if line.lstrip().startswith("#"):
             skip += 1
         elif (m := _SEP_LINE.match(line.lstrip("\ufeff"))) is not None and skip == 0:
-            sep = {",": ",", ";": ";", "\t": "\t"}.get(m.group(1))
+            sep = m.group(1) if m.group(1) in SEPARATORS else None
             if sep is None:
                 raise DataError(f"{source}, line 1: names the separator {m.group(1)!r}; "
                                 f"a CSV here is separated by {', '.join(map(repr, SEPARATORS))}")
@@ -285,10 +285,12 @@ def _is_header(comment: str, line: str, sep: str | None) -> bool:
 
 
 def _spaces_after(header: str, sep: str) -> bool:
-    """Whether each of the header's separators is followed by a space ("t, kappa")."""
+    """Whether each of the header's separators is followed by a space ("t, kappa"; a
+    tab-separated file's fields are not looked into)."""
+    if sep == "\t":
+        return False
     fields = next(csv.reader([header], delimiter=sep), [])
-    return len(fields) > 1 and all(f[:1] in (" ", "\t") and f.strip() for f in fields[1:]) \
-        and sep != "\t"
+    return len(fields) > 1 and all(f[:1] in (" ", "\t") and f.strip() for f in fields[1:])
 
 
 def check_marks(df: pd.DataFrame, fmt: CsvFormat, source: str, first_row: int = 1) -> None:
@@ -333,6 +335,14 @@ def check_csv_header(header: list[str] | None, source: str, line: int = 1) -> li
     return header
 
 
+def csv_rows(f, fmt: CsvFormat):
+    """The rows of the open CSV ``f`` from its header on, in its format (the lines before
+    the header read past; a row's file line is ``fmt.skip`` + the reader's ``line_num``)."""
+    for _ in range(fmt.skip):
+        f.readline()
+    return csv.reader(f, delimiter=fmt.sep, skipinitialspace=fmt.spaces)
+
+
 def read_csv_strict(path: str | Path, source: str | None = None) -> pd.DataFrame:
     """Read a CSV in its own format (:func:`sniff_csv`), refusing what pandas would accept
     silently: an empty or header-only file, duplicate column names, and rows with more or
@@ -342,9 +352,7 @@ def read_csv_strict(path: str | Path, source: str | None = None) -> pd.DataFrame
     fmt = sniff_csv(path, source)
     try:
         with open(path, newline="", encoding=fmt.encoding) as f:
-            for _ in range(fmt.skip):
-                f.readline()
-            reader = csv.reader(f, delimiter=fmt.sep, skipinitialspace=fmt.spaces)
+            reader = csv_rows(f, fmt)
             header = check_csv_header(next(reader, None), source, fmt.skip + 1)
             rows = 0
             for row in reader:

@@ -16,6 +16,7 @@ from rfe_pyro.data.csvfiles import (
     CsvFormat,
     check_csv_header,
     check_marks,
+    csv_rows,
     sniff_csv,
     undecodable,
 )
@@ -188,10 +189,5 @@ def _reader(path: Path, chunk_rows: int, fmt: CsvFormat | None,
 
 
 def _check_csv_header(path: Path, fmt: CsvFormat) -> None:
-    import csv
-
     with open(path, newline="", encoding=fmt.encoding) as f:
-        for _ in range(fmt.skip):
-            f.readline()
-        check_csv_header(next(csv.reader(f, delimiter=fmt.sep, skipinitialspace=fmt.spaces),
-                              None), str(path), fmt.skip + 1)
+        check_csv_header(next(csv_rows(f, fmt), None), str(path), fmt.skip + 1)
