@@ -19,15 +19,29 @@ for the strict reader to name); where it is not a comma, numbers written with a 
 comma (``0,25``) and none with a point make the decimal mark a comma. Numbers with both
 marks (``1.234,5``: a thousands separator) and a file whose numbers use both marks are
 refused in one line, since no reading of them is safe.
+
+A CSV compressed as loggers and archives keep it (``log.csv.gz``, ``.bz2``, ``.xz``, or a
+``.zip`` holding one CSV) is read as it is, by the name's last suffix
+(:data:`COMPRESSIONS`, :func:`open_bytes`): every reader opens the file through it, so the
+rules above judge the text inside; a file that does not decompress is refused in one line.
 """
 
 from __future__ import annotations
 
+import bz2
 import csv
+import gzip
+import io
 import itertools
+import lzma
 import re
+import zipfile
+import zlib
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 import pandas as pd
@@ -35,6 +49,7 @@ import pandas as pd
 from rfe_pyro.data.validation import DECIMAL_COMMA, DataError
 
 __all__ = ["CsvFormat", "SEPARATORS", "ENCODINGS", "ENCODING_BYTES", "SNIFF_LINES",
+           "CSV_SUFFIXES", "COMPRESSIONS", "compression_of", "open_bytes", "open_text",
            "sniff_csv", "sniff_encoding", "check_marks", "check_csv_header", "csv_rows",
            "read_csv_strict", "undecodable"]
 
@@ -46,9 +61,21 @@ SNIFF_LINES = 200
 ENCODINGS = ("utf-8-sig", "utf-16", "utf-16-le", "utf-16-be", "cp1252", "latin-1")
 #: the bytes the encoding is judged on
 ENCODING_BYTES = 1 << 16
+#: the suffixes of a CSV file's name (before a compression's)
+CSV_SUFFIXES = (".csv", ".txt")
+#: the compressions a CSV is read in, by its name's last suffix
+COMPRESSIONS = {".gz": "gzip", ".bz2": "bz2", ".xz": "xz", ".zip": "zip"}
+#: what a damaged or mislabelled compressed file raises while it is read
+_DECOMPRESS_ERRORS = (EOFError, OSError, lzma.LZMAError, zipfile.BadZipFile, zlib.error)
 #: the first bytes of files that are taken for a CSV, and what they are
 _BINARY = {b"PAR1": "a Parquet file (name it .parquet to read it)",
-           b"PK\x03\x04": "a ZIP archive, as an Excel workbook is (export the sheet as CSV)"}
+           b"PK\x03\x04": "a ZIP archive, as an Excel workbook is (export the sheet as CSV, "
+                          "or name a ZIP of one CSV .zip)",
+           b"\x1f\x8b": "gzip-compressed (name it .csv.gz to read it)",
+           b"BZh": "bzip2-compressed (name it .csv.bz2 to read it)",
+           b"\xfd7zXZ\x00": "xz-compressed (name it .csv.xz to read it)",
+           b"\x28\xb5\x2f\xfd": "zstd-compressed (decompress it: zstd -d)",
+           b"7z\xbc\xaf\x27\x1c": "a 7-Zip archive (extract the CSV from it)"}
 _NAMES = {",": "comma", ";": "semicolon", "\t": "tab"}
 _EXP = r"(?:[eE][+-]?\d+)?"
 _POINT_NUMBER = re.compile(rf"^\s*[+-]?(?:\d+\.\d*|\.\d+){_EXP}\s*$")
@@ -69,8 +96,13 @@ class CsvFormat:
     skip: int = 0
     #: a space after each separator ("t, kappa, alpha"), not part of the fields
     spaces: bool = False
+    #: the file's compression (one of :data:`COMPRESSIONS`' values; None: none)
+    compression: str | None = None
 
     def __post_init__(self) -> None:
+        if self.compression is not None and self.compression not in COMPRESSIONS.values():
+            raise ValueError(f"compression must be None or one of "
+                             f"{tuple(COMPRESSIONS.values())!r}, got {self.compression!r}")
         if isinstance(self.skip, bool) or not isinstance(self.skip, int) or self.skip < 0:
             raise ValueError(f"skip must be an int >= 0, got {self.skip!r}")
         if self.sep not in SEPARATORS:
@@ -94,6 +126,8 @@ class CsvFormat:
             text += ", a space after each separator"
         if self.skip:
             text += f", its header on line {self.skip + 1}"
+        if self.compression:
+            text += f", {self.compression}-compressed"
         return f"{_NAMES[self.sep]}-separated, {mark}{text}"
 
     def to_dict(self) -> dict:
@@ -103,23 +137,79 @@ class CsvFormat:
             d["skip"] = self.skip
         if self.spaces:
             d["spaces"] = True
+        if self.compression:
+            d["compression"] = self.compression
         return d
 
     def reader_options(self) -> dict:
-        """The format as pandas' ``read_csv`` takes it."""
+        """The format as pandas' ``read_csv`` takes it, on the file opened by
+        :func:`open_bytes` (which decompresses)."""
         return {"sep": self.sep, "decimal": self.decimal, "encoding": self.encoding,
                 "skiprows": self.skip, "skipinitialspace": self.spaces}
 
 
-def sniff_encoding(path: str | Path) -> str:
-    """The text encoding of the file at ``path`` by the module's rule."""
-    with open(path, "rb") as f:
+def compression_of(path: str | Path) -> str | None:
+    """The compression of a CSV by its name's last suffix (:data:`COMPRESSIONS`; None where
+    that suffix names none)."""
+    return COMPRESSIONS.get(Path(path).suffix.lower())
+
+
+@contextmanager
+def open_bytes(path: str | Path, compression: str | None = None,
+               source: str | None = None) -> Iterator[io.BufferedIOBase]:
+    """The bytes of the file at ``path``, decompressed (``compression``, of
+    :data:`COMPRESSIONS`' values; a ZIP archive must hold one CSV, by its name). What the
+    body reads of a file that does not decompress (damaged, cut short, or not of the
+    compression its name says) is refused in one line (:class:`DataError`)."""
+    source = source or str(path)
+    if compression is None:
+        with open(path, "rb") as f:
+            yield f
+        return
+    try:
+        if compression == "zip":
+            with zipfile.ZipFile(path) as z, z.open(_zip_member(z, source)) as f:
+                yield f
+        else:
+            opener = {"gzip": gzip.open, "bz2": bz2.open, "xz": lzma.open}[compression]
+            with opener(path, "rb") as f:
+                yield f
+    except _DECOMPRESS_ERRORS as exc:
+        raise DataError(f"{source}: does not decompress as {compression} ({exc}); the file "
+                        "is damaged or cut short, or not what its name says") from None
+
+
+def _zip_member(z: zipfile.ZipFile, source: str) -> zipfile.ZipInfo:
+    """The one CSV a ZIP archive holds."""
+    files = [i for i in z.infolist() if not i.is_dir()]
+    csvs = [i for i in files if Path(i.filename).suffix.lower() in CSV_SUFFIXES]
+    if len(csvs) != 1:
+        names = ", ".join(i.filename for i in files[:5]) or "nothing"
+        raise DataError(f"{source}: a ZIP archive is read where it holds one CSV, this one "
+                        f"holds {names}; extract the log and give it")
+    return csvs[0]
+
+
+@contextmanager
+def open_text(path: str | Path, fmt: CsvFormat, source: str | None = None,
+              ) -> Iterator[io.TextIOBase]:
+    """The text of the CSV at ``path`` in its format (decompressed, decoded, lines as
+    written: the csv module's ``newline=""``)."""
+    with open_bytes(path, fmt.compression, source) as b, \
+            io.TextIOWrapper(b, encoding=fmt.encoding, newline="") as f:
+        yield f
+
+
+def sniff_encoding(path: str | Path, compression: str | None = None) -> str:
+    """The text encoding of the file at ``path`` (decompressed) by the module's rule."""
+    with open_bytes(path, compression) as f:
         head = f.read(ENCODING_BYTES)
     if head.startswith((b"\xff\xfe", b"\xfe\xff")):
         return "utf-16"
     for magic, what in _BINARY.items():
         if head.startswith(magic):
-            raise DataError(f"{path}: is {what}, not a CSV")
+            inside = " (inside its compression)" if compression else ""
+            raise DataError(f"{path}: is {what}{inside}, not a CSV")
     if b"\x00" in head:  # valid UTF-8, and in no text file but UTF-16's
         return _utf16_without_bom(path, head)
     try:
@@ -156,8 +246,8 @@ def undecodable(source: str, fmt: CsvFormat, exc: UnicodeDecodeError) -> DataErr
                      "the file as UTF-8")
 
 
-def _lines(path: Path, encoding: str) -> list[str]:
-    with open(path, newline="", encoding=encoding) as f:
+def _lines(path: Path, fmt: CsvFormat) -> list[str]:
+    with open_text(path, fmt) as f:
         return list(itertools.islice(f, SNIFF_LINES + 1))
 
 
@@ -179,9 +269,10 @@ def sniff_csv(path: str | Path, source: str | None = None) -> CsvFormat:
     files whose numbers mix decimal points and decimal commas."""
     path = Path(path)
     source = source or str(path)
-    encoding = sniff_encoding(path)
+    packed = compression_of(path)
+    encoding = sniff_encoding(path, packed)
     try:
-        lines = _lines(path, encoding)
+        lines = _lines(path, CsvFormat(encoding=encoding, compression=packed))
     except UnicodeDecodeError as exc:  # a UTF-16 mark on text that is not
         raise undecodable(source, CsvFormat(encoding=encoding), exc) from None
     skip, given = _preamble(lines, source)
@@ -189,8 +280,9 @@ def sniff_csv(path: str | Path, source: str | None = None) -> CsvFormat:
     sep = given or _separator(lines)
     spaces = _spaces_after(lines[0] if lines else "", sep)
     if sep == ",":
-        _check_units_line(lines, CsvFormat(encoding=encoding, skip=skip, spaces=spaces), source)
-        return CsvFormat(encoding=encoding, skip=skip, spaces=spaces)
+        fmt = CsvFormat(encoding=encoding, skip=skip, spaces=spaces, compression=packed)
+        _check_units_line(lines, fmt, source)
+        return fmt
     comma = point = None
     for n, row in enumerate(csv.reader(lines[1:], delimiter=sep, skipinitialspace=spaces),
                             start=skip + 2):
@@ -208,7 +300,7 @@ def sniff_csv(path: str | Path, source: str | None = None) -> CsvFormat:
         raise DataError(f"{source}: its numbers mix decimal commas (line {comma[0]}: "
                         f"{comma[1]!r}) and decimal points (line {point[0]}: {point[1]!r}); "
                         "write them all with one mark")
-    fmt = CsvFormat(sep, "," if comma else ".", encoding, skip, spaces)
+    fmt = CsvFormat(sep, "," if comma else ".", encoding, skip, spaces, packed)
     _check_units_line(lines, fmt, source)
     return fmt
 
@@ -343,6 +435,19 @@ def csv_rows(f, fmt: CsvFormat):
     return csv.reader(f, delimiter=fmt.sep, skipinitialspace=fmt.spaces)
 
 
+def _two_passes(path: str | Path, fmt: CsvFormat, source: str,
+                ) -> Callable[[], AbstractContextManager[IO[bytes]]]:
+    """An opener of the file's bytes for the strict reader's two passes: the file itself,
+    or a compressed file's bytes decompressed once into memory (decompressing is most of the
+    time: 1 million rows from .bz2 read in 5.6 s so, 10.8 s decompressed twice, 1.5 s
+    plain)."""
+    if fmt.compression is None:
+        return lambda: open(path, "rb")
+    with open_bytes(path, fmt.compression, source) as b:
+        data = b.read()
+    return lambda: nullcontext(io.BytesIO(data))
+
+
 def read_csv_strict(path: str | Path, source: str | None = None) -> pd.DataFrame:
     """Read a CSV in its own format (:func:`sniff_csv`), refusing what pandas would accept
     silently: an empty or header-only file, duplicate column names, and rows with more or
@@ -350,8 +455,9 @@ def read_csv_strict(path: str | Path, source: str | None = None) -> pd.DataFrame
     ``attrs["csv"]``."""
     source = source or str(path)
     fmt = sniff_csv(path, source)
+    passes = _two_passes(path, fmt, source)
     try:
-        with open(path, newline="", encoding=fmt.encoding) as f:
+        with passes() as b, io.TextIOWrapper(b, encoding=fmt.encoding, newline="") as f:
             reader = csv_rows(f, fmt)
             header = check_csv_header(next(reader, None), source, fmt.skip + 1)
             rows = 0
@@ -369,7 +475,8 @@ def read_csv_strict(path: str | Path, source: str | None = None) -> pd.DataFrame
         raise undecodable(source, fmt, exc) from None
     if rows == 0:
         raise DataError(f"{source}: only a header, no data rows")
-    df = pd.read_csv(path, **fmt.reader_options())
+    with passes() as f:
+        df = pd.read_csv(f, **fmt.reader_options())
     check_marks(df, fmt, source)
     df.attrs["csv"] = fmt.to_dict()
     return df

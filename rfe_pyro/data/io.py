@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from rfe_pyro.data.csvfiles import read_csv_strict
+from rfe_pyro.data.csvfiles import COMPRESSIONS, CSV_SUFFIXES, read_csv_strict
 from rfe_pyro.data.schema import OPTIONAL_KEYS, OPTIONAL_NUMERIC, REQUIRED, TIME_UNITS
 from rfe_pyro.data.validation import (
     DataError,
@@ -44,7 +44,7 @@ from rfe_pyro.data.validation import (
 
 __all__ = ["REQUIRED", "OPTIONAL_NUMERIC", "load_table", "validate_table", "value_faults",
            "map_columns", "parse_column_map", "index_as_columns", "times_as_seconds",
-           "format_error", "COMPRESSED_SUFFIXES"]
+           "format_error", "log_format", "log_stem", "UNREAD_COMPRESSIONS"]
 
 
 def map_columns(df: pd.DataFrame, columns: Mapping[str, str] | None,
@@ -81,16 +81,52 @@ def map_columns(df: pd.DataFrame, columns: Mapping[str, str] | None,
     return out
 
 
-#: the suffixes of compressed files, which are read once decompressed
-COMPRESSED_SUFFIXES = (".gz", ".bz2", ".xz", ".zip", ".zst", ".7z")
+#: the suffixes of compressed files that are not read (a CSV's .gz, .bz2, .xz and .zip are:
+#: :data:`~rfe_pyro.data.csvfiles.COMPRESSIONS`)
+UNREAD_COMPRESSIONS = (".zst", ".7z", ".rar", ".tgz")
 
 
 def format_error(source: str, suffix: str) -> DataError:
     """The refusal of a file that is neither Parquet nor CSV, by its suffix."""
-    if suffix in COMPRESSED_SUFFIXES:
+    if suffix in UNREAD_COMPRESSIONS:
         return DataError(f"{source}: a compressed file ({suffix}); decompress it and give the "
-                         ".csv or .parquet inside")
-    return DataError(f"{source}: unknown format {suffix!r}; use .parquet or .csv")
+                         f".csv or .parquet inside (a CSV is read compressed as "
+                         f"{', '.join(COMPRESSIONS)})")
+    return DataError(f"{source}: unknown format {suffix!r}; use .parquet or .csv (or a "
+                     f"compressed .csv: {', '.join('.csv' + c for c in COMPRESSIONS)})")
+
+
+def log_format(path: str | Path) -> str:
+    """"parquet" or "csv", the format of the log at ``path`` by its name: ``.parquet``;
+    ``.csv`` or ``.txt``, or a CSV compressed (``log.csv.gz``; any name before a
+    compression's suffix but a Parquet file's or a tar archive's, which are refused)."""
+    suffixes = [x.lower() for x in Path(path).suffixes]
+    last = suffixes[-1] if suffixes else ""
+    if last == ".parquet":
+        return "parquet"
+    if last in CSV_SUFFIXES:
+        return "csv"
+    if last in COMPRESSIONS:
+        inner = suffixes[-2] if len(suffixes) > 1 else ""
+        if inner == ".parquet":
+            raise DataError(f"{path}: a Parquet file compressed again ({last}); decompress "
+                            "it and give the .parquet (Parquet compresses its own columns)")
+        if inner == ".tar":
+            raise DataError(f"{path}: a tar archive; extract the log from it and give that")
+        return "csv"
+    raise format_error(str(path), last)
+
+
+def log_stem(path: str | Path) -> str:
+    """A log's name without its format's suffixes (``run3`` of ``run3.csv.gz``), for the
+    outputs named after it."""
+    name = Path(path).name
+    for suffixes in (tuple(COMPRESSIONS), (".parquet", *CSV_SUFFIXES)):
+        low = name.lower()
+        cut = next((x for x in suffixes if low.endswith(x) and len(low) > len(x)), None)
+        if cut:
+            name = name[: -len(cut)]
+    return name
 
 
 def index_as_columns(df: pd.DataFrame) -> pd.DataFrame:
@@ -264,7 +300,7 @@ def load_table(path: str | Path, columns: Mapping[str, str] | None = None,
                time_unit: str = "s") -> pd.DataFrame:
     """Read a Parquet or CSV file into the schema, renaming ``columns`` (schema -> file);
     a CSV in its own encoding, separator and decimal mark
-    (:func:`~rfe_pyro.data.csvfiles.sniff_csv`);
+    (:func:`~rfe_pyro.data.csvfiles.sniff_csv`), compressed or not (:func:`log_format`);
     ``t`` from ``time_unit`` into seconds.
 
     Raises :class:`~rfe_pyro.validation.DataError` naming the file, row and column.
@@ -273,14 +309,11 @@ def load_table(path: str | Path, columns: Mapping[str, str] | None = None,
     source = str(path)
     if not path.exists():
         raise DataError(f"{source}: no such file")
-    suffix = path.suffix.lower()
     try:
-        if suffix == ".parquet":
+        if log_format(path) == "parquet":
             df = index_as_columns(pd.read_parquet(path)).reset_index(drop=True)
-        elif suffix in (".csv", ".txt"):
-            df = read_csv_strict(path, source)
         else:
-            raise format_error(source, suffix)
+            df = read_csv_strict(path, source)
     except pd.errors.EmptyDataError:
         raise DataError(f"{source}: the file is empty") from None
     except (OSError, ValueError, pd.errors.ParserError) as exc:

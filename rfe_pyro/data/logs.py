@@ -17,12 +17,14 @@ from rfe_pyro.data.csvfiles import (
     check_csv_header,
     check_marks,
     csv_rows,
+    open_bytes,
+    open_text,
     sniff_csv,
     undecodable,
 )
 from rfe_pyro.data.io import (
-    format_error,
     index_as_columns,
+    log_format,
     map_columns,
     times_as_seconds,
     validate_table,
@@ -63,7 +65,8 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
     """Validated chunks of a Parquet or CSV log, each checked like a whole table (columns
     after renaming ``columns``, schema name -> log column; finite values; units); errors
     name the file and the file's own data row. A CSV is read in its own encoding,
-    separator and decimal mark (:func:`~rfe_pyro.data.csvfiles.sniff_csv`). ``skip_invalid``:
+    separator and decimal mark (:func:`~rfe_pyro.data.csvfiles.sniff_csv`), compressed or
+    not (:func:`~rfe_pyro.data.io.log_format`). ``skip_invalid``:
     rows whose values no estimate can use (:func:`~rfe_pyro.data.io.value_faults`) are left
     out of each chunk's ``rows`` and counted, not refused. ``time_unit``: the unit of ``t``,
     which ``rows`` has in seconds. ``wheel_columns``: the layout of a log with a column per
@@ -77,11 +80,8 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")
-    suffix = path.suffix.lower()
-    if suffix not in (".parquet", ".csv", ".txt"):
-        raise format_error(str(path), suffix)
     fmt = None
-    if suffix != ".parquet":
+    if log_format(path) == "csv":
         fmt = sniff_csv(path)
         _check_csv_header(path, fmt)
     start, plan = 0, None
@@ -169,7 +169,7 @@ def iter_log(path: str | Path, chunk_rows: int, require: tuple[str, ...],
 @contextmanager
 def _reader(path: Path, chunk_rows: int, fmt: CsvFormat | None,
             ) -> Iterator[Iterator[pd.DataFrame]]:
-    if path.suffix.lower() == ".parquet":
+    if fmt is None:
         import pyarrow.parquet as pq
 
         try:
@@ -182,12 +182,13 @@ def _reader(path: Path, chunk_rows: int, fmt: CsvFormat | None,
             f.close()
     else:
         try:  # pandas decodes a buffer ahead: on opening, or at any chunk
-            with pd.read_csv(path, chunksize=chunk_rows, **fmt.reader_options()) as r:
+            with open_bytes(path, fmt.compression) as f, \
+                    pd.read_csv(f, chunksize=chunk_rows, **fmt.reader_options()) as r:
                 yield iter(r)
         except UnicodeDecodeError as exc:
             raise undecodable(str(path), fmt, exc) from None
 
 
 def _check_csv_header(path: Path, fmt: CsvFormat) -> None:
-    with open(path, newline="", encoding=fmt.encoding) as f:
+    with open_text(path, fmt) as f:
         check_csv_header(next(csv_rows(f, fmt), None), str(path), fmt.skip + 1)

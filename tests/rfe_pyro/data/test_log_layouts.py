@@ -110,10 +110,3 @@ def test_the_optional_columns_under_a_loggers_names_are_found() -> None:
                         optional=("run_id", "wheel", "t", "mu"))
 
 
-@pytest.mark.parametrize("suffix", [".csv.gz", ".zip"])
-def test_a_compressed_log_is_named_as_one(tmp_path: Path, suffix: str) -> None:
-    path = tmp_path / f"log{suffix}"
-    path.write_bytes(b"\x1f\x8b")
-    for read in (lambda: load_table(path), lambda: list(iter_log_chunks(path, 10, REQUIRE))):
-        with pytest.raises(DataError, match=r"a compressed file .*decompress it"):
-            read()
