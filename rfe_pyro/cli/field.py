@@ -180,19 +180,18 @@ def _check_summary_target(summary: Path, logs: list[Path], jobs: list[tuple[Path
 
 
 def _expand_logs(paths: list[Path]) -> list[Path]:
-    """The logs of --data: each file as given, each folder's .parquet and .csv files in name
-    order (not its subfolders')."""
+    """The logs of --data: each file as given, each folder's .parquet and .csv files
+    (compressed ones too: ``log.csv.gz``) in name order (not its subfolders')."""
+    from rfe_pyro.data.io import UNREAD_COMPRESSIONS
+
     logs: list[Path] = []
     for p in paths:
         if p.is_dir():
-            found = sorted(f for f in p.iterdir()
-                           if f.is_file() and f.suffix.lower() in _LOG_SUFFIXES)
+            found = sorted(f for f in p.iterdir() if f.is_file() and _is_log_name(f))
             if not found:
-                from rfe_pyro.data.io import COMPRESSED_SUFFIXES
-
                 packed = sorted(f.name for f in p.iterdir() if f.is_file()
-                                and f.suffix.lower() in COMPRESSED_SUFFIXES)
-                said = (f" (it holds {len(packed)} compressed file(s), {packed[0]}: "
+                                and f.suffix.lower() in UNREAD_COMPRESSIONS)
+                said = (f" (it holds {len(packed)} compressed file(s) not read, {packed[0]}: "
                         "decompress them)" if packed else "")
                 raise CLIError(f"--data {p}: holds no .parquet or .csv log{said}; give a "
                                "folder of logs or the files themselves")
@@ -203,6 +202,18 @@ def _expand_logs(paths: list[Path]) -> list[Path]:
             raise CLIError(f"--data {p}: no such file or folder (a .parquet or .csv log, or "
                            "a folder of them)")
     return logs
+
+
+def _is_log_name(path: Path) -> bool:
+    """Whether a folder's file is named as a log (:func:`~rfe_pyro.data.io.log_format`)."""
+    from rfe_pyro.data.io import log_format
+    from rfe_pyro.data.validation import DataError
+
+    try:
+        log_format(path)
+    except DataError:
+        return False
+    return True
 
 
 def _single_target(log: Path, out: Path, force: bool) -> Path:
@@ -223,12 +234,14 @@ def _batch_jobs(logs: list[Path], out: Path, fmt: str | None,
         raise CLIError(f"--out {out}: several logs are written into a folder, one output "
                        f"each named after its log; give a folder, e.g. --out "
                        f"{out.with_suffix('')}-estimates")
+    from rfe_pyro.data.io import log_stem
+
     jobs, by_target = [], {}
     log_files = {_file_id(x) for x in logs}
     for log in logs:
         suffix = f".{fmt}" if fmt else (".parquet" if log.suffix.lower() == ".parquet"
                                         else ".csv")
-        target = out / f"{log.stem}{suffix}"
+        target = out / f"{log_stem(log)}{suffix}"
         key = os.path.normcase(os.path.abspath(target))
         if key in by_target:
             first = by_target[key]
@@ -262,7 +275,9 @@ def _figure_targets(jobs: list[tuple[Path, Path]], plot: Path, batch: bool,
         raise CLIError(f"--plot {plot}: several logs draw a figure each into a folder, named "
                        f"after its log; give a folder, e.g. --plot {plot.with_suffix('')}-"
                        "figures")
-    targets = [plot / f"{log.stem}.png" for log, _ in jobs]
+    from rfe_pyro.data.io import log_stem
+
+    targets = [plot / f"{log_stem(log)}.png" for log, _ in jobs]
     for target in targets:
         check_file_target(target, "--plot", force)
     return targets
@@ -771,9 +786,10 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
 def _runs_of_log(df, log: Path):
     """A log's rows with run ids of their own among several logs' (``<log stem>/<run_id>``,
     or the stem where the log has none), so that no two logs' runs become one sequence."""
-    df = df.copy()
-    df["run_id"] = (log.stem if "run_id" not in df.columns
-                    else log.stem + "/" + df["run_id"].astype(str))
+    from rfe_pyro.data.io import log_stem
+
+    df, stem = df.copy(), log_stem(log)
+    df["run_id"] = stem if "run_id" not in df.columns else stem + "/" + df["run_id"].astype(str)
     return df
 
 

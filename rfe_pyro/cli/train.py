@@ -23,8 +23,12 @@ __all__ = ["add_train", "given_settings", "print_trained"]
 
 
 def _data_file(path: Path, split: str = "train") -> Path:
+    """A data folder's ``split`` file (.parquet, .csv or a compressed .csv), or the file
+    given."""
     if path.is_dir():
-        for suffix in (".parquet", ".csv"):
+        from rfe_pyro.data.csvfiles import COMPRESSIONS
+
+        for suffix in (".parquet", ".csv", *(f".csv{c}" for c in COMPRESSIONS)):
             if (path / f"{split}{suffix}").exists():
                 return path / f"{split}{suffix}"
         raise CLIError(f"{path}: no {split}.parquet or {split}.csv in this directory")

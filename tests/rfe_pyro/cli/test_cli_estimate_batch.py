@@ -133,7 +133,7 @@ def test_a_mistake_in_the_last_log_is_refused_before_any_is_estimated(
     ("format-one", r"--out-format: sets the outputs' format of several logs"),
     ("empty", r"--data .*empty: holds no \.parquet or \.csv log; give"),
     ("packed", r"--data .*packed: holds no \.parquet or \.csv log \(it holds 1 compressed "
-               r"file\(s\), run0\.csv\.gz: decompress them\)"),
+               r"file\(s\) not read, run0\.csv\.zst: decompress them\)"),
     ("missing", r"--data .*nowhere: no such file or folder"),
 ])
 def test_batch_mistakes_are_refused_in_one_line_with_nothing_written(
@@ -175,7 +175,7 @@ def test_batch_mistakes_are_refused_in_one_line_with_nothing_written(
         data.append(str(tmp_path / "nowhere"))
     elif case == "packed":
         (tmp_path / "packed").mkdir()
-        (tmp_path / "packed" / "run0.csv.gz").write_bytes(b"\x1f\x8b")
+        (tmp_path / "packed" / "run0.csv.zst").write_bytes(b"\x28\xb5\x2f\xfd")
         data = [str(tmp_path / "packed")]
     before = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*")}
     assert main(["estimate", str(small_run), "--data", *data, "--out", str(out), "--quiet",
@@ -183,6 +183,33 @@ def test_batch_mistakes_are_refused_in_one_line_with_nothing_written(
     line = _one_line(capsys)
     assert re.search(message, line), line
     assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*")} == before
+
+
+def test_compressed_logs_in_a_folder_give_the_plain_logs_outputs(
+        small_run: Path, logs: Path, tmp_path: Path) -> None:
+    # a logger's archive (run1.csv.gz, a ZIP of one CSV) is read as it is, its output and
+    # figure named after the log, not after "run1.csv"
+    import gzip
+    import zipfile
+
+    packed = tmp_path / "packed"
+    packed.mkdir()
+    plain = logs / "run1.csv"
+    (packed / "run1.csv.gz").write_bytes(gzip.compress(plain.read_bytes()))
+    with zipfile.ZipFile(packed / "run9.zip", "w") as z:
+        z.write(plain, "run9.csv")
+    out, summ, figs = tmp_path / "est", tmp_path / "s.json", tmp_path / "figs"
+    assert main(["estimate", str(small_run), "--data", str(packed), "--out", str(out),
+                 "--summary", str(summ), "--plot", str(figs), "--quiet"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["run1.csv", "run9.csv"]
+    assert sorted(p.name for p in figs.iterdir()) == ["run1.png", "run9.png"]
+    alone = tmp_path / "alone.csv"
+    assert main(["estimate", str(small_run), "--data", str(plain), "--out", str(alone),
+                 "--quiet"]) == 0
+    for name in ("run1.csv", "run9.csv"):
+        pd.testing.assert_frame_equal(_read(out / name), _read(alone))
+    said = [x["csv"] for x in json.loads(summ.read_text())["logs"]]
+    assert [x["compression"] for x in said] == ["gzip", "zip"]
 
 
 #: a small grid of settings, so the CLI's fit takes seconds
