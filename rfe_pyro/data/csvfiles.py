@@ -39,7 +39,7 @@ import zipfile
 import zlib
 from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager, contextmanager, nullcontext
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import IO
 
@@ -98,6 +98,9 @@ class CsvFormat:
     spaces: bool = False
     #: the file's compression (one of :data:`COMPRESSIONS`' values; None: none)
     compression: str | None = None
+    #: a line of units under the header, as (column, unit) pairs in the header's order (no
+    #: line: empty); read past, its units checked by :mod:`rfe_pyro.data.units_line`
+    units: tuple[tuple[str, str], ...] = ()
 
     def __post_init__(self) -> None:
         if self.compression is not None and self.compression not in COMPRESSIONS.values():
@@ -126,6 +129,8 @@ class CsvFormat:
             text += ", a space after each separator"
         if self.skip:
             text += f", its header on line {self.skip + 1}"
+        if self.units:
+            text += ", a line of units under its header"
         if self.compression:
             text += f", {self.compression}-compressed"
         return f"{_NAMES[self.sep]}-separated, {mark}{text}"
@@ -139,13 +144,16 @@ class CsvFormat:
             d["spaces"] = True
         if self.compression:
             d["compression"] = self.compression
+        if self.units:
+            d["units"] = dict(self.units)
         return d
 
     def reader_options(self) -> dict:
         """The format as pandas' ``read_csv`` takes it, on the file opened by
         :func:`open_bytes` (which decompresses)."""
+        skip = [*range(self.skip), self.skip + 1] if self.units else self.skip
         return {"sep": self.sep, "decimal": self.decimal, "encoding": self.encoding,
-                "skiprows": self.skip, "skipinitialspace": self.spaces}
+                "skiprows": skip, "skipinitialspace": self.spaces}
 
 
 def compression_of(path: str | Path) -> str | None:
@@ -281,8 +289,7 @@ def sniff_csv(path: str | Path, source: str | None = None) -> CsvFormat:
     spaces = _spaces_after(lines[0] if lines else "", sep)
     if sep == ",":
         fmt = CsvFormat(encoding=encoding, skip=skip, spaces=spaces, compression=packed)
-        _check_units_line(lines, fmt, source)
-        return fmt
+        return replace(fmt, units=_units_line(lines, fmt, source))
     comma = point = None
     for n, row in enumerate(csv.reader(lines[1:], delimiter=sep, skipinitialspace=spaces),
                             start=skip + 2):
@@ -301,8 +308,7 @@ def sniff_csv(path: str | Path, source: str | None = None) -> CsvFormat:
                         f"{comma[1]!r}) and decimal points (line {point[0]}: {point[1]!r}); "
                         "write them all with one mark")
     fmt = CsvFormat(sep, "," if comma else ".", encoding, skip, spaces, packed)
-    _check_units_line(lines, fmt, source)
-    return fmt
+    return replace(fmt, units=_units_line(lines, fmt, source))
 
 
 #: how loggers write a missing value (a first row of dropouts is no line of units)
@@ -317,23 +323,27 @@ def _is_number(value: str, decimal: str) -> bool:
     return True
 
 
-def _check_units_line(lines: list[str], fmt: CsvFormat, source: str) -> None:
-    """Refuse a line of units under the header ("s,-,rad,N"), as loggers write it: its
-    fields are text where the next line's are numbers. Read as data it is refused at its
-    first field; named so, the fix is plain (and the units it gives are for the options
-    that take them)."""
-    rows = list(csv.reader(lines[1:3], delimiter=fmt.sep, skipinitialspace=fmt.spaces))
-    if len(rows) < 2 or len(rows[0]) != len(rows[1]):
-        return
-    numeric = [i for i, v in enumerate(rows[1]) if _is_number(v, fmt.decimal)]
-    text = [i for i in numeric if rows[0][i].strip().lower() not in _MISSING
-            and not _is_number(rows[0][i], fmt.decimal)]
-    if numeric and 2 * len(text) > len(numeric):
-        shown = ", ".join(repr(rows[0][i]) for i in text[:5])
-        raise DataError(f"{source}, line {fmt.skip + 2}: text ({shown}) where the lines after "
-                        "it hold numbers: a line of units under the header? Remove it (and "
-                        "give a slip angle in degrees or a time in ms by --alpha-unit or "
-                        "--time-unit)")
+def _units_line(lines: list[str], fmt: CsvFormat, source: str) -> tuple[tuple[str, str], ...]:
+    """The line of units under the header ("s,-,rad,N"), as loggers write it, as (column,
+    unit) pairs (none: empty): a line with text where the next line has numbers, in more of
+    those fields than it has numbers (a unit may be written "1"; most fields may be blank).
+    Until stop 59 it was refused; read as data it is refused at its first field.
+    A line like it with a field more or fewer than the header is refused."""
+    rows = list(csv.reader(lines[:3], delimiter=fmt.sep, skipinitialspace=fmt.spaces))
+    if len(rows) < 3 or len(rows[1]) != len(rows[2]):
+        return ()
+    header, units, first = rows
+    numeric = [i for i, v in enumerate(first) if _is_number(v, fmt.decimal)]
+    numbers = sum(_is_number(units[i], fmt.decimal) for i in numeric)
+    text = sum(units[i].strip().lower() not in _MISSING
+               and not _is_number(units[i], fmt.decimal) for i in numeric)
+    if text == 0 or text <= numbers:  # a row of dropouts, or a row with a stray text
+        return ()
+    if len(header) != len(units):
+        raise DataError(f"{source}, line {fmt.skip + 2}: a line of units under the header "
+                        f"with {len(units)} fields, the header has {len(header)}; give each "
+                        "column its unit (or a blank)")
+    return tuple((name.strip(), unit.strip()) for name, unit in zip(header, units, strict=True))
 
 
 #: a spreadsheet's first line naming the separator (Excel reads and writes it)
@@ -460,6 +470,8 @@ def read_csv_strict(path: str | Path, source: str | None = None) -> pd.DataFrame
         with passes() as b, io.TextIOWrapper(b, encoding=fmt.encoding, newline="") as f:
             reader = csv_rows(f, fmt)
             header = check_csv_header(next(reader, None), source, fmt.skip + 1)
+            if fmt.units:
+                next(reader, None)
             rows = 0
             for row in reader:
                 if not row:

@@ -28,6 +28,7 @@ import pandas as pd
 
 from rfe_pyro.data.csvfiles import COMPRESSIONS, CSV_SUFFIXES, read_csv_strict
 from rfe_pyro.data.schema import OPTIONAL_KEYS, OPTIONAL_NUMERIC, REQUIRED, TIME_UNITS
+from rfe_pyro.data.units_line import check_declared_units, schema_units
 from rfe_pyro.data.validation import (
     DataError,
     ValueFault,
@@ -300,8 +301,9 @@ def load_table(path: str | Path, columns: Mapping[str, str] | None = None,
                time_unit: str = "s") -> pd.DataFrame:
     """Read a Parquet or CSV file into the schema, renaming ``columns`` (schema -> file);
     a CSV in its own encoding, separator and decimal mark
-    (:func:`~rfe_pyro.data.csvfiles.sniff_csv`), compressed or not (:func:`log_format`);
-    ``t`` from ``time_unit`` into seconds.
+    (:func:`~rfe_pyro.data.csvfiles.sniff_csv`), compressed or not (:func:`log_format`),
+    its line of units, if any, checked against ``alpha_unit`` and ``time_unit``
+    (:mod:`~rfe_pyro.data.units_line`); ``t`` from ``time_unit`` into seconds.
 
     Raises :class:`~rfe_pyro.validation.DataError` naming the file, row and column.
     """
@@ -320,6 +322,8 @@ def load_table(path: str | Path, columns: Mapping[str, str] | None = None,
         if isinstance(exc, DataError):
             raise
         raise DataError(f"{source}: cannot read: {exc}") from None
+    declared = schema_units(df.attrs.get("csv", {}).get("units", {}), columns)
+    check_declared_units(declared, source, alpha_unit, time_unit)
     df = map_columns(df, columns, source)
     return validate_table(df, source, require=require, alpha_unit=alpha_unit,
                           time_unit=time_unit)

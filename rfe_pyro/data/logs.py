@@ -30,9 +30,11 @@ from rfe_pyro.data.io import (
     validate_table,
     value_faults,
 )
+from rfe_pyro.data.units_line import check_declared_units, melted_units, schema_units
 from rfe_pyro.data.validation import DataError, check_named, unnamed_faults
 from rfe_pyro.data.wide import (
     WheelColumns,
+    WheelPlan,
     WheelRows,
     guess_wheel_columns,
     melt_wheels,
@@ -99,6 +101,8 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
                     df, numbers = melt_wheels(df, plan), WheelRows(numbers, plan.layout.wheels)
                 elif start == 0:
                     _check_not_wide(df, require, columns, path)
+                if start == 0 and fmt is not None and fmt.units:
+                    _check_units(fmt, plan, columns, path, alpha_unit, time_unit)
                 raw = map_columns(df, columns, str(path)).reset_index(drop=True)
                 chunk = validated_chunk(raw, str(path), require, alpha_unit, numbers,
                                         skip_invalid, time_unit, fmt, named, mu_gaps)
@@ -108,6 +112,17 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
             raise DataError(f"{path}: {exc}") from None
     if start == 0:
         raise DataError(f"{path}: the log has no data rows")
+
+
+def _check_units(fmt: CsvFormat, plan: WheelPlan | None, columns: Mapping[str, str] | None,
+                 path: Path, alpha_unit: str, time_unit: str) -> None:
+    """Refuse a log whose line of units disagrees with the units it is read in
+    (:func:`~rfe_pyro.data.units_line.check_declared_units`), by the names its rows are read
+    under (a quantity per wheel's: :func:`~rfe_pyro.data.units_line.melted_units`)."""
+    units = dict(fmt.units)
+    if plan is not None:
+        units = melted_units(units, plan, str(path))
+    check_declared_units(schema_units(units, columns), str(path), alpha_unit, time_unit)
 
 
 def validated_chunk(raw: pd.DataFrame, source: str, require: tuple[str, ...],

@@ -408,6 +408,32 @@ def test_a_log_timed_in_milliseconds_is_refused_for_fusion_and_read_with_its_uni
     assert fa["best"] == fb["best"]
 
 
+def test_a_log_whose_line_of_units_says_ms_is_read_with_its_unit_or_refused(
+        small_run: Path, log: Path, tmp_path: Path, capsys) -> None:
+    # a logger's line of units under the header had been refused (remove it); now it is read
+    # past and judged: its "ms" without --time-unit ms is refused in one line with that fix,
+    # even without fusion (the output's t would be ms called seconds); with it, the log gives
+    # the estimates of the same log without the line
+    df = pd.read_csv(log).assign(t=lambda d: d["t"] * 1000)
+    plain, lined = tmp_path / "plain.csv", tmp_path / "lined.csv"
+    df.to_csv(plain, index=False)
+    units = {"t": "ms", "kappa": "-", "alpha": "rad", "Fz": "N", "Fx": "N", "Fy": "N"}
+    text = plain.read_text().splitlines(True)
+    plain_units = ",".join(units.get(c, "") for c in df.columns) + "\n"
+    lined.write_text(text[0] + plain_units + "".join(text[1:]))
+    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
+    args = ["estimate", str(small_run), "--quiet", "--data"]
+    for extra in ([], ["--fuse", "none"]):
+        assert main([*args, str(lined), "--out", str(b), *extra]) == 2
+        (err,) = capsys.readouterr().err.strip().splitlines()
+        assert "lined.csv: its line of units gives column 't' in 'ms'; read it so: " \
+               "--time-unit ms" in err, err
+        assert not b.exists()
+    assert main([*args, str(plain), "--out", str(a), "--time-unit", "ms"]) == 0
+    assert main([*args, str(lined), "--out", str(b), "--time-unit", "ms"]) == 0
+    pd.testing.assert_frame_equal(pd.read_csv(a), pd.read_csv(b))
+
+
 def test_wheels_whose_load_does_not_change_are_counted_and_warned_of(
         small_run: Path, log: Path, tmp_path: Path, capsys) -> None:
     # a static load (each wheel's median) passes every check and biases friction; it is

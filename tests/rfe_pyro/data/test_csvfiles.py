@@ -237,17 +237,21 @@ def test_a_header_written_as_a_comment_or_an_odd_separator_line_is_refused(
 
 
 @pytest.mark.parametrize("sep", [",", ";"])
-def test_a_line_of_units_under_the_header_is_named_and_a_row_of_dropouts_is_not(
+def test_a_line_of_units_under_the_header_is_read_past_and_a_row_of_dropouts_is_not(
         tmp_path: Path, sep: str) -> None:
     df = _table()
     lines = df.to_csv(index=False, sep=sep, decimal="," if sep == ";" else ".").splitlines(True)
-    units = sep.join(["-", "-", "rad", "N", "N", "N", "-", "degC"]) + "\n"
+    units = ["-", "-", "rad", "N", "N", "N", "-", "degC"]
     path = tmp_path / "log.csv"
-    path.write_text(lines[0] + units + "".join(lines[1:]))
-    with pytest.raises(DataError, match=r"log.csv, line 2: text \('-', 'rad', 'N', 'N', 'N'\) "
-                                        r"where the lines after it hold numbers: a line of "
-                                        r"units under the header\?"):
-        sniff_csv(path)
+    path.write_text(lines[0] + sep.join(units) + "\n" + "".join(lines[1:]))
+    fmt = sniff_csv(path)
+    assert fmt.units == tuple(zip(df.columns, units, strict=True))
+    assert fmt.to_dict()["units"]["alpha"] == "rad"
+    assert "a line of units under its header" in fmt.describe()
+    plain = tmp_path / "plain.csv"
+    plain.write_text("".join(lines))
+    pd.testing.assert_frame_equal(load_table(path, require=REQUIRE),
+                                  load_table(plain, require=REQUIRE))
     dropout = sep.join(["r1", "n/a", "NaN", "", "NA", "null", "0" + ("," if sep == ";" else ".")
                         + "5", "21"]) + "\n"
     path.write_text(lines[0] + dropout + "".join(lines[1:]))

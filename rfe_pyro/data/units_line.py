@@ -1,0 +1,91 @@
+"""The units a CSV log's line of units declares (``s,-,rad,N,N,N`` under its header, as
+loggers write it), checked against the units the log is read in.
+
+The line is read past like the header's preamble (:class:`~rfe_pyro.data.csvfiles.CsvFormat`
+``units``); what it says of the schema's quantities must agree with how they are read: a
+time in ms with ``time_unit="ms"`` (``--time-unit ms``), a slip angle in degrees with
+``alpha_unit="deg"`` (``--alpha-unit deg``), slip ratios and friction without a unit, forces
+in N. Where it disagrees, or names a unit none of these is, the log is refused in one line
+with the fix: the line is the logger's own word on its units, so a disagreement is a
+misread log, never a guess to override. A field left blank declares nothing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+from rfe_pyro.data.validation import DataError
+from rfe_pyro.data.wide import WheelPlan
+
+__all__ = ["UNIT_SPELLINGS", "schema_units", "melted_units", "check_declared_units"]
+
+_NONE = {"-": "1", "1": "1", "": "1", "ratio": "1", "%": "%"}
+#: the units each quantity may be declared in, by how loggers write them (matched in lower
+#: case without brackets and spaces: "[ms]", "(deg)", "Ms")
+UNIT_SPELLINGS: dict[str, dict[str, str]] = {
+    "t": {"s": "s", "sec": "s", "second": "s", "seconds": "s", "ms": "ms", "msec": "ms",
+          "us": "us", "µs": "us", "μs": "us", "usec": "us"},
+    "alpha": {"rad": "rad", "radian": "rad", "radians": "rad", "deg": "deg", "°": "deg",
+              "degree": "deg", "degrees": "deg"},
+    "kappa": _NONE,
+    "mu": _NONE,
+    **{f: {"n": "N", "kn": "kN"} for f in ("Fz", "Fx", "Fy")},
+}
+
+
+def _spelled(unit: str) -> str:
+    return "".join(unit.strip().strip("[]()").split()).lower()
+
+
+def schema_units(units: Mapping[str, str], columns: Mapping[str, str] | None,
+                 ) -> dict[str, tuple[str, str]]:
+    """The declared unit of each schema quantity the log has, as ``{quantity: (file column,
+    unit as written)}``: ``units`` the line's fields by their column, ``columns`` the
+    mapping schema name -> file column (a negated ``-SA`` is the column ``SA``)."""
+    out = {}
+    for quantity in UNIT_SPELLINGS:
+        column = (columns or {}).get(quantity, quantity)
+        if column not in units and column.startswith("-"):
+            column = column[1:]
+        if column in units and units[column].strip():
+            out[quantity] = (column, units[column])
+    return out
+
+
+def melted_units(units: Mapping[str, str], plan: WheelPlan, source: str) -> dict[str, str]:
+    """The units of a log with a column per wheel, by the names its rows are read under (a
+    quantity's unit the same in every wheel's column, else refused)."""
+    out = {c: units[c] for c in plan.shared if c in units}
+    for name in plan.names:
+        given = {w: units.get(plan.layout.column(name, w), "") for w in plan.layout.wheels}
+        if len({_spelled(u) for u in given.values()}) > 1:
+            shown = ", ".join(f"{plan.layout.column(name, w)} in {u!r}" for w, u in given.items())
+            raise DataError(f"{source}: its line of units gives {name!r} in units that differ "
+                            f"between the wheels ({shown}); log one unit for all wheels")
+        out[name] = next(iter(given.values()))
+    return out
+
+
+def check_declared_units(declared: Mapping[str, tuple[str, str]], source: str,
+                         alpha_unit: str = "rad", time_unit: str = "s") -> None:
+    """Refuse a log whose line of units (:func:`schema_units`) disagrees with the units it is
+    read in, or names a unit a quantity is not read in, in one line naming the fix."""
+    for quantity, (column, written) in declared.items():
+        said = f"{source}: its line of units gives column {column!r} in {written!r}"
+        unit = UNIT_SPELLINGS[quantity].get(_spelled(written))
+        if unit is None:
+            known = sorted(set(UNIT_SPELLINGS[quantity]) - {"", "1"})
+            raise DataError(f"{said}, not a unit {quantity} is read in ({', '.join(known)}); "
+                            "fix that field of the line, or leave it blank")
+        if quantity == "t" and unit != time_unit:
+            raise DataError(f"{said}; read it so: --time-unit {unit} (time_unit={unit!r} in "
+                            "Python)")
+        if quantity == "alpha" and unit != alpha_unit:
+            raise DataError(f"{said}; read it so: --alpha-unit {unit} (alpha_unit={unit!r} "
+                            "in Python)")
+        if unit == "%":
+            raise DataError(f"{said}; {quantity} is read as a fraction: divide the column by "
+                            "100 (and its unit)")
+        if unit == "kN":
+            raise DataError(f"{said}; forces are read in N: multiply the column by 1000 (and "
+                            "its unit)")
