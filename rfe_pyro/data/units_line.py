@@ -32,6 +32,10 @@ UNIT_SPELLINGS: dict[str, dict[str, str]] = {
     **{f: {"n": "N", "kn": "kN"} for f in ("Fz", "Fx", "Fy")},
 }
 
+#: the units each quantity is read in, as the refusal of another names them
+_READ_IN = {"t": "s, ms, us", "alpha": "rad, deg", "kappa": "none: -", "mu": "none: -",
+            **{f: "N" for f in ("Fz", "Fx", "Fy")}}
+
 
 def _spelled(unit: str) -> str:
     return "".join(unit.strip().strip("[]()").split()).lower()
@@ -74,9 +78,9 @@ def check_declared_units(declared: Mapping[str, tuple[str, str]], source: str,
         said = f"{source}: its line of units gives column {column!r} in {written!r}"
         unit = UNIT_SPELLINGS[quantity].get(_spelled(written))
         if unit is None:
-            known = sorted(set(UNIT_SPELLINGS[quantity]) - {"", "1"})
-            raise DataError(f"{said}, not a unit {quantity} is read in ({', '.join(known)}); "
-                            "fix that field of the line, or leave it blank")
+            raise DataError(f"{said}, not a unit {quantity} is read in "
+                            f"({_READ_IN[quantity]}); fix that field of the line, or leave it "
+                            "blank")
         if quantity == "t" and unit != time_unit:
             raise DataError(f"{said}; read it so: --time-unit {unit} (time_unit={unit!r} in "
                             "Python)")

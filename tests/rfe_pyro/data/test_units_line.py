@@ -95,8 +95,11 @@ def test_the_units_it_gives_are_read_so_with_the_options_that_name_them(
     (["s", "-", "rad", "kN", "N", "N", ""], {},
      r"column 'Fz' in 'kN'; forces are read in N: multiply the column by 1000"),
     (["s", "-", "rad", "N", "lbf", "N", ""], {},
-     r"column 'Fx' in 'lbf', not a unit Fx is read in \(kn, n\); fix that field"),
-    (["h", "-", "rad", "N", "N", "N", ""], {}, r"column 't' in 'h', not a unit t is read in"),
+     r"column 'Fx' in 'lbf', not a unit Fx is read in \(N\); fix that field"),
+    (["s", "rad", "rad", "N", "N", "N", ""], {},
+     r"column 'kappa' in 'rad', not a unit kappa is read in \(none: -\); fix that field"),
+    (["h", "-", "rad", "N", "N", "N", ""], {},
+     r"column 't' in 'h', not a unit t is read in \(s, ms, us\)"),
 ])
 def test_a_line_of_units_that_disagrees_is_refused_in_one_line(
         tmp_path: Path, read, units: list[str], options: dict, message: str) -> None:
