@@ -51,7 +51,7 @@ from rfe_pyro.data.validation import DECIMAL_COMMA, DataError
 __all__ = ["CsvFormat", "SEPARATORS", "ENCODINGS", "ENCODING_BYTES", "SNIFF_LINES",
            "CSV_SUFFIXES", "COMPRESSIONS", "compression_of", "open_bytes", "open_text",
            "sniff_csv", "sniff_encoding", "check_marks", "check_csv_header", "csv_rows",
-           "read_csv_strict", "undecodable"]
+           "frame_names", "read_csv_strict", "undecodable"]
 
 #: the field separators a CSV may use, the first the default
 SEPARATORS = (",", ";", "\t")
@@ -329,7 +329,8 @@ def _units_line(lines: list[str], fmt: CsvFormat, source: str) -> tuple[tuple[st
     those fields than it has numbers (a unit may be written "1"; most fields may be blank).
     Until stop 59 it was refused; read as data it is refused at its first field.
     A line like it with a field more or fewer than the header is refused."""
-    rows = list(csv.reader(lines[:3], delimiter=fmt.sep, skipinitialspace=fmt.spaces))
+    data = [line for line in lines[2:] if line.strip()][:1]  # pandas reads past blank lines
+    rows = list(csv.reader(lines[:2] + data, delimiter=fmt.sep, skipinitialspace=fmt.spaces))
     if len(rows) < 3 or len(rows[1]) != len(rows[2]):
         return ()
     header, units, first = rows
@@ -425,16 +426,24 @@ def check_marks(df: pd.DataFrame, fmt: CsvFormat, source: str, first_row: int = 
 
 def check_csv_header(header: list[str] | None, source: str, line: int = 1) -> list[str]:
     """A CSV's header row (the file's ``line``), refused when absent or when a column name
-    repeats."""
+    repeats (names are read without the spaces around them: :func:`frame_names`)."""
     from collections import Counter
 
     if not header:
         raise DataError(f"{source}: the file is empty")
-    dups = [c for c, n in Counter(header).items() if n > 1]
+    dups = [c for c, n in Counter(c.strip() for c in header).items() if n > 1]
     if dups:
         raise DataError(f"{source}, line {line}: duplicate column name(s) "
                         f"{', '.join(map(repr, dups))}; rename them so each is unique")
     return header
+
+
+def frame_names(df: pd.DataFrame) -> pd.DataFrame:
+    """``df`` (read from a CSV) with its column names without the spaces around them
+    (``kappa ``, `` alpha``: a header padded as fixed-width exports and loggers pad it, or
+    every line ending in spaces), in place."""
+    df.columns = [c.strip() for c in df.columns]
+    return df
 
 
 def csv_rows(f, fmt: CsvFormat):
@@ -488,7 +497,7 @@ def read_csv_strict(path: str | Path, source: str | None = None) -> pd.DataFrame
     if rows == 0:
         raise DataError(f"{source}: only a header, no data rows")
     with passes() as f:
-        df = pd.read_csv(f, **fmt.reader_options())
+        df = frame_names(pd.read_csv(f, **fmt.reader_options()))
     check_marks(df, fmt, source)
     df.attrs["csv"] = fmt.to_dict()
     return df

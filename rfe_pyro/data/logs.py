@@ -17,6 +17,7 @@ from rfe_pyro.data.csvfiles import (
     check_csv_header,
     check_marks,
     csv_rows,
+    frame_names,
     open_bytes,
     open_text,
     sniff_csv,
@@ -101,7 +102,7 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
                     df, numbers = melt_wheels(df, plan), WheelRows(numbers, plan.layout.wheels)
                 elif start == 0:
                     _check_not_wide(df, require, columns, path)
-                if start == 0 and fmt is not None and fmt.units:
+                if start == 0:
                     _check_units(fmt, plan, columns, path, alpha_unit, time_unit)
                 raw = map_columns(df, columns, str(path)).reset_index(drop=True)
                 chunk = validated_chunk(raw, str(path), require, alpha_unit, numbers,
@@ -114,12 +115,13 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
         raise DataError(f"{path}: the log has no data rows")
 
 
-def _check_units(fmt: CsvFormat, plan: WheelPlan | None, columns: Mapping[str, str] | None,
-                 path: Path, alpha_unit: str, time_unit: str) -> None:
-    """Refuse a log whose line of units disagrees with the units it is read in
-    (:func:`~rfe_pyro.data.units_line.check_declared_units`), by the names its rows are read
-    under (a quantity per wheel's: :func:`~rfe_pyro.data.units_line.melted_units`)."""
-    units = dict(fmt.units)
+def _check_units(fmt: CsvFormat | None, plan: WheelPlan | None,
+                 columns: Mapping[str, str] | None, path: Path, alpha_unit: str,
+                 time_unit: str) -> None:
+    """Refuse a log whose line of units, or a mapped column's name, disagrees with the units
+    it is read in (:func:`~rfe_pyro.data.units_line.check_declared_units`), by the names its
+    rows are read under (a quantity per wheel's: :func:`~rfe_pyro.data.units_line.melted_units`)."""
+    units = dict(fmt.units) if fmt is not None else {}
     if plan is not None:
         units = melted_units(units, plan, str(path))
     check_declared_units(schema_units(units, columns), str(path), alpha_unit, time_unit)
@@ -199,7 +201,7 @@ def _reader(path: Path, chunk_rows: int, fmt: CsvFormat | None,
         try:  # pandas decodes a buffer ahead: on opening, or at any chunk
             with open_bytes(path, fmt.compression) as f, \
                     pd.read_csv(f, chunksize=chunk_rows, **fmt.reader_options()) as r:
-                yield iter(r)
+                yield (frame_names(chunk) for chunk in r)
         except UnicodeDecodeError as exc:
             raise undecodable(str(path), fmt, exc) from None
 

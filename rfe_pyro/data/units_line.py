@@ -5,13 +5,15 @@ The line is read past like the header's preamble (:class:`~rfe_pyro.data.csvfile
 ``units``); what it says of the schema's quantities must agree with how they are read: a
 time in ms with ``time_unit="ms"`` (``--time-unit ms``), a slip angle in degrees with
 ``alpha_unit="deg"`` (``--alpha-unit deg``), slip ratios and friction without a unit, forces
-in N. Where it disagrees, or names a unit none of these is, the log is refused in one line
+in N. A column may name its unit instead (``Slip Angle [deg]``, mapped by ``columns``),
+judged alike. Where it disagrees, or names a unit none of these is, the log is refused in one line
 with the fix: the line is the logger's own word on its units, so a disagreement is a
 misread log, never a guess to override. A field left blank declares nothing.
 """
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping
 
 from rfe_pyro.data.validation import DataError
@@ -41,18 +43,27 @@ def _spelled(unit: str) -> str:
     return "".join(unit.strip().strip("[]()").split()).lower()
 
 
+#: a unit in brackets at the end of a column's name ("Slip Angle [deg]", "Fz (kN)")
+_NAMED_UNIT = re.compile(r"[\[(]([^\[\]()]+)[\])]\s*$")
+
+
 def schema_units(units: Mapping[str, str], columns: Mapping[str, str] | None,
-                 ) -> dict[str, tuple[str, str]]:
+                 ) -> dict[str, tuple[str, str, bool]]:
     """The declared unit of each schema quantity the log has, as ``{quantity: (file column,
-    unit as written)}``: ``units`` the line's fields by their column, ``columns`` the
-    mapping schema name -> file column (a negated ``-SA`` is the column ``SA``)."""
+    unit as written, whether the line of units gives it)}``: ``units`` the line's fields by
+    their column, ``columns`` the mapping schema name -> file column (a negated ``-SA`` is
+    the column ``SA``). A column the line gives no unit, or a log without the line, may name
+    its unit in brackets (``--columns alpha='Slip Angle [deg]'``); text there that is no unit
+    of the quantity is part of the name (``Fx (wheel 1)``), not judged."""
     out = {}
-    for quantity in UNIT_SPELLINGS:
+    for quantity, spellings in UNIT_SPELLINGS.items():
         column = (columns or {}).get(quantity, quantity)
-        if column not in units and column.startswith("-"):
+        if column.startswith("-") and column not in units and column[1:] in units:
             column = column[1:]
-        if column in units and units[column].strip():
-            out[quantity] = (column, units[column])
+        if units.get(column, "").strip():
+            out[quantity] = (column, units[column], True)
+        elif (m := _NAMED_UNIT.search(column.lstrip("-"))) and _spelled(m[1]) in spellings:
+            out[quantity] = (column.lstrip("-"), m[1], False)
     return out
 
 
@@ -70,12 +81,13 @@ def melted_units(units: Mapping[str, str], plan: WheelPlan, source: str) -> dict
     return out
 
 
-def check_declared_units(declared: Mapping[str, tuple[str, str]], source: str,
+def check_declared_units(declared: Mapping[str, tuple[str, str, bool]], source: str,
                          alpha_unit: str = "rad", time_unit: str = "s") -> None:
     """Refuse a log whose line of units (:func:`schema_units`) disagrees with the units it is
     read in, or names a unit a quantity is not read in, in one line naming the fix."""
-    for quantity, (column, written) in declared.items():
-        said = f"{source}: its line of units gives column {column!r} in {written!r}"
+    for quantity, (column, written, lined) in declared.items():
+        said = (f"{source}: its line of units gives column {column!r} in {written!r}" if lined
+                else f"{source}: its column {column!r} names its unit {written!r}")
         unit = UNIT_SPELLINGS[quantity].get(_spelled(written))
         if unit is None:
             raise DataError(f"{said}, not a unit {quantity} is read in "

@@ -176,3 +176,73 @@ def test_a_row_with_a_stray_text_among_numbers_stays_data(tmp_path: Path) -> Non
     assert sniff_csv(path).units == ()
     with pytest.raises(DataError, match=r"row 1, column 'alpha'"):
         load_table(path, require=REQUIRE)
+
+
+@pytest.mark.parametrize("read", READERS.values(), ids=READERS.keys())
+@pytest.mark.parametrize("suffix", [".csv", ".parquet"])
+def test_a_mapped_column_that_names_its_unit_is_judged_alike(tmp_path: Path, read,
+                                                             suffix: str) -> None:
+    df = _frame()
+    df["alpha"] = np.rad2deg(df["alpha"])
+    names = {"alpha": "Slip Angle [deg]", "Fz": "Fz (N)", "Fx": "Fx (wheel 1)", "t": "t [s]"}
+    path = tmp_path / f"log{suffix}"
+    own = df.rename(columns=names)
+    own.to_csv(path, index=False) if suffix == ".csv" else own.to_parquet(path)
+    with pytest.raises(DataError, match=r"log.\w+: its column 'Slip Angle \[deg\]' names its "
+                                        r"unit 'deg'; read it so: --alpha-unit deg "):
+        read(path, columns=names)
+    read(path, columns=names, alpha_unit="deg")  # 'wheel 1' is no unit of Fx: not judged
+    with pytest.raises(DataError, match=r"its column 't \[s\]' names its unit 's'; read it so: "
+                                        r"--time-unit s "):
+        read(path, columns=names, alpha_unit="deg", time_unit="ms")
+    kn = {**names, "Fz": "Fz (kN)"}
+    own.rename(columns={"Fz (N)": "Fz (kN)"}).to_csv(path, index=False) if suffix == ".csv" \
+        else own.rename(columns={"Fz (N)": "Fz (kN)"}).to_parquet(path)
+    with pytest.raises(DataError, match=r"its column 'Fz \(kN\)' names its unit 'kN'; forces "
+                                        r"are read in N: multiply the column by 1000"):
+        read(path, columns=kn, alpha_unit="deg")
+
+
+def test_a_log_read_with_its_names_mapped_gives_the_plain_logs_rows(tmp_path: Path) -> None:
+    df = _frame()
+    plain = _write(tmp_path / "plain.csv", df, None)
+    named = {c: f"{c} [{u}]" for c, u in zip(df.columns, ["s", "-", "rad", "N", "N", "N", "C"],
+                                            strict=True)}
+    path = tmp_path / "named.csv"
+    df.rename(columns=named).to_csv(path, index=False)
+    columns = {c: named[c] for c in ("t", *REQUIRE)}
+    got = _both(path, columns=columns)
+    for g, w in zip(got, _both(plain), strict=True):
+        pd.testing.assert_frame_equal(g.drop(columns="temp [C]"), w.drop(columns="temp"))
+
+
+@pytest.mark.parametrize("pad", ["names", "lines"])
+def test_names_padded_with_spaces_are_read_without_them(tmp_path: Path, pad: str) -> None:
+    df = _frame()
+    text = df.to_csv(index=False)
+    plain = tmp_path / "plain.csv"
+    plain.write_text(text)
+    path = tmp_path / "padded.csv"
+    if pad == "names":  # a fixed-width export's header
+        lines = text.splitlines(True)
+        lines[0] = ",".join(f"{c:>8s}" if i % 2 else f"{c:<8s}"
+                            for i, c in enumerate(df.columns)) + "\n"
+        path.write_text("".join(lines))
+    else:  # every line ends in spaces
+        path.write_text("".join(line.rstrip("\n") + "   \n" for line in text.splitlines(True)))
+    for got, want in zip(_both(path), _both(plain), strict=True):
+        pd.testing.assert_frame_equal(got, want)
+    path.write_text("kappa ,kappa," + text.split(",", 2)[2])  # one name twice, once padded
+    with pytest.raises(DataError, match=r"line 1: duplicate column name\(s\) 'kappa'"):
+        load_table(path, require=REQUIRE)
+
+
+def test_a_line_of_units_before_a_blank_line_is_read_past(tmp_path: Path) -> None:
+    df = _frame()
+    plain = _write(tmp_path / "plain.csv", df, None)
+    head, body = plain.read_text().split("\n", 1)
+    path = tmp_path / "log.csv"
+    path.write_text(head + "\ns,-,rad,N,N,N,degC\n\n" + body)
+    assert dict(sniff_csv(path).units)["alpha"] == "rad"
+    for got, want in zip(_both(path), _both(plain), strict=True):
+        pd.testing.assert_frame_equal(got, want)
