@@ -182,7 +182,7 @@ def _check_summary_target(summary: Path, logs: list[Path], jobs: list[tuple[Path
 def _expand_logs(paths: list[Path]) -> list[Path]:
     """The logs of --data: each file as given, each folder's .parquet and .csv files
     (compressed ones too: ``log.csv.gz``) in name order (not its subfolders')."""
-    from rfe_pyro.data.io import UNREAD_COMPRESSIONS
+    from rfe_pyro.data.io import OTHER_FORMATS, UNREAD_COMPRESSIONS
 
     logs: list[Path] = []
     for p in paths:
@@ -191,8 +191,12 @@ def _expand_logs(paths: list[Path]) -> list[Path]:
             if not found:
                 packed = sorted(f.name for f in p.iterdir() if f.is_file()
                                 and f.suffix.lower() in UNREAD_COMPRESSIONS)
+                other = sorted(f for f in p.iterdir() if f.is_file()
+                               and f.suffix.lower() in OTHER_FORMATS)
                 said = (f" (it holds {len(packed)} compressed file(s) not read, {packed[0]}: "
-                        "decompress them)" if packed else "")
+                        "decompress them)" if packed else
+                        f" (it holds {len(other)} file(s) of other formats, {other[0].name}: "
+                        f"{OTHER_FORMATS[other[0].suffix.lower()]})" if other else "")
                 raise CLIError(f"--data {p}: holds no .parquet or .csv log{said}; give a "
                                "folder of logs or the files themselves")
             logs += found

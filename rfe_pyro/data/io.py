@@ -45,7 +45,7 @@ from rfe_pyro.data.validation import (
 
 __all__ = ["REQUIRED", "OPTIONAL_NUMERIC", "load_table", "validate_table", "value_faults",
            "map_columns", "parse_column_map", "index_as_columns", "times_as_seconds",
-           "format_error", "log_format", "log_stem", "UNREAD_COMPRESSIONS"]
+           "format_error", "log_format", "log_stem", "UNREAD_COMPRESSIONS", "OTHER_FORMATS"]
 
 
 def map_columns(df: pd.DataFrame, columns: Mapping[str, str] | None,
@@ -87,12 +87,36 @@ def map_columns(df: pd.DataFrame, columns: Mapping[str, str] | None,
 UNREAD_COMPRESSIONS = (".zst", ".7z", ".rar", ".tgz")
 
 
+#: the formats measured logs come in that are not read, by suffix, and how to give them
+OTHER_FORMATS = {
+    **dict.fromkeys((".mf4", ".mdf"), "an ASAM MDF measurement (CANape, INCA); export "
+                    "its channels as CSV or Parquet, e.g. asammdf's MDF(path).to_dataframe()"
+                    ".to_parquet('log.parquet')"),
+    **dict.fromkeys((".xlsx", ".xlsm", ".xls", ".ods"), "a spreadsheet workbook; save the sheet "
+                    "as CSV"),
+    **dict.fromkeys((".feather", ".arrow", ".ipc"), "an Arrow (Feather) file; write it as "
+                    "Parquet: pd.read_feather(path).to_parquet('log.parquet')"),
+    **dict.fromkeys((".h5", ".hdf5", ".hdf"), "an HDF5 file; write the table as Parquet: "
+                    "pd.read_hdf(path, key).to_parquet('log.parquet')"),
+    ".mat": "a MATLAB file; write the table as CSV (writetable(T, 'log.csv')) or Parquet "
+            "(parquetwrite)",
+    ".json": "a JSON file; write the table as CSV or Parquet (pd.read_json(path).to_parquet("
+             "'log.parquet'))",
+    ".tdms": "a NI TDMS file; export its channels as CSV or Parquet (npTDMS: "
+             "TdmsFile.read(path).as_dataframe().to_parquet('log.parquet'))",
+}
+
+
 def format_error(source: str, suffix: str) -> DataError:
-    """The refusal of a file that is neither Parquet nor CSV, by its suffix."""
+    """The refusal of a file that is neither Parquet nor CSV, by its suffix (a format
+    measured logs come in named, with the way to give it)."""
     if suffix in UNREAD_COMPRESSIONS:
         return DataError(f"{source}: a compressed file ({suffix}); decompress it and give the "
                          f".csv or .parquet inside (a CSV is read compressed as "
                          f"{', '.join(COMPRESSIONS)})")
+    if suffix in OTHER_FORMATS:
+        return DataError(f"{source}: {OTHER_FORMATS[suffix]} (logs are read as .parquet or "
+                         ".csv)")
     return DataError(f"{source}: unknown format {suffix!r}; use .parquet or .csv (or a "
                      f"compressed .csv: {', '.join('.csv' + c for c in COMPRESSIONS)})")
 
@@ -115,7 +139,14 @@ def log_format(path: str | Path) -> str:
         if inner == ".tar":
             raise DataError(f"{path}: a tar archive; extract the log from it and give that")
         return "csv"
+    if Path(path).is_file() and _head(path).startswith(b"MDF     "):  # MDF 3's .dat, too
+        last = ".mdf"
     raise format_error(str(path), last)
+
+
+def _head(path: str | Path) -> bytes:
+    with open(path, "rb") as f:
+        return f.read(8)
 
 
 def log_stem(path: str | Path) -> str:

@@ -134,6 +134,9 @@ def test_a_mistake_in_the_last_log_is_refused_before_any_is_estimated(
     ("empty", r"--data .*empty: holds no \.parquet or \.csv log; give"),
     ("packed", r"--data .*packed: holds no \.parquet or \.csv log \(it holds 1 compressed "
                r"file\(s\) not read, run0\.csv\.zst: decompress them\)"),
+    ("measurements", r"--data .*measurements: holds no \.parquet or \.csv log \(it holds 2 "
+                     r"file\(s\) of other formats, drive1\.mf4: an ASAM MDF measurement "
+                     r"\(CANape, INCA\); export its channels as CSV or Parquet"),
     ("missing", r"--data .*nowhere: no such file or folder"),
 ])
 def test_batch_mistakes_are_refused_in_one_line_with_nothing_written(
@@ -173,6 +176,11 @@ def test_batch_mistakes_are_refused_in_one_line_with_nothing_written(
         data = [str(tmp_path / "empty")]
     elif case == "missing":
         data.append(str(tmp_path / "nowhere"))
+    elif case == "measurements":
+        (tmp_path / "measurements").mkdir()
+        for name in ("drive1.mf4", "drive2.MF4"):
+            (tmp_path / "measurements" / name).write_bytes(b"MDF     4.10    ")
+        data = [str(tmp_path / "measurements")]
     elif case == "packed":
         (tmp_path / "packed").mkdir()
         (tmp_path / "packed" / "run0.csv.zst").write_bytes(b"\x28\xb5\x2f\xfd")

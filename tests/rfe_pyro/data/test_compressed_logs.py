@@ -82,10 +82,27 @@ def test_names_of_logs_and_their_outputs() -> None:
                        ("a.tar.gz", r"a tar archive; extract the log"),
                        ("a.csv.zst", r"a compressed file \(\.zst\); decompress it .* read "
                                      r"compressed as \.gz, \.bz2, \.xz, \.zip\)$"),
-                       ("a.xlsx", r"unknown format '\.xlsx'; use \.parquet or \.csv \(or a "
-                                  r"compressed \.csv: \.csv\.gz")]:
+                       ("a.log", r"unknown format '\.log'; use \.parquet or \.csv \(or a "
+                                 r"compressed \.csv: \.csv\.gz"),
+                       ("a.MF4", r"a.MF4: an ASAM MDF measurement .*asammdf's MDF\(path\)"
+                                 r"\.to_dataframe\(\)\.to_parquet\('log\.parquet'\) \(logs are "
+                                 r"read as \.parquet or \.csv\)$"),
+                       ("a.xlsx", r"a spreadsheet workbook; save the sheet as CSV"),
+                       ("a.feather", r"an Arrow \(Feather\) file; write it as Parquet"),
+                       ("a.mat", r"a MATLAB file"), ("a.h5", r"an HDF5 file"),
+                       ("a.json", r"a JSON file"), ("a.tdms", r"a NI TDMS file")]:
         with pytest.raises(DataError, match=says):
             log_format(name)
+
+
+def test_an_mdf_measurement_is_named_by_its_first_bytes(tmp_path: Path) -> None:
+    mdf3, text = tmp_path / "drive.dat", tmp_path / "table.dat"
+    mdf3.write_bytes(b"MDF     3.30    ")  # an MDF 3 file's identification block
+    text.write_text("t kappa alpha\n0 0 0\n")
+    with pytest.raises(DataError, match=r"drive.dat: an ASAM MDF measurement"):
+        load_table(mdf3)
+    with pytest.raises(DataError, match=r"table.dat: unknown format '\.dat'"):
+        load_table(text)
 
 
 def _bad(kind: str) -> tuple[str, bytes, str]:

@@ -106,8 +106,8 @@ def test_empty_and_unknown_files(tmp_path: Path) -> None:
     with pytest.raises(DataError, match="empty"):
         load_table(header_only)
     with pytest.raises(DataError, match="unknown format"):
-        (tmp_path / "x.xlsx").write_text("x")
-        load_table(tmp_path / "x.xlsx")
+        (tmp_path / "x.log").write_text("x")
+        load_table(tmp_path / "x.log")
     with pytest.raises(DataError, match="no such file"):
         load_table(tmp_path / "absent.csv")
 
