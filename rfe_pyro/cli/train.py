@@ -26,11 +26,11 @@ def _data_file(path: Path, split: str = "train") -> Path:
     """A data folder's ``split`` file (.parquet, .csv or a compressed .csv), or the file
     given."""
     if path.is_dir():
-        from rfe_pyro.data.csvfiles import COMPRESSIONS
+        from rfe_pyro.data.provenance import DATASET_FILES
 
-        for suffix in (".parquet", ".csv", *(f".csv{c}" for c in COMPRESSIONS)):
-            if (path / f"{split}{suffix}").exists():
-                return path / f"{split}{suffix}"
+        for name in DATASET_FILES[split]:
+            if (path / name).exists():
+                return path / name
         raise CLIError(f"{path}: no {split}.parquet or {split}.csv in this directory")
     return path
 

@@ -14,13 +14,17 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from rfe_pyro.data.csvfiles import COMPRESSIONS
 from rfe_pyro.data.outputs import file_record, final_path, sha256_file
 from rfe_pyro.data.validation import DataError
 
 __all__ = ["record_data", "resolve_data", "cpu_capability", "DATASET_FILES"]
 
-#: the files of a dataset folder, by role
-DATASET_FILES = {"train": ("train.parquet", "train.csv"), "test": ("test.parquet", "test.csv"),
+#: the files of a dataset folder, by role, in the order looked for (a split's CSV may be
+#: compressed: ``train.csv.gz``)
+DATASET_FILES = {**{split: (f"{split}.parquet", f"{split}.csv",
+                            *(f"{split}.csv{c}" for c in COMPRESSIONS))
+                    for split in ("train", "test")},
                  "meta": ("meta.json",)}
 
 

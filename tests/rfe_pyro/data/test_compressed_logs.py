@@ -143,3 +143,23 @@ def test_a_file_that_does_not_decompress_is_refused_in_one_line(tmp_path: Path,
         with pytest.raises(DataError, match=says) as err:
             read()
         assert "\n" not in str(err.value) and str(err.value).startswith(str(path))
+
+
+def test_a_dataset_folder_of_compressed_splits_is_recorded_and_scored(tmp_path: Path) -> None:
+    # rfe train finds train.csv.gz; the run then records the folder's test.csv.gz and meta
+    # (until the one home for the split's names, the test split was not recorded, and
+    # rfe evaluate said the run records no test data)
+    from rfe_pyro.cli.train import _data_file
+    from rfe_pyro.data.provenance import record_data
+
+    data = tmp_path / "data"
+    data.mkdir()
+    for split in ("train", "test"):
+        (data / f"{split}.csv.gz").write_bytes(gzip.compress(_csv_bytes()))
+    (data / "meta.json").write_text("{}")
+    train = _data_file(data)
+    assert train == data / "train.csv.gz"
+    files = record_data(train, tmp_path / "run")["files"]
+    assert Path(files["test"]["path"]).name == "test.csv.gz" and "meta" in files
+    (data / "train.parquet").write_bytes(b"")  # a Parquet split first, as ever
+    assert _data_file(data) == data / "train.parquet"
