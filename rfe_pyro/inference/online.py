@@ -35,6 +35,7 @@ from torch import nn
 
 from rfe_pyro.data.io import map_columns
 from rfe_pyro.data.logs import validated_chunk
+from rfe_pyro.data.row_keys import TrainingRows
 from rfe_pyro.data.state_range import StateRange
 from rfe_pyro.data.validation import (
     TIME_STEPS_MIN,
@@ -101,11 +102,15 @@ class OnlineEstimator:
     answered with NaN estimates and ``valid`` False, and the filters go on; so is a row
     without the ``wheel`` or ``run_id`` that names its filter, else refused); ``states``
     the run's training states (rows beyond them flagged); ``baseline`` the run's field
-    baseline, quoted by :meth:`warnings`. :meth:`from_run` fills them from a run folder."""
+    baseline, quoted by :meth:`warnings`; ``trained`` the run's training rows
+    (:func:`~rfe_pyro.inference.workflow.run_training_rows`), counted and warned of as
+    ``rfe estimate`` does (a score on them is no held-out figure). :meth:`from_run` fills
+    them from a run folder."""
 
     def __init__(self, model: nn.Module, guide: nn.Module, observe: tuple[str, ...],
                  config: EstimateConfig = EstimateConfig(), states: StateRange | None = None,
-                 baseline: dict | None = None, name: str = "the run") -> None:
+                 baseline: dict | None = None, name: str = "the run",
+                 trained: TrainingRows | None = None) -> None:
         if config.wheel_columns is not None:
             raise ValueError("OnlineEstimator takes rows in the schema, a row per wheel; give "
                              "each instant's wheels as rows (wheel_columns does not apply)")
@@ -113,6 +118,7 @@ class OnlineEstimator:
         guide.eval()
         self.model, self.guide, self.observe = model, guide, tuple(observe)
         self.config, self.states, self.baseline, self.name = config, states, baseline, name
+        self.trained = trained
         self._require = ("kappa", "alpha", "Fz", *self.observe)
         # what an estimate reads or writes (a logger's other channels cost time), and the
         # columns that name a filter's sequence
@@ -130,12 +136,19 @@ class OnlineEstimator:
     def from_run(cls, run: str | Path, config: EstimateConfig = EstimateConfig(),
                  ) -> OnlineEstimator:
         """The estimator of the run folder ``run`` (``rfe train``'s), with its training
-        states and field baseline."""
-        from rfe_pyro.inference.workflow import load_run, run_field_baseline, run_state_range
+        states, field baseline and training rows (where its training file is found
+        unchanged, as ``rfe estimate`` reads them)."""
+        from rfe_pyro.inference.workflow import (
+            load_run,
+            run_field_baseline,
+            run_state_range,
+            run_training_rows,
+        )
 
         loaded = load_run(run)
         est = cls(loaded.model, loaded.guide, tuple(loaded.config["model"]["observe"]),
-                  config, run_state_range(loaded), run_field_baseline(loaded), str(run))
+                  config, run_state_range(loaded), run_field_baseline(loaded), str(run),
+                  run_training_rows(loaded))
         est._of_run = True  # what it lacks, the run lacks (its warnings say so)
         return est
 
@@ -172,7 +185,7 @@ class OnlineEstimator:
                                                     dict(self._filters.pending))
         try:
             out = chunk_estimates(self.model, self.guide, chunk, self.observe, self._filters,
-                                  self.states, self.summary, self.config)
+                                  self.states, self.summary, self.config, self.trained)
         except DataError as exc:  # a sequence's time: the call named before the sequence
             if saved is not None:
                 self._filters.states, self._filters.pending = saved

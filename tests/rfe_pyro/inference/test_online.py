@@ -11,7 +11,7 @@ import pytest
 from rfe_pyro.data.validation import TIME_STEPS_MIN, DataError
 from rfe_pyro.inference.estimate import EstimateConfig, estimate_log
 from rfe_pyro.inference.online import OnlineEstimator
-from rfe_pyro.inference.workflow import load_run, run_state_range
+from rfe_pyro.inference.workflow import load_run, run_state_range, run_training_rows
 
 PER_SAMPLE = ("mu_mean", "mu_sd", "mu_q05", "mu_q50", "mu_q95", "excitation", "force_z")
 FUSED = ("mu_fused_mean", "mu_fused_sd", "mu_fused_q05", "mu_fused_q50", "mu_fused_q95")
@@ -275,3 +275,30 @@ def test_rows_without_a_reference_friction_are_answered_and_not_scored(small_run
     got = _streamed(est, holes)
     assert got.drop(columns="mu").equals(want.drop(columns="mu"))
     assert est.summary.to_dict()["rows_scored"] == holes["mu"].notna().sum() < len(holes)
+
+
+def test_a_stream_of_the_runs_training_rows_is_counted_and_warned_of_as_the_log(
+        small_run: Path, small_dataset: Path, stream, tmp_path) -> None:
+    # rfe estimate says when a log holds the run's training rows (a score on them is no
+    # held-out figure); the online estimator had not looked (stop 57 noted it), now it does
+    # as the whole log's estimate does, and a stream of held-out rows gets no such warning
+    train = pd.read_parquet(small_dataset / "train.parquet")
+    own = train[train["run_id"] == train["run_id"].iloc[0]]
+    own = own.sort_values(["t", "wheel"], kind="stable")
+    own = own[own["t"].isin(np.sort(own["t"].unique())[:30])].reset_index(drop=True)
+    est = OnlineEstimator.from_run(small_run)
+    assert est.trained is not None
+    _streamed(est, own, 5)
+    got = est.summary.to_dict()
+    run = load_run(small_run)
+    src = tmp_path / "own.parquet"
+    own.to_parquet(src)
+    want = estimate_log(run.model, run.guide, src, tmp_path / "est.parquet",
+                        tuple(run.config["model"]["observe"]), EstimateConfig(),
+                        states=run_state_range(run), trained=run_training_rows(run)).to_dict()
+    assert got["rows_training"] == want["rows_training"] == len(own)
+    assert "training_rows" in {w.kind for w in est.warnings()}
+    held_out = OnlineEstimator.from_run(small_run)
+    _streamed(held_out, stream, 5)
+    assert held_out.summary.to_dict()["rows_training"] == 0
+    assert "training_rows" not in {w.kind for w in held_out.warnings()}
