@@ -353,7 +353,7 @@ def load_table(path: str | Path, columns: Mapping[str, str] | None = None,
         if isinstance(exc, DataError):
             raise
         raise DataError(f"{source}: cannot read: {exc}") from None
-    declared = schema_units(df.attrs.get("csv", {}).get("units", {}), columns)
+    declared = schema_units(df.attrs.get("csv", {}).get("units", {}), columns, require)
     check_declared_units(declared, source, alpha_unit, time_unit)
     df = map_columns(df, columns, source)
     return validate_table(df, source, require=require, alpha_unit=alpha_unit,

@@ -103,7 +103,7 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
                 elif start == 0:
                     _check_not_wide(df, require, columns, path)
                 if start == 0:
-                    _check_units(fmt, plan, columns, path, alpha_unit, time_unit)
+                    _check_units(fmt, plan, columns, require, path, alpha_unit, time_unit)
                 raw = map_columns(df, columns, str(path)).reset_index(drop=True)
                 chunk = validated_chunk(raw, str(path), require, alpha_unit, numbers,
                                         skip_invalid, time_unit, fmt, named, mu_gaps)
@@ -116,15 +116,16 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
 
 
 def _check_units(fmt: CsvFormat | None, plan: WheelPlan | None,
-                 columns: Mapping[str, str] | None, path: Path, alpha_unit: str,
-                 time_unit: str) -> None:
+                 columns: Mapping[str, str] | None, require: tuple[str, ...], path: Path,
+                 alpha_unit: str, time_unit: str) -> None:
     """Refuse a log whose line of units, or a mapped column's name, disagrees with the units
     it is read in (:func:`~rfe_pyro.data.units_line.check_declared_units`), by the names its
     rows are read under (a quantity per wheel's: :func:`~rfe_pyro.data.units_line.melted_units`)."""
     units = dict(fmt.units) if fmt is not None else {}
     if plan is not None:
         units = melted_units(units, plan, str(path))
-    check_declared_units(schema_units(units, columns), str(path), alpha_unit, time_unit)
+    check_declared_units(schema_units(units, columns, require), str(path), alpha_unit,
+                         time_unit)
 
 
 def validated_chunk(raw: pd.DataFrame, source: str, require: tuple[str, ...],

@@ -5,21 +5,23 @@ The line is read past like the header's preamble (:class:`~rfe_pyro.data.csvfile
 ``units``); what it says of the schema's quantities must agree with how they are read: a
 time in ms with ``time_unit="ms"`` (``--time-unit ms``), a slip angle in degrees with
 ``alpha_unit="deg"`` (``--alpha-unit deg``), slip ratios and friction without a unit, forces
-in N. A column may name its unit instead (``Slip Angle [deg]``, mapped by ``columns``),
-judged alike. Where it disagrees, or names a unit none of these is, the log is refused in one line
-with the fix: the line is the logger's own word on its units, so a disagreement is a
-misread log, never a guess to override. A field left blank declares nothing.
+in N, an aligning moment in N·m. A column may name its unit instead (``Slip Angle [deg]``,
+mapped by ``columns``), judged alike. Where it disagrees, or names a unit none of these is,
+the log is refused in one line with the fix: the line is the logger's own word on its
+units, so a disagreement is a misread log, never a guess to override. A field left blank
+declares nothing.
 """
 
 from __future__ import annotations
 
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 from rfe_pyro.data.validation import DataError
 from rfe_pyro.data.wide import WheelPlan
 
-__all__ = ["UNIT_SPELLINGS", "schema_units", "melted_units", "check_declared_units"]
+__all__ = ["UNIT_SPELLINGS", "ALWAYS_JUDGED", "schema_units", "melted_units",
+           "check_declared_units"]
 
 _NONE = {"-": "1", "1": "1", "": "1", "ratio": "1", "%": "%"}
 #: the units each quantity may be declared in, by how loggers write them (matched in lower
@@ -32,11 +34,16 @@ UNIT_SPELLINGS: dict[str, dict[str, str]] = {
     "kappa": _NONE,
     "mu": _NONE,
     **{f: {"n": "N", "kn": "kN"} for f in ("Fz", "Fx", "Fy")},
+    "Mz": {**dict.fromkeys(("nm", "n·m", "n*m", "n.m", "n-m"), "N·m"),
+           **dict.fromkeys(("knm", "kn·m", "kn*m", "kn.m", "kn-m"), "kN·m")},
 }
+#: the quantities judged whether or not the model reads them: the fusion's time and the
+#: reference friction that labels or scores the rows
+ALWAYS_JUDGED = ("t", "mu")
 
 #: the units each quantity is read in, as the refusal of another names them
 _READ_IN = {"t": "s, ms, us", "alpha": "rad, deg", "kappa": "none: -", "mu": "none: -",
-            **{f: "N" for f in ("Fz", "Fx", "Fy")}}
+            **{f: "N" for f in ("Fz", "Fx", "Fy")}, "Mz": "N·m"}
 
 
 def _spelled(unit: str) -> str:
@@ -48,15 +55,19 @@ _NAMED_UNIT = re.compile(r"[\[(]([^\[\]()]+)[\])]\s*$")
 
 
 def schema_units(units: Mapping[str, str], columns: Mapping[str, str] | None,
-                 ) -> dict[str, tuple[str, str, bool]]:
+                 read: Sequence[str] | None = None) -> dict[str, tuple[str, str, bool]]:
     """The declared unit of each schema quantity the log has, as ``{quantity: (file column,
     unit as written, whether the line of units gives it)}``: ``units`` the line's fields by
     their column, ``columns`` the mapping schema name -> file column (a negated ``-SA`` is
     the column ``SA``). A column the line gives no unit, or a log without the line, may name
     its unit in brackets (``--columns alpha='Slip Angle [deg]'``); text there that is no unit
-    of the quantity is part of the name (``Fx (wheel 1)``), not judged."""
+    of the quantity is part of the name (``Fx (wheel 1)``), not judged. ``read``: the
+    quantities the model reads (None: all), judged beside :data:`ALWAYS_JUDGED` (an
+    aligning moment in kN·m matters only to a run that observes it)."""
     out = {}
     for quantity, spellings in UNIT_SPELLINGS.items():
+        if read is not None and quantity not in read and quantity not in ALWAYS_JUDGED:
+            continue
         column = (columns or {}).get(quantity, quantity)
         if column.startswith("-") and column not in units and column[1:] in units:
             column = column[1:]
@@ -102,6 +113,6 @@ def check_declared_units(declared: Mapping[str, tuple[str, str, bool]], source: 
         if unit == "%":
             raise DataError(f"{said}; {quantity} is read as a fraction: divide the column by "
                             "100 (and its unit)")
-        if unit == "kN":
-            raise DataError(f"{said}; forces are read in N: multiply the column by 1000 (and "
-                            "its unit)")
+        if unit in ("kN", "kN·m"):
+            raise DataError(f"{said}; forces are read in N and moments in N·m: multiply the "
+                            "column by 1000 (and its unit)")

@@ -93,7 +93,8 @@ def test_the_units_it_gives_are_read_so_with_the_options_that_name_them(
     (["s", "%", "rad", "N", "N", "N", ""], {},
      r"column 'kappa' in '%'; kappa is read as a fraction: divide the column by 100"),
     (["s", "-", "rad", "kN", "N", "N", ""], {},
-     r"column 'Fz' in 'kN'; forces are read in N: multiply the column by 1000"),
+     r"column 'Fz' in 'kN'; forces are read in N and moments in N·m: multiply the column "
+     r"by 1000"),
     (["s", "-", "rad", "N", "lbf", "N", ""], {},
      r"column 'Fx' in 'lbf', not a unit Fx is read in \(N\); fix that field"),
     (["s", "rad", "rad", "N", "N", "N", ""], {},
@@ -199,7 +200,8 @@ def test_a_mapped_column_that_names_its_unit_is_judged_alike(tmp_path: Path, rea
     own.rename(columns={"Fz (N)": "Fz (kN)"}).to_csv(path, index=False) if suffix == ".csv" \
         else own.rename(columns={"Fz (N)": "Fz (kN)"}).to_parquet(path)
     with pytest.raises(DataError, match=r"its column 'Fz \(kN\)' names its unit 'kN'; forces "
-                                        r"are read in N: multiply the column by 1000"):
+                                        r"are read in N and moments in N·m: multiply the "
+                                        r"column by 1000"):
         read(path, columns=kn, alpha_unit="deg")
 
 
@@ -246,3 +248,26 @@ def test_a_line_of_units_before_a_blank_line_is_read_past(tmp_path: Path) -> Non
     assert dict(sniff_csv(path).units)["alpha"] == "rad"
     for got, want in zip(_both(path), _both(plain), strict=True):
         pd.testing.assert_frame_equal(got, want)
+
+
+def test_an_aligning_moments_unit_is_judged_where_the_model_reads_it(tmp_path: Path) -> None:
+    df = _frame().assign(Mz=lambda d: -0.02 * d["Fy"])
+    path = _write(tmp_path / "log.csv", df, ["s", "-", "rad", "N", "N", "N", "", "kNm"])
+    load_table(path, require=REQUIRE)  # a run of Fx, Fy: its Mz's unit is not its concern
+    list(iter_log_chunks(path, 7, REQUIRE))
+    with_mz = (*REQUIRE, "Mz")
+    for read in (lambda: load_table(path, require=with_mz),
+                 lambda: list(iter_log_chunks(path, 7, with_mz))):
+        with pytest.raises(DataError, match=r"column 'Mz' in 'kNm'; forces are read in N and "
+                                            r"moments in N·m: multiply the column by 1000"):
+            read()
+    for unit in ("Nm", "N·m", "[N*m]"):
+        _write(path, df, ["s", "-", "rad", "N", "N", "N", "", unit])
+        load_table(path, require=with_mz)
+    _write(path, df, ["s", "-", "rad", "N", "N", "N", "", "ft-lb"])
+    with pytest.raises(DataError, match=r"column 'Mz' in 'ft-lb', not a unit Mz is read in "
+                                        r"\(N·m\)"):
+        load_table(path, require=with_mz)
+    _write(path, df, ["ms", "-", "rad", "N", "N", "N", "", "Nm"])  # t: judged for any run
+    with pytest.raises(DataError, match=r"--time-unit ms"):
+        load_table(path, require=("kappa",))
