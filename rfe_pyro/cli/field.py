@@ -182,12 +182,12 @@ def _check_summary_target(summary: Path, logs: list[Path], jobs: list[tuple[Path
 def _expand_logs(paths: list[Path]) -> list[Path]:
     """The logs of --data: each file as given, each folder's .parquet and .csv files
     (compressed ones too: ``log.csv.gz``) in name order (not its subfolders')."""
-    from rfe_pyro.data.io import OTHER_FORMATS, UNREAD_COMPRESSIONS
+    from rfe_pyro.data.io import OTHER_FORMATS, UNREAD_COMPRESSIONS, is_log_name
 
     logs: list[Path] = []
     for p in paths:
         if p.is_dir():
-            found = sorted(f for f in p.iterdir() if f.is_file() and _is_log_name(f))
+            found = sorted(f for f in p.iterdir() if f.is_file() and is_log_name(f))
             if not found:
                 packed = sorted(f.name for f in p.iterdir() if f.is_file()
                                 and f.suffix.lower() in UNREAD_COMPRESSIONS)
@@ -206,18 +206,6 @@ def _expand_logs(paths: list[Path]) -> list[Path]:
             raise CLIError(f"--data {p}: no such file or folder (a .parquet or .csv log, or "
                            "a folder of them)")
     return logs
-
-
-def _is_log_name(path: Path) -> bool:
-    """Whether a folder's file is named as a log (:func:`~rfe_pyro.data.io.log_format`)."""
-    from rfe_pyro.data.io import log_format
-    from rfe_pyro.data.validation import DataError
-
-    try:
-        log_format(path)
-    except DataError:
-        return False
-    return True
 
 
 def _single_target(log: Path, out: Path, force: bool) -> Path:

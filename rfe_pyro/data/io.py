@@ -45,7 +45,8 @@ from rfe_pyro.data.validation import (
 
 __all__ = ["REQUIRED", "OPTIONAL_NUMERIC", "load_table", "validate_table", "value_faults",
            "map_columns", "parse_column_map", "index_as_columns", "times_as_seconds",
-           "format_error", "log_format", "log_stem", "UNREAD_COMPRESSIONS", "OTHER_FORMATS"]
+           "format_error", "is_log_name", "log_format", "log_stem", "UNREAD_COMPRESSIONS",
+           "OTHER_FORMATS"]
 
 
 def map_columns(df: pd.DataFrame, columns: Mapping[str, str] | None,
@@ -121,24 +122,32 @@ def format_error(source: str, suffix: str) -> DataError:
                      f"compressed .csv: {', '.join('.csv' + c for c in COMPRESSIONS)})")
 
 
+def _last_suffixes(path: str | Path) -> tuple[str, str]:
+    """The name's last suffix and the one before it, in lower case ("" where none)."""
+    suffixes = [x.lower() for x in Path(path).suffixes]
+    return (suffixes[-1] if suffixes else "", suffixes[-2] if len(suffixes) > 1 else "")
+
+
+def is_log_name(path: str | Path) -> bool:
+    """Whether ``path`` is named as a log that is read (:func:`log_format`'s rule, by the name
+    alone: a folder's other files are passed over unopened)."""
+    last, inner = _last_suffixes(path)
+    return last in (".parquet", *CSV_SUFFIXES) or (last in COMPRESSIONS
+                                                  and inner not in (".parquet", ".tar"))
+
+
 def log_format(path: str | Path) -> str:
     """"parquet" or "csv", the format of the log at ``path`` by its name: ``.parquet``;
     ``.csv`` or ``.txt``, or a CSV compressed (``log.csv.gz``; any name before a
     compression's suffix but a Parquet file's or a tar archive's, which are refused)."""
-    suffixes = [x.lower() for x in Path(path).suffixes]
-    last = suffixes[-1] if suffixes else ""
-    if last == ".parquet":
-        return "parquet"
-    if last in CSV_SUFFIXES:
-        return "csv"
-    if last in COMPRESSIONS:
-        inner = suffixes[-2] if len(suffixes) > 1 else ""
-        if inner == ".parquet":
-            raise DataError(f"{path}: a Parquet file compressed again ({last}); decompress "
-                            "it and give the .parquet (Parquet compresses its own columns)")
-        if inner == ".tar":
-            raise DataError(f"{path}: a tar archive; extract the log from it and give that")
-        return "csv"
+    last, inner = _last_suffixes(path)
+    if is_log_name(path):
+        return "parquet" if last == ".parquet" else "csv"
+    if last in COMPRESSIONS and inner == ".parquet":
+        raise DataError(f"{path}: a Parquet file compressed again ({last}); decompress "
+                        "it and give the .parquet (Parquet compresses its own columns)")
+    if last in COMPRESSIONS:  # a tar archive
+        raise DataError(f"{path}: a tar archive; extract the log from it and give that")
     if Path(path).is_file() and _head(path).startswith(b"MDF     "):  # MDF 3's .dat, too
         last = ".mdf"
     raise format_error(str(path), last)

@@ -18,7 +18,7 @@ import pandas as pd
 import pytest
 
 from rfe_pyro.data.csvfiles import CsvFormat, sniff_csv
-from rfe_pyro.data.io import load_table, log_format, log_stem
+from rfe_pyro.data.io import is_log_name, load_table, log_format, log_stem
 from rfe_pyro.data.logs import iter_log_chunks
 from rfe_pyro.data.validation import DataError
 
@@ -75,6 +75,9 @@ def test_a_compressed_csv_reads_as_the_plain_one(tmp_path: Path, suffix: str,
 def test_names_of_logs_and_their_outputs() -> None:
     assert [log_format(n) for n in ("a.parquet", "a.csv", "a.TXT", "a.csv.gz", "a.zip",
                                     "a.b.csv.xz")] == ["parquet"] + ["csv"] * 5
+    names = ("a.parquet", "a.csv", "a.TXT", "a.csv.gz", "a.zip", "a.parquet.gz", "a.tar.gz",
+             "a.csv.zst", "a.mf4", "a.dat")
+    assert [is_log_name(n) for n in names] == [True] * 5 + [False] * 5
     assert [log_stem(n) for n in ("run3.csv.gz", "run3.csv", "run3.parquet", "run3.zip",
                                   "run.3.CSV.BZ2", ".gz")] == [
         "run3", "run3", "run3", "run3", "run.3", ".gz"]
