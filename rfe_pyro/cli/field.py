@@ -644,7 +644,7 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
     import pandas as pd
     from tqdm.auto import tqdm
 
-    from rfe_pyro.data.io import load_table, parse_column_map
+    from rfe_pyro.data.io import parse_column_map
     from rfe_pyro.data.jsonio import json_dumps
     from rfe_pyro.data.logs import iter_log_chunks
     from rfe_pyro.data.provenance import resolve_data
@@ -665,7 +665,7 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
         validation_log,
     )
     from rfe_pyro.inference.log_warnings import unmapped_warning
-    from rfe_pyro.inference.workflow import load_run
+    from rfe_pyro.inference.workflow import load_run, training_table
 
     use_threads(1)
     if args.out.suffix.lower() != ".json":
@@ -696,8 +696,7 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
             raise CLIError(f"{args.run}: the run's training file is not found; pass --data "
                            "with a log (with mu) that the run was not trained on")
         # the run's names and units, and --time-unit (rfe train does not read t)
-        df = load_table(train, run.config["data"].get("columns"), (*require, "run_id"),
-                        run.config["data"].get("alpha_unit", "rad"), args.time_unit)
+        df = training_table(train, run.config["data"], (*require, "run_id"), args.time_unit)
         try:
             df = validation_log(df, run.config["train"])
         except ValueError as exc:

@@ -86,9 +86,11 @@ def _cmd_train(args: argparse.Namespace) -> None:
     from models import DECODERS
     from rfe_pyro.data.io import load_table, parse_column_map
     from rfe_pyro.data.outputs import check_target
+    from rfe_pyro.data.tensors import TireData
     from rfe_pyro.data.training_checks import training_warnings
     from rfe_pyro.data.validation import unmapped_look_alikes
     from rfe_pyro.inference.recipes import RECIPES
+    from rfe_pyro.inference.svi import check_labels
     from rfe_pyro.inference.workflow import resume_run, train_run
     from rfe_pyro.physics.tir import default_tire_path, read_tir
 
@@ -115,12 +117,17 @@ def _cmd_train(args: argparse.Namespace) -> None:
                 "start from --recipe paper)" if args.recipe != "paper" else "")
         raise CLIError(f"rfe train: {exc}{hint}") from None
     require = ("kappa", "alpha", "Fz", *mspec.observe, "mu")
-    df = load_table(src, columns=columns, require=require, alpha_unit=args.alpha_unit)
+    df = load_table(src, columns=columns, require=require, alpha_unit=args.alpha_unit,
+                    mu_gaps=True)
     if alike := unmapped_look_alikes(df.columns, ("run_id",)):
         # the runs are what validation holds out: without them the fit cannot start
         raise CLIError(f"{src}: has no run_id column, but {alike['run_id']!r} looks like one; "
                        f"map it with --columns run_id={alike['run_id']} (validation holds out "
                        "whole runs)")
+    try:  # too few labels in one line, before the warnings about them
+        check_labels(TireData.from_frame(df, mspec.observe), tcfg)
+    except ValueError as exc:
+        raise CLIError(f"rfe train: {src}: {exc}") from None
     for line in training_warnings(df, mspec.observe):  # before the long work, to stop it
         print(f"warning: {line}", file=sys.stderr)
     needs_tire = "tire" in DECODERS.entry(mspec.decoder).parameters()
@@ -168,7 +175,8 @@ def print_trained(run, out: Path) -> None:
     # history's seconds count the whole fit; the first phase's are what the refit leaves
     first_s = h["seconds"] - refit.get("seconds", 0.0)
     print(f"trained {m['decoder']} decoder, {m['prior']} prior, {m['likelihood']} "
-          f"likelihood, {g['guide']} guide on {run.config['data']['rows']:,} rows: "
+          f"likelihood, {g['guide']} guide on {run.config['data']['rows']:,} rows"
+          f"{_unlabelled_clause(run.config['data'])}: "
           f"{h['steps_run']} steps in {first_s:.0f} s, best validation -ELBO "
           f"{best:.3f} nats/row at step {h['best_step']}"
           f"{' (early stop)' if h['stopped_early'] else ''}")
@@ -210,6 +218,12 @@ def print_trained(run, out: Path) -> None:
     _warn_unconverged("the guide's refit ", "its validation", "give it more steps "
                       "(--guide-steps)", refit.get("convergence", {}))
     print(f"wrote {out}")
+
+
+def _unlabelled_clause(data: dict) -> str:
+    """" (N without mu: unlabelled)" where the training table had rows without ``mu``."""
+    n = data.get("rows_without_mu", 0)
+    return f" ({n:,} without mu: unlabelled)" if n else ""
 
 
 def _print_baseline(base: dict) -> None:
@@ -274,7 +288,8 @@ def add_train(sub) -> None:
     tr.add_argument("--tire", type=Path, help="initial .tir for the mf and hybrid decoders "
                     f"(default: the shipped sample tire, {default_tire_path().name})")
     tr.add_argument("--labelled-fraction", type=finite,
-                    help="share of training rows with the informative prior N(mu_GT, sigma^2)"
+                    help="share of the training rows with mu that get the informative prior "
+                    "N(mu_GT, sigma^2) (a row without mu is unlabelled)"
                     + _recipes_say(lambda m, g, t: t.labelled_fraction))
     tr.add_argument("--observe", default="Fx,Fy", help="observed forces: Fx,Fy or Fx,Fy,Mz")
     tr.add_argument("--hidden", type=int, nargs="+", metavar="N",

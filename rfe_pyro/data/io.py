@@ -338,7 +338,7 @@ def validate_table(df: pd.DataFrame, source: str, require: Sequence[str] = REQUI
 
 def load_table(path: str | Path, columns: Mapping[str, str] | None = None,
                require: Sequence[str] = REQUIRED, alpha_unit: str = "rad",
-               time_unit: str = "s") -> pd.DataFrame:
+               time_unit: str = "s", mu_gaps: bool = False) -> pd.DataFrame:
     """Read a Parquet or CSV file into the schema, renaming ``columns`` (schema -> file);
     a CSV in its own encoding, separator and decimal mark
     (:func:`~rfe_pyro.data.csvfiles.sniff_csv`), compressed or not (:func:`log_format`),
@@ -366,4 +366,4 @@ def load_table(path: str | Path, columns: Mapping[str, str] | None = None,
     check_declared_units(declared, source, alpha_unit, time_unit)
     df = map_columns(df, columns, source)
     return validate_table(df, source, require=require, alpha_unit=alpha_unit,
-                          time_unit=time_unit)
+                          time_unit=time_unit, mu_gaps=mu_gaps)

@@ -12,7 +12,8 @@ from torch import Tensor
 
 from rfe_pyro.data.schema import STATE_COLUMNS
 
-__all__ = ["TireData", "CHUNK_BYTES", "rows_per_chunk", "run_codes", "frame_tensors"]
+__all__ = ["TireData", "CHUNK_BYTES", "rows_per_chunk", "run_codes", "frame_tensors",
+           "held_out_runs"]
 
 #: the largest temporary a chunked read-out builds, in bytes. Temporaries that fit a core's
 #: cache stay in the allocator's heap and the cache; larger ones are mapped and unmapped by
@@ -76,24 +77,41 @@ class TireData:
         return TireData(self.inputs[idx], self.obs[idx], self.mu[idx], self.run_id[idx],
                         self.observe, None if self.maneuver is None else self.maneuver[idx])
 
-    def split_runs(self, fraction: float, seed: int = 0) -> tuple[TireData, TireData]:
-        """Hold out whole runs (about ``fraction`` of them) for validation."""
-        if not 0 < fraction < 1:
-            raise ValueError("validation fraction must be in (0, 1)")
-        runs = torch.unique(self.run_id)
-        g = torch.Generator().manual_seed(seed)
-        n_val = max(1, round(fraction * len(runs)))
-        if len(runs) < 2:
-            what = ("has no run_id column" if bool((runs < 0).all())
-                    else f"holds one run (run_id {int(runs[0])})")
-            raise ValueError(f"need at least two runs to hold one out for validation, but the "
-                             f"table {what}: give each recorded run its own run_id "
-                             "(validation holds out whole runs, so that no run is both "
-                             "fitted and scored)")
-        val_runs = runs[torch.randperm(len(runs), generator=g)[:n_val]]
-        is_val = torch.isin(self.run_id, val_runs)
+    def split_runs(self, fraction: float, seed: int = 0, labelled: bool = False,
+                   ) -> tuple[TireData, TireData]:
+        """Hold out whole runs (about ``fraction`` of them) for validation; with
+        ``labelled``, of the runs with ``mu`` on some row (see :func:`held_out_runs`)."""
+        is_val = torch.isin(self.run_id, held_out_runs(self.run_id, fraction, seed,
+                                                       self.mu if labelled else None))
         return self.subset(torch.nonzero(~is_val).flatten()), self.subset(
             torch.nonzero(is_val).flatten())
+
+
+def held_out_runs(run_id: Tensor, fraction: float, seed: int, mu: Tensor | None = None,
+                  ) -> Tensor:
+    """The runs a training holds out for validation: about ``fraction`` of them, drawn with
+    ``seed``. Given ``mu`` (NaN where a row has no label), of the runs with a label on some
+    row: validation scores the fit against the friction, so a run without any is always
+    trained on (with labels on every run, the same runs as without ``mu``). Raises
+    ValueError where fewer than two runs can be drawn from."""
+    if not 0 < fraction < 1:
+        raise ValueError("validation fraction must be in (0, 1)")
+    runs = torch.unique(run_id if mu is None else run_id[torch.isfinite(mu)])
+    if len(runs) < 2 and mu is not None and len(torch.unique(run_id)) >= 2:
+        raise ValueError(f"friction labels (mu) on {len(runs)} of "
+                         f"{len(torch.unique(run_id))} runs: training needs them on at least "
+                         "two, one to learn from and one held out to validate the fit (a row "
+                         "without mu is an unlabelled row)")
+    if len(runs) < 2:
+        what = ("has no run_id column" if bool((runs < 0).all())
+                else f"holds one run (run_id {int(runs[0])})")
+        raise ValueError(f"need at least two runs to hold one out for validation, but the "
+                         f"table {what}: give each recorded run its own run_id "
+                         "(validation holds out whole runs, so that no run is both "
+                         "fitted and scored)")
+    g = torch.Generator().manual_seed(seed)
+    n_val = max(1, round(fraction * len(runs)))
+    return runs[torch.randperm(len(runs), generator=g)[:n_val]]
 
 
 def _maneuver_codes(names: pd.Series) -> Tensor:

@@ -38,8 +38,8 @@ def training_warnings(df: pd.DataFrame, observe: Sequence[str]) -> list[str]:
                    "a buffer twice? Each repeat counts its sample's evidence twice, and "
                    "validation may score copies of fitted rows; drop them "
                    "(pandas: df.drop_duplicates())")
-    mu = df["mu"]
-    if (span := round(float(mu.max() - mu.min()), 9)) < LABEL_SPAN_MIN:  # 0.9 - 0.8 is 0.1
+    mu = df["mu"].dropna()  # a row without mu is an unlabelled row: no label to judge
+    if len(mu) and (span := round(float(mu.max() - mu.min()), 9)) < LABEL_SPAN_MIN:  # 0.9-0.8
         labels = (f"the labels' friction spans {mu.min():g} to {mu.max():g} only (less than "
                   f"{LABEL_SPAN_MIN:g})" if span > 0
                   else f"every label is friction {mu.iloc[0]:g}")

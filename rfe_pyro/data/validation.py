@@ -224,8 +224,9 @@ def _not_a_number_hint(column: str, value: object) -> str:
     """What a text value that is not a number looks like, with the fix ("" for none); a
     missing friction, what needs it on every row."""
     if column == "mu" and isinstance(value, float) and math.isnan(value):
-        return ("; training, evaluating and fitting the fusion need the friction on every row "
-                "(rfe estimate reads a log with gaps in mu and scores the rows that have it)")
+        return ("; evaluating and fitting the fusion need the friction on every row (rfe "
+                "train reads a row without mu as an unlabelled row, rfe estimate as a row it "
+                "estimates and does not score)")
     if not isinstance(value, str):
         return ""
     if DECIMAL_COMMA.match(value):
@@ -266,7 +267,7 @@ def check_gaps(df: pd.DataFrame, column: str, source: str,
             what = "is not a finite number" if fault.startswith("not") else fault
             raise ValueFault(f"{_where(source, row_number(rows, int(idx[0])), column)}: value "
                              f"{v!r} {what}{_not_a_number_hint(column, v)}; a missing value is "
-                             "a row without one, which is estimated and not scored")
+                             "a row without one (an empty field or NaN)")
 
 
 def gap_faults(df: pd.DataFrame, column: str) -> dict[str, np.ndarray]:

@@ -81,8 +81,22 @@ def run_data(run: LoadedRun, data: str | Path | None = None, columns: dict | Non
 
     files = {r: record(r, p) for r, p in paths.items() if p}
     folder = paths["test"].parent if meta is not None else None
-    return RunData(load(paths["test"]), load(paths["train"]) if paths.get("train") else None,
-                   meta, folder, files)
+    return RunData(load(paths["test"]), _labelled_train(paths.get("train"), columns, require,
+                                                        unit), meta, folder, files)
+
+
+def _labelled_train(path: Path | None, columns: dict | None, require: tuple[str, ...],
+                    unit: str) -> pd.DataFrame | None:
+    """The training split's rows that have ``mu``, what is scored on it (a training table
+    may have rows without: unlabelled rows); None without the file or such rows."""
+    from rfe_pyro.data.io import load_table
+
+    if path is None:
+        return None
+    df = load_table(path, columns, require, unit, mu_gaps="mu" in require)
+    if "mu" in df.columns and df["mu"].isna().any():
+        df = df[df["mu"].notna()].reset_index(drop=True)
+    return df if len(df) else None
 
 
 def evaluate_run(run_dir: str | Path, data: RunData, config=None,

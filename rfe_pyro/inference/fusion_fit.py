@@ -30,7 +30,7 @@ import pandas as pd
 import torch
 from torch import nn
 
-from rfe_pyro.data.tensors import run_codes
+from rfe_pyro.data.tensors import held_out_runs, run_codes
 from rfe_pyro.data.validation import (
     DataError,
     check_time_order,
@@ -157,13 +157,12 @@ def validation_log(train: pd.DataFrame, config: dict) -> pd.DataFrame:
                          "cannot be told; give a log with the true mu that it was not "
                          "trained on")
     codes = run_codes(train["run_id"])  # as TireData.from_frame gives them to the split
-    run_id = torch.as_tensor(codes)
-    runs = torch.unique(run_id)
-    if len(runs) < 2:
+    if len(np.unique(codes)) < 2:
         raise ValueError("the training data has one run; give a validation log")
-    g = torch.Generator().manual_seed(int(config["seed"]))
-    n_val = max(1, round(frac * len(runs)))
-    val_runs = runs[torch.randperm(len(runs), generator=g)[:n_val]].numpy()
+    # the fit's rule: with labelled rows, the runs held out are runs with labels
+    mu = (torch.tensor(train["mu"].to_numpy(np.float64))
+          if float(config.get("labelled_fraction", 0.0)) > 0 and "mu" in train else None)
+    val_runs = held_out_runs(torch.as_tensor(codes), frac, int(config["seed"]), mu).numpy()
     return train[np.isin(codes, val_runs)].reset_index(drop=True)
 
 

@@ -27,7 +27,7 @@ import torch
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from rfe_pyro.data.tensors import TireData
+from rfe_pyro.data.tensors import TireData, held_out_runs
 from rfe_pyro.inference.batches import Minibatches, joint_parameters, label_rows
 from rfe_pyro.inference.checkpoint import FitState, restore_checkpoint, save_checkpoint
 from rfe_pyro.inference.convergence import (
@@ -55,7 +55,7 @@ from rfe_pyro.inference.train_config import GUIDE_REFITS, TrainConfig, TrainingE
 # TrainConfig, FitResult and TrainingError are fit's own signature and result: importable
 # from here, their homes being train_config and convergence
 __all__ = ["TrainConfig", "FitResult", "TrainingError", "fit", "recalibrate_prior",
-           "training_split", "split_and_label", "check_prior_calibration"]
+           "training_split", "split_and_label", "check_labels", "check_prior_calibration"]
 
 
 def _check_val(st: FitState, v: float, step: int, config: TrainConfig, model, guide) -> bool:
@@ -70,13 +70,28 @@ def _check_val(st: FitState, v: float, step: int, config: TrainConfig, model, gu
     return stop
 
 
+def check_labels(data: TireData, config: TrainConfig, held_out: bool = True) -> None:
+    """Refuse, before any work, a table whose labels ``config`` cannot train on: none with
+    ``labelled_fraction > 0``, or (``held_out``: validation runs drawn from ``data``) too few
+    runs with labels to hold one out (:func:`~rfe_pyro.data.tensors.held_out_runs`)."""
+    labelled = config.labelled_fraction > 0
+    if labelled and not torch.isfinite(data.mu).any():
+        raise ValueError("no training row has its friction mu (labelled_fraction > 0 needs "
+                         "ground truth on part of the rows: the labelled rows give the latent "
+                         "its meaning; a row without mu is an unlabelled row)")
+    if held_out and config.val_fraction > 0:
+        held_out_runs(data.run_id, config.val_fraction, config.seed,
+                      data.mu if labelled else None)
+
+
 def split_and_label(data: TireData, val: TireData | None, config: TrainConfig,
                     ) -> tuple[TireData, TireData | None, Tensor]:
     """Hold out validation runs (at most ``val_rows`` rows) and label a fraction of the rest."""
-    if config.labelled_fraction > 0 and not torch.isfinite(data.mu).any():
-        raise ValueError("labelled_fraction > 0 needs ground-truth mu in the training data")
+    check_labels(data, config, held_out=val is None)
     if val is None and config.val_fraction > 0:
-        data, val = data.split_runs(config.val_fraction, seed=config.seed)
+        # validation scores the fit against the friction: runs with labels are held out
+        data, val = data.split_runs(config.val_fraction, seed=config.seed,
+                                    labelled=config.labelled_fraction > 0)
     if val is not None and len(val) > config.val_rows:
         g = torch.Generator().manual_seed(config.seed + 1)
         val = val.subset(torch.randperm(len(val), generator=g)[: config.val_rows])

@@ -29,7 +29,7 @@ from rfe_pyro.physics.tir import TireParams, parse_tir
 from rfe_pyro.plots import plot_loss
 
 __all__ = ["build_modules", "train_run", "resume_run", "checkpoint_dir", "load_run",
-           "run_state_range", "run_field_baseline", "training_file"]
+           "training_table", "run_state_range", "run_field_baseline", "training_file"]
 
 
 def build_modules(config: dict, run_dir: Path | None = None, tire: TireParams | None = None):
@@ -86,11 +86,12 @@ def train_run(train: pd.DataFrame, out_dir: str | Path, model_spec: ModelSpec = 
     from rfe_pyro.data.provenance import cpu_capability, record_data
     from rfe_pyro.inference.checkpoint import load_checkpoint
     from rfe_pyro.inference.prior_fit import check_maneuvers
-    from rfe_pyro.inference.svi import check_prior_calibration
+    from rfe_pyro.inference.svi import check_labels, check_prior_calibration
 
     out_dir = Path(out_dir)
     check_target(out_dir, "run", force)
     data = TireData.from_frame(train, model_spec.observe)
+    check_labels(data, config)  # before anything is written
     info = dict(data_info or {})
     if data_file is not None:
         info.update(record_data(data_file, out_dir))
@@ -98,7 +99,8 @@ def train_run(train: pd.DataFrame, out_dir: str | Path, model_spec: ModelSpec = 
         "model": dataclasses.asdict(model_spec), "guide": dataclasses.asdict(guide_spec),
         "train": dataclasses.asdict(config), "baseline": baseline,
         # the box of states the guide is checked over: what rfe estimate flags rows beyond
-        "data": {"rows": len(data), **info, "states": StateRange.of_frame(train).to_dict()},
+        "data": {"rows": len(data), **_unlabelled(data), **info,
+                 "states": StateRange.of_frame(train).to_dict()},
         "tire": None if tire is None else {"file": Path(tire.source).name,
                                            "sha256": tire.sha256},
         "versions": {"rfe_pyro": __version__, "torch": torch.__version__,
@@ -146,6 +148,12 @@ def train_run(train: pd.DataFrame, out_dir: str | Path, model_spec: ModelSpec = 
     return load_run(out_dir)
 
 
+def _unlabelled(data: TireData) -> dict[str, int]:
+    """The training rows without ``mu`` (unlabelled rows: their ELBO only), where any."""
+    n = int((~torch.isfinite(data.mu)).sum())
+    return {"rows_without_mu": n} if n else {}
+
+
 def _field_baseline(model, guide, train: pd.DataFrame, config: dict,
                     observe: tuple[str, ...]) -> dict | None:
     """The field checks' shares on the runs the training held out (what ``rfe estimate``
@@ -167,7 +175,6 @@ def resume_run(out_dir: str | Path, train: pd.DataFrame | None = None,
     only when the run was not trained from a file; ``workers`` as in :func:`train_run`."""
     import json
 
-    from rfe_pyro.data.io import load_table
     from rfe_pyro.data.provenance import resolve_data
     from rfe_pyro.inference.runs import CheckpointError
     from rfe_pyro.physics.tir import read_tir
@@ -188,9 +195,7 @@ def resume_run(out_dir: str | Path, train: pd.DataFrame | None = None,
         if src is None:
             raise CheckpointError(f"{out_dir}: the run was trained on a table, not a file; "
                                   "pass the same table to resume_run")
-        train = load_table(src, cfg["data"].get("columns"),
-                           ("kappa", "alpha", "Fz", *mspec.observe, "mu"),
-                           cfg["data"].get("alpha_unit", "rad"))
+        train = training_table(src, cfg["data"], ("kappa", "alpha", "Fz", *mspec.observe, "mu"))
     tire = read_tir(saved["tire_path"]) if saved.get("tire_path") else None
     keep = {k: cfg["data"][k] for k in ("columns", "alpha_unit") if k in cfg["data"]}
     return train_run(train, out_dir, mspec, guide_spec_from_dict(cfg["guide"]),
@@ -202,6 +207,16 @@ def resume_run(out_dir: str | Path, train: pd.DataFrame | None = None,
 def load_run(run_dir: str | Path) -> LoadedRun:
     """Reload a run written by :func:`train_run`, verified against its manifest."""
     return read_run(run_dir, build_modules)
+
+
+def training_table(src: str | Path, data: dict, require: tuple[str, ...],
+                   time_unit: str = "s") -> pd.DataFrame:
+    """A run's training file read as ``rfe train`` read it: ``data`` (its config's ``data``)
+    gives the column map and slip-angle unit; a row without ``mu`` is an unlabelled row."""
+    from rfe_pyro.data.io import load_table
+
+    return load_table(src, data.get("columns"), require, data.get("alpha_unit", "rad"),
+                      time_unit, mu_gaps=True)
 
 
 def training_file(run: LoadedRun) -> Path | None:
@@ -221,14 +236,13 @@ def run_training_rows(run: LoadedRun, train: pd.DataFrame | None = None
     """The rows ``run`` was trained on (:class:`~rfe_pyro.data.row_keys.TrainingRows` over
     the slips, load and observed forces), from ``train`` when given (its training table,
     loaded already) or its training file when found unchanged; None when neither is there."""
-    from rfe_pyro.data.io import load_table
 
     data = run.config["data"]
     cols = ("kappa", "alpha", "Fz", *run.config["model"]["observe"])
     if train is None:
         if (src := training_file(run)) is None:
             return None
-        train = load_table(src, data.get("columns"), cols, data.get("alpha_unit", "rad"))
+        train = training_table(src, data, cols)
     return TrainingRows.of_frame(train, cols)
 
 
@@ -236,15 +250,13 @@ def run_state_range(run: LoadedRun) -> StateRange | None:
     """The states ``run`` was trained on: as it records them (``config.json``'s
     ``data.states``, since stop 49) or, for an older run, from its training file when that is
     found unchanged; None when neither is there."""
-    from rfe_pyro.data.io import load_table
 
     data = run.config["data"]
     if "states" in data:
         return StateRange.from_dict(data["states"])
     if (src := training_file(run)) is None:
         return None
-    return StateRange.of_frame(load_table(src, data.get("columns"), ("kappa", "alpha", "Fz"),
-                                          data.get("alpha_unit", "rad")))
+    return StateRange.of_frame(training_table(src, data, ("kappa", "alpha", "Fz")))
 
 
 def run_field_baseline(run: LoadedRun) -> dict | None:
@@ -253,13 +265,11 @@ def run_field_baseline(run: LoadedRun) -> dict | None:
     (``field_baseline``, since stop 52) or, for an older run, measured now on the validation
     runs of its training file when that is found unchanged (the same split and read-out, so
     the same figure; nothing is written into the run); None when neither is there."""
-    from rfe_pyro.data.io import load_table
 
     if "field_baseline" in run.history:
         return run.history["field_baseline"]
     if (src := training_file(run)) is None:
         return None
     data, observe = run.config["data"], tuple(run.config["model"]["observe"])
-    train = load_table(src, data.get("columns"), ("kappa", "alpha", "Fz", *observe),
-                       data.get("alpha_unit", "rad"))
+    train = training_table(src, data, ("kappa", "alpha", "Fz", *observe))
     return _field_baseline(run.model, run.guide, train, run.config["train"], observe)

@@ -802,7 +802,10 @@ def test_rows_without_a_reference_friction_are_estimated_and_not_scored(
     assert s["rows"] == len(rows) and s["rows_scored"] == known.sum()
     mae = np.abs(a["mu_mean"] - a["mu"])[known].mean()
     assert s["mae"] == pytest.approx(mae, rel=1e-12)
-    # a log to train on still needs its friction on every row
-    assert main(["train", str(holes), "--out", str(tmp_path / "run"), "--steps", "5"]) == 2
+    # a log to evaluate on still needs its friction on every row (rfe train reads gaps as
+    # unlabelled rows: tests/rfe_pyro/cli/test_cli_train.py)
+    assert main(["evaluate", str(small_run), "--data", str(holes), "--out",
+                 str(tmp_path / "ev")]) == 2
     err = capsys.readouterr().err
-    assert "column 'mu': value nan is not a finite number; training, evaluating" in err
+    assert "column 'mu': value nan is not a finite number; evaluating and fitting" in err
+    assert not (tmp_path / "ev").exists()

@@ -44,6 +44,12 @@ def test_labels_of_one_road_warn_and_of_several_do_not(train: pd.DataFrame) -> N
     assert "spans 0.8 to 0.85 only" in line
     wide = train.assign(mu=0.8 + LABEL_SPAN_MIN * (train.index % 2))
     assert training_warnings(wide, OBSERVE) == []
+    # rows without mu are unlabelled rows: the labels judged are the others'
+    labelled = (train["run_id"] % 2 == 1).to_numpy()
+    one_road = train.assign(mu=[0.8 if keep else float("nan") for keep in labelled])
+    (line,) = training_warnings(one_road, OBSERVE)
+    assert line.startswith("every label is friction 0.8: ")
+    assert training_warnings(wide.assign(mu=wide["mu"].where(labelled)), OBSERVE) == []
 
 
 def test_rfe_train_says_so_before_it_trains(train: pd.DataFrame, tmp_path: Path,
