@@ -27,8 +27,6 @@ from rfe_pyro.cli.common import (
 
 __all__ = ["add_estimate", "add_export", "add_fusion_fit"]
 
-#: the file suffixes of a log (and of an estimate's output)
-_LOG_SUFFIXES = (".parquet", ".csv")
 #: rows of the first sequence kept in memory for --plot
 _PLOT_ROWS = 200_000
 #: the filter's settings a flag of rfe estimate can set (over --fusion's)
@@ -209,8 +207,13 @@ def _expand_logs(paths: list[Path]) -> list[Path]:
 
 
 def _single_target(log: Path, out: Path, force: bool) -> Path:
-    if out.suffix.lower() not in _LOG_SUFFIXES:
-        raise CLIError(f"--out {out}: use a .parquet or .csv file name")
+    from rfe_pyro.data.csvfiles import table_output_format
+    from rfe_pyro.data.validation import DataError
+
+    try:
+        table_output_format(out)
+    except DataError as exc:
+        raise CLIError(f"--out {exc}") from None
     if out.exists() and os.path.samefile(out, log):
         raise CLIError(f"--out {out}: is the input log; give another file name")
     check_file_target(out, "--out", force)
@@ -222,11 +225,13 @@ def _batch_jobs(logs: list[Path], out: Path, fmt: str | None,
     """(log, output) of each log of a batch: ``out`` a folder, each output named after its
     log, in ``fmt`` or the log's own format; refused before any work when two logs would
     share an output, an output would replace a log, or (without ``force``) a file."""
-    if out.suffix.lower() in _LOG_SUFFIXES or (out.exists() and not out.is_dir()):
+    from rfe_pyro.data.csvfiles import TABLE_OUTPUTS
+    from rfe_pyro.data.io import log_stem
+
+    if out.name.lower().endswith(TABLE_OUTPUTS) or (out.exists() and not out.is_dir()):
         raise CLIError(f"--out {out}: several logs are written into a folder, one output "
                        f"each named after its log; give a folder, e.g. --out "
-                       f"{out.with_suffix('')}-estimates")
-    from rfe_pyro.data.io import log_stem
+                       f"{out.with_name(log_stem(out))}-estimates")
 
     jobs, by_target = [], {}
     log_files = {_file_id(x) for x in logs}
@@ -282,6 +287,7 @@ def _estimate_jobs(args: argparse.Namespace, jobs: list[tuple[Path, Path]], cfg,
     --summary."""
     from tqdm.auto import tqdm
 
+    from rfe_pyro.data.csvfiles import table_output_format
     from rfe_pyro.data.jsonio import json_dumps
     from rfe_pyro.data.validation import atomic_path
     from rfe_pyro.inference.estimate import estimate_logs
@@ -322,7 +328,7 @@ def _estimate_jobs(args: argparse.Namespace, jobs: list[tuple[Path, Path]], cfg,
 
     def draw(tmps: list[Path]) -> None:  # from the finished outputs, before they are renamed
         for job, tmp in enumerate(tmps):
-            first = _read_first_sequence(tmp, jobs[job][1].suffix.lower())
+            first = _read_first_sequence(tmp, table_output_format(jobs[job][1]))
             if len(first):
                 drawn[job] = _figure_bytes(first, jobs[job][0], figures[job])
 
@@ -370,9 +376,11 @@ def _read_first_sequence(path: Path, fmt: str):
 
 
 def _output_chunks(path: Path, fmt: str):
-    """An estimate's output (``fmt`` .parquet or .csv, whatever the path's suffix: a
-    temporary file) in chunks of 65,536 rows."""
+    """An estimate's output (``fmt`` one of :data:`~rfe_pyro.data.csvfiles.TABLE_OUTPUTS`,
+    whatever the path's suffix: a temporary file) in chunks of 65,536 rows."""
     import pandas as pd
+
+    from rfe_pyro.data.csvfiles import output_compression
 
     if fmt == ".parquet":
         import pyarrow.parquet as pq
@@ -380,7 +388,7 @@ def _output_chunks(path: Path, fmt: str):
         with closing(pq.ParquetFile(path)) as f:
             yield from (b.to_pandas() for b in f.iter_batches(65536))
     else:
-        with pd.read_csv(path, chunksize=65536) as r:
+        with pd.read_csv(path, chunksize=65536, compression=output_compression(fmt)) as r:
             yield from r
 
 
@@ -466,10 +474,11 @@ def add_estimate(sub) -> None:
                     "each estimated into the folder --out (the run loaded once; all "
                     "outputs written or none)")
     es.add_argument("--out", type=Path, required=True,
-                    help="output file (.parquet or .csv); with several logs a folder, each "
-                    "output named after its log")
-    es.add_argument("--out-format", choices=("parquet", "csv"),
-                    help="with several logs: the outputs' format (default: each log's own)")
+                    help="output file (.parquet, .csv, or .csv.gz, .csv.bz2, .csv.xz "
+                    "compressed); with several logs a folder, each output named after its log")
+    es.add_argument("--out-format", choices=("parquet", "csv", "csv.gz", "csv.bz2", "csv.xz"),
+                    help="with several logs: the outputs' format (default: each log's own, "
+                    "a compressed CSV's as a plain .csv)")
     es.add_argument("--fuse", choices=tuple(FUSE_BY), default=None,
                     help="one filter per run and wheel, per run (all wheels share the road), "
                     "or no fusion (default: wheel, or the one --fusion was fitted with)")
@@ -731,7 +740,11 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
             print(f"note: {skipped:,} rows of {source} had values no estimate can use and "
                   "were left out of the fit (--invalid-rows skip)", file=sys.stderr)
     if "mu" not in df.columns or not df["mu"].notna().all():
-        raise DataError(f"{source}: needs the true mu on every row to fit the fusion")
+        gaps = len(df) if "mu" not in df.columns else int(df["mu"].isna().sum())
+        fix = ("give --data a log with mu on every row that the run was not trained on"
+               if args.data is None else "give logs with mu on every row")
+        raise DataError(f"{source}: {gaps:,} of {len(df):,} rows have no mu; fitting the "
+                        f"fusion needs the true mu on every row ({fix})")
     if len(df) > args.max_rows:
         raise CLIError(f"{source}: {len(df):,} rows, more than --max-rows {args.max_rows:,} "
                        "(the fit holds every row's terms in memory, 2 kB a row); give a "

@@ -50,6 +50,7 @@ from rfe_pyro.data.validation import DECIMAL_COMMA, DataError
 
 __all__ = ["CsvFormat", "SEPARATORS", "ENCODINGS", "ENCODING_BYTES", "SNIFF_LINES",
            "CSV_SUFFIXES", "COMPRESSIONS", "compression_of", "open_bytes", "open_text",
+           "TABLE_OUTPUTS", "table_output_format", "output_compression", "create_text",
            "sniff_csv", "sniff_encoding", "check_marks", "check_csv_header", "csv_rows",
            "frame_names", "read_csv_strict", "undecodable"]
 
@@ -185,6 +186,60 @@ def open_bytes(path: str | Path, compression: str | None = None,
     except _DECOMPRESS_ERRORS as exc:
         raise DataError(f"{source}: does not decompress as {compression} ({exc}); the file "
                         "is damaged or cut short, or not what its name says") from None
+
+
+#: the table outputs an estimate writes, by their names' endings: Parquet, CSV, and CSV
+#: compressed by a stream compression (written chunk by chunk, as a ZIP cannot be)
+TABLE_OUTPUTS = (".parquet", ".csv", ".csv.gz", ".csv.bz2", ".csv.xz")
+#: a stream compression's writer over an open binary file, which it leaves open; gzip's
+#: header without a time or a file name, so that the same table gives the same bytes
+_COMPRESSORS = {"gzip": lambda raw: gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0),
+                "bz2": lambda raw: bz2.BZ2File(raw, "wb"),
+                "xz": lambda raw: lzma.LZMAFile(raw, "wb")}
+
+
+def table_output_format(path: str | Path) -> str:
+    """The format of a table output's name, one of :data:`TABLE_OUTPUTS` (``out.CSV.GZ`` is
+    ``.csv.gz``); a name of none is refused in one line that names the formats."""
+    low = Path(path).name.lower()
+    for fmt in sorted(TABLE_OUTPUTS, key=len, reverse=True):
+        if low.endswith(fmt) and len(low) > len(fmt):
+            return fmt
+    last = Path(low).suffix
+    if last == ".zip":
+        why = "a ZIP archive is not written chunk by chunk: use .csv.gz"
+    elif last in COMPRESSIONS and Path(Path(low).stem).suffix == ".parquet":
+        why = "Parquet compresses its own columns: use .parquet"
+    else:
+        why = f"use {', '.join(TABLE_OUTPUTS)}"
+    raise DataError(f"{path}: unknown output format {last or '(no suffix)'!r}; {why}")
+
+
+def output_compression(fmt: str) -> str | None:
+    """The compression of a :data:`TABLE_OUTPUTS` format (None: none)."""
+    return COMPRESSIONS.get(Path(fmt).suffix) if fmt.count(".") > 1 else None
+
+
+class _CompressedText(io.TextIOWrapper):
+    """Text written through a compressor into a file; closing it closes both."""
+
+    def __init__(self, raw: io.BufferedIOBase, compression: str) -> None:
+        super().__init__(_COMPRESSORS[compression](raw), encoding="utf-8", newline="")
+        self._raw = raw
+
+    def close(self) -> None:
+        try:
+            super().close()  # the compressor's last block first
+        finally:
+            self._raw.close()
+
+
+def create_text(path: str | Path, compression: str | None = None) -> io.TextIOBase:
+    """A new text file at ``path`` to write a CSV into: UTF-8, line ends as written,
+    compressed with ``compression`` (``gzip``, ``bz2`` or ``xz``; None: none)."""
+    if compression is None:
+        return open(path, "w", encoding="utf-8", newline="")
+    return _CompressedText(open(path, "wb"), compression)
 
 
 def _zip_member(z: zipfile.ZipFile, source: str) -> zipfile.ZipInfo:

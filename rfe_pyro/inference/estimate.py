@@ -21,7 +21,12 @@ import pandas as pd
 import torch
 from torch import Tensor, nn
 
-from rfe_pyro.data.csvfiles import CsvFormat
+from rfe_pyro.data.csvfiles import (
+    CsvFormat,
+    create_text,
+    output_compression,
+    table_output_format,
+)
 from rfe_pyro.data.logs import LogChunk, iter_log_chunks
 from rfe_pyro.data.row_keys import TrainingRows
 from rfe_pyro.data.schema import OPTIONAL_KEYS, TIME_UNITS, excitation
@@ -564,9 +569,7 @@ def estimate_logs(model: nn.Module, guide: nn.Module,
         raise ValueError("on_chunk sees the chunks of this process only; use on_log with "
                          "workers > 1")
     for _, out in jobs:
-        if out.suffix.lower() not in (".parquet", ".csv"):
-            raise DataError(f"{out}: unknown output format {out.suffix.lower()!r}; use "
-                            ".parquet or .csv")
+        table_output_format(out)  # refused before any work
     # an output onto a log would replace it: compared as os.path.samefile does, once a file
     logs = {(st.st_dev, st.st_ino) for st in (src.stat() for src, _ in jobs if src.exists())}
     targets: set[Path] = set()
@@ -587,7 +590,7 @@ def estimate_logs(model: nn.Module, guide: nn.Module,
         workers = 1
     with ExitStack() as stack:  # the outputs' temporary files, renamed only if all succeed
         tmps = [stack.enter_context(atomic_path(out)) for _, out in jobs]
-        tasks = [(src, tmp, out.suffix.lower()) for (src, out), tmp in
+        tasks = [(src, tmp, table_output_format(out)) for (src, out), tmp in
                  zip(jobs, tmps, strict=True)]
         if workers > 1:
             summaries = _estimate_spread(model, guide, tasks, observe, config, states,
@@ -698,7 +701,7 @@ def _estimate_into(model: nn.Module, guide: nn.Module, source: Path, tmp: Path, 
     except ValueFault as exc:
         raise ValueFault(f"{exc}; {_SKIP_HINT}") from None
     finally:
-        if writer is not None and fmt == ".parquet":
+        if writer is not None:
             writer.close()
     summary.seconds = time.perf_counter() - t0
     return summary
@@ -735,9 +738,14 @@ def _with_invalid(out: pd.DataFrame | None, chunk: LogChunk, names: list[str],
 
 
 def _write(out: pd.DataFrame, tmp: Path, fmt: str, writer):
-    if fmt == ".csv":
-        out.to_csv(tmp, mode="a" if writer else "w", header=writer is None, index=False)
-        return True
+    """Write a chunk of an output in the format ``fmt`` (:data:`TABLE_OUTPUTS`) into ``tmp``
+    through ``writer``, which the first chunk opens (None) and the caller closes."""
+    if fmt != ".parquet":  # a CSV, compressed or not: one stream, the header once
+        first = writer is None
+        if first:
+            writer = create_text(tmp, output_compression(fmt))
+        out.to_csv(writer, header=first, index=False)
+        return writer
     import pyarrow as pa
     import pyarrow.parquet as pq
 

@@ -122,6 +122,9 @@ def test_a_mistake_in_the_last_log_is_refused_before_any_is_estimated(
 
 @pytest.mark.parametrize("case, message", [
     ("out-file", r"--out .*est\.parquet: several logs are written into a folder"),
+    ("out-file-compressed", r"--out .*est\.csv\.gz: several logs are written into a folder, "
+                            r"one output each named after its log; give a folder, e\.g\. "
+                            r"--out .*est-estimates$"),
     ("out-is-file", r"--out .*: several logs are written into a folder"),
     ("same-stem", r"--data .*run1\.csv and .*run1\.parquet: would both be written to"),
     ("twice", r"--data .*run0\.parquet: given twice"),
@@ -148,6 +151,8 @@ def test_batch_mistakes_are_refused_in_one_line_with_nothing_written(
     extra: list[str] = []
     if case == "out-file":
         out = tmp_path / "est.parquet"
+    elif case == "out-file-compressed":
+        out = tmp_path / "est.csv.gz"
     elif case == "out-is-file":
         out.write_text("not a folder")
     elif case == "same-stem":
@@ -354,3 +359,55 @@ def test_a_log_of_training_rows_is_said_to_be_one_per_log(small_run: Path, small
         captured = capsys.readouterr()
         assert "seen.csv: warning: " in captured.err and "no held-out figure" in captured.err
         assert captured.out.count("training rows: no held-out figure") == 1
+
+
+@pytest.mark.parametrize("fmt", ["csv.gz", "csv.bz2", "csv.xz"])
+def test_compressed_outputs_hold_the_plain_outputs_bytes_the_same_each_time(
+        small_run: Path, logs: Path, tmp_path: Path, fmt: str) -> None:
+    import bz2
+    import gzip
+    import lzma
+
+    decompress = {"csv.gz": gzip.decompress, "csv.bz2": bz2.decompress,
+                  "csv.xz": lzma.decompress}[fmt]
+    log = logs / "run1.csv"
+
+    def estimate(out: Path, *flags: str) -> bytes:
+        assert main(["estimate", str(small_run), "--data", str(log), "--out", str(out),
+                     *flags, "--quiet"]) == 0
+        return out.read_bytes()
+
+    for rows in ("1048576", "500"):  # in one chunk and in many: one stream either way
+        plain = estimate(tmp_path / f"plain{rows}.csv", "--chunk-rows", rows)
+        packed = estimate(tmp_path / f"a{rows}.{fmt}", "--chunk-rows", rows, "--plot",
+                          str(tmp_path / f"{rows}.png"))
+        assert decompress(packed) == plain
+        assert (tmp_path / f"{rows}.png").stat().st_size > 10_000  # drawn from the packed
+    # the same bytes each time (no time or file name inside), whatever the suffix's case
+    assert estimate(tmp_path / f"b.{fmt.upper()}") == (tmp_path / f"a1048576.{fmt}").read_bytes()
+    plain = (tmp_path / "plain1048576.csv").read_bytes()
+    # a folder's logs, each into the format given
+    out = tmp_path / "est"
+    assert main(["estimate", str(small_run), "--data", str(logs), "--out", str(out),
+                 "--out-format", fmt, "--quiet"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == [f"run{i}.{fmt}" for i in range(3)]
+    assert decompress((out / f"run1.{fmt}").read_bytes()) == plain
+
+
+@pytest.mark.parametrize("name, message", [
+    ("est.zip", r"--out .*est\.zip: unknown output format '\.zip'; a ZIP archive is not "
+                r"written chunk by chunk: use \.csv\.gz$"),
+    ("est.parquet.gz", r"unknown output format '\.gz'; Parquet compresses its own columns: "
+                       r"use \.parquet$"),
+    ("est.txt", r"unknown output format '\.txt'; use \.parquet, \.csv, \.csv\.gz, "
+                r"\.csv\.bz2, \.csv\.xz$")])
+def test_an_output_format_not_written_is_refused_in_one_line(
+        small_run: Path, logs: Path, tmp_path: Path, capsys, name: str, message: str) -> None:
+    import re
+
+    before = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*")}
+    assert main(["estimate", str(small_run), "--data", str(logs / "run1.csv"), "--out",
+                 str(tmp_path / name), "--quiet"]) == 2
+    line = _one_line(capsys)
+    assert re.search(message, line), line
+    assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*")} == before

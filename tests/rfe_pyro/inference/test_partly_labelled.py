@@ -120,6 +120,33 @@ def test_rfe_train_reads_rows_without_mu_as_unlabelled(small_dataset: Path, tmp_
     m = json.loads((run / "eval" / "metrics.json").read_text())
     assert m["train"]["rows"] == len(train) - without  # the training rows with mu are scored
     assert m["test"]["rows"] == len(pd.read_parquet(data / "test.parquet"))
+    # the fusion is fitted on the runs the fit held out: runs with labels
+    fused = tmp_path / "fusion.json"
+    assert main(["fusion-fit", str(run), "--out", str(fused), *FUSION_GRID, "--quiet"]) == 0
+    assert "the run's validation runs of" in capsys.readouterr().out and fused.is_file()
+
+
+#: one fusion setting: what fusion-fit's reading of the data needs, at a grid's least cost
+FUSION_GRID = ["--temper", "1", "--drift", "0.01", "--hazard", "0.001", "--floor", "0.01"]
+
+
+def test_a_fusion_fit_on_held_out_runs_with_gaps_in_mu_is_refused_in_one_line(
+        small_dataset: Path, tmp_path: Path, capsys) -> None:
+    data = _dataset(small_dataset, tmp_path / "data", unlabelled=[])
+    train = pd.read_csv(data / "train.csv")
+    train.loc[train.index % 3 == 0, "mu"] = np.nan  # friction measured on stretches only
+    train.to_csv(data / "train.csv", index=False)
+    run = tmp_path / "run"
+    assert main(["train", str(data), "--out", str(run), "--recipe", "paper", "--steps", "20",
+                 "--no-baseline", "--quiet"]) == 0
+    capsys.readouterr()
+    fused = tmp_path / "fusion.json"
+    assert main(["fusion-fit", str(run), "--out", str(fused), *FUSION_GRID, "--quiet"]) == 2
+    (err,) = capsys.readouterr().err.strip().splitlines()
+    assert re.search(r"^error: the run's validation runs of .*train\.csv: [\d,]+ of [\d,]+ "
+                     r"rows have no mu; fitting the fusion needs the true mu on every row "
+                     r"\(give --data a log with mu on every row", err)
+    assert not fused.exists()
 
 
 @pytest.mark.parametrize("unlabelled, message", [
