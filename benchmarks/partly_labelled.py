@@ -76,8 +76,11 @@ def variants(work: Path, seed: int, share: float) -> dict[str, Path]:
 
 
 def train_and_score(folder: Path, run: Path, seed: int, train_args: list[str]) -> dict:
+    """Train (or reuse) one run and score it; a refused fit (nothing written) is a result
+    too: its message, kept beside the run."""
     metrics = run / "eval" / "metrics.json"
-    if not metrics.is_file():
+    failed = run.parent / f"{run.name}.failed"
+    if not metrics.is_file() and not failed.is_file():
         t0 = time.perf_counter()
         steps, guide_steps = DEMO_STEPS["small"]
         # the demo's refit budget and start, where the recipe refits the guide
@@ -91,8 +94,13 @@ def train_and_score(folder: Path, run: Path, seed: int, train_args: list[str]) -
             p = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                text=True)
             if p.returncode != 0:
-                raise SystemExit(f"{shlex.join(cmd)} failed ({p.returncode}):\n{p.stderr}")
-        (run / "wall_s.txt").write_text(f"{time.perf_counter() - t0:.1f}\n")
+                failed.write_text(f"exit code {p.returncode}\n{p.stderr}")
+                break
+        else:
+            (run / "wall_s.txt").write_text(f"{time.perf_counter() - t0:.1f}\n")
+    if failed.is_file():
+        lines = [ln for ln in failed.read_text().splitlines() if ln.startswith("error:")]
+        return {"failed": lines[0] if lines else failed.read_text().splitlines()[0]}
     m = json.loads(metrics.read_text())
     cfg = json.loads((run / "config.json").read_text())["data"]
     mu = m["test"]["mu"]
@@ -110,6 +118,9 @@ def table(results: dict[tuple[int, str], dict], seeds: list[int]) -> list[str]:
     for v in VARIANTS:
         for s in seeds:
             r = results[s, v]
+            if "failed" in r:
+                lines.append(f"| {v} | {s} | refused: `{r['failed']}` | | | | | | |")
+                continue
             lines.append(f"| {v} | {s} | {r['rows']:,} ({r['unlabelled']:,}) | "
                          f"{coverage_cell(r['coverage'])} | {r['msll']:.3f} | {r['gap']:.3f} | "
                          f"{r['mae']:.3f} ({r['oracle_mae']:.3f}) | {r['crps']:.4f} | "
@@ -117,12 +128,44 @@ def table(results: dict[tuple[int, str], dict], seeds: list[int]) -> list[str]:
     lines += ["", "| over the seeds: mean (sd) [min, max] | gap to oracle | MAE | CRPS | "
               "coverage at 95 % |", "|---|---|---|---|---|"]
     for v in VARIANTS:
-        rs = [results[s, v] for s in seeds]
+        rs = [results[s, v] for s in seeds if "failed" not in results[s, v]]
+        if not rs:
+            lines.append(f"| {v} | every seed refused | | | |")
+            continue
         cells = [spread_cell(np.array([r[k] for r in rs]), ".3f") for k in ("gap", "mae")]
         cells.append(spread_cell(np.array([r["crps"] for r in rs]), ".4f"))
         cells.append(spread_cell(np.array([100 * r["coverage"][1] for r in rs]), ".1f"))
-        lines.append(f"| {v} | " + " | ".join(cells) + " |")
+        refused = sum("failed" in results[s, v] for s in seeds)
+        lines.append(f"| {v}{f' ({refused} of {len(seeds)} seeds refused)' if refused else ''}"
+                     " | " + " | ".join(cells) + " |")
+    return lines + _paired(results, seeds)
+
+
+def _paired(results: dict[tuple[int, str], dict], seeds: list[int]) -> list[str]:
+    """Partly labelled against each other table, seed by seed (the seeds' spread is mostly
+    the data's, which the three tables of a seed share): the mean difference and on how
+    many seeds partly labelled is better (lower gap, MAE and CRPS; coverage at 95 % nearer
+    nominal)."""
+    lines = ["", "| partly labelled minus, paired by seed: mean (sd) [min, max]; seeds "
+             "better | gap to oracle | MAE | CRPS | distance of coverage at 95 % from "
+             "nominal, points |", "|---|---|---|---|---|"]
+    for other in ("all labelled", "labelled runs only"):
+        both = [(results[s, "partly labelled"], results[s, other]) for s in seeds
+                if "failed" not in results[s, "partly labelled"]
+                and "failed" not in results[s, other]]
+        if not both:
+            continue
+        cells = []
+        for key, fmt in (("gap", ".3f"), ("mae", ".4f"), ("crps", ".4f"), ("cov95", ".1f")):
+            d = np.array([_score(a, key) - _score(b, key) for a, b in both])
+            cells.append(f"{spread_cell(d, fmt)}; {int((d < 0).sum())} of {len(d)}")
+        lines.append(f"| {other} | " + " | ".join(cells) + " |")
     return lines
+
+
+def _score(r: dict, key: str) -> float:
+    """A figure of one run where lower is better."""
+    return abs(100 * r["coverage"][1] - 95) if key == "cov95" else r[key]
 
 
 def main() -> None:

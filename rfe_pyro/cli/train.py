@@ -262,7 +262,8 @@ def add_train(sub) -> None:
         "NAME or NAME:arg=value,arg=value (e.g. --prior truncnormal:low=0,high=1.2).",
         formatter_class=Help)
     tr.add_argument("data", type=Path, nargs="?", help="folder with train.parquet (rfe "
-                    "simulate), or a Parquet/CSV file in the data schema")
+                    "simulate), or a Parquet/CSV file in the data schema; a row without mu "
+                    "is an unlabelled row")
     tr.add_argument("--out", type=Path, help="run folder to write (new, empty, or an earlier "
                     "run with --force)")
     tr.add_argument("--resume", type=Path, metavar="RUN", help="continue the interrupted "
