@@ -53,3 +53,19 @@ def tree_state(root) -> dict:
     return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(root.rglob("*")) if p.is_file()}
 
+
+
+def interrupt_training_at(monkeypatch, call: int) -> None:
+    """Make the fit's ``svi_loss`` raise KeyboardInterrupt (Ctrl-C mid-fit) at its
+    ``call``-th call; ``monkeypatch.undo()`` restores it."""
+    import rfe_pyro.inference.svi as svi
+
+    real, calls = svi.svi_loss, {"n": 0}
+
+    def interrupted(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == call:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(svi, "svi_loss", interrupted)

@@ -165,24 +165,16 @@ def test_rfe_train_refuses_too_few_labels_and_writes_nothing(small_dataset: Path
 
 def test_a_resumed_run_reads_its_rows_without_mu_again(small_dataset: Path, tmp_path: Path,
                                                        monkeypatch, capsys) -> None:
-    import rfe_pyro.inference.svi as svi
+    from tests.helpers import interrupt_training_at
 
     data = _dataset(small_dataset, tmp_path / "data", unlabelled=[1, 5])
     argv = ["train", "--recipe", "paper", str(data), "--steps", "60", "--checkpoint-every",
             "20", "--no-baseline", "--quiet", "--seed", "3"]
     assert main([*argv, "--out", str(tmp_path / "full")]) == 0
-    real, calls = svi.svi_loss, {"n": 0}
-
-    def interrupted(*a, **k):
-        calls["n"] += 1
-        if calls["n"] == 45:
-            raise KeyboardInterrupt
-        return real(*a, **k)
-
-    monkeypatch.setattr(svi, "svi_loss", interrupted)
+    interrupt_training_at(monkeypatch, 45)
     out = tmp_path / "cut"
     assert main([*argv, "--out", str(out)]) == 130
-    monkeypatch.setattr(svi, "svi_loss", real)
+    monkeypatch.undo()
     capsys.readouterr()
     assert main(["train", "--resume", str(out)]) == 0
     for name in ("model.pt", "guide.pt"):

@@ -68,26 +68,18 @@ def _weights(run: Path) -> dict[str, bytes]:
 
 def test_resume_equals_uninterrupted(small_dataset: Path, tmp_path: Path, monkeypatch,
                                      capsys) -> None:
-    import rfe_pyro.inference.svi as train
+    from tests.helpers import interrupt_training_at
 
     argv = ["train", "--recipe", "paper",
             str(small_dataset), "--steps", "300", "--checkpoint-every", "100",
             "--quiet", "--seed", "3"]
     assert main([*argv, "--out", str(tmp_path / "full")]) == 0
-    real, calls = train.svi_loss, {"n": 0}
-
-    def interrupted(*a, **k):
-        calls["n"] += 1
-        if calls["n"] == 230:
-            raise KeyboardInterrupt
-        return real(*a, **k)
-
-    monkeypatch.setattr(train, "svi_loss", interrupted)
+    interrupt_training_at(monkeypatch, 230)
     out = tmp_path / "cut"
     assert main([*argv, "--out", str(out)]) == 130
     assert "--resume" in capsys.readouterr().err
     assert not out.exists() and (tmp_path / ".cut.checkpoint" / "checkpoint.pt").is_file()
-    monkeypatch.setattr(train, "svi_loss", real)
+    monkeypatch.undo()
     assert main(["train", "--resume", str(out)]) == 0
     assert _weights(out) == _weights(tmp_path / "full")
     h1 = json.loads((out / "history.json").read_text())
