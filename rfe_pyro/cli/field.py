@@ -725,7 +725,7 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
                                             skip_invalid=read.invalid_rows == "skip",
                                             time_unit=read.time_unit,
                                             wheel_columns=read.wheel_columns,
-                                            named=FUSE_BY[args.fuse]))
+                                            named=FUSE_BY[args.fuse], mu_gaps=True))
             except ValueFault as exc:
                 raise DataError(f"{exc}; to fit on the other rows, pass --invalid-rows skip"
                                 ) from None
@@ -739,12 +739,15 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
         if skipped := sum(int((~c.valid).sum()) for c in chunks):
             print(f"note: {skipped:,} rows of {source} had values no estimate can use and "
                   "were left out of the fit (--invalid-rows skip)", file=sys.stderr)
-    if "mu" not in df.columns or not df["mu"].notna().all():
-        gaps = len(df) if "mu" not in df.columns else int(df["mu"].isna().sum())
-        fix = ("give --data a log with mu on every row that the run was not trained on"
-               if args.data is None else "give logs with mu on every row")
-        raise DataError(f"{source}: {gaps:,} of {len(df):,} rows have no mu; fitting the "
-                        f"fusion needs the true mu on every row ({fix})")
+    gaps = len(df) if "mu" not in df.columns else int(df["mu"].isna().sum())
+    if gaps == len(df):
+        fix = ("give --data a log with mu that the run was not trained on"
+               if args.data is None else "give logs with mu")
+        raise DataError(f"{source}: no row has mu; fitting the fusion scores the fused "
+                        f"estimate against the true mu ({fix})")
+    if gaps:
+        print(f"note: {gaps:,} of {len(df):,} rows of {source} have no mu: filtered (their "
+              "evidence carried on), not scored", file=sys.stderr)
     if len(df) > args.max_rows:
         raise CLIError(f"{source}: {len(df):,} rows, more than --max-rows {args.max_rows:,} "
                        "(the fit holds every row's terms in memory, 2 kB a row); give a "

@@ -224,9 +224,9 @@ def _not_a_number_hint(column: str, value: object) -> str:
     """What a text value that is not a number looks like, with the fix ("" for none); a
     missing friction, what needs it on every row."""
     if column == "mu" and isinstance(value, float) and math.isnan(value):
-        return ("; evaluating and fitting the fusion need the friction on every row (rfe "
-                "train reads a row without mu as an unlabelled row, rfe estimate as a row it "
-                "estimates and does not score)")
+        return ("; evaluating needs the friction on every row (rfe train reads a row "
+                "without mu as an unlabelled row, rfe estimate and rfe fusion-fit as a row "
+                "they estimate and filter but do not score)")
     if not isinstance(value, str):
         return ""
     if DECIMAL_COMMA.match(value):

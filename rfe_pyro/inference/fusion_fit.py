@@ -134,7 +134,8 @@ class FusionFit:
 
 @dataclass(frozen=True)
 class Sequence:
-    """One filtered sequence: per-sample log terms (n, G), times (n,), the truth (n,) and
+    """One filtered sequence: per-sample log terms (n, G), times (n,), the truth (n,; NaN on a
+    row that is filtered but not scored) and
     the rows' sources (integer codes of their wheels where one filter takes several, each
     at its own step: :func:`~rfe_pyro.inference.fusion.source_steps`; None: one)."""
 
@@ -174,16 +175,18 @@ def log_sequences(model: nn.Module, guide: nn.Module, df: pd.DataFrame,
     back is refused as ``rfe estimate`` refuses it (a log of runs one after another, without
     run ids, sorted by t would be fused as one interleaved road), unless ``sort`` (rows
     whose order is not a log's: a training table's) puts each sequence in time order."""
-    if "mu" not in df.columns or not np.isfinite(df["mu"].to_numpy()).all():
-        raise ValueError("fitting the fusion needs the true mu on every row")
+    if "mu" not in df.columns or not np.isfinite(df["mu"].to_numpy()).any():
+        raise ValueError("fitting the fusion needs the true mu on the rows it scores")
     if FUSE_BY[fuse] is None:
         raise ValueError("fuse 'none' has nothing to fit")
     model.eval()
     guide.eval()
     out, log_lik = estimate_rows(model, guide, df, observe, grid)
     y = df["mu"].to_numpy()
-    per_sample = {"mae": float(np.abs(out["mu_mean"].to_numpy() - y).mean()),
-                  "coverage_90": float(((out["mu_q05"] <= y) & (y <= out["mu_q95"])).mean())}
+    ok = np.isfinite(y)  # a row without mu is filtered (its evidence is real), not scored
+    per_sample = {"mae": float(np.abs(out["mu_mean"].to_numpy() - y)[ok].mean()),
+                  "coverage_90": float(((out["mu_q05"] <= y) & (y <= out["mu_q95"]))[ok]
+                                       .mean())}
     keys, groups = sequences(df, FUSE_BY[fuse])
     if alike := alike_names(dict.fromkeys(groups, tuple(keys))):
         raise DataError(f"fitting the fusion: {alike_text(alike, 'would be fitted')}")
@@ -233,6 +236,8 @@ def score_fusion(seqs: list[Sequence], log_prior: np.ndarray, config: FusionConf
         for i, post, _ in filtered(seq.log_lik, seq.t, log_prior, config,
                                    sources=seq.sources):
             y = seq.mu[i:i + len(post)]
+            if not (ok := np.isfinite(y)).all():  # rows without mu: filtered, not scored
+                post, y = post[ok], y[ok]
             j1 = np.clip(np.searchsorted(grid, y), 1, len(grid) - 1)
             w = np.clip((y - grid[j1 - 1]) / spacing, 0, 1)
             for f, (k, ksum, kcum, kg) in enumerate(tables):
@@ -270,9 +275,11 @@ def run_fusion_fit(seqs: list[Sequence], log_prior: np.ndarray,
         scores += score_fusion(seqs, log_prior, cfg, candidates.floor)
         if on_config is not None:
             on_config()
-    best, covered = choose_setting(scores, rule, margin, len(seqs))
-    return FusionFit(setting(base, best), tuple(scores), sum(len(s.t) for s in seqs),
-                     len(seqs), dict(per_sample or {}), rule, covered, margin)
+    best, covered = choose_setting(scores, rule, margin,
+                                   sum(bool(np.isfinite(s.mu).any()) for s in seqs))
+    scored = [int(np.isfinite(s.mu).sum()) for s in seqs]  # what the scores were taken on
+    return FusionFit(setting(base, best), tuple(scores), sum(scored),
+                     sum(n > 0 for n in scored), dict(per_sample or {}), rule, covered, margin)
 
 
 def choose_setting(scores: list[FusionScore] | tuple[FusionScore, ...], rule: str,

@@ -807,5 +807,5 @@ def test_rows_without_a_reference_friction_are_estimated_and_not_scored(
     assert main(["evaluate", str(small_run), "--data", str(holes), "--out",
                  str(tmp_path / "ev")]) == 2
     err = capsys.readouterr().err
-    assert "column 'mu': value nan is not a finite number; evaluating and fitting" in err
+    assert "column 'mu': value nan is not a finite number; evaluating needs the friction" in err
     assert not (tmp_path / "ev").exists()

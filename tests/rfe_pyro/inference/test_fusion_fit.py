@@ -71,6 +71,35 @@ def test_the_score_is_what_fuse_reports() -> None:
     assert s.log_score == pytest.approx(np.concatenate(logd).mean(), rel=1e-9)
 
 
+def test_rows_without_mu_are_filtered_and_not_scored() -> None:
+    # the filter runs over every row (a row's evidence does not need its label), and each
+    # score is a mean over the rows with mu: the two halves' sums make the whole's
+    seqs = _roads(1, 3)
+    cfg = replace(BASE, temper=0.3)
+    rng = np.random.default_rng(0)
+    half = [rng.random(N) < 0.5 for _ in seqs]
+
+    def masked(keep_first: bool) -> list[Sequence]:
+        return [replace(q, mu=np.where(h == keep_first, q.mu, np.nan))
+                for q, h in zip(seqs, half, strict=True)]
+
+    whole = score_fusion(seqs, LOG_PRIOR, cfg, (0.0, 0.05))
+    a = score_fusion(masked(True), LOG_PRIOR, cfg, (0.0, 0.05))
+    b = score_fusion(masked(False), LOG_PRIOR, cfg, (0.0, 0.05))
+    na = sum(int(h.sum()) for h in half)
+    for w, x, y in zip(whole, a, b, strict=True):
+        for key in ("log_score", "coverage_50", "coverage_90", "mae"):
+            total = getattr(x, key) * na + getattr(y, key) * (3 * N - na)
+            assert getattr(w, key) * 3 * N == pytest.approx(total, rel=1e-9)
+    assert a[0].log_score != pytest.approx(b[0].log_score)  # the halves differ: a real split
+    fit = run_fusion_fit(masked(True), LOG_PRIOR, SMALL, BASE)
+    assert (fit.rows, fit.sequences) == (na, 3)
+    # a road without any label is filtered and counts as no fitting sequence
+    unlabelled = [*masked(True)[:2], replace(seqs[2], mu=np.full(N, np.nan))]
+    fit = run_fusion_fit(unlabelled, LOG_PRIOR, SMALL, BASE)
+    assert (fit.rows, fit.sequences) == (int(half[0].sum() + half[1].sum()), 2)
+
+
 def test_the_fit_covers_fresh_roads_where_the_untempered_filter_does_not() -> None:
     # roads, not rows, are the independent units: 100 to fit, 200 fresh (90 % coverage of
     # 200 roads has a standard error of about 2 points)

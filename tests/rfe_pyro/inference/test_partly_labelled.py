@@ -130,7 +130,7 @@ def test_rfe_train_reads_rows_without_mu_as_unlabelled(small_dataset: Path, tmp_
 FUSION_GRID = ["--temper", "1", "--drift", "0.01", "--hazard", "0.001", "--floor", "0.01"]
 
 
-def test_a_fusion_fit_on_held_out_runs_with_gaps_in_mu_is_refused_in_one_line(
+def test_a_fusion_fit_scores_the_rows_with_mu_and_refuses_a_log_without_any(
         small_dataset: Path, tmp_path: Path, capsys) -> None:
     data = _dataset(small_dataset, tmp_path / "data", unlabelled=[])
     train = pd.read_csv(data / "train.csv")
@@ -141,12 +141,25 @@ def test_a_fusion_fit_on_held_out_runs_with_gaps_in_mu_is_refused_in_one_line(
                  "--no-baseline", "--quiet"]) == 0
     capsys.readouterr()
     fused = tmp_path / "fusion.json"
-    assert main(["fusion-fit", str(run), "--out", str(fused), *FUSION_GRID, "--quiet"]) == 2
+    assert main(["fusion-fit", str(run), "--out", str(fused), *FUSION_GRID, "--quiet"]) == 0
+    note = capsys.readouterr().err.strip().splitlines()[0]  # (a few rows' notes follow)
+    found = re.search(r"^note: ([\d,]+) of ([\d,]+) rows of the run's validation runs of "
+                      r".*train\.csv have no mu: filtered \(their evidence carried on\), "
+                      r"not scored$", note)
+    assert found, note
+    gaps, rows = (int(g.replace(",", "")) for g in found.groups())
+    fit = json.loads(fused.read_text())
+    assert 0 < gaps < rows and fit["rows"] == rows - gaps
+    # a log with no mu at all has nothing to score: one line, nothing written
+    log = tmp_path / "nomu.csv"
+    pd.read_parquet(data / "test.parquet").assign(mu=np.nan).to_csv(log, index=False)
+    again = tmp_path / "fusion2.json"
+    assert main(["fusion-fit", str(run), "--data", str(log), "--out", str(again),
+                 *FUSION_GRID, "--quiet"]) == 2
     (err,) = capsys.readouterr().err.strip().splitlines()
-    assert re.search(r"^error: the run's validation runs of .*train\.csv: [\d,]+ of [\d,]+ "
-                     r"rows have no mu; fitting the fusion needs the true mu on every row "
-                     r"\(give --data a log with mu on every row", err)
-    assert not fused.exists()
+    assert re.search(r"^error: .*nomu\.csv: no row has mu; fitting the fusion scores the "
+                     r"fused estimate against the true mu \(give logs with mu\)$", err), err
+    assert not again.exists()
 
 
 @pytest.mark.parametrize("unlabelled, message", [
