@@ -275,11 +275,11 @@ def run_fusion_fit(seqs: list[Sequence], log_prior: np.ndarray,
         scores += score_fusion(seqs, log_prior, cfg, candidates.floor)
         if on_config is not None:
             on_config()
-    best, covered = choose_setting(scores, rule, margin,
-                                   sum(bool(np.isfinite(s.mu).any()) for s in seqs))
     scored = [int(np.isfinite(s.mu).sum()) for s in seqs]  # what the scores were taken on
-    return FusionFit(setting(base, best), tuple(scores), sum(scored),
-                     sum(n > 0 for n in scored), dict(per_sample or {}), rule, covered, margin)
+    fitting = sum(n > 0 for n in scored)  # the sequences with a row scored
+    best, covered = choose_setting(scores, rule, margin, fitting)
+    return FusionFit(setting(base, best), tuple(scores), sum(scored), fitting,
+                     dict(per_sample or {}), rule, covered, margin)
 
 
 def choose_setting(scores: list[FusionScore] | tuple[FusionScore, ...], rule: str,

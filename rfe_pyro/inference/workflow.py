@@ -236,7 +236,6 @@ def run_training_rows(run: LoadedRun, train: pd.DataFrame | None = None
     """The rows ``run`` was trained on (:class:`~rfe_pyro.data.row_keys.TrainingRows` over
     the slips, load and observed forces), from ``train`` when given (its training table,
     loaded already) or its training file when found unchanged; None when neither is there."""
-
     data = run.config["data"]
     cols = ("kappa", "alpha", "Fz", *run.config["model"]["observe"])
     if train is None:
@@ -250,7 +249,6 @@ def run_state_range(run: LoadedRun) -> StateRange | None:
     """The states ``run`` was trained on: as it records them (``config.json``'s
     ``data.states``, since stop 49) or, for an older run, from its training file when that is
     found unchanged; None when neither is there."""
-
     data = run.config["data"]
     if "states" in data:
         return StateRange.from_dict(data["states"])
@@ -265,7 +263,6 @@ def run_field_baseline(run: LoadedRun) -> dict | None:
     (``field_baseline``, since stop 52) or, for an older run, measured now on the validation
     runs of its training file when that is found unchanged (the same split and read-out, so
     the same figure; nothing is written into the run); None when neither is there."""
-
     if "field_baseline" in run.history:
         return run.history["field_baseline"]
     if (src := training_file(run)) is None:
