@@ -1,4 +1,4 @@
-"""Work spread over spawned processes: modules sent as bytes, one pool context.
+"""Work spread over spawned processes: modules and tensors sent as bytes, one pool context.
 
 A spawned worker starts a fresh interpreter, so what it runs must be importable by name: a
 module whose class is defined in a notebook's ``__main__`` cannot be rebuilt there, and the
@@ -22,18 +22,25 @@ from contextlib import contextmanager
 import torch
 from torch import nn
 
-__all__ = ["module_bytes", "module_from_bytes", "spawnable", "spawn_pool"]
+__all__ = ["to_bytes", "from_bytes", "spawnable", "spawn_pool"]
 
 
-def module_bytes(module: object) -> bytes:
-    """``module`` (a module, or a tuple of them) as bytes for a spawned worker."""
+def to_bytes(obj: object) -> bytes:
+    """``obj`` (modules, tensors, data holding them, or a tuple of these) as bytes for a
+    spawned worker, copied here and now.
+
+    Whatever holds a tensor goes to a pool this way: the pool's own pickling (torch's
+    reductions) moves a tensor's storage into shared memory in place, in the pool's feeder
+    thread, after ``submit`` has returned. A caller reading that tensor meanwhile (the fit
+    beside the L2 baseline read its training rows) may read the storage as it is freed:
+    a CI run's fit beside the baseline gave other weights than the same fit after it."""
     buf = io.BytesIO()
-    torch.save(module, buf)
+    torch.save(obj, buf)
     return buf.getvalue()
 
 
-def module_from_bytes(raw: bytes) -> object:
-    """What :func:`module_bytes` wrote."""
+def from_bytes(raw: bytes) -> object:
+    """What :func:`to_bytes` wrote."""
     # our own bytes from this process's modules, never a file: full unpickling is safe here
     return torch.load(io.BytesIO(raw), weights_only=False)
 

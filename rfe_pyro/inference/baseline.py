@@ -19,7 +19,7 @@ from rfe_pyro.inference.batches import Minibatches
 from rfe_pyro.inference.convergence import EarlyStopping
 from rfe_pyro.inference.train_config import TrainConfig
 from rfe_pyro.nets import MLP, Normalizer
-from rfe_pyro.processes import module_bytes, module_from_bytes, spawn_pool, spawnable
+from rfe_pyro.processes import from_bytes, spawn_pool, spawnable, to_bytes
 
 __all__ = ["DeterministicEstimator", "fit_deterministic", "baseline_beside"]
 
@@ -92,7 +92,8 @@ def baseline_beside(est: DeterministicEstimator, data: TireData, config: TrainCo
         return
     quiet = dataclasses.replace(config, progress=False)  # one progress bar: the fit's
     with spawn_pool(1) as pool:  # an error or Ctrl-C leaving the block stops the worker
-        job = pool.submit(_fit_in_worker, module_bytes(est), data, quiet,
+        # the rows as bytes, copied here: the fit reads them while the worker starts
+        job = pool.submit(_fit_in_worker, to_bytes((est, data)), quiet,
                           torch.get_num_threads())
 
         def finish() -> dict:
@@ -105,10 +106,10 @@ def baseline_beside(est: DeterministicEstimator, data: TireData, config: TrainCo
         yield finish
 
 
-def _fit_in_worker(sent: bytes, data: TireData, config: TrainConfig,
-                   threads: int) -> tuple[dict, dict]:
-    """:func:`fit_deterministic` in a spawned process: the estimator arrives as bytes."""
+def _fit_in_worker(sent: bytes, config: TrainConfig, threads: int) -> tuple[dict, dict]:
+    """:func:`fit_deterministic` in a spawned process: the estimator and its rows arrive as
+    bytes (:func:`~rfe_pyro.processes.to_bytes`)."""
     torch.set_num_threads(threads)
-    est = module_from_bytes(sent)
+    est, data = from_bytes(sent)
     hist = fit_deterministic(est, data, config)
     return est.state_dict(), hist

@@ -45,7 +45,7 @@ from rfe_pyro.data.wide import WheelColumns
 from rfe_pyro.fields import check_kinds
 from rfe_pyro.inference.fusion import FilterState, FusionConfig, fuse
 from rfe_pyro.inference.predict import SUMMARY_COLUMNS, posterior_summary
-from rfe_pyro.processes import module_bytes, module_from_bytes, spawn_pool, spawnable
+from rfe_pyro.processes import from_bytes, spawn_pool, spawnable, to_bytes
 
 __all__ = ["EstimateConfig", "EstimateSummary", "estimate_log", "estimate_logs",
            "unmapped_columns", "check_log_head", "estimate_rows", "FUSE_BY", "source_codes",
@@ -615,7 +615,7 @@ def _estimate_spread(model: nn.Module, guide: nn.Module, tasks: list[tuple[Path,
                      trained: TrainingRows | None) -> list[EstimateSummary]:
     """The logs of ``tasks`` (log, temporary output, format) in ``workers`` spawned
     processes, their summaries in order."""
-    sent = module_bytes((model, guide))
+    sent = to_bytes((model, guide))
     summaries = []
     with spawn_pool(workers) as pool:
         futures = [pool.submit(_estimate_worker, sent, src, tmp, fmt, observe, config, states,
@@ -642,7 +642,7 @@ def _estimate_worker(sent: bytes, src: Path, tmp: Path, fmt: str, observe: tuple
     key = hashlib.sha256(sent).hexdigest()
     if key not in _WORKER_MODULES:
         _WORKER_MODULES.clear()
-        model, guide = module_from_bytes(sent)
+        model, guide = from_bytes(sent)
         _WORKER_MODULES[key] = (model.eval(), guide.eval())
     model, guide = _WORKER_MODULES[key]
     return _estimate_into(model, guide, src, tmp, fmt, observe, config, None, states, trained)

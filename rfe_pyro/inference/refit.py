@@ -37,7 +37,7 @@ from rfe_pyro.inference.train_config import (
     TrainingError,
 )
 from rfe_pyro.nets import frozen, reinitialized
-from rfe_pyro.processes import module_bytes, module_from_bytes, spawn_pool, spawnable
+from rfe_pyro.processes import from_bytes, spawn_pool, spawnable, to_bytes
 
 __all__ = ["fit_guide", "refit_objective", "refit_starts"]
 
@@ -94,8 +94,8 @@ def fit_guide(model: nn.Module, guide: nn.Module, data: TireData, val: TireData 
     if workers > 1 and not spawnable(model, guide):  # pickled only when it would be sent
         workers = 1
     if workers > 1:
-        sent = module_bytes((model, guide))
-        tasks = [(sent, state, seed, stream, data, val, config, torch.get_num_threads(), i)
+        sent = to_bytes((model, guide, data, val, stream))  # tensors as bytes: see to_bytes
+        tasks = [(sent, to_bytes(state), seed, config, torch.get_num_threads(), i)
                  for i, (_, state, seed) in enumerate(plan)]
         # each start's bar at its own position: len(plan) lines to pass on an interrupt
         with spawn_pool(workers, lines=len(plan) if config.progress else 0) as pool:
@@ -131,10 +131,12 @@ def _start(model: nn.Module, guide: nn.Module, data: TireData, val: TireData,
 
 
 def _start_worker(task: tuple) -> tuple[dict, dict, Tensor]:
-    """:func:`_start` in a spawned process: the model and guide arrive as bytes."""
-    sent, state, seed, stream, data, val, config, threads, position = task
+    """:func:`_start` in a spawned process: the model, the guide, its rows and its start
+    arrive as bytes (:func:`~rfe_pyro.processes.to_bytes`)."""
+    sent, state, seed, config, threads, position = task
     torch.set_num_threads(threads)
-    model, guide = module_from_bytes(sent)
+    model, guide, data, val, stream = from_bytes(sent)
+    state = from_bytes(state)
     return _start(model, guide, data, val, config, state, seed, stream, position)
 
 

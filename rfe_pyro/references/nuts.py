@@ -21,7 +21,7 @@ from rfe_pyro.data.schema import excitation
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.inference.objectives import prior_span
 from rfe_pyro.nets import frozen
-from rfe_pyro.processes import module_bytes, module_from_bytes, spawn_pool, spawnable
+from rfe_pyro.processes import from_bytes, spawn_pool, spawnable, to_bytes
 from rfe_pyro.references.batched_nuts import nuts_1d
 from rfe_pyro.references.oracle import GridPosterior, grid_read_outs
 
@@ -116,7 +116,7 @@ def _nuts_block(task: tuple) -> tuple[np.ndarray, int, list[float], int]:
     largest tree depth."""
     model, inputs, obs, starts, seed, chains, warmup, draws = task
     torch.set_num_threads(1)
-    model = module_from_bytes(model) if isinstance(model, bytes) else model
+    model = from_bytes(model) if isinstance(model, bytes) else model
     x, f = inputs.repeat(chains, 1), obs.repeat(chains, 1)  # chain-major copies
     with frozen(model):
         r = nuts_1d(lambda mu: -model.log_joint(mu, x, f), starts.T.reshape(-1), warmup,
@@ -134,7 +134,7 @@ def _nuts_rows(task: tuple) -> tuple[np.ndarray, int, list[float], int]:
 
     model, inputs, obs, starts, seed, chains, warmup, draws = task
     torch.set_num_threads(1)
-    model = module_from_bytes(model) if isinstance(model, bytes) else model
+    model = from_bytes(model) if isinstance(model, bytes) else model
     out = np.empty((chains, draws, len(inputs)))
     div, steps = 0, []
     for j in range(len(inputs)):
@@ -223,7 +223,7 @@ def _run_blocks(work, model: nn.Module, data: TireData, chains: int, warmup: int
     n = len(data)
     start = chain_starts(model, data, chains)
     pool_ok = workers > 1 and spawnable(model)
-    sent = module_bytes(model) if pool_ok else model
+    sent = to_bytes(model) if pool_ok else model
     blocks = [np.arange(i, min(i + rows_per_block, n)) for i in range(0, n, rows_per_block)]
     tasks = [(sent, data.inputs[i], data.obs[i], start[i], seed * 100003 + 7919 * b, chains,
               warmup, draws) for b, i in enumerate(blocks)]

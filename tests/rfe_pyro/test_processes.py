@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from rfe_pyro.processes import spawn_pool
+from rfe_pyro.processes import from_bytes, spawn_pool, to_bytes
 
 _SCRIPT = r"""
 import sys
@@ -75,6 +75,11 @@ def busy_bar(seconds: float, position: int | None = None) -> None:
 def busy_pid(seconds: float) -> int:
     busy(seconds)
     return os.getpid()
+
+
+def total(sent) -> float:
+    """A worker's sum of a tensor, sent as it is or as bytes."""
+    return float((from_bytes(sent) if isinstance(sent, bytes) else sent).sum())
 
 
 def _screen(stream: str) -> list[str]:
@@ -175,3 +180,18 @@ def test_a_worker_ends_once_its_parent_is_killed_outright() -> None:
     assert not _worker_after_killed_parent("killed")
     # the check can fail: a plain pool's worker goes on with its task
     assert _worker_after_killed_parent("killed plain")
+
+
+def test_a_tensor_sent_as_bytes_stays_where_it_is_and_arrives_whole() -> None:
+    # the pool's own pickling moves a tensor's storage into shared memory in place, in its
+    # feeder thread, while the caller may read it (a fit beside the L2 baseline read freed
+    # memory); to_bytes copies it here and leaves it alone
+    import torch
+
+    sent, plain = torch.arange(1000.0), torch.arange(1000.0)
+    where = sent.untyped_storage().data_ptr()
+    with spawn_pool(1) as pool:
+        assert pool.submit(total, to_bytes(sent)).result() == float(sent.sum())
+        assert pool.submit(total, plain).result() == float(plain.sum())
+    assert not sent.is_shared() and sent.untyped_storage().data_ptr() == where
+    assert plain.is_shared()  # why: what to_bytes keeps the callers' tensors from

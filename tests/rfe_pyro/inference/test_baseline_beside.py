@@ -64,6 +64,18 @@ def _estimator(data) -> DeterministicEstimator:
     return DeterministicEstimator(Normalizer(2).fit(data.inputs, data.obs), (8,))
 
 
+def test_the_rows_beside_the_fit_stay_in_this_process_memory() -> None:
+    # sent as the pool pickles tensors, they moved into shared memory while the fit read
+    # them: a CI run's fit beside the baseline gave other weights than the fit after it
+    data = synthetic(256, runs=4)
+    tensors = (data.inputs, data.obs, data.mu)
+    where = [t.untyped_storage().data_ptr() for t in tensors]
+    with baseline_beside(_estimator(data), data, _CONFIG, beside=True) as finish:
+        assert finish()["beside"] is True
+    assert [t.untyped_storage().data_ptr() for t in tensors] == where
+    assert not any(t.is_shared() for t in tensors)
+
+
 def test_an_error_in_the_baseline_beside_the_fit_is_raised_here() -> None:
     data = synthetic(256, runs=4)
     data.mu[:] = float("nan")  # no labels: fit_deterministic refuses, in the worker

@@ -266,6 +266,17 @@ def test_starts_side_by_side_in_processes_give_the_same_bytes() -> None:
     assert torch.equal(after[1], after[2])
 
 
+def test_starts_in_processes_leave_the_callers_rows_where_they_are() -> None:
+    # sent as the pool pickles tensors, the rows would move into shared memory in place
+    data = synthetic(800, runs=6)
+    model, guide = _parts(data)
+    train, val = data.split_runs(0.25, seed=0)
+    out = fit_guide(model, guide, train, val, TrainConfig(**_COLD, guide_restarts=2),
+                    workers=2)
+    assert out["workers"] == 2
+    assert not any(t.is_shared() for d in (train, val) for t in (d.inputs, d.obs, d.mu))
+
+
 def test_a_guide_from_main_runs_its_starts_here(monkeypatch) -> None:
     # a spawned worker cannot import a class defined in a notebook's __main__: such a
     # model or guide must run its starts in this process, not fail in a worker
