@@ -180,23 +180,15 @@ def _check_summary_target(summary: Path, logs: list[Path], jobs: list[tuple[Path
 def _expand_logs(paths: list[Path]) -> list[Path]:
     """The logs of --data: each file as given, each folder's .parquet and .csv files
     (compressed ones too: ``log.csv.gz``) in name order (not its subfolders')."""
-    from rfe_pyro.data.io import OTHER_FORMATS, UNREAD_COMPRESSIONS, is_log_name
+    from rfe_pyro.data.campaign import folder_logs, no_logs_reason
 
     logs: list[Path] = []
     for p in paths:
         if p.is_dir():
-            found = sorted(f for f in p.iterdir() if f.is_file() and is_log_name(f))
-            if not found:
-                packed = sorted(f.name for f in p.iterdir() if f.is_file()
-                                and f.suffix.lower() in UNREAD_COMPRESSIONS)
-                other = sorted(f for f in p.iterdir() if f.is_file()
-                               and f.suffix.lower() in OTHER_FORMATS)
-                said = (f" (it holds {len(packed)} compressed file(s) not read, {packed[0]}: "
-                        "decompress them)" if packed else
-                        f" (it holds {len(other)} file(s) of other formats, {other[0].name}: "
-                        f"{OTHER_FORMATS[other[0].suffix.lower()]})" if other else "")
-                raise CLIError(f"--data {p}: holds no .parquet or .csv log{said}; give a "
-                               "folder of logs or the files themselves")
+            if not (found := folder_logs(p)):
+                raise CLIError(f"--data {p}: holds no .parquet or .csv log"
+                               f"{no_logs_reason(p)}; give a folder of logs or the files "
+                               "themselves")
             logs += found
         elif p.is_file():
             logs.append(p)

@@ -23,15 +23,19 @@ __all__ = ["add_train", "given_settings", "print_trained"]
 
 
 def _data_file(path: Path, split: str = "train") -> Path:
-    """A data folder's ``split`` file (.parquet, .csv or a compressed .csv), or the file
-    given."""
+    """A data folder's ``split`` file (.parquet, .csv or a compressed .csv), a folder of
+    logs without one (a campaign: :mod:`~rfe_pyro.data.campaign`), or the file given."""
     if path.is_dir():
+        from rfe_pyro.data.campaign import folder_logs, no_logs_reason
         from rfe_pyro.data.provenance import DATASET_FILES
 
         for name in DATASET_FILES[split]:
             if (path / name).exists():
                 return path / name
-        raise CLIError(f"{path}: no {split}.parquet or {split}.csv in this directory")
+        if folder_logs(path):
+            return path
+        raise CLIError(f"{path}: no {split}.parquet or {split}.csv in this directory, nor "
+                       f"logs of a campaign (.parquet or .csv files){no_logs_reason(path)}")
     return path
 
 
@@ -84,7 +88,8 @@ def given_settings(args: argparse.Namespace) -> tuple[dict, dict, dict]:
 
 def _cmd_train(args: argparse.Namespace) -> None:
     from models import DECODERS
-    from rfe_pyro.data.io import load_table, parse_column_map
+    from rfe_pyro.data.campaign import folder_logs, load_training
+    from rfe_pyro.data.io import parse_column_map
     from rfe_pyro.data.outputs import check_target
     from rfe_pyro.data.tensors import TireData
     from rfe_pyro.data.training_checks import training_warnings
@@ -117,9 +122,11 @@ def _cmd_train(args: argparse.Namespace) -> None:
                 "start from --recipe paper)" if args.recipe != "paper" else "")
         raise CLIError(f"rfe train: {exc}{hint}") from None
     require = ("kappa", "alpha", "Fz", *mspec.observe, "mu")
-    df = load_table(src, columns=columns, require=require, alpha_unit=args.alpha_unit,
-                    mu_gaps=True)
-    if alike := unmapped_look_alikes(df.columns, ("run_id",)):
+    df = load_training(src, columns, require, args.alpha_unit)
+    if src.is_dir():  # a campaign: each log a run (or its own runs)
+        print(f"campaign {src}: {len(folder_logs(src))} logs, "
+              f"{df['run_id'].nunique()} runs")
+    elif alike := unmapped_look_alikes(df.columns, ("run_id",)):
         # the runs are what validation holds out: without them the fit cannot start
         raise CLIError(f"{src}: has no run_id column, but {alike['run_id']!r} looks like one; "
                        f"map it with --columns run_id={alike['run_id']} (validation holds out "
@@ -262,8 +269,9 @@ def add_train(sub) -> None:
         "NAME or NAME:arg=value,arg=value (e.g. --prior truncnormal:low=0,high=1.2).",
         formatter_class=Help)
     tr.add_argument("data", type=Path, nargs="?", help="folder with train.parquet (rfe "
-                    "simulate), or a Parquet/CSV file in the data schema; a row without mu "
-                    "is an unlabelled row")
+                    "simulate), a Parquet/CSV file in the data schema, or a folder of logs (a "
+                    "campaign: each log a run, named by its file, or its own runs NAME:RUN); "
+                    "a row without mu is an unlabelled row")
     tr.add_argument("--out", type=Path, help="run folder to write (new, empty, or an earlier "
                     "run with --force)")
     tr.add_argument("--resume", type=Path, metavar="RUN", help="continue the interrupted "

@@ -14,6 +14,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from rfe_pyro.data.campaign import campaign_changes, campaign_record
 from rfe_pyro.data.csvfiles import COMPRESSIONS
 from rfe_pyro.data.outputs import file_record, final_path, sha256_file
 from rfe_pyro.data.validation import DataError
@@ -41,13 +42,16 @@ def cpu_capability() -> str:
 
 def _entry(path: Path, run_dir: Path) -> dict:
     path = path.absolute()
+    record = campaign_record(path) if path.is_dir() else file_record(path)
     return {"path": str(final_path(path)),
-            "relative": os.path.relpath(path, run_dir.absolute()), **file_record(path)}
+            "relative": os.path.relpath(path, run_dir.absolute()), **record}
 
 
 def record_data(train_file: str | Path, run_dir: str | Path) -> dict:
     """Records of ``train_file`` and, when it lies in a dataset folder, of its test and meta
-    files; relative paths are taken from ``run_dir`` (the run's final place)."""
+    files, or of a campaign's logs when it is a folder of them
+    (:mod:`~rfe_pyro.data.campaign`); relative paths are taken from ``run_dir`` (the run's
+    final place)."""
     train_file, run_dir = Path(train_file), Path(run_dir)
     files = {"train": _entry(train_file, run_dir)}
     if train_file.name in DATASET_FILES["train"]:
@@ -67,6 +71,8 @@ def resolve_data(data: dict, run_dir: str | Path, role: str) -> Path | None:
     entry = data.get("files", {}).get(role)
     if entry is None:
         return None
+    if "logs" in entry:
+        return _resolve_campaign(entry, run_dir)
     changed = []
     for cand in (Path(entry["path"]), Path(run_dir) / entry["relative"]):
         if cand.is_file():
@@ -79,3 +85,21 @@ def resolve_data(data: dict, run_dir: str | Path, role: str) -> Path | None:
                         "anyway")
     raise DataError(f"{entry['path']}: the run's {role} data is gone (also not at "
                     f"{entry['relative']} beside the run); give --data")
+
+
+def _resolve_campaign(entry: dict, run_dir: str | Path) -> Path:
+    """The campaign folder a run recorded, found with the same logs (by absolute path or
+    relative to the run). Raises :class:`DataError` naming the logs added, changed or gone."""
+    changed = []
+    for cand in (Path(entry["path"]), Path(run_dir) / entry["relative"]):
+        if cand.is_dir():
+            if not (diff := campaign_changes(entry["logs"], cand)):
+                return cand
+            changed.append((cand, diff))
+    if changed:
+        folder, diff = changed[0]
+        more = f" and {len(diff) - 3} more" if len(diff) > 3 else ""
+        raise DataError(f"{folder}: the campaign's logs changed since the run was trained "
+                        f"({', '.join(diff[:3])}{more}); restore them, or train again")
+    raise DataError(f"{entry['path']}: the run's campaign of logs is gone (also not at "
+                    f"{entry['relative']} beside the run)")

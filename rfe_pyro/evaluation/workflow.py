@@ -52,7 +52,7 @@ def run_data(run: LoadedRun, data: str | Path | None = None, columns: dict | Non
             paths[role] = resolve_data(recorded, run.run_dir, role)
         if paths["test"] is None:
             raise DataError(f"{run.run_dir}: the run records no test data (it was trained on "
-                            "a single file); give --data")
+                            "a single file or a campaign of logs); give --data")
     elif Path(data).is_dir():
         for role, names in DATASET_FILES.items():
             paths[role] = next((Path(data) / n for n in names if (Path(data) / n).is_file()),

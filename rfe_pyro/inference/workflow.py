@@ -211,12 +211,13 @@ def load_run(run_dir: str | Path) -> LoadedRun:
 
 def training_table(src: str | Path, data: dict, require: tuple[str, ...],
                    time_unit: str = "s") -> pd.DataFrame:
-    """A run's training file read as ``rfe train`` read it: ``data`` (its config's ``data``)
-    gives the column map and slip-angle unit; a row without ``mu`` is an unlabelled row."""
-    from rfe_pyro.data.io import load_table
+    """A run's training file (or campaign of logs) read as ``rfe train`` read it: ``data``
+    (its config's ``data``) gives the column map and slip-angle unit; a row without ``mu``
+    is an unlabelled row."""
+    from rfe_pyro.data.campaign import load_training
 
-    return load_table(src, data.get("columns"), require, data.get("alpha_unit", "rad"),
-                      time_unit, mu_gaps=True)
+    return load_training(src, data.get("columns"), require, data.get("alpha_unit", "rad"),
+                         time_unit)
 
 
 def training_file(run: LoadedRun) -> Path | None:
