@@ -7,6 +7,10 @@ import torch
 from rfe_pyro.data.tensors import TireData
 from rfe_pyro.physics.brush import brush_forces
 
+#: one fusion setting for ``rfe fusion-fit``: what its reading of the data needs, at a grid's
+#: least cost
+FUSION_GRID = ["--temper", "1", "--drift", "0.01", "--hazard", "0.001", "--floor", "0.01"]
+
 
 def synthetic(n: int = 512, seed: int = 0, observe: tuple[str, ...] = ("Fx", "Fy"),
               runs: int = 8, pure_slip: bool = False, one_sided: bool = False) -> TireData:

@@ -75,13 +75,14 @@ def read_campaign(folder: str | Path, columns: Mapping[str, str] | None,
         raise DataError(f"{folder}: holds no .parquet or .csv log{no_logs_reason(folder)}")
     names: dict[str, Path] = {}
     tables = []
+    own_require = tuple(c for c in require if c != "run_id")  # the campaign names the runs
     for log in logs:
         name = log_run_name(log)
         if name in names:
             raise DataError(f"{folder}: two logs are run {name!r} ({names[name].name} and "
                             f"{log.name}); rename one, each log is a run of its own")
         names[name] = log
-        df = load_table(log, columns, require, alpha_unit, time_unit, mu_gaps=True)
+        df = load_table(log, columns, own_require, alpha_unit, time_unit, mu_gaps=True)
         own = df["run_id"].astype(str) if "run_id" in df else None
         df = df.assign(run_id=name if own is None else name + ":" + own)
         tables.append(df)

@@ -13,7 +13,7 @@ import pytest
 from rfe_pyro import load_run
 from rfe_pyro.cli import main
 from rfe_pyro.inference.workflow import run_training_rows, training_file
-from tests.helpers import interrupt_training_at, tree_state
+from tests.helpers import FUSION_GRID, interrupt_training_at, tree_state
 
 _TRAIN = ["--recipe", "paper", "--steps", "60", "--checkpoint-every", "20", "--no-baseline",
           "--quiet", "--seed", "1"]
@@ -59,6 +59,11 @@ def test_a_campaign_trains_as_its_rows_in_one_file_do(small_dataset: Path, tmp_p
                         "campaign of logs); give --data")
     assert main(["evaluate", str(tmp_path / "c"), "--data", str(small_dataset / "test.parquet"),
                  "--max-rows", "2000", "--no-oracle", "--quiet"]) == 0
+    # the fusion is fitted on the runs the fit held out: logs of the campaign
+    fused = tmp_path / "fusion.json"
+    assert main(["fusion-fit", str(tmp_path / "c"), "--out", str(fused), *FUSION_GRID,
+                 "--quiet"]) == 0
+    assert json.loads(fused.read_text())["rows"] > 0
     # a log changed: what needs the rows again does without (rfe estimate) or says which
     pd.read_csv(logs / "run4.csv").iloc[:-1].to_csv(logs / "run4.csv", index=False)
     assert training_file(load_run(tmp_path / "c")) is None

@@ -18,7 +18,7 @@ from rfe_pyro.cli import main
 from rfe_pyro.data.tensors import TireData, held_out_runs, run_codes
 from rfe_pyro.inference.batches import label_rows
 from rfe_pyro.inference.fusion_fit import validation_log
-from tests.helpers import tree_state
+from tests.helpers import FUSION_GRID, tree_state
 
 
 def _runs(n_runs: int = 10, rows: int = 20, unlabelled: tuple[int, ...] = ()) -> pd.DataFrame:
@@ -124,10 +124,6 @@ def test_rfe_train_reads_rows_without_mu_as_unlabelled(small_dataset: Path, tmp_
     fused = tmp_path / "fusion.json"
     assert main(["fusion-fit", str(run), "--out", str(fused), *FUSION_GRID, "--quiet"]) == 0
     assert "the run's validation runs of" in capsys.readouterr().out and fused.is_file()
-
-
-#: one fusion setting: what fusion-fit's reading of the data needs, at a grid's least cost
-FUSION_GRID = ["--temper", "1", "--drift", "0.01", "--hazard", "0.001", "--floor", "0.01"]
 
 
 def test_a_fusion_fit_scores_the_rows_with_mu_and_refuses_a_log_without_any(
