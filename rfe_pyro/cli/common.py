@@ -9,7 +9,7 @@ from pathlib import Path
 
 __all__ = ["CLIError", "StepFailed", "COMMANDS", "Help", "add_force", "add_quiet",
            "check_file_target", "figure_format", "figure_folder", "copy_figures", "use_threads",
-           "NEGATED_COLUMN"]
+           "NEGATED_COLUMN", "add_wheel_flags", "wheel_columns_of"]
 
 #: every --columns help's last words: a slip or force whose axis has the other sign
 NEGATED_COLUMN = "; a minus sign negates a column of the other sign, e.g. alpha=-SA"
@@ -177,3 +177,37 @@ COMMANDS = {
                   "from",
     "export": "the trained estimator as one TorchScript (.pt) or ONNX (.onnx) file",
 }
+
+
+def add_wheel_flags(parser: argparse.ArgumentParser, how: str) -> None:
+    """--wheel-columns and --wheels, for a command that reads a log."""
+    from rfe_pyro.data.schema import WHEELS
+
+    parser.add_argument("--wheel-columns", metavar="PATTERN",
+                        help="a log with a column per wheel, a row per instant: the pattern "
+                        "of its column names, e.g. '{name}_{wheel}' for Fz_FL, Fz_FR, ...; "
+                        f"columns it does not match (t, run_id) belong to every wheel; {how} "
+                        "(--columns maps the names before the wheel's)")
+    parser.add_argument("--wheels", metavar="LIST",
+                        help=f"the wheels of --wheel-columns (default {','.join(WHEELS)})")
+
+
+def wheel_columns_of(args: argparse.Namespace):
+    """The layout of --wheel-columns and --wheels, or None (a row per tire)."""
+    from rfe_pyro.data.wide import WheelColumns
+
+    if args.wheel_columns is None:
+        if args.wheels is not None:
+            raise CLIError("--wheels: names the wheels of --wheel-columns; pass that too "
+                           "(e.g. --wheel-columns '{name}_{wheel}')")
+        return None
+    try:
+        layout = WheelColumns(args.wheel_columns)
+    except ValueError as exc:
+        raise CLIError(f"--wheel-columns: {exc}") from None
+    if args.wheels is None:
+        return layout
+    try:
+        return WheelColumns(layout.pattern, tuple(w.strip() for w in args.wheels.split(",")))
+    except ValueError as exc:
+        raise CLIError(f"--wheels: {exc}") from None

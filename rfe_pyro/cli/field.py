@@ -19,10 +19,12 @@ from rfe_pyro.cli.common import (
     Help,
     add_force,
     add_quiet,
+    add_wheel_flags,
     check_file_target,
     figure_format,
     finite,
     use_threads,
+    wheel_columns_of,
 )
 
 __all__ = ["add_estimate", "add_export", "add_fusion_fit"]
@@ -85,40 +87,6 @@ def _fitted_fusion(path: Path, run: Path, fuse: str | None):
     return fit.best, fitted
 
 
-def _add_wheel_flags(parser: argparse.ArgumentParser, how: str) -> None:
-    """--wheel-columns and --wheels, for a command that reads a log."""
-    from rfe_pyro.data.schema import WHEELS
-
-    parser.add_argument("--wheel-columns", metavar="PATTERN",
-                        help="a log with a column per wheel, a row per instant: the pattern "
-                        "of its column names, e.g. '{name}_{wheel}' for Fz_FL, Fz_FR, ...; "
-                        f"columns it does not match (t, run_id) belong to every wheel; {how} "
-                        "(--columns maps the names before the wheel's)")
-    parser.add_argument("--wheels", metavar="LIST",
-                        help=f"the wheels of --wheel-columns (default {','.join(WHEELS)})")
-
-
-def _wheel_columns(args: argparse.Namespace):
-    """The layout of --wheel-columns and --wheels, or None (a row per tire)."""
-    from rfe_pyro.data.wide import WheelColumns
-
-    if args.wheel_columns is None:
-        if args.wheels is not None:
-            raise CLIError("--wheels: names the wheels of --wheel-columns; pass that too "
-                           "(e.g. --wheel-columns '{name}_{wheel}')")
-        return None
-    try:
-        layout = WheelColumns(args.wheel_columns)
-    except ValueError as exc:
-        raise CLIError(f"--wheel-columns: {exc}") from None
-    if args.wheels is None:
-        return layout
-    try:
-        return WheelColumns(layout.pattern, tuple(w.strip() for w in args.wheels.split(",")))
-    except ValueError as exc:
-        raise CLIError(f"--wheels: {exc}") from None
-
-
 def _cmd_estimate(args: argparse.Namespace) -> None:
     from rfe_pyro.data.io import parse_column_map
     from rfe_pyro.inference.estimate import EstimateConfig
@@ -157,7 +125,7 @@ def _cmd_estimate(args: argparse.Namespace) -> None:
                              alpha_unit=args.alpha_unit, columns=columns,
                              fusion=replace(base, **given), invalid_rows=args.invalid_rows,
                              time_unit=args.time_unit,
-                             wheel_columns=_wheel_columns(args))
+                             wheel_columns=wheel_columns_of(args))
     except ValueError as exc:
         raise CLIError(f"rfe estimate: {exc}") from None
     _estimate_jobs(args, jobs, cfg, batch, figures)
@@ -505,7 +473,7 @@ def add_estimate(sub) -> None:
                     help="unit of the time column t (the output's t is in seconds)")
     es.add_argument("--columns", help="the log's own names of schema columns, e.g. "
                     f"kappa=SR,alpha=SA,t=time (default: the schema's names){NEGATED_COLUMN}")
-    _add_wheel_flags(es, "read and written a row per wheel")
+    add_wheel_flags(es, "read and written a row per wheel")
     es.add_argument("--plot", type=Path, help="figure of mu over time (first sequence); with "
                     "several logs a folder, a figure per log named after it")
     es.add_argument("--summary", type=Path, help="write the summary (rows, speed, the "
@@ -680,7 +648,7 @@ def _cmd_fusion_fit(args: argparse.Namespace) -> None:
                        "describe --data's log; the "
                        "run's own validation runs are read as it was trained: drop them or "
                        "pass --data")
-    wheel_columns = _wheel_columns(args)
+    wheel_columns = wheel_columns_of(args)
     identity = _run_identity(args.run)
     try:
         candidates = FusionCandidates(**{k: tuple(v) for k in ("temper", "drift", "hazard",
@@ -829,7 +797,7 @@ def add_fusion_fit(sub) -> None:
                     help="--data's rows whose values no estimate can use (NaN or inf, a load "
                     "or friction not above 0): refuse the log naming the first, or skip: "
                     "leave them out of the fit (the filter drifts across the gap by t)")
-    _add_wheel_flags(ff, "read a row per wheel")
+    add_wheel_flags(ff, "read a row per wheel")
     ff.add_argument("--fuse", choices=tuple(k for k, v in FUSE_BY.items() if v is not None),
                     default="wheel", help="filter per run and wheel, or per run")
     for name in ("temper", "drift", "hazard", "floor"):

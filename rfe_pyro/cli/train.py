@@ -14,9 +14,11 @@ from rfe_pyro.cli.common import (
     Help,
     add_force,
     add_quiet,
+    add_wheel_flags,
     finite,
     seed_number,
     use_threads,
+    wheel_columns_of,
 )
 
 __all__ = ["add_train", "given_settings", "print_trained"]
@@ -122,7 +124,8 @@ def _cmd_train(args: argparse.Namespace) -> None:
                 "start from --recipe paper)" if args.recipe != "paper" else "")
         raise CLIError(f"rfe train: {exc}{hint}") from None
     require = ("kappa", "alpha", "Fz", *mspec.observe, "mu")
-    df = load_training(src, columns, require, args.alpha_unit)
+    layout = wheel_columns_of(args)
+    df = load_training(src, columns, require, args.alpha_unit, wheel_columns=layout)
     if src.is_dir():  # a campaign: each log a run (or its own runs)
         print(f"campaign {src}: {len(folder_logs(src))} logs, "
               f"{df['run_id'].nunique()} runs")
@@ -142,7 +145,10 @@ def _cmd_train(args: argparse.Namespace) -> None:
     try:
         run = train_run(df, args.out, mspec, gspec, tcfg, tire=tire,
                         baseline=not args.no_baseline, force=args.force, data_file=src,
-                        data_info={"columns": columns, "alpha_unit": args.alpha_unit},
+                        data_info={"columns": columns, "alpha_unit": args.alpha_unit,
+                                   **({} if layout is None else {"wheel_columns": {
+                                       "pattern": layout.pattern,
+                                       "wheels": list(layout.wheels)}})},
                         workers=_workers(args.workers))
     except ValueError as exc:
         raise CLIError(f"rfe train: {exc}") from None
@@ -333,6 +339,7 @@ def add_train(sub) -> None:
                     f"kappa=SR,alpha=SA{NEGATED_COLUMN}")
     tr.add_argument("--alpha-unit", choices=("rad", "deg"), default="rad",
                     help="unit of the slip-angle column")
+    add_wheel_flags(tr, "read a row per wheel (a run's wheels stay one run)")
     tr.add_argument("--label-sigma", metavar="HIGH,LOW",
                     help="sd of the informative prior N(mu_GT, sigma^2) at high and at low "
                     "excitation (wide where the forces say little; exact labels, as from "

@@ -22,12 +22,16 @@ import pandas as pd
 
 from rfe_pyro.data.csvfiles import COMPRESSIONS, CSV_SUFFIXES
 from rfe_pyro.data.io import OTHER_FORMATS, UNREAD_COMPRESSIONS, is_log_name, load_table
+from rfe_pyro.data.logs import iter_log_chunks
 from rfe_pyro.data.outputs import sha256_file
 from rfe_pyro.data.validation import DataError
+from rfe_pyro.data.wide import WheelColumns
 
 __all__ = ["folder_logs", "no_logs_reason", "log_run_name", "read_campaign",
            "load_training", "campaign_record", "campaign_changes"]
 
+#: a wide training log's rows read at a time (a row per wheel; the table is whole after)
+_WIDE_CHUNK_ROWS = 1 << 20
 #: the suffixes a log's run name is taken without (``wet-2.csv.gz``: ``wet-2``)
 _LOG_SUFFIXES = (".parquet", *CSV_SUFFIXES, *COMPRESSIONS)
 
@@ -62,13 +66,13 @@ def log_run_name(log: str | Path) -> str:
 
 
 def read_campaign(folder: str | Path, columns: Mapping[str, str] | None,
-                  require: Sequence[str], alpha_unit: str = "rad",
-                  time_unit: str = "s") -> pd.DataFrame:
+                  require: Sequence[str], alpha_unit: str = "rad", time_unit: str = "s",
+                  wheel_columns: WheelColumns | None = None) -> pd.DataFrame:
     """The logs of ``folder`` as one training table: each read as a training file is (rows
     without ``mu`` are unlabelled rows), its rows the run :func:`log_run_name` names, or
     ``name:run`` for the runs of a log with its own ``run_id``; the required columns, the
-    run and the columns every log has. Raises :class:`DataError` naming the folder or the
-    log."""
+    run and the columns every log has (``wheel_columns``: logs with a column per wheel, read
+    a row per wheel). Raises :class:`DataError` naming the folder or the log."""
     folder = Path(folder)
     logs = folder_logs(folder)
     if not logs:
@@ -82,7 +86,7 @@ def read_campaign(folder: str | Path, columns: Mapping[str, str] | None,
             raise DataError(f"{folder}: two logs are run {name!r} ({names[name].name} and "
                             f"{log.name}); rename one, each log is a run of its own")
         names[name] = log
-        df = load_table(log, columns, own_require, alpha_unit, time_unit, mu_gaps=True)
+        df = load_training(log, columns, own_require, alpha_unit, time_unit, wheel_columns)
         own = df["run_id"].astype(str) if "run_id" in df else None
         df = df.assign(run_id=name if own is None else name + ":" + own)
         tables.append(df)
@@ -91,13 +95,19 @@ def read_campaign(folder: str | Path, columns: Mapping[str, str] | None,
 
 
 def load_training(src: str | Path, columns: Mapping[str, str] | None,
-                  require: Sequence[str], alpha_unit: str = "rad",
-                  time_unit: str = "s") -> pd.DataFrame:
+                  require: Sequence[str], alpha_unit: str = "rad", time_unit: str = "s",
+                  wheel_columns: WheelColumns | None = None) -> pd.DataFrame:
     """A training source read as ``rfe train`` reads it: one file, or a campaign's folder
-    of logs (:func:`read_campaign`); a row without ``mu`` is an unlabelled row."""
+    of logs (:func:`read_campaign`); a row without ``mu`` is an unlabelled row. With
+    ``wheel_columns`` a log with a column per wheel is read a row per wheel (as ``rfe
+    estimate`` reads it, :func:`~rfe_pyro.data.logs.iter_log_chunks`, every row checked)."""
     if Path(src).is_dir():
-        return read_campaign(src, columns, require, alpha_unit, time_unit)
-    return load_table(src, columns, require, alpha_unit, time_unit, mu_gaps=True)
+        return read_campaign(src, columns, require, alpha_unit, time_unit, wheel_columns)
+    if wheel_columns is None:
+        return load_table(src, columns, require, alpha_unit, time_unit, mu_gaps=True)
+    chunks = iter_log_chunks(src, _WIDE_CHUNK_ROWS, tuple(require), alpha_unit, columns,
+                             time_unit=time_unit, wheel_columns=wheel_columns, mu_gaps=True)
+    return pd.concat([c.rows for c in chunks], ignore_index=True)
 
 
 def campaign_record(folder: str | Path) -> dict:

@@ -42,6 +42,7 @@ from rfe_pyro.data.validation import (
     row_faults,
     row_number,
 )
+from rfe_pyro.data.wide import check_not_wide
 
 __all__ = ["REQUIRED", "OPTIONAL_NUMERIC", "load_table", "validate_table", "value_faults",
            "map_columns", "parse_column_map", "index_as_columns", "times_as_seconds",
@@ -362,6 +363,7 @@ def load_table(path: str | Path, columns: Mapping[str, str] | None = None,
         if isinstance(exc, DataError):
             raise
         raise DataError(f"{source}: cannot read: {exc}") from None
+    check_not_wide(list(df.columns), require, columns, source)
     declared = schema_units(df.attrs.get("csv", {}).get("units", {}), columns, require)
     check_declared_units(declared, source, alpha_unit, time_unit)
     df = map_columns(df, columns, source)

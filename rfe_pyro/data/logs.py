@@ -37,7 +37,7 @@ from rfe_pyro.data.wide import (
     WheelColumns,
     WheelPlan,
     WheelRows,
-    guess_wheel_columns,
+    check_not_wide,
     melt_wheels,
     wheel_plan,
 )
@@ -101,7 +101,7 @@ def iter_log_chunks(path: str | Path, chunk_rows: int, require: tuple[str, ...],
                     plan = plan or wheel_plan(list(df.columns), wheel_columns, str(path))
                     df, numbers = melt_wheels(df, plan), WheelRows(numbers, plan.layout.wheels)
                 elif start == 0:
-                    _check_not_wide(df, require, columns, path)
+                    check_not_wide(df.columns, require, columns, str(path))
                 if start == 0:
                     _check_units(fmt, plan, columns, require, path, alpha_unit, time_unit)
                 raw = map_columns(df, columns, str(path)).reset_index(drop=True)
@@ -159,21 +159,6 @@ def validated_chunk(raw: pd.DataFrame, source: str, require: tuple[str, ...],
                               None if numbers is None else numbers[valid],
                               time_unit=time_unit, mu_gaps=mu_gaps).reset_index(drop=True)
     return LogChunk(rows, valid, raw, faults, fmt)
-
-
-def _check_not_wide(df: pd.DataFrame, require: tuple[str, ...],
-                    columns: Mapping[str, str] | None, path: Path) -> None:
-    """Refuse a log (its columns as read) that lacks the schema's columns, by their own names
-    (``columns``), but has them per wheel, naming its layout (the generic missing-column
-    error would list every wheel's column)."""
-    own = [(columns or {}).get(c, c).lstrip("-") for c in require]  # "-SA": SA negated
-    missing = [c for c in own if c not in df.columns]
-    layout = guess_wheel_columns(df.columns, missing) if missing else None
-    if layout is not None:
-        example = ", ".join(layout.column(missing[0], w) for w in layout.wheels)
-        raise DataError(f"{path}: has a column per wheel ({example}); read it so with "
-                        f"--wheel-columns '{layout.pattern}' (wheels "
-                        f"{', '.join(layout.wheels)}; others with --wheels)")
 
 
 def iter_log(path: str | Path, chunk_rows: int, require: tuple[str, ...],

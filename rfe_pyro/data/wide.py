@@ -18,7 +18,7 @@ the error that refuses it.
 from __future__ import annotations
 
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,7 +28,7 @@ from rfe_pyro.data.schema import WHEELS
 from rfe_pyro.data.validation import DataError
 
 __all__ = ["WheelColumns", "WheelPlan", "wheel_plan", "melt_wheels",
-           "guess_wheel_columns", "WheelRows"]
+           "guess_wheel_columns", "check_not_wide", "WheelRows"]
 
 #: the layouts :func:`guess_wheel_columns` tries, common in loggers' exports
 _GUESSES = ("{name}_{wheel}", "{name}{wheel}", "{wheel}_{name}", "{name}.{wheel}",
@@ -158,3 +158,18 @@ def guess_wheel_columns(columns: Sequence[str], require: Sequence[str]) -> Wheel
         if all(layout.column(n, w) in have for n in require for w in layout.wheels):
             return layout
     return None
+
+
+def check_not_wide(present: Sequence[str], require: Sequence[str],
+                   columns: Mapping[str, str] | None, source: str) -> None:
+    """Refuse a file (its columns as read, ``present``) that lacks the schema's columns, by
+    their own names (``columns``), but has them per wheel, naming its layout (the generic
+    missing-column error would list every wheel's column)."""
+    own = [(columns or {}).get(c, c).lstrip("-") for c in require]  # "-SA": SA negated
+    missing = [c for c in own if c not in present]
+    layout = guess_wheel_columns(present, missing) if missing else None
+    if layout is not None:
+        example = ", ".join(layout.column(missing[0], w) for w in layout.wheels)
+        raise DataError(f"{source}: has a column per wheel ({example}); read it so with "
+                        f"--wheel-columns '{layout.pattern}' (wheels "
+                        f"{', '.join(layout.wheels)}; others with --wheels)")

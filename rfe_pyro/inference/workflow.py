@@ -197,7 +197,8 @@ def resume_run(out_dir: str | Path, train: pd.DataFrame | None = None,
                                   "pass the same table to resume_run")
         train = training_table(src, cfg["data"], ("kappa", "alpha", "Fz", *mspec.observe, "mu"))
     tire = read_tir(saved["tire_path"]) if saved.get("tire_path") else None
-    keep = {k: cfg["data"][k] for k in ("columns", "alpha_unit") if k in cfg["data"]}
+    keep = {k: cfg["data"][k] for k in ("columns", "alpha_unit", "wheel_columns")
+            if k in cfg["data"]}
     return train_run(train, out_dir, mspec, guide_spec_from_dict(cfg["guide"]),
                      TrainConfig(**cfg["train"]), tire=tire, baseline=cfg["baseline"],
                      data_info=keep, force=saved["force"], data_file=src, resume=True,
@@ -212,12 +213,15 @@ def load_run(run_dir: str | Path) -> LoadedRun:
 def training_table(src: str | Path, data: dict, require: tuple[str, ...],
                    time_unit: str = "s") -> pd.DataFrame:
     """A run's training file (or campaign of logs) read as ``rfe train`` read it: ``data``
-    (its config's ``data``) gives the column map and slip-angle unit; a row without ``mu``
-    is an unlabelled row."""
+    (its config's ``data``) gives the column map, the slip-angle unit and a wide log's
+    layout (``wheel_columns``); a row without ``mu`` is an unlabelled row."""
     from rfe_pyro.data.campaign import load_training
+    from rfe_pyro.data.wide import WheelColumns
 
+    wide = data.get("wheel_columns")
+    layout = None if wide is None else WheelColumns(wide["pattern"], tuple(wide["wheels"]))
     return load_training(src, data.get("columns"), require, data.get("alpha_unit", "rad"),
-                         time_unit)
+                         time_unit, layout)
 
 
 def training_file(run: LoadedRun) -> Path | None:

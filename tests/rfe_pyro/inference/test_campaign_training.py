@@ -95,6 +95,48 @@ def test_a_resumed_campaign_run_reads_its_logs_again(small_dataset: Path, tmp_pa
     assert tree_state(tmp_path) == before
 
 
+def _wide_campaign(small_dataset: Path, root: Path) -> tuple[Path, Path, pd.DataFrame]:
+    """Every 10th instant of the small dataset's training runs, a log per run twice: a row
+    per wheel (``long/run3.csv``) and a column per wheel (``wide/run3.csv``: Fz_FL, ...)."""
+    train = pd.read_parquet(small_dataset / "train.parquet")
+    train = train[train.groupby("run_id")["t"].rank(method="dense").astype(int) % 10 == 1]
+    quantities = ["kappa", "alpha", "Fz", "Fx", "Fy", "mu"]
+    (root / "long").mkdir()
+    (root / "wide").mkdir()
+    for rid, rows in train.groupby("run_id", sort=True):
+        rows = rows[["t", "maneuver", "wheel", *quantities]]
+        rows.to_csv(root / "long" / f"run{rid}.csv", index=False)
+        wide = rows.pivot(index=["t", "maneuver"], columns="wheel", values=quantities)
+        wide.columns = [f"{q}_{w}" for q, w in wide.columns]
+        wide.reset_index().to_csv(root / "wide" / f"run{rid}.csv", index=False)
+    return root / "long", root / "wide", train
+
+
+def test_a_campaign_of_logs_with_a_column_per_wheel_trains_as_its_rows_per_wheel_do(
+        small_dataset: Path, tmp_path: Path, capsys) -> None:
+    long, wide, train = _wide_campaign(small_dataset, tmp_path)
+    capsys.readouterr()
+    before = tree_state(tmp_path)
+    assert main(["train", str(wide), "--out", str(tmp_path / "w"), *_TRAIN]) == 2
+    (err,) = capsys.readouterr().err.strip().splitlines()
+    assert re.search(r"run0\.csv: has a column per wheel \(kappa_FL, kappa_FR, kappa_RL, "
+                     r"kappa_RR\); read it so with --wheel-columns '\{name\}_\{wheel\}'", err), err
+    assert tree_state(tmp_path) == before
+    assert main(["train", str(wide), "--out", str(tmp_path / "w"), *_TRAIN,
+                 "--wheel-columns", "{name}_{wheel}"]) == 0
+    assert main(["train", str(long), "--out", str(tmp_path / "l"), *_TRAIN]) == 0
+    for name in ("model.pt", "guide.pt"):
+        assert (tmp_path / "w" / name).read_bytes() == (tmp_path / "l" / name).read_bytes()
+    run = load_run(tmp_path / "w")
+    assert run.config["data"]["wheel_columns"] == {"pattern": "{name}_{wheel}",
+                                                   "wheels": ["FL", "FR", "RL", "RR"]}
+    assert run_training_rows(run).of(train).all()  # read a row per wheel again
+    fused = tmp_path / "fusion.json"  # its sequences a run's wheels
+    assert main(["fusion-fit", str(tmp_path / "w"), "--out", str(fused), *FUSION_GRID,
+                 "--quiet"]) == 0
+    assert json.loads(fused.read_text())["rows"] > 0
+
+
 @pytest.mark.parametrize("files, message", [
     ({}, r"logs: no train\.parquet or train\.csv in this directory, nor logs of a campaign "
          r"\(\.parquet or \.csv files\)$"),
