@@ -19,6 +19,7 @@ import subprocess
 import sys
 import time
 
+
 def nothing(sent: object) -> int:
     """The worker's task: the data arriving is all that is measured."""
     return 0
