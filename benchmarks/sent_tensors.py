@@ -6,8 +6,10 @@ Each run is a process of its own (a read of freed memory may kill it): it sends 
 list of 20 tensors of 160,000 float64 values and, while each is on its way, sums them again
 and again, counting the sums that differ from the sums before sending. Printed per run: its
 exit (0, or -11 for a segmentation fault) and the wrong sums. Stop 62 measured, on the 2-core
-VM: as tensors 4 of 4 runs killed by a segmentation fault (4-23 s; a first version of the
-script: 2 of 4, and a wrong sum in another); as bytes 4 of 4 whole, no wrong sum (41-48 s).
+VM beside two busy processes (as under pytest-xdist's two workers, where CI failed): as
+tensors 4 of 4 runs killed by a segmentation fault (a first version of the script: 2 of 4,
+and a wrong sum in another), as bytes 4 of 4 whole, no wrong sum; alone, both 4 of 4 whole
+(24-29 s a run): the race needs the cores shared.
 
 Run: .venv/bin/python benchmarks/sent_tensors.py [--as tensors|bytes] [--runs N]
 """
