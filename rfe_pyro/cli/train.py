@@ -146,9 +146,8 @@ def _cmd_train(args: argparse.Namespace) -> None:
         run = train_run(df, args.out, mspec, gspec, tcfg, tire=tire,
                         baseline=not args.no_baseline, force=args.force, data_file=src,
                         data_info={"columns": columns, "alpha_unit": args.alpha_unit,
-                                   **({} if layout is None else {"wheel_columns": {
-                                       "pattern": layout.pattern,
-                                       "wheels": list(layout.wheels)}})},
+                                   **({} if layout is None
+                                      else {"wheel_columns": layout.to_dict()})},
                         workers=_workers(args.workers))
     except ValueError as exc:
         raise CLIError(f"rfe train: {exc}") from None

@@ -20,20 +20,23 @@ from pathlib import Path
 
 import pandas as pd
 
-from rfe_pyro.data.csvfiles import COMPRESSIONS, CSV_SUFFIXES
-from rfe_pyro.data.io import OTHER_FORMATS, UNREAD_COMPRESSIONS, is_log_name, load_table
+from rfe_pyro.data.io import (
+    OTHER_FORMATS,
+    UNREAD_COMPRESSIONS,
+    is_log_name,
+    load_table,
+    log_stem,
+)
 from rfe_pyro.data.logs import iter_log_chunks
 from rfe_pyro.data.outputs import sha256_file
 from rfe_pyro.data.validation import DataError
 from rfe_pyro.data.wide import WheelColumns
 
-__all__ = ["folder_logs", "no_logs_reason", "log_run_name", "read_campaign",
+__all__ = ["folder_logs", "no_logs_reason", "read_campaign",
            "load_training", "campaign_record", "campaign_changes"]
 
 #: a wide training log's rows read at a time (a row per wheel; the table is whole after)
 _WIDE_CHUNK_ROWS = 1 << 20
-#: the suffixes a log's run name is taken without (``wet-2.csv.gz``: ``wet-2``)
-_LOG_SUFFIXES = (".parquet", *CSV_SUFFIXES, *COMPRESSIONS)
 
 
 def folder_logs(folder: str | Path) -> list[Path]:
@@ -56,21 +59,13 @@ def no_logs_reason(folder: str | Path) -> str:
     return ""
 
 
-def log_run_name(log: str | Path) -> str:
-    """The run a log's rows are: its name without the log's suffixes (``wet-2.csv.gz``:
-    ``wet-2``; ``2026-05-01.run3.parquet``: ``2026-05-01.run3``)."""
-    name = Path(log).name
-    while (suffix := Path(name).suffix).lower() in _LOG_SUFFIXES and suffix:
-        name = name[: -len(suffix)]
-    return name or Path(log).name
-
-
 def read_campaign(folder: str | Path, columns: Mapping[str, str] | None,
                   require: Sequence[str], alpha_unit: str = "rad", time_unit: str = "s",
                   wheel_columns: WheelColumns | None = None) -> pd.DataFrame:
     """The logs of ``folder`` as one training table: each read as a training file is (rows
-    without ``mu`` are unlabelled rows), its rows the run :func:`log_run_name` names, or
-    ``name:run`` for the runs of a log with its own ``run_id``; the required columns, the
+    without ``mu`` are unlabelled rows), its rows the run named by the log without its
+    suffixes (:func:`~rfe_pyro.data.io.log_stem`, as ``rfe estimate`` names its outputs),
+    or ``name:run`` for the runs of a log with its own ``run_id``; the required columns, the
     run and the columns every log has (``wheel_columns``: logs with a column per wheel, read
     a row per wheel). Raises :class:`DataError` naming the folder or the log."""
     folder = Path(folder)
@@ -81,7 +76,7 @@ def read_campaign(folder: str | Path, columns: Mapping[str, str] | None,
     tables = []
     own_require = tuple(c for c in require if c != "run_id")  # the campaign names the runs
     for log in logs:
-        name = log_run_name(log)
+        name = log_stem(log)
         if name in names:
             raise DataError(f"{folder}: two logs are run {name!r} ({names[name].name} and "
                             f"{log.name}); rename one, each log is a run of its own")
@@ -114,9 +109,13 @@ def campaign_record(folder: str | Path) -> dict:
     """The campaign's logs by name with their SHA-256, and one SHA-256 over them (what a
     run records as its training data's, so a log added, changed or gone is seen)."""
     files = folder_logs(folder)
-    logs = {f.name: sha256_file(f) for f in files}
+    logs = _log_hashes(files)
     return {"sha256": _digest(logs), "bytes": sum(f.stat().st_size for f in files),
             "logs": logs}
+
+
+def _log_hashes(files: list[Path]) -> dict[str, str]:
+    return {f.name: sha256_file(f) for f in files}
 
 
 def _digest(logs: Mapping[str, str]) -> str:
@@ -128,7 +127,7 @@ def campaign_changes(recorded: Mapping[str, str], folder: str | Path) -> list[st
     """What differs between the logs a run recorded and those of ``folder`` now, one phrase
     each (``"wet-2.csv changed"``, ``"dry-9.csv added"``, ``"ice-1.csv gone"``); empty when
     they are the same."""
-    now = {f.name: sha256_file(f) for f in folder_logs(folder)}
+    now = _log_hashes(folder_logs(folder))
     return ([f"{n} changed" for n in sorted(recorded) if n in now and now[n] != recorded[n]]
             + [f"{n} added" for n in sorted(now) if n not in recorded]
             + [f"{n} gone" for n in sorted(recorded) if n not in now])

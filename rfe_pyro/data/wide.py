@@ -67,6 +67,14 @@ class WheelColumns:
     def describe(self) -> str:
         return f"a column per wheel ('{self.pattern}', wheels {', '.join(self.wheels)})"
 
+    def to_dict(self) -> dict:
+        """As a run's config records it (``data.wheel_columns``)."""
+        return {"pattern": self.pattern, "wheels": list(self.wheels)}
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> WheelColumns:
+        return cls(d["pattern"], tuple(d["wheels"]))
+
 
 @dataclass(frozen=True)
 class WheelPlan:

@@ -219,7 +219,7 @@ def training_table(src: str | Path, data: dict, require: tuple[str, ...],
     from rfe_pyro.data.wide import WheelColumns
 
     wide = data.get("wheel_columns")
-    layout = None if wide is None else WheelColumns(wide["pattern"], tuple(wide["wheels"]))
+    layout = None if wide is None else WheelColumns.from_dict(wide)
     return load_training(src, data.get("columns"), require, data.get("alpha_unit", "rad"),
                          time_unit, layout)
 

@@ -14,9 +14,9 @@ from rfe_pyro.data.campaign import (
     campaign_record,
     folder_logs,
     load_training,
-    log_run_name,
     read_campaign,
 )
+from rfe_pyro.data.io import log_stem
 from rfe_pyro.data.provenance import record_data, resolve_data
 from rfe_pyro.data.validation import DataError
 
@@ -35,7 +35,7 @@ def _log(rows: int = 6, seed: int = 0, **extra) -> pd.DataFrame:
                                        ("2026-05-01.run3.parquet", "2026-05-01.run3"),
                                        ("dry.TXT", "dry"), ("ice.CSV.BZ2", "ice")])
 def test_a_log_is_the_run_its_name_says(name: str, run: str) -> None:
-    assert log_run_name(name) == run
+    assert log_stem(name) == run  # what read_campaign names a log's rows
 
 
 def test_each_log_is_a_run_and_a_log_with_its_own_runs_keeps_them(tmp_path: Path) -> None:
